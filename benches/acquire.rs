@@ -1,0 +1,2 @@
+//! Criterion benches for the acquire crate (to be written).
+fn main() {}

@@ -1,0 +1,2 @@
+//! Criterion benches for the bus crate (to be written).
+fn main() {}

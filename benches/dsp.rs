@@ -1,0 +1,2 @@
+//! Criterion benches for the dsp crate (to be written).
+fn main() {}

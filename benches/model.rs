@@ -1,0 +1,2 @@
+//! Criterion benches for the model crate (to be written).
+fn main() {}

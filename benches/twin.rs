@@ -1,0 +1,2 @@
+//! Criterion benches for the twin crate (to be written).
+fn main() {}

@@ -1,0 +1,2 @@
+//! Offline workbench: runs the twin through the same DSP as operation to derive correction
+//! functions, generate labelled training datasets, and diagnose model discrepancy.

@@ -1,0 +1,183 @@
+//! Per-wheel results: features, corrected features, load-ratio estimate, quality flags, alerts.
+//! A [`WheelRecord`] is what `flatd replay --json` prints, one JSON line per wheel.
+
+use serde::{Deserialize, Serialize};
+
+use crate::Side;
+
+/// The four impact features of the method, in m/s^2.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct FeatureSet {
+    /// Peak absolute acceleration.
+    pub peak_mps2: f64,
+    /// RMS over the impact window.
+    pub rms_mps2: f64,
+    /// RMS band-passed around the first pinned-pinned frequency.
+    pub rms_pp1_mps2: f64,
+    /// RMS band-passed around the second pinned-pinned frequency.
+    pub rms_pp2_mps2: f64,
+}
+
+impl FeatureSet {
+    /// The features as an array in fixed order: peak, rms, pp1, pp2.
+    pub fn to_array(&self) -> [f64; 4] {
+        [self.peak_mps2, self.rms_mps2, self.rms_pp1_mps2, self.rms_pp2_mps2]
+    }
+
+    /// Builds a set from an array in the order of [`FeatureSet::to_array`].
+    pub fn from_array(a: [f64; 4]) -> Self {
+        Self { peak_mps2: a[0], rms_mps2: a[1], rms_pp1_mps2: a[2], rms_pp2_mps2: a[3] }
+    }
+}
+
+/// What a quality flag says. Flags travel with the record; an estimate is withheld or marked,
+/// never invented.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FlagCode {
+    /// A channel used for this wheel was dead.
+    ChannelDead,
+    /// A channel saturated during this wheel's window.
+    Saturated,
+    /// Samples were missing during this wheel's window.
+    Gap,
+    /// The train stopped or crawled on the site.
+    TrainStopped,
+    /// Speed outside the range the corrections and model cover.
+    SpeedOutOfRange,
+    /// Static load outside the range the corrections and model cover.
+    LoadOutOfRange,
+    /// The impact fell outside the positions the corrections cover.
+    ImpactOutOfRange,
+    /// Features outside the model's training domain.
+    OutOfDomain,
+    /// The detector was not fit to judge while this passage was analysed.
+    DetectorUnfit,
+    /// The axle could not be tracked reliably (few sensors agreed).
+    AxleTrackingPoor,
+    /// Something else; the detail says what.
+    Other,
+}
+
+/// A quality flag on a wheel record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QualityFlag {
+    /// What the flag says.
+    pub code: FlagCode,
+    /// The channel it concerns, if one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channel: Option<u8>,
+    /// Detail for a person.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub detail: String,
+}
+
+/// The load-ratio estimate of the Gaussian process for one wheel.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WheelEstimate {
+    /// Mean of F_max / F_static.
+    pub load_ratio: f64,
+    /// Standard deviation of F_max / F_static (predictive, includes noise).
+    pub load_ratio_std: f64,
+    /// Estimated peak force, N: ratio times the static load used.
+    pub peak_force_n: f64,
+    /// Standard deviation of the peak force, N.
+    pub peak_force_std_n: f64,
+    /// The static load the force is based on, N.
+    pub static_load_n: f64,
+    /// Inputs lay outside the training domain: treat the estimate with caution.
+    pub out_of_domain: bool,
+}
+
+/// Everything flatd knows about one wheel in one passage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WheelRecord {
+    /// Train index in the recording or since daemon start.
+    pub train_index: u32,
+    /// Axle index from the leading axle, 0-based.
+    pub axle_index: u32,
+    /// Wheel side.
+    pub side: Side,
+    /// Bogie index within the train, when spacings allow grouping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bogie_index: Option<u32>,
+    /// Vehicle index within the train, when spacings allow grouping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle_index: Option<u32>,
+    /// External vehicle identity (tag reader, timetable), when one is known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle_id: Option<String>,
+    /// Axle speed at the site, m/s.
+    pub speed_mps: f64,
+    /// Time the axle passed the site origin, ns.
+    pub passage_time_ns: i64,
+    /// A flat impact was detected for this wheel.
+    pub impact_detected: bool,
+    /// Time of the impact, ns.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub impact_time_ns: Option<i64>,
+    /// Wheel position along the track at the impact, site coordinates, m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub impact_position_m: Option<f64>,
+    /// Raw impact features (combined over sensors).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FeatureSet>,
+    /// Features after the position, speed and load corrections.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub corrected_features: Option<FeatureSet>,
+    /// Weighted sum of corrected features.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub severity: Option<f64>,
+    /// The load-ratio estimate, when a model is loaded and the inputs allow one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimate: Option<WheelEstimate>,
+    /// Quality flags.
+    #[serde(default)]
+    pub flags: Vec<QualityFlag>,
+}
+
+/// Address of a wheel: enough for a maintenance engineer to find it.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct WheelAddress {
+    /// Train index.
+    pub train_index: u32,
+    /// Axle index from the leading axle.
+    pub axle_index: u32,
+    /// Side.
+    pub side: Side,
+    /// Vehicle index in the train, if known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle_index: Option<u32>,
+    /// External vehicle identity, if known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle_id: Option<String>,
+}
+
+/// An alert raised for one wheel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Alert {
+    /// Unique id: site id, passage time and wheel, stable across restarts and replays.
+    pub id: String,
+    /// Journal sequence number.
+    pub seq: u64,
+    /// Level number (1 = lowest configured level).
+    pub level: u8,
+    /// Level name as configured.
+    pub level_name: String,
+    /// The wheel.
+    pub wheel: WheelAddress,
+    /// Time of the passage, ns.
+    pub passage_time_ns: i64,
+    /// Speed, m/s.
+    pub speed_mps: f64,
+    /// Estimated peak force, N.
+    pub peak_force_n: f64,
+    /// Its standard deviation, N.
+    pub peak_force_std_n: f64,
+    /// Estimated load ratio.
+    pub load_ratio: f64,
+    /// Its standard deviation.
+    pub load_ratio_std: f64,
+    /// Severity.
+    pub severity: f64,
+}

@@ -1,11 +1,13 @@
 //! Domain types shared by every flatd crate: units-bearing site configuration, sample blocks,
 //! wheel records, alerts and synthetic ground truth. No I/O beyond parsing text handed in.
 
+pub mod health;
 pub mod record;
 pub mod samples;
 pub mod site;
 pub mod truth;
 
+pub use health::*;
 pub use record::*;
 pub use samples::*;
 pub use site::*;

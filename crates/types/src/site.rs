@@ -590,7 +590,7 @@ impl Site {
                 return Err(v.err(
                     &key("position_m"),
                     &sf.position_m.to_string(),
-                    &format!("sensor outside the modelled track: allowed 0 to {zone_m} m (the surveyed bays)"),
+                    &format!("sensor outside the modelled track: allowed 0 to {} m (the surveyed bays)", trim(zone_m)),
                 ));
             }
             v.range(&key("sensitivity_mv_per_mps2"), sf.sensitivity_mv_per_mps2, 1e-3, 1e3)?;
@@ -740,6 +740,12 @@ fn validate_track(v: &Checker, t: &TrackParams) -> Result<(), ConfigError> {
     v.range("ballast.stiffness_n_per_m", t.ballast.stiffness_n_per_m, 1e5, 1e10)?;
     v.range("ballast.damping_ns_per_m", t.ballast.damping_ns_per_m, 0.0, 1e6)?;
     Ok(())
+}
+
+/// Formats a length without float noise (5.3999999 -> 5.4).
+fn trim(x: f64) -> String {
+    let s = format!("{x:.6}");
+    s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
 fn resolve(site_path: &Path, p: &Path) -> PathBuf {

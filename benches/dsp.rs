@@ -1,2 +1,91 @@
-//! Criterion benches for the dsp crate (to be written).
-fn main() {}
+//! Criterion benches of the DSP: streaming ingest (ring, decimation, envelope, activity), the
+//! batch analysis of one passage (axles, impacts, features), band-pass zero-phase filtering of
+//! one impact window, and the whole analysis of a recorded passage, pushed as acquisition would.
+//! Input: a synthetic two-car passage at 20 m/s with two flats (flatd_dsp::synth), six channels
+//! at 25.6 kHz. Throughput is reported in samples per channel: divide by 25 600 for seconds.
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use flatd_dsp::filter::{Band, Sos};
+use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};
+use flatd_dsp::Analyzer;
+use flatd_types::{Side, Site};
+
+fn site() -> Site {
+    Site::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/config/site-example.toml")).expect("example site")
+}
+
+fn bench(c: &mut Criterion) {
+    let site = site();
+    let tr = SynthTrain {
+        axle_offsets_m: two_car_offsets_m(),
+        speed_mps: 20.0,
+        accel_mps2: 0.0,
+        stop_below_mps: 0.0,
+        direction: 1,
+        t_axle0_s: 2.0,
+        static_load_n: 65e3,
+        flats: vec![
+            SynthFlat { axle: 2, side: Side::Left, circumference_m: 2.89, phase_m: 2.5, peak_mps2: 80.0 },
+            SynthFlat { axle: 5, side: Side::Right, circumference_m: 2.89, phase_m: 1.9, peak_mps2: 60.0 },
+        ],
+    };
+    // 2 s lead-in, 2.4 s of train, 4 s of quiet after it (the passage closes at quiet_s).
+    let rec = generate(&site, std::slice::from_ref(&tr), SynthNoise::default(), 9.0, 1);
+    let blocks = rec.blocks(1024);
+    let n = rec.channels[0].len() as u64;
+    let mut g = c.benchmark_group("dsp");
+    g.sample_size(10);
+    g.measurement_time(std::time::Duration::from_secs(4));
+    g.throughput(Throughput::Elements(n));
+    g.bench_function("whole_recording_push_finish", |b| {
+        b.iter_batched(
+            || Analyzer::new(&site, None).expect("plan"),
+            |mut an| {
+                let mut k = 0;
+                for bl in &blocks {
+                    k += an.push(bl).len();
+                }
+                k += an.finish().len();
+                assert_eq!(k, 16);
+                an
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    // Ingest alone: the same samples with the analysis of the passage taken out (quiet copy).
+    let quiet = generate(&site, &[], SynthNoise::default(), 9.0, 2);
+    let qblocks = quiet.blocks(1024);
+    g.bench_function("stage_ingest_ring_decimate_activity", |b| {
+        b.iter_batched(
+            || Analyzer::new(&site, None).expect("plan"),
+            |mut an| {
+                for bl in &qblocks {
+                    an.push(bl);
+                }
+                an
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    let mut an = Analyzer::new(&site, None).expect("plan");
+    for bl in &blocks {
+        an.push(bl);
+    }
+    an.finish();
+    g.bench_function("stage_passage_analysis", |b| b.iter(|| an.reanalyse_last().map(|p| p.records.len())));
+    g.finish();
+
+    let mut g = c.benchmark_group("dsp_filters");
+    g.sample_size(10);
+    let bp = Sos::butterworth(2, Band::BandPass(900.0, 1200.0), 25600.0).expect("design");
+    let x: Vec<f64> = rec.channels[0][51200..51200 + 3328].iter().map(|v| f64::from(*v)).collect();
+    let mut y = vec![0.0; x.len()];
+    let mut s = Vec::new();
+    g.throughput(Throughput::Elements(x.len() as u64));
+    g.bench_function("bandpass_filtfilt_impact_window_130ms", |b| b.iter(|| bp.filtfilt(&x, &mut y, &mut s)));
+    g.bench_function("design_butterworth_bandpass", |b| b.iter(|| Sos::butterworth(2, Band::BandPass(900.0, 1200.0), 25600.0)));
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

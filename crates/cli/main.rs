@@ -1,7 +1,14 @@
 //! The `flatd` binary: command-line entry point for the daemon, replay, twin, training and
 //! diagnosis. Only this crate uses `anyhow`; library crates return typed errors.
 
+mod alerts_cmd;
 mod config_cmd;
+mod health;
+mod pipeline;
+mod replay;
+mod report;
+mod run;
+mod simulate;
 
 use std::process::ExitCode;
 
@@ -20,12 +27,41 @@ enum Command {
     /// Site configuration: check a site file.
     #[command(subcommand)]
     Config(config_cmd::ConfigCmd),
+    /// Replay a recording through the pipeline (the bundled demo when no file is given).
+    Replay(replay::ReplayArgs),
+    /// Simulate a scenario with the digital twin into a site recording.
+    Simulate(simulate::SimulateArgs),
+    /// Run the detector daemon on the configured source until stopped.
+    Run(run::RunArgs),
+    /// Subscribe to a running daemon and print alerts (and records) as JSON lines.
+    Alerts(alerts_cmd::AlertsArgs),
+}
+
+/// Logs through tracing to stderr (the systemd journal under the service), level from RUST_LOG.
+fn init_logging() {
+    let under_journal = std::env::var_os("JOURNAL_STREAM").is_some();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if under_journal {
+        // journald adds its own timestamps; no colours.
+        b.without_time().with_ansi(false).init();
+    } else {
+        b.init();
+    }
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Config(c) => config_cmd::run(c),
+        Command::Replay(a) => replay::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Run(a) => {
+            init_logging();
+            run::run(a)
+        }
+        Command::Alerts(a) => alerts_cmd::run(a),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,99 @@
+#!/usr/bin/env python3
+"""Peer check of flatd's Gaussian process against scikit-learn's GaussianProcessRegressor.
+
+1. `cargo run --release -p flatd-model --example peer_export -- DIR` writes DIR/train.csv,
+   DIR/test.csv and DIR/flatd.json (flatd's fitted hyperparameters in raw input units, its
+   predictions, RMSE and timings).
+2. `python3 benches/gp_peer.py DIR` rebuilds the same kernel in scikit-learn with flatd's
+   hyperparameters (optimizer=None), checks that mean and standard deviation agree to 1e-6
+   relative, then lets scikit-learn fit its own hyperparameters and reports both RMSEs and times.
+
+Needs: pip install numpy scipy scikit-learn
+Exit status 1 if the fixed-hyperparameter predictions disagree beyond 1e-6 relative.
+"""
+import json
+import sys
+import time
+
+import numpy as np
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+
+
+def load_csv(path):
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    return data[:, :-1], data[:, -1]
+
+
+def base_kernel(name, length_scales, bounds="fixed"):
+    if name == "matern52":
+        return Matern(length_scale=length_scales, nu=2.5, length_scale_bounds=bounds)
+    if name == "squared_exponential":
+        return RBF(length_scale=length_scales, length_scale_bounds=bounds)
+    raise SystemExit(f"unknown kernel {name}")
+
+
+def main():
+    if len(sys.argv) != 2:
+        raise SystemExit(__doc__)
+    d = sys.argv[1]
+    x, y = load_csv(f"{d}/train.csv")
+    xt, yt = load_csv(f"{d}/test.csv")
+    fl = json.load(open(f"{d}/flatd.json"))
+
+    # 1. Same hyperparameters. scikit-learn's normalize_y standardises y with the population
+    # std, as flatd does; flatd standardises x, so its length scales are given in raw units.
+    kernel = (
+        ConstantKernel(fl["signal_variance"], constant_value_bounds="fixed")
+        * base_kernel(fl["kernel"], np.array(fl["length_scales_raw"]))
+        + WhiteKernel(fl["noise_variance"], noise_level_bounds="fixed")
+    )
+    gp = GaussianProcessRegressor(kernel=kernel, optimizer=None, normalize_y=True, alpha=0.0)
+    gp.fit(x, y)
+    mean, std = gp.predict(xt, return_std=True)
+    fm, fs = np.array(fl["mean"]), np.array(fl["std"])
+    rel_mean = float(np.max(np.abs(mean - fm) / np.abs(mean)))
+    rel_std = float(np.max(np.abs(std - fs) / np.abs(std)))
+    ok = rel_mean <= 1e-6 and rel_std <= 1e-6
+
+    # 2. scikit-learn fits its own hyperparameters (L-BFGS-B, 5 restarts).
+    nd = x.shape[1]
+    k2 = (
+        ConstantKernel(1.0, (1e-3, 1e2)) * base_kernel(fl["kernel"], np.std(x, axis=0), (1e-2, 1e5))
+        + WhiteKernel(1e-2, (1e-7, 1.0))
+    )
+    gp2 = GaussianProcessRegressor(kernel=k2, normalize_y=True, alpha=0.0, n_restarts_optimizer=5, random_state=0)
+    t0 = time.perf_counter()
+    gp2.fit(x, y)
+    train_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    m2 = np.array([gp2.predict(xt[i : i + 1], return_std=True)[0][0] for i in range(len(xt))])
+    pred_s = (time.perf_counter() - t1) / len(xt)
+    rmse2 = float(np.sqrt(np.mean((m2 - yt) ** 2)))
+
+    out = {
+        "n_train": int(len(y)),
+        "n_test": int(len(yt)),
+        "inputs": nd,
+        "kernel": fl["kernel"],
+        "same_hyperparameters": {"max_rel_diff_mean": rel_mean, "max_rel_diff_std": rel_std, "agree_1e-6": ok},
+        "flatd": {
+            "rmse": fl["rmse"],
+            "train_time_s": fl["train_time_s"],
+            "predict_time_s_per_row": fl["predict_time_s_per_row"],
+            "lml": fl["lml"],
+        },
+        "sklearn": {
+            "rmse": rmse2,
+            "train_time_s": train_s,
+            "predict_time_s_per_row": pred_s,
+            "lml": float(gp2.log_marginal_likelihood_value_),
+            "kernel": str(gp2.kernel_),
+        },
+    }
+    print(json.dumps(out, indent=2))
+    sys.exit(0 if ok else 1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,469 @@
+//! Alert evaluation (pure): which configured level a wheel reaches, the alert it raises, and the
+//! per-wheel history across passages (counts above each level, first exceedance, auto-close).
+//!
+//! # How the estimate's uncertainty enters
+//! A level is decided on the estimate's **mean** peak force and mean load ratio; the alert
+//! carries both standard deviations so that the person acting on it sees how sure flatd is.
+//! Deciding on the mean keeps the thresholds what the operator configured (the limits in
+//! `peers.md` are stated for measured forces, not for a lower or upper confidence bound). An
+//! operator who wants a margin sets [`AlertPolicy::sigma_k`]: the level is then decided on
+//! `mean - k * std` (k > 0 raises fewer, surer alerts) or `mean + |k| * std` (k < 0 alerts early).
+//!
+//! A wheel with no estimate (no model loaded, or inputs that allowed none) raises no alert: an
+//! alert always carries a force estimate. Estimates marked out of domain, and records analysed
+//! while the detector was unfit, still raise their alert (missing a real flat is worse than a
+//! doubtful alarm); their flags travel on the wheel record.
+
+use std::collections::HashMap;
+
+use flatd_types::{Alert, AlertLevel, Side, WheelAddress, WheelEstimate, WheelRecord};
+use serde::{Deserialize, Serialize};
+
+/// How alerts are decided from the configured levels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AlertPolicy {
+    /// Configured levels, lowest first (`site.alert_levels`).
+    pub levels: Vec<AlertLevel>,
+    /// Margin in standard deviations: the level is decided on `mean - sigma_k * std`.
+    /// 0 (the default) decides on the mean.
+    pub sigma_k: f64,
+}
+
+impl AlertPolicy {
+    /// Policy deciding on the mean, with the site's configured levels.
+    pub fn new(levels: Vec<AlertLevel>) -> Self {
+        Self {
+            levels,
+            sigma_k: 0.0,
+        }
+    }
+
+    /// The highest level whose force OR ratio threshold the estimate reaches (`>=`), if any.
+    /// Non-finite estimates reach no level.
+    pub fn level_for(&self, est: &WheelEstimate) -> Option<&AlertLevel> {
+        let force_n = est.peak_force_n - self.sigma_k * est.peak_force_std_n;
+        let ratio = est.load_ratio - self.sigma_k * est.load_ratio_std;
+        self.levels
+            .iter()
+            .filter(|l| {
+                let by_force = l
+                    .peak_force_n
+                    .is_some_and(|t| force_n.is_finite() && force_n >= t);
+                let by_ratio = l
+                    .load_ratio
+                    .is_some_and(|t| ratio.is_finite() && ratio >= t);
+                by_force || by_ratio
+            })
+            .max_by_key(|l| l.level)
+    }
+
+    /// The alert this wheel record raises, if any, with `seq` 0 (the journal assigns it).
+    pub fn evaluate(&self, site_id: &str, rec: &WheelRecord) -> Option<Alert> {
+        let est = rec.estimate.as_ref()?;
+        let level = self.level_for(est)?;
+        Some(Alert {
+            id: alert_id(site_id, rec.passage_time_ns, rec.axle_index, rec.side),
+            seq: 0,
+            level: level.level,
+            level_name: level.name.clone(),
+            wheel: WheelAddress {
+                train_index: rec.train_index,
+                axle_index: rec.axle_index,
+                side: rec.side,
+                vehicle_index: rec.vehicle_index,
+                vehicle_id: rec.vehicle_id.clone(),
+            },
+            passage_time_ns: rec.passage_time_ns,
+            speed_mps: rec.speed_mps,
+            peak_force_n: est.peak_force_n,
+            peak_force_std_n: est.peak_force_std_n,
+            load_ratio: est.load_ratio,
+            load_ratio_std: est.load_ratio_std,
+            // 0 when the record has none (an estimate without severity should not occur).
+            severity: rec.severity.filter(|s| s.is_finite()).unwrap_or(0.0),
+        })
+    }
+}
+
+/// The unique id of an alert: `<site id>/<passage time ns>/a<axle>/<L|R>`.
+///
+/// Derived only from what identifies the wheel passage, so the same passage analysed again (a
+/// daemon restart, a replay of the same recording) yields the same id and duplicates are
+/// recognised. The passage time is the axle's time at the site origin, unique per axle.
+pub fn alert_id(site_id: &str, passage_time_ns: i64, axle_index: u32, side: Side) -> String {
+    let s = match side {
+        Side::Left => 'L',
+        Side::Right => 'R',
+    };
+    format!("{site_id}/{passage_time_ns}/a{axle_index}/{s}")
+}
+
+/// Identity of a physical wheel across passages: external vehicle id + axle + side.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct WheelKey {
+    /// External vehicle identity (tag reader, timetable).
+    pub vehicle_id: String,
+    /// Axle index within the vehicle as reported by the pipeline.
+    pub axle_index: u32,
+    /// Side.
+    pub side: Side,
+}
+
+impl WheelKey {
+    /// The key of a record, when the record carries an external vehicle identity. Without one a
+    /// wheel cannot be recognised on its next passage, so it has no history.
+    pub fn of(rec: &WheelRecord) -> Option<Self> {
+        let id = rec.vehicle_id.as_ref().filter(|s| !s.is_empty())?;
+        Some(Self {
+            vehicle_id: id.clone(),
+            axle_index: rec.axle_index,
+            side: rec.side,
+        })
+    }
+}
+
+/// The trend of one wheel across passages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WheelTrend {
+    /// Readings seen (passages with an estimate).
+    pub readings: u64,
+    /// Per configured level (index = level - 1): readings at or above that level.
+    pub counts_at_or_above: Vec<u64>,
+    /// Per configured level: passage time of the first reading at or above it, ns.
+    pub first_exceedance_ns: Vec<Option<i64>>,
+    /// A case is open: the wheel reached a level and has not had enough clean readings since.
+    pub open: bool,
+    /// Highest level reached since the case opened (0 when none).
+    pub case_max_level: u8,
+    /// Consecutive clean readings (no level reached) since the last exceedance.
+    pub clean_run: u32,
+    /// Passage time of the last reading, ns.
+    pub last_passage_ns: i64,
+}
+
+/// What a reading did to a wheel's case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CaseChange {
+    /// Nothing changed state.
+    None,
+    /// This reading opened a case.
+    Opened,
+    /// This reading closed the case (enough clean readings in a row).
+    Closed,
+}
+
+/// Per-wheel history across passages, keyed by [`WheelKey`].
+///
+/// Auto-close follows WILD (peers.md): a case closes itself after `close_after_clean` readings
+/// in a row that reach no configured level (WILD: 3 readings with dynamic < 20 kips and
+/// ratio < 2). A reading that reaches a level resets the clean run.
+#[derive(Debug, Clone, Default)]
+pub struct WheelHistory {
+    n_levels: usize,
+    close_after_clean: u32,
+    wheels: HashMap<WheelKey, WheelTrend>,
+}
+
+/// Clean readings in a row that close a case, as WILD does.
+pub const DEFAULT_CLOSE_AFTER_CLEAN: u32 = 3;
+
+impl WheelHistory {
+    /// An empty history for `n_levels` configured levels.
+    pub fn new(n_levels: usize, close_after_clean: u32) -> Self {
+        Self {
+            n_levels,
+            close_after_clean: close_after_clean.max(1),
+            wheels: HashMap::new(),
+        }
+    }
+
+    /// Records one reading: `level` is the level reached (from [`AlertPolicy::level_for`]).
+    /// Returns `None` for a record without wheel identity or without an estimate.
+    pub fn observe(
+        &mut self,
+        rec: &WheelRecord,
+        level: Option<u8>,
+    ) -> Option<(WheelKey, CaseChange)> {
+        rec.estimate.as_ref()?;
+        let key = WheelKey::of(rec)?;
+        let n = self.n_levels;
+        let t = self
+            .wheels
+            .entry(key.clone())
+            .or_insert_with(|| WheelTrend {
+                readings: 0,
+                counts_at_or_above: vec![0; n],
+                first_exceedance_ns: vec![None; n],
+                open: false,
+                case_max_level: 0,
+                clean_run: 0,
+                last_passage_ns: rec.passage_time_ns,
+            });
+        t.readings += 1;
+        t.last_passage_ns = rec.passage_time_ns;
+        let mut change = CaseChange::None;
+        match level {
+            Some(lv) if lv >= 1 => {
+                let top = (lv as usize).min(n);
+                for i in 0..top {
+                    t.counts_at_or_above[i] += 1;
+                    t.first_exceedance_ns[i].get_or_insert(rec.passage_time_ns);
+                }
+                t.clean_run = 0;
+                if !t.open {
+                    t.open = true;
+                    t.case_max_level = 0;
+                    change = CaseChange::Opened;
+                }
+                t.case_max_level = t.case_max_level.max(lv);
+            }
+            _ => {
+                if t.open {
+                    t.clean_run += 1;
+                    if t.clean_run >= self.close_after_clean {
+                        t.open = false;
+                        t.clean_run = 0;
+                        t.case_max_level = 0;
+                        change = CaseChange::Closed;
+                    }
+                }
+            }
+        }
+        Some((key, change))
+    }
+
+    /// The trend of one wheel.
+    pub fn get(&self, key: &WheelKey) -> Option<&WheelTrend> {
+        self.wheels.get(key)
+    }
+
+    /// All wheels with an open case, sorted by key.
+    pub fn open_cases(&self) -> Vec<(&WheelKey, &WheelTrend)> {
+        let mut v: Vec<_> = self.wheels.iter().filter(|(_, t)| t.open).collect();
+        v.sort_by(|a, b| a.0.cmp(b.0));
+        v
+    }
+
+    /// Every wheel and its trend, sorted by key: what to save (e.g. as JSON) to keep the
+    /// history across daemon restarts.
+    pub fn entries(&self) -> Vec<(WheelKey, WheelTrend)> {
+        let mut v: Vec<_> = self
+            .wheels
+            .iter()
+            .map(|(k, t)| (k.clone(), t.clone()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// A history restored from saved [`WheelHistory::entries`]. Trends saved with a different
+    /// number of levels are padded or cut to `n_levels`.
+    pub fn from_entries(
+        n_levels: usize,
+        close_after_clean: u32,
+        entries: impl IntoIterator<Item = (WheelKey, WheelTrend)>,
+    ) -> Self {
+        let mut h = Self::new(n_levels, close_after_clean);
+        for (k, mut t) in entries {
+            t.counts_at_or_above.resize(n_levels, 0);
+            t.first_exceedance_ns.resize(n_levels, None);
+            h.wheels.insert(k, t);
+        }
+        h
+    }
+
+    /// Number of wheels known.
+    pub fn len(&self) -> usize {
+        self.wheels.len()
+    }
+
+    /// No wheel known yet.
+    pub fn is_empty(&self) -> bool {
+        self.wheels.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn levels() -> Vec<AlertLevel> {
+        // The example site's levels (config/site-example.toml).
+        vec![
+            AlertLevel {
+                level: 1,
+                name: "advisory".into(),
+                peak_force_n: Some(200e3),
+                load_ratio: Some(2.7),
+            },
+            AlertLevel {
+                level: 2,
+                name: "alarm".into(),
+                peak_force_n: Some(350e3),
+                load_ratio: Some(3.0),
+            },
+            AlertLevel {
+                level: 3,
+                name: "critical".into(),
+                peak_force_n: Some(400e3),
+                load_ratio: None,
+            },
+        ]
+    }
+
+    fn rec(force_n: f64, ratio: f64, vehicle: Option<&str>, t_ns: i64) -> WheelRecord {
+        WheelRecord {
+            train_index: 4,
+            axle_index: 7,
+            side: Side::Right,
+            bogie_index: None,
+            vehicle_index: Some(1),
+            vehicle_id: vehicle.map(str::to_string),
+            speed_mps: 22.0,
+            passage_time_ns: t_ns,
+            impact_detected: true,
+            impact_time_ns: Some(t_ns + 5),
+            impact_position_m: Some(1.2),
+            features: None,
+            corrected_features: None,
+            severity: Some(12.5),
+            estimate: Some(WheelEstimate {
+                load_ratio: ratio,
+                load_ratio_std: 0.1,
+                peak_force_n: force_n,
+                peak_force_std_n: 10e3,
+                static_load_n: force_n / ratio,
+                out_of_domain: false,
+            }),
+            flags: vec![],
+        }
+    }
+
+    /// Naive reference: level = number of levels whose force or ratio threshold is reached,
+    /// taking the highest index reached.
+    fn naive_level(force_n: f64, ratio: f64) -> Option<u8> {
+        let mut best = None;
+        for l in levels() {
+            let f = l.peak_force_n.map(|t| force_n >= t).unwrap_or(false);
+            let r = l.load_ratio.map(|t| ratio >= t).unwrap_or(false);
+            if f || r {
+                best = Some(l.level);
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn level_matches_naive_reference_on_grid() {
+        let p = AlertPolicy::new(levels());
+        for fi in 0..60 {
+            for ri in 0..40 {
+                let f = fi as f64 * 10e3;
+                let r = 1.0 + ri as f64 * 0.075;
+                let got = p
+                    .level_for(&rec(f, r, None, 0).estimate.unwrap())
+                    .map(|l| l.level);
+                assert_eq!(got, naive_level(f, r), "force {f} ratio {r}");
+            }
+        }
+    }
+
+    #[test]
+    fn thresholds_are_inclusive_and_or_combined() {
+        let p = AlertPolicy::new(levels());
+        let lv = |f, r| {
+            p.level_for(&rec(f, r, None, 0).estimate.unwrap())
+                .map(|l| l.level)
+        };
+        assert_eq!(lv(199_999.0, 1.5), None);
+        assert_eq!(lv(200e3, 1.5), Some(1));
+        assert_eq!(lv(100e3, 3.0), Some(2), "ratio alone reaches the alarm");
+        assert_eq!(
+            lv(400e3, 1.2),
+            Some(3),
+            "force alone reaches critical (no ratio threshold)"
+        );
+        assert_eq!(lv(f64::NAN, f64::NAN), None);
+    }
+
+    #[test]
+    fn sigma_margin_lowers_level() {
+        let mut p = AlertPolicy::new(levels());
+        let e = rec(355e3, 1.5, None, 0).estimate.unwrap();
+        assert_eq!(p.level_for(&e).map(|l| l.level), Some(2));
+        p.sigma_k = 1.0; // 355 kN - 10 kN = 345 kN < 350 kN
+        assert_eq!(p.level_for(&e).map(|l| l.level), Some(1));
+    }
+
+    #[test]
+    fn alert_carries_wheel_estimate_and_stable_id() {
+        let p = AlertPolicy::new(levels());
+        let r = rec(
+            360e3,
+            2.0,
+            Some("WAG 31 80 665 1234-5"),
+            1_700_000_000_123_456_789,
+        );
+        let a = p.evaluate("site-A", &r).expect("alarm level");
+        assert_eq!(a.level, 2);
+        assert_eq!(a.level_name, "alarm");
+        assert_eq!(a.id, "site-A/1700000000123456789/a7/R");
+        assert_eq!(a.peak_force_std_n, 10e3);
+        assert_eq!(a.wheel.vehicle_id.as_deref(), Some("WAG 31 80 665 1234-5"));
+        // Same passage analysed again: same id.
+        assert_eq!(p.evaluate("site-A", &r.clone()).unwrap().id, a.id);
+        let mut r2 = r.clone();
+        r2.side = Side::Left;
+        assert_ne!(p.evaluate("site-A", &r2).unwrap().id, a.id);
+        let mut r3 = r;
+        r3.estimate = None;
+        assert!(p.evaluate("site-A", &r3).is_none(), "no estimate, no alert");
+    }
+
+    #[test]
+    fn history_counts_first_exceedance_and_auto_close() {
+        let p = AlertPolicy::new(levels());
+        let mut h = WheelHistory::new(3, DEFAULT_CLOSE_AFTER_CLEAN);
+        let seq = [
+            (100e3, 1.2, None, CaseChange::None),
+            (210e3, 1.5, Some(1), CaseChange::Opened),
+            (360e3, 1.5, Some(2), CaseChange::None),
+            (100e3, 1.2, None, CaseChange::None),
+            (100e3, 1.2, None, CaseChange::None),
+            (220e3, 1.2, Some(1), CaseChange::None), // resets the clean run
+            (100e3, 1.2, None, CaseChange::None),
+            (100e3, 1.2, None, CaseChange::None),
+            (100e3, 1.2, None, CaseChange::Closed),
+            (100e3, 1.2, None, CaseChange::None),
+        ];
+        let mut key = None;
+        for (i, (f, r, want_level, want_change)) in seq.iter().enumerate() {
+            let rc = rec(*f, *r, Some("V1"), 1000 * i as i64);
+            let lv = p.level_for(rc.estimate.as_ref().unwrap()).map(|l| l.level);
+            assert_eq!(lv, *want_level, "reading {i}");
+            let (k, ch) = h.observe(&rc, lv).expect("identified wheel");
+            assert_eq!(ch, *want_change, "reading {i}");
+            key = Some(k);
+        }
+        let t = h.get(&key.unwrap()).unwrap();
+        assert_eq!(t.readings, 10);
+        assert_eq!(t.counts_at_or_above, vec![3, 1, 0]);
+        assert_eq!(t.first_exceedance_ns, vec![Some(1000), Some(2000), None]);
+        assert!(!t.open);
+        assert!(h.open_cases().is_empty());
+        // Saved and restored through JSON, the history is the same.
+        let json = serde_json::to_string(&h.entries()).unwrap();
+        let back: Vec<(WheelKey, WheelTrend)> = serde_json::from_str(&json).unwrap();
+        let h2 = WheelHistory::from_entries(3, DEFAULT_CLOSE_AFTER_CLEAN, back);
+        assert_eq!(h2.entries(), h.entries());
+    }
+
+    #[test]
+    fn history_needs_identity() {
+        let mut h = WheelHistory::new(3, 3);
+        assert!(h.observe(&rec(300e3, 2.0, None, 0), Some(1)).is_none());
+        assert!(h.observe(&rec(300e3, 2.0, Some(""), 0), Some(1)).is_none());
+        assert!(h.is_empty());
+    }
+}

@@ -1,0 +1,181 @@
+//! The one pipeline that `flatd run` and `flatd replay` share: sample blocks through the DSP,
+//! the Gaussian process and the alert policy, giving one output per wheel. Pure: no clocks, no
+//! I/O; the callers own sources and sinks.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use flatd_bus::AlertPolicy;
+use flatd_dsp::{Analyzer, CorrectionTable};
+use flatd_model::GpModel;
+use flatd_types::{Alert, AlertLevel, FlagCode, QualityFlag, SampleBlock, Site, WheelRecord};
+
+/// One wheel's result: its record (with the estimate when one could be made) and the alert it
+/// raises, if any.
+#[derive(Debug, Clone)]
+pub struct WheelOutput {
+    /// The record.
+    pub record: WheelRecord,
+    /// The alert, with `seq` 0 until a journal assigns one.
+    pub alert: Option<Alert>,
+}
+
+/// Where the corrections and model came from, for logs and reports.
+#[derive(Debug, Clone, Default)]
+pub struct Provenance {
+    /// Correction table file used, if any.
+    pub corrections: Option<PathBuf>,
+    /// Model file used, if any.
+    pub model: Option<PathBuf>,
+    /// Why a file was not used.
+    pub warnings: Vec<String>,
+}
+
+/// The shared pipeline.
+pub struct Pipeline {
+    site: Site,
+    analyzer: Analyzer,
+    model: Option<GpModel>,
+    policy: AlertPolicy,
+}
+
+impl Pipeline {
+    /// Builds the pipeline: plans the DSP, loads nothing itself.
+    pub fn new(
+        site: &Site,
+        corrections: Option<CorrectionTable>,
+        model: Option<GpModel>,
+    ) -> anyhow::Result<Self> {
+        let analyzer = Analyzer::new(site, corrections).context("planning the DSP")?;
+        Ok(Self {
+            site: site.clone(),
+            analyzer,
+            model,
+            policy: AlertPolicy::new(site.alert_levels.clone()),
+        })
+    }
+
+    /// Replaces the alert levels (SIGHUP reload).
+    pub fn set_levels(&mut self, levels: Vec<AlertLevel>) {
+        self.policy = AlertPolicy::new(levels);
+    }
+
+    /// Feeds one block; returns the wheels of passages that completed.
+    pub fn push(&mut self, block: &SampleBlock) -> Vec<WheelOutput> {
+        let recs = self.analyzer.push(block);
+        self.complete(recs)
+    }
+
+    /// End of stream: analyses the passage in progress.
+    pub fn finish(&mut self) -> Vec<WheelOutput> {
+        let recs = self.analyzer.finish();
+        self.complete(recs)
+    }
+
+    fn complete(&self, recs: Vec<WheelRecord>) -> Vec<WheelOutput> {
+        recs.into_iter()
+            .map(|mut record| {
+                if let Some(model) = &self.model {
+                    estimate(model, &self.site, &mut record);
+                }
+                let alert = self.policy.evaluate(&self.site.id, &record);
+                WheelOutput { record, alert }
+            })
+            .collect()
+    }
+}
+
+/// Flags that withhold an estimate: the features are not trustworthy enough to map to a force.
+const WITHHOLD: [FlagCode; 5] = [
+    FlagCode::ChannelDead,
+    FlagCode::Saturated,
+    FlagCode::Gap,
+    FlagCode::TrainStopped,
+    FlagCode::ImpactOutOfRange,
+];
+
+/// Fills the record's estimate from the model, unless a quality flag withholds it; marks
+/// out-of-domain inputs with a flag.
+fn estimate(model: &GpModel, site: &Site, record: &mut WheelRecord) {
+    if record.flags.iter().any(|f| WITHHOLD.contains(&f.code)) {
+        return;
+    }
+    let static_load_n = site.vehicle.static_load_n;
+    if let Some(est) = model.estimate(record, static_load_n) {
+        if est.out_of_domain && !record.flags.iter().any(|f| f.code == FlagCode::OutOfDomain) {
+            record.flags.push(QualityFlag {
+                code: FlagCode::OutOfDomain,
+                channel: None,
+                detail: "features outside the model's training domain".into(),
+            });
+        }
+        record.estimate = Some(est);
+    }
+}
+
+/// Directory of shipped models: `$FLATD_MODELS_DIR`, else `models/` of the source tree flatd
+/// was built from.
+pub fn models_dir() -> PathBuf {
+    std::env::var_os("FLATD_MODELS_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("models"))
+}
+
+/// Loads the correction table and model for `site`: explicit paths first, then the site file's,
+/// then the shipped ones in [`models_dir`] — a shipped file is used only when its provenance
+/// matches the site (same site hash); otherwise the pipeline runs without it and says so.
+pub fn load_artifacts(
+    site: &Site,
+    corrections: Option<&Path>,
+    model: Option<&Path>,
+) -> anyhow::Result<(Option<CorrectionTable>, Option<GpModel>, Provenance)> {
+    let mut prov = Provenance::default();
+    let dir = models_dir();
+
+    let corr_path = corrections
+        .map(Path::to_path_buf)
+        .or_else(|| site.corrections_file.clone())
+        .or_else(|| Some(dir.join("corrections.json")).filter(|p| p.exists()));
+    let mut table = None;
+    if let Some(p) = corr_path {
+        let text = std::fs::read_to_string(&p)
+            .with_context(|| format!("{}: cannot read correction table", p.display()))?;
+        let t = CorrectionTable::from_json(&text).with_context(|| format!("{}", p.display()))?;
+        match t.check_site(site) {
+            Ok(()) => {
+                prov.corrections = Some(p);
+                table = Some(t);
+            }
+            Err(e) if corrections.is_none() => {
+                prov.warnings.push(format!("{}: not used: {e}", p.display()));
+            }
+            Err(e) => return Err(e).with_context(|| format!("{}", p.display())),
+        }
+    }
+
+    let model_path = model
+        .map(Path::to_path_buf)
+        .or_else(|| site.output.model.clone())
+        .or_else(|| Some(dir.join("load-ratio-gp.json")).filter(|p| p.exists()));
+    let mut gp = None;
+    if let Some(p) = model_path {
+        let m = GpModel::load(&p).with_context(|| format!("{}: cannot load model", p.display()))?;
+        let hash = &m.file().provenance.site_hash;
+        if hash.is_empty() || *hash == site.hash || model.is_some() {
+            prov.model = Some(p);
+            gp = Some(m);
+        } else {
+            prov.warnings.push(format!(
+                "{}: not used: trained for site hash {}…, this site is {}…",
+                p.display(),
+                &hash[..hash.len().min(12)],
+                &site.hash[..12]
+            ));
+        }
+    }
+    if table.is_none() && gp.is_some() {
+        prov.warnings
+            .push("no correction table: the model's corrected-feature inputs are missing".into());
+    }
+    Ok((table, gp, prov))
+}

@@ -1,0 +1,230 @@
+//! `flatd replay [REC.mcap]`: runs the shared pipeline over a recording as fast as it can and
+//! prints one line per wheel (a table, or JSON lines with `--json`); `--report DIR` writes records,
+//! a summary and plots, `--out OUT.mcap` the wheel records and alerts as MCAP topics. With no
+//! argument it replays the bundled demo recording (generated from `config/scenarios/demo.toml`
+//! on first use).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use flatd_acquire::{McapSource, RecordingWriter, SampleSource};
+use flatd_types::{PassageTruth, Site, WheelRecord};
+
+use crate::pipeline::{load_artifacts, Pipeline, WheelOutput};
+
+/// Arguments of `flatd replay`.
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    /// Recording to replay; the bundled demo recording when absent.
+    pub recording: Option<PathBuf>,
+    /// Site file to use instead of the one the recording carries.
+    #[arg(long)]
+    pub site: Option<PathBuf>,
+    /// Correction table (default: the site's, else the shipped one if it matches the site).
+    #[arg(long)]
+    pub corrections: Option<PathBuf>,
+    /// Gaussian-process model (default: the site's, else the shipped one if it matches).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Print one JSON line per wheel instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Write records (JSON lines, CSV), a summary and plots into this directory.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Write the wheel records and alerts to this MCAP file (topics /flatd/wheels, /flatd/alerts).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print only wheels with a detected impact or a flag (table mode).
+    #[arg(long)]
+    pub impacts_only: bool,
+}
+
+/// Everything a replay produced, for reports.
+pub struct ReplayResult {
+    /// Site used.
+    pub site: Site,
+    /// One per wheel, in order.
+    pub outputs: Vec<WheelOutput>,
+    /// Ground truth in the recording, if synthetic.
+    pub truth: Vec<PassageTruth>,
+    /// Samples per channel replayed.
+    pub samples: u64,
+    /// Quality events seen.
+    pub quality_events: Vec<flatd_types::QualityEvent>,
+}
+
+/// Path of the demo recording: generated once into the build's target directory.
+pub fn demo_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("target/demo/demo.mcap")
+}
+
+/// Runs the replay command.
+pub fn run(args: ReplayArgs) -> anyhow::Result<ExitCode> {
+    let rec = match &args.recording {
+        Some(p) => p.clone(),
+        None => {
+            let p = demo_path();
+            if !p.exists() {
+                let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios/demo.toml");
+                eprintln!(
+                    "flatd: generating the demo recording {} from {} (first run only)…",
+                    p.display(),
+                    scenario.display()
+                );
+                crate::simulate::simulate_to(&scenario, &p, !args.json)?;
+            }
+            eprintln!("flatd: replaying the demo recording {}", p.display());
+            p
+        }
+    };
+    let result = replay_file(&rec, &args)?;
+    print_outputs(&result, &args)?;
+    if let Some(dir) = &args.report {
+        crate::report::write_report(dir, &rec, &result)?;
+        eprintln!("flatd: report written to {}", dir.display());
+    }
+    if let Some(out) = &args.out {
+        write_out(out, &result)?;
+        eprintln!("flatd: wheel records and alerts written to {}", out.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Replays a recording through the pipeline.
+pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult> {
+    let mut src = McapSource::open(rec).with_context(|| format!("{}: cannot replay", rec.display()))?;
+    let site = match &args.site {
+        Some(p) => Site::from_file(p)?,
+        None => src.reader().site().clone(),
+    };
+    let (corr, model, prov) = load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
+    for w in &prov.warnings {
+        eprintln!("flatd: warning: {w}");
+    }
+    let mut pipe = Pipeline::new(&site, corr, model)?;
+    let total = std::fs::metadata(rec).map(|m| m.len()).unwrap_or(0);
+    let bar = progress_bar(total);
+    let mut outputs = Vec::new();
+    let mut samples = 0u64;
+    let mut quality_events = Vec::new();
+    loop {
+        match src.next_block() {
+            Ok(Some(block)) => {
+                samples += block.len() as u64;
+                for e in &block.events {
+                    eprintln!("flatd: {}: quality: {e}", rec.display());
+                }
+                quality_events.extend(block.events.iter().cloned());
+                outputs.extend(pipe.push(&block));
+                if let Some(b) = &bar {
+                    b.set_position(samples / site.fs_hz.max(1.0) as u64);
+                }
+            }
+            Ok(None) => break,
+            Err(e) => {
+                // Keep what was read: analyse the passage in progress and report the error.
+                eprintln!("flatd: error: {e}; analysing what was read");
+                break;
+            }
+        }
+    }
+    outputs.extend(pipe.finish());
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let truth = src.take_truth();
+    Ok(ReplayResult { site, outputs, truth, samples, quality_events })
+}
+
+/// A progress line on long files (over 50 MB) when stderr is a terminal: seconds replayed.
+fn progress_bar(total_bytes: u64) -> Option<indicatif::ProgressBar> {
+    use std::io::IsTerminal;
+    if total_bytes < 50_000_000 || !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let b = indicatif::ProgressBar::new_spinner();
+    b.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} replayed {pos} s of samples ({elapsed})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+    );
+    Some(b)
+}
+
+fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    if args.json {
+        for o in &r.outputs {
+            serde_json::to_writer(&mut out, &o.record)?;
+            writeln!(out)?;
+        }
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>7} {:>7} {:>8} {:>9}  flags",
+        "train", "axle", "side", "km/h", "impact", "x_m", "peak", "severity", "ratio", "±2σ", "force_kN"
+    )?;
+    for o in &r.outputs {
+        let w = &o.record;
+        if args.impacts_only && !w.impact_detected && w.flags.is_empty() {
+            continue;
+        }
+        let est = w.estimate.as_ref();
+        writeln!(
+            out,
+            "{:>5} {:>4} {:>5} {:>7.1} {:>6} {:>8} {:>8} {:>7} {:>7} {:>8} {:>9}  {}{}",
+            w.train_index,
+            w.axle_index,
+            format!("{:?}", w.side).to_lowercase(),
+            w.speed_mps * 3.6,
+            if w.impact_detected { "yes" } else { "-" },
+            w.impact_position_m.map(|x| format!("{x:.2}")).unwrap_or("-".into()),
+            w.features.map(|f| format!("{:.1}", f.peak_mps2)).unwrap_or("-".into()),
+            w.severity.map(|s| format!("{s:.2}")).unwrap_or("-".into()),
+            est.map(|e| format!("{:.3}", e.load_ratio)).unwrap_or("-".into()),
+            est.map(|e| format!("{:.3}", 2.0 * e.load_ratio_std)).unwrap_or("-".into()),
+            est.map(|e| format!("{:.1}", e.peak_force_n / 1e3)).unwrap_or("-".into()),
+            w.flags.iter().map(|f| format!("{:?}", f.code)).collect::<Vec<_>>().join(","),
+            o.alert.as_ref().map(|a| format!(" ALERT:{}", a.level_name)).unwrap_or_default(),
+        )?;
+    }
+    let n_imp = r.outputs.iter().filter(|o| o.record.impact_detected).count();
+    let n_alert = r.outputs.iter().filter(|o| o.alert.is_some()).count();
+    writeln!(
+        out,
+        "{} wheels, {} with impacts, {} alerts; {:.1} s of samples",
+        r.outputs.len(),
+        n_imp,
+        n_alert,
+        r.samples as f64 / r.site.fs_hz
+    )?;
+    Ok(())
+}
+
+fn write_out(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
+    let mut w = RecordingWriter::create(path, &r.site)?;
+    for o in &r.outputs {
+        let t = o.record.impact_time_ns.unwrap_or(o.record.passage_time_ns);
+        w.write_json("/flatd/wheels", &o.record, t)?;
+        if let Some(a) = &o.alert {
+            w.write_json("/flatd/alerts", a, t)?;
+        }
+    }
+    w.finish()?;
+    Ok(())
+}
+
+/// Matches a wheel record to its ground truth, if the recording has one.
+pub fn truth_for<'a>(truth: &'a [PassageTruth], w: &WheelRecord) -> Option<&'a flatd_types::WheelTruth> {
+    truth
+        .iter()
+        .find(|p| p.train_index == w.train_index)?
+        .wheels
+        .iter()
+        .find(|t| t.axle_index == w.axle_index && t.side == w.side)
+}

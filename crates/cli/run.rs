@@ -1,0 +1,385 @@
+//! `flatd run --config FILE`: the daemon. Three threads with bounded queues carry the real-time
+//! path — acquisition (the source), analysis (the shared pipeline and the health monitor) and
+//! delivery (journal first, then iceoryx2) — while a small tokio runtime on the main thread
+//! handles signals (SIGTERM/SIGINT drain and exit 0, SIGHUP reloads thresholds), systemd
+//! readiness and watchdog keep-alives.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use flatd_acquire::{LiveCanConfig, LiveCanSource, McapSource, Realtime, SampleSource};
+use flatd_bus::{journal_then_publish, Appended, BusPublisher, Journal, WheelHistory};
+use flatd_types::{AlertLevel, DetectorHealth, SampleBlock, Site};
+
+use crate::health::HealthMonitor;
+use crate::pipeline::{load_artifacts, Pipeline, WheelOutput};
+
+/// Arguments of `flatd run`.
+#[derive(Args, Debug, Clone)]
+pub struct RunArgs {
+    /// Site file.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Replay this MCAP recording as the live source (overrides `acquisition.source`).
+    #[arg(long)]
+    pub mcap: Option<PathBuf>,
+    /// With an MCAP source: do not pace at real time.
+    #[arg(long)]
+    pub no_realtime: bool,
+    /// Replay speed-up over real time with an MCAP source (1 = real time).
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Exit when an MCAP source ends instead of idling until stopped.
+    #[arg(long)]
+    pub exit_at_end: bool,
+    /// Journal directory (overrides `output.journal_dir`).
+    #[arg(long)]
+    pub journal: Option<PathBuf>,
+    /// Correction table (overrides the site's).
+    #[arg(long)]
+    pub corrections: Option<PathBuf>,
+    /// Model (overrides the site's).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+}
+
+/// Messages to the delivery thread.
+enum Deliver {
+    Wheel(Box<WheelOutput>),
+    Health(DetectorHealth),
+    Levels(Vec<AlertLevel>),
+}
+
+/// Liveness of the pipeline threads, for the watchdog.
+struct Beats {
+    acquisition_ns: AtomicI64,
+    analysis_ns: AtomicI64,
+    delivery_ns: AtomicI64,
+    start: Instant,
+}
+
+impl Beats {
+    fn now(&self) -> i64 {
+        self.start.elapsed().as_nanos() as i64
+    }
+    fn beat(&self, which: &AtomicI64) {
+        which.store(self.now(), Ordering::Relaxed);
+    }
+    /// Age of the oldest heartbeat, s.
+    fn oldest_s(&self) -> f64 {
+        let now = self.now();
+        [&self.acquisition_ns, &self.analysis_ns, &self.delivery_ns]
+            .iter()
+            .map(|a| (now - a.load(Ordering::Relaxed)) as f64 * 1e-9)
+            .fold(0.0, f64::max)
+    }
+}
+
+fn open_source(site: &Site, args: &RunArgs) -> anyhow::Result<Box<dyn SampleSource + Send>> {
+    let mcap = args.mcap.clone().or_else(|| {
+        (site.acquisition.source == "mcap").then(|| site.acquisition.mcap_path.clone()).flatten()
+    });
+    if let Some(path) = mcap {
+        let src = McapSource::open(&path).with_context(|| format!("{}: cannot open source", path.display()))?;
+        let realtime = site.acquisition.realtime && !args.no_realtime;
+        Ok(if realtime {
+            Box::new(Realtime::with_speed(src, args.speed))
+        } else {
+            Box::new(src)
+        })
+    } else if site.acquisition.source == "mcap" {
+        anyhow::bail!("acquisition.source = \"mcap\" but no acquisition.mcap_path and no --mcap given")
+    } else {
+        Ok(Box::new(LiveCanSource::new(site, LiveCanConfig::default())?))
+    }
+}
+
+/// Runs the daemon until SIGTERM/SIGINT (or the end of an MCAP source with `--exit-at-end`).
+pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
+    let site = Site::from_file(&args.config)?;
+    let (corr, model, prov) = load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
+    for w in &prov.warnings {
+        tracing::warn!("{w}");
+    }
+    tracing::info!(
+        site = %site.id,
+        corrections = ?prov.corrections,
+        model = ?prov.model,
+        "flatd starting"
+    );
+    let pipeline = Pipeline::new(&site, corr, model)?;
+    let journal_dir = args.journal.clone().unwrap_or_else(|| site.output.journal_dir.clone());
+    let journal = Journal::open(&journal_dir)
+        .with_context(|| format!("{}: cannot open the alert journal", journal_dir.display()))?;
+    if let Some(t) = journal.torn_tail() {
+        tracing::warn!(?t, "journal had a torn last line (crash mid-write); it was truncated");
+    }
+    tracing::info!(dir = %journal_dir.display(), last_seq = journal.last_seq(), "journal open");
+    let source = open_source(&site, &args)?;
+    tracing::info!(source = %source.describe(), "source ready");
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let beats = Arc::new(Beats {
+        acquisition_ns: AtomicI64::new(0),
+        analysis_ns: AtomicI64::new(0),
+        delivery_ns: AtomicI64::new(0),
+        start: Instant::now(),
+    });
+    let (block_tx, block_rx) = sync_channel::<SampleBlock>(256);
+    let (deliver_tx, deliver_rx) = sync_channel::<Deliver>(1024);
+    let (levels_tx, levels_rx) = sync_channel::<Vec<AlertLevel>>(4);
+
+    let acq = {
+        let (stop, beats) = (stop.clone(), beats.clone());
+        std::thread::Builder::new()
+            .name("flatd-acquire".into())
+            .spawn(move || acquisition_thread(source, block_tx, stop, beats))?
+    };
+    let ana = {
+        let (beats, tx, site) = (beats.clone(), deliver_tx.clone(), site.clone());
+        std::thread::Builder::new()
+            .name("flatd-analyse".into())
+            .spawn(move || analysis_thread(pipeline, site, block_rx, levels_rx, tx, beats))?
+    };
+    // The publisher's iceoryx2 ports are single-threaded: it is created on, and never leaves,
+    // the delivery thread. Readiness waits until it exists.
+    let (ready_tx, ready_rx) = sync_channel::<Result<(), String>>(1);
+    let del = {
+        let (beats, site) = (beats.clone(), site.clone());
+        std::thread::Builder::new()
+            .name("flatd-deliver".into())
+            .spawn(move || delivery_thread(site, journal, deliver_rx, ready_tx, beats))?
+    };
+    match ready_rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => anyhow::bail!("cannot start publishing: {e}"),
+        Err(_) => anyhow::bail!("delivery thread ended during start-up"),
+    }
+
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    drop(deliver_tx);
+    let config = args.config.clone();
+    let exit_at_end = args.exit_at_end;
+    let acq_done = acq;
+    rt.block_on(async move {
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+        tracing::info!("ready");
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let mut int = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
+        let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
+        let wd = sd_notify::watchdog_enabled();
+        let watchdog = wd.is_some();
+        let period = wd.map(|d| d / 2).unwrap_or(Duration::from_secs(5));
+        let mut tick = tokio::time::interval(period.min(Duration::from_secs(5)));
+        loop {
+            tokio::select! {
+                _ = term.recv() => { tracing::info!("SIGTERM: draining"); break; }
+                _ = int.recv() => { tracing::info!("SIGINT: draining"); break; }
+                _ = hup.recv() => reload(&config, &levels_tx),
+                _ = tick.tick() => {
+                    if exit_at_end && acq_done.is_finished() {
+                        tracing::info!("source ended: draining");
+                        break;
+                    }
+                    // Keep the watchdog fed only while every pipeline thread is alive: a stuck
+                    // thread makes systemd restart the service.
+                    let age = beats.oldest_s();
+                    if watchdog && age < 30.0 {
+                        let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                    } else if watchdog {
+                        tracing::error!(age_s = age, "a pipeline thread is stuck; not feeding the watchdog");
+                    }
+                }
+            }
+        }
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+        stop.store(true, Ordering::Relaxed);
+        let _ = acq_done.join();
+        anyhow::Ok(())
+    })?;
+    let _ = ana.join();
+    let _ = del.join();
+    tracing::info!("stopped cleanly");
+    Ok(ExitCode::SUCCESS)
+}
+
+fn reload(config: &Path, tx: &SyncSender<Vec<AlertLevel>>) {
+    match Site::from_file(config) {
+        Ok(site) => {
+            tracing::info!(levels = site.alert_levels.len(), "SIGHUP: thresholds reloaded");
+            let _ = tx.try_send(site.alert_levels);
+        }
+        Err(e) => tracing::error!("SIGHUP: {e}; keeping the current thresholds"),
+    }
+}
+
+fn acquisition_thread(
+    mut source: Box<dyn SampleSource + Send>,
+    tx: SyncSender<SampleBlock>,
+    stop: Arc<AtomicBool>,
+    beats: Arc<Beats>,
+) {
+    let mut last_error: Option<String> = None;
+    while !stop.load(Ordering::Relaxed) {
+        beats.beat(&beats.acquisition_ns);
+        match source.next_block() {
+            Ok(Some(block)) => {
+                if last_error.take().is_some() {
+                    tracing::info!(source = %source.describe(), "source recovered");
+                }
+                for e in &block.events {
+                    tracing::warn!(source = %source.describe(), "quality: {e}");
+                }
+                if tx.send(block).is_err() {
+                    break;
+                }
+            }
+            Ok(None) => {
+                tracing::info!(source = %source.describe(), "source ended");
+                break;
+            }
+            Err(e) if e.is_retryable() => {
+                let msg = e.to_string();
+                if last_error.as_deref() != Some(msg.as_str()) {
+                    tracing::error!("{msg}; retrying with back-off");
+                }
+                last_error = Some(msg);
+                // The live source paces its own reconnection; do not spin if it returns at once.
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Err(e) => {
+                tracing::error!("{e}; the source is finished");
+                break;
+            }
+        }
+    }
+    // Dropping the sender lets the analysis thread drain and flush the passage in progress.
+    beats.beat(&beats.acquisition_ns);
+    idle_beats(&stop, &beats);
+}
+
+/// After the source ends the thread stays alive (for the watchdog) until stop.
+fn idle_beats(stop: &AtomicBool, beats: &Beats) {
+    while !stop.load(Ordering::Relaxed) {
+        beats.beat(&beats.acquisition_ns);
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+fn analysis_thread(
+    mut pipeline: Pipeline,
+    site: Site,
+    rx: Receiver<SampleBlock>,
+    levels: Receiver<Vec<AlertLevel>>,
+    tx: SyncSender<Deliver>,
+    beats: Arc<Beats>,
+) {
+    let mut health = HealthMonitor::new(&site);
+    loop {
+        if let Ok(l) = levels.try_recv() {
+            pipeline.set_levels(l.clone());
+            let _ = tx.send(Deliver::Levels(l));
+        }
+        match rx.recv_timeout(Duration::from_millis(500)) {
+            Ok(block) => {
+                beats.beat(&beats.analysis_ns);
+                if let Some(h) = health.push(&block) {
+                    let _ = tx.send(Deliver::Health(h));
+                }
+                let unfit = !health.current().fit_to_judge;
+                for mut out in pipeline.push(&block) {
+                    if unfit {
+                        mark_unfit(&mut out, health.current());
+                    }
+                    let _ = tx.send(Deliver::Wheel(Box::new(out)));
+                }
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => beats.beat(&beats.analysis_ns),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    for out in pipeline.finish() {
+        let _ = tx.send(Deliver::Wheel(Box::new(out)));
+    }
+    beats.beat(&beats.analysis_ns);
+}
+
+fn mark_unfit(out: &mut WheelOutput, h: &DetectorHealth) {
+    out.record.flags.push(flatd_types::QualityFlag {
+        code: flatd_types::FlagCode::DetectorUnfit,
+        channel: None,
+        detail: h.detail.clone(),
+    });
+}
+
+fn delivery_thread(
+    site: Site,
+    mut journal: Journal,
+    rx: Receiver<Deliver>,
+    ready: SyncSender<Result<(), String>>,
+    beats: Arc<Beats>,
+) {
+    let publisher = match BusPublisher::new(&site.output.service_prefix, &site.id) {
+        Ok(p) => p,
+        Err(e) => {
+            let _ = ready.send(Err(e.to_string()));
+            return;
+        }
+    };
+    let _ = ready.send(Ok(()));
+    let mut policy_levels = site.alert_levels.clone();
+    let mut history = WheelHistory::new(policy_levels.len(), 3);
+    let mut last_refresh = Instant::now();
+    loop {
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(Deliver::Wheel(out)) => {
+                beats.beat(&beats.delivery_ns);
+                let out = *out;
+                let level = out.alert.as_ref().map(|a| a.level);
+                if let Some((key, change)) = history.observe(&out.record, level) {
+                    tracing::info!(?key, ?change, "wheel case");
+                }
+                if let Some(alert) = &out.alert {
+                    // Journal (fsync) before publish; a failure to journal is never silent.
+                    match journal_then_publish(&mut journal, &publisher, alert) {
+                        Ok(Appended::New(a)) => tracing::warn!(
+                            id = %a.id, seq = a.seq, level = %a.level_name,
+                            force_kn = a.peak_force_n / 1e3, ratio = a.load_ratio, "ALERT"
+                        ),
+                        Ok(Appended::AlreadyJournaled { seq }) => {
+                            tracing::info!(id = %alert.id, seq, "alert already journaled (reprocessed passage)")
+                        }
+                        Err(e) => tracing::error!(id = %alert.id, "alert delivery failed: {e}"),
+                    }
+                }
+                if let Err(e) = publisher.publish_record(&out.record) {
+                    tracing::error!("publishing a wheel record failed: {e}");
+                }
+            }
+            Ok(Deliver::Health(h)) => {
+                beats.beat(&beats.delivery_ns);
+                tracing::info!(fit_to_judge = h.fit_to_judge, sensors = ?h.sensors, "health: {}", h.detail);
+                if let Err(e) = publisher.publish_health(&h) {
+                    tracing::error!("publishing health failed: {e}");
+                }
+            }
+            Ok(Deliver::Levels(levels)) => {
+                policy_levels = levels;
+                history = WheelHistory::new(policy_levels.len(), 3);
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => beats.beat(&beats.delivery_ns),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        if last_refresh.elapsed() > Duration::from_millis(100) {
+            let _ = publisher.refresh();
+            last_refresh = Instant::now();
+        }
+    }
+    tracing::info!(last_seq = journal.last_seq(), "delivery drained");
+}

@@ -1,0 +1,634 @@
+//! The streaming front of the DSP: a bounded ring buffer of the six channels with a decimated
+//! mean (quasi-static band) and a decimated high-frequency energy envelope computed as samples
+//! arrive, a per-channel noise floor, and the passage state machine (idle, active, quiet long
+//! enough: analyse). Plan once in [`Analyzer::new`]; [`Analyzer::push`] allocates nothing per
+//! sample.
+
+use flatd_types::{QualityKind, SampleBlock, Side, Site, WheelRecord, N_CHANNELS};
+
+use crate::corrections::CorrectionTable;
+use crate::filter::{Band, Sos};
+use crate::passage::{self, PassageAnalysis};
+use crate::track::{bending_group_velocity_mps, pinned_pinned_hz, Foundation};
+use crate::DspError;
+
+/// Tunable analysis settings. The defaults suit 10–26 kHz sampling and 20–120 km/h trains.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AnalyzerOptions {
+    /// Rate of the decimated quasi-static and envelope series, Hz (the factor is rounded).
+    pub decimated_rate_hz: f64,
+    /// Low-pass cut-off for the quasi-static axle signatures, Hz.
+    pub axle_lowpass_hz: f64,
+    /// Site quiet for this long after activity ends the passage, s. Must exceed the longest
+    /// gap between axles at the lowest speed (bogie gap / v_min).
+    pub quiet_s: f64,
+    /// Samples kept before the first activity, s.
+    pub pre_s: f64,
+    /// Longest passage analysed in one piece (ring size), s.
+    pub max_passage_s: f64,
+    /// A frame is active when its high-frequency energy exceeds the channel's noise floor by
+    /// this factor (energy ratio).
+    pub activity_factor: f64,
+    /// Number of channels that must be active at once.
+    pub min_active_channels: usize,
+    /// Impact burst: rail envelope over its local background, energy ratio.
+    pub impact_ratio: f64,
+    /// Impact feature window before the impact time, s.
+    pub impact_pre_s: f64,
+    /// Impact feature window after the impact time, s.
+    pub impact_post_s: f64,
+    /// Half width of the pinned–pinned bands, relative to the band centre.
+    pub pp_band_rel: f64,
+    /// Below this speed a train is crawling or stopped, m/s.
+    pub crawl_speed_mps: f64,
+    /// Gaps up to this long are filled with NaN and kept in one passage; longer ones end it, s.
+    pub max_gap_fill_s: f64,
+    /// Offset from the acceleration peak of the nearest sensor to the contact-force peak, s
+    /// (calibrated on the twin; positive: the force peak comes after).
+    pub impact_time_offset_s: f64,
+}
+
+impl Default for AnalyzerOptions {
+    fn default() -> Self {
+        Self {
+            decimated_rate_hz: 800.0,
+            axle_lowpass_hz: 40.0,
+            quiet_s: 4.0,
+            pre_s: 1.0,
+            max_passage_s: 60.0,
+            activity_factor: 20.0,
+            min_active_channels: 2,
+            impact_ratio: 6.0,
+            impact_pre_s: 0.002,
+            impact_post_s: 0.025,
+            pp_band_rel: 0.15,
+            crawl_speed_mps: 2.0,
+            max_gap_fill_s: 2.0,
+            impact_time_offset_s: 0.0,
+        }
+    }
+}
+
+/// Site geometry and filters, built once.
+#[derive(Debug, Clone)]
+pub(crate) struct Plan {
+    pub site_id: String,
+    pub fs_hz: f64,
+    pub d: usize,
+    pub fs_dec_hz: f64,
+    pub sensor_x_m: [f64; N_CHANNELS],
+    pub sensor_side: [Side; N_CHANNELS],
+    pub sat_level_mps2: [f32; N_CHANNELS],
+    /// Channels of each rail (index 0 left, 1 right), sorted by position.
+    pub rail_channels: [[usize; 3]; 2],
+    pub lp_dec: Sos,
+    /// Narrower low-passes for slower trains: (cut-off Hz, filter), ascending.
+    pub lp_bank: Vec<(f64, Sos)>,
+    /// Anti-alias decimation kernel (three boxcars of the decimation length convolved,
+    /// normalised), applied to the last `dec_kernel.len()` samples at each block end.
+    pub dec_kernel: Vec<f64>,
+    /// Centre of the kernel relative to the start of the block it closes, samples.
+    pub dec_center: f64,
+    pub bp1: Vec<Sos>,
+    pub bp2: Vec<Sos>,
+    pub pp_hz: [[f64; 2]; N_CHANNELS],
+    pub group_velocity_mps: f64,
+    pub foundation: Foundation,
+    pub opts: AnalyzerOptions,
+    pub corrections: Option<CorrectionTable>,
+    pub weights: [f64; 4],
+    pub speed_range_mps: [f64; 2],
+    pub static_load_n: f64,
+    pub zone_m: f64,
+    pub circumference_m: f64,
+}
+
+/// Where a quality event sits in the ring's sample index.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct StoredEvent {
+    pub i_start: u64,
+    pub i_end: u64,
+    pub channel: Option<u8>,
+    pub kind: QualityKind,
+    pub detail: String,
+}
+
+/// The ring buffers: raw samples and decimated series, indexed by absolute sample number.
+#[derive(Debug, Clone)]
+pub(crate) struct Rings {
+    pub cap: usize,
+    pub d: usize,
+    pub raw: [Vec<f32>; N_CHANNELS],
+    pub dmean: [Vec<f32>; N_CHANNELS],
+    pub denv: [Vec<f32>; N_CHANNELS],
+    /// Bit 0: a NaN in the block; bit 1: a sample at the range limit.
+    pub dflags: [Vec<u8>; N_CHANNELS],
+    /// Absolute index of the next sample to be written.
+    pub n: u64,
+}
+
+impl Rings {
+    pub fn raw_at(&self, c: usize, i: u64) -> f32 {
+        self.raw[c][(i % self.cap as u64) as usize]
+    }
+    pub fn dec_index(&self, k: u64) -> usize {
+        (k % (self.cap / self.d) as u64) as usize
+    }
+}
+
+/// Mapping from absolute sample index to recording time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct TimeBase {
+    pub t_base_ns: i64,
+    pub i_base: u64,
+    pub fs_hz: f64,
+}
+
+impl TimeBase {
+    /// Time of (fractional) absolute sample index `i`, ns.
+    pub fn t_ns(&self, i: f64) -> i64 {
+        self.t_base_ns + ((i - self.i_base as f64) * 1e9 / self.fs_hz).round() as i64
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Acc {
+    sum: f64,
+    cnt: u32,
+    env: f64,
+    prev: f32,
+    nan: bool,
+    sat: bool,
+}
+
+/// Streaming analyzer: feed [`SampleBlock`]s, receive [`WheelRecord`]s of completed passages.
+#[derive(Debug, Clone)]
+pub struct Analyzer {
+    plan: Plan,
+    rings: Rings,
+    acc: [Acc; N_CHANNELS],
+    time: Option<TimeBase>,
+    events: Vec<StoredEvent>,
+    frame_energy: [f64; N_CHANNELS],
+    frame_count: usize,
+    noise_floor: [f64; N_CHANNELS],
+    active: Option<(u64, u64)>,
+    train_index: u32,
+    last: Option<PassageAnalysis>,
+    last_window: Option<(u64, u64, bool, u32)>,
+    pending_gap: bool,
+}
+
+const FRAME_BLOCKS: usize = 8;
+
+impl Analyzer {
+    /// Plans the analysis for `site` with default options.
+    pub fn new(site: &Site, corrections: Option<CorrectionTable>) -> Result<Self, DspError> {
+        Self::with_options(site, corrections, AnalyzerOptions::default())
+    }
+
+    /// Plans the analysis with explicit options.
+    pub fn with_options(site: &Site, corrections: Option<CorrectionTable>, opts: AnalyzerOptions) -> Result<Self, DspError> {
+        let site_err = |reason: String| DspError::Site { site: site.id.clone(), reason };
+        let filt_err = |what: String| move |source| DspError::Filter { site: site.id.clone(), what, source };
+        let pos = |name: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(DspError::Option { name, value: v, reason: "must be finite and positive" })
+            }
+        };
+        pos("decimated_rate_hz", opts.decimated_rate_hz)?;
+        pos("axle_lowpass_hz", opts.axle_lowpass_hz)?;
+        pos("quiet_s", opts.quiet_s)?;
+        pos("pre_s", opts.pre_s)?;
+        pos("max_passage_s", opts.max_passage_s)?;
+        pos("activity_factor", opts.activity_factor)?;
+        pos("impact_ratio", opts.impact_ratio)?;
+        pos("impact_post_s", opts.impact_post_s)?;
+        pos("pp_band_rel", opts.pp_band_rel)?;
+        if opts.pp_band_rel >= 0.5 {
+            return Err(DspError::Option { name: "pp_band_rel", value: opts.pp_band_rel, reason: "below 0.5" });
+        }
+        if opts.decimated_rate_hz < 4.0 * opts.axle_lowpass_hz {
+            return Err(DspError::Option {
+                name: "axle_lowpass_hz",
+                value: opts.axle_lowpass_hz,
+                reason: "must be at most a quarter of decimated_rate_hz",
+            });
+        }
+        let fs = site.fs_hz;
+        let d = ((fs / opts.decimated_rate_hz).round() as usize).max(1);
+        let fs_dec = fs / d as f64;
+        let mut sensor_x_m = [0.0; N_CHANNELS];
+        let mut sensor_side = [Side::Left; N_CHANNELS];
+        let mut sat = [0f32; N_CHANNELS];
+        let mut pp_hz = [[0.0; 2]; N_CHANNELS];
+        let mut bp1 = Vec::new();
+        let mut bp2 = Vec::new();
+        if site.sensors.len() != N_CHANNELS {
+            return Err(site_err(format!("{} sensors, need {N_CHANNELS}", site.sensors.len())));
+        }
+        // Bay of each sensor: the surveyed span that contains it.
+        let mut edges = vec![0.0];
+        for b in &site.bays_m {
+            edges.push(edges.last().copied().unwrap_or(0.0) + b);
+        }
+        for s in &site.sensors {
+            let c = s.channel;
+            sensor_x_m[c] = s.position_m;
+            sensor_side[c] = s.rail;
+            sat[c] = (s.range_mps2 * 0.995) as f32;
+            let bay = edges.windows(2).position(|w| s.position_m >= w[0] && s.position_m <= w[1]).unwrap_or(0);
+            let span = site.bays_m.get(bay).copied().unwrap_or(site.track.sleeper.spacing_m);
+            for (m, out) in [(1u32, &mut bp1), (2u32, &mut bp2)] {
+                let f = pinned_pinned_hz(&site.track, span, m);
+                pp_hz[c][(m - 1) as usize] = f;
+                let (lo, hi) = (f * (1.0 - opts.pp_band_rel), f * (1.0 + opts.pp_band_rel));
+                let sos = Sos::butterworth(2, Band::BandPass(lo, hi), fs)
+                    .map_err(filt_err(format!("pinned-pinned {m} band {lo:.0}-{hi:.0} Hz of sensor {}", s.id)))?;
+                out.push(sos);
+            }
+        }
+        let mut rail_channels = [[0usize; 3]; 2];
+        for side in [Side::Left, Side::Right] {
+            let mut chs: Vec<usize> = site.sensors.iter().filter(|s| s.rail == side).map(|s| s.channel).collect();
+            if chs.len() != 3 {
+                return Err(site_err(format!("{} sensors on the {side:?} rail, need 3", chs.len())));
+            }
+            chs.sort_by(|a, b| sensor_x_m[*a].partial_cmp(&sensor_x_m[*b]).unwrap_or(std::cmp::Ordering::Equal));
+            let r = &mut rail_channels[side.index()];
+            r.copy_from_slice(&chs);
+            if sensor_x_m[r[2]] - sensor_x_m[r[0]] < 0.2 {
+                return Err(site_err("sensors of one rail span less than 0.2 m: speed cannot be measured".into()));
+            }
+        }
+        let lp_dec = Sos::butterworth(4, Band::LowPass(opts.axle_lowpass_hz), fs_dec)
+            .map_err(filt_err("axle low-pass".into()))?;
+        if let Some(t) = &corrections {
+            t.validate()?;
+            t.check_site(site)?;
+        }
+        let w = site.severity_weights;
+        let f1 = pinned_pinned_hz(&site.track, site.track.sleeper.spacing_m, 1);
+        // Third-order CIC kernel: boxcar * boxcar * boxcar. Its nulls at multiples of the
+        // decimated rate are triple, so strong rolling noise near them does not alias into the
+        // quasi-static band (a single boxcar let it through at about -26 dB).
+        let mut dec_kernel = vec![1.0f64; d];
+        for _ in 0..2 {
+            let mut k2 = vec![0.0; dec_kernel.len() + d - 1];
+            for (i, a) in dec_kernel.iter().enumerate() {
+                for j in 0..d {
+                    k2[i + j] += a;
+                }
+            }
+            dec_kernel = k2;
+        }
+        let ksum: f64 = dec_kernel.iter().sum();
+        dec_kernel.iter_mut().for_each(|v| *v /= ksum);
+        let dec_center = d as f64 - (dec_kernel.len() as f64 + 1.0) / 2.0;
+        let mut lp_bank = Vec::new();
+        for fc in [10.0, 20.0] {
+            if fc < opts.axle_lowpass_hz {
+                lp_bank.push((fc, Sos::butterworth(4, Band::LowPass(fc), fs_dec).map_err(filt_err(format!("axle low-pass {fc} Hz")))?));
+            }
+        }
+        lp_bank.push((opts.axle_lowpass_hz, lp_dec.clone()));
+        let plan = Plan {
+            lp_bank,
+            dec_kernel,
+            dec_center,
+            site_id: site.id.clone(),
+            fs_hz: fs,
+            d,
+            fs_dec_hz: fs_dec,
+            sensor_x_m,
+            sensor_side,
+            sat_level_mps2: sat,
+            rail_channels,
+            lp_dec,
+            bp1,
+            bp2,
+            pp_hz,
+            group_velocity_mps: bending_group_velocity_mps(&site.track, f1),
+            foundation: Foundation::new(&site.track),
+            corrections,
+            weights: [w.peak, w.rms, w.rms_pp1, w.rms_pp2],
+            speed_range_mps: site.vehicle.speed_range_mps,
+            static_load_n: site.vehicle.static_load_n,
+            zone_m: site.zone_length_m(),
+            circumference_m: 2.0 * std::f64::consts::PI * site.vehicle.wheel_radius_m,
+            opts,
+        };
+        let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0) * fs_dec).ceil() as usize;
+        let cap = blocks * d;
+        let rings = Rings {
+            cap,
+            d,
+            raw: std::array::from_fn(|_| vec![f32::NAN; cap]),
+            dmean: std::array::from_fn(|_| vec![f32::NAN; blocks]),
+            denv: std::array::from_fn(|_| vec![f32::NAN; blocks]),
+            dflags: std::array::from_fn(|_| vec![0u8; blocks]),
+            n: 0,
+        };
+        Ok(Self {
+            plan,
+            rings,
+            acc: [Acc { prev: f32::NAN, ..Default::default() }; N_CHANNELS],
+            time: None,
+            events: Vec::new(),
+            frame_energy: [0.0; N_CHANNELS],
+            frame_count: 0,
+            noise_floor: [f64::NAN; N_CHANNELS],
+            active: None,
+            train_index: 0,
+            last: None,
+            last_window: None,
+            pending_gap: false,
+        })
+    }
+
+    /// The analysis of the last completed passage (axle tracks, impacts), for diagnostics.
+    pub fn last_passage(&self) -> Option<&PassageAnalysis> {
+        self.last.as_ref()
+    }
+
+    /// Runs the batch analysis of the last passage again on the samples still in the ring
+    /// (for benches and diagnostics; records are not emitted).
+    pub fn reanalyse_last(&self) -> Option<PassageAnalysis> {
+        let (d0, d1, forced, ti) = self.last_window?;
+        let tb = self.time?;
+        Some(passage::analyse(&self.plan, &self.rings, &self.events, tb, d0, d1, ti, forced))
+    }
+
+    /// Pinned–pinned band centres per channel, Hz: `[pp1, pp2]`.
+    pub fn pinned_pinned_hz(&self) -> [[f64; 2]; N_CHANNELS] {
+        self.plan.pp_hz
+    }
+
+    /// Feeds one block; returns the records of passages that completed.
+    pub fn push(&mut self, block: &SampleBlock) -> Vec<WheelRecord> {
+        let mut out = Vec::new();
+        if block.check().is_err() || block.is_empty() {
+            return out;
+        }
+        if (block.fs_hz - self.plan.fs_hz).abs() > 1e-6 * self.plan.fs_hz {
+            // Wrong rate: the block cannot be placed on the site's time base. It is dropped and
+            // becomes a gap in the next block's timeline.
+            self.pending_gap = true;
+            return out;
+        }
+        match self.time {
+            None => {
+                self.time = Some(TimeBase { t_base_ns: block.t0_ns, i_base: self.rings.n, fs_hz: self.plan.fs_hz });
+            }
+            Some(tb) => {
+                let expect = tb.t_ns(self.rings.n as f64);
+                let dt_ns = block.t0_ns - expect;
+                let dt_samples = dt_ns as f64 * self.plan.fs_hz * 1e-9;
+                if dt_samples > 0.5 {
+                    let missing = dt_samples.round() as u64;
+                    if dt_samples <= self.plan.opts.max_gap_fill_s * self.plan.fs_hz {
+                        let i0 = self.rings.n;
+                        self.events.push(StoredEvent {
+                            i_start: i0,
+                            i_end: i0 + missing,
+                            channel: None,
+                            kind: QualityKind::Gap,
+                            detail: format!("{:.6} s of samples missing before t = {:.6} s", dt_ns as f64 * 1e-9, block.t0_ns as f64 * 1e-9),
+                        });
+                        self.ingest_nan(missing, &mut out);
+                    } else {
+                        self.flush(&mut out, true);
+                        self.reset_timebase(block.t0_ns);
+                    }
+                } else if dt_samples < -0.5 {
+                    // Time went backwards: end what we have and start a new time base.
+                    self.flush(&mut out, true);
+                    self.reset_timebase(block.t0_ns);
+                }
+            }
+        }
+        let tb = self.time.unwrap_or(TimeBase { t_base_ns: block.t0_ns, i_base: self.rings.n, fs_hz: self.plan.fs_hz });
+        for ev in &block.events {
+            let i_start = ((ev.t_ns - tb.t_base_ns) as f64 * self.plan.fs_hz * 1e-9).floor() + tb.i_base as f64;
+            let i_end = i_start + (ev.duration_ns as f64 * self.plan.fs_hz * 1e-9).ceil();
+            let (i_start, i_end) = (i_start.max(0.0) as u64, i_end.max(0.0) as u64);
+            let i_end = i_end.max(i_start + 1);
+            let i_end = if ev.kind == QualityKind::ChannelMissing || ev.kind == QualityKind::ChannelDead {
+                i_end.max(self.rings.n + block.len() as u64)
+            } else {
+                i_end
+            };
+            self.events.push(StoredEvent { i_start, i_end, channel: ev.channel, kind: ev.kind, detail: ev.detail.clone() });
+        }
+        self.ingest(block, &mut out);
+        // Forget events that left the ring.
+        let oldest = self.rings.n.saturating_sub(self.rings.cap as u64);
+        self.events.retain(|e| e.i_end >= oldest);
+        out
+    }
+
+    /// End of stream: analyses the passage in progress, if any.
+    pub fn finish(&mut self) -> Vec<WheelRecord> {
+        let mut out = Vec::new();
+        self.flush(&mut out, false);
+        out
+    }
+
+    fn reset_timebase(&mut self, t0_ns: i64) {
+        // Align the new base on a decimation boundary so blocks stay whole.
+        let d = self.plan.d as u64;
+        let rem = self.rings.n % d;
+        if rem != 0 {
+            self.ingest_nan(d - rem, &mut Vec::new());
+        }
+        self.time = Some(TimeBase { t_base_ns: t0_ns, i_base: self.rings.n, fs_hz: self.plan.fs_hz });
+        self.active = None;
+        self.noise_floor = [f64::NAN; N_CHANNELS];
+    }
+
+    fn ingest_nan(&mut self, count: u64, out: &mut Vec<WheelRecord>) {
+        let cap = self.rings.cap as u64;
+        let mut left = count.min(cap);
+        // A fill longer than the ring only needs to overwrite the ring once.
+        self.rings.n += count - left;
+        while left > 0 {
+            let d = self.plan.d as u64;
+            let phase = self.rings.n % d;
+            let take = left.min(d - phase);
+            let pos = (self.rings.n % cap) as usize;
+            for c in 0..N_CHANNELS {
+                self.rings.raw[c][pos..pos + take as usize].fill(f32::NAN);
+                self.acc[c].nan = true;
+                self.acc[c].prev = f32::NAN;
+            }
+            self.rings.n += take;
+            left -= take;
+            if self.rings.n % d == 0 {
+                self.close_dec_block(out);
+            }
+        }
+    }
+
+    fn ingest(&mut self, block: &SampleBlock, out: &mut Vec<WheelRecord>) {
+        let m = block.len();
+        let d = self.plan.d;
+        let cap = self.rings.cap as u64;
+        let mut j = 0;
+        while j < m {
+            let phase = (self.rings.n % d as u64) as usize;
+            let take = (m - j).min(d - phase);
+            let pos = (self.rings.n % cap) as usize;
+            for c in 0..N_CHANNELS {
+                let src = &block.channels[c][j..j + take];
+                self.rings.raw[c][pos..pos + take].copy_from_slice(src);
+                let acc = &mut self.acc[c];
+                let sat = self.plan.sat_level_mps2[c];
+                // f64 accumulation: results must not depend on where blocks are cut.
+                let (mut sum, mut cnt, mut env, mut prev) = (0.0f64, 0u32, 0.0f64, acc.prev);
+                let (mut nan, mut sflag) = (false, false);
+                for &x in src {
+                    if x.is_finite() {
+                        sum += f64::from(x);
+                        cnt += 1;
+                        if prev.is_finite() {
+                            let dx = f64::from(x - prev);
+                            env += dx * dx;
+                        }
+                        sflag |= x.abs() >= sat;
+                    } else {
+                        nan = true;
+                    }
+                    prev = x;
+                }
+                acc.sum += sum;
+                acc.cnt += cnt;
+                acc.env += env;
+                acc.prev = prev;
+                acc.nan |= nan;
+                acc.sat |= sflag;
+            }
+            self.rings.n += take as u64;
+            j += take;
+            if self.rings.n % d as u64 == 0 {
+                self.close_dec_block(out);
+            }
+        }
+    }
+
+    fn close_dec_block(&mut self, out: &mut Vec<WheelRecord>) {
+        let d = self.plan.d;
+        let kd = self.rings.n / d as u64 - 1;
+        let slot = self.rings.dec_index(kd);
+        let cap = self.rings.cap as u64;
+        let klen = self.plan.dec_kernel.len() as u64;
+        let i_first = self.rings.n.saturating_sub(klen);
+        for c in 0..N_CHANNELS {
+            let a = self.acc[c];
+            let ok = a.cnt as usize * 2 >= d;
+            let mut m = 0.0f64;
+            if self.rings.n >= klen {
+                let p0 = (i_first % cap) as usize;
+                let ring = &self.rings.raw[c];
+                if p0 + klen as usize <= ring.len() {
+                    for (h, x) in self.plan.dec_kernel.iter().zip(&ring[p0..p0 + klen as usize]) {
+                        m += h * f64::from(*x);
+                    }
+                } else {
+                    for (j, h) in self.plan.dec_kernel.iter().enumerate() {
+                        m += h * f64::from(ring[((i_first + j as u64) % cap) as usize]);
+                    }
+                }
+            } else {
+                m = f64::NAN;
+            }
+            self.rings.dmean[c][slot] = if m.is_finite() { m as f32 } else { f32::NAN };
+            // Envelope scaled to a full block when a few samples were missing.
+            self.rings.denv[c][slot] = if ok { (a.env * d as f64 / f64::from(a.cnt.max(1))) as f32 } else { f32::NAN };
+            self.rings.dflags[c][slot] = u8::from(a.nan) | (u8::from(a.sat) << 1);
+            self.frame_energy[c] += if ok { a.env } else { 0.0 };
+            self.acc[c] = Acc { prev: a.prev, ..Default::default() };
+        }
+        self.frame_count += 1;
+        if self.frame_count == FRAME_BLOCKS {
+            self.frame_count = 0;
+            self.close_frame(kd, out);
+            self.frame_energy = [0.0; N_CHANNELS];
+        }
+    }
+
+    fn close_frame(&mut self, kd: u64, out: &mut Vec<WheelRecord>) {
+        let mut n_active = 0;
+        let mut n_live = 0;
+        for c in 0..N_CHANNELS {
+            let e = self.frame_energy[c];
+            if e <= 0.0 || !e.is_finite() {
+                continue;
+            }
+            n_live += 1;
+            let fl = &mut self.noise_floor[c];
+            if !fl.is_finite() {
+                *fl = e;
+            }
+            if e > *fl * self.plan.opts.activity_factor {
+                n_active += 1;
+            }
+            // Slow-rising minimum tracker: follows drops at once, rises ~x2.7 in 10 s.
+            if e < *fl {
+                *fl = e;
+            } else {
+                *fl *= 1.001;
+            }
+        }
+        let need = self.plan.opts.min_active_channels.min(n_live.max(1));
+        let is_active = n_active >= need && n_live > 0;
+        let fd = self.plan.fs_dec_hz;
+        let quiet_blocks = (self.plan.opts.quiet_s * fd) as u64;
+        let pre_blocks = (self.plan.opts.pre_s * fd) as u64;
+        let max_blocks = (self.plan.opts.max_passage_s * fd) as u64;
+        let frame_start = kd + 1 - FRAME_BLOCKS as u64;
+        let ring_blocks = (self.rings.cap / self.plan.d) as u64;
+        let first_kept = (self.rings.n / self.plan.d as u64).saturating_sub(ring_blocks - 1);
+        match self.active {
+            None => {
+                if is_active {
+                    let start = frame_start.saturating_sub(pre_blocks).max(first_kept);
+                    let start = self.time.map(|t| start.max(t.i_base / self.plan.d as u64)).unwrap_or(start);
+                    self.active = Some((start, kd));
+                }
+            }
+            Some((start, last)) => {
+                let last = if is_active { kd } else { last };
+                self.active = Some((start, last));
+                if kd - last >= quiet_blocks {
+                    self.analyse(start, kd + 1, false, out);
+                    self.active = None;
+                } else if kd + 1 - start >= max_blocks {
+                    self.analyse(start, kd + 1, true, out);
+                    self.active = if is_active { Some((kd + 1, kd)) } else { None };
+                }
+            }
+        }
+    }
+
+    fn flush(&mut self, out: &mut Vec<WheelRecord>, _broken: bool) {
+        if let Some((start, _)) = self.active.take() {
+            let end = self.rings.n / self.plan.d as u64;
+            if end > start {
+                self.analyse(start, end, false, out);
+            }
+        }
+    }
+
+    fn analyse(&mut self, d0: u64, d1: u64, forced: bool, out: &mut Vec<WheelRecord>) {
+        let Some(tb) = self.time else { return };
+        let pa = passage::analyse(&self.plan, &self.rings, &self.events, tb, d0, d1, self.train_index, forced);
+        self.last_window = Some((d0, d1, forced, self.train_index));
+        if !pa.records.is_empty() {
+            self.train_index += 1;
+            out.extend(pa.records.iter().cloned());
+        }
+        self.last = Some(pa);
+    }
+}

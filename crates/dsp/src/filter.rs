@@ -1,0 +1,293 @@
+//! Butterworth filters as second-order sections (bilinear transform, pre-warped edges), designed
+//! once at start-up, and a stable zero-phase forward-backward runner with odd-reflection padding.
+
+use rustfft::num_complex::Complex64 as C;
+
+/// One second-order section: `b0 + b1 z^-1 + b2 z^-2` over `1 + a1 z^-1 + a2 z^-2`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Biquad {
+    /// Numerator.
+    pub b: [f64; 3],
+    /// Denominator without the leading 1: `[a1, a2]`.
+    pub a: [f64; 2],
+}
+
+/// A cascade of second-order sections.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sos {
+    /// The sections, applied in order.
+    pub sections: Vec<Biquad>,
+}
+
+/// Which Butterworth response.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Band {
+    /// Low-pass with cut-off (-3 dB), Hz.
+    LowPass(f64),
+    /// High-pass with cut-off (-3 dB), Hz.
+    HighPass(f64),
+    /// Band-pass between two -3 dB edges, Hz.
+    BandPass(f64, f64),
+}
+
+/// A design that cannot be realised (edges not inside 0..Nyquist, order 0).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("filter design: {0}")]
+pub struct DesignError(pub String);
+
+fn prewarp(f_hz: f64, fs_hz: f64) -> f64 {
+    2.0 * fs_hz * (std::f64::consts::PI * f_hz / fs_hz).tan()
+}
+
+fn bilinear(s: C, fs_hz: f64) -> C {
+    let k = C::new(2.0 * fs_hz, 0.0);
+    (k + s) / (k - s)
+}
+
+impl Sos {
+    /// Designs a Butterworth filter of prototype `order` (a band-pass has twice as many poles).
+    pub fn butterworth(order: usize, band: Band, fs_hz: f64) -> Result<Self, DesignError> {
+        if order == 0 || order > 12 {
+            return Err(DesignError(format!("order {order}: allowed 1 to 12")));
+        }
+        let nyq = fs_hz / 2.0;
+        let check = |f: f64, what: &str| {
+            if f.is_finite() && f > 0.0 && f < nyq * 0.999 {
+                Ok(())
+            } else {
+                Err(DesignError(format!("{what} {f} Hz must lie in (0, {nyq}) Hz at fs {fs_hz} Hz")))
+            }
+        };
+        // Prototype poles on the unit circle, left half plane.
+        let proto: Vec<C> = (0..order)
+            .map(|k| {
+                let th = std::f64::consts::PI * (2 * k + order + 1) as f64 / (2 * order) as f64;
+                C::new(th.cos(), th.sin())
+            })
+            .collect();
+        let mut zpoles: Vec<C> = Vec::new();
+        let (zero_a, zero_b, f_ref): (f64, f64, f64);
+        match band {
+            Band::LowPass(fc) => {
+                check(fc, "low-pass cut-off")?;
+                let wc = prewarp(fc, fs_hz);
+                zpoles.extend(proto.iter().map(|p| bilinear(p * wc, fs_hz)));
+                (zero_a, zero_b, f_ref) = (-1.0, -1.0, 0.0);
+            }
+            Band::HighPass(fc) => {
+                check(fc, "high-pass cut-off")?;
+                let wc = prewarp(fc, fs_hz);
+                zpoles.extend(proto.iter().map(|p| bilinear(C::new(wc, 0.0) / p, fs_hz)));
+                (zero_a, zero_b, f_ref) = (1.0, 1.0, nyq);
+            }
+            Band::BandPass(f1, f2) => {
+                check(f1, "band-pass lower edge")?;
+                check(f2, "band-pass upper edge")?;
+                if f1 >= f2 {
+                    return Err(DesignError(format!("band-pass edges {f1} >= {f2} Hz")));
+                }
+                let (w1, w2) = (prewarp(f1, fs_hz), prewarp(f2, fs_hz));
+                let (w0sq, bw) = (w1 * w2, w2 - w1);
+                for p in &proto {
+                    let pb = p * bw;
+                    let disc = (pb * pb - 4.0 * w0sq).sqrt();
+                    zpoles.push(bilinear((pb + disc) / 2.0, fs_hz));
+                    zpoles.push(bilinear((pb - disc) / 2.0, fs_hz));
+                }
+                let w0 = w0sq.sqrt();
+                let f0 = (w0 / (2.0 * fs_hz)).atan() * fs_hz / std::f64::consts::PI;
+                (zero_a, zero_b, f_ref) = (1.0, -1.0, f0);
+            }
+        }
+        // Pair conjugates: take poles with im >= 0, each with its conjugate; a real pole alone.
+        let mut upper: Vec<C> = zpoles.iter().copied().filter(|p| p.im > 1e-12).collect();
+        let mut reals: Vec<f64> = zpoles.iter().filter(|p| p.im.abs() <= 1e-12).map(|p| p.re).collect();
+        upper.sort_by(|a, b| a.norm().partial_cmp(&b.norm()).unwrap_or(std::cmp::Ordering::Equal));
+        reals.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+        let mut sections = Vec::new();
+        for p in upper {
+            sections.push(Biquad {
+                b: [1.0, -(zero_a + zero_b), zero_a * zero_b],
+                a: [-2.0 * p.re, p.norm_sqr()],
+            });
+        }
+        // Real poles: pair them two by two; an odd one gets a first-order section.
+        let mut it = reals.chunks(2);
+        for ch in &mut it {
+            if ch.len() == 2 {
+                sections.push(Biquad {
+                    b: [1.0, -(zero_a + zero_b), zero_a * zero_b],
+                    a: [-(ch[0] + ch[1]), ch[0] * ch[1]],
+                });
+            } else {
+                sections.push(Biquad { b: [1.0, -zero_a, 0.0], a: [-ch[0], 0.0] });
+            }
+        }
+        let mut sos = Sos { sections };
+        let g = sos.gain_at(f_ref, fs_hz);
+        if !(g.is_finite() && g > 0.0) {
+            return Err(DesignError(format!("degenerate design, gain {g} at {f_ref} Hz")));
+        }
+        let s0 = &mut sos.sections[0];
+        for b in &mut s0.b {
+            *b /= g;
+        }
+        Ok(sos)
+    }
+
+    /// Magnitude of the frequency response at `f_hz`.
+    pub fn gain_at(&self, f_hz: f64, fs_hz: f64) -> f64 {
+        let w = 2.0 * std::f64::consts::PI * f_hz / fs_hz;
+        let z1 = C::new(w.cos(), -w.sin());
+        let z2 = z1 * z1;
+        let mut h = C::new(1.0, 0.0);
+        for s in &self.sections {
+            let num = s.b[0] + z1 * s.b[1] + z2 * s.b[2];
+            let den = 1.0 + z1 * s.a[0] + z2 * s.a[1];
+            h *= num / den;
+        }
+        h.norm()
+    }
+
+    /// Number of samples of odd-reflection padding used by [`Sos::filtfilt`].
+    pub fn padlen(&self) -> usize {
+        6 * self.sections.len() + 3
+    }
+
+    /// Runs the cascade causally over `x` in place, from zero state.
+    pub fn filter_inplace(&self, x: &mut [f64]) {
+        for s in &self.sections {
+            let (b0, b1, b2, a1, a2) = (s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]);
+            let (mut z1, mut z2) = (0.0, 0.0);
+            for v in x.iter_mut() {
+                // Transposed direct form II.
+                let y = b0 * *v + z1;
+                z1 = b1 * *v - a1 * y + z2;
+                z2 = b2 * *v - a2 * y;
+                *v = y;
+            }
+        }
+    }
+
+    /// Runs the cascade backwards (last sample first) over `x` in place, from zero state.
+    fn filter_reverse_inplace(&self, x: &mut [f64]) {
+        for s in &self.sections {
+            let (b0, b1, b2, a1, a2) = (s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]);
+            let (mut z1, mut z2) = (0.0, 0.0);
+            for v in x.iter_mut().rev() {
+                let y = b0 * *v + z1;
+                z1 = b1 * *v - a1 * y + z2;
+                z2 = b2 * *v - a2 * y;
+                *v = y;
+            }
+        }
+    }
+
+    /// Zero-phase forward-backward filtering of `input` into `out` (same length), using
+    /// `scratch` (grown once, then reused) for the odd-reflection padded copy. The magnitude
+    /// response is squared, the phase is zero.
+    pub fn filtfilt(&self, input: &[f64], out: &mut [f64], scratch: &mut Vec<f64>) {
+        let n = input.len();
+        assert_eq!(out.len(), n, "filtfilt: output length {} != input length {n}", out.len());
+        if n == 0 {
+            return;
+        }
+        let pad = self.padlen().min(n - 1);
+        scratch.clear();
+        scratch.resize(n + 2 * pad, 0.0);
+        let (x0, xn) = (input[0], input[n - 1]);
+        for i in 0..pad {
+            scratch[i] = 2.0 * x0 - input[pad - i];
+            scratch[pad + n + i] = 2.0 * xn - input[n - 2 - i];
+        }
+        scratch[pad..pad + n].copy_from_slice(input);
+        // Linear filter: F(x) = F(x - c) + c * g0 for a constant c. Removing the level of the
+        // first sample before each pass (and adding its steady response back) shortens the
+        // start-up transient, as scipy's initial conditions do.
+        let g0 = self.gain_at(0.0, 1.0);
+        let lead = scratch[0];
+        for v in scratch.iter_mut() {
+            *v -= lead;
+        }
+        self.filter_inplace(scratch);
+        for v in scratch.iter_mut() {
+            *v += lead * g0;
+        }
+        let tail = scratch[scratch.len() - 1];
+        for v in scratch.iter_mut() {
+            *v -= tail;
+        }
+        self.filter_reverse_inplace(scratch);
+        for (o, s) in out.iter_mut().zip(&scratch[pad..pad + n]) {
+            *o = s + tail * g0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn warp(f: f64, fs: f64) -> f64 {
+        prewarp(f, fs)
+    }
+
+    #[test]
+    fn lowpass_matches_analytic_butterworth() {
+        let fs = 25600.0;
+        for order in [1, 2, 3, 4, 6] {
+            let sos = Sos::butterworth(order, Band::LowPass(1000.0), fs).unwrap();
+            for f in [10.0, 300.0, 1000.0, 2000.0, 7000.0] {
+                let r = warp(f, fs) / warp(1000.0, fs);
+                let want = 1.0 / (1.0 + r.powi(2 * order as i32)).sqrt();
+                let got = sos.gain_at(f, fs);
+                // Bilinear transform with pre-warping is exact in warped frequency: only
+                // rounding error remains.
+                assert!((got - want).abs() < 1e-9, "order {order} f {f}: {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn highpass_and_bandpass_match_analytic() {
+        let fs = 25600.0;
+        let hp = Sos::butterworth(4, Band::HighPass(500.0), fs).unwrap();
+        let bp = Sos::butterworth(2, Band::BandPass(900.0, 1200.0), fs).unwrap();
+        let (w1, w2) = (warp(900.0, fs), warp(1200.0, fs));
+        for f in [50.0, 400.0, 500.0, 1000.0, 1100.0, 3000.0] {
+            let r = warp(500.0, fs) / warp(f, fs);
+            let want = 1.0 / (1.0 + r.powi(8)).sqrt();
+            assert!((hp.gain_at(f, fs) - want).abs() < 1e-9, "hp f {f}");
+            let w = warp(f, fs);
+            let q = (w * w - w1 * w2) / ((w2 - w1) * w);
+            let want = 1.0 / (1.0 + q.powi(4)).sqrt();
+            assert!((bp.gain_at(f, fs) - want).abs() < 1e-9, "bp f {f}: {} vs {want}", bp.gain_at(f, fs));
+        }
+    }
+
+    #[test]
+    fn filtfilt_is_zero_phase_and_squares_gain() {
+        let fs = 800.0;
+        let sos = Sos::butterworth(4, Band::LowPass(40.0), fs).unwrap();
+        let n = 4000;
+        let f = 10.0;
+        let x: Vec<f64> = (0..n).map(|i| (2.0 * std::f64::consts::PI * f * i as f64 / fs).sin() + 0.7).collect();
+        let mut y = vec![0.0; n];
+        let mut s = Vec::new();
+        sos.filtfilt(&x, &mut y, &mut s);
+        let g = sos.gain_at(f, fs).powi(2);
+        // Away from the ends (transients of odd padding decay within ~0.3 s), the output is the
+        // input scaled by |H|^2 with no shift: compare sample by sample.
+        for i in 400..n - 400 {
+            let want = g * (x[i] - 0.7) + 0.7;
+            assert!((y[i] - want).abs() < 1e-6, "i {i}: {} vs {want}", y[i]);
+        }
+    }
+
+    #[test]
+    fn rejects_bad_edges() {
+        assert!(Sos::butterworth(4, Band::LowPass(20000.0), 25600.0).is_err());
+        assert!(Sos::butterworth(2, Band::BandPass(1200.0, 900.0), 25600.0).is_err());
+        assert!(Sos::butterworth(0, Band::LowPass(100.0), 25600.0).is_err());
+    }
+}

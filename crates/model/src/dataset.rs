@@ -1,0 +1,176 @@
+//! The labelled training / evaluation data set: one row per simulated wheel passage, stored as
+//! JSON lines (a header line, then one row per line). Format documented in `docs/dataset.md`.
+
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::Path;
+
+use flatd_types::{FeatureSet, FlatSpec};
+use serde::{Deserialize, Serialize};
+
+use crate::inputs::{InputName, InputSource};
+use crate::ModelError;
+
+/// Version of the data-set format. Bumped on any incompatible change of [`DatasetHeader`] or
+/// [`DatasetRow`].
+pub const DATASET_SCHEMA_VERSION: u32 = 1;
+
+/// First line of a data-set file: where the rows came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetHeader {
+    /// Always [`DATASET_SCHEMA_VERSION`] for files this crate writes.
+    pub flatd_dataset: u32,
+    /// Twin physics version that simulated the rows (`flatd_types::TWIN_VERSION`).
+    pub twin_version: String,
+    /// Site id.
+    pub site_id: String,
+    /// Hash of the site configuration (hex), so a model can be matched to its site.
+    pub site_hash: String,
+    /// Hash of the correction table applied to the corrected features, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub corrections_hash: Option<String>,
+    /// Seed the rows were drawn from.
+    pub seed: u64,
+    /// Number of rows requested.
+    pub n_requested: usize,
+    /// Command line that produced the file.
+    #[serde(default)]
+    pub command_line: String,
+}
+
+/// One labelled wheel passage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetRow {
+    /// Index of the draw (0-based); rows of one seed are reproducible by index.
+    pub index: u64,
+    /// The flat on the wheel; `None` for a healthy wheel.
+    pub flat: Option<FlatSpec>,
+    /// Flat depth actually simulated, m (chord depth for new flats); 0 for healthy wheels.
+    pub flat_depth_m: f64,
+    /// Axle speed, m/s.
+    pub speed_mps: f64,
+    /// Static wheel load, N.
+    pub static_load_n: f64,
+    /// Wheel position at the detected impact, site coordinates, m; `None` for healthy wheels.
+    pub impact_position_m: Option<f64>,
+    /// Raw features from the operational DSP.
+    pub features: FeatureSet,
+    /// Features after the corrections (equal to `features` when no table was applied).
+    pub corrected_features: FeatureSet,
+    /// Severity from the corrected features.
+    pub severity: f64,
+    /// Label: peak contact force of the matched impact over the static load (for a healthy
+    /// wheel the twin's peak ratio over the zone, about 1.0).
+    pub load_ratio: f64,
+    /// Peak contact force of the label, N.
+    pub peak_contact_force_n: f64,
+}
+
+impl InputSource for DatasetRow {
+    fn input(&self, name: InputName) -> Option<f64> {
+        let c = &self.corrected_features;
+        let f = &self.features;
+        Some(match name {
+            InputName::PeakCorr => c.peak_mps2,
+            InputName::RmsCorr => c.rms_mps2,
+            InputName::Pp1Corr => c.rms_pp1_mps2,
+            InputName::Pp2Corr => c.rms_pp2_mps2,
+            InputName::PeakRaw => f.peak_mps2,
+            InputName::RmsRaw => f.rms_mps2,
+            InputName::Pp1Raw => f.rms_pp1_mps2,
+            InputName::Pp2Raw => f.rms_pp2_mps2,
+            InputName::Severity => self.severity,
+            InputName::SpeedMps => self.speed_mps,
+            InputName::StaticLoadN => self.static_load_n,
+        })
+    }
+}
+
+/// A data set: header plus rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    /// Provenance.
+    pub header: DatasetHeader,
+    /// Rows in draw order.
+    pub rows: Vec<DatasetRow>,
+}
+
+impl Dataset {
+    /// Writes the data set as JSON lines.
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let io = |e: std::io::Error| ModelError::Io { path: path.display().to_string(), source: e };
+        let file = std::fs::File::create(path).map_err(io)?;
+        let mut w = BufWriter::new(file);
+        let ser = |e: serde_json::Error| ModelError::Json {
+            path: path.display().to_string(),
+            line: 0,
+            source: e,
+        };
+        serde_json::to_writer(&mut w, &self.header).map_err(ser)?;
+        w.write_all(b"\n").map_err(io)?;
+        for row in &self.rows {
+            serde_json::to_writer(&mut w, row).map_err(ser)?;
+            w.write_all(b"\n").map_err(io)?;
+        }
+        w.flush().map_err(io)
+    }
+
+    /// Reads a data set written by [`Dataset::save`], rejecting a wrong schema version and
+    /// non-finite numbers with the line they are on.
+    pub fn load(path: &Path) -> Result<Dataset, ModelError> {
+        let p = path.display().to_string();
+        let file = std::fs::File::open(path).map_err(|e| ModelError::Io { path: p.clone(), source: e })?;
+        let mut lines = BufReader::new(file).lines();
+        let first = match lines.next() {
+            Some(l) => l.map_err(|e| ModelError::Io { path: p.clone(), source: e })?,
+            None => {
+                return Err(ModelError::Invalid {
+                    path: p,
+                    field: "header".into(),
+                    reason: "file is empty".into(),
+                })
+            }
+        };
+        let header: DatasetHeader = serde_json::from_str(&first)
+            .map_err(|e| ModelError::Json { path: p.clone(), line: 1, source: e })?;
+        if header.flatd_dataset != DATASET_SCHEMA_VERSION {
+            return Err(ModelError::Invalid {
+                path: p,
+                field: "flatd_dataset".into(),
+                reason: format!(
+                    "schema version {} is not the supported {}",
+                    header.flatd_dataset, DATASET_SCHEMA_VERSION
+                ),
+            });
+        }
+        let mut rows = Vec::new();
+        for (i, line) in lines.enumerate() {
+            let line = line.map_err(|e| ModelError::Io { path: p.clone(), source: e })?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let row: DatasetRow = serde_json::from_str(&line)
+                .map_err(|e| ModelError::Json { path: p.clone(), line: i + 2, source: e })?;
+            for n in InputName::ALL {
+                let v = row.input(n).unwrap_or(0.0);
+                if !v.is_finite() {
+                    return Err(ModelError::Invalid {
+                        path: p,
+                        field: format!("line {}: {}", i + 2, n.as_str()),
+                        reason: format!("value {v} is not finite"),
+                    });
+                }
+            }
+            if !row.load_ratio.is_finite() {
+                return Err(ModelError::Invalid {
+                    path: p,
+                    field: format!("line {}: load_ratio", i + 2),
+                    reason: "not finite".into(),
+                });
+            }
+            rows.push(row);
+        }
+        Ok(Dataset { header, rows })
+    }
+}

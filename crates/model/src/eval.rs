@@ -1,0 +1,65 @@
+//! Accuracy of a model on a labelled data set: RMSE, MAE and the coverage of the 95 % interval.
+
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::Dataset;
+use crate::model::GpModel;
+use crate::ModelError;
+
+/// Accuracy figures of [`eval`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Rows evaluated.
+    pub n: usize,
+    /// Root-mean-square error of the mean load ratio.
+    pub rmse: f64,
+    /// Mean absolute error.
+    pub mae: f64,
+    /// Largest absolute error.
+    pub max_abs_error: f64,
+    /// Share of labels inside mean +- 1.96 std.
+    pub coverage_95: f64,
+    /// Mean predictive standard deviation.
+    pub mean_std: f64,
+    /// Rows flagged out of the training domain.
+    pub n_out_of_domain: usize,
+}
+
+/// Evaluates `model` on every row of `dataset`.
+pub fn eval(model: &GpModel, dataset: &Dataset) -> Result<EvalReport, ModelError> {
+    let mut n = 0usize;
+    let (mut se, mut ae, mut maxe, mut cov, mut sstd, mut ood) = (0.0, 0.0, 0.0f64, 0usize, 0.0, 0usize);
+    for (i, row) in dataset.rows.iter().enumerate() {
+        let p = model.predict_source(row).ok_or_else(|| {
+            ModelError::Training(format!("dataset row {i} lacks an input of the model"))
+        })?;
+        if !p.mean.is_finite() {
+            return Err(ModelError::Training(format!("dataset row {i}: prediction is not finite")));
+        }
+        let e = p.mean - row.load_ratio;
+        n += 1;
+        se += e * e;
+        ae += e.abs();
+        maxe = maxe.max(e.abs());
+        sstd += p.std;
+        if e.abs() <= 1.96 * p.std {
+            cov += 1;
+        }
+        if p.out_of_domain {
+            ood += 1;
+        }
+    }
+    if n == 0 {
+        return Err(ModelError::Training("dataset has no rows".into()));
+    }
+    let nf = n as f64;
+    Ok(EvalReport {
+        n,
+        rmse: (se / nf).sqrt(),
+        mae: ae / nf,
+        max_abs_error: maxe,
+        coverage_95: cov as f64 / nf,
+        mean_std: sstd / nf,
+        n_out_of_domain: ood,
+    })
+}

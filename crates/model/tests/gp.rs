@@ -1,0 +1,281 @@
+//! Oracle and property tests of the GP: analytic gradients, recovery of a known function,
+//! interval coverage, naive-reference prediction, export round trip and load validation.
+
+use faer::linalg::solvers::{DenseSolveCore, Solve};
+use faer::{Mat, Side};
+use flatd_model::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+/// Smooth test function of 3 inputs on [0, 1]^3 (values ~ 1.0 .. 2.5 like a load ratio).
+fn truth(x: &[f64]) -> f64 {
+    1.2 + 0.6 * (3.0 * x[0]).sin() + 0.4 * x[1] * x[1] + 0.2 * x[0] * x[2]
+}
+
+fn synth(n: usize, noise: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let nd = Normal::new(0.0, noise).unwrap();
+    let mut x = Vec::with_capacity(3 * n);
+    let mut y = Vec::with_capacity(n);
+    for _ in 0..n {
+        let p = [rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()];
+        x.extend_from_slice(&p);
+        y.push(truth(&p) + nd.sample(&mut rng));
+    }
+    (x, y)
+}
+
+fn opts3(kernel: KernelKind) -> TrainOptions {
+    TrainOptions {
+        kernel,
+        inputs: vec![InputName::PeakCorr, InputName::RmsCorr, InputName::SpeedMps],
+        restarts: 3,
+        seed: 7,
+        max_iter: 150,
+        max_basis: 700,
+        threads: 2,
+    }
+}
+
+#[test]
+fn gradient_matches_finite_differences() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (x, y) = synth(40, 0.05, 11);
+    for kernel in [KernelKind::Matern52, KernelKind::SquaredExponential] {
+        let obj = Objective { x: &x, y: &y, d: 3, kernel };
+        for _ in 0..4 {
+            let theta: Vec<f64> = vec![
+                rng.random_range(-1.5..1.0),
+                rng.random_range(-1.5..1.0),
+                rng.random_range(-1.5..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-6.0..-1.0),
+            ];
+            let (f0, g) = obj.lml_and_grad(&theta).expect("positive definite");
+            for k in 0..theta.len() {
+                // Central difference, h = 1e-5 in log space: truncation O(h^2 f''') ~ 1e-9,
+                // rounding ~ 1e-16 |f| / h ~ 1e-9 for |f| ~ 100.
+                let h = 1e-5;
+                let mut tp = theta.clone();
+                tp[k] += h;
+                let mut tm = theta.clone();
+                tm[k] -= h;
+                let fd = (obj.lml_and_grad(&tp).unwrap().0 - obj.lml_and_grad(&tm).unwrap().0) / (2.0 * h);
+                let tol = 1e-6 * (1.0 + g[k].abs()) + 1e-8 * f0.abs();
+                assert!((fd - g[k]).abs() < tol, "{kernel:?} param {k}: analytic {} fd {fd}", g[k]);
+            }
+        }
+    }
+}
+
+#[test]
+fn lml_matches_naive_formula() {
+    // Oracle: log N(y | 0, K) from a dense determinant-free evaluation via faer's LLT of K built
+    // independently here; checks the packed bookkeeping of Objective.
+    let (x, y) = synth(25, 0.05, 5);
+    let obj = Objective { x: &x, y: &y, d: 3, kernel: KernelKind::SquaredExponential };
+    let theta = [0.1, -0.3, 0.5, 0.2, -4.0];
+    let (lml, _) = obj.lml_and_grad(&theta).unwrap();
+    let n = y.len();
+    let k = Mat::from_fn(n, n, |i, j| {
+        let r2: f64 = (0..3).map(|c| ((x[i * 3 + c] - x[j * 3 + c]) / theta[c].exp()).powi(2)).sum();
+        theta[3].exp() * (-0.5 * r2).exp() + if i == j { theta[4].exp() } else { 0.0 }
+    });
+    let llt = k.llt(Side::Lower).unwrap();
+    let yc = Mat::from_fn(n, 1, |i, _| y[i]);
+    let a = llt.solve(&yc);
+    let quad: f64 = (0..n).map(|i| y[i] * a[(i, 0)]).sum();
+    let logdet: f64 = (0..n).map(|i| 2.0 * llt.L()[(i, i)].ln()).sum();
+    let want = -0.5 * quad - 0.5 * logdet - 0.5 * n as f64 * (2.0 * std::f64::consts::PI).ln();
+    // Same arithmetic up to summation order: 1e-10 relative.
+    assert!((lml - want).abs() < 1e-10 * want.abs().max(1.0), "{lml} vs {want}");
+}
+
+#[test]
+fn recovers_known_function_and_covers_95() {
+    let noise = 0.02;
+    let (x, y) = synth(500, noise, 21);
+    let (xt, yt) = synth(1000, noise, 22);
+    for kernel in [KernelKind::Matern52, KernelKind::SquaredExponential] {
+        let (model, report) = train_xy(&x, &y, &opts3(kernel), Provenance::default()).unwrap();
+        let hp = &model.file().hyperparameters;
+        // Fitted noise std (in label units) should match the true 0.02 within 25 %: 500 rows
+        // estimate a variance to about sqrt(2/500) = 6 % plus approximation error.
+        let noise_fit = hp.noise_variance.sqrt() * model.file().output_std;
+        assert!((noise_fit / noise - 1.0).abs() < 0.25, "{kernel:?}: fitted noise {noise_fit}");
+        let preds = model.predict_batch(&xt);
+        let mut se_f = 0.0;
+        let mut cov = 0;
+        for (i, p) in preds.iter().enumerate() {
+            let f = truth(&xt[i * 3..i * 3 + 3]);
+            se_f += (p.mean - f).powi(2);
+            if (p.mean - yt[i]).abs() <= 1.96 * p.std {
+                cov += 1;
+            }
+        }
+        let rmse_f = (se_f / yt.len() as f64).sqrt();
+        // Error against the noise-free function must be well below the noise (0.02): a GP on
+        // 500 points of a smooth 3-D function resolves it to a few thousandths.
+        assert!(rmse_f < 0.5 * noise, "{kernel:?}: rmse vs truth {rmse_f}, report {report:?}");
+        let c = cov as f64 / yt.len() as f64;
+        // Binomial std of a 95 % coverage over 1000 rows is 0.7 %: [0.93, 0.97] is ~3 sigma.
+        assert!((0.93..=0.97).contains(&c), "{kernel:?}: coverage {c}");
+    }
+}
+
+#[test]
+fn predictions_match_dense_reference_and_batch() {
+    let (x, y) = synth(120, 0.05, 31);
+    let (model, _) = train_xy(&x, &y, &opts3(KernelKind::Matern52), Provenance::default()).unwrap();
+    let f = model.file();
+    let n = f.n_basis;
+    let d = 3;
+    let hp = &f.hyperparameters;
+    let kern = |a: &[f64], b: &[f64]| {
+        let r2: f64 = (0..d).map(|c| ((a[c] - b[c]) / hp.length_scales[c]).powi(2)).sum();
+        hp.signal_variance * f.kernel.corr(r2)
+    };
+    let basis = |i: usize| &f.basis_inputs[i * d..(i + 1) * d];
+    let kmat = Mat::from_fn(n, n, |i, j| kern(basis(i), basis(j)) + if i == j { hp.noise_variance } else { 0.0 });
+    let kinv = kmat.llt(Side::Lower).unwrap().inverse();
+    let (xt, _) = synth(50, 0.0, 32);
+    let batch = model.predict_batch(&xt);
+    let mut scratch = PredictScratch::new(&model);
+    for (j, xq) in xt.chunks_exact(d).enumerate() {
+        let z: Vec<f64> = (0..d).map(|c| (xq[c] - f.input_mean[c]) / f.input_std[c]).collect();
+        let ks: Vec<f64> = (0..n).map(|i| kern(&z, basis(i))).collect();
+        // Dense reference: mean = k^T alpha; var = k** - k^T K^-1 k + sn2.
+        let mean: f64 = ks.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
+        let mut q = 0.0;
+        for a in 0..n {
+            for b in 0..n {
+                q += ks[a] * kinv[(a, b)] * ks[b];
+            }
+        }
+        let var = (hp.signal_variance - q).max(0.0) + hp.noise_variance;
+        let want_mean = f.output_mean + f.output_std * mean;
+        let want_std = f.output_std * var.sqrt();
+        let p1 = model.predict(xq);
+        let p2 = model.predict_with(xq, &mut scratch);
+        assert_eq!(p1, p2);
+        // Mean: same sums in another order, 1e-10. Std: K^-1 explicit vs triangular solve
+        // loses up to cond(K) ~ 1/sn2 ~ 1e3 digits relative to var, 1e-7 relative on std.
+        assert!((p1.mean - want_mean).abs() < 1e-10 * want_mean.abs(), "mean {} vs {want_mean}", p1.mean);
+        assert!((p1.std - want_std).abs() < 1e-7 * want_std, "std {} vs {want_std}", p1.std);
+        assert!((batch[j].mean - p1.mean).abs() < 1e-12 * p1.mean.abs());
+        assert!((batch[j].std - p1.std).abs() < 1e-10 * p1.std);
+        assert_eq!(batch[j].out_of_domain, p1.out_of_domain);
+    }
+    // Malformed inputs give NaN and the flag, not a panic.
+    assert!(model.predict(&[1.0, 2.0]).mean.is_nan());
+    assert!(model.predict(&[f64::NAN, 0.5, 0.5]).out_of_domain);
+}
+
+#[test]
+fn out_of_domain_flags() {
+    let (x, y) = synth(200, 0.02, 41);
+    let (model, _) = train_xy(&x, &y, &opts3(KernelKind::Matern52), Provenance::default()).unwrap();
+    // Every training row is inside its own domain.
+    let inside = model.predict_batch(&x).iter().filter(|p| p.out_of_domain).count();
+    assert!(inside <= 4, "{inside} of 200 training rows flagged (threshold at 1.5 x p99)");
+    // Outside the box on one input.
+    assert!(model.predict(&[1.5, 0.5, 0.5]).out_of_domain);
+    assert!(model.predict(&[0.5, 0.5, -0.2]).out_of_domain);
+    assert!(!model.predict(&[0.5, 0.5, 0.5]).out_of_domain);
+}
+
+fn small_model() -> GpModel {
+    let (x, y) = synth(60, 0.03, 51);
+    train_xy(&x, &y, &opts3(KernelKind::SquaredExponential), Provenance { command_line: "test".into(), ..Default::default() })
+        .unwrap()
+        .0
+}
+
+#[test]
+fn export_round_trip_is_bit_exact() {
+    let model = small_model();
+    let dir = std::env::temp_dir().join(format!("flatd-model-rt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.json");
+    model.save(&path).unwrap();
+    let back = GpModel::load(&path).unwrap();
+    let (a, b) = (model.file(), back.file());
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a.cholesky_lower_packed), bits(&b.cholesky_lower_packed));
+    assert_eq!(bits(&a.alpha), bits(&b.alpha));
+    assert_eq!(bits(&a.basis_inputs), bits(&b.basis_inputs));
+    assert_eq!(bits(&a.hyperparameters.length_scales), bits(&b.hyperparameters.length_scales));
+    assert_eq!(a, b);
+    let (xt, _) = synth(20, 0.0, 52);
+    for q in xt.chunks_exact(3) {
+        let (p, r) = (model.predict(q), back.predict(q));
+        assert_eq!((p.mean.to_bits(), p.std.to_bits()), (r.mean.to_bits(), r.std.to_bits()));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn expect_invalid(file: ModelFile, field_part: &str) {
+    match GpModel::from_file(file, "test.json") {
+        Err(ModelError::Invalid { field, reason, .. }) => {
+            assert!(field.contains(field_part), "field {field:?} ({reason}) lacks {field_part:?}")
+        }
+        other => panic!("expected Invalid about {field_part}, got {other:?}"),
+    }
+}
+
+#[test]
+fn load_rejects_bad_files() {
+    let good = small_model().file().clone();
+    let mut f = good.clone();
+    f.schema_version = 99;
+    expect_invalid(f, "schema_version");
+    let mut f = good.clone();
+    f.input_std.pop();
+    expect_invalid(f, "input_std");
+    let mut f = good.clone();
+    f.hyperparameters.length_scales.push(1.0);
+    expect_invalid(f, "length_scales");
+    let mut f = good.clone();
+    f.alpha[3] = f64::NAN;
+    expect_invalid(f, "alpha[3]");
+    let mut f = good.clone();
+    f.basis_inputs.truncate(10);
+    expect_invalid(f, "basis_inputs");
+    let mut f = good.clone();
+    f.inputs[1] = "wheel_colour".into();
+    expect_invalid(f, "inputs[1]");
+    let mut f = good.clone();
+    f.hyperparameters.noise_variance = -1.0;
+    expect_invalid(f, "noise_variance");
+    // A factor that does not belong to the basis (basis rows swapped).
+    let mut f = good.clone();
+    let d = f.inputs.len();
+    for c in 0..d {
+        f.basis_inputs.swap(c, 5 * d + c);
+    }
+    expect_invalid(f, "cholesky_lower_packed");
+    // Length-scales changed without refitting.
+    let mut f = good.clone();
+    f.hyperparameters.length_scales[0] *= 2.0;
+    expect_invalid(f, "cholesky_lower_packed");
+
+    // On disk: bad JSON, unknown field and null (how JSON writers spell NaN) are named.
+    let dir = std::env::temp_dir().join(format!("flatd-model-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = serde_json::to_string(&good).unwrap();
+    let cases = [
+        ("trunc.json", text[..text.len() / 2].to_string(), "EOF"),
+        ("null.json", text.replacen("\"output_mean\":", "\"output_mean\":null,\"x\":", 1), "output_mean"),
+        ("extra.json", text.replacen('{', "{\"colour\":1,", 1), "colour"),
+    ];
+    for (name, body, needle) in cases {
+        let p = dir.join(name);
+        std::fs::write(&p, body).unwrap();
+        let e = GpModel::load(&p).unwrap_err().to_string();
+        assert!(e.contains(name) && e.contains(needle), "{name}: {e}");
+    }
+    let e = GpModel::load(&dir.join("missing.json")).unwrap_err().to_string();
+    assert!(e.contains("missing.json"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

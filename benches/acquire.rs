@@ -25,11 +25,23 @@ fn layouts() -> NodeLayouts {
     NodeLayouts::from_dbc_file(root().join("config/flatd-accel.dbc")).expect("DBC")
 }
 
-/// `seconds` of the analytic signal as channel arrays, m/s^2.
+/// `seconds` of the analytic signal plus seeded broadband noise (+-20 m/s^2, so that zstd sees
+/// data about as incompressible as a real sensor's), as channel arrays, m/s^2.
 fn channels(seconds: f64) -> [Vec<f32>; N_CHANNELS] {
     let n = (seconds * FS_HZ) as i64;
     let scale = 4903.0 / 32767.0;
-    std::array::from_fn(|c| (0..n).map(|k| (analytic_counts(c, k % 25600, FS_HZ) as f64 * scale) as f32).collect())
+    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+    std::array::from_fn(|c| {
+        (0..n)
+            .map(|k| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                let noise = ((state >> 40) as f64 / (1u64 << 24) as f64 - 0.5) * 40.0;
+                (analytic_counts(c, k % 25600, FS_HZ) as f64 * scale + noise) as f32
+            })
+            .collect()
+    })
 }
 
 fn write_recording(path: &Path, s: &Site, seconds: f64) {

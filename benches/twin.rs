@@ -1,2 +1,51 @@
-//! Criterion benches for the twin crate (to be written).
-fn main() {}
+//! Criterion benches of the twin: one wheel over 10 bays at 24 m/s at the validated time step,
+//! and a whole healthy 4-car metro train recording (32 wheel runs on 2 threads).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use flatd_twin::sim::SensorSpec;
+use flatd_twin::{simulate, Scenario, TrackLayout, TwinModel, TwinOptions};
+use flatd_types::{Side, Site};
+use std::time::Duration;
+
+fn root() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn one_wheel(c: &mut Criterion) {
+    let site = Site::from_file(root().join("config/site-example.toml")).expect("example site");
+    // Zone of 2 bays plus 4 bays before and after: the wheel passes 10 bays (6 m, 0.25 s).
+    let mut layout = TrackLayout::from_site(&site);
+    layout.zone_bays_m = vec![0.6, 0.6];
+    layout.sensors = vec![
+        SensorSpec { channel: 0, side: Side::Left, position_m: 0.3, range_mps2: 4903.0 },
+        SensorSpec { channel: 1, side: Side::Left, position_m: 0.6, range_mps2: 4903.0 },
+        SensorSpec { channel: 2, side: Side::Left, position_m: 0.9, range_mps2: 4903.0 },
+    ];
+    let opts = TwinOptions::default();
+    let model = TwinModel::from_layout(&layout, &opts).expect("model");
+    let mut run = model.default_run(Side::Left, 24.0);
+    run.flat = Some(flatd_types::FlatSpec {
+        shape: flatd_types::FlatShape::Rounded,
+        length_m: 0.06,
+        depth_m: Some(0.35e-3),
+        angle_rad: 0.6 / 0.46,
+    });
+    let mut g = c.benchmark_group("twin");
+    g.sample_size(10).measurement_time(Duration::from_secs(10));
+    g.bench_function("one_wheel_10_bays_24mps", |b| b.iter(|| model.run_wheel(&run).expect("run")));
+    g.bench_function("model_build_example_site", |b| b.iter(|| TwinModel::new(&site, &opts).expect("model")));
+    g.finish();
+}
+
+fn metro_train(c: &mut Criterion) {
+    let path = root().join("config/scenarios/healthy-metro.toml");
+    let sc = Scenario::from_file(&path).expect("scenario");
+    let site = sc.load_site().expect("site");
+    let mut g = c.benchmark_group("twin");
+    g.sample_size(10).measurement_time(Duration::from_secs(60));
+    g.bench_function("healthy_metro_4_cars_60kmh", |b| b.iter(|| simulate(&site, &sc, &|_| {}).expect("simulate")));
+    g.finish();
+}
+
+criterion_group!(benches, one_wheel, metro_train);
+criterion_main!(benches);

@@ -9,6 +9,7 @@ mod replay;
 mod report;
 mod run;
 mod simulate;
+mod twin_cmd;
 
 use std::process::ExitCode;
 
@@ -31,6 +32,9 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Simulate a scenario with the digital twin into a site recording.
     Simulate(simulate::SimulateArgs),
+    /// Digital twin: single-wheel impact and track receptance.
+    #[command(subcommand)]
+    Twin(twin_cmd::TwinCmd),
     /// Run the detector daemon on the configured source until stopped.
     Run(run::RunArgs),
     /// Subscribe to a running daemon and print alerts (and records) as JSON lines.
@@ -62,6 +66,7 @@ fn main() -> ExitCode {
             run::run(a)
         }
         Command::Alerts(a) => alerts_cmd::run(a),
+        Command::Twin(c) => twin_cmd::run(c),
     };
     match result {
         Ok(code) => code,

@@ -321,7 +321,7 @@ pub(crate) fn analyse(
         sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64).sqrt().max(1e-9);
     }
     // ---- speed and direction by cross-correlation of the outer sensors of each rail ---------
-    let q = 4usize;
+    let q = 8usize;
     let nq = nd / q;
     let v_floor = (plan.opts.crawl_speed_mps * 0.5).max(0.3);
     let mut best: Option<(f64, f64)> = None; // (lag_s per metre i.e. slowness with sign, score)
@@ -797,7 +797,9 @@ pub(crate) fn analyse(
             // Features per working sensor of the rail.
             let pre = (plan.opts.impact_pre_s * fs).round() as i64;
             let post = (plan.opts.impact_post_s * fs).round() as i64;
-            let pad = (0.04 * fs).round() as i64;
+            // Padding for the band-pass start-up transient (2nd-order bands 30 % wide settle in
+            // a few ms).
+            let pad = (0.012 * fs).round() as i64;
             let i_f = i_w0 as i64 + (t_f * fs).round() as i64;
             let (j0, j1) = (i_f - pre - pad, i_f + post + pad);
             let oldest = rings.n as i64 - rings.cap as i64;

@@ -33,6 +33,10 @@ pub struct DatasetHeader {
     pub seed: u64,
     /// Number of rows requested.
     pub n_requested: usize,
+    /// Simulated wheels that gave no row (DSP found no impact on a flat wheel, features
+    /// withheld, ...).
+    #[serde(default)]
+    pub n_skipped: usize,
     /// Command line that produced the file.
     #[serde(default)]
     pub command_line: String,

@@ -1,2 +1,4 @@
 //! Offline workbench: runs the twin through the same DSP as operation to derive correction
 //! functions, generate labelled training datasets, and diagnose model discrepancy.
+
+pub mod dataset;

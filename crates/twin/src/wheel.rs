@@ -160,6 +160,15 @@ pub struct RoughnessSpec {
     /// Longest wavelength kept, m; default 0.5 m.
     #[serde(default = "default_max_wl")]
     pub max_wavelength_m: f64,
+    /// Half length of the contact patch for the contact filter, m: each band is attenuated by
+    /// |sin(k a) / (k a)|, the averaging of the roughness over the patch length (a 1-D
+    /// simplification of Remington's contact filter). Default 0.006 m; 0 disables it.
+    #[serde(default = "default_patch")]
+    pub contact_filter_half_length_m: f64,
+}
+
+fn default_patch() -> f64 {
+    0.006
 }
 
 fn default_min_wl() -> f64 {
@@ -177,6 +186,7 @@ impl Default for RoughnessSpec {
             seed: 0,
             min_wavelength_m: default_min_wl(),
             max_wavelength_m: default_max_wl(),
+            contact_filter_half_length_m: default_patch(),
         }
     }
 }
@@ -197,6 +207,13 @@ impl Roughness {
         if !(spec.offset_db.is_finite() && spec.offset_db.abs() <= 60.0) {
             return Err(TwinError::invalid("roughness.offset_db", spec.offset_db, "allowed -60 to 60 dB"));
         }
+        if !(spec.contact_filter_half_length_m.is_finite() && (0.0..=0.02).contains(&spec.contact_filter_half_length_m)) {
+            return Err(TwinError::invalid(
+                "roughness.contact_filter_half_length_m",
+                spec.contact_filter_half_length_m,
+                "allowed 0 to 0.02 m",
+            ));
+        }
         if !(spec.min_wavelength_m > 0.0 && spec.min_wavelength_m < spec.max_wavelength_m) {
             return Err(TwinError::invalid(
                 "roughness.min_wavelength_m",
@@ -212,7 +229,9 @@ impl Roughness {
             if wl < spec.min_wavelength_m * 0.999 || wl > spec.max_wavelength_m * 1.001 {
                 continue;
             }
-            let rms = 1e-6 * 10f64.powf((level_db + spec.offset_db) / 20.0);
+            let ka = 2.0 * std::f64::consts::PI / wl * spec.contact_filter_half_length_m;
+            let filter = if ka > 0.0 { (ka.sin() / ka).abs() } else { 1.0 };
+            let rms = 1e-6 * 10f64.powf((level_db + spec.offset_db) / 20.0) * filter;
             let amp = rms * (2.0 / Self::PER_BAND as f64).sqrt();
             for _ in 0..Self::PER_BAND {
                 let u: f64 = rng.random_range(-1.0..1.0);
@@ -270,7 +289,7 @@ mod tests {
 
     #[test]
     fn roughness_rms_matches_band_levels() {
-        let spec = RoughnessSpec { seed: 3, ..Default::default() };
+        let spec = RoughnessSpec { seed: 3, contact_filter_half_length_m: 0.0, ..Default::default() };
         let r = Roughness::new(&spec).unwrap();
         let want: f64 = ISO3095
             .iter()

@@ -1,0 +1,471 @@
+//! Labelled training data from the twin through the operational DSP: draws flat shape, length,
+//! depth, speed, load, impact position, roughness and sensor noise; simulates a two-axle bogie
+//! with `flatd_twin::TwinModel::run_wheel`; runs the six-channel signal through the same
+//! `flatd_dsp::Analyzer` as operation; labels each wheel with the peak contact force of the
+//! impact the DSP detected (matched by time to the twin's `ImpactTruth`) over the static load.
+//! Format in `docs/dataset.md`.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use flatd_dsp::{Analyzer, CorrectionTable};
+use flatd_model::{Dataset, DatasetHeader, DatasetRow, DATASET_SCHEMA_VERSION};
+use flatd_twin::{RoughnessSpec, TwinModel, TwinOptions, WheelResult, WheelRun};
+use flatd_types::{FlatShape, FlatSpec, SampleBlock, Side, Site, N_CHANNELS, TWIN_VERSION};
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// What to draw. Ranges are intersected with the site's where the site has one.
+#[derive(Debug, Clone)]
+pub struct DatasetOptions {
+    /// Rows wanted.
+    pub n: usize,
+    /// Master seed: item `i` draws from stream `i` of ChaCha8 seeded with it, so the rows do
+    /// not depend on the thread count.
+    pub seed: u64,
+    /// Share of healthy wheels.
+    pub healthy_fraction: f64,
+    /// Speed range, m/s (issue: 20-120 km/h); intersected with the site's speed range.
+    pub speed_range_mps: [f64; 2],
+    /// Flat length range, m.
+    pub length_range_m: [f64; 2],
+    /// Depth of rounded flats as a share of the chord depth of the same length.
+    pub rounded_depth_share: [f64; 2],
+    /// Roughness level offset range, dB (a draw per wheel on the twin's default spectrum).
+    pub roughness_offset_db: [f64; 2],
+    /// White sensor noise range, RMS m/s^2 (a draw per bogie).
+    pub noise_rms_mps2: [f64; 2],
+    /// Axle spacing of the simulated bogie, m.
+    pub bogie_wheelbase_m: f64,
+    /// Worker threads (2 on this machine).
+    pub threads: usize,
+    /// Twin numerical options.
+    pub twin: TwinOptions,
+    /// Command line recorded in the header.
+    pub command_line: String,
+}
+
+impl Default for DatasetOptions {
+    fn default() -> Self {
+        Self {
+            n: 1000,
+            seed: 1,
+            healthy_fraction: 0.15,
+            speed_range_mps: [20.0 / 3.6, 120.0 / 3.6],
+            length_range_m: [0.010, 0.100],
+            rounded_depth_share: [0.2, 1.0],
+            roughness_offset_db: [-6.0, 6.0],
+            noise_rms_mps2: [0.2, 2.0],
+            bogie_wheelbase_m: 2.5,
+            threads: 2,
+            twin: TwinOptions { threads: 1, ..TwinOptions::default() },
+            command_line: String::new(),
+        }
+    }
+}
+
+/// Errors of data-set generation.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    /// The twin could not be built or a run failed.
+    #[error("twin: {0}")]
+    Twin(#[from] flatd_twin::TwinError),
+    /// The DSP could not be planned for the site.
+    #[error("dsp: {0}")]
+    Dsp(#[from] flatd_dsp::DspError),
+    /// An option is out of range.
+    #[error("dataset option `{name}`: {reason}")]
+    Option {
+        /// Option.
+        name: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Too many draws gave no usable row.
+    #[error("only {rows} usable rows after {items} bogies ({skipped} wheels skipped: {why})")]
+    TooFewRows {
+        /// Rows obtained.
+        rows: usize,
+        /// Bogies simulated.
+        items: usize,
+        /// Wheels skipped.
+        skipped: usize,
+        /// Counts by reason.
+        why: String,
+    },
+}
+
+/// Why a simulated wheel gave no row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Skip {
+    /// The DSP did not find the two axles.
+    AxlesNotFound,
+    /// A flat wheel without a detected impact.
+    ImpactNotDetected,
+    /// The detected impact matched no true impact within 5 ms.
+    ImpactUnmatched,
+    /// Features or corrected features withheld.
+    NoFeatures,
+}
+
+/// One drawn wheel.
+#[derive(Debug, Clone)]
+struct Draw {
+    side: Side,
+    axle: usize,
+    flat: Option<FlatSpec>,
+    static_load_n: f64,
+    roughness: RoughnessSpec,
+}
+
+fn fnv1a(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("fnv1a64:{h:016x}")
+}
+
+/// Hash of a validated site (FNV-1a of its JSON form). The binary may overwrite
+/// `DatasetHeader::site_hash` with a hash of the site file.
+pub fn site_hash(site: &Site) -> String {
+    fnv1a(serde_json::to_string(site).unwrap_or_default().as_bytes())
+}
+
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    // Box-Muller (no rand_distr dependency in this crate).
+    let u1: f64 = rng.random::<f64>().max(1e-300);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+fn uniform(rng: &mut ChaCha8Rng, r: [f64; 2]) -> f64 {
+    if r[1] > r[0] {
+        rng.random_range(r[0]..r[1])
+    } else {
+        r[0]
+    }
+}
+
+/// Result of one bogie: rows (in wheel order) and skips.
+type ItemOut = Result<(Vec<DatasetRow>, Vec<Skip>), DatasetError>;
+
+struct Ctx<'a> {
+    site: &'a Site,
+    twin: &'a TwinModel,
+    analyzer: &'a Analyzer,
+    opts: &'a DatasetOptions,
+    speed: [f64; 2],
+    has_corrections: bool,
+}
+
+fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
+    let (site, opts) = (ctx.site, ctx.opts);
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    rng.set_stream(item);
+    let radius = site.vehicle.wheel_radius_m;
+    let v = uniform(&mut rng, ctx.speed);
+    let noise_rms = uniform(&mut rng, opts.noise_rms_mps2);
+    let mut draws = Vec::with_capacity(4);
+    for axle in 0..2 {
+        for side in [Side::Left, Side::Right] {
+            let flat = if rng.random::<f64>() < opts.healthy_fraction {
+                None
+            } else {
+                let length_m = uniform(&mut rng, opts.length_range_m);
+                let chord = FlatSpec::chord_depth_m(length_m, radius);
+                let (shape, depth_m) = match rng.random_range(0..3u32) {
+                    0 => (FlatShape::New, None),
+                    1 => {
+                        let wear = rng.random_range(0.1..0.9);
+                        // Wear rounds the edges and removes depth: between the chord and the
+                        // rounded-flat share, in proportion to wear.
+                        let share = 1.0 - wear * (1.0 - uniform(&mut rng, opts.rounded_depth_share));
+                        (FlatShape::Intermediate { wear }, Some(chord * share))
+                    }
+                    _ => (FlatShape::Rounded, Some(chord * uniform(&mut rng, opts.rounded_depth_share))),
+                };
+                // Uniform over one revolution: the first strike lands anywhere within one
+                // circumference of the zone entry, so impact positions cover every phase.
+                let angle_rad = rng.random_range(0.0..std::f64::consts::TAU);
+                Some(FlatSpec { shape, length_m, depth_m, angle_rad })
+            };
+            let static_load_n = uniform(&mut rng, site.vehicle.static_load_range_n);
+            let roughness = RoughnessSpec {
+                offset_db: uniform(&mut rng, opts.roughness_offset_db),
+                seed: rng.next_u64(),
+                ..RoughnessSpec::default()
+            };
+            draws.push(Draw { side, axle, flat, static_load_n, roughness });
+        }
+    }
+    let noise_seed = rng.next_u64();
+
+    // Time base: 1.5 s of noise before the earliest wheel signal (noise floor for the DSP),
+    // 0.5 s after the last.
+    let fs = site.fs_hz;
+    let (s0, _) = ctx.twin.run_extent_m();
+    let lead_s = 1.5 + (-s0).max(0.0) / v;
+    let mut results: Vec<(Draw, WheelResult)> = Vec::with_capacity(4);
+    for d in draws {
+        let t_origin_s = lead_s + d.axle as f64 * opts.bogie_wheelbase_m / v;
+        let run = WheelRun {
+            static_load_n: d.static_load_n,
+            flat: d.flat,
+            t_at_origin_ns: (t_origin_s * 1e9).round() as i64,
+            grid_t0_ns: 0,
+            roughness: Some(d.roughness.clone()),
+            ..ctx.twin.default_run(d.side, v)
+        };
+        let r = ctx.twin.run_wheel(&run)?;
+        results.push((d, r));
+    }
+    let k_end = results.iter().map(|(_, r)| r.first_sample + r.contact_force_n.len() as i64).max().unwrap_or(0);
+    let n_rec = (k_end.max(0) as usize) + (0.5 * fs) as usize;
+    let mut channels: [Vec<f32>; N_CHANNELS] = Default::default();
+    for c in channels.iter_mut() {
+        *c = vec![0.0; n_rec];
+    }
+    for (_, r) in &results {
+        for (sig, &ch) in r.accel_mps2.iter().zip(&r.sensor_channels) {
+            let off = r.first_sample.max(0) as usize;
+            for (k, &a) in sig.iter().enumerate() {
+                if let Some(x) = channels[ch].get_mut(off + k) {
+                    *x += a;
+                }
+            }
+        }
+    }
+    let mut nrng = ChaCha8Rng::seed_from_u64(noise_seed);
+    for (ch, sig) in channels.iter_mut().enumerate() {
+        let range = site.sensors.iter().find(|s| s.channel == ch).map_or(f64::INFINITY, |s| s.range_mps2);
+        for x in sig.iter_mut() {
+            *x = ((*x as f64) + noise_rms * normal(&mut nrng)).clamp(-range, range) as f32;
+        }
+    }
+
+    // The operational DSP, fresh for every bogie (so rows do not depend on scheduling).
+    let mut analyzer = ctx.analyzer.clone();
+    let block_len = (fs * 0.01).round().max(1.0) as usize;
+    let mut records = Vec::new();
+    let mut k = 0;
+    while k < n_rec {
+        let e = (k + block_len).min(n_rec);
+        let block = SampleBlock {
+            t0_ns: (k as f64 * 1e9 / fs).round() as i64,
+            fs_hz: fs,
+            channels: std::array::from_fn(|c| channels[c][k..e].to_vec()),
+            events: Vec::new(),
+        };
+        records.extend(analyzer.push(&block));
+        k = e;
+    }
+    records.extend(analyzer.finish());
+
+    let mut rows = Vec::new();
+    let mut skips = Vec::new();
+    let n_axles = records.iter().map(|r| r.axle_index + 1).max().unwrap_or(0);
+    if n_axles != 2 || records.len() != 4 {
+        skips.extend(std::iter::repeat_n(Skip::AxlesNotFound, 4));
+        return Ok((rows, skips));
+    }
+    for (wi, (d, r)) in results.iter().enumerate() {
+        let Some(rec) = records.iter().find(|x| x.axle_index as usize == d.axle && x.side == d.side) else {
+            skips.push(Skip::AxlesNotFound);
+            continue;
+        };
+        let Some(features) = rec.features else {
+            skips.push(Skip::NoFeatures);
+            continue;
+        };
+        let corrected = match (rec.corrected_features, ctx.has_corrections) {
+            (Some(c), _) => c,
+            (None, false) => features,
+            (None, true) => {
+                skips.push(Skip::NoFeatures);
+                continue;
+            }
+        };
+        let (load_ratio, peak_n, impact_position_m) = if d.flat.is_some() {
+            let Some(t_imp) = rec.impact_time_ns.filter(|_| rec.impact_detected) else {
+                skips.push(Skip::ImpactNotDetected);
+                continue;
+            };
+            // Strikes of one wheel are a circumference apart (>= 85 ms at 120 km/h): 5 ms
+            // separates the matched strike from its neighbours with a wide margin.
+            let Some(truth) = r
+                .impacts
+                .iter()
+                .filter(|i| (i.t_ns - t_imp).abs() <= 5_000_000)
+                .min_by_key(|i| (i.t_ns - t_imp).abs())
+            else {
+                skips.push(Skip::ImpactUnmatched);
+                continue;
+            };
+            (truth.peak_contact_force_n / d.static_load_n, truth.peak_contact_force_n, rec.impact_position_m.or(Some(truth.position_m)))
+        } else {
+            (r.load_ratio, r.peak_contact_force_n, None)
+        };
+        let w = &site.severity_weights;
+        let severity = rec.severity.unwrap_or_else(|| {
+            let c = corrected.to_array();
+            w.peak * c[0] + w.rms * c[1] + w.rms_pp1 * c[2] + w.rms_pp2 * c[3]
+        });
+        rows.push(DatasetRow {
+            index: item * 4 + wi as u64,
+            flat: d.flat,
+            flat_depth_m: d.flat.map_or(0.0, |f| f.depth_or_chord_m(radius)),
+            speed_mps: v,
+            static_load_n: d.static_load_n,
+            impact_position_m,
+            features,
+            corrected_features: corrected,
+            severity,
+            load_ratio,
+            peak_contact_force_n: peak_n,
+        });
+    }
+    Ok((rows, skips))
+}
+
+/// Generates `opts.n` labelled rows for `site` (four wheels per simulated bogie; wheels that
+/// give no usable row are skipped and counted in `header.n_skipped`). `progress(done, total)`
+/// is called from the calling thread with rows done so far. Reproducible from `opts.seed`
+/// whatever the thread count.
+pub fn generate_dataset(
+    site: &Site,
+    corrections: Option<&CorrectionTable>,
+    opts: &DatasetOptions,
+    progress: &dyn Fn(usize, usize),
+) -> Result<Dataset, DatasetError> {
+    let speed = [
+        opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
+        opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
+    ];
+    if !(speed[0].is_finite() && speed[1] >= speed[0] && speed[0] > 0.0) {
+        return Err(DatasetError::Option {
+            name: "speed_range_mps",
+            reason: format!("{:?} does not overlap the site's {:?}", opts.speed_range_mps, site.vehicle.speed_range_mps),
+        });
+    }
+    if !(0.0..=1.0).contains(&opts.healthy_fraction) {
+        return Err(DatasetError::Option { name: "healthy_fraction", reason: format!("{} outside 0..1", opts.healthy_fraction) });
+    }
+    if opts.n == 0 {
+        return Err(DatasetError::Option { name: "n", reason: "must be at least 1".into() });
+    }
+    let twin = TwinModel::new(site, &TwinOptions { threads: 1, ..opts.twin })?;
+    let analyzer = Analyzer::new(site, corrections.cloned())?;
+    let ctx = Ctx { site, twin: &twin, analyzer: &analyzer, opts, speed, has_corrections: corrections.is_some() };
+
+    let threads = opts.threads.clamp(1, 16);
+    let mut rows: Vec<DatasetRow> = Vec::with_capacity(opts.n);
+    let mut skips: Vec<Skip> = Vec::new();
+    let mut item0 = 0u64;
+    // Give up when fewer than one wheel in ten yields a row.
+    let max_items = (opts.n as u64).div_ceil(4) * 10 + 8;
+    while rows.len() < opts.n && item0 < max_items {
+        let missing = opts.n - rows.len();
+        let batch = (missing.div_ceil(4) as u64 + 1).min(64).max(threads as u64);
+        let slots: Vec<Mutex<Option<ItemOut>>> = (0..batch).map(|_| Mutex::new(None)).collect();
+        let next = AtomicUsize::new(0);
+        let done = AtomicUsize::new(0);
+        let work = || loop {
+            let i = next.fetch_add(1, Ordering::SeqCst);
+            if i >= batch as usize {
+                break;
+            }
+            let out = simulate_item(&ctx, item0 + i as u64);
+            if let Ok(mut s) = slots[i].lock() {
+                *s = Some(out);
+            }
+            done.fetch_add(1, Ordering::SeqCst);
+        };
+        std::thread::scope(|sc| {
+            for _ in 1..threads {
+                sc.spawn(work);
+            }
+            loop {
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                if i >= batch as usize {
+                    break;
+                }
+                let out = simulate_item(&ctx, item0 + i as u64);
+                if let Ok(mut s) = slots[i].lock() {
+                    *s = Some(out);
+                }
+                let d = done.fetch_add(1, Ordering::SeqCst) + 1;
+                progress((rows.len() + 4 * d).min(opts.n), opts.n);
+            }
+        });
+        for s in slots {
+            let out = s.into_inner().ok().flatten().ok_or_else(|| DatasetError::Option {
+                name: "threads",
+                reason: "a worker thread panicked".into(),
+            })??;
+            rows.extend(out.0);
+            skips.extend(out.1);
+        }
+        item0 += batch;
+        progress(rows.len().min(opts.n), opts.n);
+    }
+    if rows.len() < opts.n {
+        let count = |k: Skip| skips.iter().filter(|s| **s == k).count();
+        return Err(DatasetError::TooFewRows {
+            rows: rows.len(),
+            items: item0 as usize,
+            skipped: skips.len(),
+            why: format!(
+                "axles not found {}, impact not detected {}, unmatched {}, no features {}",
+                count(Skip::AxlesNotFound),
+                count(Skip::ImpactNotDetected),
+                count(Skip::ImpactUnmatched),
+                count(Skip::NoFeatures)
+            ),
+        });
+    }
+    rows.truncate(opts.n);
+    Ok(Dataset {
+        header: DatasetHeader {
+            flatd_dataset: DATASET_SCHEMA_VERSION,
+            twin_version: TWIN_VERSION.to_string(),
+            site_id: site.id.clone(),
+            site_hash: site_hash(site),
+            corrections_hash: corrections.map(|c| fnv1a(c.to_json().as_bytes())),
+            seed: opts.seed,
+            n_requested: opts.n,
+            command_line: opts.command_line.clone(),
+            n_skipped: skips.len(),
+        },
+        rows,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn site() -> Site {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        Site::from_file(&p).expect("example site loads")
+    }
+
+    #[test]
+    fn small_dataset_is_reproducible_and_labelled() {
+        let site = site();
+        let opts = DatasetOptions { n: 8, seed: 5, ..DatasetOptions::default() };
+        let a = generate_dataset(&site, None, &opts, &|_, _| {}).expect("generation");
+        assert_eq!(a.rows.len(), 8);
+        for r in &a.rows {
+            assert!(r.speed_mps >= 20.0 / 3.6 - 1e-9 && r.speed_mps <= 120.0 / 3.6 + 1e-9);
+            // A label is a force ratio: at least the static share of a bounced wheel, at most
+            // what a 100 mm flat can give (a few times the static load).
+            assert!(r.load_ratio > 0.3 && r.load_ratio < 10.0, "row {}: ratio {}", r.index, r.load_ratio);
+            assert!(r.features.peak_mps2 > 0.0);
+        }
+        let one = DatasetOptions { threads: 1, ..opts.clone() };
+        let b = generate_dataset(&site, None, &one, &|_, _| {}).expect("generation");
+        assert_eq!(a, b, "rows must not depend on the thread count");
+    }
+}

@@ -8,7 +8,9 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use flatd_acquire::fixture::{analytic_counts, candump_text, generate_frames, FrameGenConfig};
 use flatd_acquire::recording::RecordingWriter;
-use flatd_acquire::{Aligner, AlignerConfig, McapSource, NodeLayouts, SampleSource, SyntheticSource};
+use flatd_acquire::{
+    Aligner, AlignerConfig, McapSource, NodeLayouts, SampleSource, SyntheticSource,
+};
 use flatd_types::{Site, N_CHANNELS};
 
 const FS_HZ: f64 = 25600.0;
@@ -46,7 +48,8 @@ fn channels(seconds: f64) -> [Vec<f32>; N_CHANNELS] {
 
 fn write_recording(path: &Path, s: &Site, seconds: f64) {
     let mut w = RecordingWriter::create(path, s).expect("create");
-    let mut src = SyntheticSource::new("bench", 1_000_000_000, s.fs_hz, channels(seconds)).expect("source");
+    let mut src =
+        SyntheticSource::new("bench", 1_000_000_000, s.fs_hz, channels(seconds)).expect("source");
     while let Some(b) = src.next_block().expect("block") {
         w.write_block(&b).expect("write");
     }
@@ -56,7 +59,12 @@ fn write_recording(path: &Path, s: &Site, seconds: f64) {
 fn rss_kb(key: &str) -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with(key)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse().ok())
+        })
         .unwrap_or(0)
 }
 
@@ -83,7 +91,11 @@ fn memory_check() {
     write_recording(&long, &s, 180.0);
     let (n1, p1) = replay_peak_rss(&short);
     let (n2, p2) = replay_peak_rss(&long);
-    let size = |p: &Path| std::fs::metadata(p).map(|m| m.len() as f64 / 1e6).unwrap_or(0.0);
+    let size = |p: &Path| {
+        std::fs::metadata(p)
+            .map(|m| m.len() as f64 / 1e6)
+            .unwrap_or(0.0)
+    };
     println!(
         "memory: replay of 10 s ({:.1} MB, {n1} blocks) peak RSS {:.1} MB; of 180 s ({:.1} MB, {n2} blocks) peak RSS {:.1} MB",
         size(&short),
@@ -98,13 +110,18 @@ fn bench_can(c: &mut Criterion) {
     let l = layouts();
     let s = site();
     // One second of bus traffic: 915 frames per node.
-    let cfg = FrameGenConfig { frames_per_node: 915, ..FrameGenConfig::default() };
+    let cfg = FrameGenConfig {
+        frames_per_node: 915,
+        ..FrameGenConfig::default()
+    };
     let frames = generate_frames(&l, &cfg);
     let n = frames.len() as u64;
     let realtime_frames_per_s = N_CHANNELS as f64 * FS_HZ / l.samples_per_frame() as f64;
     println!("CAN FD: {n} frames = {:.3} s of traffic; real-time rate {realtime_frames_per_s:.0} frames/s", n as f64 / realtime_frames_per_s);
     let mut g = c.benchmark_group("acquire/can");
-    g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_secs(1));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_secs(1));
     g.throughput(Throughput::Elements(n));
     g.bench_function(BenchmarkId::new("decode_align", "1s_six_nodes"), |b| {
         b.iter(|| {
@@ -131,7 +148,13 @@ fn bench_can(c: &mut Criterion) {
     std::fs::write(&log, text).expect("write log");
     g.bench_function(BenchmarkId::new("candump_replay", "1s_six_nodes"), |b| {
         b.iter(|| {
-            let mut src = flatd_acquire::CandumpSource::open_with(&log, &s, l.clone(), AlignerConfig::default()).expect("open");
+            let mut src = flatd_acquire::CandumpSource::open_with(
+                &log,
+                &s,
+                l.clone(),
+                AlignerConfig::default(),
+            )
+            .expect("open");
             let mut samples = 0usize;
             while let Some(b) = src.next_block().expect("block") {
                 samples += b.len();
@@ -151,7 +174,9 @@ fn bench_mcap(c: &mut Criterion) {
     let rec = dir.join("10s.mcap");
     write_recording(&rec, &s, 10.0);
     let mut g = c.benchmark_group("acquire/mcap");
-    g.sample_size(10).measurement_time(Duration::from_secs(4)).warm_up_time(Duration::from_secs(1));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(4))
+        .warm_up_time(Duration::from_secs(1));
     // Throughput in blocks: 1000 blocks = 10 s of six-channel data.
     g.throughput(Throughput::Elements(1000));
     g.bench_function(BenchmarkId::new("replay", "10s"), |b| {
@@ -169,7 +194,8 @@ fn bench_mcap(c: &mut Criterion) {
     g.bench_function(BenchmarkId::new("write", "10s"), |b| {
         b.iter(|| {
             let mut w = RecordingWriter::create(&out, &s).expect("create");
-            let mut src = SyntheticSource::new("bench", 1_000_000_000, s.fs_hz, ch.clone()).expect("source");
+            let mut src =
+                SyntheticSource::new("bench", 1_000_000_000, s.fs_hz, ch.clone()).expect("source");
             while let Some(b) = src.next_block().expect("block") {
                 w.write_block(&b).expect("write");
             }

@@ -5,6 +5,7 @@ mod alerts_cmd;
 mod config_cmd;
 mod health;
 mod pipeline;
+mod record_cmd;
 mod replay;
 mod report;
 mod run;
@@ -32,6 +33,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Simulate a scenario with the digital twin into a site recording.
     Simulate(simulate::SimulateArgs),
+    /// Record: convert a candump log to MCAP, or record live CAN into rotating files.
+    Record(record_cmd::RecordArgs),
     /// Digital twin: single-wheel impact and track receptance.
     #[command(subcommand)]
     Twin(twin_cmd::TwinCmd),
@@ -67,6 +70,7 @@ fn main() -> ExitCode {
         }
         Command::Alerts(a) => alerts_cmd::run(a),
         Command::Twin(c) => twin_cmd::run(c),
+        Command::Record(a) => record_cmd::run(a),
     };
     match result {
         Ok(code) => code,

@@ -71,12 +71,18 @@ impl Beats {
     fn beat(&self, which: &AtomicI64) {
         which.store(self.now(), Ordering::Relaxed);
     }
-    /// Age of the oldest heartbeat, s.
+    /// Marks a thread as finished on purpose (its heartbeat no longer counts).
+    fn done(&self, which: &AtomicI64) {
+        which.store(i64::MIN, Ordering::Relaxed);
+    }
+    /// Age of the oldest heartbeat of the threads still running, s.
     fn oldest_s(&self) -> f64 {
         let now = self.now();
         [&self.acquisition_ns, &self.analysis_ns, &self.delivery_ns]
             .iter()
-            .map(|a| (now - a.load(Ordering::Relaxed)) as f64 * 1e-9)
+            .map(|a| a.load(Ordering::Relaxed))
+            .filter(|&t| t != i64::MIN)
+            .map(|t| (now - t) as f64 * 1e-9)
             .fold(0.0, f64::max)
     }
 }
@@ -176,14 +182,14 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         let wd = sd_notify::watchdog_enabled();
         let watchdog = wd.is_some();
         let period = wd.map(|d| d / 2).unwrap_or(Duration::from_secs(5));
-        let mut tick = tokio::time::interval(period.min(Duration::from_secs(5)));
+        let mut tick = tokio::time::interval(period.min(Duration::from_millis(250)));
         loop {
             tokio::select! {
                 _ = term.recv() => { tracing::info!("SIGTERM: draining"); break; }
                 _ = int.recv() => { tracing::info!("SIGINT: draining"); break; }
                 _ = hup.recv() => reload(&config, &levels_tx),
                 _ = tick.tick() => {
-                    if exit_at_end && acq_done.is_finished() {
+                    if exit_at_end && ana.is_finished() {
                         tracing::info!("source ended: draining");
                         break;
                     }
@@ -201,9 +207,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
         stop.store(true, Ordering::Relaxed);
         let _ = acq_done.join();
+        let _ = ana.join();
         anyhow::Ok(())
     })?;
-    let _ = ana.join();
     let _ = del.join();
     tracing::info!("stopped cleanly");
     Ok(ExitCode::SUCCESS)
@@ -226,6 +232,7 @@ fn acquisition_thread(
     beats: Arc<Beats>,
 ) {
     let mut last_error: Option<String> = None;
+    let mut blocks = 0u64;
     while !stop.load(Ordering::Relaxed) {
         beats.beat(&beats.acquisition_ns);
         match source.next_block() {
@@ -236,12 +243,13 @@ fn acquisition_thread(
                 for e in &block.events {
                     tracing::warn!(source = %source.describe(), "quality: {e}");
                 }
+                blocks += 1;
                 if tx.send(block).is_err() {
                     break;
                 }
             }
             Ok(None) => {
-                tracing::info!(source = %source.describe(), "source ended");
+                tracing::info!(source = %source.describe(), blocks, "source ended");
                 break;
             }
             Err(e) if e.is_retryable() => {
@@ -260,16 +268,8 @@ fn acquisition_thread(
         }
     }
     // Dropping the sender lets the analysis thread drain and flush the passage in progress.
-    beats.beat(&beats.acquisition_ns);
-    idle_beats(&stop, &beats);
-}
-
-/// After the source ends the thread stays alive (for the watchdog) until stop.
-fn idle_beats(stop: &AtomicBool, beats: &Beats) {
-    while !stop.load(Ordering::Relaxed) {
-        beats.beat(&beats.acquisition_ns);
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    drop(tx);
+    beats.done(&beats.acquisition_ns);
 }
 
 fn analysis_thread(
@@ -293,7 +293,11 @@ fn analysis_thread(
                     let _ = tx.send(Deliver::Health(h));
                 }
                 let unfit = !health.current().fit_to_judge;
-                for mut out in pipeline.push(&block) {
+                let outs = pipeline.push(&block);
+                if !outs.is_empty() {
+                    tracing::info!(wheels = outs.len(), "passage analysed");
+                }
+                for mut out in outs {
                     if unfit {
                         mark_unfit(&mut out, health.current());
                     }
@@ -304,10 +308,12 @@ fn analysis_thread(
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         }
     }
-    for out in pipeline.finish() {
+    let rest = pipeline.finish();
+    tracing::info!(wheels = rest.len(), "end of stream: passage in progress analysed");
+    for out in rest {
         let _ = tx.send(Deliver::Wheel(Box::new(out)));
     }
-    beats.beat(&beats.analysis_ns);
+    beats.done(&beats.analysis_ns);
 }
 
 fn mark_unfit(out: &mut WheelOutput, h: &DetectorHealth) {

@@ -112,7 +112,12 @@ impl Aligner {
     }
 
     /// An aligner from the sample rate and each channel's range, m/s^2.
-    pub fn with_ranges(fs_hz: f64, range_mps2: [f64; N_CHANNELS], source: impl Into<String>, cfg: AlignerConfig) -> Self {
+    pub fn with_ranges(
+        fs_hz: f64,
+        range_mps2: [f64; N_CHANNELS],
+        source: impl Into<String>,
+        cfg: AlignerConfig,
+    ) -> Self {
         let block_len = cfg.block_len.max(1);
         let cap = (cfg.max_lag_samples.max(block_len) / block_len + 2) * block_len;
         Self {
@@ -161,26 +166,58 @@ impl Aligner {
     }
 
     /// Records an event, merging it with a pending one of the same kind and channel.
-    fn note(&mut self, kind: QualityKind, channel: Option<u8>, t_ns: i64, duration_ns: i64, detail: impl FnOnce(&str) -> String) {
+    fn note(
+        &mut self,
+        kind: QualityKind,
+        channel: Option<u8>,
+        t_ns: i64,
+        duration_ns: i64,
+        detail: impl FnOnce(&str) -> String,
+    ) {
         self.note_tagged(kind, "", channel, t_ns, duration_ns, detail)
     }
 
     /// Records an event, merging it with a pending one of the same kind, cause `tag` and channel
     /// (so a flood of bad frames gives one event per cause and block, with a count).
-    fn note_tagged(&mut self, kind: QualityKind, tag: &'static str, channel: Option<u8>, t_ns: i64, duration_ns: i64, detail: impl FnOnce(&str) -> String) {
-        if let Some(a) = self.aggs.iter_mut().find(|a| a.kind == kind && a.tag == tag && a.channel == channel) {
+    fn note_tagged(
+        &mut self,
+        kind: QualityKind,
+        tag: &'static str,
+        channel: Option<u8>,
+        t_ns: i64,
+        duration_ns: i64,
+        detail: impl FnOnce(&str) -> String,
+    ) {
+        if let Some(a) = self
+            .aggs
+            .iter_mut()
+            .find(|a| a.kind == kind && a.tag == tag && a.channel == channel)
+        {
             a.count += 1;
             a.duration_ns = a.duration_ns.max(t_ns + duration_ns - a.t_ns);
             return;
         }
         let detail = detail(&self.source);
-        self.aggs.push(Agg { kind, tag, channel, t_ns, duration_ns, count: 1, detail });
+        self.aggs.push(Agg {
+            kind,
+            tag,
+            channel,
+            t_ns,
+            duration_ns,
+            count: 1,
+            detail,
+        });
     }
 
     /// Reports input that never became a frame (a malformed log line, an unknown id), at receive
     /// time `rx_t_ns`; it travels with the next block. Reports with the same `cause` within one
     /// block are merged into one event with a count; `detail` receives the source name.
-    pub fn note_malformed(&mut self, rx_t_ns: i64, cause: &'static str, detail: impl FnOnce(&str) -> String) {
+    pub fn note_malformed(
+        &mut self,
+        rx_t_ns: i64,
+        cause: &'static str,
+        detail: impl FnOnce(&str) -> String,
+    ) {
         let t = self.sample_time_of_rx(rx_t_ns);
         self.note_tagged(QualityKind::Malformed, cause, None, t, 0, detail);
     }
@@ -221,7 +258,10 @@ impl Aligner {
             let (last_seq, last_index) = (node.last_seq, node.last_index);
             if f.seq == last_seq && ext == last_index {
                 self.note(QualityKind::Duplicate, Some(f.channel), t_frame, 0, |s| {
-                    format!("{s}: channel {ch}: duplicated frame (counter {}, index {}) dropped", f.seq, f.sample_index)
+                    format!(
+                        "{s}: channel {ch}: duplicated frame (counter {}, index {}) dropped",
+                        f.seq, f.sample_index
+                    )
                 });
                 return;
             }
@@ -231,12 +271,22 @@ impl Aligner {
                 });
             } else if ext < last_index {
                 self.note(QualityKind::OutOfOrder, Some(f.channel), t_frame, 0, |s| {
-                    format!("{s}: channel {ch}: frame for index {} arrived after index {}", f.sample_index, last_index)
+                    format!(
+                        "{s}: channel {ch}: frame for index {} arrived after index {}",
+                        f.sample_index, last_index
+                    )
                 });
             }
         }
         // Discontinuity: the index is far from the window.
-        let hi = self.nodes.iter().filter(|n| n.seen).map(|n| n.high).max().unwrap_or(base).max(base);
+        let hi = self
+            .nodes
+            .iter()
+            .filter(|n| n.seen)
+            .map(|n| n.high)
+            .max()
+            .unwrap_or(base)
+            .max(base);
         if ext + n < base - self.cfg.max_jump_samples || ext > hi + self.cfg.max_jump_samples {
             let node = &mut self.nodes[ch];
             if node.jump_streak == 0 || (ext - node.jump_index).abs() > self.cfg.max_jump_samples {
@@ -247,7 +297,11 @@ impl Aligner {
             self.note(QualityKind::ClockJump, Some(f.channel), t_frame, 0, |s| {
                 format!("{s}: channel {ch}: sample index jumped to {} (window at {base}); frame dropped", f.sample_index)
             });
-            let all_jumped = self.nodes.iter().filter(|n| n.seen).all(|n| n.jump_streak >= 4);
+            let all_jumped = self
+                .nodes
+                .iter()
+                .filter(|n| n.seen)
+                .all(|n| n.jump_streak >= 4);
             if all_jumped {
                 self.reanchor(f, rx_t_ns);
             }
@@ -332,7 +386,13 @@ impl Aligner {
 
     fn reanchor(&mut self, f: &DecodedFrame, rx_t_ns: i64) {
         self.flush();
-        let k = self.nodes.iter().filter(|n| n.seen).map(|n| n.jump_index).min().unwrap_or(f.sample_index as i64);
+        let k = self
+            .nodes
+            .iter()
+            .filter(|n| n.seen)
+            .map(|n| n.jump_index)
+            .min()
+            .unwrap_or(f.sample_index as i64);
         let t = rx_t_ns.max(self.last_end_ns);
         self.note(QualityKind::CounterReset, None, t, 0, |s| {
             format!("{s}: every node's sample index jumped (to {}); stream re-anchored at the receive time", f.sample_index)
@@ -391,12 +451,26 @@ impl Aligner {
                 duration_ns: t0 - tg,
                 channel: None,
                 kind: QualityKind::Gap,
-                detail: format!("{}: no samples on any channel for {:.3} ms", self.source, (t0 - tg) as f64 * 1e-6),
+                detail: format!(
+                    "{}: no samples on any channel for {:.3} ms",
+                    self.source,
+                    (t0 - tg) as f64 * 1e-6
+                ),
             });
         }
         for a in self.aggs.drain(..) {
-            let detail = if a.count > 1 { format!("{} ({} times)", a.detail, a.count) } else { a.detail };
-            events.push(QualityEvent { t_ns: a.t_ns, duration_ns: a.duration_ns.max(0), channel: a.channel, kind: a.kind, detail });
+            let detail = if a.count > 1 {
+                format!("{} ({} times)", a.detail, a.count)
+            } else {
+                a.detail
+            };
+            events.push(QualityEvent {
+                t_ns: a.t_ns,
+                duration_ns: a.duration_ns.max(0),
+                channel: a.channel,
+                kind: a.kind,
+                detail,
+            });
         }
         for c in 0..N_CHANNELS {
             if missing[c] > 0 {
@@ -417,11 +491,19 @@ impl Aligner {
                     duration_ns: (len as f64 * self.dt_ns).round() as i64,
                     channel: Some(c as u8),
                     kind: QualityKind::Saturation,
-                    detail: format!("{}: channel {c}: {} samples at the range limit", self.source, saturated[c]),
+                    detail: format!(
+                        "{}: channel {c}: {} samples at the range limit",
+                        self.source, saturated[c]
+                    ),
                 });
             }
         }
-        let block = SampleBlock { t0_ns: t0, fs_hz: self.fs_hz, channels, events };
+        let block = SampleBlock {
+            t0_ns: t0,
+            fs_hz: self.fs_hz,
+            channels,
+            events,
+        };
         self.last_end_ns = block.end_ns();
         self.ready.push_back(block);
     }
@@ -441,9 +523,20 @@ impl Aligner {
             let events = self
                 .aggs
                 .drain(..)
-                .map(|a| QualityEvent { t_ns: a.t_ns, duration_ns: a.duration_ns.max(0), channel: a.channel, kind: a.kind, detail: a.detail })
+                .map(|a| QualityEvent {
+                    t_ns: a.t_ns,
+                    duration_ns: a.duration_ns.max(0),
+                    channel: a.channel,
+                    kind: a.kind,
+                    detail: a.detail,
+                })
                 .collect();
-            self.ready.push_back(SampleBlock { t0_ns: t, fs_hz: self.fs_hz, channels: Default::default(), events });
+            self.ready.push_back(SampleBlock {
+                t0_ns: t,
+                fs_hz: self.fs_hz,
+                channels: Default::default(),
+                events,
+            });
         }
     }
 
@@ -469,7 +562,15 @@ mod tests {
         for (i, r) in raw.iter_mut().take(28).enumerate() {
             *r = f(idx as i64 + i as i64);
         }
-        DecodedFrame { channel: ch, seq, status: 0, sample_index: idx, n: 28, raw, full_scale: 32767 }
+        DecodedFrame {
+            channel: ch,
+            seq,
+            status: 0,
+            sample_index: idx,
+            n: 28,
+            raw,
+            full_scale: 32767,
+        }
     }
 
     fn sig(ch: u8) -> impl Fn(i64) -> i32 {
@@ -500,7 +601,10 @@ mod tests {
         for j in 0..n_frames {
             for ch in 0..6u8 {
                 let idx = 1000 + j * 28;
-                v.push((frame(ch, j as u8, idx, sig(ch)), 5_000_000_000 + (j as f64 * 28.0 * 1e9 / FS) as i64));
+                v.push((
+                    frame(ch, j as u8, idx, sig(ch)),
+                    5_000_000_000 + (j as f64 * 28.0 * 1e9 / FS) as i64,
+                ));
             }
         }
         v
@@ -544,13 +648,23 @@ mod tests {
         }
         let a_blocks = run(&mut aligner(), &clean(100));
         let b_blocks = run(&mut aligner(), &frames);
-        let cat = |bs: &[SampleBlock], c: usize| bs.iter().flat_map(|b| b.channels[c].clone()).collect::<Vec<f32>>();
+        let cat = |bs: &[SampleBlock], c: usize| {
+            bs.iter()
+                .flat_map(|b| b.channels[c].clone())
+                .collect::<Vec<f32>>()
+        };
         for c in 0..6 {
             let (x, y) = (cat(&a_blocks, c), cat(&b_blocks, c));
             assert_eq!(x.len(), y.len());
-            assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "channel {c} differs");
+            assert!(
+                x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+                "channel {c} differs"
+            );
         }
-        assert!(b_blocks.iter().flat_map(|b| &b.events).all(|e| e.kind == QualityKind::OutOfOrder));
+        assert!(b_blocks
+            .iter()
+            .flat_map(|b| &b.events)
+            .all(|e| e.kind == QualityKind::OutOfOrder));
     }
 
     #[test]
@@ -575,15 +689,27 @@ mod tests {
     fn a_gap_on_all_nodes_is_reported_with_its_duration_and_not_filled() {
         let mut frames = clean(100);
         // Remove frames 30..70 on every node: 40 frames = 1120 samples.
-        frames.retain(|(f, _)| !(f.sample_index >= 1000 + 30 * 28 && f.sample_index < 1000 + 70 * 28));
+        frames.retain(|(f, _)| {
+            !(f.sample_index >= 1000 + 30 * 28 && f.sample_index < 1000 + 70 * 28)
+        });
         let blocks = run(&mut aligner(), &frames);
-        let gaps: Vec<&QualityEvent> = blocks.iter().flat_map(|b| &b.events).filter(|e| e.kind == QualityKind::Gap).collect();
+        let gaps: Vec<&QualityEvent> = blocks
+            .iter()
+            .flat_map(|b| &b.events)
+            .filter(|e| e.kind == QualityKind::Gap)
+            .collect();
         assert_eq!(gaps.len(), 1);
         let total: usize = blocks.iter().map(|b| b.len()).sum();
         // Whole empty blocks are skipped; partial blocks at the edges hold NaN.
-        let nan: usize = blocks.iter().map(|b| b.channels[0].iter().filter(|x| x.is_nan()).count()).sum();
+        let nan: usize = blocks
+            .iter()
+            .map(|b| b.channels[0].iter().filter(|x| x.is_nan()).count())
+            .sum();
         assert_eq!(total - nan, 60 * 28);
-        assert_eq!(total as i64 + gaps[0].duration_ns * FS as i64 / 1_000_000_000, 2800);
+        assert_eq!(
+            total as i64 + gaps[0].duration_ns * FS as i64 / 1_000_000_000,
+            2800
+        );
         for w in blocks.windows(2) {
             assert!(w[1].t0_ns >= w[0].end_ns());
         }
@@ -596,11 +722,24 @@ mod tests {
         frames.insert(31, d);
         frames.insert(32, d);
         let blocks = run(&mut aligner(), &frames);
-        let dups: Vec<&QualityEvent> = blocks.iter().flat_map(|b| &b.events).filter(|e| e.kind == QualityKind::Duplicate).collect();
+        let dups: Vec<&QualityEvent> = blocks
+            .iter()
+            .flat_map(|b| &b.events)
+            .filter(|e| e.kind == QualityKind::Duplicate)
+            .collect();
         assert_eq!(dups.len(), 1);
         assert!(dups[0].detail.contains("2 times"), "{}", dups[0].detail);
         let a = run(&mut aligner(), &clean(20));
-        assert_eq!(a, blocks.iter().map(|b| SampleBlock { events: vec![], ..b.clone() }).collect::<Vec<_>>());
+        assert_eq!(
+            a,
+            blocks
+                .iter()
+                .map(|b| SampleBlock {
+                    events: vec![],
+                    ..b.clone()
+                })
+                .collect::<Vec<_>>()
+        );
     }
 
     #[test]
@@ -609,7 +748,11 @@ mod tests {
         frames[6 * 5 + 4].0.raw[3] = 32767;
         frames[6 * 6 + 4].0.raw[0] = -32767;
         let blocks = run(&mut aligner(), &frames);
-        let sat: Vec<&QualityEvent> = blocks.iter().flat_map(|b| &b.events).filter(|e| e.kind == QualityKind::Saturation).collect();
+        let sat: Vec<&QualityEvent> = blocks
+            .iter()
+            .flat_map(|b| &b.events)
+            .filter(|e| e.kind == QualityKind::Saturation)
+            .collect();
         assert_eq!(sat.len(), 1);
         assert_eq!(sat[0].channel, Some(4));
         assert!(sat[0].detail.contains("2 samples"), "{}", sat[0].detail);
@@ -618,7 +761,10 @@ mod tests {
     #[test]
     fn counter_reset_with_boot_flag_is_reported_and_samples_kept() {
         let mut frames = clean(30);
-        for (f, _) in frames.iter_mut().filter(|(f, _)| f.channel == 1 && f.sample_index >= 1000 + 15 * 28) {
+        for (f, _) in frames
+            .iter_mut()
+            .filter(|(f, _)| f.channel == 1 && f.sample_index >= 1000 + 15 * 28)
+        {
             f.seq = ((f.sample_index - 1000 - 15 * 28) / 28) as u8;
             f.status = STATUS_BOOT;
         }
@@ -626,7 +772,9 @@ mod tests {
         let ev: Vec<&QualityEvent> = blocks.iter().flat_map(|b| &b.events).collect();
         assert_eq!(ev.len(), 1, "{ev:?}");
         assert_eq!(ev[0].kind, QualityKind::CounterReset);
-        assert!(blocks.iter().all(|b| b.channels[1].iter().all(|x| x.is_finite())));
+        assert!(blocks
+            .iter()
+            .all(|b| b.channels[1].iter().all(|x| x.is_finite())));
     }
 
     #[test]

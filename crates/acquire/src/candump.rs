@@ -49,10 +49,14 @@ fn hex_val(b: u8) -> Option<u8> {
 /// Parses one candump line; the error says what is wrong (the caller adds file and line).
 pub fn parse_line(line: &str) -> Result<CandumpFrame, String> {
     let line = line.trim();
-    let rest = line.strip_prefix('(').ok_or("line does not start with `(timestamp)`")?;
+    let rest = line
+        .strip_prefix('(')
+        .ok_or("line does not start with `(timestamp)`")?;
     let close = rest.find(')').ok_or("timestamp has no closing `)`")?;
     let ts = &rest[..close];
-    let (secs, frac) = ts.split_once('.').ok_or_else(|| format!("timestamp `{ts}` has no fraction"))?;
+    let (secs, frac) = ts
+        .split_once('.')
+        .ok_or_else(|| format!("timestamp `{ts}` has no fraction"))?;
     if secs.is_empty() || secs.len() > 12 || !secs.bytes().all(|b| b.is_ascii_digit()) {
         return Err(format!("timestamp seconds `{secs}` are not 1-12 digits"));
     }
@@ -65,14 +69,21 @@ pub fn parse_line(line: &str) -> Result<CandumpFrame, String> {
     let mut fields = rest[close + 1..].split_ascii_whitespace();
     let _iface = fields.next().ok_or("no interface after the timestamp")?;
     let body = fields.next().ok_or("no frame after the interface")?;
-    let hash = body.find('#').ok_or_else(|| format!("frame `{body}` has no `#`"))?;
+    let hash = body
+        .find('#')
+        .ok_or_else(|| format!("frame `{body}` has no `#`"))?;
     let id_s = &body[..hash];
     let extended = match id_s.len() {
         3 => false,
         8 => true,
-        n => return Err(format!("CAN id `{id_s}` has {n} hex digits (3 standard or 8 extended)")),
+        n => {
+            return Err(format!(
+                "CAN id `{id_s}` has {n} hex digits (3 standard or 8 extended)"
+            ))
+        }
     };
-    let can_id = u32::from_str_radix(id_s, 16).map_err(|_| format!("CAN id `{id_s}` is not hex"))?;
+    let can_id =
+        u32::from_str_radix(id_s, 16).map_err(|_| format!("CAN id `{id_s}` is not hex"))?;
     if (!extended && can_id > 0x7FF) || can_id > 0x1FFF_FFFF {
         return Err(format!("CAN id `{id_s}` out of range"));
     }
@@ -95,7 +106,10 @@ pub fn parse_line(line: &str) -> Result<CandumpFrame, String> {
     let len = bytes.len() / 2;
     let max = if fd { 64 } else { 8 };
     if len > max {
-        return Err(format!("{len} data bytes, at most {max} for a {} frame", if fd { "CAN FD" } else { "classic" }));
+        return Err(format!(
+            "{len} data bytes, at most {max} for a {} frame",
+            if fd { "CAN FD" } else { "classic" }
+        ));
     }
     if fd && len > 8 && ![12, 16, 20, 24, 32, 48, 64].contains(&len) {
         return Err(format!("{len} data bytes is not a CAN FD length"));
@@ -103,17 +117,38 @@ pub fn parse_line(line: &str) -> Result<CandumpFrame, String> {
     let mut data = [0u8; 64];
     for (i, pair) in bytes.chunks_exact(2).enumerate() {
         let (Some(h), Some(l)) = (hex_val(pair[0]), hex_val(pair[1])) else {
-            return Err(format!("data byte {i} `{}` is not hex", String::from_utf8_lossy(pair)));
+            return Err(format!(
+                "data byte {i} `{}` is not hex",
+                String::from_utf8_lossy(pair)
+            ));
         };
         data[i] = (h << 4) | l;
     }
-    Ok(CandumpFrame { t_ns, can_id, extended, fd, remote, len, data })
+    Ok(CandumpFrame {
+        t_ns,
+        can_id,
+        extended,
+        fd,
+        remote,
+        len,
+        data,
+    })
 }
 
 /// Formats a CAN FD frame as a `candump -L` line (no newline). The flags nibble is 0.
-pub fn format_fd_line(out: &mut String, t_ns: i64, iface: &str, can_id: u32, extended: bool, data: &[u8]) {
+pub fn format_fd_line(
+    out: &mut String,
+    t_ns: i64,
+    iface: &str,
+    can_id: u32,
+    extended: bool,
+    data: &[u8],
+) {
     use std::fmt::Write;
-    let (s, ns) = (t_ns.div_euclid(1_000_000_000), t_ns.rem_euclid(1_000_000_000));
+    let (s, ns) = (
+        t_ns.div_euclid(1_000_000_000),
+        t_ns.rem_euclid(1_000_000_000),
+    );
     let _ = write!(out, "({s}.{:06}) {iface} ", ns / 1000);
     if extended {
         let _ = write!(out, "{can_id:08X}##0");
@@ -148,9 +183,18 @@ impl CandumpSource {
     }
 
     /// Opens a log with a given frame layout and aligner settings.
-    pub fn open_with(path: impl AsRef<Path>, site: &Site, layouts: NodeLayouts, cfg: AlignerConfig) -> Result<Self, SourceError> {
+    pub fn open_with(
+        path: impl AsRef<Path>,
+        site: &Site,
+        layouts: NodeLayouts,
+        cfg: AlignerConfig,
+    ) -> Result<Self, SourceError> {
         let path = path.as_ref().to_path_buf();
-        let f = File::open(&path).map_err(|source| SourceError::Io { path: path.clone(), action: "cannot open candump log", source })?;
+        let f = File::open(&path).map_err(|source| SourceError::Io {
+            path: path.clone(),
+            action: "cannot open candump log",
+            source,
+        })?;
         let aligner = Aligner::new(site, path.display().to_string(), cfg);
         Ok(Self {
             path,
@@ -189,7 +233,13 @@ impl CandumpSource {
                 self.last_t_ns = fr.t_ns;
                 if fr.remote {
                     self.rejected += 1;
-                    self.aligner.note_malformed(fr.t_ns, "remote", |_| format!("{}:{line_no}: remote frame 0x{:X} ignored", path.display(), fr.can_id));
+                    self.aligner.note_malformed(fr.t_ns, "remote", |_| {
+                        format!(
+                            "{}:{line_no}: remote frame 0x{:X} ignored",
+                            path.display(),
+                            fr.can_id
+                        )
+                    });
                     return;
                 }
                 match self.layouts.decode(fr.can_id, &fr.data[..fr.len]) {
@@ -199,14 +249,18 @@ impl CandumpSource {
                     }
                     Err(e) => {
                         self.rejected += 1;
-                        self.aligner.note_malformed(fr.t_ns, e.cause(), |_| format!("{}:{line_no}: {e}; frame skipped", path.display()));
+                        self.aligner.note_malformed(fr.t_ns, e.cause(), |_| {
+                            format!("{}:{line_no}: {e}; frame skipped", path.display())
+                        });
                     }
                 }
             }
             Err(e) => {
                 self.rejected += 1;
                 let t = self.last_t_ns;
-                self.aligner.note_malformed(t, "line", |_| format!("{}:{line_no}: malformed candump line: {e}", path.display()));
+                self.aligner.note_malformed(t, "line", |_| {
+                    format!("{}:{line_no}: malformed candump line: {e}", path.display())
+                });
             }
         }
     }
@@ -223,7 +277,9 @@ impl SampleSource for CandumpSource {
             }
             self.raw.clear();
             // Cap the line: a corrupt log without newlines must not grow the buffer unbounded.
-            let n = (&mut self.rdr).take(MAX_LINE as u64).read_until(b'\n', &mut self.raw);
+            let n = (&mut self.rdr)
+                .take(MAX_LINE as u64)
+                .read_until(b'\n', &mut self.raw);
             match n {
                 Ok(0) => {
                     self.aligner.finish();
@@ -236,7 +292,11 @@ impl SampleSource for CandumpSource {
                         // Skip the rest of the line; it is reported below as malformed.
                         let mut sink = Vec::new();
                         if let Err(source) = self.rdr.read_until(b'\n', &mut sink) {
-                            return Err(SourceError::Io { path: self.path.clone(), action: "cannot read candump log", source });
+                            return Err(SourceError::Io {
+                                path: self.path.clone(),
+                                action: "cannot read candump log",
+                                source,
+                            });
                         }
                     }
                     self.line.clear();
@@ -248,13 +308,23 @@ impl SampleSource for CandumpSource {
                         _ => {
                             self.rejected += 1;
                             let (p, l) = (self.path.display().to_string(), self.line_no);
-                            let why = if overlong { "longer than 4096 bytes" } else { "not UTF-8" };
-                            self.aligner.note_malformed(self.last_t_ns, "line", |_| format!("{p}:{l}: malformed candump line: {why}; skipped"));
+                            let why = if overlong {
+                                "longer than 4096 bytes"
+                            } else {
+                                "not UTF-8"
+                            };
+                            self.aligner.note_malformed(self.last_t_ns, "line", |_| {
+                                format!("{p}:{l}: malformed candump line: {why}; skipped")
+                            });
                         }
                     }
                 }
                 Err(source) => {
-                    return Err(SourceError::Io { path: self.path.clone(), action: "cannot read candump log", source });
+                    return Err(SourceError::Io {
+                        path: self.path.clone(),
+                        action: "cannot read candump log",
+                        source,
+                    });
                 }
             }
         }
@@ -275,7 +345,8 @@ mod tests {
 
     #[test]
     fn parses_fd_classic_extended_and_remote() {
-        let f = parse_line("(1699999999.123456) can0 123##1AABB0102030405060708090A0B").unwrap_err();
+        let f =
+            parse_line("(1699999999.123456) can0 123##1AABB0102030405060708090A0B").unwrap_err();
         assert!(f.contains("not a CAN FD length"), "{f}");
         let f = parse_line("(1699999999.123456) can0 123##1AABB").unwrap();
         assert!(f.fd && !f.extended && f.can_id == 0x123 && f.len == 2 && f.data[0] == 0xAA);

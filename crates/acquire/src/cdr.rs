@@ -41,7 +41,13 @@ pub fn encoded_len(n: usize) -> usize {
 
 /// Encodes a block into `out` (cleared first). Channels may differ in length; each is written
 /// with its own length.
-pub fn encode_accel(out: &mut Vec<u8>, t0_ns: i64, fs_hz: f64, n_samples: u32, channels: &[Vec<f32>; N_CHANNELS]) {
+pub fn encode_accel(
+    out: &mut Vec<u8>,
+    t0_ns: i64,
+    fs_hz: f64,
+    n_samples: u32,
+    channels: &[Vec<f32>; N_CHANNELS],
+) {
     out.clear();
     let total: usize = 24 + channels.iter().map(|c| 4 + 4 * c.len()).sum::<usize>();
     out.reserve(total);
@@ -73,7 +79,10 @@ pub struct AccelMsg {
 /// Decodes a sample message; the error says what is wrong and at which byte.
 pub fn decode_accel(data: &[u8], max_samples: usize) -> Result<AccelMsg, String> {
     if data.len() < 4 {
-        return Err(format!("message of {} bytes is shorter than the CDR header", data.len()));
+        return Err(format!(
+            "message of {} bytes is shorter than the CDR header",
+            data.len()
+        ));
     }
     if data[0..2] != [0x00, 0x01] {
         return Err(format!(
@@ -84,24 +93,47 @@ pub fn decode_accel(data: &[u8], max_samples: usize) -> Result<AccelMsg, String>
     let body = &data[4..];
     let mut pos = 0usize;
     let take = |pos: &mut usize, n: usize, what: &str| -> Result<&[u8], String> {
-        let end = pos.checked_add(n).filter(|&e| e <= body.len()).ok_or_else(|| {
-            format!("message ends at byte {} while reading {what} ({n} bytes at {})", body.len(), *pos)
-        })?;
+        let end = pos
+            .checked_add(n)
+            .filter(|&e| e <= body.len())
+            .ok_or_else(|| {
+                format!(
+                    "message ends at byte {} while reading {what} ({n} bytes at {})",
+                    body.len(),
+                    *pos
+                )
+            })?;
         let s = &body[*pos..end];
         *pos = end;
         Ok(s)
     };
-    let t0_ns = i64::from_le_bytes(take(&mut pos, 8, "t0_ns")?.try_into().map_err(|_| "t0_ns")?);
-    let fs_hz = f64::from_le_bytes(take(&mut pos, 8, "sample_rate_hz")?.try_into().map_err(|_| "fs")?);
-    let n_samples = u32::from_le_bytes(take(&mut pos, 4, "n_samples")?.try_into().map_err(|_| "n")?);
+    let t0_ns = i64::from_le_bytes(
+        take(&mut pos, 8, "t0_ns")?
+            .try_into()
+            .map_err(|_| "t0_ns")?,
+    );
+    let fs_hz = f64::from_le_bytes(
+        take(&mut pos, 8, "sample_rate_hz")?
+            .try_into()
+            .map_err(|_| "fs")?,
+    );
+    let n_samples = u32::from_le_bytes(
+        take(&mut pos, 4, "n_samples")?
+            .try_into()
+            .map_err(|_| "n")?,
+    );
     let mut channels: [Vec<f32>; N_CHANNELS] = Default::default();
     for (c, ch) in channels.iter_mut().enumerate() {
         // Sequence lengths are 4-aligned; everything before is a multiple of 4 already.
         let len = u32::from_le_bytes(
-            take(&mut pos, 4, &format!("length of ch{c}"))?.try_into().map_err(|_| "len")?,
+            take(&mut pos, 4, &format!("length of ch{c}"))?
+                .try_into()
+                .map_err(|_| "len")?,
         ) as usize;
         if len > max_samples {
-            return Err(format!("ch{c} claims {len} samples, more than the limit {max_samples}"));
+            return Err(format!(
+                "ch{c} claims {len} samples, more than the limit {max_samples}"
+            ));
         }
         let bytes = take(&mut pos, 4 * len, &format!("samples of ch{c}"))?;
         ch.reserve_exact(len);
@@ -109,7 +141,12 @@ pub fn decode_accel(data: &[u8], max_samples: usize) -> Result<AccelMsg, String>
             ch.push(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
         }
     }
-    Ok(AccelMsg { t0_ns, fs_hz, n_samples, channels })
+    Ok(AccelMsg {
+        t0_ns,
+        fs_hz,
+        n_samples,
+        channels,
+    })
 }
 
 #[cfg(test)]
@@ -132,9 +169,9 @@ mod tests {
         assert_eq!(&buf[24..28], &5u32.to_le_bytes()); // length of ch0
         let m = decode_accel(&buf, 1000).unwrap();
         assert_eq!(m.t0_ns, -7);
-        for c in 0..N_CHANNELS {
-            let a: Vec<u32> = m.channels[c].iter().map(|x| x.to_bits()).collect();
-            let b: Vec<u32> = chans[c].iter().map(|x| x.to_bits()).collect();
+        for (got, want) in m.channels.iter().zip(&chans) {
+            let a: Vec<u32> = got.iter().map(|x| x.to_bits()).collect();
+            let b: Vec<u32> = want.iter().map(|x| x.to_bits()).collect();
             assert_eq!(a, b);
         }
     }

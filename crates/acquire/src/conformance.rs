@@ -31,7 +31,10 @@ pub struct ConformanceReport {
 /// from outside: structure and rate of each block, strict time order without overlap, every NaN
 /// sample covered by an event of its channel (or of all channels) in the same block, a non-empty
 /// detail on every event, and a non-empty description. Returns the first violation.
-pub fn check_source(src: &mut dyn SampleSource, max_blocks: u64) -> Result<ConformanceReport, String> {
+pub fn check_source(
+    src: &mut dyn SampleSource,
+    max_blocks: u64,
+) -> Result<ConformanceReport, String> {
     let name = src.describe();
     if name.trim().is_empty() {
         return Err("describe() is empty".into());
@@ -48,7 +51,12 @@ pub fn check_source(src: &mut dyn SampleSource, max_blocks: u64) -> Result<Confo
             Ok(None) => break,
             Err(e) => {
                 r.ended_with = Some(e.to_string());
-                if matches!(e, SourceError::Truncated { .. } | SourceError::CanOpen { .. } | SourceError::CanLink { .. }) {
+                if matches!(
+                    e,
+                    SourceError::Truncated { .. }
+                        | SourceError::CanOpen { .. }
+                        | SourceError::CanLink { .. }
+                ) {
                     break;
                 }
                 return Err(format!("{name}: error after {} blocks: {e}", r.blocks));
@@ -57,14 +65,19 @@ pub fn check_source(src: &mut dyn SampleSource, max_blocks: u64) -> Result<Confo
         let at = format!("{name}: block {} at t0 {} ns", r.blocks, b.t0_ns);
         b.check().map_err(|m| format!("{at}: {m}"))?;
         if b.fs_hz != fs {
-            return Err(format!("{at}: fs_hz {} differs from the source's {fs}", b.fs_hz));
+            return Err(format!(
+                "{at}: fs_hz {} differs from the source's {fs}",
+                b.fs_hz
+            ));
         }
         if b.is_empty() && b.events.is_empty() {
             return Err(format!("{at}: empty block without events"));
         }
         if let Some(pe) = prev_end {
             if b.t0_ns < pe {
-                return Err(format!("{at}: starts before the previous block ends ({pe} ns)"));
+                return Err(format!(
+                    "{at}: starts before the previous block ends ({pe} ns)"
+                ));
             }
         }
         for e in &b.events {
@@ -79,12 +92,19 @@ pub fn check_source(src: &mut dyn SampleSource, max_blocks: u64) -> Result<Confo
         for c in 0..N_CHANNELS {
             let nan = b.channels[c].iter().filter(|x| x.is_nan()).count() as u64;
             if b.channels[c].iter().any(|x| x.is_infinite()) {
-                return Err(format!("{at}: channel {c} holds an infinity (must be NaN + NonFinite)"));
+                return Err(format!(
+                    "{at}: channel {c} holds an infinity (must be NaN + NonFinite)"
+                ));
             }
             if nan > 0 {
                 let covered = b.events.iter().any(|e| {
                     (e.channel == Some(c as u8) || e.channel.is_none())
-                        && matches!(e.kind, QualityKind::ChannelMissing | QualityKind::NonFinite | QualityKind::ChannelDead)
+                        && matches!(
+                            e.kind,
+                            QualityKind::ChannelMissing
+                                | QualityKind::NonFinite
+                                | QualityKind::ChannelDead
+                        )
                 });
                 if !covered {
                     return Err(format!("{at}: channel {c} has {nan} NaN samples and no ChannelMissing/NonFinite event"));

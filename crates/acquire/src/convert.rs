@@ -24,7 +24,11 @@ pub struct RecordStats {
 }
 
 /// Drains `src` into one recording at `out`.
-pub fn record_source(src: &mut dyn SampleSource, site: &Site, out: &Path) -> Result<RecordStats, SourceError> {
+pub fn record_source(
+    src: &mut dyn SampleSource,
+    site: &Site,
+    out: &Path,
+) -> Result<RecordStats, SourceError> {
     let mut w = RecordingWriter::create(out, site)?;
     let mut st = RecordStats::default();
     while let Some(b) = src.next_block()? {
@@ -60,21 +64,43 @@ pub struct RotatingRecorder {
 
 impl RotatingRecorder {
     /// A recorder into `dir` (created if missing).
-    pub fn new(dir: impl AsRef<Path>, site: &Site, max_duration_ns: i64, max_payload_bytes: u64) -> Result<Self, SourceError> {
+    pub fn new(
+        dir: impl AsRef<Path>,
+        site: &Site,
+        max_duration_ns: i64,
+        max_payload_bytes: u64,
+    ) -> Result<Self, SourceError> {
         let dir = dir.as_ref().to_path_buf();
-        std::fs::create_dir_all(&dir).map_err(|source| SourceError::Io { path: dir.clone(), action: "cannot create directory", source })?;
-        Ok(Self { dir, site: site.clone(), max_duration_ns: max_duration_ns.max(1), max_payload_bytes: max_payload_bytes.max(1), current: None, done: Vec::new() })
+        std::fs::create_dir_all(&dir).map_err(|source| SourceError::Io {
+            path: dir.clone(),
+            action: "cannot create directory",
+            source,
+        })?;
+        Ok(Self {
+            dir,
+            site: site.clone(),
+            max_duration_ns: max_duration_ns.max(1),
+            max_payload_bytes: max_payload_bytes.max(1),
+            current: None,
+            done: Vec::new(),
+        })
     }
 
     /// Writes one block, rotating first when the current file is full.
     pub fn write_block(&mut self, b: &SampleBlock) -> Result<(), SourceError> {
         let rotate = match &self.current {
-            Some((w, t0)) => b.t0_ns - t0 >= self.max_duration_ns || w.payload_bytes() >= self.max_payload_bytes,
+            Some((w, t0)) => {
+                b.t0_ns - t0 >= self.max_duration_ns || w.payload_bytes() >= self.max_payload_bytes
+            }
             None => true,
         };
         if rotate {
             self.close_current()?;
-            let path = self.dir.join(format!("flatd-{}-{:019}.mcap", self.site.id, b.t0_ns.max(0)));
+            let path = self.dir.join(format!(
+                "flatd-{}-{:019}.mcap",
+                self.site.id,
+                b.t0_ns.max(0)
+            ));
             self.current = Some((RecordingWriter::create(&path, &self.site)?, b.t0_ns));
         }
         match &mut self.current {

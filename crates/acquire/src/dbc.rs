@@ -45,7 +45,11 @@ impl Field {
             acc |= (*b as u128) << (8 * k);
         }
         let v = (acc >> shift) as u64;
-        let v = if self.size == 64 { v } else { v & ((1u64 << self.size) - 1) };
+        let v = if self.size == 64 {
+            v
+        } else {
+            v & ((1u64 << self.size) - 1)
+        };
         if self.signed && self.size < 64 && (v >> (self.size - 1)) & 1 == 1 {
             (v | !((1u64 << self.size) - 1)) as i64
         } else {
@@ -159,10 +163,21 @@ impl std::fmt::Display for FrameError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             FrameError::UnknownId(id) => write!(f, "unknown CAN id 0x{id:X} (not in the DBC)"),
-            FrameError::WrongLength { can_id, len, expected } => {
-                write!(f, "CAN id 0x{can_id:X}: {len} data bytes, the DBC says {expected}")
+            FrameError::WrongLength {
+                can_id,
+                len,
+                expected,
+            } => {
+                write!(
+                    f,
+                    "CAN id 0x{can_id:X}: {len} data bytes, the DBC says {expected}"
+                )
             }
-            FrameError::ChannelMismatch { can_id, found, expected } => {
+            FrameError::ChannelMismatch {
+                can_id,
+                found,
+                expected,
+            } => {
                 write!(f, "CAN id 0x{can_id:X}: Channel signal {found}, the DBC maps the id to channel {expected}")
             }
         }
@@ -192,15 +207,26 @@ impl NodeLayouts {
 
     /// Interprets DBC text; `path` is used in messages.
     pub fn from_dbc_str(text: &str, path: &Path) -> Result<Self, SourceError> {
-        let err = |message: String| SourceError::Dbc { path: path.to_path_buf(), message };
+        let err = |message: String| SourceError::Dbc {
+            path: path.to_path_buf(),
+            message,
+        };
         let dbc = Dbc::try_from(text).map_err(|e| err(format!("does not parse as DBC: {e}")))?;
         let mut nodes: Vec<Option<FrameLayout>> = vec![None; crate::N_CHANNELS];
         for m in &dbc.messages {
-            let Some(ch) = m.name.strip_prefix("ACC_CH").and_then(|c| c.parse::<usize>().ok()) else {
+            let Some(ch) = m
+                .name
+                .strip_prefix("ACC_CH")
+                .and_then(|c| c.parse::<usize>().ok())
+            else {
                 continue;
             };
             if ch >= crate::N_CHANNELS {
-                return Err(err(format!("message {}: channel {ch} outside 0..{}", m.name, crate::N_CHANNELS)));
+                return Err(err(format!(
+                    "message {}: channel {ch} outside 0..{}",
+                    m.name,
+                    crate::N_CHANNELS
+                )));
             }
             let (can_id, extended) = match m.id {
                 MessageId::Standard(id) => (id as u32, false),
@@ -208,14 +234,20 @@ impl NodeLayouts {
             };
             let len = m.size as usize;
             if !(1..=64).contains(&len) {
-                return Err(err(format!("message {}: size {len} bytes outside 1..=64", m.name)));
+                return Err(err(format!(
+                    "message {}: size {len} bytes outside 1..=64",
+                    m.name
+                )));
             }
             let field = |name: &str| -> Result<Option<Field>, SourceError> {
                 let Some(s) = m.signals.iter().find(|s| s.name == name) else {
                     return Ok(None);
                 };
                 if s.byte_order != ByteOrder::LittleEndian {
-                    return Err(err(format!("message {} signal {name}: only little-endian (@1) signals are supported", m.name)));
+                    return Err(err(format!(
+                        "message {} signal {name}: only little-endian (@1) signals are supported",
+                        m.name
+                    )));
                 }
                 if s.size == 0 || s.size > 64 || s.start_bit + s.size > 8 * len as u64 {
                     return Err(err(format!(
@@ -246,13 +278,25 @@ impl NodeLayouts {
                 )));
             }
             let s0 = samples[0];
-            if samples.iter().any(|f| f.size != s0.size || f.signed != s0.signed) || !s0.signed || s0.size < 2 || s0.size > 32 {
-                return Err(err(format!("message {}: sample signals must all be signed, 2 to 32 bits, the same width", m.name)));
+            if samples
+                .iter()
+                .any(|f| f.size != s0.size || f.signed != s0.signed)
+                || !s0.signed
+                || s0.size < 2
+                || s0.size > 32
+            {
+                return Err(err(format!(
+                    "message {}: sample signals must all be signed, 2 to 32 bits, the same width",
+                    m.name
+                )));
             }
             let seq = need("Seq")?;
             let sample_index = need("SampleIndex")?;
             if seq.size != 8 || sample_index.size != 32 || seq.signed || sample_index.signed {
-                return Err(err(format!("message {}: Seq must be unsigned 8 bits and SampleIndex unsigned 32 bits", m.name)));
+                return Err(err(format!(
+                    "message {}: Seq must be unsigned 8 bits and SampleIndex unsigned 32 bits",
+                    m.name
+                )));
             }
             let layout = FrameLayout {
                 can_id,
@@ -278,11 +322,17 @@ impl NodeLayouts {
         for i in 0..out.len() {
             for j in 0..i {
                 if out[i].can_id == out[j].can_id && out[i].extended == out[j].extended {
-                    return Err(err(format!("channels {j} and {i} share CAN id 0x{:X}", out[i].can_id)));
+                    return Err(err(format!(
+                        "channels {j} and {i} share CAN id 0x{:X}",
+                        out[i].can_id
+                    )));
                 }
             }
         }
-        Ok(Self { path: path.to_path_buf(), nodes: out })
+        Ok(Self {
+            path: path.to_path_buf(),
+            nodes: out,
+        })
     }
 
     /// The node using this identifier.
@@ -300,12 +350,20 @@ impl NodeLayouts {
     pub fn decode(&self, can_id: u32, data: &[u8]) -> Result<DecodedFrame, FrameError> {
         let l = self.lookup(can_id).ok_or(FrameError::UnknownId(can_id))?;
         if data.len() != l.len {
-            return Err(FrameError::WrongLength { can_id, len: data.len(), expected: l.len });
+            return Err(FrameError::WrongLength {
+                can_id,
+                len: data.len(),
+                expected: l.len,
+            });
         }
         if let Some(cf) = l.channel_field {
             let c = cf.get(data);
             if c != l.channel as i64 {
-                return Err(FrameError::ChannelMismatch { can_id, found: c, expected: l.channel });
+                return Err(FrameError::ChannelMismatch {
+                    can_id,
+                    found: c,
+                    expected: l.channel,
+                });
             }
         }
         let mut raw = [0i32; MAX_SAMPLES_PER_FRAME];
@@ -325,7 +383,14 @@ impl NodeLayouts {
 
     /// Encodes a frame for `channel` (used by the fixture generator and tests). Samples beyond
     /// the frame's capacity are ignored; missing ones are 0.
-    pub fn encode(&self, channel: u8, seq: u8, status: u8, sample_index: u32, samples: &[i32]) -> (u32, Vec<u8>) {
+    pub fn encode(
+        &self,
+        channel: u8,
+        seq: u8,
+        status: u8,
+        sample_index: u32,
+        samples: &[i32],
+    ) -> (u32, Vec<u8>) {
         let l = &self.nodes[channel as usize % self.nodes.len()];
         let mut data = vec![0u8; l.len];
         l.seq.put(&mut data, seq as i64);
@@ -351,7 +416,9 @@ mod tests {
     use super::*;
 
     fn shipped() -> NodeLayouts {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(SHIPPED_DBC);
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../..")
+            .join(SHIPPED_DBC);
         NodeLayouts::from_dbc_file(p).unwrap()
     }
 
@@ -365,7 +432,14 @@ mod tests {
             assert_eq!(n.len, 64);
             assert_eq!(n.samples.len(), 28);
             assert_eq!(n.full_scale, 32767);
-            assert_eq!(n.samples[0], Field { start_bit: 48, size: 16, signed: true });
+            assert_eq!(
+                n.samples[0],
+                Field {
+                    start_bit: 48,
+                    size: 16,
+                    signed: true
+                }
+            );
         }
     }
 
@@ -391,10 +465,20 @@ mod tests {
     fn bad_frames_are_named() {
         let l = shipped();
         assert_eq!(l.decode(0x7FF, &[0; 64]), Err(FrameError::UnknownId(0x7FF)));
-        assert!(matches!(l.decode(0x100, &[0; 8]), Err(FrameError::WrongLength { len: 8, expected: 64, .. })));
+        assert!(matches!(
+            l.decode(0x100, &[0; 8]),
+            Err(FrameError::WrongLength {
+                len: 8,
+                expected: 64,
+                ..
+            })
+        ));
         let (_, mut d) = l.encode(0, 0, 0, 0, &[]);
         d[62] = 4;
-        assert!(matches!(l.decode(0x100, &d), Err(FrameError::ChannelMismatch { found: 4, .. })));
+        assert!(matches!(
+            l.decode(0x100, &d),
+            Err(FrameError::ChannelMismatch { found: 4, .. })
+        ));
     }
 
     #[test]
@@ -407,7 +491,11 @@ mod tests {
             let size = rng.random_range(1..=64u32);
             let start = rng.random_range(0..=(512 - size));
             let signed = rng.random_bool(0.5);
-            let f = Field { start_bit: start, size, signed };
+            let f = Field {
+                start_bit: start,
+                size,
+                signed,
+            };
             let mut naive: u64 = 0;
             for k in 0..size {
                 let b = start + k;
@@ -418,7 +506,11 @@ mod tests {
             } else {
                 naive as i64
             };
-            assert_eq!(f.get(&data), expect, "start {start} size {size} signed {signed}");
+            assert_eq!(
+                f.get(&data),
+                expect,
+                "start {start} size {size} signed {signed}"
+            );
             let mut d2 = [0u8; 64];
             f.put(&mut d2, expect);
             assert_eq!(f.get(&d2), expect);
@@ -427,11 +519,20 @@ mod tests {
 
     #[test]
     fn a_dbc_without_all_channels_is_rejected_by_name() {
-        let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(SHIPPED_DBC)).unwrap();
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../..")
+                .join(SHIPPED_DBC),
+        )
+        .unwrap();
         let cut = text.replace("BO_ 261 ACC_CH5", "BO_ 261 OTHER5");
-        let e = NodeLayouts::from_dbc_str(&cut, Path::new("x.dbc")).unwrap_err().to_string();
+        let e = NodeLayouts::from_dbc_str(&cut, Path::new("x.dbc"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("x.dbc") && e.contains("ACC_CH5"), "{e}");
-        let e = NodeLayouts::from_dbc_str("garbage {", Path::new("y.dbc")).unwrap_err().to_string();
+        let e = NodeLayouts::from_dbc_str("garbage {", Path::new("y.dbc"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("y.dbc"), "{e}");
     }
 }

@@ -28,7 +28,10 @@ pub fn analytic_counts(channel: usize, k: i64, fs_hz: f64) -> i32 {
         if tau < 0.04 {
             let gain = if i % 2 == rail { 1.0 } else { 0.1 };
             let w = 2.0 * std::f64::consts::PI * tau;
-            x += gain * 6000.0 * (-tau / 4e-3).exp() * ((1050.0 * w).sin() + 0.4 * (2750.0 * w).sin());
+            x += gain
+                * 6000.0
+                * (-tau / 4e-3).exp()
+                * ((1050.0 * w).sin() + 0.4 * (2750.0 * w).sin());
         }
         i += 1;
     }
@@ -52,7 +55,13 @@ pub struct FrameGenConfig {
 
 impl Default for FrameGenConfig {
     fn default() -> Self {
-        Self { fs_hz: 25600.0, start_index: 1_000_000, t0_ns: 1_700_000_000_000_000_000, frames_per_node: 183, iface: "can0".into() }
+        Self {
+            fs_hz: 25600.0,
+            start_index: 1_000_000,
+            t0_ns: 1_700_000_000_000_000_000,
+            frames_per_node: 183,
+            iface: "can0".into(),
+        }
     }
 }
 
@@ -87,7 +96,8 @@ pub fn generate_frames(layouts: &NodeLayouts, cfg: &FrameGenConfig) -> Vec<GenFr
             }
             let idx = cfg.start_index.wrapping_add((j as usize * spf) as u32);
             let (can_id, data) = layouts.encode(ch as u8, j as u8, 0, idx, &samples);
-            let t_last = cfg.t0_ns + ((first + spf as i64 - 1) as f64 * 1e9 / cfg.fs_hz).round() as i64;
+            let t_last =
+                cfg.t0_ns + ((first + spf as i64 - 1) as f64 * 1e9 / cfg.fs_hz).round() as i64;
             out.push(GenFrame {
                 t_ns: t_last + 100_000 + 10_000 * ch as i64,
                 can_id,

@@ -27,11 +27,6 @@ use std::path::PathBuf;
 
 pub use flatd_types::{QualityEvent, QualityKind, SampleBlock, N_CHANNELS};
 
-
-
-
-
-
 pub use align::{Aligner, AlignerConfig};
 pub use candump::CandumpSource;
 pub use dbc::{DecodedFrame, FrameLayout, NodeLayouts};
@@ -39,7 +34,6 @@ pub use live::{Backoff, LinkState, LiveCanConfig, LiveCanSource};
 pub use realtime::Realtime;
 pub use recording::{McapSource, RecordingItem, RecordingReader, RecordingWriter};
 pub use synthetic::SyntheticSource;
-
 
 /// Samples per [`SampleBlock`] produced by the CAN sources and written to recordings.
 /// At 25.6 kHz a block lasts exactly 10 ms.
@@ -64,7 +58,9 @@ pub const BLOCK_LEN: usize = 256;
 ///    missing on one channel (NaN + [`QualityKind::ChannelMissing`]), samples at the range limit
 ///    ([`QualityKind::Saturation`]), NaN or infinite input (NaN + [`QualityKind::NonFinite`]),
 ///    a clock jump ([`QualityKind::ClockJump`]), dropped duplicates / late frames / counter resets
-///    / undecodable input. Nothing is silently patched, interpolated or shifted.
+///    / undecodable input. Nothing is silently patched, interpolated or shifted. A block may hold
+///    zero samples when it only carries events that have no later block to travel with (the end of
+///    a stream).
 /// 5. **End and errors.** `Ok(None)` means the source is exhausted (a replay reached its end).
 ///    `Err` is a failure naming the source (file, interface), topic or channel and time; after a
 ///    [`SourceError::is_retryable`] error the caller may call again (the live source reconnects
@@ -127,20 +123,16 @@ pub enum SourceError {
         message: String,
     },
     /// A topic carries a schema flatd does not know.
-    #[error("{path}: topic {topic}: unknown schema `{schema}` (encoding `{encoding}`, message encoding `{message_encoding}`); expected {expected}")]
+    #[error("{path}: topic {topic}: unknown schema {found}; expected {expected}")]
     UnknownSchema {
         /// File.
         path: PathBuf,
         /// Topic.
         topic: String,
-        /// Schema name found.
-        schema: String,
-        /// Schema encoding found.
-        encoding: String,
-        /// Message encoding found.
-        message_encoding: String,
+        /// Schema name, schema encoding and message encoding found.
+        found: String,
         /// What flatd expects.
-        expected: String,
+        expected: &'static str,
     },
     /// A message could not be decoded.
     #[error("{path}: topic {topic} at t={t_s:.6} s: {message}", t_s = *.t_ns as f64 * 1e-9)]
@@ -182,7 +174,7 @@ pub enum SourceError {
         /// Recording.
         path: PathBuf,
         /// Validation error.
-        source: flatd_types::ConfigError,
+        source: Box<flatd_types::ConfigError>,
     },
     /// The DBC file does not parse or does not describe flatd's frames.
     #[error("{path}: {message}")]
@@ -233,6 +225,9 @@ pub enum SourceError {
 impl SourceError {
     /// True when calling the source again may succeed (the live CAN source reconnects).
     pub fn is_retryable(&self) -> bool {
-        matches!(self, SourceError::CanOpen { .. } | SourceError::CanLink { .. })
+        matches!(
+            self,
+            SourceError::CanOpen { .. } | SourceError::CanLink { .. }
+        )
     }
 }

@@ -29,7 +29,11 @@ pub struct Backoff {
 impl Backoff {
     /// A back-off from `initial_ms` doubling up to `max_ms`.
     pub fn new(initial_ms: u64, max_ms: u64) -> Self {
-        Self { initial_ms: initial_ms.max(1), max_ms: max_ms.max(initial_ms.max(1)), attempt: 0 }
+        Self {
+            initial_ms: initial_ms.max(1),
+            max_ms: max_ms.max(initial_ms.max(1)),
+            attempt: 0,
+        }
     }
 
     /// Attempts made since the last reset.
@@ -39,7 +43,10 @@ impl Backoff {
 
     /// Registers a failed attempt and returns the delay before the next, ms.
     pub fn next_delay_ms(&mut self) -> u64 {
-        let d = self.initial_ms.saturating_mul(1u64 << self.attempt.min(20)).min(self.max_ms);
+        let d = self
+            .initial_ms
+            .saturating_mul(1u64 << self.attempt.min(20))
+            .min(self.max_ms);
         self.attempt = self.attempt.saturating_add(1);
         d
     }
@@ -116,7 +123,10 @@ pub struct LiveCanSource {
 
 /// Wall-clock now, ns since the Unix epoch (the receive clock of live frames).
 fn now_ns() -> i64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
 }
 
 impl LiveCanSource {
@@ -154,7 +164,10 @@ impl LiveCanSource {
     }
 
     fn link_err(&self, message: String) -> SourceError {
-        SourceError::CanLink { interface: self.interface.clone(), message }
+        SourceError::CanLink {
+            interface: self.interface.clone(),
+            message,
+        }
     }
 
     fn try_open(&mut self) -> Result<(), SourceError> {
@@ -182,8 +195,16 @@ impl LiveCanSource {
                 let attempt = self.backoff.attempt();
                 self.next_attempt = Some(Instant::now() + Duration::from_millis(retry_in_ms));
                 let message = e.to_string();
-                self.state = LinkState::Connecting { attempt, last_error: message.clone() };
-                Err(SourceError::CanOpen { interface: self.interface.clone(), message, attempt, retry_in_ms })
+                self.state = LinkState::Connecting {
+                    attempt,
+                    last_error: message.clone(),
+                };
+                Err(SourceError::CanOpen {
+                    interface: self.interface.clone(),
+                    message,
+                    attempt,
+                    retry_in_ms,
+                })
             }
         }
     }
@@ -205,7 +226,9 @@ impl SampleSource for LiveCanSource {
             if self.socket.is_none() {
                 self.try_open()?;
             }
-            let Some(sock) = self.socket.as_ref() else { continue };
+            let Some(sock) = self.socket.as_ref() else {
+                continue;
+            };
             match sock.read_frame() {
                 Ok(frame) => {
                     let t = now_ns();
@@ -214,7 +237,9 @@ impl SampleSource for LiveCanSource {
                         CanAnyFrame::Normal(f) => (f.raw_id(), f.data()),
                         CanAnyFrame::Remote(f) => {
                             let id = f.raw_id();
-                            self.aligner.note_malformed(t, "remote", |s| format!("{s}: remote frame 0x{id:X} ignored"));
+                            self.aligner.note_malformed(t, "remote", |s| {
+                                format!("{s}: remote frame 0x{id:X} ignored")
+                            });
                             continue;
                         }
                         CanAnyFrame::Error(e) => {
@@ -222,9 +247,13 @@ impl SampleSource for LiveCanSource {
                             if bits & CAN_ERR_BUSOFF != 0 {
                                 self.state = LinkState::BusOff;
                                 self.drop_socket();
-                                return Err(self.link_err("controller reported bus-off; reopening with back-off".into()));
+                                return Err(self.link_err(
+                                    "controller reported bus-off; reopening with back-off".into(),
+                                ));
                             }
-                            self.aligner.note_malformed(t, "error_frame", |s| format!("{s}: CAN error frame, class bits 0x{bits:08X}"));
+                            self.aligner.note_malformed(t, "error_frame", |s| {
+                                format!("{s}: CAN error frame, class bits 0x{bits:08X}")
+                            });
                             continue;
                         }
                     };
@@ -232,10 +261,17 @@ impl SampleSource for LiveCanSource {
                     self.state = LinkState::Up;
                     match self.layouts.decode(id, data) {
                         Ok(d) => self.aligner.push(&d, t),
-                        Err(e) => self.aligner.note_malformed(t, e.cause(), |s| format!("{s}: {e}; frame skipped")),
+                        Err(e) => self
+                            .aligner
+                            .note_malformed(t, e.cause(), |s| format!("{s}: {e}; frame skipped")),
                     }
                 }
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
                     let silent = self.last_frame.elapsed();
                     if silent >= self.cfg.stall_timeout {
                         let silent_ms = silent.as_millis() as u64;
@@ -244,12 +280,17 @@ impl SampleSource for LiveCanSource {
                         if let Some(b) = self.aligner.pop() {
                             return Ok(Some(b));
                         }
-                        return Err(self.link_err(format!("no frames for {silent_ms} ms; reopening with back-off")));
+                        return Err(self.link_err(format!(
+                            "no frames for {silent_ms} ms; reopening with back-off"
+                        )));
                     }
                 }
                 Err(e) => {
                     self.drop_socket();
-                    self.state = LinkState::Connecting { attempt: self.backoff.attempt(), last_error: e.to_string() };
+                    self.state = LinkState::Connecting {
+                        attempt: self.backoff.attempt(),
+                        last_error: e.to_string(),
+                    };
                     return Err(self.link_err(format!("read failed: {e}; reopening with back-off")));
                 }
             }

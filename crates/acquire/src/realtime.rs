@@ -22,8 +22,16 @@ impl<S: SampleSource> Realtime<S> {
 
     /// Pacing at `speed` times real time (non-positive or non-finite means 1.0).
     pub fn with_speed(inner: S, speed: f64) -> Self {
-        let speed = if speed.is_finite() && speed > 0.0 { speed } else { 1.0 };
-        Self { inner, speed, start: None }
+        let speed = if speed.is_finite() && speed > 0.0 {
+            speed
+        } else {
+            1.0
+        };
+        Self {
+            inner,
+            speed,
+            start: None,
+        }
     }
 
     /// The wrapped source.
@@ -39,7 +47,9 @@ impl<S: SampleSource> Realtime<S> {
 
 impl<S: SampleSource> SampleSource for Realtime<S> {
     fn next_block(&mut self) -> Result<Option<SampleBlock>, SourceError> {
-        let Some(b) = self.inner.next_block()? else { return Ok(None) };
+        let Some(b) = self.inner.next_block()? else {
+            return Ok(None);
+        };
         let (t_wall, t_rec) = *self.start.get_or_insert((Instant::now(), b.t0_ns));
         let ahead_ns = ((b.end_ns() - t_rec) as f64 / self.speed).max(0.0);
         let due = t_wall + Duration::from_nanos(ahead_ns as u64);
@@ -53,6 +63,10 @@ impl<S: SampleSource> SampleSource for Realtime<S> {
         self.inner.fs_hz()
     }
     fn describe(&self) -> String {
-        format!("{} (paced at {}x real time)", self.inner.describe(), self.speed)
+        format!(
+            "{} (paced at {}x real time)",
+            self.inner.describe(),
+            self.speed
+        )
     }
 }

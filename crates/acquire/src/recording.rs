@@ -8,7 +8,9 @@ use std::io::{BufReader, BufWriter, Read};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use flatd_types::{PassageTruth, QualityEvent, QualityKind, SampleBlock, Site, SiteFile, N_CHANNELS};
+use flatd_types::{
+    PassageTruth, QualityEvent, QualityKind, SampleBlock, Site, SiteFile, N_CHANNELS,
+};
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Serialize;
@@ -41,7 +43,10 @@ const QUALITY_SCHEMA: &str = r#"{"title":"flatd.QualityEvent","type":"object","p
 const TRUTH_SCHEMA: &str = r#"{"title":"flatd.PassageTruth","type":"object","description":"Ground truth of one train passage of a synthetic recording (flatd_types::PassageTruth)","properties":{"train_index":{"type":"integer"},"direction":{"type":"integer"},"speed_mps":{"type":"number"},"t_axle0_at_origin_ns":{"type":"integer"},"axle_offsets_m":{"type":"array","items":{"type":"number"}},"wheels":{"type":"array","items":{"type":"object","properties":{"axle_index":{"type":"integer"},"side":{"type":"string"},"static_load_n":{"type":"number"},"flat":{"type":["object","null"]},"load_ratio":{"type":"number"},"peak_contact_force_n":{"type":"number"},"impacts":{"type":"array"}}}}},"required":["train_index","speed_mps","t_axle0_at_origin_ns","wheels"]}"#;
 
 fn mcap_err(path: &Path, e: impl std::fmt::Display) -> SourceError {
-    SourceError::Write { path: path.to_path_buf(), message: e.to_string() }
+    SourceError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 fn channel_map_json(site: &Site) -> String {
@@ -103,7 +108,10 @@ impl RecordingWriter {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "track.toml".into());
-        for (name, text) in [(ATTACHMENT_SITE, &site.source_text), (ATTACHMENT_TRACK, &site.track_text)] {
+        for (name, text) in [
+            (ATTACHMENT_SITE, &site.source_text),
+            (ATTACHMENT_TRACK, &site.track_text),
+        ] {
             w.attach(&mcap::Attachment {
                 log_time: 0,
                 create_time: 0,
@@ -123,26 +131,46 @@ impl RecordingWriter {
         md.insert("channel_map".to_string(), channel_map_json(site));
         md.insert("track_file".to_string(), track_name);
         md.insert("units".to_string(), "m/s^2, ns".to_string());
-        md.insert("writer".to_string(), concat!("flatd-acquire ", env!("CARGO_PKG_VERSION")).to_string());
-        w.write_metadata(&Metadata { name: METADATA_NAME.into(), metadata: md })
-            .map_err(|e| mcap_err(&path, e))?;
+        md.insert(
+            "writer".to_string(),
+            concat!("flatd-acquire ", env!("CARGO_PKG_VERSION")).to_string(),
+        );
+        w.write_metadata(&Metadata {
+            name: METADATA_NAME.into(),
+            metadata: md,
+        })
+        .map_err(|e| mcap_err(&path, e))?;
 
         let accel_schema = w
             .add_schema(ACCEL_SCHEMA_NAME, "ros2msg", ACCEL_SCHEMA_TEXT.as_bytes())
             .map_err(|e| mcap_err(&path, e))?;
         let mut chmeta = BTreeMap::new();
         chmeta.insert("channel_map".to_string(), channel_map_json(site));
-        let accel_ch = w.add_channel(accel_schema, TOPIC_ACCEL, "cdr", &chmeta).map_err(|e| mcap_err(&path, e))?;
-        let qs = w
-            .add_schema("flatd.QualityEvent", "jsonschema", QUALITY_SCHEMA.as_bytes())
+        let accel_ch = w
+            .add_channel(accel_schema, TOPIC_ACCEL, "cdr", &chmeta)
             .map_err(|e| mcap_err(&path, e))?;
-        let quality_ch = w.add_channel(qs, TOPIC_QUALITY, "json", &BTreeMap::new()).map_err(|e| mcap_err(&path, e))?;
+        let qs = w
+            .add_schema(
+                "flatd.QualityEvent",
+                "jsonschema",
+                QUALITY_SCHEMA.as_bytes(),
+            )
+            .map_err(|e| mcap_err(&path, e))?;
+        let quality_ch = w
+            .add_channel(qs, TOPIC_QUALITY, "json", &BTreeMap::new())
+            .map_err(|e| mcap_err(&path, e))?;
         let ts = w
             .add_schema("flatd.PassageTruth", "jsonschema", TRUTH_SCHEMA.as_bytes())
             .map_err(|e| mcap_err(&path, e))?;
-        let truth_ch = w.add_channel(ts, TOPIC_TRUTH, "json", &BTreeMap::new()).map_err(|e| mcap_err(&path, e))?;
+        let truth_ch = w
+            .add_channel(ts, TOPIC_TRUTH, "json", &BTreeMap::new())
+            .map_err(|e| mcap_err(&path, e))?;
         let json_schema = w
-            .add_schema("flatd.Json", "jsonschema", br#"{"title":"flatd.Json","type":"object"}"#)
+            .add_schema(
+                "flatd.Json",
+                "jsonschema",
+                br#"{"title":"flatd.Json","type":"object"}"#,
+            )
             .map_err(|e| mcap_err(&path, e))?;
         Ok(Self {
             path,
@@ -185,11 +213,17 @@ impl RecordingWriter {
             message: "writer already finished".into(),
         })?;
         self.seq = self.seq.wrapping_add(1);
-        let header = MessageHeader { channel_id, sequence: self.seq, log_time: t, publish_time: t };
-        w.write_to_known_channel(&header, &self.buf).map_err(|e| SourceError::Write {
-            path: self.path.clone(),
-            message: format!("{what} at t={t_ns} ns: {e}"),
-        })?;
+        let header = MessageHeader {
+            channel_id,
+            sequence: self.seq,
+            log_time: t,
+            publish_time: t,
+        };
+        w.write_to_known_channel(&header, &self.buf)
+            .map_err(|e| SourceError::Write {
+                path: self.path.clone(),
+                message: format!("{what} at t={t_ns} ns: {e}"),
+            })?;
         self.payload_bytes += self.buf.len() as u64;
         Ok(())
     }
@@ -216,7 +250,13 @@ impl RecordingWriter {
             self.put(self.quality_ch, block.t0_ns, "quality event")?;
         }
         let mut buf = std::mem::take(&mut self.buf);
-        cdr::encode_accel(&mut buf, block.t0_ns, block.fs_hz, block.len() as u32, &block.channels);
+        cdr::encode_accel(
+            &mut buf,
+            block.t0_ns,
+            block.fs_hz,
+            block.len() as u32,
+            &block.channels,
+        );
         self.buf = buf;
         self.put(self.accel_ch, block.t0_ns, "sample block")?;
         self.blocks += 1;
@@ -232,11 +272,19 @@ impl RecordingWriter {
 
     /// Writes any serialisable value as JSON on `topic` at `t_ns` (for `/flatd/wheels`,
     /// `/flatd/alerts`). The channel is created on first use with a generic JSON schema.
-    pub fn write_json(&mut self, topic: &str, value: &impl Serialize, t_ns: i64) -> Result<(), SourceError> {
+    pub fn write_json(
+        &mut self,
+        topic: &str,
+        value: &impl Serialize,
+        t_ns: i64,
+    ) -> Result<(), SourceError> {
         let id = match self.json_channels.get(topic) {
             Some(&id) => id,
             None => {
-                let w = self.w.as_mut().ok_or_else(|| mcap_err(&self.path, "writer already finished"))?;
+                let w = self
+                    .w
+                    .as_mut()
+                    .ok_or_else(|| mcap_err(&self.path, "writer already finished"))?;
                 let id = w
                     .add_channel(self.json_schema, topic, "json", &BTreeMap::new())
                     .map_err(|e| mcap_err(&self.path, format!("topic {topic}: {e}")))?;
@@ -245,7 +293,8 @@ impl RecordingWriter {
             }
         };
         self.buf.clear();
-        serde_json::to_writer(&mut self.buf, value).map_err(|e| mcap_err(&self.path, format!("topic {topic}: {e}")))?;
+        serde_json::to_writer(&mut self.buf, value)
+            .map_err(|e| mcap_err(&self.path, format!("topic {topic}: {e}")))?;
         self.put(id, t_ns, topic)
     }
 
@@ -371,20 +420,45 @@ impl RecordingReader {
         }
         let file: SiteFile = toml::from_str(&site_text).map_err(|e| SourceError::Site {
             path: path.clone(),
-            source: flatd_types::ConfigError::Parse { path: PathBuf::from(ATTACHMENT_SITE), message: e.to_string() },
+            source: Box::new(flatd_types::ConfigError::Parse {
+                path: PathBuf::from(ATTACHMENT_SITE),
+                message: e.to_string(),
+            }),
         })?;
-        let track_name = s.metadata.get("track_file").cloned().unwrap_or_else(|| ATTACHMENT_TRACK.into());
-        let site = Site::validate(file, &site_text, Path::new(ATTACHMENT_SITE), &track_text, Path::new(&track_name))
-            .map_err(|source| SourceError::Site { path: path.clone(), source })?;
+        let track_name = s
+            .metadata
+            .get("track_file")
+            .cloned()
+            .unwrap_or_else(|| ATTACHMENT_TRACK.into());
+        let site = Site::validate(
+            file,
+            &site_text,
+            Path::new(ATTACHMENT_SITE),
+            &track_text,
+            Path::new(&track_name),
+        )
+        .map_err(|source| SourceError::Site {
+            path: path.clone(),
+            source: Box::new(source),
+        })?;
         if let Some(fs) = s.metadata.get("sample_rate_hz") {
             if fs.parse::<f64>().ok() != Some(site.fs_hz) {
                 return Err(SourceError::MissingSite {
                     path,
-                    message: format!("metadata sample_rate_hz {fs} disagrees with the embedded site ({} Hz)", site.fs_hz),
+                    message: format!(
+                        "metadata sample_rate_hz {fs} disagrees with the embedded site ({} Hz)",
+                        site.fs_hz
+                    ),
                 });
             }
         }
-        Ok(Self { s, fs_hz: site.fs_hz, site, prev_block: None, pending_events: Vec::new() })
+        Ok(Self {
+            s,
+            fs_hz: site.fs_hz,
+            site,
+            prev_block: None,
+            pending_events: Vec::new(),
+        })
     }
 
     /// The validated site configuration carried by the recording.
@@ -420,10 +494,13 @@ impl RecordingReader {
 
 impl Stream {
     fn attachment_text(&self, name: &str) -> Result<String, SourceError> {
-        let bytes = self.attachments.get(name).ok_or_else(|| SourceError::MissingSite {
-            path: self.path.clone(),
-            message: format!("no `{name}` attachment before the first message"),
-        })?;
+        let bytes = self
+            .attachments
+            .get(name)
+            .ok_or_else(|| SourceError::MissingSite {
+                path: self.path.clone(),
+                message: format!("no `{name}` attachment before the first message"),
+            })?;
         String::from_utf8(bytes.clone()).map_err(|_| SourceError::MissingSite {
             path: self.path.clone(),
             message: format!("attachment `{name}` is not UTF-8"),
@@ -469,7 +546,11 @@ impl Stream {
                             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
                             Err(e) => {
                                 self.done = true;
-                                return Err(SourceError::Io { path: self.path.clone(), action: "cannot read", source: e });
+                                return Err(SourceError::Io {
+                                    path: self.path.clone(),
+                                    action: "cannot read",
+                                    source: e,
+                                });
                             }
                         }
                     };
@@ -487,19 +568,19 @@ impl Stream {
                     match rec {
                         Record::Schema { header, data } => {
                             let _ = data;
-                            self.schemas.insert(header.id, (header.name, header.encoding));
+                            self.schemas
+                                .insert(header.id, (header.name, header.encoding));
                         }
                         Record::Channel(ch) => {
                             let kind = self.classify(&ch)?;
-                            self.channels.insert(ch.id, (Arc::from(ch.topic.as_str()), kind));
+                            self.channels
+                                .insert(ch.id, (Arc::from(ch.topic.as_str()), kind));
                         }
                         Record::Attachment { header, data, .. } => {
                             self.attachments.insert(header.name, data.into_owned());
                         }
-                        Record::Metadata(m) => {
-                            if m.name == METADATA_NAME {
-                                self.metadata = m.metadata;
-                            }
+                        Record::Metadata(m) if m.name == METADATA_NAME => {
+                            self.metadata = m.metadata;
                         }
                         Record::Message { header, data } => {
                             return Ok(Some(RawMsg {
@@ -517,18 +598,24 @@ impl Stream {
 
     fn classify(&self, ch: &mcap::records::Channel) -> Result<Kind, SourceError> {
         let (schema, encoding) = self.schemas.get(&ch.schema_id).cloned().unwrap_or_default();
-        let unknown = |expected: &str| SourceError::UnknownSchema {
+        let unknown = |expected: &'static str| SourceError::UnknownSchema {
             path: self.path.clone(),
             topic: ch.topic.clone(),
-            schema: schema.clone(),
-            encoding: encoding.clone(),
-            message_encoding: ch.message_encoding.clone(),
-            expected: expected.to_string(),
+            found: format!(
+                "`{schema}` (encoding `{encoding}`, message encoding `{}`)",
+                ch.message_encoding
+            ),
+            expected,
         };
         Ok(match ch.topic.as_str() {
             TOPIC_ACCEL => {
-                if schema != ACCEL_SCHEMA_NAME || encoding != "ros2msg" || ch.message_encoding != "cdr" {
-                    return Err(unknown("schema flatd_msgs/msg/AccelBlock, encoding ros2msg, message encoding cdr"));
+                if schema != ACCEL_SCHEMA_NAME
+                    || encoding != "ros2msg"
+                    || ch.message_encoding != "cdr"
+                {
+                    return Err(unknown(
+                        "schema flatd_msgs/msg/AccelBlock, encoding ros2msg, message encoding cdr",
+                    ));
                 }
                 Kind::Accel
             }
@@ -546,20 +633,30 @@ impl Stream {
             _ => Kind::Ignored,
         })
     }
-
 }
 
 impl RecordingReader {
     /// The next item, `Ok(None)` at the end. After an error (truncated or corrupt file), the
     /// items already returned stay valid and the reader is finished.
     pub fn next_item(&mut self) -> Result<Option<RecordingItem>, SourceError> {
+        let r = self.next_item_inner();
+        if r.is_err() {
+            self.s.done = true;
+            self.s.first = None;
+        }
+        r
+    }
+
+    fn next_item_inner(&mut self) -> Result<Option<RecordingItem>, SourceError> {
         loop {
             let Some(m) = self.s.next_raw()? else {
                 return Ok(None);
             };
             let Some((topic, kind)) = self.s.channels.get(&m.channel_id).cloned() else {
                 self.s.done = true;
-                return Err(self.s.truncated(format!("message on undeclared channel id {}", m.channel_id)));
+                return Err(self
+                    .s
+                    .truncated(format!("message on undeclared channel id {}", m.channel_id)));
             };
             let t_ns = i64::try_from(m.log_time).unwrap_or(i64::MAX);
             let decode_err = |msg: String| SourceError::Decode {
@@ -571,23 +668,27 @@ impl RecordingReader {
             let item = match kind {
                 Kind::Accel => {
                     let msg = cdr::decode_accel(&m.data, MAX_BLOCK_SAMPLES).map_err(decode_err)?;
-                    match self.to_block(msg, &topic)? {
-                        Some(b) => Some(RecordingItem::Block(b)),
-                        None => None,
-                    }
+                    self.check_block(msg, &topic)?.map(RecordingItem::Block)
                 }
                 Kind::Quality => {
-                    let ev: QualityEvent = serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
+                    let ev: QualityEvent =
+                        serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
                     self.pending_events.push(ev);
                     None
                 }
                 Kind::Truth => {
-                    let t: PassageTruth = serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
+                    let t: PassageTruth =
+                        serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
                     Some(RecordingItem::Truth(t))
                 }
                 Kind::Json => {
-                    let value: serde_json::Value = serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
-                    Some(RecordingItem::Json { topic: topic.to_string(), t_ns, value })
+                    let value: serde_json::Value =
+                        serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
+                    Some(RecordingItem::Json {
+                        topic: topic.to_string(),
+                        t_ns,
+                        value,
+                    })
                 }
                 Kind::Ignored => {
                     *self.s.ignored_topics.entry(topic.to_string()).or_insert(0) += 1;
@@ -605,7 +706,11 @@ impl RecordingReader {
 
     /// Turns a decoded message into a block, checking it against the contract. Returns `None`
     /// for a block that is dropped (duplicate or backwards time); its event goes with the next.
-    fn to_block(&mut self, msg: cdr::AccelMsg, topic: &str) -> Result<Option<SampleBlock>, SourceError> {
+    fn check_block(
+        &mut self,
+        msg: cdr::AccelMsg,
+        topic: &str,
+    ) -> Result<Option<SampleBlock>, SourceError> {
         let src = self.s.path.display().to_string();
         if msg.fs_hz != self.fs_hz {
             return Err(SourceError::SampleRate {
@@ -617,13 +722,34 @@ impl RecordingReader {
             });
         }
         let n = msg.n_samples as usize;
-        if n == 0 || n > MAX_BLOCK_SAMPLES {
+        if n > MAX_BLOCK_SAMPLES {
             return Err(SourceError::Decode {
                 path: self.s.path.clone(),
                 topic: topic.to_string(),
                 t_ns: msg.t0_ns,
-                message: format!("n_samples {n} outside 1..={MAX_BLOCK_SAMPLES}"),
+                message: format!("n_samples {n} above the limit {MAX_BLOCK_SAMPLES}"),
             });
+        }
+        if n == 0 {
+            // A block that only carries events (the end of a CAN stream); no time to check.
+            let mut events = std::mem::take(&mut self.pending_events);
+            if msg.channels.iter().any(|c| !c.is_empty()) {
+                events.push(QualityEvent {
+                    t_ns: msg.t0_ns,
+                    duration_ns: 0,
+                    channel: None,
+                    kind: QualityKind::Malformed,
+                    detail: format!(
+                        "{src}: {topic}: block declares 0 samples but carries data; data dropped"
+                    ),
+                });
+            }
+            return Ok(Some(SampleBlock {
+                t0_ns: msg.t0_ns,
+                fs_hz: msg.fs_hz,
+                channels: Default::default(),
+                events,
+            }));
         }
         let dt_ns = 1e9 / self.fs_hz;
         let end_ns = msg.t0_ns.saturating_add((n as f64 * dt_ns).round() as i64);
@@ -634,7 +760,10 @@ impl RecordingReader {
                     duration_ns: end_ns - msg.t0_ns,
                     channel: None,
                     kind: QualityKind::Duplicate,
-                    detail: format!("{src}: {topic}: second block with t0 {} ns dropped", msg.t0_ns),
+                    detail: format!(
+                        "{src}: {topic}: second block with t0 {} ns dropped",
+                        msg.t0_ns
+                    ),
                 });
                 return Ok(None);
             }
@@ -657,7 +786,10 @@ impl RecordingReader {
                     duration_ns: msg.t0_ns - prev_end,
                     channel: None,
                     kind: QualityKind::Gap,
-                    detail: format!("{src}: {topic}: no samples for {} ns before this block", msg.t0_ns - prev_end),
+                    detail: format!(
+                        "{src}: {topic}: no samples for {} ns before this block",
+                        msg.t0_ns - prev_end
+                    ),
                 });
             }
         }
@@ -699,21 +831,37 @@ impl RecordingReader {
                 }
             }
             if bad > 0 {
-                let covered = events.iter().any(|e| {
-                    e.channel == Some(c as u8) && e.kind == QualityKind::ChannelMissing
-                });
+                let covered = events
+                    .iter()
+                    .any(|e| e.channel == Some(c as u8) && e.kind == QualityKind::ChannelMissing);
                 if !covered {
                     events.push(QualityEvent {
                         t_ns: msg.t0_ns + (first_bad as f64 * dt_ns).round() as i64,
                         duration_ns: 0,
                         channel: Some(c as u8),
                         kind: QualityKind::NonFinite,
-                        detail: format!("{src}: {topic}: ch{c}: {bad} NaN or infinite samples (kept as NaN)"),
+                        detail: format!(
+                            "{src}: {topic}: ch{c}: {bad} NaN or infinite samples (kept as NaN)"
+                        ),
                     });
                 }
             }
         }
-        Ok(Some(SampleBlock { t0_ns: msg.t0_ns, fs_hz: msg.fs_hz, channels, events }))
+        Ok(Some(SampleBlock {
+            t0_ns: msg.t0_ns,
+            fs_hz: msg.fs_hz,
+            channels,
+            events,
+        }))
+    }
+}
+
+impl Iterator for RecordingReader {
+    type Item = Result<RecordingItem, SourceError>;
+
+    /// Items in file order; after an error the iteration ends.
+    fn next(&mut self) -> Option<Self::Item> {
+        self.next_item().transpose()
     }
 }
 
@@ -727,7 +875,11 @@ pub struct McapSource {
 impl McapSource {
     /// Opens a recording for replay.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, SourceError> {
-        Ok(Self { reader: RecordingReader::open(path)?, truth: Vec::new(), json: 0 })
+        Ok(Self {
+            reader: RecordingReader::open(path)?,
+            truth: Vec::new(),
+            json: 0,
+        })
     }
 
     /// The underlying reader (site, metadata).
@@ -781,7 +933,10 @@ mod tests {
     use super::*;
 
     pub(crate) fn site() -> Site {
-        Site::from_file(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml")).unwrap()
+        Site::from_file(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml"),
+        )
+        .unwrap()
     }
 
     pub(crate) fn tmp(name: &str) -> PathBuf {
@@ -824,7 +979,10 @@ mod tests {
         assert_eq!(t0, vec![0, DT, 2 * DT, 3 * DT]);
         assert_eq!(blocks[2].events.len(), 1);
         assert_eq!(blocks[2].events[0].kind, QualityKind::Duplicate);
-        assert!(blocks[2].events[0].detail.contains("/flatd/accel") && blocks[2].events[0].detail.contains("dup.mcap"));
+        assert!(
+            blocks[2].events[0].detail.contains("/flatd/accel")
+                && blocks[2].events[0].detail.contains("dup.mcap")
+        );
         assert_eq!(blocks[3].events[0].kind, QualityKind::ClockJump);
     }
 
@@ -852,7 +1010,13 @@ mod tests {
         let (blocks, err) = read_all(&p);
         assert_eq!(blocks.len(), 1);
         let e = err.unwrap().to_string();
-        assert!(e.contains("rate.mcap") && e.contains("/flatd/accel") && e.contains("20000") && e.contains("0.010000 s"), "{e}");
+        assert!(
+            e.contains("rate.mcap")
+                && e.contains("/flatd/accel")
+                && e.contains("20000")
+                && e.contains("0.010000 s"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -868,10 +1032,18 @@ mod tests {
         w.finish().unwrap();
         let (blocks, _) = read_all(&p);
         let b = &blocks[0];
-        assert!(b.channels[1][10].is_nan() && b.channels[1][11].is_nan() && b.channels[4][0].is_nan());
+        assert!(
+            b.channels[1][10].is_nan() && b.channels[1][11].is_nan() && b.channels[4][0].is_nan()
+        );
         assert_eq!(b.channels[1][12], c[1][12]);
         let ev: Vec<_> = b.events.iter().map(|e| (e.kind, e.channel)).collect();
-        assert_eq!(ev, vec![(QualityKind::NonFinite, Some(1)), (QualityKind::NonFinite, Some(4))]);
+        assert_eq!(
+            ev,
+            vec![
+                (QualityKind::NonFinite, Some(1)),
+                (QualityKind::NonFinite, Some(4))
+            ]
+        );
         assert!(b.events[0].detail.contains("2 NaN or infinite"));
         assert_eq!(b.events[0].t_ns, (10.0f64 * 1e9 / 25600.0).round() as i64);
     }
@@ -890,9 +1062,17 @@ mod tests {
         assert!(err.is_none());
         let b = &blocks[0];
         b.check().unwrap();
-        assert!(b.channels[2].iter().all(|x| x.is_nan()) && b.channels[5].iter().all(|x| x.is_nan()));
+        assert!(
+            b.channels[2].iter().all(|x| x.is_nan()) && b.channels[5].iter().all(|x| x.is_nan())
+        );
         let ev: Vec<_> = b.events.iter().map(|e| (e.kind, e.channel)).collect();
-        assert_eq!(ev, vec![(QualityKind::ChannelMissing, Some(2)), (QualityKind::ChannelMissing, Some(5))]);
+        assert_eq!(
+            ev,
+            vec![
+                (QualityKind::ChannelMissing, Some(2)),
+                (QualityKind::ChannelMissing, Some(5))
+            ]
+        );
         assert!(b.events[1].detail.contains("100 samples"));
     }
 
@@ -901,23 +1081,57 @@ mod tests {
         let s = site();
         let p = tmp("schema.mcap");
         // A file with the flatd header records but another schema on /flatd/accel.
-        let mut w = mcap::WriteOptions::new().create(BufWriter::new(File::create(&p).unwrap())).unwrap();
-        for (name, text) in [(ATTACHMENT_SITE, &s.source_text), (ATTACHMENT_TRACK, &s.track_text)] {
-            w.attach(&mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: "application/toml".into(), data: Cow::Borrowed(text.as_bytes()) }).unwrap();
+        let mut w = mcap::WriteOptions::new()
+            .create(BufWriter::new(File::create(&p).unwrap()))
+            .unwrap();
+        for (name, text) in [
+            (ATTACHMENT_SITE, &s.source_text),
+            (ATTACHMENT_TRACK, &s.track_text),
+        ] {
+            w.attach(&mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name: name.into(),
+                media_type: "application/toml".into(),
+                data: Cow::Borrowed(text.as_bytes()),
+            })
+            .unwrap();
         }
         let mut md = BTreeMap::new();
         md.insert("format_version".to_string(), FORMAT_VERSION.to_string());
         md.insert("track_file".to_string(), "uic60-railfe.toml".to_string());
-        w.write_metadata(&Metadata { name: METADATA_NAME.into(), metadata: md }).unwrap();
-        let sid = w.add_schema("sensor_msgs/msg/Imu", "ros2msg", b"float64 x").unwrap();
-        let ch = w.add_channel(sid, TOPIC_ACCEL, "cdr", &BTreeMap::new()).unwrap();
-        w.write_to_known_channel(&MessageHeader { channel_id: ch, sequence: 0, log_time: 5, publish_time: 5 }, &[0, 1, 0, 0]).unwrap();
+        w.write_metadata(&Metadata {
+            name: METADATA_NAME.into(),
+            metadata: md,
+        })
+        .unwrap();
+        let sid = w
+            .add_schema("sensor_msgs/msg/Imu", "ros2msg", b"float64 x")
+            .unwrap();
+        let ch = w
+            .add_channel(sid, TOPIC_ACCEL, "cdr", &BTreeMap::new())
+            .unwrap();
+        w.write_to_known_channel(
+            &MessageHeader {
+                channel_id: ch,
+                sequence: 0,
+                log_time: 5,
+                publish_time: 5,
+            },
+            &[0, 1, 0, 0],
+        )
+        .unwrap();
         w.finish().unwrap();
         drop(w);
         let e = match RecordingReader::open(&p) {
             Err(e) => e.to_string(),
             Ok(mut r) => r.next_item().unwrap_err().to_string(),
         };
-        assert!(e.contains("schema.mcap") && e.contains("/flatd/accel") && e.contains("sensor_msgs/msg/Imu"), "{e}");
+        assert!(
+            e.contains("schema.mcap")
+                && e.contains("/flatd/accel")
+                && e.contains("sensor_msgs/msg/Imu"),
+            "{e}"
+        );
     }
 }

@@ -19,10 +19,18 @@ pub struct SyntheticSource {
 
 impl SyntheticSource {
     /// A source whose sample 0 is at `t0_ns`. All channels must have the same length.
-    pub fn new(name: impl Into<String>, t0_ns: i64, fs_hz: f64, channels: [Vec<f32>; N_CHANNELS]) -> Result<Self, SourceError> {
+    pub fn new(
+        name: impl Into<String>,
+        t0_ns: i64,
+        fs_hz: f64,
+        channels: [Vec<f32>; N_CHANNELS],
+    ) -> Result<Self, SourceError> {
         let name = name.into();
         if !(fs_hz.is_finite() && fs_hz > 0.0) {
-            return Err(SourceError::Config { source_name: name, message: format!("sample rate {fs_hz} Hz is not positive") });
+            return Err(SourceError::Config {
+                source_name: name,
+                message: format!("sample rate {fs_hz} Hz is not positive"),
+            });
         }
         let n = channels[0].len();
         if let Some((c, ch)) = channels.iter().enumerate().find(|(_, ch)| ch.len() != n) {
@@ -31,7 +39,15 @@ impl SyntheticSource {
                 message: format!("channel {c} has {} samples, channel 0 has {n}", ch.len()),
             });
         }
-        Ok(Self { name, t0_ns, fs_hz, channels, ranges_mps2: None, block_len: crate::BLOCK_LEN, pos: 0 })
+        Ok(Self {
+            name,
+            t0_ns,
+            fs_hz,
+            channels,
+            ranges_mps2: None,
+            block_len: crate::BLOCK_LEN,
+            pos: 0,
+        })
     }
 
     /// Flags samples with `|x| >= range` as saturated.
@@ -81,7 +97,10 @@ impl SampleSource for SyntheticSource {
                     duration_ns: 0,
                     channel: Some(c as u8),
                     kind: QualityKind::NonFinite,
-                    detail: format!("{}: channel {c}: {bad} NaN or infinite samples (kept as NaN)", self.name),
+                    detail: format!(
+                        "{}: channel {c}: {bad} NaN or infinite samples (kept as NaN)",
+                        self.name
+                    ),
                 });
             }
             if sat > 0 {
@@ -90,7 +109,10 @@ impl SampleSource for SyntheticSource {
                     duration_ns: ((end - self.pos) as f64 * dt_ns).round() as i64,
                     channel: Some(c as u8),
                     kind: QualityKind::Saturation,
-                    detail: format!("{}: channel {c}: {sat} samples at the range limit", self.name),
+                    detail: format!(
+                        "{}: channel {c}: {sat} samples at the range limit",
+                        self.name
+                    ),
                 });
             }
             block.channels[c] = out;

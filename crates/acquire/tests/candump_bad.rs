@@ -1,5 +1,7 @@
 //! Bad CAN input through candump replay: every problem is an in-band event naming the log, the
 //! line or channel and the time; valid frames around it are kept exactly.
+// Channel loops index several parallel arrays by channel number on purpose.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 
@@ -55,23 +57,44 @@ fn malformed_lines_unknown_ids_and_wrong_lengths_are_reported_and_skipped() {
     lines.insert(30, b"(1700000000.010000) can0 1000#00".to_vec());
     lines.insert(40, vec![b'(', 0xff, 0xfe, b')']);
     lines.insert(50, vec![b'7'; 10_000]);
-    let unknown = GenFrame { can_id: 0x555, ..fr[60].clone() };
+    let unknown = GenFrame {
+        can_id: 0x555,
+        ..fr[60].clone()
+    };
     lines.insert(60, line(&unknown).into_bytes());
-    lines.insert(70, b"(1700000000.012000) can0 100#0011223344556677".to_vec());
+    lines.insert(
+        70,
+        b"(1700000000.012000) can0 100#0011223344556677".to_vec(),
+    );
     lines.insert(80, b"".to_vec());
     let blocks = run("malformed.log", &lines);
     same_samples(&clean, &blocks);
     let ev = events(&blocks);
-    assert!(ev.iter().all(|e| e.kind == QualityKind::Malformed), "{ev:?}");
+    assert!(
+        ev.iter().all(|e| e.kind == QualityKind::Malformed),
+        "{ev:?}"
+    );
     let details: Vec<&str> = ev.iter().map(|e| e.detail.as_str()).collect();
     let all = details.join("\n");
-    assert!(all.contains("malformed.log:11: malformed candump line"), "{all}");
+    assert!(
+        all.contains("malformed.log:11: malformed candump line"),
+        "{all}"
+    );
     assert!(all.contains("unknown CAN id 0x555"), "{all}");
-    assert!(all.contains("CAN id 0x100: 8 data bytes, the DBC says 64"), "{all}");
+    assert!(
+        all.contains("CAN id 0x100: 8 data bytes, the DBC says 64"),
+        "{all}"
+    );
     // Malformed events of one block are merged with a count: 7 bad lines in all.
     let total: u64 = ev
         .iter()
-        .map(|e| e.detail.rsplit_once(" (").and_then(|(_, n)| n.strip_suffix(" times)")).and_then(|n| n.parse().ok()).unwrap_or(1))
+        .map(|e| {
+            e.detail
+                .rsplit_once(" (")
+                .and_then(|(_, n)| n.strip_suffix(" times)"))
+                .and_then(|n| n.parse().ok())
+                .unwrap_or(1)
+        })
         .sum();
     assert_eq!(total, 7, "{all}");
 }
@@ -88,10 +111,17 @@ fn a_sequence_gap_on_one_node_is_nan_there_with_its_duration() {
     }
     let blocks = run("gap.log", &lines);
     let ev = events(&blocks);
-    assert!(ev.iter().all(|e| e.kind == QualityKind::ChannelMissing && e.channel == Some(2)), "{ev:?}");
+    assert!(
+        ev.iter()
+            .all(|e| e.kind == QualityKind::ChannelMissing && e.channel == Some(2)),
+        "{ev:?}"
+    );
     let missing_ns: i64 = ev.iter().map(|e| e.duration_ns).sum();
     // 3 frames x 28 samples at 39062.5 ns; each block rounds its own share to the nanosecond.
-    assert!((missing_ns - (84.0 * 39062.5) as i64).abs() <= 2, "{missing_ns}");
+    assert!(
+        (missing_ns - (84.0 * 39062.5) as i64).abs() <= 2,
+        "{missing_ns}"
+    );
     assert!(ev[0].detail.contains("gap.log") && ev[0].detail.contains("channel 2"));
     let ch2 = concat(&blocks, 2);
     assert_eq!(ch2.iter().filter(|x| x.is_nan()).count(), 84);
@@ -114,8 +144,14 @@ fn duplicated_frames_are_dropped_once_reported() {
     let ev = events(&blocks);
     // Events of one kind and channel within a block are merged, with a count.
     assert_eq!(ev.len(), 1, "{ev:?}");
-    assert!(ev.iter().all(|e| e.kind == QualityKind::Duplicate && e.channel == Some(3)));
-    assert!(ev[0].detail.contains("dup.log") && ev[0].detail.contains("(2 times)"), "{}", ev[0].detail);
+    assert!(ev
+        .iter()
+        .all(|e| e.kind == QualityKind::Duplicate && e.channel == Some(3)));
+    assert!(
+        ev[0].detail.contains("dup.log") && ev[0].detail.contains("(2 times)"),
+        "{}",
+        ev[0].detail
+    );
 }
 
 #[test]
@@ -128,7 +164,9 @@ fn a_node_counter_reset_is_reported_and_its_samples_stay_aligned() {
         let j = (f.sample_index - 1_000_000) / 28;
         if f.channel == 1 && j >= 12 {
             // The node rebooted: counter restarts, boot flag set, index still on the common clock.
-            let samples: Vec<i32> = (0..28).map(|i| l.decode(f.can_id, &f.data).unwrap().raw[i]).collect();
+            let samples: Vec<i32> = (0..28)
+                .map(|i| l.decode(f.can_id, &f.data).unwrap().raw[i])
+                .collect();
             let (_, data) = l.encode(1, (j - 12) as u8, STATUS_BOOT, f.sample_index, &samples);
             lines.push(line(&GenFrame { data, ..f.clone() }).into_bytes());
         } else {
@@ -161,8 +199,15 @@ fn samples_at_the_range_limit_are_flagged_as_saturation() {
     let blocks = run("sat.log", &lines);
     let ev = events(&blocks);
     assert_eq!(ev.len(), 1, "{ev:?}");
-    assert_eq!((ev[0].kind, ev[0].channel), (QualityKind::Saturation, Some(4)));
-    assert!(ev[0].detail.contains("2 samples at the range limit"), "{}", ev[0].detail);
+    assert_eq!(
+        (ev[0].kind, ev[0].channel),
+        (QualityKind::Saturation, Some(4))
+    );
+    assert!(
+        ev[0].detail.contains("2 samples at the range limit"),
+        "{}",
+        ev[0].detail
+    );
     let ch4 = concat(&blocks, 4);
     let range = site().sensors[4].range_mps2 as f32;
     assert_eq!(ch4[5 * 28 + 7], range);
@@ -178,10 +223,16 @@ fn a_silence_on_every_node_is_a_gap_not_filled() {
         .map(|f| line(f).into_bytes())
         .collect();
     let blocks = run("silence.log", &lines);
-    let gaps: Vec<_> = events(&blocks).into_iter().filter(|e| e.kind == QualityKind::Gap).collect();
+    let gaps: Vec<_> = events(&blocks)
+        .into_iter()
+        .filter(|e| e.kind == QualityKind::Gap)
+        .collect();
     assert_eq!(gaps.len(), 1);
     assert!(gaps[0].detail.contains("silence.log"));
-    let got: usize = blocks.iter().map(|b| b.channels[0].iter().filter(|x| x.is_finite()).count()).sum();
+    let got: usize = blocks
+        .iter()
+        .map(|b| b.channels[0].iter().filter(|x| x.is_finite()).count())
+        .sum();
     assert_eq!(got, 60 * 28);
     for w in blocks.windows(2) {
         assert!(w[1].t0_ns >= w[0].end_ns());

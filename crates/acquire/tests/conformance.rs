@@ -1,5 +1,7 @@
 //! The source contract: one conformance check run against every source, plus what each source
 //! must deliver on clean input.
+// Channel loops index several parallel arrays by channel number on purpose.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 
@@ -7,7 +9,10 @@ use common::*;
 use flatd_acquire::conformance::check_source;
 use flatd_acquire::fixture::analytic_counts;
 use flatd_acquire::live::LiveCanConfig;
-use flatd_acquire::{convert, CandumpSource, LinkState, LiveCanSource, McapSource, Realtime, SampleSource, SourceError, SyntheticSource};
+use flatd_acquire::{
+    convert, CandumpSource, LinkState, LiveCanSource, McapSource, Realtime, SampleSource,
+    SourceError, SyntheticSource,
+};
 use flatd_types::{QualityKind, N_CHANNELS};
 
 const FIXTURE: &str = "tests/fixtures/passage-200ms.candump";
@@ -28,7 +33,9 @@ fn synthetic_source_conforms_and_returns_its_input() {
     for c in 0..N_CHANNELS {
         assert_eq!(bits(&concat(&blocks, c)), bits(&ch[c]));
     }
-    assert!(SyntheticSource::new("bad", 0, 25600.0, std::array::from_fn(|c| vec![0.0; c])).is_err());
+    assert!(
+        SyntheticSource::new("bad", 0, 25600.0, std::array::from_fn(|c| vec![0.0; c])).is_err()
+    );
 }
 
 #[test]
@@ -49,7 +56,10 @@ fn candump_fixture_conforms_and_decodes_to_the_analytic_signal() {
             let want = analytic_counts(c, k as i64, 25600.0) as f64 * scale;
             // One count: the fixture was generated with this function, but libm's sin/exp may
             // round differently on another platform and flip one count.
-            assert!((*x as f64 - want).abs() <= scale * 1.0 + 1e-3, "channel {c} sample {k}: {x} vs {want}");
+            assert!(
+                (*x as f64 - want).abs() <= scale * 1.0 + 1e-3,
+                "channel {c} sample {k}: {x} vs {want}"
+            );
         }
     }
 }
@@ -78,7 +88,10 @@ fn mcap_replay_conforms_and_equals_the_candump_it_was_converted_from() {
 fn realtime_pacing_keeps_the_contract() {
     let s = site();
     // 200 ms of data at 100x real time: about 2 ms of sleeping.
-    let mut src = Realtime::with_speed(CandumpSource::open(root().join(FIXTURE), &s).unwrap(), 100.0);
+    let mut src = Realtime::with_speed(
+        CandumpSource::open(root().join(FIXTURE), &s).unwrap(),
+        100.0,
+    );
     let rep = check_source(&mut src, u64::MAX).unwrap();
     assert_eq!(rep.samples, 183 * 28);
     assert!(src.describe().contains("100x"));
@@ -88,16 +101,25 @@ fn realtime_pacing_keeps_the_contract() {
 fn live_can_on_this_kernel_fails_clearly_naming_the_interface_and_retries() {
     let mut s = site();
     s.acquisition.can_interface = "flatdtest9".into();
-    let cfg = LiveCanConfig { backoff_initial_ms: 1, backoff_max_ms: 4, ..LiveCanConfig::default() };
+    let cfg = LiveCanConfig {
+        backoff_initial_ms: 1,
+        backoff_max_ms: 4,
+        ..LiveCanConfig::default()
+    };
     let mut src = LiveCanSource::new(&s, cfg).unwrap();
     assert_eq!(src.state(), &LinkState::Idle);
     for attempt in 1..=3u32 {
         let e = src.next_block().unwrap_err();
         assert!(e.is_retryable());
         let msg = e.to_string();
-        assert!(msg.contains("`flatdtest9`") && msg.contains(&format!("attempt {attempt}")), "{msg}");
+        assert!(
+            msg.contains("`flatdtest9`") && msg.contains(&format!("attempt {attempt}")),
+            "{msg}"
+        );
         match &e {
-            SourceError::CanOpen { retry_in_ms, .. } => assert_eq!(*retry_in_ms, [1, 2, 4][attempt as usize - 1]),
+            SourceError::CanOpen { retry_in_ms, .. } => {
+                assert_eq!(*retry_in_ms, [1, 2, 4][attempt as usize - 1])
+            }
             other => panic!("{other}"),
         }
         assert!(matches!(src.state(), LinkState::Connecting { attempt: a, .. } if *a == attempt));
@@ -153,5 +175,8 @@ fn a_channel_missing_event_always_covers_nan() {
     let mut src = SyntheticSource::new("twin", 0, s.fs_hz, ch).unwrap();
     let rep = check_source(&mut src, u64::MAX).unwrap();
     assert_eq!(rep.nan_samples[2], 300);
-    assert_eq!(rep.events.get(&format!("{:?}", QualityKind::NonFinite)), Some(&2));
+    assert_eq!(
+        rep.events.get(&format!("{:?}", QualityKind::NonFinite)),
+        Some(&2)
+    );
 }

@@ -1,13 +1,17 @@
 //! Property tests: random and mutated input to every decoder (candump line parser, CAN frame
 //! decoder, aligner, candump source, MCAP reader) never panics and never aborts; it gives a
 //! value, an error or an in-band event.
+// Channel loops index several parallel arrays by channel number on purpose.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 
 use common::*;
 use flatd_acquire::candump::parse_line;
 use flatd_acquire::recording::RecordingWriter;
-use flatd_acquire::{Aligner, AlignerConfig, CandumpSource, McapSource, SampleSource, SyntheticSource};
+use flatd_acquire::{
+    Aligner, AlignerConfig, CandumpSource, McapSource, SampleSource, SyntheticSource,
+};
 use proptest::prelude::*;
 
 fn valid_recording() -> Vec<u8> {
@@ -17,7 +21,8 @@ fn valid_recording() -> Vec<u8> {
             let s = site();
             let p = tmp("fuzz-base.mcap");
             let mut w = RecordingWriter::create(&p, &s).unwrap();
-            let mut src = SyntheticSource::new("twin", 0, s.fs_hz, random_channels(256 * 12, 7)).unwrap();
+            let mut src =
+                SyntheticSource::new("twin", 0, s.fs_hz, random_channels(256 * 12, 7)).unwrap();
             while let Some(b) = src.next_block().unwrap() {
                 w.write_block(&b).unwrap();
             }
@@ -147,5 +152,8 @@ proptest! {
 #[test]
 fn the_unmutated_base_file_reads_fully() {
     // Guards the mutation test above: its base must be a valid recording of 12 blocks.
-    assert_eq!(read_recording_bytes("fuzz-check.mcap", &valid_recording()), 12);
+    assert_eq!(
+        read_recording_bytes("fuzz-check.mcap", &valid_recording()),
+        12
+    );
 }

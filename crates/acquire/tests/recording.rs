@@ -1,5 +1,7 @@
 //! The MCAP recording format end to end: bit-exact round trip in Rust and in Python, and the bad
 //! files a reader meets (truncated, corrupt, not flatd, not MCAP).
+// Channel loops index several parallel arrays by channel number on purpose.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 
@@ -9,7 +11,10 @@ use std::process::Command;
 use common::*;
 use flatd_acquire::recording::{RecordingItem, RecordingReader, RecordingWriter, TOPIC_ACCEL};
 use flatd_acquire::{McapSource, SampleSource, SourceError, SyntheticSource};
-use flatd_types::{FlatShape, FlatSpec, ImpactTruth, PassageTruth, QualityEvent, QualityKind, SampleBlock, Side, WheelTruth, N_CHANNELS};
+use flatd_types::{
+    FlatShape, FlatSpec, ImpactTruth, PassageTruth, QualityEvent, QualityKind, SampleBlock, Side,
+    WheelTruth, N_CHANNELS,
+};
 
 fn truth(i: u32) -> PassageTruth {
     PassageTruth {
@@ -22,10 +27,19 @@ fn truth(i: u32) -> PassageTruth {
             axle_index: 0,
             side: Side::Left,
             static_load_n: 65000.0,
-            flat: Some(FlatSpec { shape: FlatShape::New, length_m: 0.05, depth_m: None, angle_rad: 0.3 }),
+            flat: Some(FlatSpec {
+                shape: FlatShape::New,
+                length_m: 0.05,
+                depth_m: None,
+                angle_rad: 0.3,
+            }),
             load_ratio: 2.1,
             peak_contact_force_n: 136500.0,
-            impacts: vec![ImpactTruth { t_ns: 1_050_000_000, position_m: 2.4, peak_contact_force_n: 136500.0 }],
+            impacts: vec![ImpactTruth {
+                t_ns: 1_050_000_000,
+                position_m: 2.4,
+                peak_contact_force_n: 136500.0,
+            }],
         }],
     }
 }
@@ -45,7 +59,13 @@ fn write_sample(path: &Path) -> (Vec<SampleBlock>, Vec<PassageTruth>) {
     let mut truths = Vec::new();
     while let Some(mut b) = src.next_block().unwrap() {
         if blocks.len() == 1 {
-            b.events.push(QualityEvent { t_ns: b.t0_ns + 1000, duration_ns: 40 * 39062, channel: Some(4), kind: QualityKind::ChannelMissing, detail: "test: node 4 silent".into() });
+            b.events.push(QualityEvent {
+                t_ns: b.t0_ns + 1000,
+                duration_ns: 40 * 39062,
+                channel: Some(4),
+                kind: QualityKind::ChannelMissing,
+                detail: "test: node 4 silent".into(),
+            });
         }
         if blocks.len() == 3 {
             let t = truth(blocks.len() as u32);
@@ -55,7 +75,12 @@ fn write_sample(path: &Path) -> (Vec<SampleBlock>, Vec<PassageTruth>) {
         w.write_block(&b).unwrap();
         blocks.push(b);
     }
-    w.write_json("/flatd/wheels", &serde_json::json!({"axle": 0, "load_ratio": 2.0}), 1_200_000_000).unwrap();
+    w.write_json(
+        "/flatd/wheels",
+        &serde_json::json!({"axle": 0, "load_ratio": 2.0}),
+        1_200_000_000,
+    )
+    .unwrap();
     w.finish().unwrap();
     (blocks, truths)
 }
@@ -86,7 +111,12 @@ fn round_trip_is_bit_exact_with_events_truth_and_site() {
         assert_eq!(a.fs_hz, b.fs_hz);
         assert_eq!(a.events, b.events);
         for c in 0..N_CHANNELS {
-            assert_eq!(bits(&a.channels[c]), bits(&b.channels[c]), "block at {} channel {c}", a.t0_ns);
+            assert_eq!(
+                bits(&a.channels[c]),
+                bits(&b.channels[c]),
+                "block at {} channel {c}",
+                a.t0_ns
+            );
         }
     }
     assert_eq!(gt, truths);
@@ -127,10 +157,22 @@ fn python_reads_the_recording_bit_exactly() {
     });
     let sp = tmp("python.json");
     std::fs::write(&sp, side.to_string()).unwrap();
-    let out = Command::new("python3").arg(root().join("tests/python/read_recording.py")).arg(&p).arg(&sp).output().unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let out = Command::new("python3")
+        .arg(root().join("tests/python/read_recording.py"))
+        .arg(&p)
+        .arg(&sp)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(out.status.success(), "{text}");
-    assert!(text.contains("read_recording: OK: 20 blocks bit-exact"), "{text}");
+    assert!(
+        text.contains("read_recording: OK: 20 blocks bit-exact"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -165,7 +207,10 @@ fn truncated_file_keeps_what_was_read_and_says_how_far_it_got() {
         let e = err.unwrap_or_else(|| panic!("cut at {cut} read as complete"));
         let msg = e.to_string();
         assert!(matches!(e, SourceError::Truncated { .. }), "{msg}");
-        assert!(msg.contains(&format!("cut-{cut}.mcap")) && msg.contains("last good"), "{msg}");
+        assert!(
+            msg.contains(&format!("cut-{cut}.mcap")) && msg.contains("last good"),
+            "{msg}"
+        );
         if !got.is_empty() {
             saw_partial = true;
             assert!(msg.contains(TOPIC_ACCEL), "{msg}");
@@ -182,14 +227,33 @@ fn files_that_are_not_flatd_recordings_are_refused_clearly() {
     std::fs::write(&p, b"hello, this is not an MCAP file at all").unwrap();
     let e = RecordingReader::open(&p).err().unwrap().to_string();
     assert!(e.contains("notmcap.mcap"), "{e}");
-    let e = RecordingReader::open(tmp("does-not-exist.mcap")).err().unwrap().to_string();
-    assert!(e.contains("does-not-exist.mcap") && e.contains("cannot open"), "{e}");
+    let e = RecordingReader::open(tmp("does-not-exist.mcap"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("does-not-exist.mcap") && e.contains("cannot open"),
+        "{e}"
+    );
     // A valid MCAP without the flatd attachments.
     let p = tmp("plain.mcap");
-    let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(std::fs::File::create(&p).unwrap())).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .create(std::io::BufWriter::new(std::fs::File::create(&p).unwrap()))
+        .unwrap();
     let sid = w.add_schema("x", "jsonschema", b"{}").unwrap();
-    let ch = w.add_channel(sid, "/other", "json", &Default::default()).unwrap();
-    w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: 0, publish_time: 0 }, b"{}").unwrap();
+    let ch = w
+        .add_channel(sid, "/other", "json", &Default::default())
+        .unwrap();
+    w.write_to_known_channel(
+        &mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: 0,
+            log_time: 0,
+            publish_time: 0,
+        },
+        b"{}",
+    )
+    .unwrap();
     w.finish().unwrap();
     drop(w);
     let e = RecordingReader::open(&p).err().unwrap().to_string();
@@ -203,7 +267,13 @@ fn a_corrupt_chunk_is_an_error_not_an_abort() {
     let bytes = std::fs::read(&p).unwrap();
     // Overwrite the chunk record's length fields with huge values (the mcap defect: the default
     // reader would try to allocate them and abort).
-    let chunk_op = bytes.iter().enumerate().skip(8).find(|(i, b)| **b == 0x06 && bytes.len() > i + 40).map(|(i, _)| i).unwrap();
+    let chunk_op = bytes
+        .iter()
+        .enumerate()
+        .skip(8)
+        .find(|(i, b)| **b == 0x06 && bytes.len() > i + 40)
+        .map(|(i, _)| i)
+        .unwrap();
     let mut bad = bytes.clone();
     for b in &mut bad[chunk_op + 1..chunk_op + 9] {
         *b = 0x7f;
@@ -216,4 +286,26 @@ fn a_corrupt_chunk_is_an_error_not_an_abort() {
         Ok(mut s) => drain(&mut s).1.expect("corrupt file read as complete"),
     };
     assert!(err.to_string().contains("corrupt.mcap"), "{err}");
+}
+
+#[test]
+fn an_events_only_block_round_trips_and_the_reader_iterates() {
+    let s = site();
+    let p = tmp("events-only.mcap");
+    let mut w = RecordingWriter::create(&p, &s).unwrap();
+    let mut b = SampleBlock::empty(5_000, s.fs_hz);
+    b.events.push(QualityEvent {
+        t_ns: 5_000,
+        duration_ns: 0,
+        channel: None,
+        kind: QualityKind::Malformed,
+        detail: "test: trailing bad line".into(),
+    });
+    w.write_block(&b).unwrap();
+    w.finish().unwrap();
+    let items: Vec<_> = RecordingReader::open(&p)
+        .unwrap()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
+    assert_eq!(items, vec![RecordingItem::Block(b)]);
 }

@@ -59,6 +59,9 @@ pub enum Appended {
 #[derive(Debug)]
 pub struct Journal {
     dir: PathBuf,
+    // Holds an exclusive advisory lock on `<dir>/journal.lock` for the journal's lifetime, so
+    // two daemons cannot interleave sequence numbers. Released by the OS on exit or crash.
+    _lock: File,
     opts: JournalOptions,
     file: File,
     file_path: PathBuf,
@@ -165,6 +168,37 @@ fn scan_file(path: &Path, is_last: bool) -> Result<Scan, JournalError> {
     Ok((alerts, tail))
 }
 
+/// Takes the exclusive lock on `<dir>/journal.lock` without blocking.
+fn lock_dir(dir: &Path) -> Result<File, JournalError> {
+    use std::os::fd::AsRawFd;
+    let path = dir.join("journal.lock");
+    let f = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|source| JournalError::Io {
+            path: path.clone(),
+            op: "open lock file",
+            source,
+        })?;
+    // SAFETY: flock on a file descriptor we own and keep open; no memory is involved.
+    #[allow(unsafe_code)]
+    let rc = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+    if rc != 0 {
+        let e = std::io::Error::last_os_error();
+        if e.kind() == std::io::ErrorKind::WouldBlock {
+            return Err(JournalError::Locked { path });
+        }
+        return Err(JournalError::Io {
+            path,
+            op: "lock",
+            source: e,
+        });
+    }
+    Ok(f)
+}
+
 fn sync_dir(dir: &Path) -> Result<(), JournalError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
@@ -191,6 +225,7 @@ impl Journal {
             op: "create directory",
             source,
         })?;
+        let lock = lock_dir(&dir)?;
         let files = list_files(&dir)?;
         let mut ids = std::collections::HashMap::new();
         let mut last_seq = 0u64;
@@ -265,6 +300,7 @@ impl Journal {
         }
         Ok(Self {
             dir,
+            _lock: lock,
             opts,
             file,
             file_path,
@@ -670,6 +706,21 @@ mod tests {
         assert_eq!(j.last_seq(), 0);
         drop(j);
         assert!(Journal::open(&d).is_ok());
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_second_writer_is_refused_while_the_first_holds_the_journal() {
+        let d = tmpdir("lock");
+        let j = Journal::open(&d).unwrap();
+        match Journal::open(&d) {
+            Err(JournalError::Locked { path }) => assert_eq!(path, d.join("journal.lock")),
+            other => panic!("expected Locked, got {other:?}"),
+        }
+        // Readers need no lock.
+        assert!(read_journal_after(&d, 0).unwrap().is_empty());
+        drop(j);
+        assert!(Journal::open(&d).is_ok(), "released on drop");
         std::fs::remove_dir_all(&d).unwrap();
     }
 

@@ -51,6 +51,12 @@ pub enum JournalError {
         /// What was wrong.
         reason: String,
     },
+    /// Another process (a second daemon) has the journal open for writing.
+    #[error("alert journal: {path} is locked by another process; is a second flatd running on this journal?")]
+    Locked {
+        /// The lock file.
+        path: PathBuf,
+    },
     /// An alert could not be encoded.
     #[error("alert journal: cannot encode alert {id}: {reason}")]
     Encode {

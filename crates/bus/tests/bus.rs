@@ -350,24 +350,42 @@ fn crashed_subscriber_does_not_stall_the_publisher() {
 #[test]
 fn follow_yields_alerts_and_ends_on_sigterm() {
     let prefix = unique_prefix("follow");
-    let (mut child, mut out) = spawn_child_with(&prefix, 0, true);
+    let (mut child, mut out) = spawn_child_with(&prefix, 0, true); // `out` moves to the reader
     let publisher = BusPublisher::new(&prefix, SITE).unwrap();
     for i in 0..3 {
         publisher.publish_alert(&alert(SITE, i)).unwrap();
     }
     publisher.publish_health(&health(0)).unwrap();
+    // The child may connect after these were sent: like the daemon's housekeeping tick,
+    // refresh until it has them (history hand-over), reading its output on a thread.
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        let mut line = String::new();
+        while out.read_line(&mut line).map(|k| k > 0).unwrap_or(false) {
+            if tx.send(std::mem::take(&mut line)).is_err() {
+                break;
+            }
+        }
+        out
+    });
     let mut items = Vec::new();
-    let mut line = String::new();
     let mut log = String::new();
+    let t0 = Instant::now();
     while items.len() < 4 {
-        line.clear();
         assert!(
-            out.read_line(&mut line).unwrap() > 0,
-            "child ended early:\n{log}"
+            t0.elapsed() < Duration::from_secs(20),
+            "child got no items:\n{log}"
         );
-        log.push_str(&line);
-        if let Some(k) = line.find("ITEM ") {
-            items.push(serde_json::from_str::<serde_json::Value>(&line[k + 5..]).unwrap());
+        publisher.refresh().unwrap();
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(line) => {
+                log.push_str(&line);
+                if let Some(k) = line.find("ITEM ") {
+                    items.push(serde_json::from_str::<serde_json::Value>(&line[k + 5..]).unwrap());
+                }
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(e) => panic!("child ended early ({e}):\n{log}"),
         }
     }
     let kinds: Vec<_> = items
@@ -381,11 +399,11 @@ fn follow_yields_alerts_and_ends_on_sigterm() {
         .status()
         .unwrap();
     assert!(st.success());
-    let mut rest = String::new();
-    std::io::Read::read_to_string(&mut out, &mut rest).unwrap();
     assert!(
         child.wait().unwrap().success(),
         "SIGTERM ends follow() cleanly"
     );
+    let _ = reader.join();
+    let rest: String = rx.try_iter().collect();
     assert!(rest.contains("FOLLOW-END"), "{rest}");
 }

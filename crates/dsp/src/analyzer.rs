@@ -153,7 +153,6 @@ impl TimeBase {
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Acc {
-    sum: f64,
     cnt: u32,
     env: f64,
     prev: f32,
@@ -485,26 +484,23 @@ impl Analyzer {
                 self.rings.raw[c][pos..pos + take].copy_from_slice(src);
                 let acc = &mut self.acc[c];
                 let sat = self.plan.sat_level_mps2[c];
-                // f64 accumulation: results must not depend on where blocks are cut.
-                let (mut sum, mut cnt, mut env, mut prev) = (0.0f64, 0u32, 0.0f64, acc.prev);
+                // Accumulated sample by sample into the block's state: the result does not
+                // depend on where the stream was cut into blocks.
+                let (mut cnt, mut env, mut prev) = (acc.cnt, acc.env, acc.prev);
                 let (mut nan, mut sflag) = (false, false);
                 for &x in src {
-                    if x.is_finite() {
-                        sum += f64::from(x);
-                        cnt += 1;
-                        if prev.is_finite() {
-                            let dx = f64::from(x - prev);
-                            env += dx * dx;
-                        }
-                        sflag |= x.abs() >= sat;
-                    } else {
-                        nan = true;
+                    let dx = x - prev;
+                    let fin = x.is_finite();
+                    cnt += u32::from(fin);
+                    if dx.is_finite() {
+                        env += f64::from(dx * dx);
                     }
+                    sflag |= x.abs() >= sat;
+                    nan |= !fin;
                     prev = x;
                 }
-                acc.sum += sum;
-                acc.cnt += cnt;
-                acc.env += env;
+                acc.cnt = cnt;
+                acc.env = env;
                 acc.prev = prev;
                 acc.nan |= nan;
                 acc.sat |= sflag;

@@ -50,6 +50,9 @@ impl Sos {
         if order == 0 || order > 12 {
             return Err(DesignError(format!("order {order}: allowed 1 to 12")));
         }
+        if matches!(band, Band::BandPass(..)) && order > 6 {
+            return Err(DesignError(format!("band-pass order {order}: allowed 1 to 6 (12 sections)")));
+        }
         let nyq = fs_hz / 2.0;
         let check = |f: f64, what: &str| {
             if f.is_finite() && f > 0.0 && f < nyq * 0.999 {
@@ -154,31 +157,52 @@ impl Sos {
         6 * self.sections.len() + 3
     }
 
-    /// Runs the cascade causally over `x` in place, from zero state.
+    /// Runs the cascade causally over `x` in place, from zero state. All sections advance
+    /// together sample by sample, so their recursions overlap in the pipeline.
     pub fn filter_inplace(&self, x: &mut [f64]) {
-        for s in &self.sections {
-            let (b0, b1, b2, a1, a2) = (s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]);
-            let (mut z1, mut z2) = (0.0, 0.0);
-            for v in x.iter_mut() {
-                // Transposed direct form II.
-                let y = b0 * *v + z1;
-                z1 = b1 * *v - a1 * y + z2;
-                z2 = b2 * *v - a2 * y;
-                *v = y;
-            }
-        }
+        self.run(x.iter_mut());
     }
 
     /// Runs the cascade backwards (last sample first) over `x` in place, from zero state.
     fn filter_reverse_inplace(&self, x: &mut [f64]) {
-        for s in &self.sections {
-            let (b0, b1, b2, a1, a2) = (s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]);
-            let (mut z1, mut z2) = (0.0, 0.0);
-            for v in x.iter_mut().rev() {
-                let y = b0 * *v + z1;
-                z1 = b1 * *v - a1 * y + z2;
-                z2 = b2 * *v - a2 * y;
-                *v = y;
+        self.run(x.iter_mut().rev());
+    }
+
+    fn run<'a>(&self, it: impl Iterator<Item = &'a mut f64>) {
+        const MAX: usize = 12;
+        let ns = self.sections.len().min(MAX);
+        let mut co = [[0.0f64; 5]; MAX];
+        for (c, s) in co.iter_mut().zip(&self.sections) {
+            *c = [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]];
+        }
+        let mut z = [[0.0f64; 2]; MAX];
+        match ns {
+            2 => {
+                let (c0, c1) = (co[0], co[1]);
+                let (mut a1, mut a2, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0);
+                for v in it {
+                    // Transposed direct form II, two sections fused.
+                    let x = *v;
+                    let y = c0[0] * x + a1;
+                    a1 = c0[1] * x - c0[3] * y + a2;
+                    a2 = c0[2] * x - c0[4] * y;
+                    let w = c1[0] * y + b1;
+                    b1 = c1[1] * y - c1[3] * w + b2;
+                    b2 = c1[2] * y - c1[4] * w;
+                    *v = w;
+                }
+            }
+            _ => {
+                for v in it {
+                    let mut x = *v;
+                    for (c, zz) in co[..ns].iter().zip(z[..ns].iter_mut()) {
+                        let y = c[0] * x + zz[0];
+                        zz[0] = c[1] * x - c[3] * y + zz[1];
+                        zz[1] = c[2] * x - c[4] * y;
+                        x = y;
+                    }
+                    *v = x;
+                }
             }
         }
     }

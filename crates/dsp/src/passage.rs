@@ -116,19 +116,16 @@ struct Peak {
 }
 
 fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-    v[v.len() / 2]
+    quantile(v, 0.5)
 }
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-    v[((v.len() - 1) as f64 * q).round() as usize]
+    let k = (((v.len() - 1) as f64 * q).round() as usize).min(v.len() - 1);
+    let (_, x, _) = v.select_nth_unstable_by(k, |a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    *x
 }
 
 fn flag(code: FlagCode, channel: Option<usize>, detail: String) -> QualityFlag {
@@ -302,15 +299,26 @@ pub(crate) fn analyse(
             }
         }
     }
-    // ---- quasi-static band -----------------------------------------------------------------
+    // ---- quasi-static band (widest band first, on the sensor pairs used for the speed) -----
     let mut y = vec![vec![0.0f64; nd]; N_CHANNELS];
+    let mut centred = vec![Vec::new(); N_CHANNELS];
     let mut scratch = Vec::new();
     for &c in &working {
         let mut vals: Vec<f64> = mean[c].iter().zip(&bad[c]).filter(|(_, b)| !**b).map(|(v, _)| *v).collect();
         let off = median(&mut vals);
         let off = if off.is_finite() { off } else { 0.0 };
-        let x: Vec<f64> = mean[c].iter().map(|v| v - off).collect();
-        plan.lp_dec.filtfilt(&x, &mut y[c], &mut scratch);
+        centred[c] = mean[c].iter().map(|v| v - off).collect();
+    }
+    let mut pair_chs = Vec::new();
+    for r in 0..2 {
+        let chs: Vec<usize> = plan.rail_channels[r].iter().copied().filter(|c| !dead[*c]).collect();
+        if chs.len() >= 2 {
+            pair_chs.push(chs[0]);
+            pair_chs.push(chs[chs.len() - 1]);
+        }
+    }
+    for &c in &pair_chs {
+        plan.lp_dec.filtfilt(&centred[c], &mut y[c], &mut scratch);
     }
     // Noise of the quasi-static band from the pre-roll.
     let n_pre = ((plan.opts.pre_s * 0.6 * fsd) as usize).clamp(8, nd / 3);
@@ -394,13 +402,9 @@ pub(crate) fn analyse(
     // The bank always ends with the widest filter (built in `Analyzer::with_options`).
     let widest = plan.lp_bank.len() - 1;
     let (fc, lp) = plan.lp_bank.iter().find(|(fc, _)| *fc >= 1.2 * v_est).unwrap_or(&plan.lp_bank[widest]);
-    if *fc < plan.opts.axle_lowpass_hz {
-        for &c in &working {
-            let mut vals: Vec<f64> = mean[c].iter().zip(&bad[c]).filter(|(_, b)| !**b).map(|(v, _)| *v).collect();
-            let off = median(&mut vals);
-            let off = if off.is_finite() { off } else { 0.0 };
-            let x: Vec<f64> = mean[c].iter().map(|v| v - off).collect();
-            lp.filtfilt(&x, &mut y[c], &mut scratch);
+    for &c in &working {
+        if *fc < plan.opts.axle_lowpass_hz || !pair_chs.contains(&c) {
+            lp.filtfilt(&centred[c], &mut y[c], &mut scratch);
             let s = &y[c][..n_pre];
             let m = s.iter().sum::<f64>() / s.len() as f64;
             sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64).sqrt().max(1e-9);

@@ -263,6 +263,18 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     }
     records.extend(analyzer.finish());
 
+    if DEBUG.with(|d| d.get()) {
+        eprintln!("n_rec {n_rec} lead_s {lead_s} v {v}");
+        for (d, r) in &results {
+            eprintln!("draw axle {} {:?} first_sample {} len {} ratio {} impacts {}", d.axle, d.side, r.first_sample, r.contact_force_n.len(), r.load_ratio, r.impacts.len());
+        }
+        for r in &records {
+            eprintln!("{}", serde_json::to_string(r).unwrap_or_default());
+        }
+        if let Some(pa) = analyzer.last_passage() {
+            eprintln!("last passage: {} records, notes {:?}, axles {}", pa.records.len(), pa.notes, pa.axles.len());
+        }
+    }
     let mut rows = Vec::new();
     let mut skips = Vec::new();
     let n_axles = records.iter().map(|r| r.axle_index + 1).max().unwrap_or(0);
@@ -468,4 +480,27 @@ mod tests {
         let b = generate_dataset(&site, None, &one, &|_, _| {}).expect("generation");
         assert_eq!(a, b, "rows must not depend on the thread count");
     }
+}
+
+#[cfg(test)]
+mod debug {
+    use super::*;
+
+    #[test]
+    #[ignore = "diagnostic print of one bogie's DSP records"]
+    fn print_one_item() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let site = Site::from_file(&p).unwrap();
+        let opts = DatasetOptions { n: 4, seed: 5, ..DatasetOptions::default() };
+        let twin = TwinModel::new(&site, &opts.twin).unwrap();
+        let analyzer = Analyzer::new(&site, None).unwrap();
+        let ctx = Ctx { site: &site, twin: &twin, analyzer: &analyzer, opts: &opts, speed: [20.0 / 3.6, 33.0], has_corrections: false };
+        DEBUG.with(|d| d.set(true));
+        let out = simulate_item(&ctx, 0).unwrap();
+        eprintln!("{:?}", out.1);
+    }
+}
+
+thread_local! {
+    static DEBUG: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }

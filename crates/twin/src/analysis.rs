@@ -21,6 +21,22 @@ pub enum SupportPoint {
     OverSleeper,
 }
 
+impl std::str::FromStr for SupportPoint {
+    type Err = TwinError;
+    /// Parses `mid-span` or `over-sleeper` (as on the command line).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "mid-span" | "midspan" | "mid_span" => Ok(Self::MidSpan),
+            "over-sleeper" | "oversleeper" | "over_sleeper" => Ok(Self::OverSleeper),
+            other => Err(TwinError::InvalidParameter {
+                parameter: "impact_at".into(),
+                value: other.into(),
+                reason: "\"mid-span\" or \"over-sleeper\"".into(),
+            }),
+        }
+    }
+}
+
 /// Number of bays of the uniform track `impact` builds (zone), with the default margins around.
 const IMPACT_BAYS: usize = 9;
 
@@ -52,7 +68,12 @@ impl ImpactRequest {
     /// `VehicleModelAssembly.py`): unsprung mass 1184.3/2 = 592 kg; static wheel load from the
     /// sprung masses above one wheel (car body 37000/8 + bogie 3984/4 kg) plus the unsprung
     /// mass, times g: 60.9 kN. Wheel radius 0.46 m, C_H = 1e11 N/m^1.5 (railFE).
-    pub fn new(track: TrackParams, flat: FlatSpec, speed_mps: f64, impact_at: SupportPoint) -> Self {
+    pub fn new(
+        track: TrackParams,
+        flat: FlatSpec,
+        speed_mps: f64,
+        impact_at: SupportPoint,
+    ) -> Self {
         let m_u = 1184.3 / 2.0;
         let load = (37000.0 / 8.0 + 3984.0 / 4.0 + m_u) * flatd_types::G_MPS2;
         Self {
@@ -98,7 +119,12 @@ fn uniform_layout(track: &TrackParams, n_bays: usize, sensor_x_m: f64) -> TrackL
     TrackLayout {
         track: track.clone(),
         zone_bays_m: vec![track.sleeper.spacing_m; n_bays],
-        sensors: vec![SensorSpec { channel: 0, side: Side::Left, position_m: sensor_x_m, range_mps2: 1e9 }],
+        sensors: vec![SensorSpec {
+            channel: 0,
+            side: Side::Left,
+            position_m: sensor_x_m,
+            range_mps2: 1e9,
+        }],
         fs_hz: 25_600.0,
         wheel_radius_m: 0.46,
         hertz_constant_n_per_m1p5: 1e11,
@@ -133,7 +159,10 @@ pub fn impact(req: &ImpactRequest) -> Result<ImpactReport, TwinError> {
         unsprung_mass_kg: req.unsprung_mass_kg,
         wheel_radius_m: r,
         hertz_constant_n_per_m1p5: req.hertz_constant_n_per_m1p5,
-        flat: Some(FlatSpec { angle_rad: target / r, ..req.flat }),
+        flat: Some(FlatSpec {
+            angle_rad: target / r,
+            ..req.flat
+        }),
         t_at_origin_ns: 0,
         grid_t0_ns: 0,
         roughness: None,
@@ -141,14 +170,21 @@ pub fn impact(req: &ImpactRequest) -> Result<ImpactReport, TwinError> {
     let nearest = |res: &crate::sim::WheelResult| {
         res.impacts
             .iter()
-            .min_by(|a, b| (a.position_m - target).abs().total_cmp(&(b.position_m - target).abs()))
+            .min_by(|a, b| {
+                (a.position_m - target)
+                    .abs()
+                    .total_cmp(&(b.position_m - target).abs())
+            })
             .copied()
             .ok_or_else(|| TwinError::Numerical("no impact found".into()))
     };
     let first = model.run_wheel(&run)?;
     let i1 = nearest(&first)?;
     let shift = i1.position_m - target;
-    run.flat = Some(FlatSpec { angle_rad: (target - shift) / r, ..req.flat });
+    run.flat = Some(FlatSpec {
+        angle_rad: (target - shift) / r,
+        ..req.flat
+    });
     let res = model.run_wheel(&run)?;
     let imp = nearest(&res)?;
     // Loss of contact around the impact.
@@ -215,12 +251,31 @@ pub fn pinned_pinned_analytic_hz(track: &TrackParams, n: u32) -> f64 {
 /// Number of bays of the receptance track.
 const RECEPTANCE_BAYS: usize = 60;
 
-/// Point receptance of a uniform track of `track` at mid-span or over a sleeper in its middle.
-pub fn receptance(track: &TrackParams, at: SupportPoint, freqs_hz: &[f64], element_length_m: f64) -> Result<Receptance, TwinError> {
+/// Point receptance of a uniform track of `track` (60 bays, free ends) at mid-span or over a
+/// sleeper in its middle, with the validated mesh (elements of at most 0.04 m).
+pub fn receptance(
+    track: &TrackParams,
+    at: SupportPoint,
+    freqs_hz: &[f64],
+) -> Result<Receptance, TwinError> {
+    receptance_with_mesh(track, at, freqs_hz, TwinOptions::default().element_length_m)
+}
+
+/// [`receptance`] with a chosen element length, m.
+pub fn receptance_with_mesh(
+    track: &TrackParams,
+    at: SupportPoint,
+    freqs_hz: &[f64],
+    element_length_m: f64,
+) -> Result<Receptance, TwinError> {
     check_track(track)?;
     for (i, &f) in freqs_hz.iter().enumerate() {
         if !(f.is_finite() && f > 0.0 && f < 100e3) {
-            return Err(TwinError::invalid(&format!("frequencies_hz[{i}]"), f, "allowed above 0 to 100 kHz"));
+            return Err(TwinError::invalid(
+                &format!("frequencies_hz[{i}]"),
+                f,
+                "allowed above 0 to 100 kHz",
+            ));
         }
     }
     let s = track.sleeper.spacing_m;
@@ -239,7 +294,10 @@ pub fn receptance(track: &TrackParams, at: SupportPoint, freqs_hz: &[f64], eleme
         mag.push(r.norm());
         ph.push(r.arg());
     }
-    let an = [pinned_pinned_analytic_hz(track, 1), pinned_pinned_analytic_hz(track, 2)];
+    let an = [
+        pinned_pinned_analytic_hz(track, 1),
+        pinned_pinned_analytic_hz(track, 2),
+    ];
     let peak = |f_an: f64, xp: f64| -> Result<f64, TwinError> {
         let (lo, hi) = (0.8 * f_an, 1.35 * f_an);
         let n = 200;
@@ -256,7 +314,11 @@ pub fn receptance(track: &TrackParams, at: SupportPoint, freqs_hz: &[f64], eleme
         let (f0, f1, f2) = (best.0 - h, best.0, best.0 + h);
         let (m0, m1, m2) = (point(f0, xp)?.norm(), best.1, point(f2, xp)?.norm());
         let den = m0 - 2.0 * m1 + m2;
-        Ok(if den < 0.0 { f1 + 0.5 * h * (m0 - m2) / den } else { f1 })
+        Ok(if den < 0.0 {
+            f1 + 0.5 * h * (m0 - m2) / den
+        } else {
+            f1
+        })
     };
     let pp1 = peak(an[0], mid + 0.5 * s)?;
     let pp2 = peak(an[1], mid + 0.25 * s)?;
@@ -274,10 +336,23 @@ pub fn receptance(track: &TrackParams, at: SupportPoint, freqs_hz: &[f64], eleme
 fn point_receptance(fe: &TrackFe, f_hz: f64, x_m: f64) -> Result<Complex64, TwinError> {
     let w = 2.0 * std::f64::consts::PI * f_hz;
     let mut d = SymBand::<Complex64>::map_from(&fe.k, |v| Complex64::new(v, 0.0));
-    d.axpy(Complex64::new(-w * w, 0.0), &SymBand::map_from(&fe.m, |v| Complex64::new(v, 0.0)));
-    d.axpy(Complex64::new(0.0, w), &SymBand::map_from(&fe.c, |v| Complex64::new(v, 0.0)));
-    let ldl = BandLdl::new(&d).map_err(|e| TwinError::Numerical(format!("dynamic stiffness singular at DOF {} at {f_hz} Hz", e.row)))?;
-    let p = fe.locate(x_m).ok_or_else(|| TwinError::invalid("x_m", x_m, "outside the track"))?;
+    d.axpy(
+        Complex64::new(-w * w, 0.0),
+        &SymBand::map_from(&fe.m, |v| Complex64::new(v, 0.0)),
+    );
+    d.axpy(
+        Complex64::new(0.0, w),
+        &SymBand::map_from(&fe.c, |v| Complex64::new(v, 0.0)),
+    );
+    let ldl = BandLdl::new(&d).map_err(|e| {
+        TwinError::Numerical(format!(
+            "dynamic stiffness singular at DOF {} at {f_hz} Hz",
+            e.row
+        ))
+    })?;
+    let p = fe
+        .locate(x_m)
+        .ok_or_else(|| TwinError::invalid("x_m", x_m, "outside the track"))?;
     let (dofs, wts) = fe.weights(p);
     let mut rhs = vec![Complex64::new(0.0, 0.0); fe.n_dof];
     for k in 0..4 {
@@ -293,7 +368,12 @@ fn point_receptance(fe: &TrackFe, f_hz: f64, x_m: f64) -> Result<Complex64, Twin
 
 /// Static point-load deflection of the FE track of `track` at `x` in the middle of a uniform
 /// track, m (helper for validation).
-pub fn static_deflection_m(track: &TrackParams, at: SupportPoint, force_n: f64, element_length_m: f64) -> Result<f64, TwinError> {
+pub fn static_deflection_m(
+    track: &TrackParams,
+    at: SupportPoint,
+    force_n: f64,
+    element_length_m: f64,
+) -> Result<f64, TwinError> {
     let s = track.sleeper.spacing_m;
     let sleepers: Vec<f64> = (0..=RECEPTANCE_BAYS).map(|k| k as f64 * s).collect();
     let fe = TrackFe::build(track, &sleepers, element_length_m)?;
@@ -308,8 +388,11 @@ pub fn static_deflection_m(track: &TrackParams, at: SupportPoint, force_n: f64, 
 }
 
 fn point_receptance_static(fe: &TrackFe, x_m: f64) -> Result<f64, TwinError> {
-    let ldl = BandLdl::new(&fe.k).map_err(|e| TwinError::Numerical(format!("stiffness singular at DOF {}", e.row)))?;
-    let p = fe.locate(x_m).ok_or_else(|| TwinError::invalid("x_m", x_m, "outside the track"))?;
+    let ldl = BandLdl::new(&fe.k)
+        .map_err(|e| TwinError::Numerical(format!("stiffness singular at DOF {}", e.row)))?;
+    let p = fe
+        .locate(x_m)
+        .ok_or_else(|| TwinError::invalid("x_m", x_m, "outside the track"))?;
     let (dofs, wts) = fe.weights(p);
     let mut rhs = vec![0.0; fe.n_dof];
     for k in 0..4 {

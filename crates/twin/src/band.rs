@@ -44,7 +44,11 @@ pub struct SymBand<T> {
 impl<T: Scalar> SymBand<T> {
     /// A zero matrix of order `n` and half-bandwidth `bw`.
     pub fn zeros(n: usize, bw: usize) -> Self {
-        Self { n, bw, data: vec![T::zero(); n * (bw + 1)] }
+        Self {
+            n,
+            bw,
+            data: vec![T::zero(); n * (bw + 1)],
+        }
     }
 
     /// Order.
@@ -89,7 +93,11 @@ impl<T: Scalar> SymBand<T> {
 
     /// Maps a real band into this scalar type.
     pub fn map_from(real: &SymBand<f64>, f: impl Fn(f64) -> T) -> Self {
-        Self { n: real.n, bw: real.bw, data: real.data.iter().map(|&x| f(x)).collect() }
+        Self {
+            n: real.n,
+            bw: real.bw,
+            data: real.data.iter().map(|&x| f(x)).collect(),
+        }
     }
 
     /// `y = A x` (no allocation).
@@ -209,7 +217,9 @@ mod tests {
         let mut m: Vec<Vec<f64>> = a.to_vec();
         let mut x = b.to_vec();
         for c in 0..n {
-            let p = (c..n).max_by(|&i, &j| m[i][c].abs().total_cmp(&m[j][c].abs())).unwrap();
+            let p = (c..n)
+                .max_by(|&i, &j| m[i][c].abs().total_cmp(&m[j][c].abs()))
+                .unwrap();
             m.swap(c, p);
             x.swap(c, p);
             for r in c + 1..n {

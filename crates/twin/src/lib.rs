@@ -8,6 +8,9 @@
 //! wheels on one rail are simulated one at a time on the same linear track and superposed
 //! (wheel-wheel coupling through the rail is neglected). See `docs/validation.md`.
 
+// Matrix kernels index several arrays with one index; iterator chains would hide the algebra.
+#![allow(clippy::needless_range_loop)]
+
 pub mod analysis;
 pub mod band;
 pub mod element;
@@ -61,6 +64,10 @@ pub enum TwinError {
 impl TwinError {
     /// An [`TwinError::InvalidParameter`] for a numeric value.
     pub fn invalid(parameter: &str, value: f64, reason: &str) -> Self {
-        Self::InvalidParameter { parameter: parameter.to_string(), value: value.to_string(), reason: reason.to_string() }
+        Self::InvalidParameter {
+            parameter: parameter.to_string(),
+            value: value.to_string(),
+            reason: reason.to_string(),
+        }
     }
 }

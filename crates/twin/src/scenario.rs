@@ -117,7 +117,11 @@ fn yes() -> bool {
 
 impl Default for NoiseSpec {
     fn default() -> Self {
-        Self { accel_rms_mps2: 0.0, adc_bits: None, saturate: true }
+        Self {
+            accel_rms_mps2: 0.0,
+            adc_bits: None,
+            saturate: true,
+        }
     }
 }
 
@@ -215,7 +219,9 @@ impl FlatEntry {
         let shape = match self.shape.as_str() {
             "new" => FlatShape::New,
             "rounded" => FlatShape::Rounded,
-            "intermediate" => FlatShape::Intermediate { wear: self.wear.unwrap_or(0.5) },
+            "intermediate" => FlatShape::Intermediate {
+                wear: self.wear.unwrap_or(0.5),
+            },
             other => {
                 return Err(TwinError::InvalidParameter {
                     parameter: format!("{key}.shape"),
@@ -225,7 +231,11 @@ impl FlatEntry {
             }
         };
         if matches!(shape, FlatShape::Rounded) && self.depth_mm.is_none() {
-            return Err(TwinError::invalid(&format!("{key}.depth_mm"), f64::NAN, "a rounded flat needs a depth"));
+            return Err(TwinError::invalid(
+                &format!("{key}.depth_mm"),
+                f64::NAN,
+                "a rounded flat needs a depth",
+            ));
         }
         Ok(FlatSpec {
             shape,
@@ -253,9 +263,14 @@ impl Scenario {
     /// Reads a scenario file (unknown keys rejected; the message names line and key).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, TwinError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| TwinError::Io { path: path.to_path_buf(), source })?;
-        let mut s: Scenario =
-            toml::from_str(&text).map_err(|e| TwinError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|source| TwinError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut s: Scenario = toml::from_str(&text).map_err(|e| TwinError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         if s.site.is_relative() {
             s.site = path.parent().unwrap_or(Path::new(".")).join(&s.site);
         }
@@ -300,14 +315,24 @@ fn mix(a: u64, b: u64) -> u64 {
 
 /// Simulates a scenario on a site into one recording. `progress` is called with the fraction
 /// of wheels done (from the calling thread only).
-pub fn simulate(site: &Site, scenario: &Scenario, progress: &dyn Fn(f64)) -> Result<SimRecording, TwinError> {
+pub fn simulate(
+    site: &Site,
+    scenario: &Scenario,
+    progress: &dyn Fn(f64),
+) -> Result<SimRecording, TwinError> {
     check_header(scenario)?;
     let model = TwinModel::new(site, &scenario.options)?;
     let (jobs, mut truths) = plan(site, scenario)?;
     for j in &jobs {
-        model.check_run(&j.run).map_err(|e| prefix(e, &format!("trains[{}] axle {} {:?}", j.train, j.axle, j.run.side)))?;
+        model.check_run(&j.run).map_err(|e| {
+            prefix(
+                e,
+                &format!("trains[{}] axle {} {:?}", j.train, j.axle, j.run.side),
+            )
+        })?;
     }
-    let results: Vec<Mutex<Option<Result<WheelResult, TwinError>>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
+    let results: Vec<Mutex<Option<Result<WheelResult, TwinError>>>> =
+        jobs.iter().map(|_| Mutex::new(None)).collect();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let n_jobs = jobs.len();
@@ -347,7 +372,15 @@ pub fn simulate(site: &Site, scenario: &Scenario, progress: &dyn Fn(f64)) -> Res
             .into_inner()
             .map_err(|_| TwinError::Numerical("worker thread panicked".into()))?
             .ok_or_else(|| TwinError::Numerical(format!("wheel job {i} not run")))?;
-        let r = r.map_err(|e| prefix(e, &format!("trains[{}] axle {} {:?}", jobs[i].train, jobs[i].axle, jobs[i].run.side)))?;
+        let r = r.map_err(|e| {
+            prefix(
+                e,
+                &format!(
+                    "trains[{}] axle {} {:?}",
+                    jobs[i].train, jobs[i].axle, jobs[i].run.side
+                ),
+            )
+        })?;
         wheel_results.push(r);
     }
 
@@ -355,17 +388,28 @@ pub fn simulate(site: &Site, scenario: &Scenario, progress: &dyn Fn(f64)) -> Res
     let fs = site.fs_hz;
     let lead = (scenario.lead_in_s * fs).round() as i64;
     let tail = (scenario.tail_s * fs).round() as i64;
-    let min_first = wheel_results.iter().map(|r| r.first_sample).min().unwrap_or(0);
+    let min_first = wheel_results
+        .iter()
+        .map(|r| r.first_sample)
+        .min()
+        .unwrap_or(0);
     if min_first < 0 {
         let t_need = -(min_first as f64) / fs;
         return Err(TwinError::invalid(
             "trains[0].t_origin_s",
             scenario.trains.first().map(|t| t.t_origin_s).unwrap_or(0.0),
-            &format!("the first wheel's signal starts {t_need:.3} s before t0_ns: start the train later"),
+            &format!(
+                "the first wheel's signal starts {t_need:.3} s before t0_ns: start the train later"
+            ),
         ));
     }
     let k_first = (min_first - lead).max(0);
-    let k_last = wheel_results.iter().map(|r| r.first_sample + r.contact_force_n.len() as i64).max().unwrap_or(0) + tail;
+    let k_last = wheel_results
+        .iter()
+        .map(|r| r.first_sample + r.contact_force_n.len() as i64)
+        .max()
+        .unwrap_or(0)
+        + tail;
     let n_rec = (k_last - k_first).max(0) as usize;
     let mut channels: [Vec<f32>; N_CHANNELS] = Default::default();
     for c in channels.iter_mut() {
@@ -379,7 +423,11 @@ pub fn simulate(site: &Site, scenario: &Scenario, progress: &dyn Fn(f64)) -> Res
             }
         }
         let tr = &mut truths[j.train];
-        if let Some(w) = tr.wheels.iter_mut().find(|w| w.axle_index == j.axle && w.side == j.run.side) {
+        if let Some(w) = tr
+            .wheels
+            .iter_mut()
+            .find(|w| w.axle_index == j.axle && w.side == j.run.side)
+        {
             w.load_ratio = r.load_ratio;
             w.peak_contact_force_n = r.peak_contact_force_n;
             w.impacts = r.impacts.clone();
@@ -387,10 +435,16 @@ pub fn simulate(site: &Site, scenario: &Scenario, progress: &dyn Fn(f64)) -> Res
     }
     // Sensor: noise, quantisation, saturation.
     let nz = &scenario.noise;
-    let mut rng = ChaCha8Rng::seed_from_u64(mix(scenario.seed, 0x6e6f_6973_65));
-    let normal = Normal::new(0.0, nz.accel_rms_mps2.max(0.0)).map_err(|e| TwinError::Numerical(e.to_string()))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(scenario.seed, 0x006e_6f69_7365));
+    let normal = Normal::new(0.0, nz.accel_rms_mps2.max(0.0))
+        .map_err(|e| TwinError::Numerical(e.to_string()))?;
     for (ch, sig) in channels.iter_mut().enumerate() {
-        let range = site.sensors.iter().find(|s| s.channel == ch).map(|s| s.range_mps2).unwrap_or(f64::INFINITY);
+        let range = site
+            .sensors
+            .iter()
+            .find(|s| s.channel == ch)
+            .map(|s| s.range_mps2)
+            .unwrap_or(f64::INFINITY);
         let step = nz.adc_bits.map(|b| 2.0 * range / 2f64.powi(b as i32));
         for x in sig.iter_mut() {
             let mut y = *x as f64;
@@ -414,34 +468,53 @@ pub fn simulate(site: &Site, scenario: &Scenario, progress: &dyn Fn(f64)) -> Res
     })
 }
 
-
 /// Checks a scenario against its site without simulating: returns the number of wheel runs.
 pub fn check(site: &Site, scenario: &Scenario) -> Result<usize, TwinError> {
     check_header(scenario)?;
     let model = TwinModel::new(site, &scenario.options)?;
     let (jobs, _) = plan(site, scenario)?;
     for j in &jobs {
-        model.check_run(&j.run).map_err(|e| prefix(e, &format!("trains[{}] axle {} {:?}", j.train, j.axle, j.run.side)))?;
+        model.check_run(&j.run).map_err(|e| {
+            prefix(
+                e,
+                &format!("trains[{}] axle {} {:?}", j.train, j.axle, j.run.side),
+            )
+        })?;
     }
     Ok(jobs.len())
 }
 
 fn check_header(scenario: &Scenario) -> Result<(), TwinError> {
     if !scenario.hidden.effects.is_empty() {
-        return Err(TwinError::invalid("hidden.effects", scenario.hidden.effects.len() as f64, "no hidden effects are implemented yet"));
+        return Err(TwinError::invalid(
+            "hidden.effects",
+            scenario.hidden.effects.len() as f64,
+            "no hidden effects are implemented yet",
+        ));
     }
-    for (k, x) in [("lead_in_s", scenario.lead_in_s), ("tail_s", scenario.tail_s)] {
+    for (k, x) in [
+        ("lead_in_s", scenario.lead_in_s),
+        ("tail_s", scenario.tail_s),
+    ] {
         if !(x.is_finite() && (0.0..=60.0).contains(&x)) {
             return Err(TwinError::invalid(k, x, "allowed 0 to 60 s"));
         }
     }
     let nz = &scenario.noise;
     if !(nz.accel_rms_mps2.is_finite() && nz.accel_rms_mps2 >= 0.0) {
-        return Err(TwinError::invalid("noise.accel_rms_mps2", nz.accel_rms_mps2, "must be 0 or more"));
+        return Err(TwinError::invalid(
+            "noise.accel_rms_mps2",
+            nz.accel_rms_mps2,
+            "must be 0 or more",
+        ));
     }
     if let Some(b) = nz.adc_bits {
         if !(4..=32).contains(&b) {
-            return Err(TwinError::invalid("noise.adc_bits", b as f64, "allowed 4 to 32"));
+            return Err(TwinError::invalid(
+                "noise.adc_bits",
+                b as f64,
+                "allowed 4 to 32",
+            ));
         }
     }
     Ok(())
@@ -455,28 +528,56 @@ fn plan(site: &Site, scenario: &Scenario) -> Result<(Vec<Job>, Vec<PassageTruth>
         let v = match (t.speed_mps, t.speed_kmh) {
             (Some(v), None) => v,
             (None, Some(k)) => k / 3.6,
-            _ => return Err(TwinError::invalid(&format!("{key}.speed_kmh"), f64::NAN, "give exactly one of speed_kmh, speed_mps")),
+            _ => {
+                return Err(TwinError::invalid(
+                    &format!("{key}.speed_kmh"),
+                    f64::NAN,
+                    "give exactly one of speed_kmh, speed_mps",
+                ))
+            }
         };
         if !(v.is_finite() && v > 0.0) {
-            return Err(TwinError::invalid(&format!("{key}.speed"), v, "must be above 0"));
+            return Err(TwinError::invalid(
+                &format!("{key}.speed"),
+                v,
+                "must be above 0",
+            ));
         }
         if !t.t_origin_s.is_finite() {
-            return Err(TwinError::invalid(&format!("{key}.t_origin_s"), t.t_origin_s, "must be finite"));
+            return Err(TwinError::invalid(
+                &format!("{key}.t_origin_s"),
+                t.t_origin_s,
+                "must be finite",
+            ));
         }
         if !(t.load_scale.is_finite() && t.load_scale > 0.0) {
-            return Err(TwinError::invalid(&format!("{key}.load_scale"), t.load_scale, "must be above 0"));
+            return Err(TwinError::invalid(
+                &format!("{key}.load_scale"),
+                t.load_scale,
+                "must be above 0",
+            ));
         }
         if t.cars.is_empty() {
-            return Err(TwinError::invalid(&format!("{key}.cars"), 0.0, "at least one car"));
+            return Err(TwinError::invalid(
+                &format!("{key}.cars"),
+                0.0,
+                "at least one car",
+            ));
         }
         let mut cars = Vec::new();
         for (ci, name) in t.cars.iter().enumerate() {
-            let c = scenario.vehicles.get(name).ok_or_else(|| TwinError::InvalidParameter {
-                parameter: format!("{key}.cars[{ci}]"),
-                value: name.clone(),
-                reason: "no such entry in [vehicles]".into(),
-            })?;
-            if !(c.length_m > c.bogie_centres_m + c.bogie_wheelbase_m && c.bogie_centres_m > c.bogie_wheelbase_m && c.bogie_wheelbase_m > 0.5) {
+            let c = scenario
+                .vehicles
+                .get(name)
+                .ok_or_else(|| TwinError::InvalidParameter {
+                    parameter: format!("{key}.cars[{ci}]"),
+                    value: name.clone(),
+                    reason: "no such entry in [vehicles]".into(),
+                })?;
+            if !(c.length_m > c.bogie_centres_m + c.bogie_wheelbase_m
+                && c.bogie_centres_m > c.bogie_wheelbase_m
+                && c.bogie_wheelbase_m > 0.5)
+            {
                 return Err(TwinError::invalid(
                     &format!("vehicles.{name}.length_m"),
                     c.length_m,
@@ -492,20 +593,31 @@ fn plan(site: &Site, scenario: &Scenario) -> Result<(Vec<Job>, Vec<PassageTruth>
             let car = cars[ai / 4];
             for side in [Side::Left, Side::Right] {
                 let mut load = car.wheel_load_n.unwrap_or(site.vehicle.static_load_n);
-                if let Some(l) = t.loads.iter().find(|l| l.axle as usize == ai && l.side == side) {
+                if let Some(l) = t
+                    .loads
+                    .iter()
+                    .find(|l| l.axle as usize == ai && l.side == side)
+                {
                     load = l.static_load_n;
                 }
                 load *= t.load_scale;
                 let mut flat = None;
                 for (fi, f) in t.flats.iter().enumerate() {
                     if f.axle >= n_axles {
-                        return Err(TwinError::invalid(&format!("{key}.flats[{fi}].axle"), f.axle as f64, &format!("train has {n_axles} axles")));
+                        return Err(TwinError::invalid(
+                            &format!("{key}.flats[{fi}].axle"),
+                            f.axle as f64,
+                            &format!("train has {n_axles} axles"),
+                        ));
                     }
                     if f.axle as usize == ai && f.side == side {
                         flat = Some(f.to_spec(&format!("{key}.flats[{fi}]"))?);
                     }
                 }
-                let wheel_seed = mix(scenario.seed, ((ti as u64) << 32) | ((ai as u64) << 1) | side.index() as u64);
+                let wheel_seed = mix(
+                    scenario.seed,
+                    ((ti as u64) << 32) | ((ai as u64) << 1) | side.index() as u64,
+                );
                 let roughness = scenario.roughness.as_ref().map(|r| RoughnessSpec {
                     offset_db: r.offset_db,
                     min_wavelength_m: r.min_wavelength_m,
@@ -519,7 +631,9 @@ fn plan(site: &Site, scenario: &Scenario) -> Result<(Vec<Job>, Vec<PassageTruth>
                     direction: t.direction,
                     speed_mps: v,
                     static_load_n: load,
-                    unsprung_mass_kg: car.unsprung_mass_kg.unwrap_or(site.vehicle.unsprung_mass_kg),
+                    unsprung_mass_kg: car
+                        .unsprung_mass_kg
+                        .unwrap_or(site.vehicle.unsprung_mass_kg),
                     wheel_radius_m: site.vehicle.wheel_radius_m,
                     hertz_constant_n_per_m1p5: site.vehicle.hertz_constant_n_per_m1p5,
                     flat,
@@ -536,7 +650,11 @@ fn plan(site: &Site, scenario: &Scenario) -> Result<(Vec<Job>, Vec<PassageTruth>
                     peak_contact_force_n: f64::NAN,
                     impacts: Vec::new(),
                 });
-                jobs.push(Job { train: ti, axle: ai as u32, run });
+                jobs.push(Job {
+                    train: ti,
+                    axle: ai as u32,
+                    run,
+                });
             }
         }
         truths.push(PassageTruth {
@@ -554,7 +672,12 @@ fn plan(site: &Site, scenario: &Scenario) -> Result<(Vec<Job>, Vec<PassageTruth>
             crate::wheel::Roughness::new(rs).map_err(|e| prefix(e, "roughness"))?;
         }
         if let Some(f) = &j.run.flat {
-            crate::wheel::FlatProfile::new(f, j.run.wheel_radius_m).map_err(|e| prefix(e, &format!("trains[{}] axle {} {:?}", j.train, j.axle, j.run.side)))?;
+            crate::wheel::FlatProfile::new(f, j.run.wheel_radius_m).map_err(|e| {
+                prefix(
+                    e,
+                    &format!("trains[{}] axle {} {:?}", j.train, j.axle, j.run.side),
+                )
+            })?;
         }
     }
 
@@ -563,9 +686,15 @@ fn plan(site: &Site, scenario: &Scenario) -> Result<(Vec<Job>, Vec<PassageTruth>
 
 fn prefix(e: TwinError, at: &str) -> TwinError {
     match e {
-        TwinError::InvalidParameter { parameter, value, reason } => {
-            TwinError::InvalidParameter { parameter: format!("{at}: {parameter}"), value, reason }
-        }
+        TwinError::InvalidParameter {
+            parameter,
+            value,
+            reason,
+        } => TwinError::InvalidParameter {
+            parameter: format!("{at}: {parameter}"),
+            value,
+            reason,
+        },
         other => other,
     }
 }

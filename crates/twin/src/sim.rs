@@ -65,7 +65,9 @@ impl Default for TwinOptions {
             element_length_m: 0.04,
             bays_before_after: 4,
             margin_bays: 6,
-            moving_load: MovingLoad::PatchCorrected { half_length_m: 0.006 },
+            moving_load: MovingLoad::PatchCorrected {
+                half_length_m: 0.006,
+            },
             anti_alias: true,
             threads: 2,
         }
@@ -116,7 +118,12 @@ impl TrackLayout {
             sensors: site
                 .sensors
                 .iter()
-                .map(|s| SensorSpec { channel: s.channel, side: s.rail, position_m: s.position_m, range_mps2: s.range_mps2 })
+                .map(|s| SensorSpec {
+                    channel: s.channel,
+                    side: s.rail,
+                    position_m: s.position_m,
+                    range_mps2: s.range_mps2,
+                })
                 .collect(),
             fs_hz: site.fs_hz,
             wheel_radius_m: site.vehicle.wheel_radius_m,
@@ -272,20 +279,42 @@ impl TwinModel {
     pub fn from_layout(layout: &TrackLayout, opts: &TwinOptions) -> Result<Self, TwinError> {
         crate::track::check_track(&layout.track)?;
         if !(layout.fs_hz.is_finite() && layout.fs_hz >= 1000.0 && layout.fs_hz <= 200_000.0) {
-            return Err(TwinError::invalid("site.sample_rate_hz", layout.fs_hz, "allowed 1000 to 200000 Hz"));
+            return Err(TwinError::invalid(
+                "site.sample_rate_hz",
+                layout.fs_hz,
+                "allowed 1000 to 200000 Hz",
+            ));
         }
         if !(opts.dt_s.is_finite() && opts.dt_s > 1e-7 && opts.dt_s <= 1.0 / layout.fs_hz) {
-            return Err(TwinError::invalid("dt_s", opts.dt_s, "allowed 1e-7 s to one sample period"));
+            return Err(TwinError::invalid(
+                "dt_s",
+                opts.dt_s,
+                "allowed 1e-7 s to one sample period",
+            ));
         }
         if opts.bays_before_after == 0 || opts.bays_before_after > 50 {
-            return Err(TwinError::invalid("bays_before_after", opts.bays_before_after as f64, "allowed 1 to 50"));
+            return Err(TwinError::invalid(
+                "bays_before_after",
+                opts.bays_before_after as f64,
+                "allowed 1 to 50",
+            ));
         }
         if opts.margin_bays > 200 {
-            return Err(TwinError::invalid("margin_bays", opts.margin_bays as f64, "allowed 0 to 200"));
+            return Err(TwinError::invalid(
+                "margin_bays",
+                opts.margin_bays as f64,
+                "allowed 0 to 200",
+            ));
         }
-        if let MovingLoad::Patch { half_length_m } | MovingLoad::PatchCorrected { half_length_m } = opts.moving_load {
+        if let MovingLoad::Patch { half_length_m } | MovingLoad::PatchCorrected { half_length_m } =
+            opts.moving_load
+        {
             if !(half_length_m > 0.0 && half_length_m <= 0.05) {
-                return Err(TwinError::invalid("moving_load.half_length_m", half_length_m, "allowed above 0 to 0.05 m"));
+                return Err(TwinError::invalid(
+                    "moving_load.half_length_m",
+                    half_length_m,
+                    "allowed above 0 to 0.05 m",
+                ));
             }
         }
         let wp = layout.track.pad.width_m;
@@ -319,14 +348,20 @@ impl TwinModel {
         let run_s_m = (-run_half, zone_m + run_half);
         let mut sensors = Vec::new();
         for s in &layout.sensors {
-            if !(s.position_m.is_finite() && s.position_m >= run_s_m.0 && s.position_m <= run_s_m.1) {
+            if !(s.position_m.is_finite() && s.position_m >= run_s_m.0 && s.position_m <= run_s_m.1)
+            {
                 return Err(TwinError::invalid(
                     &format!("sensors[channel {}].position_m", s.channel),
                     s.position_m,
-                    &format!("sensor outside the model: allowed {} to {} m", run_s_m.0, run_s_m.1),
+                    &format!(
+                        "sensor outside the model: allowed {} to {} m",
+                        run_s_m.0, run_s_m.1
+                    ),
                 ));
             }
-            let p = fe.locate(s.position_m).ok_or_else(|| TwinError::invalid("sensor.position_m", s.position_m, "outside the rail"))?;
+            let p = fe.locate(s.position_m).ok_or_else(|| {
+                TwinError::invalid("sensor.position_m", s.position_m, "outside the rail")
+            })?;
             let (d, w) = fe.weights(p);
             sensors.push((*s, d, w));
         }
@@ -338,8 +373,11 @@ impl TwinModel {
         let mut keff = fe.k.clone();
         keff.axpy(a0, &fe.m);
         keff.axpy(a1, &fe.c);
-        let keff = BandLdl::new(&keff).map_err(|e| TwinError::Numerical(format!("effective matrix singular at DOF {}", e.row)))?;
-        let kstat = BandLdl::new(&fe.k).map_err(|e| TwinError::Numerical(format!("stiffness singular at DOF {}", e.row)))?;
+        let keff = BandLdl::new(&keff).map_err(|e| {
+            TwinError::Numerical(format!("effective matrix singular at DOF {}", e.row))
+        })?;
+        let kstat = BandLdl::new(&fe.k)
+            .map_err(|e| TwinError::Numerical(format!("stiffness singular at DOF {}", e.row)))?;
         // Inverse columns for the DOFs under the wheel's run (plus a patch margin): each step then
         // needs one band solve (predictor and contact load together) instead of two.
         let (xa, xb) = (run_s_m.0 - 0.1, run_s_m.1 + 0.1);
@@ -359,8 +397,16 @@ impl TwinModel {
             col[d] = 1.0;
             keff.solve_in_place(col);
             let peak = col.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-            let lo = col.iter().position(|x| x.abs() > 1e-13 * peak).unwrap_or(d).min(d);
-            let hi = col.iter().rposition(|x| x.abs() > 1e-13 * peak).unwrap_or(d).max(d);
+            let lo = col
+                .iter()
+                .position(|x| x.abs() > 1e-13 * peak)
+                .unwrap_or(d)
+                .min(d);
+            let hi = col
+                .iter()
+                .rposition(|x| x.abs() > 1e-13 * peak)
+                .unwrap_or(d)
+                .max(d);
             kinv_support.push((lo, hi));
         }
         let mut c_rows = Vec::new();
@@ -375,8 +421,29 @@ impl TwinModel {
                 c_rows.push((i, row));
             }
         }
-        let aa_taps = if opts.anti_alias && steps_per_sample > 1 { design_lowpass(steps_per_sample) } else { vec![1.0] };
-        Ok(Self { layout: layout.clone(), opts: *opts, fe, steps_per_sample, dt_s, keff, kstat, sensors, aa_taps, kinv, kinv_lo, kinv_hi, kinv_support, c_rows, zone_m, run_s_m })
+        let aa_taps = if opts.anti_alias && steps_per_sample > 1 {
+            design_lowpass(steps_per_sample)
+        } else {
+            vec![1.0]
+        };
+        Ok(Self {
+            layout: layout.clone(),
+            opts: *opts,
+            fe,
+            steps_per_sample,
+            dt_s,
+            keff,
+            kstat,
+            sensors,
+            aa_taps,
+            kinv,
+            kinv_lo,
+            kinv_hi,
+            kinv_support,
+            c_rows,
+            zone_m,
+            run_s_m,
+        })
     }
 
     /// The layout.
@@ -428,7 +495,9 @@ impl TwinModel {
 
     /// Static rail deflection under a point load, m, at the load (static solve of the FE track).
     pub fn static_deflection_m(&self, x_m: f64, force_n: f64) -> Result<f64, TwinError> {
-        let lv = self.load_vec(x_m).ok_or_else(|| TwinError::invalid("x_m", x_m, "outside the rail"))?;
+        let lv = self
+            .load_vec(x_m)
+            .ok_or_else(|| TwinError::invalid("x_m", x_m, "outside the rail"))?;
         let mut y = vec![0.0; self.fe.n_dof];
         for k in 0..lv.n {
             y[lv.dofs[k]] = lv.w[k];
@@ -438,7 +507,12 @@ impl TwinModel {
     }
 
     fn load_vec(&self, x_m: f64) -> Option<LoadVec> {
-        let mut lv = LoadVec { n: 0, dofs: [0; 8], w: [0.0; 8], flex: 0.0 };
+        let mut lv = LoadVec {
+            n: 0,
+            dofs: [0; 8],
+            w: [0.0; 8],
+            flex: 0.0,
+        };
         match self.opts.moving_load {
             MovingLoad::Point | MovingLoad::PointCorrected => {
                 let p = self.fe.locate(x_m)?;
@@ -467,7 +541,8 @@ impl TwinModel {
                     // (the patch is short against an element, so G(x_i, x_j) ~ g(x_i)).
                     let mut flex = 0.0;
                     for p in &pts {
-                        let share = pts.iter().filter(|q| q.elem == p.elem).count() as f64 / NP as f64;
+                        let share =
+                            pts.iter().filter(|q| q.elem == p.elem).count() as f64 / NP as f64;
                         flex += self.fe.local_flexibility(*p) * share / NP as f64;
                     }
                     lv.flex = flex;
@@ -480,7 +555,9 @@ impl TwinModel {
     /// Inverse column `d` and the first index of its support: (slice over the support, start).
     fn kinv_col(&self, d: usize) -> Result<(&[f64], usize), TwinError> {
         if d < self.kinv_lo || d > self.kinv_hi {
-            return Err(TwinError::Numerical(format!("contact DOF {d} outside the wheel's run")));
+            return Err(TwinError::Numerical(format!(
+                "contact DOF {d} outside the wheel's run"
+            )));
         }
         let n = self.fe.n_dof;
         let c = d - self.kinv_lo;
@@ -491,25 +568,59 @@ impl TwinModel {
     /// Checks a run's parameters, naming the first bad one.
     pub fn check_run(&self, r: &WheelRun) -> Result<(), TwinError> {
         if !(r.speed_mps.is_finite() && r.speed_mps >= 0.5 && r.speed_mps <= 100.0) {
-            return Err(TwinError::invalid("speed_mps", r.speed_mps, "allowed 0.5 to 100 m/s (a stopped wheel is not simulated)"));
+            return Err(TwinError::invalid(
+                "speed_mps",
+                r.speed_mps,
+                "allowed 0.5 to 100 m/s (a stopped wheel is not simulated)",
+            ));
         }
         if r.direction != 1 && r.direction != -1 {
-            return Err(TwinError::invalid("direction", r.direction as f64, "+1 or -1"));
+            return Err(TwinError::invalid(
+                "direction",
+                r.direction as f64,
+                "+1 or -1",
+            ));
         }
         if !(r.static_load_n.is_finite() && r.static_load_n >= 100.0 && r.static_load_n <= 1e6) {
-            return Err(TwinError::invalid("static_load_n", r.static_load_n, "allowed 100 N to 1 MN"));
+            return Err(TwinError::invalid(
+                "static_load_n",
+                r.static_load_n,
+                "allowed 100 N to 1 MN",
+            ));
         }
-        if !(r.unsprung_mass_kg.is_finite() && r.unsprung_mass_kg >= 10.0 && r.unsprung_mass_kg <= 1e4) {
-            return Err(TwinError::invalid("unsprung_mass_kg", r.unsprung_mass_kg, "allowed 10 to 10000 kg"));
+        if !(r.unsprung_mass_kg.is_finite()
+            && r.unsprung_mass_kg >= 10.0
+            && r.unsprung_mass_kg <= 1e4)
+        {
+            return Err(TwinError::invalid(
+                "unsprung_mass_kg",
+                r.unsprung_mass_kg,
+                "allowed 10 to 10000 kg",
+            ));
         }
         if !(r.wheel_radius_m.is_finite() && r.wheel_radius_m >= 0.1 && r.wheel_radius_m <= 1.0) {
-            return Err(TwinError::invalid("wheel_radius_m", r.wheel_radius_m, "allowed 0.1 to 1 m"));
+            return Err(TwinError::invalid(
+                "wheel_radius_m",
+                r.wheel_radius_m,
+                "allowed 0.1 to 1 m",
+            ));
         }
-        if !(r.hertz_constant_n_per_m1p5.is_finite() && r.hertz_constant_n_per_m1p5 >= 1e9 && r.hertz_constant_n_per_m1p5 <= 1e13) {
-            return Err(TwinError::invalid("hertz_constant_n_per_m1p5", r.hertz_constant_n_per_m1p5, "allowed 1e9 to 1e13"));
+        if !(r.hertz_constant_n_per_m1p5.is_finite()
+            && r.hertz_constant_n_per_m1p5 >= 1e9
+            && r.hertz_constant_n_per_m1p5 <= 1e13)
+        {
+            return Err(TwinError::invalid(
+                "hertz_constant_n_per_m1p5",
+                r.hertz_constant_n_per_m1p5,
+                "allowed 1e9 to 1e13",
+            ));
         }
         if self.sensors.iter().all(|s| s.0.side != r.side) {
-            return Err(TwinError::invalid("side", r.side.index() as f64, "no sensor on this rail"));
+            return Err(TwinError::invalid(
+                "side",
+                r.side.index() as f64,
+                "no sensor on this rail",
+            ));
         }
         Ok(())
     }
@@ -532,13 +643,21 @@ impl TwinModel {
         let zone = self.zone_m;
         // Times relative to the grid origin, s.
         let t_origin = (run.t_at_origin_ns - run.grid_t0_ns) as f64 * 1e-9;
-        let t_entry = if run.direction > 0 { t_origin } else { t_origin - zone / v };
+        let t_entry = if run.direction > 0 {
+            t_origin
+        } else {
+            t_origin - zone / v
+        };
         let x_of_s = |s: f64| if run.direction > 0 { s } else { zone - s };
         let (s_a, s_b) = self.run_s_m;
         let k0 = ((t_entry + s_a / v) / period).ceil() as i64;
         let k1 = ((t_entry + s_b / v) / period).floor() as i64;
         if k1 <= k0 + 1 {
-            return Err(TwinError::invalid("speed_mps", v, "run shorter than two samples"));
+            return Err(TwinError::invalid(
+                "speed_mps",
+                v,
+                "run shorter than two samples",
+            ));
         }
         let n_out = (k1 - k0 + 1) as usize;
         let r_steps = self.steps_per_sample;
@@ -569,7 +688,9 @@ impl TwinModel {
 
         // Static equilibrium at the start.
         let x0 = x_of_s(s_at(0));
-        let lv0 = self.load_vec(x0).ok_or_else(|| TwinError::Numerical(format!("start position {x0} m off the rail")))?;
+        let lv0 = self
+            .load_vec(x0)
+            .ok_or_else(|| TwinError::Numerical(format!("start position {x0} m off the rail")))?;
         for k in 0..lv0.n {
             y[lv0.dofs[k]] = lv0.w[k];
         }
@@ -583,7 +704,11 @@ impl TwinModel {
         let mut aw = 0.0;
         let mut delta_prev = delta_s;
 
-        let my_sensors: Vec<&(SensorSpec, [usize; 4], [f64; 4])> = self.sensors.iter().filter(|s| s.0.side == run.side).collect();
+        let my_sensors: Vec<&(SensorSpec, [usize; 4], [f64; 4])> = self
+            .sensors
+            .iter()
+            .filter(|s| s.0.side == run.side)
+            .collect();
         let mut fine_acc: Vec<Vec<f64>> = vec![vec![0.0; n_steps + 1]; my_sensors.len()];
         let mut fine_f = vec![0.0; n_steps + 1];
         fine_f[0] = w_load;
@@ -604,7 +729,9 @@ impl TwinModel {
                 }
                 rhs[*i] += acc;
             }
-            let lv = self.load_vec(x).ok_or_else(|| TwinError::Numerical(format!("wheel at {x} m left the rail model")))?;
+            let lv = self.load_vec(x).ok_or_else(|| {
+                TwinError::Numerical(format!("wheel at {x} m left the rail model"))
+            })?;
             // Contact-point predictor displacement and compliance from the inverse columns.
             let mut w_pred = 0.0;
             let mut g = lv.flex;
@@ -651,7 +778,10 @@ impl TwinModel {
                 fine_acc[si][j] = (0..4).map(|k| s.2[k] * acc[s.1[k]]).sum();
             }
             if !f.is_finite() || !zw.is_finite() {
-                return Err(TwinError::Numerical(format!("non-finite state at t = {:.6} s", t_start + j as f64 * dt)));
+                return Err(TwinError::Numerical(format!(
+                    "non-finite state at t = {:.6} s",
+                    t_start + j as f64 * dt
+                )));
             }
         }
 
@@ -708,9 +838,15 @@ impl TwinModel {
                 if ja >= jb {
                     continue;
                 }
-                let (jm, fm) = (ja..=jb).map(|j| (j, fine_f[j])).fold((ja, f64::MIN), |a, b| if b.1 > a.1 { b } else { a });
+                let (jm, fm) = (ja..=jb)
+                    .map(|j| (j, fine_f[j]))
+                    .fold((ja, f64::MIN), |a, b| if b.1 > a.1 { b } else { a });
                 let pos = x_of_s(s_at(jm));
-                impacts.push(ImpactTruth { t_ns: t_abs_ns(jm), position_m: pos, peak_contact_force_n: fm });
+                impacts.push(ImpactTruth {
+                    t_ns: t_abs_ns(jm),
+                    position_m: pos,
+                    peak_contact_force_n: fm,
+                });
                 if (0.0..=zone).contains(&pos) {
                     zone_impact_max = Some(zone_impact_max.map_or(fm, |z: f64| z.max(fm)));
                 }
@@ -728,7 +864,11 @@ impl TwinModel {
             peak_contact_force_n: peak,
             load_ratio: peak / w_load,
             static_load_n: w_load,
-            mean_contact_force_n: if zone_n > 0 { zone_sum / zone_n as f64 } else { f64::NAN },
+            mean_contact_force_n: if zone_n > 0 {
+                zone_sum / zone_n as f64
+            } else {
+                f64::NAN
+            },
             loss_of_contact: lost,
             speed_mps: v,
             direction: run.direction,
@@ -746,7 +886,11 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// right converges monotonically; a start on the left is moved to d0).
 fn hertz_newton(d0: f64, k: f64, start: f64) -> f64 {
     let g = |d: f64| d + k * d.powf(1.5) - d0;
-    let mut d = if start > 0.0 && g(start) >= 0.0 { start } else { d0 };
+    let mut d = if start > 0.0 && g(start) >= 0.0 {
+        start
+    } else {
+        d0
+    };
     for _ in 0..60 {
         let gd = g(d);
         let dg = 1.0 + 1.5 * k * d.sqrt();
@@ -771,7 +915,11 @@ fn design_lowpass(r: usize) -> Vec<f64> {
     let mut h: Vec<f64> = (0..n)
         .map(|i| {
             let m = i as f64 - half as f64;
-            let sinc = if m == 0.0 { 2.0 * fc } else { (2.0 * std::f64::consts::PI * fc * m).sin() / (std::f64::consts::PI * m) };
+            let sinc = if m == 0.0 {
+                2.0 * fc
+            } else {
+                (2.0 * std::f64::consts::PI * fc * m).sin() / (std::f64::consts::PI * m)
+            };
             let w = 0.42 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / (n - 1) as f64).cos()
                 + 0.08 * (4.0 * std::f64::consts::PI * i as f64 / (n - 1) as f64).cos();
             sinc * w

@@ -25,7 +25,9 @@ impl PadLaw {
     /// The law named in a track file.
     pub fn from_params(d: &PadDamping) -> Self {
         match d {
-            PadDamping::Viscous { damping_ns_per_m } => Self::Viscous { damping_ns_per_m: *damping_ns_per_m },
+            PadDamping::Viscous { damping_ns_per_m } => Self::Viscous {
+                damping_ns_per_m: *damping_ns_per_m,
+            },
         }
     }
 
@@ -88,7 +90,11 @@ pub fn check_track(t: &TrackParams) -> Result<(), TwinError> {
         if v.is_finite() && v > 0.0 {
             Ok(())
         } else {
-            Err(TwinError::invalid(name, v, "must be a positive finite number"))
+            Err(TwinError::invalid(
+                name,
+                v,
+                "must be a positive finite number",
+            ))
         }
     };
     let nonneg = |name: &str, v: f64| -> Result<(), TwinError> {
@@ -107,7 +113,9 @@ pub fn check_track(t: &TrackParams) -> Result<(), TwinError> {
     pos("pad.stiffness_n_per_m", t.pad.stiffness_n_per_m)?;
     pos("pad.width_m", t.pad.width_m)?;
     match &t.pad.damping {
-        PadDamping::Viscous { damping_ns_per_m } => nonneg("pad.damping.damping_ns_per_m", *damping_ns_per_m)?,
+        PadDamping::Viscous { damping_ns_per_m } => {
+            nonneg("pad.damping.damping_ns_per_m", *damping_ns_per_m)?
+        }
     }
     pos("sleeper.mass_kg", t.sleeper.mass_kg)?;
     pos("sleeper.spacing_m", t.sleeper.spacing_m)?;
@@ -137,14 +145,23 @@ pub fn beam_of(t: &TrackParams) -> Beam {
 impl TrackFe {
     /// Builds and assembles the track over the given sleeper positions (increasing, m). The rail
     /// runs from the first pad's outer edge to the last pad's outer edge, with free ends.
-    pub fn build(t: &TrackParams, sleepers_x_m: &[f64], element_length_m: f64) -> Result<Self, TwinError> {
+    pub fn build(
+        t: &TrackParams,
+        sleepers_x_m: &[f64],
+        element_length_m: f64,
+    ) -> Result<Self, TwinError> {
         check_track(t)?;
         if !(element_length_m.is_finite() && element_length_m > 1e-3 && element_length_m <= 0.2) {
-            return Err(TwinError::invalid("element_length_m", element_length_m, "allowed 0.001 to 0.2 m"));
+            return Err(TwinError::invalid(
+                "element_length_m",
+                element_length_m,
+                "allowed 0.001 to 0.2 m",
+            ));
         }
         let wp = t.pad.width_m;
         for (i, w) in sleepers_x_m.windows(2).enumerate() {
-            if !(w[1] - w[0] > wp) {
+            let gap = w[1] - w[0];
+            if gap.is_nan() || gap <= wp {
                 return Err(TwinError::invalid(
                     &format!("bay {i} spacing (sleepers at {} and {} m)", w[0], w[1]),
                     w[1] - w[0],
@@ -153,7 +170,11 @@ impl TrackFe {
             }
         }
         if sleepers_x_m.len() < 2 {
-            return Err(TwinError::invalid("sleepers", sleepers_x_m.len() as f64, "at least 2 sleepers"));
+            return Err(TwinError::invalid(
+                "sleepers",
+                sleepers_x_m.len() as f64,
+                "at least 2 sleepers",
+            ));
         }
         let beam = beam_of(t);
         let n_half = ((wp / 2.0) / element_length_m).ceil().max(1.0) as usize;
@@ -199,7 +220,12 @@ impl TrackFe {
         let n_dof = next;
         let elems: Vec<Elem> = (0..nodes_x.len() - 1)
             .map(|e| Elem {
-                dofs: [node_dof[e], node_dof[e] + 1, node_dof[e + 1], node_dof[e + 1] + 1],
+                dofs: [
+                    node_dof[e],
+                    node_dof[e] + 1,
+                    node_dof[e + 1],
+                    node_dof[e + 1] + 1,
+                ],
                 x0_m: nodes_x[e],
                 l_m: nodes_x[e + 1] - nodes_x[e],
                 pad_sleeper: elem_pad[e],
@@ -261,7 +287,17 @@ impl TrackFe {
             k.add(sd, sd, t.ballast.stiffness_n_per_m);
             c.add(sd, sd, t.ballast.damping_ns_per_m);
         }
-        Ok(Self { beam, nodes_x_m: nodes_x, elems, sleepers_x_m: sleepers_x_m.to_vec(), sleeper_dofs, n_dof, k, m, c })
+        Ok(Self {
+            beam,
+            nodes_x_m: nodes_x,
+            elems,
+            sleepers_x_m: sleepers_x_m.to_vec(),
+            sleeper_dofs,
+            n_dof,
+            k,
+            m,
+            c,
+        })
     }
 
     /// Locates `x_m` on the rail, or `None` outside it.
@@ -274,7 +310,10 @@ impl TrackFe {
         let i = self.nodes_x_m.partition_point(|&nx| nx <= x_m);
         let e = i.saturating_sub(1).min(self.elems.len() - 1);
         let el = &self.elems[e];
-        Some(RailPoint { elem: e, xi: ((x_m - el.x0_m) / el.l_m).clamp(0.0, 1.0) })
+        Some(RailPoint {
+            elem: e,
+            xi: ((x_m - el.x0_m) / el.l_m).clamp(0.0, 1.0),
+        })
     }
 
     /// Shape-function weights of rail displacement at a point: (DOFs, weights).

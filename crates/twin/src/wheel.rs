@@ -31,16 +31,26 @@ impl FlatProfile {
             return Err(TwinError::invalid(
                 "flat.length_m",
                 spec.length_m,
-                &format!("must be above 0 and below a quarter of the wheel circumference {circ:.3} m"),
+                &format!(
+                    "must be above 0 and below a quarter of the wheel circumference {circ:.3} m"
+                ),
             ));
         }
         if !spec.angle_rad.is_finite() {
-            return Err(TwinError::invalid("flat.angle_rad", spec.angle_rad, "must be finite"));
+            return Err(TwinError::invalid(
+                "flat.angle_rad",
+                spec.angle_rad,
+                "must be finite",
+            ));
         }
         let chord = FlatSpec::chord_depth_m(spec.length_m, radius_m);
         let depth = spec.depth_or_chord_m(radius_m);
         if !(depth.is_finite() && depth >= 0.0 && depth < 0.05 * radius_m) {
-            return Err(TwinError::invalid("flat.depth_m", depth, "must be 0 or more and below 5 % of the radius"));
+            return Err(TwinError::invalid(
+                "flat.depth_m",
+                depth,
+                "must be 0 or more and below 5 % of the radius",
+            ));
         }
         let wear = match spec.shape {
             FlatShape::New => 0.0,
@@ -57,13 +67,18 @@ impl FlatProfile {
         // chord shape to the requested depth so that the blend keeps it.
         let is_new = matches!(spec.shape, FlatShape::New);
         let depth = if is_new { chord } else { depth };
-        let new_scale = if is_new || chord <= 0.0 { 1.0 } else { depth / chord };
+        let new_scale = if is_new || chord <= 0.0 {
+            1.0
+        } else {
+            depth / chord
+        };
         // Radius of the worn profile at wheel angle phi in [-alpha, alpha].
         let r_of = |phi: f64| -> f64 {
             let r_new = radius_m * alpha.cos() / phi.cos();
             let new_deficit = (radius_m - r_new) * new_scale;
             let s = radius_m * phi;
-            let round_deficit = 0.5 * depth * (1.0 + (2.0 * std::f64::consts::PI * s / spec.length_m).cos());
+            let round_deficit =
+                0.5 * depth * (1.0 + (2.0 * std::f64::consts::PI * s / spec.length_m).cos());
             radius_m - ((1.0 - wear) * new_deficit + wear * round_deficit)
         };
         let n_tab = 801usize;
@@ -85,7 +100,12 @@ impl FlatProfile {
             }
             drop_m.push((radius_m - h).max(0.0));
         }
-        Ok(Self { half_angle_rad: alpha, step_rad: step, drop_m, depth_m: depth })
+        Ok(Self {
+            half_angle_rad: alpha,
+            step_rad: step,
+            drop_m,
+            depth_m: depth,
+        })
     }
 
     /// Centre drop, m, when the flat centre is `psi_rad` (wrapped to (-pi, pi]) from the contact.
@@ -134,10 +154,30 @@ pub enum RoughnessSpectrum {
 
 /// ISO 3095:2013 limit, (wavelength cm, level dB re 1 um), 63 cm down to 0.315 cm.
 const ISO3095: [(f64, f64); 24] = [
-    (63.0, 17.1), (50.0, 17.1), (40.0, 17.1), (31.5, 15.0), (25.0, 13.0), (20.0, 11.0),
-    (16.0, 9.0), (12.5, 7.0), (10.0, 4.9), (8.0, 2.9), (6.3, 0.9), (5.0, -1.1), (4.0, -3.2),
-    (3.15, -5.0), (2.5, -5.6), (2.0, -6.2), (1.6, -6.8), (1.25, -7.4), (1.0, -8.0), (0.8, -8.6),
-    (0.63, -9.2), (0.5, -9.8), (0.4, -10.4), (0.315, -11.0),
+    (63.0, 17.1),
+    (50.0, 17.1),
+    (40.0, 17.1),
+    (31.5, 15.0),
+    (25.0, 13.0),
+    (20.0, 11.0),
+    (16.0, 9.0),
+    (12.5, 7.0),
+    (10.0, 4.9),
+    (8.0, 2.9),
+    (6.3, 0.9),
+    (5.0, -1.1),
+    (4.0, -3.2),
+    (3.15, -5.0),
+    (2.5, -5.6),
+    (2.0, -6.2),
+    (1.6, -6.8),
+    (1.25, -7.4),
+    (1.0, -8.0),
+    (0.8, -8.6),
+    (0.63, -9.2),
+    (0.5, -9.8),
+    (0.4, -10.4),
+    (0.315, -11.0),
 ];
 
 /// Combined wheel/rail roughness of one wheel run.
@@ -205,9 +245,15 @@ impl Roughness {
     /// Realises `spec`, validating it.
     pub fn new(spec: &RoughnessSpec) -> Result<Self, TwinError> {
         if !(spec.offset_db.is_finite() && spec.offset_db.abs() <= 60.0) {
-            return Err(TwinError::invalid("roughness.offset_db", spec.offset_db, "allowed -60 to 60 dB"));
+            return Err(TwinError::invalid(
+                "roughness.offset_db",
+                spec.offset_db,
+                "allowed -60 to 60 dB",
+            ));
         }
-        if !(spec.contact_filter_half_length_m.is_finite() && (0.0..=0.02).contains(&spec.contact_filter_half_length_m)) {
+        if !(spec.contact_filter_half_length_m.is_finite()
+            && (0.0..=0.02).contains(&spec.contact_filter_half_length_m))
+        {
             return Err(TwinError::invalid(
                 "roughness.contact_filter_half_length_m",
                 spec.contact_filter_half_length_m,
@@ -221,7 +267,7 @@ impl Roughness {
                 "must be above 0 and below max_wavelength_m",
             ));
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x5eed_0f_a11);
+        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x0005_eed0_fa11);
         let mut comps = Vec::new();
         let band = 2f64.powf(1.0 / 6.0);
         for &(wl_cm, level_db) in &ISO3095 {
@@ -246,7 +292,10 @@ impl Roughness {
     /// Roughness height at track position `x_m`, m (positive = material added, raises the wheel).
     #[inline]
     pub fn at(&self, x_m: f64) -> f64 {
-        self.comps.iter().map(|&(a, k, p)| a * (k * x_m + p).sin()).sum()
+        self.comps
+            .iter()
+            .map(|&(a, k, p)| a * (k * x_m + p).sin())
+            .sum()
     }
 
     /// Total RMS, m.
@@ -264,32 +313,58 @@ mod tests {
         // Reference: chord geometry, d = R - sqrt(R^2 - L^2/4); over the flat the centre pivots
         // on the edges: drop(psi) = R (1 - cos(alpha - |psi|)) (Pieringer et al. 2014).
         let r = 0.46;
-        let spec = FlatSpec { shape: FlatShape::New, length_m: 0.05, depth_m: None, angle_rad: 0.0 };
+        let spec = FlatSpec {
+            shape: FlatShape::New,
+            length_m: 0.05,
+            depth_m: None,
+            angle_rad: 0.0,
+        };
         let p = FlatProfile::new(&spec, r).unwrap();
         let d = FlatSpec::chord_depth_m(0.05, r);
         // Table step 1.4e-4 rad over a chord: error below 0.5 % of the depth.
-        assert!((p.drop_at(0.0) / d - 1.0).abs() < 5e-3, "{} vs {d}", p.drop_at(0.0));
+        assert!(
+            (p.drop_at(0.0) / d - 1.0).abs() < 5e-3,
+            "{} vs {d}",
+            p.drop_at(0.0)
+        );
         let a = p.half_angle_rad();
         let psi = 0.5 * a;
         let want = r * (1.0 - (a - psi).cos());
-        assert!((p.drop_at(psi) - want).abs() < 0.01 * d, "{} vs {want}", p.drop_at(psi));
+        assert!(
+            (p.drop_at(psi) - want).abs() < 0.01 * d,
+            "{} vs {want}",
+            p.drop_at(psi)
+        );
         assert_eq!(p.drop_at(1.1 * a), 0.0);
     }
 
     #[test]
     fn rounded_flat_envelope_is_shallower_than_or_equal_to_the_profile() {
         let r = 0.46;
-        let spec = FlatSpec { shape: FlatShape::Rounded, length_m: 0.06, depth_m: Some(0.35e-3), angle_rad: 0.0 };
+        let spec = FlatSpec {
+            shape: FlatShape::Rounded,
+            length_m: 0.06,
+            depth_m: Some(0.35e-3),
+            angle_rad: 0.0,
+        };
         let p = FlatProfile::new(&spec, r).unwrap();
         // Reference: the profile itself. Its centre stays convex (deficit curvature
         // 2 pi^2 d / L^2 = 1.9 1/m < 1/R = 2.17 1/m), so the envelope touches it there: drop = d.
-        assert!((p.drop_at(0.0) - 0.35e-3).abs() < 0.02e-3, "{}", p.drop_at(0.0));
+        assert!(
+            (p.drop_at(0.0) - 0.35e-3).abs() < 0.02e-3,
+            "{}",
+            p.drop_at(0.0)
+        );
         assert!(p.max_drop_m() <= 0.35e-3 * 1.001);
     }
 
     #[test]
     fn roughness_rms_matches_band_levels() {
-        let spec = RoughnessSpec { seed: 3, contact_filter_half_length_m: 0.0, ..Default::default() };
+        let spec = RoughnessSpec {
+            seed: 3,
+            contact_filter_half_length_m: 0.0,
+            ..Default::default()
+        };
         let r = Roughness::new(&spec).unwrap();
         let want: f64 = ISO3095
             .iter()
@@ -302,6 +377,10 @@ mod tests {
         // A long sample's RMS agrees with the nominal within 10 % (finite number of sinusoids).
         let n = 200_000;
         let s: f64 = (0..n).map(|i| r.at(i as f64 * 1e-3).powi(2)).sum::<f64>() / n as f64;
-        assert!((s.sqrt() / want - 1.0).abs() < 0.1, "{} vs {want}", s.sqrt());
+        assert!(
+            (s.sqrt() / want - 1.0).abs() < 0.1,
+            "{} vs {want}",
+            s.sqrt()
+        );
     }
 }

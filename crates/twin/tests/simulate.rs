@@ -1,4 +1,5 @@
 //! End-to-end scenario simulation: superposition onto six channels, truth, determinism, noise.
+#![allow(clippy::needless_range_loop)]
 
 use flatd_twin::{simulate, Scenario};
 use flatd_types::{Side, Site};
@@ -54,15 +55,28 @@ fn one_car_with_a_flat_superposes_and_labels_truth() {
     assert_eq!(p.axle_offsets_m.len(), 4);
     assert_eq!(p.wheels.len(), 8);
     assert!((p.axle_offsets_m[1] - 2.0).abs() < 1e-12 && (p.axle_offsets_m[2] - 9.0).abs() < 1e-12);
-    let flat = p.wheels.iter().find(|w| w.axle_index == 1 && w.side == Side::Left).unwrap();
+    let flat = p
+        .wheels
+        .iter()
+        .find(|w| w.axle_index == 1 && w.side == Side::Left)
+        .unwrap();
     assert!(flat.flat.is_some());
     // A 50 mm fresh flat at 100 km/h hits hard (physics.md sec. 4: loss of contact from ~9 m/s).
     assert!(flat.load_ratio > 1.5, "{}", flat.load_ratio);
     // First strike: radius * angle = 0.46 * 2.094 = 0.96 m into the zone; the peak follows the
     // flat centre by at most a few cm.
     let first = flat.impacts.iter().find(|i| i.position_m > 0.0).unwrap();
-    assert!((first.position_m - 0.963).abs() < 0.1, "{}", first.position_m);
-    let healthy_max = p.wheels.iter().filter(|w| w.flat.is_none()).map(|w| w.load_ratio).fold(0.0, f64::max);
+    assert!(
+        (first.position_m - 0.963).abs() < 0.1,
+        "{}",
+        first.position_m
+    );
+    let healthy_max = p
+        .wheels
+        .iter()
+        .filter(|w| w.flat.is_none())
+        .map(|w| w.load_ratio)
+        .fold(0.0, f64::max);
     assert!(healthy_max < 1.2 && healthy_max > 1.0, "{healthy_max}");
     // The flat's rail (left: channels 0-2) carries the larger peak.
     let pk = |c: usize| rec.channels[c].iter().fold(0f32, |m, x| m.max(x.abs()));
@@ -77,7 +91,12 @@ fn one_car_with_a_flat_superposes_and_labels_truth() {
     noisy.noise.accel_rms_mps2 = 2.0;
     let rn = simulate(&site, &noisy, &|_| {}).unwrap();
     let lead = (0.04 * rec.fs_hz) as usize;
-    let rms = (rn.channels[4][..lead].iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / lead as f64).sqrt();
+    let rms = (rn.channels[4][..lead]
+        .iter()
+        .map(|x| (*x as f64).powi(2))
+        .sum::<f64>()
+        / lead as f64)
+        .sqrt();
     // 1000 samples: the RMS estimate has ~2 % standard error; 10 % bound.
     assert!((rms / 2.0 - 1.0).abs() < 0.1, "{rms}");
 }

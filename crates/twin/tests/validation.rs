@@ -1,4 +1,5 @@
 //! Validation of the twin against analytic and published references (each test names its
+#![allow(clippy::needless_range_loop)]
 //! reference), convergence in time step, mesh and track length, and rejection of bad input.
 
 use flatd_twin::analysis::{self, pinned_pinned_analytic_hz};
@@ -18,11 +19,17 @@ fn site() -> Site {
 }
 
 fn railfe() -> TrackParams {
-    flatd_types::load_track(root().join("config/tracks/uic60-railfe.toml")).expect("railFE track loads")
+    flatd_types::load_track(root().join("config/tracks/uic60-railfe.toml"))
+        .expect("railFE track loads")
 }
 
 fn mazilu_flat() -> FlatSpec {
-    FlatSpec { shape: FlatShape::Rounded, length_m: 0.06, depth_m: Some(0.35e-3), angle_rad: 0.0 }
+    FlatSpec {
+        shape: FlatShape::Rounded,
+        length_m: 0.06,
+        depth_m: Some(0.35e-3),
+        angle_rad: 0.0,
+    }
 }
 
 /// Simply supported Timoshenko beam Green's function (bending + shear), m/N: deflection at x
@@ -54,26 +61,42 @@ fn discrete_support_deflection(t: &TrackParams, n_bays: usize, x_load: f64, forc
         b[i] = ss_green(&beam, l, xs[i], xp) * force_n;
     }
     let w = a.lu().solve(&b).expect("support system solves");
-    ss_green(&beam, l, xp, xp) * force_n - (0..n).map(|j| ss_green(&beam, l, xp, xs[j]) * keq * w[j]).sum::<f64>()
+    ss_green(&beam, l, xp, xp) * force_n
+        - (0..n)
+            .map(|j| ss_green(&beam, l, xp, xs[j]) * keq * w[j])
+            .sum::<f64>()
 }
 
 #[test]
 fn static_deflection_matches_beam_on_discrete_supports() {
     let t = railfe();
     let s = t.sleeper.spacing_m;
-    for (at, x) in [(SupportPoint::MidSpan, 30.5 * s), (SupportPoint::OverSleeper, 30.0 * s)] {
+    for (at, x) in [
+        (SupportPoint::MidSpan, 30.5 * s),
+        (SupportPoint::OverSleeper, 30.0 * s),
+    ] {
         let fe = analysis::static_deflection_m(&t, at, 100e3, 0.04).unwrap();
         let reference = discrete_support_deflection(&t, 60, x, 100e3);
-        println!("{at:?}: FE {:.4} mm, discrete supports {:.4} mm", fe * 1e3, reference * 1e3);
+        println!(
+            "{at:?}: FE {:.4} mm, discrete supports {:.4} mm",
+            fe * 1e3,
+            reference * 1e3
+        );
         // The FE pads are 0.16 m wide beds, the reference has point supports: a few % apart.
-        assert!((fe / reference - 1.0).abs() < 0.03, "{at:?}: {fe} vs {reference}");
+        assert!(
+            (fe / reference - 1.0).abs() < 0.03,
+            "{at:?}: {fe} vs {reference}"
+        );
         // physics.md A3: about 1.1 mm under 100 kN on the railFE set.
         assert!((fe - 1.1e-3).abs() < 0.15e-3);
         // With narrow pads the two models describe the same structure: within 0.5 %.
         let mut narrow = t.clone();
         narrow.pad.width_m = 0.01;
         let fe_n = analysis::static_deflection_m(&narrow, at, 100e3, 0.01).unwrap();
-        assert!((fe_n / reference - 1.0).abs() < 0.005, "{at:?} narrow: {fe_n} vs {reference}");
+        assert!(
+            (fe_n / reference - 1.0).abs() < 0.005,
+            "{at:?} narrow: {fe_n} vs {reference}"
+        );
     }
 }
 
@@ -109,7 +132,10 @@ fn pinned_pinned_frequencies_of_fe_rail_match_analytic_timoshenko() {
     let a = (&a + a.transpose()) * 0.5;
     let mut w2: Vec<f64> = a.symmetric_eigenvalues().iter().copied().collect();
     w2.sort_by(f64::total_cmp);
-    let f: Vec<f64> = w2.iter().map(|x| x.sqrt() / (2.0 * std::f64::consts::PI)).collect();
+    let f: Vec<f64> = w2
+        .iter()
+        .map(|x| x.sqrt() / (2.0 * std::f64::consts::PI))
+        .collect();
     for n in 1..=2u32 {
         let an = pinned_pinned_analytic_hz(&t, n);
         let fe = f[(n - 1) as usize];
@@ -125,8 +151,16 @@ fn pinned_pinned_frequencies_of_fe_rail_match_analytic_timoshenko() {
 #[test]
 fn receptance_peaks_sit_at_pinned_pinned_frequencies() {
     let t = railfe();
-    let r = receptance(&t, SupportPoint::MidSpan, &analysis::default_frequencies_hz(), 0.04).unwrap();
-    println!("FE peaks {:?}, analytic {:?}", r.pinned_pinned_hz, r.pinned_pinned_analytic_hz);
+    let r = receptance(
+        &t,
+        SupportPoint::MidSpan,
+        &analysis::default_frequencies_hz(),
+    )
+    .unwrap();
+    println!(
+        "FE peaks {:?}, analytic {:?}",
+        r.pinned_pinned_hz, r.pinned_pinned_analytic_hz
+    );
     for i in 0..2 {
         // physics.md sec. 3: peaks of the supported rail sit slightly above the free-rail value;
         // brief: within 3 %.
@@ -154,7 +188,11 @@ fn mazilu_case_rounded_flat_at_24_mps() {
     for at in [SupportPoint::MidSpan, SupportPoint::OverSleeper] {
         let req = ImpactRequest::new(t.clone(), mazilu_flat(), 24.0, at);
         let r = impact(&req).unwrap();
-        let target = if at == SupportPoint::MidSpan { 196.5e3 } else { 211e3 };
+        let target = if at == SupportPoint::MidSpan {
+            196.5e3
+        } else {
+            211e3
+        };
         println!(
             "{at:?}: peak {:.1} kN (Mazilu {:.1} kN, {:+.1} %), ratio {:.3}, loss of contact {}, at {:.3} m",
             r.peak_contact_force_n / 1e3,
@@ -170,7 +208,13 @@ fn mazilu_case_rounded_flat_at_24_mps() {
         // The impact lands where it was aimed (two-pass angle choice): within 1 cm.
         assert!((r.impact_position_m - r.target_position_m).abs() < 0.01);
         let j = serde_json::to_value(&r).unwrap();
-        for k in ["peak_contact_force_n", "static_contact_force_n", "load_ratio", "loss_of_contact", "impact_position_m"] {
+        for k in [
+            "peak_contact_force_n",
+            "static_contact_force_n",
+            "load_ratio",
+            "loss_of_contact",
+            "impact_position_m",
+        ] {
             assert!(j.get(k).is_some(), "{k}");
         }
         peaks.push(r.peak_contact_force_n);
@@ -183,12 +227,20 @@ fn mazilu_case_rounded_flat_at_24_mps() {
 fn line_amplitude(x: &[f64], fs: f64, f0: f64) -> f64 {
     let n = x.len();
     let mean = x.iter().sum::<f64>() / n as f64;
-    let w: Vec<f64> = (0..n).map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / n as f64).cos()).collect();
-    let mut buf: Vec<Complex64> = x.iter().zip(&w).map(|(v, w)| Complex64::new((v - mean) * w, 0.0)).collect();
+    let w: Vec<f64> = (0..n)
+        .map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / n as f64).cos())
+        .collect();
+    let mut buf: Vec<Complex64> = x
+        .iter()
+        .zip(&w)
+        .map(|(v, w)| Complex64::new((v - mean) * w, 0.0))
+        .collect();
     FftPlanner::new().plan_fft_forward(n).process(&mut buf);
     let wsum: f64 = w.iter().sum();
     let k0 = (f0 * n as f64 / fs).round() as usize;
-    (k0 - 2..=k0 + 2).map(|k| 2.0 * buf[k].norm() / wsum).fold(0.0, f64::max)
+    (k0 - 2..=k0 + 2)
+        .map(|k| 2.0 * buf[k].norm() / wsum)
+        .fold(0.0, f64::max)
 }
 
 fn zone_force(r: &WheelResult, zone_m: f64) -> Vec<f64> {
@@ -206,7 +258,11 @@ fn smooth_wheel_mean_force_is_static_and_no_element_passing_ripple() {
     let r = model.run_wheel(&model.default_run(Side::Left, v)).unwrap();
     // Brief: mean contact force equals the static load within 0.1 % (the wheel's vertical
     // momentum is bounded, so the mean of F - W over the zone vanishes up to end effects).
-    assert!((r.mean_contact_force_n / r.static_load_n - 1.0).abs() < 1e-3, "{}", r.mean_contact_force_n);
+    assert!(
+        (r.mean_contact_force_n / r.static_load_n - 1.0).abs() < 1e-3,
+        "{}",
+        r.mean_contact_force_n
+    );
     assert!(!r.loss_of_contact);
     let f = zone_force(&r, site.zone_length_m());
     let le = model.options().element_length_m; // 0.6 m bays mesh into 15 elements of 0.04 m
@@ -217,11 +273,19 @@ fn smooth_wheel_mean_force_is_static_and_no_element_passing_ripple() {
     // Issue 3: no component at speed / element length above 0.5 % of the static load.
     assert!(ripple < 0.005 * r.static_load_n, "{ripple}");
     // The physical sleeper-passing variation is there (stiffness varies along the bay).
-    assert!(sleeper > 0.002 * r.static_load_n && sleeper > 3.0 * ripple, "{sleeper}");
+    assert!(
+        sleeper > 0.002 * r.static_load_n && sleeper > 3.0 * ripple,
+        "{sleeper}"
+    );
     // The uncorrected point load shows the artefact this test guards against.
-    let o = TwinOptions { moving_load: MovingLoad::Point, ..Default::default() };
+    let o = TwinOptions {
+        moving_load: MovingLoad::Point,
+        ..Default::default()
+    };
     let model_p = TwinModel::new(&site, &o).unwrap();
-    let rp = model_p.run_wheel(&model_p.default_run(Side::Left, v)).unwrap();
+    let rp = model_p
+        .run_wheel(&model_p.default_run(Side::Left, v))
+        .unwrap();
     let ripple_p = line_amplitude(&zone_force(&rp, site.zone_length_m()), rp.fs_hz, fe);
     println!("uncorrected point load: {ripple_p:.1} N");
     assert!(ripple_p > 3.0 * ripple);
@@ -231,7 +295,10 @@ fn flat_peak(opts: &TwinOptions) -> (f64, usize) {
     let site = site();
     let model = TwinModel::new(&site, opts).unwrap();
     let mut run = model.default_run(Side::Left, 24.0);
-    run.flat = Some(FlatSpec { angle_rad: 2.7 / 0.46, ..mazilu_flat() });
+    run.flat = Some(FlatSpec {
+        angle_rad: 2.7 / 0.46,
+        ..mazilu_flat()
+    });
     let r = model.run_wheel(&run).unwrap();
     (r.peak_contact_force_n, model.n_dof())
 }
@@ -239,7 +306,10 @@ fn flat_peak(opts: &TwinOptions) -> (f64, usize) {
 #[test]
 fn peak_force_independent_of_track_length() {
     let (p0, n0) = flat_peak(&TwinOptions::default());
-    let (p1, n1) = flat_peak(&TwinOptions { margin_bays: 40, ..Default::default() });
+    let (p1, n1) = flat_peak(&TwinOptions {
+        margin_bays: 40,
+        ..Default::default()
+    });
     println!("margin 6: {p0:.1} N ({n0} DOF); margin 40: {p1:.1} N ({n1} DOF)");
     // Issue 3: less than 1 % change with a much longer track.
     assert!((p0 / p1 - 1.0).abs() < 0.01);
@@ -249,7 +319,10 @@ fn peak_force_independent_of_track_length() {
 fn peak_force_converges_when_time_step_is_halved() {
     let d = TwinOptions::default();
     let (p0, _) = flat_peak(&d);
-    let (p1, _) = flat_peak(&TwinOptions { dt_s: d.dt_s / 2.0, ..d });
+    let (p1, _) = flat_peak(&TwinOptions {
+        dt_s: d.dt_s / 2.0,
+        ..d
+    });
     println!("dt {:e}: {p0:.1} N; dt/2: {p1:.1} N", d.dt_s);
     // Average-acceleration Newmark is second order; the impact lasts ~100 steps: 0.5 %.
     assert!((p0 / p1 - 1.0).abs() < 0.005);
@@ -259,8 +332,14 @@ fn peak_force_converges_when_time_step_is_halved() {
 fn peak_force_converges_with_mesh_refinement() {
     let d = TwinOptions::default();
     let (p0, n0) = flat_peak(&d);
-    let (p1, n1) = flat_peak(&TwinOptions { element_length_m: d.element_length_m / 2.0, ..d });
-    println!("Le {}: {p0:.1} N ({n0} DOF); Le/2: {p1:.1} N ({n1} DOF)", d.element_length_m);
+    let (p1, n1) = flat_peak(&TwinOptions {
+        element_length_m: d.element_length_m / 2.0,
+        ..d
+    });
+    println!(
+        "Le {}: {p0:.1} N ({n0} DOF); Le/2: {p1:.1} N ({n1} DOF)",
+        d.element_length_m
+    );
     // Exact-static Timoshenko elements, 15 per bay: 1 % covers the remaining dynamic error.
     assert!((p0 / p1 - 1.0).abs() < 0.01);
 }
@@ -279,7 +358,10 @@ fn bad_input_is_rejected_before_simulation_naming_the_parameter() {
     let mut t = railfe();
     t.pad.stiffness_n_per_m = -2e8;
     let req = ImpactRequest::new(t, mazilu_flat(), 24.0, SupportPoint::MidSpan);
-    assert_eq!(invalid_param(impact(&req).unwrap_err()), "pad.stiffness_n_per_m");
+    assert_eq!(
+        invalid_param(impact(&req).unwrap_err()),
+        "pad.stiffness_n_per_m"
+    );
     // Spacing smaller than the pad width.
     let mut layout = TrackLayout::from_site(&site);
     layout.zone_bays_m[3] = 0.1;
@@ -287,7 +369,10 @@ fn bad_input_is_rejected_before_simulation_naming_the_parameter() {
     assert!(e.contains("bays_m[3]"), "{e}");
     let mut t = railfe();
     t.sleeper.spacing_m = 0.1;
-    assert_eq!(invalid_param(receptance(&t, SupportPoint::MidSpan, &[100.0], 0.04).unwrap_err()), "sleeper.spacing_m");
+    assert_eq!(
+        invalid_param(receptance(&t, SupportPoint::MidSpan, &[100.0]).unwrap_err()),
+        "sleeper.spacing_m"
+    );
     // Sensor outside the model.
     let mut layout = TrackLayout::from_site(&site);
     layout.sensors[2].position_m = 100.0;
@@ -296,14 +381,26 @@ fn bad_input_is_rejected_before_simulation_naming_the_parameter() {
     let model = TwinModel::new(&site, &TwinOptions::default()).unwrap();
     // Speed 0.
     let run = model.default_run(Side::Left, 0.0);
-    assert_eq!(invalid_param(model.run_wheel(&run).unwrap_err()), "speed_mps");
+    assert_eq!(
+        invalid_param(model.run_wheel(&run).unwrap_err()),
+        "speed_mps"
+    );
     // Flat longer than the circumference.
     let mut run = model.default_run(Side::Left, 10.0);
-    run.flat = Some(FlatSpec { length_m: 3.5, ..mazilu_flat() });
-    assert_eq!(invalid_param(model.run_wheel(&run).unwrap_err()), "flat.length_m");
+    run.flat = Some(FlatSpec {
+        length_m: 3.5,
+        ..mazilu_flat()
+    });
+    assert_eq!(
+        invalid_param(model.run_wheel(&run).unwrap_err()),
+        "flat.length_m"
+    );
     // Message says what is wrong.
     let msg = model.run_wheel(&run).unwrap_err().to_string();
-    assert!(msg.contains("flat.length_m") && msg.contains("circumference"), "{msg}");
+    assert!(
+        msg.contains("flat.length_m") && msg.contains("circumference"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -315,7 +412,8 @@ fn shipped_scenarios_parse_and_check() {
         if p.extension().is_some_and(|x| x == "toml") {
             let sc = Scenario::from_file(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
             let site = sc.load_site().unwrap();
-            let wheels = check_scenario(&site, &sc).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            let wheels =
+                check_scenario(&site, &sc).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
             assert!(wheels >= 8, "{}", p.display());
             n += 1;
         }

@@ -45,11 +45,17 @@ pub fn drain(src: &mut dyn SampleSource) -> (Vec<SampleBlock>, Option<SourceErro
 }
 
 pub fn concat(blocks: &[SampleBlock], c: usize) -> Vec<f32> {
-    blocks.iter().flat_map(|b| b.channels[c].iter().copied()).collect()
+    blocks
+        .iter()
+        .flat_map(|b| b.channels[c].iter().copied())
+        .collect()
 }
 
 pub fn frames(n_per_node: u32) -> Vec<GenFrame> {
-    let cfg = FrameGenConfig { frames_per_node: n_per_node, ..FrameGenConfig::default() };
+    let cfg = FrameGenConfig {
+        frames_per_node: n_per_node,
+        ..FrameGenConfig::default()
+    };
     generate_frames(&layouts(), &cfg)
 }
 

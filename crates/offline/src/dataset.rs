@@ -491,10 +491,14 @@ mod debug {
     fn print_one_item() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
         let site = Site::from_file(&p).unwrap();
-        let opts = DatasetOptions { n: 4, seed: 5, ..DatasetOptions::default() };
+        let bays: usize = std::env::var("FLATD_DEBUG_BAYS").ok().and_then(|v| v.parse().ok()).unwrap_or(4);
+        let mut opts = DatasetOptions { n: 4, seed: 5, noise_rms_mps2: [0.2, 0.2], ..DatasetOptions::default() };
+        opts.twin.bays_before_after = bays;
+        opts.healthy_fraction = std::env::var("FLATD_DEBUG_HEALTHY").ok().and_then(|v| v.parse().ok()).unwrap_or(0.15);
+        let v: f64 = std::env::var("FLATD_DEBUG_SPEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0.0);
         let twin = TwinModel::new(&site, &opts.twin).unwrap();
         let analyzer = Analyzer::new(&site, None).unwrap();
-        let ctx = Ctx { site: &site, twin: &twin, analyzer: &analyzer, opts: &opts, speed: [20.0 / 3.6, 33.0], has_corrections: false };
+        let ctx = Ctx { site: &site, twin: &twin, analyzer: &analyzer, opts: &opts, speed: if v > 0.0 { [v, v] } else { [20.0 / 3.6, 33.0] }, has_corrections: false };
         DEBUG.with(|d| d.set(true));
         let out = simulate_item(&ctx, 0).unwrap();
         eprintln!("{:?}", out.1);

@@ -4,8 +4,17 @@ use flatd_twin::*;
 use flatd_types::{FlatShape, FlatSpec};
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let track = flatd_types::load_track("config/tracks/uic60-railfe.toml")?;
-    let flat = FlatSpec { shape: FlatShape::Rounded, length_m: 0.06, depth_m: Some(0.35e-3), angle_rad: 0.0 };
-    for (load, mass) in [(None, None), (Some(100e3), None), (Some(100e3), Some(900.0))] {
+    let flat = FlatSpec {
+        shape: FlatShape::Rounded,
+        length_m: 0.06,
+        depth_m: Some(0.35e-3),
+        angle_rad: 0.0,
+    };
+    for (load, mass) in [
+        (None, None),
+        (Some(100e3), None),
+        (Some(100e3), Some(900.0)),
+    ] {
         for at in [SupportPoint::MidSpan, SupportPoint::OverSleeper] {
             let mut req = ImpactRequest::new(track.clone(), flat, 24.0, at);
             if let Some(l) = load {

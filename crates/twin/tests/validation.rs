@@ -426,3 +426,37 @@ fn shipped_scenarios_parse_and_check() {
     std::fs::remove_file(&tmp).ok();
     assert!(err.contains("speed"), "{err}");
 }
+
+#[test]
+fn reverse_direction_places_strikes_from_the_zone_end() {
+    let site = site();
+    let model = TwinModel::new(&site, &TwinOptions::default()).unwrap();
+    let mut run = model.default_run(Side::Right, 15.0);
+    run.direction = -1;
+    run.t_at_origin_ns = 1_000_000_000;
+    run.flat = Some(FlatSpec {
+        shape: FlatShape::New,
+        length_m: 0.04,
+        depth_m: None,
+        angle_rad: 1.0,
+    });
+    let r = model.run_wheel(&run).unwrap();
+    let zone = site.zone_length_m();
+    // Entering at x = zone going -x, the first strike is R * angle = 0.46 m in: x = zone - 0.46;
+    // the force peak follows the flat centre by a few cm.
+    let first = r
+        .impacts
+        .iter()
+        .filter(|i| i.position_m < zone)
+        .max_by(|a, b| a.position_m.total_cmp(&b.position_m))
+        .unwrap();
+    assert!(
+        (first.position_m - (zone - 0.46)).abs() < 0.1,
+        "{}",
+        first.position_m
+    );
+    // Positions follow x(t) = -v (t - t_origin): the wheel is at x = 0 at t_origin.
+    assert!(r.wheel_position_m(1_000_000_000).abs() < 1e-12);
+    assert!((r.wheel_position_m(first.t_ns) - first.position_m).abs() < 1e-3);
+    assert_eq!(r.sensor_channels, vec![3, 4, 5]);
+}

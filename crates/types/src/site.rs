@@ -476,8 +476,12 @@ pub struct Site {
     pub source_text: String,
     /// The track file's text, as read.
     pub track_text: String,
-    /// SHA-256 of site text and track text, hex.
+    /// SHA-256 (hex) of the site's physical description — sample rate, track parameters, bays,
+    /// sensors and vehicle defaults, as canonical JSON. Correction tables and models record it in
+    /// their provenance: they stay valid when only thresholds, paths or names change.
     pub hash: String,
+    /// SHA-256 (hex) of the site file's text and the track file's text, as read.
+    pub text_hash: String,
 }
 
 impl Site {
@@ -672,9 +676,9 @@ impl Site {
         h.update(text.as_bytes());
         h.update(b"\0");
         h.update(track_text.as_bytes());
-        let hash = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        let text_hash = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
 
-        Ok(Site {
+        let mut site = Site {
             id: s.id.clone(),
             name: s.name.clone(),
             fs_hz: s.sample_rate_hz,
@@ -697,8 +701,25 @@ impl Site {
             output,
             source_text: text.to_string(),
             track_text: track_text.to_string(),
-            hash,
-        })
+            hash: String::new(),
+            text_hash,
+        };
+        site.hash = site.physics_hash();
+        Ok(site)
+    }
+
+    /// Computes [`Site::hash`] from the physical description.
+    pub fn physics_hash(&self) -> String {
+        let physics = serde_json::json!({
+            "fs_hz": self.fs_hz,
+            "track": self.track,
+            "bays_m": self.bays_m,
+            "sensors": self.sensors,
+            "vehicle": self.vehicle,
+        });
+        let mut h = Sha256::new();
+        h.update(physics.to_string().as_bytes());
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
 }
 
@@ -838,6 +859,19 @@ mod tests {
         assert_eq!(find_line(t, "sensors[1].position_m"), Some(6));
         assert_eq!(find_line(t, "sensors[0].position_m"), Some(4));
         assert_eq!(find_line(t, "site.id"), Some(2));
+    }
+
+    #[test]
+    fn hash_ignores_thresholds_but_not_physics() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config");
+        let path = std::path::Path::new(dir).join("site-example.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let a = Site::from_str_at(&text, &path).unwrap();
+        let b = Site::from_str_at(&text.replace("load_ratio = 2.7", "load_ratio = 1.5"), &path).unwrap();
+        let c = Site::from_str_at(&text.replace("position_m = 2.1", "position_m = 2.2"), &path).unwrap();
+        assert_eq!(a.hash, b.hash);
+        assert_ne!(a.text_hash, b.text_hash);
+        assert_ne!(a.hash, c.hash);
     }
 
     #[test]

@@ -1,0 +1,220 @@
+//! End-to-end tests of `flatd run`: a twin recording replayed as live, subscribers in separate
+//! processes over iceoryx2, the durable journal, SIGKILL and restart, and a frozen subscriber.
+
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const FLATD: &str = env!("CARGO_BIN_EXE_flatd");
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The recording, simulated once per test binary into the target directory.
+fn recording() -> &'static Path {
+    static REC: OnceLock<PathBuf> = OnceLock::new();
+    REC.get_or_init(|| {
+        let out = root().join("target/test-data/daemon.mcap");
+        if !out.exists() {
+            let st = Command::new(FLATD)
+                .args(["simulate", "--scenario"])
+                .arg(root().join("tests/scenarios/daemon.toml"))
+                .arg("--out")
+                .arg(&out)
+                .status()
+                .unwrap();
+            assert!(st.success(), "simulate failed");
+        }
+        out
+    })
+}
+
+/// A test site: the example site with a unique site id (so parallel tests do not share services)
+/// and low alert thresholds so that the flats of the recording raise alerts.
+fn test_site(tag: &str) -> (PathBuf, PathBuf, String) {
+    let dir = std::env::temp_dir().join(format!("flatd-daemon-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("tracks")).unwrap();
+    std::fs::copy(root().join("config/tracks/uic60-railfe.toml"), dir.join("tracks/uic60-railfe.toml")).unwrap();
+    let id = format!("test-{tag}-{}", std::process::id());
+    let text = std::fs::read_to_string(root().join("config/site-example.toml")).unwrap();
+    let mut text = text.replace("id = \"example\"", &format!("id = \"{id}\""));
+    // Replace the alert levels by one low level.
+    let cut = text.find("[[alerts.levels]]").unwrap();
+    let rest = &text[cut..];
+    let end = rest.find("[acquisition]").unwrap();
+    text = format!(
+        "{}[[alerts.levels]]\nname = \"test\"\nload_ratio = 1.3\n\n{}",
+        &text[..cut],
+        &rest[end..]
+    );
+    let site = dir.join("site.toml");
+    std::fs::write(&site, text).unwrap();
+    (dir.clone(), site, id)
+}
+
+fn spawn_subscriber(site: &Path) -> Child {
+    Command::new(FLATD)
+        .args(["alerts", "--records", "--config"])
+        .arg(site)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn stop_and_collect(mut child: Child) -> Vec<serde_json::Value> {
+    unsafe_kill(child.id(), "TERM");
+    let out = child.stdout.take().unwrap();
+    let lines: Vec<serde_json::Value> = BufReader::new(out)
+        .lines()
+        .map_while(Result::ok)
+        .filter_map(|l| serde_json::from_str(&l).ok())
+        .collect();
+    let _ = child.wait();
+    lines
+}
+
+fn unsafe_kill(pid: u32, sig: &str) {
+    let _ = Command::new("kill").arg(format!("-{sig}")).arg(pid.to_string()).status();
+}
+
+fn run_daemon(site: &Path, journal: &Path, speed: f64) -> Child {
+    Command::new(FLATD)
+        .args(["run", "--config"])
+        .arg(site)
+        .arg("--mcap")
+        .arg(recording())
+        .args(["--speed", &speed.to_string(), "--exit-at-end", "--journal"])
+        .arg(journal)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn journal_ids(journal: &Path) -> Vec<String> {
+    let mut ids = Vec::new();
+    for entry in std::fs::read_dir(journal).unwrap() {
+        let p = entry.unwrap().path();
+        let text = std::fs::read_to_string(&p).unwrap_or_default();
+        for line in text.lines() {
+            if let Ok(v) = serde_json::from_str::<serde_json::Value>(line) {
+                if let Some(id) = v.get("id").or_else(|| v.pointer("/alert/id")).and_then(|x| x.as_str()) {
+                    ids.push(id.to_string());
+                }
+            }
+        }
+    }
+    ids
+}
+
+fn replay_records() -> Vec<serde_json::Value> {
+    let out = Command::new(FLATD).arg("replay").arg(recording()).arg("--json").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let t = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st;
+        }
+        assert!(t.elapsed() < limit, "daemon did not finish within {limit:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn live_run_delivers_every_record_and_alert_and_a_frozen_subscriber_stalls_nothing() {
+    let rec = recording();
+    let (dir, site, _id) = test_site("live");
+    let journal = dir.join("journal");
+    let sub = spawn_subscriber(&site);
+    let frozen = spawn_subscriber(&site);
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe_kill(frozen.id(), "STOP");
+    let t = Instant::now();
+    let mut daemon = run_daemon(&site, &journal, 4.0);
+    let st = wait_exit(&mut daemon, Duration::from_secs(60));
+    assert!(st.success(), "daemon exit {st:?}");
+    let took = t.elapsed();
+    std::thread::sleep(Duration::from_millis(500));
+    let got = stop_and_collect(sub);
+    unsafe_kill(frozen.id(), "CONT");
+    let _ = stop_and_collect(frozen);
+
+    let expected = replay_records();
+    let records: Vec<&serde_json::Value> = got.iter().filter(|v| v["kind"] == "record").collect();
+    let alerts: Vec<&serde_json::Value> = got.iter().filter(|v| v["kind"] == "alert").collect();
+    assert_eq!(records.len(), expected.len(), "every wheel record arrives ({rec:?})");
+    for (r, e) in records.iter().zip(&expected) {
+        for k in ["train_index", "axle_index", "side", "impact_detected"] {
+            assert_eq!(r[k], e[k], "field {k}: live {r} vs replay {e}");
+        }
+    }
+    // Ground truth: the flat wheels of train 0 are the ones with impacts.
+    let flat_wheels: BTreeSet<(u64, String)> = records
+        .iter()
+        .filter(|r| r["impact_detected"] == true && r["train_index"] == 0)
+        .map(|r| (r["axle_index"].as_u64().unwrap(), r["side"].as_str().unwrap().to_string()))
+        .collect();
+    let truth: BTreeSet<(u64, String)> = [(1, "left".to_string()), (6, "right".to_string())].into();
+    assert_eq!(flat_wheels, truth, "impacts on exactly the flat wheels");
+    let ids = journal_ids(&journal);
+    assert!(!ids.is_empty(), "the flats raise alerts at ratio 1.3");
+    let got_ids: Vec<String> = alerts.iter().map(|a| a["id"].as_str().unwrap().to_string()).collect();
+    assert_eq!(got_ids, ids, "every journaled alert arrives once, in order");
+    // The recording lasts ~13 s of samples, at 4x about 3.3 s: a frozen subscriber must not
+    // hold the daemon back (a generous bound; the figure itself is in the bench).
+    assert!(took < Duration::from_secs(30), "daemon took {took:?} with a frozen subscriber");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn sigkill_mid_run_then_restart_loses_and_duplicates_nothing() {
+    let (dir, site, _id) = test_site("kill");
+    let journal = dir.join("journal");
+    // Reference: the alerts of an uninterrupted run.
+    let ref_journal = dir.join("ref-journal");
+    let mut d = run_daemon(&site, &ref_journal, 50.0);
+    assert!(wait_exit(&mut d, Duration::from_secs(60)).success());
+    let reference = journal_ids(&ref_journal);
+    assert!(!reference.is_empty());
+
+    // Kill with SIGKILL as soon as the first alert is journaled, then restart.
+    let sub = spawn_subscriber(&site);
+    std::thread::sleep(Duration::from_millis(300));
+    let mut d = run_daemon(&site, &journal, 2.0);
+    let t = Instant::now();
+    while journal_ids(&journal).is_empty() {
+        assert!(t.elapsed() < Duration::from_secs(60), "no alert journaled");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    unsafe_kill(d.id(), "KILL");
+    let _ = d.wait();
+    let before = journal_ids(&journal);
+    assert!(before.len() < reference.len() || reference.len() == 1, "the kill came mid-run");
+    let mut d = run_daemon(&site, &journal, 50.0);
+    assert!(wait_exit(&mut d, Duration::from_secs(60)).success());
+    std::thread::sleep(Duration::from_millis(500));
+    let got = stop_and_collect(sub);
+
+    let after = journal_ids(&journal);
+    assert_eq!(after, reference, "journal after restart = uninterrupted run: none lost, none duplicated");
+    let received: Vec<String> = got
+        .iter()
+        .filter(|v| v["kind"] == "alert")
+        .map(|a| a["id"].as_str().unwrap().to_string())
+        .collect();
+    let unique: BTreeSet<&String> = received.iter().collect();
+    assert_eq!(unique.len(), received.len(), "no alert delivered twice: {received:?}");
+    let want: BTreeSet<&String> = reference.iter().collect();
+    assert_eq!(unique, want, "every alert delivered to the subscriber that stayed up");
+    let _ = std::fs::remove_dir_all(&dir);
+}

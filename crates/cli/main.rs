@@ -4,6 +4,7 @@
 mod alerts_cmd;
 mod config_cmd;
 mod health;
+mod offline_cmd;
 mod pipeline;
 mod record_cmd;
 mod replay;
@@ -38,6 +39,13 @@ enum Command {
     /// Digital twin: single-wheel impact and track receptance.
     #[command(subcommand)]
     Twin(twin_cmd::TwinCmd),
+    /// Generate a labelled training dataset with the twin and the operational DSP.
+    Dataset(offline_cmd::DatasetArgs),
+    /// Train the load-ratio Gaussian process on a dataset.
+    Train(offline_cmd::TrainArgs),
+    /// Model tools: evaluate a model on a dataset.
+    #[command(subcommand)]
+    Model(offline_cmd::ModelCmd),
     /// Run the detector daemon on the configured source until stopped.
     Run(run::RunArgs),
     /// Subscribe to a running daemon and print alerts (and records) as JSON lines.
@@ -71,6 +79,9 @@ fn main() -> ExitCode {
         Command::Alerts(a) => alerts_cmd::run(a),
         Command::Twin(c) => twin_cmd::run(c),
         Command::Record(a) => record_cmd::run(a),
+        Command::Dataset(a) => offline_cmd::dataset(a),
+        Command::Train(a) => offline_cmd::train(a),
+        Command::Model(c) => offline_cmd::model(c),
     };
     match result {
         Ok(code) => code,

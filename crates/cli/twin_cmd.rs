@@ -139,12 +139,7 @@ pub fn run(cmd: TwinCmd) -> anyhow::Result<ExitCode> {
         }
         TwinCmd::Receptance { track, at, json } => {
             let track = flatd_types::load_track(&track)?;
-            let r = flatd_twin::receptance(
-                &track,
-                at.into(),
-                &default_frequencies_hz(),
-                flatd_twin::TwinOptions::default().element_length_m,
-            )?;
+            let r = flatd_twin::receptance(&track, at.into(), &default_frequencies_hz())?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {

@@ -323,21 +323,25 @@ impl Aligner {
         let scale = self.range_mps2[ch] / f.full_scale.max(1) as f64;
         let over = f.status & STATUS_OVERRANGE != 0;
         let mut dup = 0usize;
-        for (i, &r) in f.samples().iter().enumerate() {
-            let k = ext + i as i64;
-            if k < base {
-                continue;
-            }
-            let slot = ch * self.cap + self.ring(k);
-            if self.flags[slot] & FILLED != 0 {
+        // Samples before the window (a frame straddling an emitted block) are skipped.
+        let skip = (base - ext).max(0) as usize;
+        let mut pos = self.ring(ext + skip as i64);
+        let (cap, block_len, fs) = (self.cap, self.cfg.block_len, f.full_scale);
+        let values = &mut self.values[ch * cap..(ch + 1) * cap];
+        let flags = &mut self.flags[ch * cap..(ch + 1) * cap];
+        for &r in &f.samples()[skip.min(f.n)..] {
+            if flags[pos] & FILLED != 0 {
                 dup += 1;
-                continue;
+            } else {
+                values[pos] = (r as f64 * scale) as f32;
+                self.block_fill[pos / block_len] += 1;
+                let sat = over || r >= fs || r <= -fs;
+                flags[pos] = FILLED | if sat { SATURATED } else { 0 };
             }
-            self.values[slot] = (r as f64 * scale) as f32;
-            let rb = self.ring(k) / self.cfg.block_len;
-            self.block_fill[rb] += 1;
-            let sat = over || r >= f.full_scale || r <= -f.full_scale;
-            self.flags[slot] = FILLED | if sat { SATURATED } else { 0 };
+            pos += 1;
+            if pos == cap {
+                pos = 0;
+            }
         }
         if dup > 0 {
             self.note(QualityKind::Duplicate, Some(f.channel), t_frame, 0, |s| {

@@ -95,6 +95,9 @@ pub struct FrameLayout {
     pub channel_field: Option<Field>,
     /// Raw count that corresponds to the sensor's full range.
     pub full_scale: i64,
+    /// When the samples are consecutive byte-aligned 16-bit little-endian signals: the byte
+    /// offset of `S00` (a fast path of the decoder; same result as the generic one).
+    pub i16_run_start: Option<usize>,
 }
 
 /// A decoded frame (no allocation: samples live in a fixed array).
@@ -298,6 +301,13 @@ impl NodeLayouts {
                     m.name
                 )));
             }
+            let i16_run_start = (s0.size == 16
+                && s0.start_bit % 8 == 0
+                && samples
+                    .iter()
+                    .enumerate()
+                    .all(|(i, f)| f.start_bit == s0.start_bit + 16 * i as u32))
+            .then_some((s0.start_bit / 8) as usize);
             let layout = FrameLayout {
                 can_id,
                 extended,
@@ -309,6 +319,7 @@ impl NodeLayouts {
                 samples,
                 channel_field: field("Channel")?,
                 full_scale: (1i64 << (s0.size - 1)) - 1,
+                i16_run_start,
             };
             if nodes[ch].is_some() {
                 return Err(err(format!("channel {ch} is described by two messages")));
@@ -367,8 +378,18 @@ impl NodeLayouts {
             }
         }
         let mut raw = [0i32; MAX_SAMPLES_PER_FRAME];
-        for (r, f) in raw.iter_mut().zip(&l.samples) {
-            *r = f.get(data) as i32;
+        match l.i16_run_start {
+            Some(start) => {
+                let bytes = &data[start..start + 2 * l.samples.len()];
+                for (r, b) in raw.iter_mut().zip(bytes.chunks_exact(2)) {
+                    *r = i16::from_le_bytes([b[0], b[1]]) as i32;
+                }
+            }
+            None => {
+                for (r, f) in raw.iter_mut().zip(&l.samples) {
+                    *r = f.get(data) as i32;
+                }
+            }
         }
         Ok(DecodedFrame {
             channel: l.channel,
@@ -459,6 +480,24 @@ mod tests {
         assert_eq!(f.seq, 200);
         assert_eq!(f.sample_index, 0xDEAD_BEEF);
         assert_eq!(f.samples(), &samples[..]);
+    }
+
+    #[test]
+    fn the_i16_fast_path_equals_the_generic_field_decoder() {
+        use rand::{Rng, SeedableRng};
+        let l = shipped();
+        assert_eq!(l.nodes[0].i16_run_start, Some(6));
+        let mut slow = l.clone();
+        for n in &mut slow.nodes {
+            n.i16_run_start = None;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..500 {
+            let mut d = [0u8; 64];
+            rng.fill(&mut d[..]);
+            d[62] = 2;
+            assert_eq!(l.decode(0x102, &d), slow.decode(0x102, &d));
+        }
     }
 
     #[test]

@@ -24,10 +24,22 @@ fn python_has_iceoryx2() -> bool {
 
 #[test]
 fn python_example_prints_alerts_published_from_rust() {
+    run("python_example_prints_alerts_published_from_rust", true);
+}
+
+/// The script starts first and creates the services; the Rust publisher must open them.
+#[test]
+fn python_example_creates_services_the_rust_publisher_opens() {
+    run(
+        "python_example_creates_services_the_rust_publisher_opens",
+        false,
+    );
+}
+
+fn run(name: &str, publisher_first: bool) {
     if !python_has_iceoryx2() {
         eprintln!(
-            "SKIPPED python_example_prints_alerts_published_from_rust: python3 cannot import iceoryx2 \
-             (pip install 'iceoryx2==0.10.*')"
+            "SKIPPED {name}: python3 cannot import iceoryx2 (pip install 'iceoryx2==0.10.*')"
         );
         return;
     }
@@ -35,11 +47,15 @@ fn python_example_prints_alerts_published_from_rust() {
         .join("../../examples/python/subscribe_alerts.py");
     let prefix = unique_prefix("py");
     let n = 6;
-    // Two alerts go out before the script starts: it must get them from the history.
-    let publisher = BusPublisher::new(&prefix, SITE).unwrap();
     let alerts: Vec<_> = (0..n).map(|i| alert(SITE, i)).collect();
-    publisher.publish_alert(&alerts[0]).unwrap();
-    publisher.publish_alert(&alerts[1]).unwrap();
+    let mut publisher = None;
+    if publisher_first {
+        // Two alerts go out before the script starts: it must get them from the history.
+        let p = BusPublisher::new(&prefix, SITE).unwrap();
+        p.publish_alert(&alerts[0]).unwrap();
+        p.publish_alert(&alerts[1]).unwrap();
+        publisher = Some(p);
+    }
 
     let mut child = Command::new("python3")
         .arg(&script)
@@ -70,7 +86,18 @@ fn python_example_prints_alerts_published_from_rust() {
         log.push_str(&line); // iceoryx2 log lines
     }
 
-    publisher.refresh().unwrap(); // hands the history to the new subscriber
+    let publisher = match publisher {
+        Some(p) => {
+            p.refresh().unwrap(); // hands the history to the new subscriber
+            p
+        }
+        None => {
+            let p = BusPublisher::new(&prefix, SITE).unwrap();
+            p.publish_alert(&alerts[0]).unwrap();
+            p.publish_alert(&alerts[1]).unwrap();
+            p
+        }
+    };
     publisher.publish_alert(&alerts[1]).unwrap(); // a repeat (restart): printed once
     for a in &alerts[2..] {
         publisher.publish_alert(a).unwrap();

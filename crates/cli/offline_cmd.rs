@@ -1,0 +1,156 @@
+//! The offline commands: `flatd dataset` (twin-labelled training data through the operational
+//! DSP), `flatd train` (Gaussian process), `flatd model eval` (accuracy on a held-out set).
+//! `flatd corrections` lives in `corrections_cmd.rs`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use flatd_dsp::CorrectionTable;
+use flatd_model::{Dataset, GpModel, TrainOptions};
+use flatd_offline::dataset::{generate_dataset, DatasetOptions};
+use flatd_types::Site;
+
+fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+/// Arguments of `flatd dataset`.
+#[derive(Args, Debug)]
+pub struct DatasetArgs {
+    /// Site file.
+    #[arg(long)]
+    pub site: PathBuf,
+    /// Number of labelled wheels.
+    #[arg(long)]
+    pub n: usize,
+    /// Seed (the dataset is reproducible from it).
+    #[arg(long)]
+    pub seed: u64,
+    /// Output file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Correction table (default: the site's, else the shipped one if it matches the site).
+    #[arg(long)]
+    pub corrections: Option<PathBuf>,
+    /// Share of healthy wheels.
+    #[arg(long)]
+    pub healthy_fraction: Option<f64>,
+    /// Threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+/// Runs `flatd dataset`.
+pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
+    let site = Site::from_file(&a.site)?;
+    let (corr, _, prov) = crate::pipeline::load_artifacts(&site, a.corrections.as_deref(), None)?;
+    for w in &prov.warnings {
+        eprintln!("flatd: warning: {w}");
+    }
+    let corr: Option<CorrectionTable> = corr;
+    if corr.is_none() {
+        eprintln!("flatd: warning: no correction table: corrected features will be missing");
+    }
+    let mut opts = DatasetOptions { n: a.n, seed: a.seed, threads: a.threads, command_line: command_line(), ..Default::default() };
+    if let Some(h) = a.healthy_fraction {
+        opts.healthy_fraction = h;
+    }
+    let t = std::time::Instant::now();
+    let last = std::sync::atomic::AtomicUsize::new(0);
+    let progress = |done: usize, total: usize| {
+        let pct = done * 100 / total.max(1);
+        if pct >= last.load(std::sync::atomic::Ordering::Relaxed) + 5 {
+            last.store(pct, std::sync::atomic::Ordering::Relaxed);
+            eprintln!("flatd: dataset: {done}/{total} ({pct} %), {:.0} s", t.elapsed().as_secs_f64());
+        }
+    };
+    let ds = generate_dataset(&site, corr.as_ref(), &opts, &progress)?;
+    ds.save(&a.out)?;
+    eprintln!(
+        "flatd: wrote {} ({} rows) in {:.1} s",
+        a.out.display(),
+        ds.rows.len(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Arguments of `flatd train`.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Dataset written by `flatd dataset`.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Model file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Optimiser restarts.
+    #[arg(long)]
+    pub restarts: Option<usize>,
+    /// Largest basis kept in the model.
+    #[arg(long)]
+    pub max_basis: Option<usize>,
+    /// Seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+/// Runs `flatd train`.
+pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
+    let ds = Dataset::load(&a.dataset)?;
+    let mut opts = TrainOptions::default();
+    if let Some(r) = a.restarts {
+        opts.restarts = r;
+    }
+    if let Some(b) = a.max_basis {
+        opts.max_basis = b;
+    }
+    if let Some(s) = a.seed {
+        opts.seed = s;
+    }
+    let t = std::time::Instant::now();
+    let (model, report) = flatd_model::train(&ds, &opts, &command_line())?;
+    model.save(&a.out)?;
+    eprintln!("flatd: trained in {:.1} s: {}", t.elapsed().as_secs_f64(), serde_json::to_string(&report)?);
+    eprintln!("flatd: wrote {}", a.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `flatd model ...`.
+#[derive(Subcommand, Debug)]
+pub enum ModelCmd {
+    /// Accuracy of a model on a (held-out) dataset.
+    Eval {
+        /// Model file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Dataset.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Runs a model command.
+pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
+    match c {
+        ModelCmd::Eval { model, dataset, json } => {
+            let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
+            let ds = Dataset::load(&dataset)?;
+            let r = flatd_model::eval(&m, &ds)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "n {} rmse {:.4} mae {:.4} max {:.4} coverage_95 {:.3} mean std {:.4} out of domain {}",
+                    r.n, r.rmse, r.mae, r.max_abs_error, r.coverage_95, r.mean_std, r.n_out_of_domain
+                );
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,109 @@
+//! Data-set file round trip and the per-wheel estimate from a `WheelRecord`.
+
+use flatd_model::*;
+use flatd_types::{FeatureSet, FlatShape, FlatSpec, Side, WheelRecord};
+
+fn row(i: u64) -> DatasetRow {
+    let s = 1.0 + 0.01 * i as f64;
+    let f = FeatureSet { peak_mps2: 60.0 * s, rms_mps2: 12.0 * s, rms_pp1_mps2: 4.0 * s.sqrt(), rms_pp2_mps2: 2.0 / s };
+    DatasetRow {
+        index: i,
+        flat: (i % 3 != 0).then_some(FlatSpec {
+            shape: if i % 2 == 0 { FlatShape::New } else { FlatShape::Intermediate { wear: 0.3 } },
+            length_m: 0.01 + 0.001 * i as f64,
+            depth_m: None,
+            angle_rad: 0.1 * i as f64,
+        }),
+        flat_depth_m: 1e-4,
+        speed_mps: 5.6 + 0.37 * i as f64,
+        static_load_n: 60e3 + 500.0 * i as f64,
+        impact_position_m: (i % 3 != 0).then_some(0.3),
+        features: f,
+        corrected_features: f,
+        severity: 0.5 * f.peak_mps2,
+        load_ratio: 1.0 + 0.02 * i as f64 + 0.01 * ((i as f64) * 0.7).sin(),
+        peak_contact_force_n: 1.0,
+    }
+}
+
+fn dataset(n: u64) -> Dataset {
+    Dataset {
+        header: DatasetHeader {
+            flatd_dataset: DATASET_SCHEMA_VERSION,
+            twin_version: "twin-1".into(),
+            site_id: "example".into(),
+            site_hash: "h".into(),
+            corrections_hash: None,
+            seed: 3,
+            n_requested: n as usize,
+            command_line: "test".into(),
+            n_skipped: 0,
+        },
+        rows: (0..n).map(row).collect(),
+    }
+}
+
+#[test]
+fn dataset_round_trip_and_rejects_bad_version() {
+    let ds = dataset(30);
+    let dir = std::env::temp_dir().join(format!("flatd-ds-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("d.jsonl");
+    ds.save(&p).unwrap();
+    assert_eq!(Dataset::load(&p).unwrap(), ds);
+    let text = std::fs::read_to_string(&p).unwrap().replacen("\"flatd_dataset\":1", "\"flatd_dataset\":7", 1);
+    std::fs::write(&p, text).unwrap();
+    let e = Dataset::load(&p).unwrap_err().to_string();
+    assert!(e.contains("flatd_dataset") && e.contains('7'), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn estimate_uses_corrected_features_speed_and_load() {
+    let ds = dataset(60);
+    let opts = TrainOptions { restarts: 2, ..TrainOptions::default() };
+    let (model, _) = train(&ds, &opts, "flatd train --test").unwrap();
+    assert_eq!(model.file().provenance.dataset_seed, 3);
+    assert_eq!(model.file().provenance.dataset_size, 60);
+    assert_eq!(model.file().provenance.command_line, "flatd train --test");
+    let r = &ds.rows[10];
+    let mut rec = WheelRecord {
+        train_index: 0,
+        axle_index: 0,
+        side: Side::Left,
+        bogie_index: None,
+        vehicle_index: None,
+        vehicle_id: None,
+        speed_mps: r.speed_mps,
+        passage_time_ns: 0,
+        impact_detected: true,
+        impact_time_ns: Some(0),
+        impact_position_m: Some(0.3),
+        features: Some(r.features),
+        corrected_features: Some(r.corrected_features),
+        severity: Some(r.severity),
+        estimate: None,
+        flags: vec![],
+    };
+    let load = 71e3;
+    let e = model.estimate(&rec, load).expect("estimate");
+    let p = model.predict_source(r).unwrap();
+    assert_eq!(e.load_ratio, p.mean);
+    assert_eq!(e.load_ratio_std, p.std);
+    assert_eq!(e.peak_force_n, p.mean * load);
+    assert_eq!(e.peak_force_std_n, p.std * load);
+    assert_eq!(e.static_load_n, load);
+    // A training row is fitted to within its noise (labels carry 0.01 wiggle).
+    assert!((e.load_ratio - r.load_ratio).abs() < 0.02, "{} vs {}", e.load_ratio, r.load_ratio);
+    assert!(!e.out_of_domain);
+    // Bad load or missing corrected features: no estimate rather than a made-up one.
+    assert!(model.estimate(&rec, 0.0).is_none());
+    assert!(model.estimate(&rec, f64::NAN).is_none());
+    rec.speed_mps = 200.0;
+    assert!(model.estimate(&rec, load).unwrap().out_of_domain);
+    rec.corrected_features = None;
+    assert!(model.estimate(&rec, load).is_none());
+    let rep = eval(&model, &ds).unwrap();
+    assert_eq!(rep.n, 60);
+    assert!(rep.rmse < 0.02 && rep.mae <= rep.rmse && rep.coverage_95 > 0.8, "{rep:?}");
+}

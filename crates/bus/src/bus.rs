@@ -17,8 +17,10 @@
 //! publisher delivers them on its next send or [`BusPublisher::refresh`]; call `refresh` from
 //! the daemon's housekeeping tick, e.g. every 100 ms). Delivery of alerts over the bus is
 //! at-least-once: a restarted daemon republishes an alert it finds already journaled; the id
-//! tells repeats apart and [`BusSubscriber`] drops them. The journal is the record of truth:
-//! a subscriber that was down reads what it missed with [`crate::read_journal_after`].
+//! tells repeats apart and [`BusSubscriber`] drops them. Samples a subscriber has not read
+//! when the publisher's process ends are gone with it (the publisher owns them). The journal
+//! is the record of truth: a subscriber that was down reads what it missed with
+//! [`crate::read_journal_after`].
 //!
 //! Every side (daemon, `flatd alerts`, the Python example) opens or creates the services with
 //! the same [`BusOptions`], so whichever starts first creates them compatible with the others.

@@ -6,7 +6,7 @@
 //! Files are named by the first sequence number they hold, so sorting names sorts sequences.
 
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Read, Seek, SeekFrom, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
 use flatd_types::Alert;
@@ -487,11 +487,13 @@ pub fn read_journal_after(
     Ok(out)
 }
 
-/// Size of the journal's current file, for tests that simulate a crash by truncating it.
-#[doc(hidden)]
-pub fn current_file(j: &Journal) -> (PathBuf, u64) {
-    let mut f = &j.file;
-    let len = f.seek(SeekFrom::End(0)).unwrap_or(j.file_len);
+/// The journal's current file and its size on disk, for tests that simulate a crash by
+/// truncating it.
+#[cfg(test)]
+fn current_file(j: &Journal) -> (PathBuf, u64) {
+    let len = std::fs::metadata(&j.file_path)
+        .map(|m| m.len())
+        .unwrap_or(j.file_len);
     (j.file_path.clone(), len)
 }
 

@@ -2,3 +2,4 @@
 //! functions, generate labelled training datasets, and diagnose model discrepancy.
 
 pub mod dataset;
+pub mod corrections;

@@ -1,0 +1,469 @@
+//! Derivation of the correction functions of a site (`flatd corrections --site FILE --out
+//! models/...`): the twin simulates one flat wheel per run, the operational DSP
+//! ([`flatd_dsp::Analyzer`]) measures its features, and the curves are turned into a
+//! [`CorrectionTable`] as the seed describes:
+//!
+//! 1. For each flat and speed, simulate the features versus impact position over one wheel
+//!    circumference centred on the sensors (the flat angle sets where the strikes land).
+//! 2. Normalise each feature-versus-position curve to unit energy (RMS over the positions),
+//!    check that the shapes agree across flats (spread recorded in the provenance notes), and
+//!    average them; scale so that the minimum is one: the position factor p_v(x).
+//! 3. Speed and load: at three positions around the sensors, the position-corrected feature at
+//!    (v, P) over the one at the reference (middle speed node, nominal load), averaged over
+//!    flats: s(v, P).
+//! 4. Factor(x, v, P) = p_v(x) s(v, P); corrected = raw / factor. The quasi-static gain
+//!    (rail quasi-static peak / (v^2 P)) measured on the same runs lets the DSP estimate the
+//!    static load of each wheel.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use flatd_dsp::{Analyzer, CorrectionTable, Provenance};
+use flatd_twin::{TwinModel, TwinOptions, WheelRun};
+use flatd_types::{FeatureSet, FlatShape, FlatSpec, SampleBlock, Side, Site, N_CHANNELS};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// What went wrong while deriving corrections.
+#[derive(Debug, thiserror::Error)]
+pub enum CorrectionError {
+    /// The twin could not be built or failed on a run.
+    #[error("twin: {0}")]
+    Twin(#[from] flatd_twin::TwinError),
+    /// The DSP could not be planned for the site.
+    #[error("dsp: {0}")]
+    Dsp(#[from] flatd_dsp::DspError),
+    /// An option is unusable.
+    #[error("correction option `{name}`: {reason}")]
+    Option {
+        /// Option.
+        name: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// Too few runs produced a detected impact to build a curve.
+    #[error("no impact detected for flat {flat} at {speed_mps} m/s, position {position_m} m: the curve cannot be built (flat too small for this site's noise?)")]
+    NoImpact {
+        /// Index of the flat in the options.
+        flat: usize,
+        /// Speed.
+        speed_mps: f64,
+        /// Position aimed at.
+        position_m: f64,
+    },
+}
+
+/// Grid and flats of a derivation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorrectionOptions {
+    /// Impact positions, m; empty: one circumference centred on the sensors in 11 steps.
+    pub positions_m: Vec<f64>,
+    /// Speeds, m/s; empty: 4 nodes over the site's speed range.
+    pub speeds_mps: Vec<f64>,
+    /// Static loads, N; empty: the site's load range and nominal load.
+    pub loads_n: Vec<f64>,
+    /// Flats whose shapes are averaged (angle is set per run).
+    pub flats: Vec<FlatSpec>,
+    /// Sensor noise added to the simulated channels, m/s^2 RMS.
+    pub noise_rms_mps2: f64,
+    /// Worker threads.
+    pub threads: usize,
+    /// Twin settings.
+    pub twin: TwinOptions,
+    /// Command line recorded in the provenance.
+    pub command_line: String,
+    /// Seed of the added noise.
+    pub seed: u64,
+}
+
+impl Default for CorrectionOptions {
+    fn default() -> Self {
+        Self {
+            positions_m: vec![],
+            speeds_mps: vec![],
+            loads_n: vec![],
+            flats: vec![
+                FlatSpec { shape: FlatShape::Rounded, length_m: 0.03, depth_m: Some(0.05e-3), angle_rad: 0.0 },
+                FlatSpec { shape: FlatShape::New, length_m: 0.04, depth_m: None, angle_rad: 0.0 },
+            ],
+            noise_rms_mps2: 0.05,
+            threads: 2,
+            twin: TwinOptions::default(),
+            command_line: String::new(),
+            seed: 1,
+        }
+    }
+}
+
+/// One simulated run to make.
+#[derive(Debug, Clone, Copy)]
+struct Job {
+    flat: usize,
+    speed_mps: f64,
+    load_n: f64,
+    position_m: f64,
+}
+
+/// What the DSP measured on one run.
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    job: Job,
+    position_m: f64,
+    features: FeatureSet,
+    qs_gain: f64,
+}
+
+/// Simulates one wheel and measures it with the operational analyzer.
+fn measure(site: &Site, model: &TwinModel, opts: &CorrectionOptions, job: Job, seed: u64) -> Result<Option<Sample>, CorrectionError> {
+    let radius = site.vehicle.wheel_radius_m;
+    let circ = 2.0 * std::f64::consts::PI * radius;
+    let mut flat = opts.flats[job.flat];
+    flat.angle_rad = job.position_m.rem_euclid(circ) / radius;
+    let fs = site.fs_hz;
+    let lead_ns = 1_500_000_000i64;
+    let run = WheelRun {
+        flat: Some(flat),
+        static_load_n: job.load_n,
+        t_at_origin_ns: lead_ns,
+        grid_t0_ns: 0,
+        ..model.default_run(Side::Left, job.speed_mps)
+    };
+    let res = model.run_wheel(&run)?;
+    // Six channels: the simulated rail, the other rail quiet; 4.5 s of tail so the passage
+    // closes on the analyzer's default quiet time.
+    let n = (res.first_sample.max(0) as usize) + res.accel_mps2.first().map_or(0, |v| v.len()) + (4.5 * fs) as usize;
+    let mut ch: [Vec<f32>; N_CHANNELS] = Default::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for c in ch.iter_mut() {
+        // Uniform noise of the requested RMS (sqrt(12) scales a unit-width uniform to unit
+        // variance).
+        *c = (0..n).map(|_| ((rng.random::<f64>() - 0.5) * 12f64.sqrt() * opts.noise_rms_mps2) as f32).collect();
+    }
+    let off = res.first_sample.max(0) as usize;
+    for (k, c) in res.sensor_channels.iter().enumerate() {
+        for (i, v) in res.accel_mps2[k].iter().enumerate() {
+            if off + i < n {
+                ch[*c][off + i] += *v;
+            }
+        }
+    }
+    let mut an = Analyzer::new(site, None)?;
+    let mut recs = Vec::new();
+    let mut i = 0;
+    while i < n {
+        let j = (i + 4096).min(n);
+        let mut b = SampleBlock::empty((i as f64 * 1e9 / fs).round() as i64, fs);
+        for c in 0..N_CHANNELS {
+            b.channels[c] = ch[c][i..j].to_vec();
+        }
+        recs.extend(an.push(&b));
+        i = j;
+    }
+    recs.extend(an.finish());
+    let Some(r) = recs.iter().find(|r| r.side == Side::Left && r.impact_detected) else { return Ok(None) };
+    let (Some(x), Some(f)) = (r.impact_position_m, r.features) else { return Ok(None) };
+    let qs = an.last_passage().and_then(|p| p.axles.first()).map(|a| a.quasi_static_mps2[0]).unwrap_or(0.0);
+    let v = r.speed_mps;
+    Ok(Some(Sample { job, position_m: x, features: f, qs_gain: qs / (v * v * job.load_n) }))
+}
+
+/// Linear interpolation of `(x, y)` points (sorted by x) at `x0`, clamped at the ends.
+fn interp(pts: &[(f64, f64)], x0: f64) -> f64 {
+    if pts.is_empty() {
+        return f64::NAN;
+    }
+    if x0 <= pts[0].0 {
+        return pts[0].1;
+    }
+    for w in pts.windows(2) {
+        if x0 <= w[1].0 {
+            let t = (x0 - w[0].0) / (w[1].0 - w[0].0).max(1e-12);
+            return w[0].1 * (1.0 - t) + w[1].1 * t;
+        }
+    }
+    pts[pts.len() - 1].1
+}
+
+/// Derives the correction table of `site` with the twin. `progress` receives 0..1.
+pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn Fn(f64)) -> Result<CorrectionTable, CorrectionError> {
+    if opts.flats.is_empty() {
+        return Err(CorrectionError::Option { name: "flats", reason: "at least one flat".into() });
+    }
+    let radius = site.vehicle.wheel_radius_m;
+    let circ = 2.0 * std::f64::consts::PI * radius;
+    let xs: Vec<f64> = site.sensors.iter().map(|s| s.position_m).collect();
+    let centre = xs.iter().sum::<f64>() / xs.len() as f64;
+    let positions: Vec<f64> = if opts.positions_m.is_empty() {
+        // One circumference centred on the sensors: the analyzer keeps the strike nearest the
+        // centre, which always falls in [centre - C/2, centre + C/2].
+        let half = circ / 2.0;
+        (0..11).map(|i| centre - half + 2.0 * half * i as f64 / 10.0).collect()
+    } else {
+        opts.positions_m.clone()
+    };
+    let [vlo, vhi] = site.vehicle.speed_range_mps;
+    let speeds: Vec<f64> =
+        if opts.speeds_mps.is_empty() { (0..4).map(|i| vlo + (vhi - vlo) * i as f64 / 3.0).collect() } else { opts.speeds_mps.clone() };
+    let [plo, phi] = site.vehicle.static_load_range_n;
+    let loads: Vec<f64> = if opts.loads_n.is_empty() { vec![plo, site.vehicle.static_load_n, phi] } else { opts.loads_n.clone() };
+    for (name, g) in [("positions_m", &positions), ("speeds_mps", &speeds), ("loads_n", &loads)] {
+        if g.len() < 2 || g.windows(2).any(|w| w[1] <= w[0]) {
+            return Err(CorrectionError::Option { name, reason: format!("need at least 2 strictly increasing values, got {g:?}") });
+        }
+    }
+    let p_nom = site.vehicle.static_load_n;
+    let probe: Vec<f64> = {
+        let mut v: Vec<f64> = xs.clone();
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+        v.dedup();
+        v
+    };
+    let mut jobs = Vec::new();
+    for f in 0..opts.flats.len() {
+        for &v in &speeds {
+            for &x in &positions {
+                jobs.push(Job { flat: f, speed_mps: v, load_n: p_nom, position_m: x });
+            }
+            for &p in loads.iter().filter(|p| (**p - p_nom).abs() > 1e-6) {
+                for &x in &probe {
+                    jobs.push(Job { flat: f, speed_mps: v, load_n: p, position_m: x });
+                }
+            }
+        }
+    }
+    let model = TwinModel::new(site, &opts.twin)?;
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Result<Option<Sample>, CorrectionError>>> = Mutex::new(Vec::new());
+    let (tx, rx) = std::sync::mpsc::channel::<()>();
+    std::thread::scope(|s| {
+        for _ in 0..opts.threads.max(1) {
+            let tx = tx.clone();
+            let (next, results, jobs, model) = (&next, &results, &jobs, &model);
+            s.spawn(move || loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= jobs.len() {
+                    break;
+                }
+                let r = measure(site, model, opts, jobs[i], opts.seed.wrapping_add(i as u64));
+                if let Ok(mut g) = results.lock() {
+                    g.push(r);
+                }
+                let _ = tx.send(());
+            });
+        }
+        drop(tx);
+        // Progress is reported from the calling thread (the callback need not be Sync).
+        let mut done = 0usize;
+        while rx.recv().is_ok() {
+            done += 1;
+            progress(done as f64 / jobs.len() as f64);
+        }
+    });
+    let mut samples = Vec::new();
+    for r in results.into_inner().unwrap_or_default() {
+        if let Some(s) = r? {
+            samples.push(s);
+        }
+    }
+    let mut notes = vec![format!("{} twin runs, {} with a detected impact", jobs.len(), samples.len())];
+    // Position shapes per speed.
+    let nf = opts.flats.len();
+    let mut pos_factor: Vec<Vec<[f64; 4]>> = Vec::new(); // [speed][position]
+    for (iv, &v) in speeds.iter().enumerate() {
+        let mut shapes: Vec<Vec<[f64; 4]>> = Vec::new();
+        for f in 0..nf {
+            let mut pts: Vec<&Sample> = samples
+                .iter()
+                .filter(|s| s.job.flat == f && s.job.speed_mps == v && (s.job.load_n - p_nom).abs() < 1e-6)
+                .collect();
+            pts.sort_by(|a, b| a.position_m.partial_cmp(&b.position_m).unwrap_or(std::cmp::Ordering::Equal));
+            if pts.len() < 2 {
+                return Err(CorrectionError::NoImpact { flat: f, speed_mps: v, position_m: positions[0] });
+            }
+            let mut shape = vec![[0.0; 4]; positions.len()];
+            for k in 0..4 {
+                let curve: Vec<(f64, f64)> = pts.iter().map(|s| (s.position_m, s.features.to_array()[k])).collect();
+                let vals: Vec<f64> = positions.iter().map(|x| interp(&curve, *x)).collect();
+                let e = (vals.iter().map(|v| v * v).sum::<f64>() / vals.len() as f64).sqrt().max(1e-30);
+                for (i, v) in vals.iter().enumerate() {
+                    shape[i][k] = v / e;
+                }
+            }
+            shapes.push(shape);
+        }
+        let mut mean = vec![[0.0; 4]; positions.len()];
+        let mut spread: f64 = 0.0;
+        for i in 0..positions.len() {
+            for k in 0..4 {
+                let m = shapes.iter().map(|s| s[i][k]).sum::<f64>() / nf as f64;
+                let sd = (shapes.iter().map(|s| (s[i][k] - m).powi(2)).sum::<f64>() / nf as f64).sqrt();
+                spread = spread.max(sd / m.max(1e-30));
+                mean[i][k] = m;
+            }
+        }
+        notes.push(format!("speed {v:.2} m/s: largest relative spread of the unit-energy shapes across flats {:.1} %", spread * 100.0));
+        for k in 0..4 {
+            let mn = mean.iter().map(|m| m[k]).fold(f64::MAX, f64::min).max(1e-30);
+            for m in mean.iter_mut() {
+                m[k] /= mn;
+            }
+        }
+        let _ = iv;
+        pos_factor.push(mean);
+    }
+    // Speed and load factor relative to the reference node.
+    let iv_ref = speeds.len() / 2;
+    let level = |f: usize, iv: usize, p: f64| -> Option<[f64; 4]> {
+        let v = speeds[iv];
+        let pts: Vec<&Sample> = samples
+            .iter()
+            .filter(|s| s.job.flat == f && s.job.speed_mps == v && (s.job.load_n - p).abs() < 1e-6 && probe.iter().any(|x| (x - s.job.position_m).abs() < 1e-9))
+            .collect();
+        if pts.is_empty() {
+            return None;
+        }
+        let mut acc = [0.0; 4];
+        for s in &pts {
+            let pf: Vec<(f64, [f64; 4])> = positions.iter().copied().zip(pos_factor[iv].iter().copied()).collect();
+            let raw = s.features.to_array();
+            for k in 0..4 {
+                let curve: Vec<(f64, f64)> = pf.iter().map(|(x, f)| (*x, f[k])).collect();
+                acc[k] += raw[k] / interp(&curve, s.position_m);
+            }
+        }
+        Some(acc.map(|a| a / pts.len() as f64))
+    };
+    let mut factors = Vec::new();
+    let mut sp_factor = vec![vec![[1.0; 4]; loads.len()]; speeds.len()];
+    for iv in 0..speeds.len() {
+        for (il, &p) in loads.iter().enumerate() {
+            let mut acc = [0.0; 4];
+            let mut n = 0.0;
+            for f in 0..nf {
+                if let (Some(a), Some(r)) = (level(f, iv, p), level(f, iv_ref, p_nom)) {
+                    for k in 0..4 {
+                        acc[k] += a[k] / r[k].max(1e-30);
+                    }
+                    n += 1.0;
+                }
+            }
+            if n > 0.0 {
+                sp_factor[iv][il] = acc.map(|a| a / n);
+            } else {
+                return Err(CorrectionError::NoImpact { flat: 0, speed_mps: speeds[iv], position_m: probe[0] });
+            }
+        }
+    }
+    for ix in 0..positions.len() {
+        for iv in 0..speeds.len() {
+            for il in 0..loads.len() {
+                let p = pos_factor[iv][ix];
+                let s = sp_factor[iv][il];
+                factors.push([p[0] * s[0], p[1] * s[1], p[2] * s[2], p[3] * s[3]]);
+            }
+        }
+    }
+    let quasi_static_gain: Vec<f64> = speeds
+        .iter()
+        .map(|v| {
+            let g: Vec<f64> = samples.iter().filter(|s| s.job.speed_mps == *v && s.qs_gain > 0.0).map(|s| s.qs_gain).collect();
+            if g.is_empty() { 0.0 } else { g.iter().sum::<f64>() / g.len() as f64 }
+        })
+        .collect();
+    let quasi_static_gain = if quasi_static_gain.iter().all(|g| *g > 0.0) { quasi_static_gain } else { vec![] };
+    notes.push(format!("reference node: {:.2} m/s, {:.0} N", speeds[iv_ref], p_nom));
+    let table = CorrectionTable {
+        provenance: Provenance {
+            site_hash: site.hash.clone(),
+            site_id: site.id.clone(),
+            twin_version: flatd_types::TWIN_VERSION.into(),
+            command_line: opts.command_line.clone(),
+            notes,
+        },
+        positions_m: positions,
+        speeds_mps: speeds,
+        loads_n: loads,
+        factors,
+        quasi_static_gain,
+    };
+    table.validate()?;
+    Ok(table)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flatd_twin::{simulate, Scenario};
+    use flatd_types::WheelRecord;
+
+    fn cv(v: &[f64]) -> f64 {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt() / m
+    }
+
+    /// The stability bar of issue 5: over the twin's 20-passage small-flat series (speed 20-120
+    /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
+    /// variation must be at least 3x smaller than the raw peak's.
+    #[test]
+    #[ignore = "runs the twin for the corrections and the 20-passage series: about 10-15 min on 2 cores"]
+    fn stability_bar_on_the_20_passage_series() {
+        let sc_path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/scenarios/series-20-small-flat.toml");
+        let sc = Scenario::from_file(sc_path).expect("scenario");
+        let site = sc.load_site().expect("site");
+        let opts = CorrectionOptions { command_line: "test stability_bar".into(), ..Default::default() };
+        let table = derive_corrections(&site, &opts, &|_| {}).expect("corrections");
+        for n in &table.provenance.notes {
+            println!("corrections: {n}");
+        }
+        let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+        let mut peaks = Vec::new();
+        let mut sev = Vec::new();
+        // The series spaces its trains closer than the analyzer's quiet time at low speed, so
+        // each train's time slice is analysed on its own (segmentation is not under test here).
+        for (ti, tr) in rec.truth.iter().enumerate() {
+            let t_start = tr.t_axle0_at_origin_ns - 1_500_000_000;
+            let t_end = rec.truth.get(ti + 1).map(|n| n.t_axle0_at_origin_ns - 1_500_000_000).unwrap_or(i64::MAX);
+            let mut an = Analyzer::new(&site, Some(table.clone())).expect("plan");
+            let mut out: Vec<WheelRecord> = Vec::new();
+            let n = rec.channels[0].len();
+            let mut i = 0;
+            while i < n {
+                let j = (i + 2048).min(n);
+                let t0 = rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64;
+                if t0 >= t_start && t0 < t_end {
+                    let mut b = SampleBlock::empty(t0, rec.fs_hz);
+                    for c in 0..N_CHANNELS {
+                        b.channels[c] = rec.channels[c][i..j].to_vec();
+                    }
+                    out.extend(an.push(&b));
+                }
+                i = j;
+            }
+            out.extend(an.finish());
+            let flat = tr.wheels.iter().find(|w| w.flat.is_some()).expect("flat wheel");
+            let Some(r) = out.iter().find(|r| r.axle_index == flat.axle_index && r.side == flat.side) else {
+                println!("train {ti}: flat wheel not found among {} records", out.len());
+                continue;
+            };
+            println!(
+                "train {ti}: v {:.2} (true {:.2}) impact {} at {:?} (truth {:?}) raw peak {:?} severity {:?} flags {:?}",
+                r.speed_mps,
+                tr.speed_mps,
+                r.impact_detected,
+                r.impact_position_m,
+                flat.impacts.iter().map(|i| (i.position_m * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+                r.features.map(|f| f.peak_mps2),
+                r.severity,
+                r.flags.iter().map(|f| f.code).collect::<Vec<_>>()
+            );
+            if let (true, Some(f), Some(s)) = (r.impact_detected, r.features, r.severity) {
+                peaks.push(f.peak_mps2);
+                sev.push(s);
+            }
+        }
+        let (cv_peak, cv_sev) = (cv(&peaks), cv(&sev));
+        println!("passages used {} of {}; CV raw peak {:.3}, CV corrected severity {:.3}, ratio {:.2}", peaks.len(), rec.truth.len(), cv_peak, cv_sev, cv_peak / cv_sev);
+        assert!(peaks.len() >= 18, "the flat was measured on only {} of 20 passages", peaks.len());
+        assert!(cv_sev * 3.0 <= cv_peak, "CV severity {cv_sev:.3} is not 3x below CV raw peak {cv_peak:.3}");
+    }
+}

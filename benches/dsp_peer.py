@@ -67,7 +67,8 @@ def ingest(ch):
     kern = np.convolve(np.convolve(kern, kern), kern)
     kern /= kern.sum()
     nb = ch.shape[1] // D
-    dmean = np.stack([np.convolve(c.astype(np.float64), kern, "full")[D - 1:nb * D:D][:nb] for c in ch])
+    # Polyphase FIR decimation (the idiomatic scipy way); output k ends at sample k * D + D - 1.
+    dmean = signal.upfirdn(kern, ch.astype(np.float64), up=1, down=D, axis=1)[:, 1:nb + 1]
     dx = np.diff(ch.astype(np.float64), axis=1, prepend=ch[:, :1])
     env = (dx[:, :nb * D] ** 2).reshape(6, nb, D).sum(2)
     return dmean, env

@@ -31,14 +31,23 @@ fn synthetic(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
         let v = 5.5 + 27.5 * rng.next();
         let r = 1.0 + 2.0 * s.powf(1.5) * (1.0 + 0.25 * (v / 6.0).sin());
         let mut e = || 1.0 + 0.03 * (rng.next() - 0.5);
-        x.extend_from_slice(&[40.0 * r * v / 20.0 * e(), 8.0 * r * e(), 3.0 * r * e(), 1.5 * r * e(), v]);
+        x.extend_from_slice(&[
+            40.0 * r * v / 20.0 * e(),
+            8.0 * r * e(),
+            3.0 * r * e(),
+            1.5 * r * e(),
+            v,
+        ]);
         y.push(r);
     }
     (x, y)
 }
 
 fn opts() -> TrainOptions {
-    TrainOptions { inputs: InputName::DEFAULT.to_vec(), ..TrainOptions::default() }
+    TrainOptions {
+        inputs: InputName::DEFAULT.to_vec(),
+        ..TrainOptions::default()
+    }
 }
 
 fn bench_predict(c: &mut Criterion) {
@@ -46,7 +55,9 @@ fn bench_predict(c: &mut Criterion) {
     let (model, _) = train_xy(&x, &y, &opts(), Provenance::default()).expect("training");
     let (xt, _) = synthetic(256, 2);
     let mut g = c.benchmark_group("model_predict");
-    g.sample_size(20).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_secs(1));
+    g.sample_size(20)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_secs(1));
     let mut scratch = PredictScratch::new(&model);
     g.bench_function("one_wheel_n700", |b| {
         let mut i = 0;
@@ -56,9 +67,11 @@ fn bench_predict(c: &mut Criterion) {
         })
     });
     for batch in [16usize, 256] {
-        g.bench_with_input(BenchmarkId::new("batch_n700", batch), &batch, |b, &batch| {
-            b.iter(|| black_box(model.predict_batch(black_box(&xt[..batch * 5]))))
-        });
+        g.bench_with_input(
+            BenchmarkId::new("batch_n700", batch),
+            &batch,
+            |b, &batch| b.iter(|| black_box(model.predict_batch(black_box(&xt[..batch * 5])))),
+        );
     }
     g.finish();
 }
@@ -66,7 +79,9 @@ fn bench_predict(c: &mut Criterion) {
 fn bench_train(c: &mut Criterion) {
     let (x, y) = synthetic(700, 1);
     let mut g = c.benchmark_group("model_train");
-    g.sample_size(10).measurement_time(Duration::from_secs(30)).warm_up_time(Duration::from_secs(1));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(30))
+        .warm_up_time(Duration::from_secs(1));
     g.bench_function("train_n700_6_restarts", |b| {
         b.iter(|| black_box(train_xy(&x, &y, &opts(), Provenance::default()).expect("training")))
     });

@@ -98,19 +98,10 @@ fn run_daemon(site: &Path, journal: &Path, speed: f64) -> Child {
 }
 
 fn journal_ids(journal: &Path) -> Vec<String> {
-    let mut ids = Vec::new();
-    for entry in std::fs::read_dir(journal).unwrap() {
-        let p = entry.unwrap().path();
-        let text = std::fs::read_to_string(&p).unwrap_or_default();
-        for line in text.lines() {
-            if let Ok(v) = serde_json::from_str::<serde_json::Value>(line) {
-                if let Some(id) = v.get("id").or_else(|| v.pointer("/alert/id")).and_then(|x| x.as_str()) {
-                    ids.push(id.to_string());
-                }
-            }
-        }
+    if !journal.exists() {
+        return Vec::new();
     }
-    ids
+    flatd_bus::read_journal_after(journal, 0).unwrap().into_iter().map(|a| a.id).collect()
 }
 
 fn replay_records() -> Vec<serde_json::Value> {
@@ -192,7 +183,8 @@ fn sigkill_mid_run_then_restart_loses_and_duplicates_nothing() {
     std::thread::sleep(Duration::from_millis(300));
     let mut d = run_daemon(&site, &journal, 2.0);
     let t = Instant::now();
-    while journal_ids(&journal).is_empty() {
+    // The daemon is writing: a read may see a torn last line, which counts as nothing yet.
+    while !journal.exists() || flatd_bus::read_journal_after(&journal, 0).map(|v| v.is_empty()).unwrap_or(true) {
         assert!(t.elapsed() < Duration::from_secs(60), "no alert journaled");
         std::thread::sleep(Duration::from_millis(20));
     }

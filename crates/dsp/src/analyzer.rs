@@ -187,14 +187,31 @@ impl Analyzer {
     }
 
     /// Plans the analysis with explicit options.
-    pub fn with_options(site: &Site, corrections: Option<CorrectionTable>, opts: AnalyzerOptions) -> Result<Self, DspError> {
-        let site_err = |reason: String| DspError::Site { site: site.id.clone(), reason };
-        let filt_err = |what: String| move |source| DspError::Filter { site: site.id.clone(), what, source };
+    pub fn with_options(
+        site: &Site,
+        corrections: Option<CorrectionTable>,
+        opts: AnalyzerOptions,
+    ) -> Result<Self, DspError> {
+        let site_err = |reason: String| DspError::Site {
+            site: site.id.clone(),
+            reason,
+        };
+        let filt_err = |what: String| {
+            move |source| DspError::Filter {
+                site: site.id.clone(),
+                what,
+                source,
+            }
+        };
         let pos = |name: &'static str, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(DspError::Option { name, value: v, reason: "must be finite and positive" })
+                Err(DspError::Option {
+                    name,
+                    value: v,
+                    reason: "must be finite and positive",
+                })
             }
         };
         pos("decimated_rate_hz", opts.decimated_rate_hz)?;
@@ -207,7 +224,11 @@ impl Analyzer {
         pos("impact_post_s", opts.impact_post_s)?;
         pos("pp_band_rel", opts.pp_band_rel)?;
         if opts.pp_band_rel >= 0.5 {
-            return Err(DspError::Option { name: "pp_band_rel", value: opts.pp_band_rel, reason: "below 0.5" });
+            return Err(DspError::Option {
+                name: "pp_band_rel",
+                value: opts.pp_band_rel,
+                reason: "below 0.5",
+            });
         }
         if opts.decimated_rate_hz < 4.0 * opts.axle_lowpass_hz {
             return Err(DspError::Option {
@@ -226,7 +247,10 @@ impl Analyzer {
         let mut bp1 = Vec::new();
         let mut bp2 = Vec::new();
         if site.sensors.len() != N_CHANNELS {
-            return Err(site_err(format!("{} sensors, need {N_CHANNELS}", site.sensors.len())));
+            return Err(site_err(format!(
+                "{} sensors, need {N_CHANNELS}",
+                site.sensors.len()
+            )));
         }
         // Bay of each sensor: the surveyed span that contains it.
         let mut edges = vec![0.0];
@@ -238,28 +262,52 @@ impl Analyzer {
             sensor_x_m[c] = s.position_m;
             sensor_side[c] = s.rail;
             sat[c] = (s.range_mps2 * 0.995) as f32;
-            let bay = edges.windows(2).position(|w| s.position_m >= w[0] && s.position_m <= w[1]).unwrap_or(0);
-            let span = site.bays_m.get(bay).copied().unwrap_or(site.track.sleeper.spacing_m);
+            let bay = edges
+                .windows(2)
+                .position(|w| s.position_m >= w[0] && s.position_m <= w[1])
+                .unwrap_or(0);
+            let span = site
+                .bays_m
+                .get(bay)
+                .copied()
+                .unwrap_or(site.track.sleeper.spacing_m);
             for (m, out) in [(1u32, &mut bp1), (2u32, &mut bp2)] {
                 let f = pinned_pinned_hz(&site.track, span, m);
                 pp_hz[c][(m - 1) as usize] = f;
                 let (lo, hi) = (f * (1.0 - opts.pp_band_rel), f * (1.0 + opts.pp_band_rel));
-                let sos = Sos::butterworth(2, Band::BandPass(lo, hi), fs)
-                    .map_err(filt_err(format!("pinned-pinned {m} band {lo:.0}-{hi:.0} Hz of sensor {}", s.id)))?;
+                let sos =
+                    Sos::butterworth(2, Band::BandPass(lo, hi), fs).map_err(filt_err(format!(
+                        "pinned-pinned {m} band {lo:.0}-{hi:.0} Hz of sensor {}",
+                        s.id
+                    )))?;
                 out.push(sos);
             }
         }
         let mut rail_channels = [[0usize; 3]; 2];
         for side in [Side::Left, Side::Right] {
-            let mut chs: Vec<usize> = site.sensors.iter().filter(|s| s.rail == side).map(|s| s.channel).collect();
+            let mut chs: Vec<usize> = site
+                .sensors
+                .iter()
+                .filter(|s| s.rail == side)
+                .map(|s| s.channel)
+                .collect();
             if chs.len() != 3 {
-                return Err(site_err(format!("{} sensors on the {side:?} rail, need 3", chs.len())));
+                return Err(site_err(format!(
+                    "{} sensors on the {side:?} rail, need 3",
+                    chs.len()
+                )));
             }
-            chs.sort_by(|a, b| sensor_x_m[*a].partial_cmp(&sensor_x_m[*b]).unwrap_or(std::cmp::Ordering::Equal));
+            chs.sort_by(|a, b| {
+                sensor_x_m[*a]
+                    .partial_cmp(&sensor_x_m[*b])
+                    .unwrap_or(std::cmp::Ordering::Equal)
+            });
             let r = &mut rail_channels[side.index()];
             r.copy_from_slice(&chs);
             if sensor_x_m[r[2]] - sensor_x_m[r[0]] < 0.2 {
-                return Err(site_err("sensors of one rail span less than 0.2 m: speed cannot be measured".into()));
+                return Err(site_err(
+                    "sensors of one rail span less than 0.2 m: speed cannot be measured".into(),
+                ));
             }
         }
         let lp_dec = Sos::butterworth(4, Band::LowPass(opts.axle_lowpass_hz), fs_dec)
@@ -289,7 +337,11 @@ impl Analyzer {
         let mut lp_bank = Vec::new();
         for fc in [10.0, 20.0] {
             if fc < opts.axle_lowpass_hz {
-                lp_bank.push((fc, Sos::butterworth(4, Band::LowPass(fc), fs_dec).map_err(filt_err(format!("axle low-pass {fc} Hz")))?));
+                lp_bank.push((
+                    fc,
+                    Sos::butterworth(4, Band::LowPass(fc), fs_dec)
+                        .map_err(filt_err(format!("axle low-pass {fc} Hz")))?,
+                ));
             }
         }
         lp_bank.push((opts.axle_lowpass_hz, lp_dec.clone()));
@@ -319,7 +371,9 @@ impl Analyzer {
             circumference_m: 2.0 * std::f64::consts::PI * site.vehicle.wheel_radius_m,
             opts,
         };
-        let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0) * fs_dec).ceil() as usize;
+        let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0)
+            * fs_dec)
+            .ceil() as usize;
         let cap = blocks * d;
         let rings = Rings {
             cap,
@@ -333,7 +387,10 @@ impl Analyzer {
         Ok(Self {
             plan,
             rings,
-            acc: [Acc { prev: f32::NAN, ..Default::default() }; N_CHANNELS],
+            acc: [Acc {
+                prev: f32::NAN,
+                ..Default::default()
+            }; N_CHANNELS],
             time: None,
             events: Vec::new(),
             frame_energy: [0.0; N_CHANNELS],
@@ -357,7 +414,16 @@ impl Analyzer {
     pub fn reanalyse_last(&self) -> Option<PassageAnalysis> {
         let (d0, d1, forced, ti) = self.last_window?;
         let tb = self.time?;
-        Some(passage::analyse(&self.plan, &self.rings, &self.events, tb, d0, d1, ti, forced))
+        Some(passage::analyse(
+            &self.plan,
+            &self.rings,
+            &self.events,
+            tb,
+            d0,
+            d1,
+            ti,
+            forced,
+        ))
     }
 
     /// Pinned–pinned band centres per channel, Hz: `[pp1, pp2]`.
@@ -379,7 +445,11 @@ impl Analyzer {
         }
         match self.time {
             None => {
-                self.time = Some(TimeBase { t_base_ns: block.t0_ns, i_base: self.rings.n, fs_hz: self.plan.fs_hz });
+                self.time = Some(TimeBase {
+                    t_base_ns: block.t0_ns,
+                    i_base: self.rings.n,
+                    fs_hz: self.plan.fs_hz,
+                });
             }
             Some(tb) => {
                 let expect = tb.t_ns(self.rings.n as f64);
@@ -394,7 +464,11 @@ impl Analyzer {
                             i_end: i0 + missing,
                             channel: None,
                             kind: QualityKind::Gap,
-                            detail: format!("{:.6} s of samples missing before t = {:.6} s", dt_ns as f64 * 1e-9, block.t0_ns as f64 * 1e-9),
+                            detail: format!(
+                                "{:.6} s of samples missing before t = {:.6} s",
+                                dt_ns as f64 * 1e-9,
+                                block.t0_ns as f64 * 1e-9
+                            ),
                         });
                         self.ingest_nan(missing, &mut out);
                     } else {
@@ -408,18 +482,30 @@ impl Analyzer {
                 }
             }
         }
-        let tb = self.time.unwrap_or(TimeBase { t_base_ns: block.t0_ns, i_base: self.rings.n, fs_hz: self.plan.fs_hz });
+        let tb = self.time.unwrap_or(TimeBase {
+            t_base_ns: block.t0_ns,
+            i_base: self.rings.n,
+            fs_hz: self.plan.fs_hz,
+        });
         for ev in &block.events {
-            let i_start = ((ev.t_ns - tb.t_base_ns) as f64 * self.plan.fs_hz * 1e-9).floor() + tb.i_base as f64;
+            let i_start = ((ev.t_ns - tb.t_base_ns) as f64 * self.plan.fs_hz * 1e-9).floor()
+                + tb.i_base as f64;
             let i_end = i_start + (ev.duration_ns as f64 * self.plan.fs_hz * 1e-9).ceil();
             let (i_start, i_end) = (i_start.max(0.0) as u64, i_end.max(0.0) as u64);
             let i_end = i_end.max(i_start + 1);
-            let i_end = if ev.kind == QualityKind::ChannelMissing || ev.kind == QualityKind::ChannelDead {
-                i_end.max(self.rings.n + block.len() as u64)
-            } else {
-                i_end
-            };
-            self.events.push(StoredEvent { i_start, i_end, channel: ev.channel, kind: ev.kind, detail: ev.detail.clone() });
+            let i_end =
+                if ev.kind == QualityKind::ChannelMissing || ev.kind == QualityKind::ChannelDead {
+                    i_end.max(self.rings.n + block.len() as u64)
+                } else {
+                    i_end
+                };
+            self.events.push(StoredEvent {
+                i_start,
+                i_end,
+                channel: ev.channel,
+                kind: ev.kind,
+                detail: ev.detail.clone(),
+            });
         }
         self.ingest(block, &mut out);
         // Forget events that left the ring.
@@ -442,7 +528,11 @@ impl Analyzer {
         if rem != 0 {
             self.ingest_nan(d - rem, &mut Vec::new());
         }
-        self.time = Some(TimeBase { t_base_ns: t0_ns, i_base: self.rings.n, fs_hz: self.plan.fs_hz });
+        self.time = Some(TimeBase {
+            t_base_ns: t0_ns,
+            i_base: self.rings.n,
+            fs_hz: self.plan.fs_hz,
+        });
         self.active = None;
         self.noise_floor = [f64::NAN; N_CHANNELS];
     }
@@ -528,7 +618,12 @@ impl Analyzer {
                 let p0 = (i_first % cap) as usize;
                 let ring = &self.rings.raw[c];
                 if p0 + klen as usize <= ring.len() {
-                    for (h, x) in self.plan.dec_kernel.iter().zip(&ring[p0..p0 + klen as usize]) {
+                    for (h, x) in self
+                        .plan
+                        .dec_kernel
+                        .iter()
+                        .zip(&ring[p0..p0 + klen as usize])
+                    {
                         m += h * f64::from(*x);
                     }
                 } else {
@@ -541,10 +636,17 @@ impl Analyzer {
             }
             self.rings.dmean[c][slot] = if m.is_finite() { m as f32 } else { f32::NAN };
             // Envelope scaled to a full block when a few samples were missing.
-            self.rings.denv[c][slot] = if ok { (a.env * d as f64 / f64::from(a.cnt.max(1))) as f32 } else { f32::NAN };
+            self.rings.denv[c][slot] = if ok {
+                (a.env * d as f64 / f64::from(a.cnt.max(1))) as f32
+            } else {
+                f32::NAN
+            };
             self.rings.dflags[c][slot] = u8::from(a.nan) | (u8::from(a.sat) << 1);
             self.frame_energy[c] += if ok { a.env } else { 0.0 };
-            self.acc[c] = Acc { prev: a.prev, ..Default::default() };
+            self.acc[c] = Acc {
+                prev: a.prev,
+                ..Default::default()
+            };
         }
         self.frame_count += 1;
         if self.frame_count == FRAME_BLOCKS {
@@ -590,7 +692,10 @@ impl Analyzer {
             None => {
                 if is_active {
                     let start = frame_start.saturating_sub(pre_blocks).max(first_kept);
-                    let start = self.time.map(|t| start.max(t.i_base / self.plan.d as u64)).unwrap_or(start);
+                    let start = self
+                        .time
+                        .map(|t| start.max(t.i_base / self.plan.d as u64))
+                        .unwrap_or(start);
                     self.active = Some((start, kd));
                 }
             }
@@ -619,7 +724,16 @@ impl Analyzer {
 
     fn analyse(&mut self, d0: u64, d1: u64, forced: bool, out: &mut Vec<WheelRecord>) {
         let Some(tb) = self.time else { return };
-        let pa = passage::analyse(&self.plan, &self.rings, &self.events, tb, d0, d1, self.train_index, forced);
+        let pa = passage::analyse(
+            &self.plan,
+            &self.rings,
+            &self.events,
+            tb,
+            d0,
+            d1,
+            self.train_index,
+            forced,
+        );
         self.last_window = Some((d0, d1, forced, self.train_index));
         if !pa.records.is_empty() {
             self.train_index += 1;

@@ -73,7 +73,10 @@ fn locate(grid: &[f64], x: f64) -> (usize, f64, bool) {
     if x >= grid[n - 1] {
         return (n - 2, 1.0, x <= grid[n - 1] + tol);
     }
-    let i = grid.partition_point(|g| *g <= x).saturating_sub(1).min(n - 2);
+    let i = grid
+        .partition_point(|g| *g <= x)
+        .saturating_sub(1)
+        .min(n - 2);
     let w = (x - grid[i]) / (grid[i + 1] - grid[i]);
     (i, w, true)
 }
@@ -82,8 +85,15 @@ impl CorrectionTable {
     /// Checks the structure: axes strictly increasing and finite, factor count, factors finite
     /// and positive.
     pub fn validate(&self) -> Result<(), DspError> {
-        for (name, g) in [("positions_m", &self.positions_m), ("speeds_mps", &self.speeds_mps), ("loads_n", &self.loads_n)] {
-            if g.is_empty() || g.iter().any(|x| !x.is_finite()) || g.windows(2).any(|w| w[1] <= w[0]) {
+        for (name, g) in [
+            ("positions_m", &self.positions_m),
+            ("speeds_mps", &self.speeds_mps),
+            ("loads_n", &self.loads_n),
+        ] {
+            if g.is_empty()
+                || g.iter().any(|x| !x.is_finite())
+                || g.windows(2).any(|w| w[1] <= w[0])
+            {
                 return Err(DspError::Corrections(format!(
                     "axis `{name}` must be non-empty, finite and strictly increasing, got {g:?}"
                 )));
@@ -96,10 +106,19 @@ impl CorrectionTable {
                 self.factors.len()
             )));
         }
-        if let Some(i) = self.factors.iter().position(|f| f.iter().any(|x| !(x.is_finite() && *x > 0.0))) {
-            return Err(DspError::Corrections(format!("factor at node {i} is not finite and positive: {:?}", self.factors[i])));
+        if let Some(i) = self
+            .factors
+            .iter()
+            .position(|f| f.iter().any(|x| !(x.is_finite() && *x > 0.0)))
+        {
+            return Err(DspError::Corrections(format!(
+                "factor at node {i} is not finite and positive: {:?}",
+                self.factors[i]
+            )));
         }
-        if !self.quasi_static_gain.is_empty() && self.quasi_static_gain.len() != self.speeds_mps.len() {
+        if !self.quasi_static_gain.is_empty()
+            && self.quasi_static_gain.len() != self.speeds_mps.len()
+        {
             return Err(DspError::Corrections(format!(
                 "`quasi_static_gain` has {} values for {} speeds",
                 self.quasi_static_gain.len(),
@@ -129,7 +148,8 @@ impl CorrectionTable {
 
     /// Parses a table from JSON and validates it.
     pub fn from_json(text: &str) -> Result<Self, DspError> {
-        let t: Self = serde_json::from_str(text).map_err(|e| DspError::Corrections(format!("JSON: {e}")))?;
+        let t: Self =
+            serde_json::from_str(text).map_err(|e| DspError::Corrections(format!("JSON: {e}")))?;
         t.validate()?;
         Ok(t)
     }
@@ -146,28 +166,65 @@ impl CorrectionTable {
 
     /// Interpolated factors at (position, speed, load) and flags for each axis the point lies
     /// off (the factor is then taken at the grid edge).
-    pub fn factor(&self, position_m: f64, speed_mps: f64, load_n: f64) -> ([f64; 4], Vec<QualityFlag>) {
+    pub fn factor(
+        &self,
+        position_m: f64,
+        speed_mps: f64,
+        load_n: f64,
+    ) -> ([f64; 4], Vec<QualityFlag>) {
         let mut flags = Vec::new();
         let (ix, wx, inx) = locate(&self.positions_m, position_m);
         let (iv, wv, inv) = locate(&self.speeds_mps, speed_mps);
         let (il, wl, inl) = locate(&self.loads_n, load_n);
         if !inx {
-            flags.push(axis_flag(FlagCode::ImpactOutOfRange, "impact position", position_m, &self.positions_m, "m"));
+            flags.push(axis_flag(
+                FlagCode::ImpactOutOfRange,
+                "impact position",
+                position_m,
+                &self.positions_m,
+                "m",
+            ));
         }
         if !inv {
-            flags.push(axis_flag(FlagCode::SpeedOutOfRange, "speed", speed_mps, &self.speeds_mps, "m/s"));
+            flags.push(axis_flag(
+                FlagCode::SpeedOutOfRange,
+                "speed",
+                speed_mps,
+                &self.speeds_mps,
+                "m/s",
+            ));
         }
         if !inl {
-            flags.push(axis_flag(FlagCode::LoadOutOfRange, "static load", load_n, &self.loads_n, "N"));
+            flags.push(axis_flag(
+                FlagCode::LoadOutOfRange,
+                "static load",
+                load_n,
+                &self.loads_n,
+                "N",
+            ));
         }
-        let dims = [self.positions_m.len() > 1, self.speeds_mps.len() > 1, self.loads_n.len() > 1];
+        let dims = [
+            self.positions_m.len() > 1,
+            self.speeds_mps.len() > 1,
+            self.loads_n.len() > 1,
+        ];
         let mut out = [0.0; 4];
         for cx in 0..=usize::from(dims[0]) {
             for cv in 0..=usize::from(dims[1]) {
                 for cl in 0..=usize::from(dims[2]) {
-                    let w = (if cx == 1 { wx } else { 1.0 - wx * f64::from(u8::from(dims[0])) })
-                        * (if cv == 1 { wv } else { 1.0 - wv * f64::from(u8::from(dims[1])) })
-                        * (if cl == 1 { wl } else { 1.0 - wl * f64::from(u8::from(dims[2])) });
+                    let w = (if cx == 1 {
+                        wx
+                    } else {
+                        1.0 - wx * f64::from(u8::from(dims[0]))
+                    }) * (if cv == 1 {
+                        wv
+                    } else {
+                        1.0 - wv * f64::from(u8::from(dims[1]))
+                    }) * (if cl == 1 {
+                        wl
+                    } else {
+                        1.0 - wl * f64::from(u8::from(dims[2]))
+                    });
                     if w == 0.0 {
                         continue;
                     }
@@ -183,10 +240,19 @@ impl CorrectionTable {
 
     /// Corrected features (raw / factor) and the flags of any axis the input lay off. When a
     /// flag is returned the correction was taken at the grid edge: callers withhold the result.
-    pub fn apply(&self, raw: &FeatureSet, position_m: f64, speed_mps: f64, load_n: f64) -> (FeatureSet, Vec<QualityFlag>) {
+    pub fn apply(
+        &self,
+        raw: &FeatureSet,
+        position_m: f64,
+        speed_mps: f64,
+        load_n: f64,
+    ) -> (FeatureSet, Vec<QualityFlag>) {
         let (f, flags) = self.factor(position_m, speed_mps, load_n);
         let r = raw.to_array();
-        (FeatureSet::from_array([r[0] / f[0], r[1] / f[1], r[2] / f[2], r[3] / f[3]]), flags)
+        (
+            FeatureSet::from_array([r[0] / f[0], r[1] / f[1], r[2] / f[2], r[3] / f[3]]),
+            flags,
+        )
     }
 
     /// Quasi-static gain (acceleration peak / (v^2 P)) at `speed_mps`, if the table holds one.
@@ -244,7 +310,11 @@ mod tests {
         assert!(flags.is_empty());
         let want = 2.7 * 1.3 * (61e3 / 50e3);
         // Multilinear function: interpolation is exact up to rounding.
-        assert!((f[0] - want).abs() < 1e-12 * want.max(1.0), "{} vs {want}", f[0]);
+        assert!(
+            (f[0] - want).abs() < 1e-12 * want.max(1.0),
+            "{} vs {want}",
+            f[0]
+        );
         assert!((f[3] - 4.0 * want).abs() < 1e-11);
         let raw = FeatureSet::from_array([want, 2.0 * want, 3.0 * want, 4.0 * want]);
         let (c, _) = t.apply(&raw, 1.7, 13.0, 61e3);
@@ -258,7 +328,14 @@ mod tests {
         let t = table();
         let (f, flags) = t.factor(3.5, 25.0, 40e3);
         let codes: Vec<_> = flags.iter().map(|f| f.code).collect();
-        assert_eq!(codes, vec![FlagCode::ImpactOutOfRange, FlagCode::SpeedOutOfRange, FlagCode::LoadOutOfRange]);
+        assert_eq!(
+            codes,
+            vec![
+                FlagCode::ImpactOutOfRange,
+                FlagCode::SpeedOutOfRange,
+                FlagCode::LoadOutOfRange
+            ]
+        );
         // Edge value, not a linear extrapolation.
         let edge = 4.0 * 2.0 * 1.0;
         assert!((f[0] - edge).abs() < 1e-12, "{}", f[0]);
@@ -273,7 +350,10 @@ mod tests {
         // serde_json's default float parser may differ from the shortest repr by one ulp.
         for (a, b) in back.factors.iter().zip(&t.factors) {
             for k in 0..4 {
-                assert!((a[k] - b[k]).abs() <= 4.0 * f64::EPSILON * b[k].abs(), "{a:?} vs {b:?}");
+                assert!(
+                    (a[k] - b[k]).abs() <= 4.0 * f64::EPSILON * b[k].abs(),
+                    "{a:?} vs {b:?}"
+                );
             }
         }
         let mut bad = t.clone();
@@ -281,6 +361,10 @@ mod tests {
         assert!(bad.validate().is_err());
         let mut bad = t;
         bad.speeds_mps = vec![20.0, 10.0];
-        assert!(bad.validate().unwrap_err().to_string().contains("speeds_mps"));
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("speeds_mps"));
     }
 }

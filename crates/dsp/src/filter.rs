@@ -51,14 +51,18 @@ impl Sos {
             return Err(DesignError(format!("order {order}: allowed 1 to 12")));
         }
         if matches!(band, Band::BandPass(..)) && order > 6 {
-            return Err(DesignError(format!("band-pass order {order}: allowed 1 to 6 (12 sections)")));
+            return Err(DesignError(format!(
+                "band-pass order {order}: allowed 1 to 6 (12 sections)"
+            )));
         }
         let nyq = fs_hz / 2.0;
         let check = |f: f64, what: &str| {
             if f.is_finite() && f > 0.0 && f < nyq * 0.999 {
                 Ok(())
             } else {
-                Err(DesignError(format!("{what} {f} Hz must lie in (0, {nyq}) Hz at fs {fs_hz} Hz")))
+                Err(DesignError(format!(
+                    "{what} {f} Hz must lie in (0, {nyq}) Hz at fs {fs_hz} Hz"
+                )))
             }
         };
         // Prototype poles on the unit circle, left half plane.
@@ -104,8 +108,16 @@ impl Sos {
         }
         // Pair conjugates: take poles with im >= 0, each with its conjugate; a real pole alone.
         let mut upper: Vec<C> = zpoles.iter().copied().filter(|p| p.im > 1e-12).collect();
-        let mut reals: Vec<f64> = zpoles.iter().filter(|p| p.im.abs() <= 1e-12).map(|p| p.re).collect();
-        upper.sort_by(|a, b| a.norm().partial_cmp(&b.norm()).unwrap_or(std::cmp::Ordering::Equal));
+        let mut reals: Vec<f64> = zpoles
+            .iter()
+            .filter(|p| p.im.abs() <= 1e-12)
+            .map(|p| p.re)
+            .collect();
+        upper.sort_by(|a, b| {
+            a.norm()
+                .partial_cmp(&b.norm())
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
         reals.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
         let mut sections = Vec::new();
         for p in upper {
@@ -123,13 +135,18 @@ impl Sos {
                     a: [-(ch[0] + ch[1]), ch[0] * ch[1]],
                 });
             } else {
-                sections.push(Biquad { b: [1.0, -zero_a, 0.0], a: [-ch[0], 0.0] });
+                sections.push(Biquad {
+                    b: [1.0, -zero_a, 0.0],
+                    a: [-ch[0], 0.0],
+                });
             }
         }
         let mut sos = Sos { sections };
         let g = sos.gain_at(f_ref, fs_hz);
         if !(g.is_finite() && g > 0.0) {
-            return Err(DesignError(format!("degenerate design, gain {g} at {f_ref} Hz")));
+            return Err(DesignError(format!(
+                "degenerate design, gain {g} at {f_ref} Hz"
+            )));
         }
         let s0 = &mut sos.sections[0];
         for b in &mut s0.b {
@@ -212,7 +229,12 @@ impl Sos {
     /// response is squared, the phase is zero.
     pub fn filtfilt(&self, input: &[f64], out: &mut [f64], scratch: &mut Vec<f64>) {
         let n = input.len();
-        assert_eq!(out.len(), n, "filtfilt: output length {} != input length {n}", out.len());
+        assert_eq!(
+            out.len(),
+            n,
+            "filtfilt: output length {} != input length {n}",
+            out.len()
+        );
         if n == 0 {
             return;
         }
@@ -267,7 +289,10 @@ mod tests {
                 let got = sos.gain_at(f, fs);
                 // Bilinear transform with pre-warping is exact in warped frequency: only
                 // rounding error remains.
-                assert!((got - want).abs() < 1e-9, "order {order} f {f}: {got} vs {want}");
+                assert!(
+                    (got - want).abs() < 1e-9,
+                    "order {order} f {f}: {got} vs {want}"
+                );
             }
         }
     }
@@ -285,7 +310,11 @@ mod tests {
             let w = warp(f, fs);
             let q = (w * w - w1 * w2) / ((w2 - w1) * w);
             let want = 1.0 / (1.0 + q.powi(4)).sqrt();
-            assert!((bp.gain_at(f, fs) - want).abs() < 1e-9, "bp f {f}: {} vs {want}", bp.gain_at(f, fs));
+            assert!(
+                (bp.gain_at(f, fs) - want).abs() < 1e-9,
+                "bp f {f}: {} vs {want}",
+                bp.gain_at(f, fs)
+            );
         }
     }
 
@@ -295,7 +324,9 @@ mod tests {
         let sos = Sos::butterworth(4, Band::LowPass(40.0), fs).unwrap();
         let n = 4000;
         let f = 10.0;
-        let x: Vec<f64> = (0..n).map(|i| (2.0 * std::f64::consts::PI * f * i as f64 / fs).sin() + 0.7).collect();
+        let x: Vec<f64> = (0..n)
+            .map(|i| (2.0 * std::f64::consts::PI * f * i as f64 / fs).sin() + 0.7)
+            .collect();
         let mut y = vec![0.0; n];
         let mut s = Vec::new();
         sos.filtfilt(&x, &mut y, &mut s);

@@ -124,12 +124,18 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
         return f64::NAN;
     }
     let k = (((v.len() - 1) as f64 * q).round() as usize).min(v.len() - 1);
-    let (_, x, _) = v.select_nth_unstable_by(k, |a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    let (_, x, _) = v.select_nth_unstable_by(k, |a, b| {
+        a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal)
+    });
     *x
 }
 
 fn flag(code: FlagCode, channel: Option<usize>, detail: String) -> QualityFlag {
-    QualityFlag { code, channel: channel.map(|c| c as u8), detail }
+    QualityFlag {
+        code,
+        channel: channel.map(|c| c as u8),
+        detail,
+    }
 }
 
 /// Analyses decimated blocks `[d0, d1)` of the ring.
@@ -213,7 +219,9 @@ pub(crate) fn analyse(
         let k0 = (e.i_start.max(i_w0) - i_w0) as usize / d;
         let k1 = ((e.i_end.min(i_w1) - i_w0) as usize).div_ceil(d).min(nd);
         match (e.kind, e.channel) {
-            (QualityKind::ChannelDead | QualityKind::ChannelMissing, Some(c)) if (c as usize) < N_CHANNELS => {
+            (QualityKind::ChannelDead | QualityKind::ChannelMissing, Some(c))
+                if (c as usize) < N_CHANNELS =>
+            {
                 dead[c as usize] = true;
                 dead_why[c as usize] = e.detail.clone();
             }
@@ -236,20 +244,28 @@ pub(crate) fn analyse(
     }
     // A channel far quieter than its rail neighbours is dead (disconnected sensor with noise).
     {
-        let mut levels: Vec<f64> = (0..N_CHANNELS).filter(|c| !dead[*c]).map(|c| env[c].iter().sum::<f64>()).collect();
+        let mut levels: Vec<f64> = (0..N_CHANNELS)
+            .filter(|c| !dead[*c])
+            .map(|c| env[c].iter().sum::<f64>())
+            .collect();
         let med = median(&mut levels);
         for c in 0..N_CHANNELS {
             let l: f64 = env[c].iter().sum();
             if !dead[c] && med.is_finite() && l < 1e-4 * med {
                 dead[c] = true;
-                dead_why[c] = format!("high-frequency energy {:.1e} of the median channel", l / med);
+                dead_why[c] = format!(
+                    "high-frequency energy {:.1e} of the median channel",
+                    l / med
+                );
             }
         }
     }
     pa.dead_channels = (0..N_CHANNELS).filter(|c| dead[*c]).collect();
     let working: Vec<usize> = (0..N_CHANNELS).filter(|c| !dead[*c]).collect();
     // A gap on all channels at once.
-    let gap_all: Vec<bool> = (0..nd).map(|k| working.iter().all(|c| bad[*c][k]) && !working.is_empty()).collect();
+    let gap_all: Vec<bool> = (0..nd)
+        .map(|k| working.iter().all(|c| bad[*c][k]) && !working.is_empty())
+        .collect();
 
     // ---- bursts per channel (impacts leak into the quasi-static band: blank them) -----------
     let wn = ((0.015 * fsd).round() as usize).max(2);
@@ -269,7 +285,11 @@ pub(crate) fn analyse(
         floor_ch[c] = floor;
         for k in 1..nd.saturating_sub(1) {
             let e3 = env[c][k - 1] + env[c][k] + env[c][k + 1];
-            stat[c][k] = if e3 > 60.0 * floor { e3 / (3.0 * bg[k]).max(1e-30) } else { 0.0 };
+            stat[c][k] = if e3 > 60.0 * floor {
+                e3 / (3.0 * bg[k]).max(1e-30)
+            } else {
+                0.0
+            };
         }
         bg_ch[c] = bg;
         for k in 0..nd {
@@ -287,7 +307,13 @@ pub(crate) fn analyse(
                 while k < nd && blank[c][k] {
                     k += 1;
                 }
-                let a = if s0 > 0 { mean[c][s0 - 1] } else if k < nd { mean[c][k] } else { 0.0 };
+                let a = if s0 > 0 {
+                    mean[c][s0 - 1]
+                } else if k < nd {
+                    mean[c][k]
+                } else {
+                    0.0
+                };
                 let b = if k < nd { mean[c][k] } else { a };
                 let n = (k - s0 + 1) as f64;
                 for (j, v) in mean[c][s0..k].iter_mut().enumerate() {
@@ -304,14 +330,23 @@ pub(crate) fn analyse(
     let mut centred = vec![Vec::new(); N_CHANNELS];
     let mut scratch = Vec::new();
     for &c in &working {
-        let mut vals: Vec<f64> = mean[c].iter().zip(&bad[c]).filter(|(_, b)| !**b).map(|(v, _)| *v).collect();
+        let mut vals: Vec<f64> = mean[c]
+            .iter()
+            .zip(&bad[c])
+            .filter(|(_, b)| !**b)
+            .map(|(v, _)| *v)
+            .collect();
         let off = median(&mut vals);
         let off = if off.is_finite() { off } else { 0.0 };
         centred[c] = mean[c].iter().map(|v| v - off).collect();
     }
     let mut pair_chs = Vec::new();
     for r in 0..2 {
-        let chs: Vec<usize> = plan.rail_channels[r].iter().copied().filter(|c| !dead[*c]).collect();
+        let chs: Vec<usize> = plan.rail_channels[r]
+            .iter()
+            .copied()
+            .filter(|c| !dead[*c])
+            .collect();
         if chs.len() >= 2 {
             pair_chs.push(chs[0]);
             pair_chs.push(chs[chs.len() - 1]);
@@ -326,7 +361,9 @@ pub(crate) fn analyse(
     for &c in &working {
         let s = &y[c][..n_pre];
         let m = s.iter().sum::<f64>() / s.len() as f64;
-        sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64).sqrt().max(1e-9);
+        sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64)
+            .sqrt()
+            .max(1e-9);
     }
     // ---- speed and direction by cross-correlation of the outer sensors of each rail ---------
     let q = 8usize;
@@ -336,13 +373,20 @@ pub(crate) fn analyse(
     {
         let mut pairs = Vec::new();
         for r in 0..2 {
-            let chs: Vec<usize> = plan.rail_channels[r].iter().copied().filter(|c| !dead[*c]).collect();
+            let chs: Vec<usize> = plan.rail_channels[r]
+                .iter()
+                .copied()
+                .filter(|c| !dead[*c])
+                .collect();
             if chs.len() >= 2 {
                 pairs.push((chs[0], chs[chs.len() - 1]));
             }
         }
         if !pairs.is_empty() {
-            let max_dx = pairs.iter().map(|(a, b)| plan.sensor_x_m[*b] - plan.sensor_x_m[*a]).fold(0.0, f64::max);
+            let max_dx = pairs
+                .iter()
+                .map(|(a, b)| plan.sensor_x_m[*b] - plan.sensor_x_m[*a])
+                .fold(0.0, f64::max);
             let lmax = ((max_dx / v_floor) * fsd / q as f64).ceil() as isize;
             let lmax = lmax.min(nq as isize / 2);
             // Correlate in slowness (s/m) so pairs of different spacing add up.
@@ -350,8 +394,12 @@ pub(crate) fn analyse(
             let mut acc = vec![0.0; ns];
             for (a, b) in &pairs {
                 let dx = plan.sensor_x_m[*b] - plan.sensor_x_m[*a];
-                let ya: Vec<f64> = (0..nq).map(|i| y[*a][i * q..i * q + q].iter().sum::<f64>()).collect();
-                let yb: Vec<f64> = (0..nq).map(|i| y[*b][i * q..i * q + q].iter().sum::<f64>()).collect();
+                let ya: Vec<f64> = (0..nq)
+                    .map(|i| y[*a][i * q..i * q + q].iter().sum::<f64>())
+                    .collect();
+                let yb: Vec<f64> = (0..nq)
+                    .map(|i| y[*b][i * q..i * q + q].iter().sum::<f64>())
+                    .collect();
                 let na = ya.iter().map(|v| v * v).sum::<f64>().sqrt();
                 let nb = yb.iter().map(|v| v * v).sum::<f64>().sqrt();
                 if na <= 0.0 || nb <= 0.0 {
@@ -374,7 +422,11 @@ pub(crate) fn analyse(
                     *a_j += s / (na * nb);
                 }
             }
-            let (jb, sb) = acc.iter().enumerate().fold((0, f64::MIN), |m, (j, v)| if *v > m.1 { (j, *v) } else { m });
+            let (jb, sb) =
+                acc.iter().enumerate().fold(
+                    (0, f64::MIN),
+                    |m, (j, v)| if *v > m.1 { (j, *v) } else { m },
+                );
             let mut jf = jb as f64;
             if jb > 0 && jb + 1 < ns {
                 let (a, b, c) = (acc[jb - 1], acc[jb], acc[jb + 1]);
@@ -390,7 +442,8 @@ pub(crate) fn analyse(
         }
     }
     let Some((slow, _)) = best else {
-        pa.notes.push("no usable pair of sensors on either rail, or no correlated passage".into());
+        pa.notes
+            .push("no usable pair of sensors on either rail, or no correlated passage".into());
         return pa;
     };
     let dir: i8 = if slow > 0.0 { 1 } else { -1 };
@@ -401,13 +454,19 @@ pub(crate) fn analyse(
     // ---- narrower band for slower trains (a signature spans about +-0.65 m) ----------------
     // The bank always ends with the widest filter (built in `Analyzer::with_options`).
     let widest = plan.lp_bank.len() - 1;
-    let (fc, lp) = plan.lp_bank.iter().find(|(fc, _)| *fc >= 1.2 * v_est).unwrap_or(&plan.lp_bank[widest]);
+    let (fc, lp) = plan
+        .lp_bank
+        .iter()
+        .find(|(fc, _)| *fc >= 1.2 * v_est)
+        .unwrap_or(&plan.lp_bank[widest]);
     for &c in &working {
         if *fc < plan.opts.axle_lowpass_hz || !pair_chs.contains(&c) {
             lp.filtfilt(&centred[c], &mut y[c], &mut scratch);
             let s = &y[c][..n_pre];
             let m = s.iter().sum::<f64>() / s.len() as f64;
-            sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64).sqrt().max(1e-9);
+            sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64)
+                .sqrt()
+                .max(1e-9);
         }
     }
     // ---- quasi-static peaks per channel ----------------------------------------------------
@@ -427,7 +486,10 @@ pub(crate) fn analyse(
             }
             let lo = k.saturating_sub(half);
             let hi = (k + half + 1).min(nd);
-            let is_max = z[lo..hi].iter().enumerate().all(|(j, v)| *v < z[k] || (*v == z[k] && lo + j >= k));
+            let is_max = z[lo..hi]
+                .iter()
+                .enumerate()
+                .all(|(j, v)| *v < z[k] || (*v == z[k] && lo + j >= k));
             if is_max {
                 cand.push(k);
             }
@@ -439,17 +501,27 @@ pub(crate) fn analyse(
             if z[k] < thr {
                 continue;
             }
-            if bad[c][k.saturating_sub(2)..(k + 3).min(nd)].iter().any(|b| *b) {
+            if bad[c][k.saturating_sub(2)..(k + 3).min(nd)]
+                .iter()
+                .any(|b| *b)
+            {
                 continue;
             }
             // A blanked burst right at the peak would bias its time.
             let near = ((0.15 / v_est) * fsd).round() as usize;
-            if blank[c][k.saturating_sub(near)..(k + near + 1).min(nd)].iter().any(|b| *b) {
+            if blank[c][k.saturating_sub(near)..(k + near + 1).min(nd)]
+                .iter()
+                .any(|b| *b)
+            {
                 continue;
             }
             let (a, b, cc) = (z[k - 1], z[k], z[k + 1]);
             let den = a - 2.0 * b + cc;
-            let dk = if den < 0.0 { (0.5 * (a - cc) / den).clamp(-1.0, 1.0) } else { 0.0 };
+            let dk = if den < 0.0 {
+                (0.5 * (a - cc) / den).clamp(-1.0, 1.0)
+            } else {
+                0.0
+            };
             let t = ((k as f64 + dk) * d as f64 + plan.dec_center) / fs;
             let tau = t - dirf * plan.sensor_x_m[c] / v_est;
             peaks.push(Peak { tau, t, c, amp: b });
@@ -458,10 +530,16 @@ pub(crate) fn analyse(
     pa.notes.push(format!(
         "v_est {v_est:.3} m/s; qs noise {:?}; peaks per channel {:?}; polarity {:?}",
         sigma.map(|s| (s * 1e4).round() / 1e4),
-        (0..N_CHANNELS).map(|c| peaks.iter().filter(|p| p.c == c).count()).collect::<Vec<_>>(),
+        (0..N_CHANNELS)
+            .map(|c| peaks.iter().filter(|p| p.c == c).count())
+            .collect::<Vec<_>>(),
         polarity
     ));
-    peaks.sort_by(|a, b| a.tau.partial_cmp(&b.tau).unwrap_or(std::cmp::Ordering::Equal));
+    peaks.sort_by(|a, b| {
+        a.tau
+            .partial_cmp(&b.tau)
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     // ---- cluster into axles ------------------------------------------------------------------
     let tol = 0.3 / v_est;
     let need = 2usize.max(working.len().div_ceil(2));
@@ -491,7 +569,10 @@ pub(crate) fn analyse(
         let mut pts: Vec<(f64, f64, usize, f64)> = Vec::new();
         for c in 0..N_CHANNELS {
             if let Some(p) = cl.iter().filter(|p| p.c == c).min_by(|a, b| {
-                (a.tau - tm).abs().partial_cmp(&(b.tau - tm).abs()).unwrap_or(std::cmp::Ordering::Equal)
+                (a.tau - tm)
+                    .abs()
+                    .partial_cmp(&(b.tau - tm).abs())
+                    .unwrap_or(std::cmp::Ordering::Equal)
             }) {
                 pts.push((dirf * plan.sensor_x_m[c], p.t, c, p.amp));
             }
@@ -519,27 +600,47 @@ pub(crate) fn analyse(
         raws.push(Raw { pts, tau, v, poor });
     }
     if raws.is_empty() {
-        pa.notes.push(format!("passage at about {v_est:.2} m/s but no axle seen by {need} sensors"));
+        pa.notes.push(format!(
+            "passage at about {v_est:.2} m/s but no axle seen by {need} sensors"
+        ));
         return pa;
     }
-    raws.sort_by(|a, b| a.tau.partial_cmp(&b.tau).unwrap_or(std::cmp::Ordering::Equal));
+    raws.sort_by(|a, b| {
+        a.tau
+            .partial_cmp(&b.tau)
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     // ---- speed profile along the train -----------------------------------------------------
     let good: Vec<&Raw> = raws.iter().filter(|r| !r.poor).collect();
     let (v_bar, acc, tau_bar) = if good.len() >= 3 {
         let n = good.len() as f64;
         let mt = good.iter().map(|r| r.tau).sum::<f64>() / n;
         let mv = good.iter().map(|r| r.v).sum::<f64>() / n;
-        let stt = good.iter().map(|r| (r.tau - mt) * (r.tau - mt)).sum::<f64>();
+        let stt = good
+            .iter()
+            .map(|r| (r.tau - mt) * (r.tau - mt))
+            .sum::<f64>();
         let stv = good.iter().map(|r| (r.tau - mt) * (r.v - mv)).sum::<f64>();
         let a = if stt > 1e-9 { stv / stt } else { 0.0 };
         // Keep the acceleration only when it is significant (t > 4): a constant-speed train
         // must not get a spurious slope that biases its first and last axles.
-        let res: f64 = good.iter().map(|r| (r.v - mv - a * (r.tau - mt)).powi(2)).sum();
-        let se = if n > 2.0 && stt > 1e-9 { (res / (n - 2.0) / stt).sqrt() } else { f64::INFINITY };
+        let res: f64 = good
+            .iter()
+            .map(|r| (r.v - mv - a * (r.tau - mt)).powi(2))
+            .sum();
+        let se = if n > 2.0 && stt > 1e-9 {
+            (res / (n - 2.0) / stt).sqrt()
+        } else {
+            f64::INFINITY
+        };
         let a = if a.abs() > 4.0 * se { a } else { 0.0 };
         (mv, a, mt)
     } else if !good.is_empty() {
-        (good.iter().map(|r| r.v).sum::<f64>() / good.len() as f64, 0.0, 0.0)
+        (
+            good.iter().map(|r| r.v).sum::<f64>() / good.len() as f64,
+            0.0,
+            0.0,
+        )
     } else {
         (v_est, 0.0, 0.0)
     };
@@ -562,11 +663,27 @@ pub(crate) fn analyse(
             vehicle_index: None,
         };
         // Refit the origin time with the smoothed speed.
-        let tau = r.pts.iter().map(|p| p.1 - tr.dt_at_s(dirf * p.0)).sum::<f64>() / r.pts.len() as f64;
-        let res = (r.pts.iter().map(|p| (tr.position_at_s(p.1 - tau) - dirf * p.0).powi(2)).sum::<f64>() / r.pts.len() as f64).sqrt();
+        let tau = r
+            .pts
+            .iter()
+            .map(|p| p.1 - tr.dt_at_s(dirf * p.0))
+            .sum::<f64>()
+            / r.pts.len() as f64;
+        let res = (r
+            .pts
+            .iter()
+            .map(|p| (tr.position_at_s(p.1 - tau) - dirf * p.0).powi(2))
+            .sum::<f64>()
+            / r.pts.len() as f64)
+            .sqrt();
         tr.residual_m = res;
         for side in 0..2 {
-            let a: Vec<f64> = r.pts.iter().filter(|p| plan.sensor_side[p.2].index() == side).map(|p| p.3).collect();
+            let a: Vec<f64> = r
+                .pts
+                .iter()
+                .filter(|p| plan.sensor_side[p.2].index() == side)
+                .map(|p| p.3)
+                .collect();
             if !a.is_empty() {
                 tr.quasi_static_mps2[side] = a.iter().sum::<f64>() / a.len() as f64;
             }
@@ -591,9 +708,15 @@ pub(crate) fn analyse(
     let v_min = axles.iter().map(|a| a.speed_mps).fold(f64::MAX, f64::min);
     let v_max = axles.iter().map(|a| a.speed_mps).fold(0.0, f64::max);
     let raw_min = raws.iter().map(|r| r.v).fold(f64::MAX, f64::min);
-    let stopped = forced || v_min < plan.opts.crawl_speed_mps || raw_min < plan.opts.crawl_speed_mps || v_max > 1.5 * v_min;
+    let stopped = forced
+        || v_min < plan.opts.crawl_speed_mps
+        || raw_min < plan.opts.crawl_speed_mps
+        || v_max > 1.5 * v_min;
     let stop_detail = if forced {
-        format!("passage longer than {} s: the train stopped or crawled on the site", plan.opts.max_passage_s)
+        format!(
+            "passage longer than {} s: the train stopped or crawled on the site",
+            plan.opts.max_passage_s
+        )
     } else {
         format!("axle speeds {:.2}-{:.2} m/s (fitted {:.2}-{:.2}): the train braked to a stop or crawled", raw_min, v_max, v_min, v_max)
     };
@@ -602,26 +725,39 @@ pub(crate) fn analyse(
     // ---- impacts -----------------------------------------------------------------------------
     let mut found: Vec<(usize, usize, f64, f64)> = Vec::new(); // (rail, k, excess, ratio)
     for r in 0..2 {
-        let chs: Vec<usize> = plan.rail_channels[r].iter().copied().filter(|c| !dead[*c]).collect();
+        let chs: Vec<usize> = plan.rail_channels[r]
+            .iter()
+            .copied()
+            .filter(|c| !dead[*c])
+            .collect();
         if chs.is_empty() {
             continue;
         }
         // Rail statistic: the strongest sensor's burst ratio (an impact is loudest at one).
-        let st: Vec<f64> = (0..nd).map(|k| chs.iter().map(|c| stat[*c][k]).fold(0.0, f64::max)).collect();
+        let st: Vec<f64> = (0..nd)
+            .map(|k| chs.iter().map(|c| stat[*c][k]).fold(0.0, f64::max))
+            .collect();
         for k in 1..nd - 1 {
             if st[k] <= plan.opts.impact_ratio {
                 continue;
             }
             let lo = k.saturating_sub(wn);
             let hi = (k + wn + 1).min(nd);
-            if st[lo..hi].iter().enumerate().any(|(j, v)| *v > st[k] || (*v == st[k] && lo + j < k)) {
+            if st[lo..hi]
+                .iter()
+                .enumerate()
+                .any(|(j, v)| *v > st[k] || (*v == st[k] && lo + j < k))
+            {
                 continue;
             }
             // A burst at the edge of a gap is an artefact of the fill.
             if gap_all[lo..hi].iter().any(|b| *b) {
                 continue;
             }
-            let excess: f64 = chs.iter().map(|c| (env[*c][k] - bg_ch[*c][k]).max(0.0)).sum();
+            let excess: f64 = chs
+                .iter()
+                .map(|c| (env[*c][k] - bg_ch[*c][k]).max(0.0))
+                .sum();
             found.push((r, k, excess, st[k]));
         }
     }
@@ -629,10 +765,18 @@ pub(crate) fn analyse(
     let keep: Vec<bool> = found
         .iter()
         .map(|(r, k, ex, _)| {
-            !found.iter().any(|(r2, k2, ex2, _)| r2 != r && (*k2 as isize - *k as isize).abs() <= 4 && *ex2 > 3.0 * ex)
+            !found.iter().any(|(r2, k2, ex2, _)| {
+                r2 != r && (*k2 as isize - *k as isize).abs() <= 4 && *ex2 > 3.0 * ex
+            })
         })
         .collect();
-    let xc_rail = |r: usize| plan.rail_channels[r].iter().map(|c| plan.sensor_x_m[*c]).sum::<f64>() / 3.0;
+    let xc_rail = |r: usize| {
+        plan.rail_channels[r]
+            .iter()
+            .map(|c| plan.sensor_x_m[*c])
+            .sum::<f64>()
+            / 3.0
+    };
     // Chosen impact per wheel: (axle, rail) -> (t_rel of impact, position, ratio).
     let mut chosen: Vec<[Option<(f64, f64, f64)>; 2]> = vec![[None, None]; axles.len()];
     for (i, (r, k, _, ratio)) in found.iter().enumerate() {
@@ -640,7 +784,11 @@ pub(crate) fn analyse(
             continue;
         }
         let (r, k) = (*r, *k);
-        let chs: Vec<usize> = plan.rail_channels[r].iter().copied().filter(|c| !dead[*c]).collect();
+        let chs: Vec<usize> = plan.rail_channels[r]
+            .iter()
+            .copied()
+            .filter(|c| !dead[*c])
+            .collect();
         // Excess burst energy per sensor.
         let mut lx = Vec::new();
         for &c in &chs {
@@ -664,7 +812,10 @@ pub(crate) fn analyse(
             let n_in = (k + 7).min(nd) - k.saturating_sub(2);
             lx.push((c, (s - bgc * n_in as f64).max(s * 1e-3).max(1e-30)));
         }
-        let strongest = lx.iter().max_by(|a, b| a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal)).map(|p| p.0);
+        let strongest = lx
+            .iter()
+            .max_by(|a, b| a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
+            .map(|p| p.0);
         let Some(cs) = strongest else { continue };
         // Refine the time at full rate on the strongest sensor: largest first difference.
         let ik = i_w0 + (k * d) as u64;
@@ -690,15 +841,26 @@ pub(crate) fn analyse(
             }
             let score = if lx.len() >= 3 {
                 // ln X = g - alpha |x_c - x| fitted by least squares, alpha >= 0.
-                let us: Vec<f64> = lx.iter().map(|(c, _)| (plan.sensor_x_m[*c] - x).abs()).collect();
+                let us: Vec<f64> = lx
+                    .iter()
+                    .map(|(c, _)| (plan.sensor_x_m[*c] - x).abs())
+                    .collect();
                 let ls: Vec<f64> = lx.iter().map(|(_, e)| e.ln()).collect();
                 let n = us.len() as f64;
                 let mu = us.iter().sum::<f64>() / n;
                 let ml = ls.iter().sum::<f64>() / n;
                 let suu: f64 = us.iter().map(|u| (u - mu) * (u - mu)).sum();
                 let sul: f64 = us.iter().zip(&ls).map(|(u, l)| (u - mu) * (l - ml)).sum();
-                let slope = if suu > 1e-9 { (sul / suu).min(0.0) } else { 0.0 };
-                let res: f64 = us.iter().zip(&ls).map(|(u, l)| (l - ml - slope * (u - mu)).powi(2)).sum();
+                let slope = if suu > 1e-9 {
+                    (sul / suu).min(0.0)
+                } else {
+                    0.0
+                };
+                let res: f64 = us
+                    .iter()
+                    .zip(&ls)
+                    .map(|(u, l)| (l - ml - slope * (u - mu)).powi(2))
+                    .sum();
                 res + 0.05 * (x - plan.sensor_x_m[cs]).powi(2)
             } else {
                 (x - plan.sensor_x_m[cs]).abs()
@@ -708,17 +870,30 @@ pub(crate) fn analyse(
             }
         }
         let Some((ai, _)) = best_axle else {
-            pa.impacts.push(ImpactInfo { t_ns: t_pk_ns, side: side_of(r), axle_index: None, position_m: f64::NAN, energy_ratio: *ratio });
+            pa.impacts.push(ImpactInfo {
+                t_ns: t_pk_ns,
+                side: side_of(r),
+                axle_index: None,
+                position_m: f64::NAN,
+                energy_ratio: *ratio,
+            });
             continue;
         };
         let a = &axles[ai];
         let mut t_imp = t_pk;
         for _ in 0..2 {
             let x = a.position_m(to_ns(t_imp));
-            t_imp = t_pk - (plan.sensor_x_m[cs] - x).abs() / plan.group_velocity_mps + plan.opts.impact_time_offset_s;
+            t_imp = t_pk - (plan.sensor_x_m[cs] - x).abs() / plan.group_velocity_mps
+                + plan.opts.impact_time_offset_s;
         }
         let x_imp = a.position_m(to_ns(t_imp));
-        pa.impacts.push(ImpactInfo { t_ns: to_ns(t_imp), side: side_of(r), axle_index: Some(ai as u32), position_m: x_imp, energy_ratio: *ratio });
+        pa.impacts.push(ImpactInfo {
+            t_ns: to_ns(t_imp),
+            side: side_of(r),
+            axle_index: Some(ai as u32),
+            position_m: x_imp,
+            energy_ratio: *ratio,
+        });
         let xc = xc_rail(r);
         let slot = &mut chosen[ai][r];
         if slot.is_none_or(|s| (s.1 - xc).abs() > (x_imp - xc).abs()) {
@@ -752,7 +927,11 @@ pub(crate) fn analyse(
             let rail = plan.rail_channels[r];
             for &c in &rail {
                 if dead[c] {
-                    flags.push(flag(FlagCode::ChannelDead, Some(c), format!("channel {c} dead in this passage: {}", dead_why[c])));
+                    flags.push(flag(
+                        FlagCode::ChannelDead,
+                        Some(c),
+                        format!("channel {c} dead in this passage: {}", dead_why[c]),
+                    ));
                 }
             }
             let chs: Vec<usize> = rail.iter().copied().filter(|c| !dead[*c]).collect();
@@ -771,7 +950,10 @@ pub(crate) fn analyse(
                     format!("speed {speed:.2} m/s outside the site's range {vlo}-{vhi} m/s: corrections and severity withheld"),
                 ));
             }
-            if axle_poor[ai] || a.residual_m > 0.05 || a.quasi_static_mps2[r] == 0.0 && !chs.is_empty() {
+            if axle_poor[ai]
+                || a.residual_m > 0.05
+                || a.quasi_static_mps2[r] == 0.0 && !chs.is_empty()
+            {
                 flags.push(flag(
                     FlagCode::AxleTrackingPoor,
                     None,
@@ -779,7 +961,11 @@ pub(crate) fn analyse(
                         "axle seen by {} sensors, misfit {:.3} m{}",
                         a.n_channels,
                         a.residual_m,
-                        if a.quasi_static_mps2[r] == 0.0 { ", not seen on this rail" } else { "" }
+                        if a.quasi_static_mps2[r] == 0.0 {
+                            ", not seen on this rail"
+                        } else {
+                            ""
+                        }
                     ),
                 ));
             }
@@ -812,7 +998,11 @@ pub(crate) fn analyse(
             let mut sat_ch = Vec::new();
             let mut gap_ch = Vec::new();
             if j0 < (i_w0 as i64).max(oldest) || j1 > i_w1 as i64 {
-                flags.push(flag(FlagCode::Other, None, "feature window outside the buffered passage: features withheld".into()));
+                flags.push(flag(
+                    FlagCode::Other,
+                    None,
+                    "feature window outside the buffered passage: features withheld".into(),
+                ));
             } else {
                 for &c in &chs {
                     buf.clear();
@@ -847,7 +1037,8 @@ pub(crate) fn analyse(
                     for (bi, sos) in [&plan.bp1[c], &plan.bp2[c]].iter().enumerate() {
                         sos.filtfilt(&buf, &mut fb, &mut scratch);
                         let wv = &fb[w0..w1];
-                        bands[bi] = (wv.iter().map(|v| v * v).sum::<f64>() / wv.len() as f64).sqrt();
+                        bands[bi] =
+                            (wv.iter().map(|v| v * v).sum::<f64>() / wv.len() as f64).sqrt();
                     }
                     let f = [peak, rms, bands[0], bands[1]];
                     for k in 0..4 {
@@ -862,14 +1053,24 @@ pub(crate) fn analyse(
             for c in &gap_ch {
                 flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features")));
             }
-            let features = if n_used > 0 { Some(FeatureSet::from_array(sums.map(|s| s / n_used as f64))) } else { None };
+            let features = if n_used > 0 {
+                Some(FeatureSet::from_array(sums.map(|s| s / n_used as f64)))
+            } else {
+                None
+            };
             if features.is_none() && flags.iter().all(|f| f.code != FlagCode::Other) {
-                flags.push(flag(FlagCode::Other, None, "no usable sensor on this rail: features withheld".into()));
+                flags.push(flag(
+                    FlagCode::Other,
+                    None,
+                    "no usable sensor on this rail: features withheld".into(),
+                ));
             }
             // Static load for the corrections.
             let load = match &plan.corrections {
                 Some(t) => match t.quasi_static_gain_at(speed) {
-                    Some(g) if a.quasi_static_mps2[r] > 0.0 => a.quasi_static_mps2[r] / (speed * speed * g),
+                    Some(g) if a.quasi_static_mps2[r] > 0.0 => {
+                        a.quasi_static_mps2[r] / (speed * speed * g)
+                    }
                     _ => plan.static_load_n,
                 },
                 None => plan.static_load_n,
@@ -886,7 +1087,11 @@ pub(crate) fn analyse(
                     severity = Some((0..4).map(|k| plan.weights[k] * ca[k]).sum());
                 }
             } else if features.is_some() && imp.is_some() {
-                flags.push(flag(FlagCode::Other, None, "no correction table loaded: corrected features and severity withheld".into()));
+                flags.push(flag(
+                    FlagCode::Other,
+                    None,
+                    "no correction table loaded: corrected features and severity withheld".into(),
+                ));
             }
             let impact_time_ns = imp.map(|(t, _, _)| to_ns(t));
             pa.records.push(WheelRecord {
@@ -985,8 +1190,16 @@ fn group(axles: &mut [AxleTrack]) {
         return;
     }
     // gap[j]: from the last axle of bogie j to the first of bogie j + 1.
-    let gap: Vec<f64> = (0..nb - 1).map(|j| axles[2 * j + 2].offset_m - axles[2 * j + 1].offset_m).collect();
-    let ok = (0..nb - 1).all(|j| if j % 2 == 0 { j + 1 >= gap.len() || gap[j] > gap[j + 1] } else { gap[j] < gap[j - 1] });
+    let gap: Vec<f64> = (0..nb - 1)
+        .map(|j| axles[2 * j + 2].offset_m - axles[2 * j + 1].offset_m)
+        .collect();
+    let ok = (0..nb - 1).all(|j| {
+        if j % 2 == 0 {
+            j + 1 >= gap.len() || gap[j] > gap[j + 1]
+        } else {
+            gap[j] < gap[j - 1]
+        }
+    });
     if ok {
         for a in axles.iter_mut() {
             a.vehicle_index = a.bogie_index.map(|b| b / 2);

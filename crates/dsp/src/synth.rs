@@ -59,7 +59,11 @@ pub struct SynthNoise {
 
 impl Default for SynthNoise {
     fn default() -> Self {
-        Self { sensor_rms_mps2: 0.02, rolling_rms_at_20mps: 1.5, decay_per_m: 0.6 }
+        Self {
+            sensor_rms_mps2: 0.02,
+            rolling_rms_at_20mps: 1.5,
+            decay_per_m: 0.6,
+        }
     }
 }
 
@@ -84,7 +88,10 @@ impl SynthRecording {
         let mut i = 0;
         while i < len {
             let j = (i + n).min(len);
-            let mut b = SampleBlock::empty(self.t0_ns + (i as f64 * 1e9 / self.fs_hz).round() as i64, self.fs_hz);
+            let mut b = SampleBlock::empty(
+                self.t0_ns + (i as f64 * 1e9 / self.fs_hz).round() as i64,
+                self.fs_hz,
+            );
             for c in 0..N_CHANNELS {
                 b.channels[c] = self.channels[c][i..j].to_vec();
             }
@@ -116,7 +123,13 @@ fn axle_state(tr: &SynthTrain, off_m: f64, t_s: f64) -> (f64, f64) {
 }
 
 /// Generates `duration_s` of six channels at the site's rate with the given trains.
-pub fn generate(site: &Site, trains: &[SynthTrain], noise: SynthNoise, duration_s: f64, seed: u64) -> SynthRecording {
+pub fn generate(
+    site: &Site,
+    trains: &[SynthTrain],
+    noise: SynthNoise,
+    duration_s: f64,
+    seed: u64,
+) -> SynthRecording {
     let fs = site.fs_hz;
     let n = (duration_s * fs).round() as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -157,7 +170,11 @@ pub fn generate(site: &Site, trains: &[SynthTrain], noise: SynthNoise, duration_
                                 lo = m
                             }
                         }
-                        impacts.push(ImpactTruth { t_ns: (hi * 1e9).round() as i64, position_m: x_imp, peak_contact_force_n: 0.0 });
+                        impacts.push(ImpactTruth {
+                            t_ns: (hi * 1e9).round() as i64,
+                            position_m: x_imp,
+                            peak_contact_force_n: 0.0,
+                        });
                     }
                 }
                 wheels.push(WheelTruth {
@@ -196,7 +213,9 @@ pub fn generate(site: &Site, trains: &[SynthTrain], noise: SynthNoise, duration_
                     let xi = x - s.position_m;
                     if xi.abs() < 8.0 {
                         qs += found.quasi_static_peak_mps2(tr.static_load_n, v) * found.shape(xi);
-                        roll_amp += noise.rolling_rms_at_20mps * (v / 20.0) * (-noise.decay_per_m * xi.abs()).exp();
+                        roll_amp += noise.rolling_rms_at_20mps
+                            * (v / 20.0)
+                            * (-noise.decay_per_m * xi.abs()).exp();
                     }
                 }
             }
@@ -211,7 +230,10 @@ pub fn generate(site: &Site, trains: &[SynthTrain], noise: SynthNoise, duration_
         // Impacts: two damped modes at the pinned–pinned frequencies plus a broadband click.
         for (tr, pt) in trains.iter().zip(&truth) {
             for fl in tr.flats.iter().filter(|f| f.side == side) {
-                let wt = pt.wheels.iter().find(|w| w.axle_index as usize == fl.axle && w.side == side);
+                let wt = pt
+                    .wheels
+                    .iter()
+                    .find(|w| w.axle_index as usize == fl.axle && w.side == side);
                 let Some(wt) = wt else { continue };
                 for imp in &wt.impacts {
                     let dist = (imp.position_m - s.position_m).abs();
@@ -222,7 +244,8 @@ pub fn generate(site: &Site, trains: &[SynthTrain], noise: SynthNoise, duration_
                     for i in i0..(i0 + (0.06 * fs) as usize).min(n) {
                         let tt = i as f64 / fs - t0;
                         let e = (-tt / 0.006).exp();
-                        let click = (-tt / 0.0008).exp() * (2.0 * std::f64::consts::PI * 4000.0 * tt).sin();
+                        let click =
+                            (-tt / 0.0008).exp() * (2.0 * std::f64::consts::PI * 4000.0 * tt).sin();
                         chf[c][i] += amp
                             * (0.5 * e * (2.0 * std::f64::consts::PI * f1 * tt).sin()
                                 + 0.3 * e * (2.0 * std::f64::consts::PI * f2 * tt + ph1).sin()
@@ -233,7 +256,12 @@ pub fn generate(site: &Site, trains: &[SynthTrain], noise: SynthNoise, duration_
         }
         ch[c] = chf[c].iter().map(|x| *x as f32).collect();
     }
-    SynthRecording { t0_ns: 0, fs_hz: fs, channels: ch, truth }
+    SynthRecording {
+        t0_ns: 0,
+        fs_hz: fs,
+        channels: ch,
+        truth,
+    }
 }
 
 /// A typical metro vehicle pair: two cars, two bogies each, 2.5 m axle base, 12 m bogie

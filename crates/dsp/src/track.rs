@@ -7,8 +7,14 @@ use flatd_types::TrackParams;
 /// Free Timoshenko rail: the lower-branch angular frequency (rad/s) at wavenumber `k` (rad/m).
 pub fn timoshenko_omega(track: &TrackParams, k_per_m: f64) -> f64 {
     let r = &track.rail;
-    let (e, g, rho, a, i, kap) =
-        (r.youngs_modulus_pa, r.shear_modulus_pa, r.density_kg_m3, r.area_m2, r.second_moment_m4, r.shear_coefficient);
+    let (e, g, rho, a, i, kap) = (
+        r.youngs_modulus_pa,
+        r.shear_modulus_pa,
+        r.density_kg_m3,
+        r.area_m2,
+        r.second_moment_m4,
+        r.shear_coefficient,
+    );
     // EI k^4 - rho A w^2 - rho I (1 + E/(kappa G)) k^2 w^2 + rho^2 I/(kappa G) w^4 = 0, quadratic
     // in W = w^2; the lower root is the bending branch.
     let qa = rho * rho * i / (kap * g);
@@ -63,7 +69,10 @@ impl Foundation {
         let k_support = kp * kb / (kp + kb);
         let modulus = k_support / track.sleeper.spacing_m;
         let ei = track.rail.youngs_modulus_pa * track.rail.second_moment_m4;
-        Self { modulus_n_per_m2: modulus, beta_per_m: (modulus / (4.0 * ei)).powf(0.25) }
+        Self {
+            modulus_n_per_m2: modulus,
+            beta_per_m: (modulus / (4.0 * ei)).powf(0.25),
+        }
     }
 
     /// Magnitude of the rail acceleration under a load `load_n` moving at `speed_mps`, at the
@@ -85,7 +94,10 @@ mod tests {
     use super::*;
 
     fn railfe() -> TrackParams {
-        let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/tracks/uic60-railfe.toml");
+        let p = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/tracks/uic60-railfe.toml"
+        );
         flatd_types::load_track(p).expect("example track parses")
     }
 
@@ -100,7 +112,10 @@ mod tests {
         // Roughly 1/spacing^2 (exactly so for Euler–Bernoulli; shear softens it slightly).
         let f1b = pinned_pinned_hz(&t, 0.63, 1);
         let ratio = f1 / f1b;
-        assert!(ratio > 1.05 && ratio < (0.63f64 / 0.6).powi(2) + 0.005, "ratio {ratio}");
+        assert!(
+            ratio > 1.05 && ratio < (0.63f64 / 0.6).powi(2) + 0.005,
+            "ratio {ratio}"
+        );
     }
 
     #[test]

@@ -6,20 +6,29 @@ use flatd_twin::{simulate, Scenario};
 use flatd_types::WheelRecord;
 
 fn scenario(name: &str) -> (Scenario, flatd_types::Site) {
-    let p = format!("{}/../../config/scenarios/{name}", env!("CARGO_MANIFEST_DIR"));
+    let p = format!(
+        "{}/../../config/scenarios/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    );
     let sc = Scenario::from_file(&p).expect("scenario");
     let site = sc.load_site().expect("site");
     (sc, site)
 }
 
-fn analyse(site: &flatd_types::Site, rec: &flatd_twin::SimRecording) -> (Vec<WheelRecord>, Analyzer) {
+fn analyse(
+    site: &flatd_types::Site,
+    rec: &flatd_twin::SimRecording,
+) -> (Vec<WheelRecord>, Analyzer) {
     let mut an = Analyzer::new(site, None).expect("plan");
     let mut out = Vec::new();
     let n = rec.channels[0].len();
     let mut i = 0;
     while i < n {
         let j = (i + 1024).min(n);
-        let mut b = flatd_types::SampleBlock::empty(rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64, rec.fs_hz);
+        let mut b = flatd_types::SampleBlock::empty(
+            rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64,
+            rec.fs_hz,
+        );
         for c in 0..6 {
             b.channels[c] = rec.channels[c][i..j].to_vec();
         }
@@ -37,7 +46,11 @@ fn twin_debug() {
     let (sc, site) = scenario(&name);
     let t = std::time::Instant::now();
     let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
-    println!("simulate {name}: {:.1} s for {:.1} s of signal", t.elapsed().as_secs_f64(), rec.channels[0].len() as f64 / rec.fs_hz);
+    println!(
+        "simulate {name}: {:.1} s for {:.1} s of signal",
+        t.elapsed().as_secs_f64(),
+        rec.channels[0].len() as f64 / rec.fs_hz
+    );
     let (out, an) = analyse(&site, &rec);
     let pa = an.last_passage();
     if let Some(pa) = pa {
@@ -53,9 +66,97 @@ fn twin_debug() {
         println!("{}", serde_json::to_string(r).unwrap());
     }
     for tr in &rec.truth {
-        println!("truth train {} dir {} v {} t0 {} offs {:?}", tr.train_index, tr.direction, tr.speed_mps, tr.t_axle0_at_origin_ns, tr.axle_offsets_m);
+        println!(
+            "truth train {} dir {} v {} t0 {} offs {:?}",
+            tr.train_index, tr.direction, tr.speed_mps, tr.t_axle0_at_origin_ns, tr.axle_offsets_m
+        );
         for w in tr.wheels.iter().filter(|w| !w.impacts.is_empty()) {
-            println!("  wheel {} {:?} ratio {:.3} impacts {:?}", w.axle_index, w.side, w.load_ratio, w.impacts);
+            println!(
+                "  wheel {} {:?} ratio {:.3} impacts {:?}",
+                w.axle_index, w.side, w.load_ratio, w.impacts
+            );
+        }
+    }
+}
+
+/// Axle count, speed and position targets of issue 5 on a twin recording with roughness and
+/// sensor noise, and the flat's impact: detected, attributed, located within 5 cm.
+#[test]
+#[ignore = "runs the twin (about 2 min per scenario on 2 cores)"]
+fn twin_targets_axles_speed_position_impact() {
+    for name in ["one-small-flat.toml", "healthy-metro.toml"] {
+        let (sc, site) = scenario(name);
+        let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+        let (out, an) = analyse(&site, &rec);
+        let pa = an.last_passage().expect("a passage");
+        for tr in &rec.truth {
+            let recs: Vec<&WheelRecord> = out
+                .iter()
+                .filter(|r| r.train_index == tr.train_index)
+                .collect();
+            // Axle count exact.
+            assert_eq!(
+                recs.len(),
+                2 * tr.axle_offsets_m.len(),
+                "{name}: train {}",
+                tr.train_index
+            );
+            let mut worst_v: f64 = 0.0;
+            let mut worst_x: f64 = 0.0;
+            if tr.train_index as usize == rec.truth.len() - 1 {
+                for (a, off) in pa.axles.iter().zip(&tr.axle_offsets_m) {
+                    worst_v = worst_v.max((a.speed_mps - tr.speed_mps).abs() / tr.speed_mps);
+                    for x in [0.0, 2.7, 5.4] {
+                        let t_s = tr.t_axle0_at_origin_ns as f64 * 1e-9
+                            + (f64::from(tr.direction) * x + off) / tr.speed_mps;
+                        worst_x = worst_x.max((a.position_m((t_s * 1e9) as i64) - x).abs());
+                    }
+                }
+                println!(
+                    "{name}: worst speed error {:.3} %, worst position error {:.1} cm",
+                    worst_v * 100.0,
+                    worst_x * 100.0
+                );
+                // Issue 5: speed error under 1 %, position under 5 cm over the zone.
+                assert!(
+                    worst_v < 0.01,
+                    "{name}: speed error {:.3} %",
+                    worst_v * 100.0
+                );
+                assert!(
+                    worst_x < 0.05,
+                    "{name}: position error {:.1} cm",
+                    worst_x * 100.0
+                );
+            }
+            for w in &tr.wheels {
+                let r = recs
+                    .iter()
+                    .find(|r| r.axle_index == w.axle_index && r.side == w.side)
+                    .expect("record");
+                if w.flat.is_some() && w.load_ratio >= 1.05 {
+                    assert!(
+                        r.impact_detected,
+                        "{name}: flat wheel {} {:?} (ratio {:.3}) missed",
+                        w.axle_index, w.side, w.load_ratio
+                    );
+                    let x = r.impact_position_m.unwrap_or(f64::NAN);
+                    let near = w
+                        .impacts
+                        .iter()
+                        .map(|i| (i.position_m - x).abs())
+                        .fold(f64::MAX, f64::min);
+                    println!("{name}: flat wheel {} impact at {x:.3} m, nearest true strike {near:.3} m away", w.axle_index);
+                    assert!(near < 0.05, "{name}: impact position off by {near:.3} m");
+                }
+                if w.flat.is_none() {
+                    assert!(
+                        !r.impact_detected,
+                        "{name}: false impact on healthy wheel {} {:?}",
+                        w.axle_index, w.side
+                    );
+                }
+            }
         }
     }
 }

@@ -59,7 +59,10 @@ fn csv(names: &[&str], x: &[f64], y: &[f64]) -> String {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
-    let out = PathBuf::from(args.next().ok_or("usage: peer_export OUT_DIR [--train F --test F] [--kernel K]")?);
+    let out = PathBuf::from(
+        args.next()
+            .ok_or("usage: peer_export OUT_DIR [--train F --test F] [--kernel K]")?,
+    );
     let (mut train_p, mut test_p, mut kernel) = (None, None, KernelKind::Matern52);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -77,7 +80,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let inputs = InputName::DEFAULT.to_vec();
     let ((x, y), (xt, yt)) = match (train_p, test_p) {
-        (Some(a), Some(b)) => (xy_of(&Dataset::load(&a)?, &inputs), xy_of(&Dataset::load(&b)?, &inputs)),
+        (Some(a), Some(b)) => (
+            xy_of(&Dataset::load(&a)?, &inputs),
+            xy_of(&Dataset::load(&b)?, &inputs),
+        ),
         _ => (synthetic(700, 1), synthetic(1000, 2)),
     };
     std::fs::create_dir_all(&out)?;
@@ -85,19 +91,42 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::fs::write(out.join("train.csv"), csv(&names, &x, &y))?;
     std::fs::write(out.join("test.csv"), csv(&names, &xt, &yt))?;
 
-    let opts = TrainOptions { kernel, ..TrainOptions::default() };
+    let opts = TrainOptions {
+        kernel,
+        ..TrainOptions::default()
+    };
     let t0 = Instant::now();
     let (model, report) = train_xy(&x, &y, &opts, Provenance::default())?;
     let train_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let preds: Vec<Prediction> = xt.chunks_exact(inputs.len()).map(|q| model.predict(q)).collect();
+    let preds: Vec<Prediction> = xt
+        .chunks_exact(inputs.len())
+        .map(|q| model.predict(q))
+        .collect();
     let predict_s = t1.elapsed().as_secs_f64();
     let f = model.file();
     if f.n_basis != y.len() {
-        return Err(format!("peer comparison needs an exact model: {} rows > max_basis {}", y.len(), f.n_basis).into());
+        return Err(format!(
+            "peer comparison needs an exact model: {} rows > max_basis {}",
+            y.len(),
+            f.n_basis
+        )
+        .into());
     }
-    let rmse = (preds.iter().zip(&yt).map(|(p, t)| (p.mean - t).powi(2)).sum::<f64>() / yt.len() as f64).sqrt();
-    let raw_l: Vec<f64> = f.hyperparameters.length_scales.iter().zip(&f.input_std).map(|(l, s)| l * s).collect();
+    let rmse = (preds
+        .iter()
+        .zip(&yt)
+        .map(|(p, t)| (p.mean - t).powi(2))
+        .sum::<f64>()
+        / yt.len() as f64)
+        .sqrt();
+    let raw_l: Vec<f64> = f
+        .hyperparameters
+        .length_scales
+        .iter()
+        .zip(&f.input_std)
+        .map(|(l, s)| l * s)
+        .collect();
     let summary = serde_json::json!({
         "kernel": f.kernel.name(),
         "inputs": names,
@@ -115,7 +144,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "mean": preds.iter().map(|p| p.mean).collect::<Vec<_>>(),
         "std": preds.iter().map(|p| p.std).collect::<Vec<_>>(),
     });
-    std::fs::write(out.join("flatd.json"), serde_json::to_string_pretty(&summary)?)?;
-    println!("flatd: n_train {} rmse {rmse:.5} train {train_s:.2} s predict {:.1} us/row -> {}", y.len(), predict_s / yt.len() as f64 * 1e6, out.display());
+    std::fs::write(
+        out.join("flatd.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
+    println!(
+        "flatd: n_train {} rmse {rmse:.5} train {train_s:.2} s predict {:.1} us/row -> {}",
+        y.len(),
+        predict_s / yt.len() as f64 * 1e6,
+        out.display()
+    );
     Ok(())
 }

@@ -103,7 +103,10 @@ pub struct Dataset {
 impl Dataset {
     /// Writes the data set as JSON lines.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
-        let io = |e: std::io::Error| ModelError::Io { path: path.display().to_string(), source: e };
+        let io = |e: std::io::Error| ModelError::Io {
+            path: path.display().to_string(),
+            source: e,
+        };
         let file = std::fs::File::create(path).map_err(io)?;
         let mut w = BufWriter::new(file);
         let ser = |e: serde_json::Error| ModelError::Json {
@@ -124,10 +127,16 @@ impl Dataset {
     /// non-finite numbers with the line they are on.
     pub fn load(path: &Path) -> Result<Dataset, ModelError> {
         let p = path.display().to_string();
-        let file = std::fs::File::open(path).map_err(|e| ModelError::Io { path: p.clone(), source: e })?;
+        let file = std::fs::File::open(path).map_err(|e| ModelError::Io {
+            path: p.clone(),
+            source: e,
+        })?;
         let mut lines = BufReader::new(file).lines();
         let first = match lines.next() {
-            Some(l) => l.map_err(|e| ModelError::Io { path: p.clone(), source: e })?,
+            Some(l) => l.map_err(|e| ModelError::Io {
+                path: p.clone(),
+                source: e,
+            })?,
             None => {
                 return Err(ModelError::Invalid {
                     path: p,
@@ -136,8 +145,11 @@ impl Dataset {
                 })
             }
         };
-        let header: DatasetHeader = serde_json::from_str(&first)
-            .map_err(|e| ModelError::Json { path: p.clone(), line: 1, source: e })?;
+        let header: DatasetHeader = serde_json::from_str(&first).map_err(|e| ModelError::Json {
+            path: p.clone(),
+            line: 1,
+            source: e,
+        })?;
         if header.flatd_dataset != DATASET_SCHEMA_VERSION {
             return Err(ModelError::Invalid {
                 path: p,
@@ -150,12 +162,18 @@ impl Dataset {
         }
         let mut rows = Vec::new();
         for (i, line) in lines.enumerate() {
-            let line = line.map_err(|e| ModelError::Io { path: p.clone(), source: e })?;
+            let line = line.map_err(|e| ModelError::Io {
+                path: p.clone(),
+                source: e,
+            })?;
             if line.trim().is_empty() {
                 continue;
             }
-            let row: DatasetRow = serde_json::from_str(&line)
-                .map_err(|e| ModelError::Json { path: p.clone(), line: i + 2, source: e })?;
+            let row: DatasetRow = serde_json::from_str(&line).map_err(|e| ModelError::Json {
+                path: p.clone(),
+                line: i + 2,
+                source: e,
+            })?;
             for n in InputName::ALL {
                 let v = row.input(n).unwrap_or(0.0);
                 if !v.is_finite() {

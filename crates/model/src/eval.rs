@@ -28,13 +28,16 @@ pub struct EvalReport {
 /// Evaluates `model` on every row of `dataset`.
 pub fn eval(model: &GpModel, dataset: &Dataset) -> Result<EvalReport, ModelError> {
     let mut n = 0usize;
-    let (mut se, mut ae, mut maxe, mut cov, mut sstd, mut ood) = (0.0, 0.0, 0.0f64, 0usize, 0.0, 0usize);
+    let (mut se, mut ae, mut maxe, mut cov, mut sstd, mut ood) =
+        (0.0, 0.0, 0.0f64, 0usize, 0.0, 0usize);
     for (i, row) in dataset.rows.iter().enumerate() {
         let p = model.predict_source(row).ok_or_else(|| {
             ModelError::Training(format!("dataset row {i} lacks an input of the model"))
         })?;
         if !p.mean.is_finite() {
-            return Err(ModelError::Training(format!("dataset row {i}: prediction is not finite")));
+            return Err(ModelError::Training(format!(
+                "dataset row {i}: prediction is not finite"
+            )));
         }
         let e = p.mean - row.load_ratio;
         n += 1;

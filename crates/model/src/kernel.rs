@@ -79,7 +79,10 @@ mod tests {
                 let fd = (f(log_l + h) - f(log_l - h)) / (2.0 * h);
                 let s = (dx / log_l.exp()).powi(2);
                 let an = k.dcorr_dlog_l_factor(s) * s;
-                assert!((fd - an).abs() < 1e-8, "{k:?} log_l {log_l}: fd {fd} analytic {an}");
+                assert!(
+                    (fd - an).abs() < 1e-8,
+                    "{k:?} log_l {log_l}: fd {fd} analytic {an}"
+                );
             }
         }
     }

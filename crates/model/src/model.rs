@@ -148,7 +148,11 @@ pub struct Prediction {
 }
 
 impl Prediction {
-    const INVALID: Prediction = Prediction { mean: f64::NAN, std: f64::NAN, out_of_domain: true };
+    const INVALID: Prediction = Prediction {
+        mean: f64::NAN,
+        std: f64::NAN,
+        out_of_domain: true,
+    };
 }
 
 /// Scratch space for [`GpModel::predict_with`]: one buffer of the basis size.
@@ -160,7 +164,9 @@ pub struct PredictScratch {
 impl PredictScratch {
     /// Scratch sized for `model`.
     pub fn new(model: &GpModel) -> Self {
-        Self { k: vec![0.0; model.file.n_basis] }
+        Self {
+            k: vec![0.0; model.file.n_basis],
+        }
     }
 }
 
@@ -179,12 +185,20 @@ pub struct GpModel {
 }
 
 fn invalid(path: &str, field: impl Into<String>, reason: impl Into<String>) -> ModelError {
-    ModelError::Invalid { path: path.to_string(), field: field.into(), reason: reason.into() }
+    ModelError::Invalid {
+        path: path.to_string(),
+        field: field.into(),
+        reason: reason.into(),
+    }
 }
 
 fn check_finite(path: &str, field: &str, v: &[f64]) -> Result<(), ModelError> {
     match v.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(invalid(path, format!("{field}[{i}]"), format!("value {} is not finite", v[i]))),
+        Some(i) => Err(invalid(
+            path,
+            format!("{field}[{i}]"),
+            format!("value {} is not finite", v[i]),
+        )),
         None => Ok(()),
     }
 }
@@ -193,7 +207,11 @@ fn check_positive(path: &str, field: &str, v: f64) -> Result<(), ModelError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(invalid(path, field, format!("value {v} must be finite and > 0")))
+        Err(invalid(
+            path,
+            field,
+            format!("value {v} must be finite and > 0"),
+        ))
     }
 }
 
@@ -247,38 +265,65 @@ impl GpModel {
             return Err(invalid(
                 p,
                 "schema_version",
-                format!("version {} is not the supported {}", file.schema_version, MODEL_SCHEMA_VERSION),
+                format!(
+                    "version {} is not the supported {}",
+                    file.schema_version, MODEL_SCHEMA_VERSION
+                ),
             ));
         }
         if file.kind != MODEL_KIND {
-            return Err(invalid(p, "kind", format!("{:?} is not {:?}", file.kind, MODEL_KIND)));
+            return Err(invalid(
+                p,
+                "kind",
+                format!("{:?} is not {:?}", file.kind, MODEL_KIND),
+            ));
         }
         if file.output != "load_ratio" {
-            return Err(invalid(p, "output", format!("{:?} is not \"load_ratio\"", file.output)));
+            return Err(invalid(
+                p,
+                "output",
+                format!("{:?} is not \"load_ratio\"", file.output),
+            ));
         }
         let d = file.inputs.len();
         if d == 0 || d > MAX_INPUTS {
-            return Err(invalid(p, "inputs", format!("{d} inputs; need 1..={MAX_INPUTS}")));
+            return Err(invalid(
+                p,
+                "inputs",
+                format!("{d} inputs; need 1..={MAX_INPUTS}"),
+            ));
         }
         let mut inputs = Vec::with_capacity(d);
         for (i, name) in file.inputs.iter().enumerate() {
-            let n = InputName::parse(name)
-                .ok_or_else(|| invalid(p, format!("inputs[{i}]"), format!("unknown input {name:?}")))?;
+            let n = InputName::parse(name).ok_or_else(|| {
+                invalid(p, format!("inputs[{i}]"), format!("unknown input {name:?}"))
+            })?;
             if inputs.contains(&n) {
-                return Err(invalid(p, format!("inputs[{i}]"), format!("duplicate input {name:?}")));
+                return Err(invalid(
+                    p,
+                    format!("inputs[{i}]"),
+                    format!("duplicate input {name:?}"),
+                ));
             }
             inputs.push(n);
         }
         let lens: [(&str, usize); 5] = [
             ("input_mean", file.input_mean.len()),
             ("input_std", file.input_std.len()),
-            ("hyperparameters.length_scales", file.hyperparameters.length_scales.len()),
+            (
+                "hyperparameters.length_scales",
+                file.hyperparameters.length_scales.len(),
+            ),
             ("domain.min", file.domain.min.len()),
             ("domain.max", file.domain.max.len()),
         ];
         for (field, len) in lens {
             if len != d {
-                return Err(invalid(p, field, format!("length {len} does not match the {d} inputs")));
+                return Err(invalid(
+                    p,
+                    field,
+                    format!("length {len} does not match the {d} inputs"),
+                ));
             }
         }
         check_finite(p, "input_mean", &file.input_mean)?;
@@ -292,16 +337,36 @@ impl GpModel {
                 file.hyperparameters.length_scales[i],
             )?;
             if file.domain.min[i] > file.domain.max[i] {
-                return Err(invalid(p, format!("domain.min[{i}]"), "greater than domain.max"));
+                return Err(invalid(
+                    p,
+                    format!("domain.min[{i}]"),
+                    "greater than domain.max",
+                ));
             }
         }
         if !file.output_mean.is_finite() {
-            return Err(invalid(p, "output_mean", format!("value {} is not finite", file.output_mean)));
+            return Err(invalid(
+                p,
+                "output_mean",
+                format!("value {} is not finite", file.output_mean),
+            ));
         }
         check_positive(p, "output_std", file.output_std)?;
-        check_positive(p, "hyperparameters.signal_variance", file.hyperparameters.signal_variance)?;
-        check_positive(p, "hyperparameters.noise_variance", file.hyperparameters.noise_variance)?;
-        check_positive(p, "domain.nn_distance_threshold", file.domain.nn_distance_threshold)?;
+        check_positive(
+            p,
+            "hyperparameters.signal_variance",
+            file.hyperparameters.signal_variance,
+        )?;
+        check_positive(
+            p,
+            "hyperparameters.noise_variance",
+            file.hyperparameters.noise_variance,
+        )?;
+        check_positive(
+            p,
+            "domain.nn_distance_threshold",
+            file.domain.nn_distance_threshold,
+        )?;
         let n = file.n_basis;
         if n == 0 {
             return Err(invalid(p, "n_basis", "must be at least 1"));
@@ -310,31 +375,53 @@ impl GpModel {
             return Err(invalid(
                 p,
                 "basis_inputs",
-                format!("length {} is not n_basis x inputs = {}", file.basis_inputs.len(), n * d),
+                format!(
+                    "length {} is not n_basis x inputs = {}",
+                    file.basis_inputs.len(),
+                    n * d
+                ),
             ));
         }
         if file.alpha.len() != n {
-            return Err(invalid(p, "alpha", format!("length {} is not n_basis = {n}", file.alpha.len())));
+            return Err(invalid(
+                p,
+                "alpha",
+                format!("length {} is not n_basis = {n}", file.alpha.len()),
+            ));
         }
         if file.cholesky_lower_packed.len() != n * (n + 1) / 2 {
             return Err(invalid(
                 p,
                 "cholesky_lower_packed",
-                format!("length {} is not n_basis (n_basis + 1) / 2 = {}", file.cholesky_lower_packed.len(), n * (n + 1) / 2),
+                format!(
+                    "length {} is not n_basis (n_basis + 1) / 2 = {}",
+                    file.cholesky_lower_packed.len(),
+                    n * (n + 1) / 2
+                ),
             ));
         }
         check_finite(p, "basis_inputs", &file.basis_inputs)?;
         check_finite(p, "alpha", &file.alpha)?;
         check_finite(p, "cholesky_lower_packed", &file.cholesky_lower_packed)?;
 
-        let inv_length_scales: Vec<f64> = file.hyperparameters.length_scales.iter().map(|l| 1.0 / l).collect();
+        let inv_length_scales: Vec<f64> = file
+            .hyperparameters
+            .length_scales
+            .iter()
+            .map(|l| 1.0 / l)
+            .collect();
         let mut scaled_basis = file.basis_inputs.clone();
         for row in scaled_basis.chunks_exact_mut(d) {
             for (v, il) in row.iter_mut().zip(&inv_length_scales) {
                 *v *= il;
             }
         }
-        let model = GpModel { file, inputs, scaled_basis, inv_length_scales };
+        let model = GpModel {
+            file,
+            inputs,
+            scaled_basis,
+            inv_length_scales,
+        };
         model.check_factor(p)?;
         Ok(model)
     }
@@ -354,11 +441,19 @@ impl GpModel {
         for i in 0..n {
             let row = &f.cholesky_lower_packed[i * (i + 1) / 2..i * (i + 1) / 2 + i + 1];
             if row[i] <= 0.0 {
-                return Err(invalid(p, "cholesky_lower_packed", format!("diagonal entry {i} is {} (must be > 0)", row[i])));
+                return Err(invalid(
+                    p,
+                    "cholesky_lower_packed",
+                    format!("diagonal entry {i} is {} (must be > 0)", row[i]),
+                ));
             }
             let diag: f64 = row.iter().map(|v| v * v).sum();
             let off = if i == 0 { kdiag } else { row[0] * l00 };
-            let want_off = if i == 0 { kdiag } else { sf2 * f.kernel.corr(self.scaled_r2(self.scaled_row(0), i)) };
+            let want_off = if i == 0 {
+                kdiag
+            } else {
+                sf2 * f.kernel.corr(self.scaled_r2(self.scaled_row(0), i))
+            };
             if (diag - kdiag).abs() > tol || (off - want_off).abs() > tol {
                 return Err(invalid(
                     p,
@@ -378,16 +473,27 @@ impl GpModel {
 
     #[inline]
     fn scaled_r2(&self, z: &[f64], i: usize) -> f64 {
-        self.scaled_row(i).iter().zip(z).map(|(a, b)| (a - b) * (a - b)).sum()
+        self.scaled_row(i)
+            .iter()
+            .zip(z)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum()
     }
 
     /// Reads, parses and validates a model file.
     pub fn load(path: &Path) -> Result<Self, ModelError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::Io { path: p.clone(), source: e })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::Io {
+            path: p.clone(),
+            source: e,
+        })?;
         let file: ModelFile = serde_json::from_str(&text).map_err(|e| {
             let field = field_near(&text, e.line(), e.column());
-            ModelError::Json { path: format!("{p} (near field `{field}`)"), line: e.line(), source: e }
+            ModelError::Json {
+                path: format!("{p} (near field `{field}`)"),
+                line: e.line(),
+                source: e,
+            }
         })?;
         Self::from_file(file, &p)
     }
@@ -395,7 +501,11 @@ impl GpModel {
     /// Writes the model file as JSON.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let p = path.display().to_string();
-        let text = serde_json::to_string(&self.file).map_err(|e| ModelError::Json { path: p.clone(), line: 0, source: e })?;
+        let text = serde_json::to_string(&self.file).map_err(|e| ModelError::Json {
+            path: p.clone(),
+            line: 0,
+            source: e,
+        })?;
         std::fs::write(path, text).map_err(|e| ModelError::Io { path: p, source: e })
     }
 
@@ -452,12 +562,12 @@ impl GpModel {
         let sf2 = f.hyperparameters.signal_variance;
         let mut min_r2 = f64::INFINITY;
         let mut mean = 0.0;
-        for i in 0..n {
+        for (i, (kv, a)) in k.iter_mut().zip(&f.alpha).enumerate() {
             let r2 = self.scaled_r2(z, i);
             min_r2 = min_r2.min(r2);
             let ki = sf2 * f.kernel.corr(r2);
-            mean += ki * f.alpha[i];
-            k[i] = ki;
+            mean += ki * a;
+            *kv = ki;
         }
         // Forward substitution L v = k in place over the packed rows.
         let l = &f.cholesky_lower_packed;
@@ -484,7 +594,9 @@ impl GpModel {
     pub fn predict(&self, x: &[f64]) -> Prediction {
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
-            let mut scratch = PredictScratch { k: std::mem::take(&mut *s) };
+            let mut scratch = PredictScratch {
+                k: std::mem::take(&mut *s),
+            };
             let p = self.predict_with(x, &mut scratch);
             *s = scratch.k;
             p
@@ -525,7 +637,11 @@ impl GpModel {
             out[j].out_of_domain = box_out || min_r2.sqrt() > f.domain.nn_distance_threshold;
         }
         let lmat = self.dense_l();
-        faer::linalg::triangular_solve::solve_lower_triangular_in_place(lmat.as_ref(), kst.as_mut(), faer::Par::Seq);
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+            lmat.as_ref(),
+            kst.as_mut(),
+            faer::Par::Seq,
+        );
         for j in 0..b {
             if !valid[j] {
                 continue;
@@ -540,7 +656,11 @@ impl GpModel {
     fn dense_l(&self) -> Mat<f64> {
         let n = self.file.n_basis;
         let l = &self.file.cholesky_lower_packed;
-        Mat::from_fn(n, n, |i, j| if j <= i { l[i * (i + 1) / 2 + j] } else { 0.0 })
+        Mat::from_fn(
+            n,
+            n,
+            |i, j| if j <= i { l[i * (i + 1) / 2 + j] } else { 0.0 },
+        )
     }
 
     /// Predicts from anything the inputs can be read from; `None` if one is missing.
@@ -560,7 +680,10 @@ impl GpModel {
         if !(static_load_n.is_finite() && static_load_n > 0.0) {
             return None;
         }
-        let p = self.predict_source(&RecordInputs { record, static_load_n })?;
+        let p = self.predict_source(&RecordInputs {
+            record,
+            static_load_n,
+        })?;
         if !p.mean.is_finite() {
             return None;
         }

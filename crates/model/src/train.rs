@@ -10,8 +10,8 @@ use crate::dataset::Dataset;
 use crate::inputs::{InputName, InputSource};
 use crate::kernel::KernelKind;
 use crate::model::{
-    Approximation, Domain, GpModel, Hyperparameters, ModelFile, Provenance, TrainingSummary, MAX_INPUTS,
-    MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Approximation, Domain, GpModel, Hyperparameters, ModelFile, Provenance, TrainingSummary,
+    MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
 };
 use crate::ModelError;
 
@@ -169,7 +169,10 @@ fn bounds(d: usize) -> Vec<(f64, f64)> {
 
 /// theta = lo + (hi - lo) * sigmoid(u): unconstrained search inside the box.
 fn to_theta(u: &[f64], b: &[(f64, f64)]) -> Vec<f64> {
-    u.iter().zip(b).map(|(u, (lo, hi))| lo + (hi - lo) / (1.0 + (-u).exp())).collect()
+    u.iter()
+        .zip(b)
+        .map(|(u, (lo, hi))| lo + (hi - lo) / (1.0 + (-u).exp()))
+        .collect()
 }
 
 fn to_u(theta: &[f64], b: &[(f64, f64)]) -> Vec<f64> {
@@ -222,7 +225,11 @@ where
                 *qj -= a[i] * yj;
             }
         }
-        let gamma = if k > 0 { dot(&s_hist[k - 1], &y_hist[k - 1]) / dot(&y_hist[k - 1], &y_hist[k - 1]) } else { 1.0 / gnorm.max(1.0) };
+        let gamma = if k > 0 {
+            dot(&s_hist[k - 1], &y_hist[k - 1]) / dot(&y_hist[k - 1], &y_hist[k - 1])
+        } else {
+            1.0 / gnorm.max(1.0)
+        };
         for v in q.iter_mut() {
             *v *= gamma;
         }
@@ -292,7 +299,11 @@ fn optimise_start(obj: &Objective<'_>, theta0: &[f64], max_iter: usize) -> Optio
         Some((-lml, gu))
     };
     let (u, fx, iterations) = lbfgs(f, &u0, max_iter)?;
-    Some(StartResult { theta: to_theta(&u, &b), lml: -fx, iterations })
+    Some(StartResult {
+        theta: to_theta(&u, &b),
+        lml: -fx,
+        iterations,
+    })
 }
 
 /// What [`train`] reports besides the model.
@@ -324,13 +335,21 @@ pub fn train_xy(
     }
     let n_all = y.len();
     if x.len() != n_all * d {
-        return Err(terr(format!("inputs have {} values, expected {} rows x {d}", x.len(), n_all)));
+        return Err(terr(format!(
+            "inputs have {} values, expected {} rows x {d}",
+            x.len(),
+            n_all
+        )));
     }
     if n_all < 3 {
         return Err(terr(format!("{n_all} rows; need at least 3")));
     }
     if let Some(i) = x.iter().position(|v| !v.is_finite()) {
-        return Err(terr(format!("row {} input {} is not finite", i / d, opts.inputs[i % d].as_str())));
+        return Err(terr(format!(
+            "row {} input {} is not finite",
+            i / d,
+            opts.inputs[i % d].as_str()
+        )));
     }
     if let Some(i) = y.iter().position(|v| !v.is_finite()) {
         return Err(terr(format!("row {i} label is not finite")));
@@ -349,7 +368,11 @@ pub fn train_xy(
     if n < n_all {
         idx.sort_unstable();
     }
-    let approximation = if n < n_all { Approximation::SubsetOfData { n_available: n_all } } else { Approximation::Exact };
+    let approximation = if n < n_all {
+        Approximation::SubsetOfData { n_available: n_all }
+    } else {
+        Approximation::Exact
+    };
 
     // Normalisation over all rows (population standard deviation, as scikit-learn).
     let mut mean = vec![0.0; d];
@@ -371,13 +394,19 @@ pub fn train_xy(
     for c in 0..d {
         std[c] = std[c].sqrt();
         if std[c] <= 1e-12 * mean[c].abs().max(1e-300) {
-            return Err(terr(format!("input {} is constant ({}) over the data", opts.inputs[c].as_str(), mean[c])));
+            return Err(terr(format!(
+                "input {} is constant ({}) over the data",
+                opts.inputs[c].as_str(),
+                mean[c]
+            )));
         }
     }
     let ymean = y.iter().sum::<f64>() / n_all as f64;
     let ystd = (y.iter().map(|v| (v - ymean).powi(2)).sum::<f64>() / n_all as f64).sqrt();
     if ystd <= 1e-12 * ymean.abs().max(1e-300) {
-        return Err(terr(format!("the label is constant ({ymean}) over the data")));
+        return Err(terr(format!(
+            "the label is constant ({ymean}) over the data"
+        )));
     }
     let xs: Vec<f64> = idx
         .iter()
@@ -385,7 +414,12 @@ pub fn train_xy(
         .map(|(i, c)| (x[i * d + c] - mean[c]) / std[c])
         .collect();
     let ys: Vec<f64> = idx.iter().map(|&i| (y[i] - ymean) / ystd).collect();
-    let obj = Objective { x: &xs, y: &ys, d, kernel: opts.kernel };
+    let obj = Objective {
+        x: &xs,
+        y: &ys,
+        d,
+        kernel: opts.kernel,
+    };
 
     // Starts: a fixed default, then seeded random ones.
     let restarts = opts.restarts.max(1);
@@ -427,18 +461,25 @@ pub fn train_xy(
             });
         }
     });
-    let lml_per_start: Vec<f64> = results.iter().map(|r| r.as_ref().map_or(f64::NAN, |r| r.lml)).collect();
+    let lml_per_start: Vec<f64> = results
+        .iter()
+        .map(|r| r.as_ref().map_or(f64::NAN, |r| r.lml))
+        .collect();
     let iterations = results.iter().flatten().map(|r| r.iterations).sum();
     let best = results
         .into_iter()
         .flatten()
         .filter(|r| r.lml.is_finite())
         .max_by(|a, b| a.lml.total_cmp(&b.lml))
-        .ok_or_else(|| terr("every optimiser start failed (kernel matrix not positive definite)".into()))?;
+        .ok_or_else(|| {
+            terr("every optimiser start failed (kernel matrix not positive definite)".into())
+        })?;
 
     let theta = &best.theta;
     let k = obj.kernel_matrix(theta);
-    let llt = k.llt(Side::Lower).map_err(|e| terr(format!("final Cholesky failed: {e:?}")))?;
+    let llt = k
+        .llt(Side::Lower)
+        .map_err(|e| terr(format!("final Cholesky failed: {e:?}")))?;
     let ycol = Mat::from_fn(n, 1, |i, _| ys[i]);
     let alpha_m = llt.solve(&ycol);
     let lfac = llt.L();
@@ -470,7 +511,10 @@ pub fn train_xy(
         }
     }
     nn.sort_by(f64::total_cmp);
-    let p99 = nn.get(((nn.len() as f64 * 0.99) as usize).min(nn.len().saturating_sub(1))).copied().unwrap_or(1.0);
+    let p99 = nn
+        .get(((nn.len() as f64 * 0.99) as usize).min(nn.len().saturating_sub(1)))
+        .copied()
+        .unwrap_or(1.0);
     let threshold = (1.5 * p99).max(1e-6);
 
     let file = ModelFile {
@@ -493,20 +537,42 @@ pub fn train_xy(
         basis_inputs: xs.clone(),
         alpha: (0..n).map(|i| alpha_m[(i, 0)]).collect(),
         cholesky_lower_packed: packed,
-        domain: Domain { min: dmin, max: dmax, nn_distance_threshold: threshold },
+        domain: Domain {
+            min: dmin,
+            max: dmax,
+            nn_distance_threshold: threshold,
+        },
         provenance: Provenance {
             written_by: format!("flatd-model {}", env!("CARGO_PKG_VERSION")),
             ..provenance
         },
-        training: TrainingSummary { log_marginal_likelihood: best.lml, restarts, seed: opts.seed, iterations },
+        training: TrainingSummary {
+            log_marginal_likelihood: best.lml,
+            restarts,
+            seed: opts.seed,
+            iterations,
+        },
     };
     let model = GpModel::from_file(file, "<trained model>")?;
-    Ok((model, TrainReport { n_basis: n, n_available: n_all, lml: best.lml, lml_per_start, iterations }))
+    Ok((
+        model,
+        TrainReport {
+            n_basis: n,
+            n_available: n_all,
+            lml: best.lml,
+            lml_per_start,
+            iterations,
+        },
+    ))
 }
 
 /// Extracts inputs and labels from a data set and trains a model; provenance (dataset seed,
 /// size, site, twin version) is filled from the data-set header, `command_line` from the caller.
-pub fn train(dataset: &Dataset, opts: &TrainOptions, command_line: &str) -> Result<(GpModel, TrainReport), ModelError> {
+pub fn train(
+    dataset: &Dataset,
+    opts: &TrainOptions,
+    command_line: &str,
+) -> Result<(GpModel, TrainReport), ModelError> {
     let d = opts.inputs.len();
     let mut x = Vec::with_capacity(dataset.rows.len() * d);
     let mut y = Vec::with_capacity(dataset.rows.len());

@@ -19,7 +19,11 @@ fn synth(n: usize, noise: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
     let mut x = Vec::with_capacity(3 * n);
     let mut y = Vec::with_capacity(n);
     for _ in 0..n {
-        let p = [rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()];
+        let p = [
+            rng.random::<f64>(),
+            rng.random::<f64>(),
+            rng.random::<f64>(),
+        ];
         x.extend_from_slice(&p);
         y.push(truth(&p) + nd.sample(&mut rng));
     }
@@ -43,7 +47,12 @@ fn gradient_matches_finite_differences() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let (x, y) = synth(40, 0.05, 11);
     for kernel in [KernelKind::Matern52, KernelKind::SquaredExponential] {
-        let obj = Objective { x: &x, y: &y, d: 3, kernel };
+        let obj = Objective {
+            x: &x,
+            y: &y,
+            d: 3,
+            kernel,
+        };
         for _ in 0..4 {
             let theta: Vec<f64> = vec![
                 rng.random_range(-1.5..1.0),
@@ -61,9 +70,14 @@ fn gradient_matches_finite_differences() {
                 tp[k] += h;
                 let mut tm = theta.clone();
                 tm[k] -= h;
-                let fd = (obj.lml_and_grad(&tp).unwrap().0 - obj.lml_and_grad(&tm).unwrap().0) / (2.0 * h);
+                let fd = (obj.lml_and_grad(&tp).unwrap().0 - obj.lml_and_grad(&tm).unwrap().0)
+                    / (2.0 * h);
                 let tol = 1e-6 * (1.0 + g[k].abs()) + 1e-8 * f0.abs();
-                assert!((fd - g[k]).abs() < tol, "{kernel:?} param {k}: analytic {} fd {fd}", g[k]);
+                assert!(
+                    (fd - g[k]).abs() < tol,
+                    "{kernel:?} param {k}: analytic {} fd {fd}",
+                    g[k]
+                );
             }
         }
     }
@@ -74,12 +88,19 @@ fn lml_matches_naive_formula() {
     // Oracle: log N(y | 0, K) from a dense determinant-free evaluation via faer's LLT of K built
     // independently here; checks the packed bookkeeping of Objective.
     let (x, y) = synth(25, 0.05, 5);
-    let obj = Objective { x: &x, y: &y, d: 3, kernel: KernelKind::SquaredExponential };
+    let obj = Objective {
+        x: &x,
+        y: &y,
+        d: 3,
+        kernel: KernelKind::SquaredExponential,
+    };
     let theta = [0.1, -0.3, 0.5, 0.2, -4.0];
     let (lml, _) = obj.lml_and_grad(&theta).unwrap();
     let n = y.len();
     let k = Mat::from_fn(n, n, |i, j| {
-        let r2: f64 = (0..3).map(|c| ((x[i * 3 + c] - x[j * 3 + c]) / theta[c].exp()).powi(2)).sum();
+        let r2: f64 = (0..3)
+            .map(|c| ((x[i * 3 + c] - x[j * 3 + c]) / theta[c].exp()).powi(2))
+            .sum();
         theta[3].exp() * (-0.5 * r2).exp() + if i == j { theta[4].exp() } else { 0.0 }
     });
     let llt = k.llt(Side::Lower).unwrap();
@@ -89,7 +110,10 @@ fn lml_matches_naive_formula() {
     let logdet: f64 = (0..n).map(|i| 2.0 * llt.L()[(i, i)].ln()).sum();
     let want = -0.5 * quad - 0.5 * logdet - 0.5 * n as f64 * (2.0 * std::f64::consts::PI).ln();
     // Same arithmetic up to summation order: 1e-10 relative.
-    assert!((lml - want).abs() < 1e-10 * want.abs().max(1.0), "{lml} vs {want}");
+    assert!(
+        (lml - want).abs() < 1e-10 * want.abs().max(1.0),
+        "{lml} vs {want}"
+    );
 }
 
 #[test]
@@ -103,7 +127,10 @@ fn recovers_known_function_and_covers_95() {
         // Fitted noise std (in label units) should match the true 0.02 within 25 %: 500 rows
         // estimate a variance to about sqrt(2/500) = 6 % plus approximation error.
         let noise_fit = hp.noise_variance.sqrt() * model.file().output_std;
-        assert!((noise_fit / noise - 1.0).abs() < 0.25, "{kernel:?}: fitted noise {noise_fit}");
+        assert!(
+            (noise_fit / noise - 1.0).abs() < 0.25,
+            "{kernel:?}: fitted noise {noise_fit}"
+        );
         let preds = model.predict_batch(&xt);
         let mut se_f = 0.0;
         let mut cov = 0;
@@ -117,7 +144,10 @@ fn recovers_known_function_and_covers_95() {
         let rmse_f = (se_f / yt.len() as f64).sqrt();
         // Error against the noise-free function must be well below the noise (0.02): a GP on
         // 500 points of a smooth 3-D function resolves it to a few thousandths.
-        assert!(rmse_f < 0.5 * noise, "{kernel:?}: rmse vs truth {rmse_f}, report {report:?}");
+        assert!(
+            rmse_f < 0.5 * noise,
+            "{kernel:?}: rmse vs truth {rmse_f}, report {report:?}"
+        );
         let c = cov as f64 / yt.len() as f64;
         // Binomial std of a 95 % coverage over 1000 rows is 0.7 %: [0.93, 0.97] is ~3 sigma.
         assert!((0.93..=0.97).contains(&c), "{kernel:?}: coverage {c}");
@@ -133,17 +163,23 @@ fn predictions_match_dense_reference_and_batch() {
     let d = 3;
     let hp = &f.hyperparameters;
     let kern = |a: &[f64], b: &[f64]| {
-        let r2: f64 = (0..d).map(|c| ((a[c] - b[c]) / hp.length_scales[c]).powi(2)).sum();
+        let r2: f64 = (0..d)
+            .map(|c| ((a[c] - b[c]) / hp.length_scales[c]).powi(2))
+            .sum();
         hp.signal_variance * f.kernel.corr(r2)
     };
     let basis = |i: usize| &f.basis_inputs[i * d..(i + 1) * d];
-    let kmat = Mat::from_fn(n, n, |i, j| kern(basis(i), basis(j)) + if i == j { hp.noise_variance } else { 0.0 });
+    let kmat = Mat::from_fn(n, n, |i, j| {
+        kern(basis(i), basis(j)) + if i == j { hp.noise_variance } else { 0.0 }
+    });
     let kinv = kmat.llt(Side::Lower).unwrap().inverse();
     let (xt, _) = synth(50, 0.0, 32);
     let batch = model.predict_batch(&xt);
     let mut scratch = PredictScratch::new(&model);
     for (j, xq) in xt.chunks_exact(d).enumerate() {
-        let z: Vec<f64> = (0..d).map(|c| (xq[c] - f.input_mean[c]) / f.input_std[c]).collect();
+        let z: Vec<f64> = (0..d)
+            .map(|c| (xq[c] - f.input_mean[c]) / f.input_std[c])
+            .collect();
         let ks: Vec<f64> = (0..n).map(|i| kern(&z, basis(i))).collect();
         // Dense reference: mean = k^T alpha; var = k** - k^T K^-1 k + sn2.
         let mean: f64 = ks.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
@@ -161,8 +197,16 @@ fn predictions_match_dense_reference_and_batch() {
         assert_eq!(p1, p2);
         // Mean: same sums in another order, 1e-10. Std: K^-1 explicit vs triangular solve
         // loses up to cond(K) ~ 1/sn2 ~ 1e3 digits relative to var, 1e-7 relative on std.
-        assert!((p1.mean - want_mean).abs() < 1e-10 * want_mean.abs(), "mean {} vs {want_mean}", p1.mean);
-        assert!((p1.std - want_std).abs() < 1e-7 * want_std, "std {} vs {want_std}", p1.std);
+        assert!(
+            (p1.mean - want_mean).abs() < 1e-10 * want_mean.abs(),
+            "mean {} vs {want_mean}",
+            p1.mean
+        );
+        assert!(
+            (p1.std - want_std).abs() < 1e-7 * want_std,
+            "std {} vs {want_std}",
+            p1.std
+        );
         assert!((batch[j].mean - p1.mean).abs() < 1e-12 * p1.mean.abs());
         assert!((batch[j].std - p1.std).abs() < 1e-10 * p1.std);
         assert_eq!(batch[j].out_of_domain, p1.out_of_domain);
@@ -177,8 +221,15 @@ fn out_of_domain_flags() {
     let (x, y) = synth(200, 0.02, 41);
     let (model, _) = train_xy(&x, &y, &opts3(KernelKind::Matern52), Provenance::default()).unwrap();
     // Every training row is inside its own domain.
-    let inside = model.predict_batch(&x).iter().filter(|p| p.out_of_domain).count();
-    assert!(inside <= 4, "{inside} of 200 training rows flagged (threshold at 1.5 x p99)");
+    let inside = model
+        .predict_batch(&x)
+        .iter()
+        .filter(|p| p.out_of_domain)
+        .count();
+    assert!(
+        inside <= 4,
+        "{inside} of 200 training rows flagged (threshold at 1.5 x p99)"
+    );
     // Outside the box on one input.
     assert!(model.predict(&[1.5, 0.5, 0.5]).out_of_domain);
     assert!(model.predict(&[0.5, 0.5, -0.2]).out_of_domain);
@@ -187,9 +238,17 @@ fn out_of_domain_flags() {
 
 fn small_model() -> GpModel {
     let (x, y) = synth(60, 0.03, 51);
-    train_xy(&x, &y, &opts3(KernelKind::SquaredExponential), Provenance { command_line: "test".into(), ..Default::default() })
-        .unwrap()
-        .0
+    train_xy(
+        &x,
+        &y,
+        &opts3(KernelKind::SquaredExponential),
+        Provenance {
+            command_line: "test".into(),
+            ..Default::default()
+        },
+    )
+    .unwrap()
+    .0
 }
 
 #[test]
@@ -202,15 +261,24 @@ fn export_round_trip_is_bit_exact() {
     let back = GpModel::load(&path).unwrap();
     let (a, b) = (model.file(), back.file());
     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert_eq!(bits(&a.cholesky_lower_packed), bits(&b.cholesky_lower_packed));
+    assert_eq!(
+        bits(&a.cholesky_lower_packed),
+        bits(&b.cholesky_lower_packed)
+    );
     assert_eq!(bits(&a.alpha), bits(&b.alpha));
     assert_eq!(bits(&a.basis_inputs), bits(&b.basis_inputs));
-    assert_eq!(bits(&a.hyperparameters.length_scales), bits(&b.hyperparameters.length_scales));
+    assert_eq!(
+        bits(&a.hyperparameters.length_scales),
+        bits(&b.hyperparameters.length_scales)
+    );
     assert_eq!(a, b);
     let (xt, _) = synth(20, 0.0, 52);
     for q in xt.chunks_exact(3) {
         let (p, r) = (model.predict(q), back.predict(q));
-        assert_eq!((p.mean.to_bits(), p.std.to_bits()), (r.mean.to_bits(), r.std.to_bits()));
+        assert_eq!(
+            (p.mean.to_bits(), p.std.to_bits()),
+            (r.mean.to_bits(), r.std.to_bits())
+        );
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -218,7 +286,10 @@ fn export_round_trip_is_bit_exact() {
 fn expect_invalid(file: ModelFile, field_part: &str) {
     match GpModel::from_file(file, "test.json") {
         Err(ModelError::Invalid { field, reason, .. }) => {
-            assert!(field.contains(field_part), "field {field:?} ({reason}) lacks {field_part:?}")
+            assert!(
+                field.contains(field_part),
+                "field {field:?} ({reason}) lacks {field_part:?}"
+            )
         }
         other => panic!("expected Invalid about {field_part}, got {other:?}"),
     }
@@ -266,8 +337,16 @@ fn load_rejects_bad_files() {
     let text = serde_json::to_string(&good).unwrap();
     let cases = [
         ("trunc.json", text[..text.len() / 2].to_string(), "EOF"),
-        ("null.json", text.replacen("\"output_mean\":", "\"output_mean\":null,\"x\":", 1), "output_mean"),
-        ("extra.json", text.replacen('{', "{\"colour\":1,", 1), "colour"),
+        (
+            "null.json",
+            text.replacen("\"output_mean\":", "\"output_mean\":null,\"x\":", 1),
+            "output_mean",
+        ),
+        (
+            "extra.json",
+            text.replacen('{', "{\"colour\":1,", 1),
+            "colour",
+        ),
     ];
     for (name, body, needle) in cases {
         let p = dir.join(name);
@@ -275,7 +354,9 @@ fn load_rejects_bad_files() {
         let e = GpModel::load(&p).unwrap_err().to_string();
         assert!(e.contains(name) && e.contains(needle), "{name}: {e}");
     }
-    let e = GpModel::load(&dir.join("missing.json")).unwrap_err().to_string();
+    let e = GpModel::load(&dir.join("missing.json"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing.json"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

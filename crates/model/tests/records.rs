@@ -5,11 +5,20 @@ use flatd_types::{FeatureSet, FlatShape, FlatSpec, Side, WheelRecord};
 
 fn row(i: u64) -> DatasetRow {
     let s = 1.0 + 0.01 * i as f64;
-    let f = FeatureSet { peak_mps2: 60.0 * s, rms_mps2: 12.0 * s, rms_pp1_mps2: 4.0 * s.sqrt(), rms_pp2_mps2: 2.0 / s };
+    let f = FeatureSet {
+        peak_mps2: 60.0 * s,
+        rms_mps2: 12.0 * s,
+        rms_pp1_mps2: 4.0 * s.sqrt(),
+        rms_pp2_mps2: 2.0 / s,
+    };
     DatasetRow {
         index: i,
         flat: (i % 3 != 0).then_some(FlatSpec {
-            shape: if i % 2 == 0 { FlatShape::New } else { FlatShape::Intermediate { wear: 0.3 } },
+            shape: if i % 2 == 0 {
+                FlatShape::New
+            } else {
+                FlatShape::Intermediate { wear: 0.3 }
+            },
             length_m: 0.01 + 0.001 * i as f64,
             depth_m: None,
             angle_rad: 0.1 * i as f64,
@@ -51,7 +60,11 @@ fn dataset_round_trip_and_rejects_bad_version() {
     let p = dir.join("d.jsonl");
     ds.save(&p).unwrap();
     assert_eq!(Dataset::load(&p).unwrap(), ds);
-    let text = std::fs::read_to_string(&p).unwrap().replacen("\"flatd_dataset\":1", "\"flatd_dataset\":7", 1);
+    let text = std::fs::read_to_string(&p).unwrap().replacen(
+        "\"flatd_dataset\":1",
+        "\"flatd_dataset\":7",
+        1,
+    );
     std::fs::write(&p, text).unwrap();
     let e = Dataset::load(&p).unwrap_err().to_string();
     assert!(e.contains("flatd_dataset") && e.contains('7'), "{e}");
@@ -61,7 +74,10 @@ fn dataset_round_trip_and_rejects_bad_version() {
 #[test]
 fn estimate_uses_corrected_features_speed_and_load() {
     let ds = dataset(60);
-    let opts = TrainOptions { restarts: 2, ..TrainOptions::default() };
+    let opts = TrainOptions {
+        restarts: 2,
+        ..TrainOptions::default()
+    };
     let (model, _) = train(&ds, &opts, "flatd train --test").unwrap();
     assert_eq!(model.file().provenance.dataset_seed, 3);
     assert_eq!(model.file().provenance.dataset_size, 60);
@@ -94,7 +110,12 @@ fn estimate_uses_corrected_features_speed_and_load() {
     assert_eq!(e.peak_force_std_n, p.std * load);
     assert_eq!(e.static_load_n, load);
     // A training row is fitted to within its noise (labels carry 0.01 wiggle).
-    assert!((e.load_ratio - r.load_ratio).abs() < 0.02, "{} vs {}", e.load_ratio, r.load_ratio);
+    assert!(
+        (e.load_ratio - r.load_ratio).abs() < 0.02,
+        "{} vs {}",
+        e.load_ratio,
+        r.load_ratio
+    );
     assert!(!e.out_of_domain);
     // Bad load or missing corrected features: no estimate rather than a made-up one.
     assert!(model.estimate(&rec, 0.0).is_none());
@@ -105,5 +126,8 @@ fn estimate_uses_corrected_features_speed_and_load() {
     assert!(model.estimate(&rec, load).is_none());
     let rep = eval(&model, &ds).unwrap();
     assert_eq!(rep.n, 60);
-    assert!(rep.rmse < 0.02 && rep.mae <= rep.rmse && rep.coverage_95 > 0.8, "{rep:?}");
+    assert!(
+        rep.rmse < 0.02 && rep.mae <= rep.rmse && rep.coverage_95 > 0.8,
+        "{rep:?}"
+    );
 }

@@ -58,7 +58,10 @@ impl Default for DatasetOptions {
             noise_rms_mps2: [0.2, 2.0],
             bogie_wheelbase_m: 2.5,
             threads: 2,
-            twin: TwinOptions { threads: 1, ..TwinOptions::default() },
+            twin: TwinOptions {
+                threads: 1,
+                ..TwinOptions::default()
+            },
             command_line: String::new(),
         }
     }
@@ -181,15 +184,24 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
                         let wear = rng.random_range(0.1..0.9);
                         // Wear rounds the edges and removes depth: between the chord and the
                         // rounded-flat share, in proportion to wear.
-                        let share = 1.0 - wear * (1.0 - uniform(&mut rng, opts.rounded_depth_share));
+                        let share =
+                            1.0 - wear * (1.0 - uniform(&mut rng, opts.rounded_depth_share));
                         (FlatShape::Intermediate { wear }, Some(chord * share))
                     }
-                    _ => (FlatShape::Rounded, Some(chord * uniform(&mut rng, opts.rounded_depth_share))),
+                    _ => (
+                        FlatShape::Rounded,
+                        Some(chord * uniform(&mut rng, opts.rounded_depth_share)),
+                    ),
                 };
                 // Uniform over one revolution: the first strike lands anywhere within one
                 // circumference of the zone entry, so impact positions cover every phase.
                 let angle_rad = rng.random_range(0.0..std::f64::consts::TAU);
-                Some(FlatSpec { shape, length_m, depth_m, angle_rad })
+                Some(FlatSpec {
+                    shape,
+                    length_m,
+                    depth_m,
+                    angle_rad,
+                })
             };
             let static_load_n = uniform(&mut rng, site.vehicle.static_load_range_n);
             let roughness = RoughnessSpec {
@@ -197,7 +209,13 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
                 seed: rng.next_u64(),
                 ..RoughnessSpec::default()
             };
-            draws.push(Draw { side, axle, flat, static_load_n, roughness });
+            draws.push(Draw {
+                side,
+                axle,
+                flat,
+                static_load_n,
+                roughness,
+            });
         }
     }
     let noise_seed = rng.next_u64();
@@ -221,7 +239,11 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
         let r = ctx.twin.run_wheel(&run)?;
         results.push((d, r));
     }
-    let k_end = results.iter().map(|(_, r)| r.first_sample + r.contact_force_n.len() as i64).max().unwrap_or(0);
+    let k_end = results
+        .iter()
+        .map(|(_, r)| r.first_sample + r.contact_force_n.len() as i64)
+        .max()
+        .unwrap_or(0);
     let n_rec = (k_end.max(0) as usize) + (0.5 * fs) as usize;
     let mut channels: [Vec<f32>; N_CHANNELS] = Default::default();
     for c in channels.iter_mut() {
@@ -239,7 +261,11 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     }
     let mut nrng = ChaCha8Rng::seed_from_u64(noise_seed);
     for (ch, sig) in channels.iter_mut().enumerate() {
-        let range = site.sensors.iter().find(|s| s.channel == ch).map_or(f64::INFINITY, |s| s.range_mps2);
+        let range = site
+            .sensors
+            .iter()
+            .find(|s| s.channel == ch)
+            .map_or(f64::INFINITY, |s| s.range_mps2);
         for x in sig.iter_mut() {
             *x = ((*x as f64) + noise_rms * normal(&mut nrng)).clamp(-range, range) as f32;
         }
@@ -266,13 +292,26 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     if DEBUG.with(|d| d.get()) {
         eprintln!("n_rec {n_rec} lead_s {lead_s} v {v}");
         for (d, r) in &results {
-            eprintln!("draw axle {} {:?} first_sample {} len {} ratio {} impacts {}", d.axle, d.side, r.first_sample, r.contact_force_n.len(), r.load_ratio, r.impacts.len());
+            eprintln!(
+                "draw axle {} {:?} first_sample {} len {} ratio {} impacts {}",
+                d.axle,
+                d.side,
+                r.first_sample,
+                r.contact_force_n.len(),
+                r.load_ratio,
+                r.impacts.len()
+            );
         }
         for r in &records {
             eprintln!("{}", serde_json::to_string(r).unwrap_or_default());
         }
         if let Some(pa) = analyzer.last_passage() {
-            eprintln!("last passage: {} records, notes {:?}, axles {}", pa.records.len(), pa.notes, pa.axles.len());
+            eprintln!(
+                "last passage: {} records, notes {:?}, axles {}",
+                pa.records.len(),
+                pa.notes,
+                pa.axles.len()
+            );
         }
     }
     let mut rows = Vec::new();
@@ -283,7 +322,10 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
         return Ok((rows, skips));
     }
     for (wi, (d, r)) in results.iter().enumerate() {
-        let Some(rec) = records.iter().find(|x| x.axle_index as usize == d.axle && x.side == d.side) else {
+        let Some(rec) = records
+            .iter()
+            .find(|x| x.axle_index as usize == d.axle && x.side == d.side)
+        else {
             skips.push(Skip::AxlesNotFound);
             continue;
         };
@@ -315,7 +357,11 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
                 skips.push(Skip::ImpactUnmatched);
                 continue;
             };
-            (truth.peak_contact_force_n / d.static_load_n, truth.peak_contact_force_n, rec.impact_position_m.or(Some(truth.position_m)))
+            (
+                truth.peak_contact_force_n / d.static_load_n,
+                truth.peak_contact_force_n,
+                rec.impact_position_m.or(Some(truth.position_m)),
+            )
         } else {
             (r.load_ratio, r.peak_contact_force_n, None)
         };
@@ -358,18 +404,40 @@ pub fn generate_dataset(
     if !(speed[0].is_finite() && speed[1] >= speed[0] && speed[0] > 0.0) {
         return Err(DatasetError::Option {
             name: "speed_range_mps",
-            reason: format!("{:?} does not overlap the site's {:?}", opts.speed_range_mps, site.vehicle.speed_range_mps),
+            reason: format!(
+                "{:?} does not overlap the site's {:?}",
+                opts.speed_range_mps, site.vehicle.speed_range_mps
+            ),
         });
     }
     if !(0.0..=1.0).contains(&opts.healthy_fraction) {
-        return Err(DatasetError::Option { name: "healthy_fraction", reason: format!("{} outside 0..1", opts.healthy_fraction) });
+        return Err(DatasetError::Option {
+            name: "healthy_fraction",
+            reason: format!("{} outside 0..1", opts.healthy_fraction),
+        });
     }
     if opts.n == 0 {
-        return Err(DatasetError::Option { name: "n", reason: "must be at least 1".into() });
+        return Err(DatasetError::Option {
+            name: "n",
+            reason: "must be at least 1".into(),
+        });
     }
-    let twin = TwinModel::new(site, &TwinOptions { threads: 1, ..opts.twin })?;
+    let twin = TwinModel::new(
+        site,
+        &TwinOptions {
+            threads: 1,
+            ..opts.twin
+        },
+    )?;
     let analyzer = Analyzer::new(site, corrections.cloned())?;
-    let ctx = Ctx { site, twin: &twin, analyzer: &analyzer, opts, speed, has_corrections: corrections.is_some() };
+    let ctx = Ctx {
+        site,
+        twin: &twin,
+        analyzer: &analyzer,
+        opts,
+        speed,
+        has_corrections: corrections.is_some(),
+    };
 
     let threads = opts.threads.clamp(1, 16);
     let mut rows: Vec<DatasetRow> = Vec::with_capacity(opts.n);
@@ -377,6 +445,7 @@ pub fn generate_dataset(
     let mut item0 = 0u64;
     // Give up when fewer than one wheel in ten yields a row.
     let max_items = (opts.n as u64).div_ceil(4) * 10 + 8;
+    let reported = std::cell::Cell::new(0usize);
     while rows.len() < opts.n && item0 < max_items {
         let missing = opts.n - rows.len();
         let batch = (missing.div_ceil(4) as u64 + 1).min(64).max(threads as u64);
@@ -407,20 +476,31 @@ pub fn generate_dataset(
                 if let Ok(mut s) = slots[i].lock() {
                     *s = Some(out);
                 }
+                // Rows so far plus four per finished bogie of this batch (an upper bound, kept
+                // monotonic; the exact count follows at the end of the batch).
                 let d = done.fetch_add(1, Ordering::SeqCst) + 1;
-                progress((rows.len() + 4 * d).min(opts.n), opts.n);
+                let est = (rows.len() + 4 * d).min(opts.n).max(reported.get());
+                reported.set(est);
+                progress(est, opts.n);
             }
         });
         for s in slots {
-            let out = s.into_inner().ok().flatten().ok_or_else(|| DatasetError::Option {
-                name: "threads",
-                reason: "a worker thread panicked".into(),
-            })??;
+            let out = s
+                .into_inner()
+                .ok()
+                .flatten()
+                .ok_or_else(|| DatasetError::Option {
+                    name: "threads",
+                    reason: "a worker thread panicked".into(),
+                })??;
             rows.extend(out.0);
             skips.extend(out.1);
         }
         item0 += batch;
-        progress(rows.len().min(opts.n), opts.n);
+        if rows.len() >= reported.get() {
+            reported.set(rows.len().min(opts.n));
+            progress(reported.get(), opts.n);
+        }
     }
     if rows.len() < opts.n {
         let count = |k: Skip| skips.iter().filter(|s| **s == k).count();
@@ -459,7 +539,8 @@ mod tests {
     use super::*;
 
     fn site() -> Site {
-        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
         Site::from_file(&p).expect("example site loads")
     }
 
@@ -482,10 +563,18 @@ mod tests {
             assert!(r.flat.is_none() && r.impact_position_m.is_none());
             // A label is a force ratio: at least the static share of a bounced wheel, at most
             // what a 100 mm flat can give (a few times the static load).
-            assert!(r.load_ratio > 0.3 && r.load_ratio < 10.0, "row {}: ratio {}", r.index, r.load_ratio);
+            assert!(
+                r.load_ratio > 0.3 && r.load_ratio < 10.0,
+                "row {}: ratio {}",
+                r.index,
+                r.load_ratio
+            );
             assert!(r.features.peak_mps2 > 0.0);
         }
-        let one = DatasetOptions { threads: 1, ..opts.clone() };
+        let one = DatasetOptions {
+            threads: 1,
+            ..opts.clone()
+        };
         let b = generate_dataset(&site, None, &one, &|_, _| {}).expect("generation");
         assert_eq!(a, b, "rows must not depend on the thread count");
     }
@@ -498,9 +587,15 @@ mod debug {
     #[test]
     #[ignore = "generates a data set: FLATD_DS_N rows, FLATD_DS_SEED, to FLATD_DS_OUT"]
     fn generate_to_file() {
-        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
         let site = Site::from_file(&p).unwrap();
-        let env = |k: &str, d: u64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+        let env = |k: &str, d: u64| {
+            std::env::var(k)
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(d)
+        };
         let opts = DatasetOptions {
             n: env("FLATD_DS_N", 40) as usize,
             seed: env("FLATD_DS_SEED", 1),
@@ -513,7 +608,8 @@ mod debug {
         match r {
             Ok(ds) => {
                 eprintln!("rows {} skipped {}", ds.rows.len(), ds.header.n_skipped);
-                let out = std::env::var("FLATD_DS_OUT").unwrap_or_else(|_| "/tmp/flatd-dataset.jsonl".into());
+                let out = std::env::var("FLATD_DS_OUT")
+                    .unwrap_or_else(|_| "/tmp/flatd-dataset.jsonl".into());
                 ds.save(std::path::Path::new(&out)).unwrap();
             }
             Err(e) => eprintln!("error: {e}"),
@@ -523,16 +619,38 @@ mod debug {
     #[test]
     #[ignore = "diagnostic print of one bogie's DSP records"]
     fn print_one_item() {
-        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
         let site = Site::from_file(&p).unwrap();
-        let bays: usize = std::env::var("FLATD_DEBUG_BAYS").ok().and_then(|v| v.parse().ok()).unwrap_or(4);
-        let mut opts = DatasetOptions { n: 4, seed: 5, noise_rms_mps2: [0.2, 0.2], ..DatasetOptions::default() };
+        let bays: usize = std::env::var("FLATD_DEBUG_BAYS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(4);
+        let mut opts = DatasetOptions {
+            n: 4,
+            seed: 5,
+            noise_rms_mps2: [0.2, 0.2],
+            ..DatasetOptions::default()
+        };
         opts.twin.bays_before_after = bays;
-        opts.healthy_fraction = std::env::var("FLATD_DEBUG_HEALTHY").ok().and_then(|v| v.parse().ok()).unwrap_or(0.15);
-        let v: f64 = std::env::var("FLATD_DEBUG_SPEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0.0);
+        opts.healthy_fraction = std::env::var("FLATD_DEBUG_HEALTHY")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.15);
+        let v: f64 = std::env::var("FLATD_DEBUG_SPEED")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0);
         let twin = TwinModel::new(&site, &opts.twin).unwrap();
         let analyzer = Analyzer::new(&site, None).unwrap();
-        let ctx = Ctx { site: &site, twin: &twin, analyzer: &analyzer, opts: &opts, speed: if v > 0.0 { [v, v] } else { [20.0 / 3.6, 33.0] }, has_corrections: false };
+        let ctx = Ctx {
+            site: &site,
+            twin: &twin,
+            analyzer: &analyzer,
+            opts: &opts,
+            speed: if v > 0.0 { [v, v] } else { [20.0 / 3.6, 33.0] },
+            has_corrections: false,
+        };
         DEBUG.with(|d| d.set(true));
         let out = simulate_item(&ctx, 0).unwrap();
         eprintln!("{:?}", out.1);

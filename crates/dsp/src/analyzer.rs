@@ -9,7 +9,7 @@ use flatd_types::{QualityKind, SampleBlock, Side, Site, WheelRecord, N_CHANNELS}
 use crate::corrections::CorrectionTable;
 use crate::filter::{Band, Sos};
 use crate::passage::{self, PassageAnalysis};
-use crate::track::{bending_group_velocity_mps, pinned_pinned_hz, Foundation};
+use crate::track::{bending_group_velocity_mps, pinned_pinned_hz};
 use crate::DspError;
 
 /// Tunable analysis settings. The defaults suit 10–26 kHz sampling and 20–120 km/h trains.
@@ -72,7 +72,6 @@ impl Default for AnalyzerOptions {
 /// Site geometry and filters, built once.
 #[derive(Debug, Clone)]
 pub(crate) struct Plan {
-    pub site_id: String,
     pub fs_hz: f64,
     pub d: usize,
     pub fs_dec_hz: f64,
@@ -93,14 +92,12 @@ pub(crate) struct Plan {
     pub bp2: Vec<Sos>,
     pub pp_hz: [[f64; 2]; N_CHANNELS],
     pub group_velocity_mps: f64,
-    pub foundation: Foundation,
     pub opts: AnalyzerOptions,
     pub corrections: Option<CorrectionTable>,
     pub weights: [f64; 4],
     pub speed_range_mps: [f64; 2],
     pub static_load_n: f64,
     pub zone_m: f64,
-    pub circumference_m: f64,
 }
 
 /// Where a quality event sits in the ring's sample index.
@@ -349,7 +346,6 @@ impl Analyzer {
             lp_bank,
             dec_kernel,
             dec_center,
-            site_id: site.id.clone(),
             fs_hz: fs,
             d,
             fs_dec_hz: fs_dec,
@@ -362,13 +358,11 @@ impl Analyzer {
             bp2,
             pp_hz,
             group_velocity_mps: bending_group_velocity_mps(&site.track, f1),
-            foundation: Foundation::new(&site.track),
             corrections,
             weights: [w.peak, w.rms, w.rms_pp1, w.rms_pp2],
             speed_range_mps: site.vehicle.speed_range_mps,
             static_load_n: site.vehicle.static_load_n,
             zone_m: site.zone_length_m(),
-            circumference_m: 2.0 * std::f64::consts::PI * site.vehicle.wheel_radius_m,
             opts,
         };
         let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0)

@@ -6,6 +6,9 @@
 //! Pure: reads no clock and opens no file. Plan once ([`Analyzer::new`]), then stream
 //! ([`Analyzer::push`], [`Analyzer::finish`]).
 
+// Numeric code over parallel per-channel arrays reads better with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 pub mod analyzer;
 pub mod corrections;
 pub mod filter;

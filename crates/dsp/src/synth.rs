@@ -239,7 +239,7 @@ pub fn generate(
                     let dist = (imp.position_m - s.position_m).abs();
                     let amp = fl.peak_mps2 * (-noise.decay_per_m * dist).exp();
                     let t0 = imp.t_ns as f64 * 1e-9 + dist / 900.0;
-                    let ph1: f64 = rng.random::<f64>() * 6.283;
+                    let ph1: f64 = rng.random::<f64>() * std::f64::consts::TAU;
                     let i0 = (t0 * fs).ceil().max(0.0) as usize;
                     for i in i0..(i0 + (0.06 * fs) as usize).min(n) {
                         let tt = i as f64 / fs - t0;

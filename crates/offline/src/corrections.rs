@@ -15,6 +15,9 @@
 //!    (rail quasi-static peak / (v^2 P)) measured on the same runs lets the DSP estimate the
 //!    static load of each wheel.
 
+// Parallel arrays over grid axes read better with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
@@ -56,7 +59,7 @@ pub enum CorrectionError {
 /// Grid and flats of a derivation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CorrectionOptions {
-    /// Impact positions, m; empty: one circumference centred on the sensors in 11 steps.
+    /// Impact positions, m; empty: one circumference centred on the sensors in 7 steps.
     pub positions_m: Vec<f64>,
     /// Speeds, m/s; empty: 4 nodes over the site's speed range.
     pub speeds_mps: Vec<f64>,
@@ -83,8 +86,18 @@ impl Default for CorrectionOptions {
             speeds_mps: vec![],
             loads_n: vec![],
             flats: vec![
-                FlatSpec { shape: FlatShape::Rounded, length_m: 0.03, depth_m: Some(0.05e-3), angle_rad: 0.0 },
-                FlatSpec { shape: FlatShape::New, length_m: 0.04, depth_m: None, angle_rad: 0.0 },
+                FlatSpec {
+                    shape: FlatShape::Rounded,
+                    length_m: 0.05,
+                    depth_m: Some(0.25e-3),
+                    angle_rad: 0.0,
+                },
+                FlatSpec {
+                    shape: FlatShape::New,
+                    length_m: 0.04,
+                    depth_m: None,
+                    angle_rad: 0.0,
+                },
             ],
             noise_rms_mps2: 0.05,
             threads: 2,
@@ -114,7 +127,13 @@ struct Sample {
 }
 
 /// Simulates one wheel and measures it with the operational analyzer.
-fn measure(site: &Site, model: &TwinModel, opts: &CorrectionOptions, job: Job, seed: u64) -> Result<Option<Sample>, CorrectionError> {
+fn measure(
+    site: &Site,
+    model: &TwinModel,
+    opts: &CorrectionOptions,
+    job: Job,
+    seed: u64,
+) -> Result<Option<Sample>, CorrectionError> {
     let radius = site.vehicle.wheel_radius_m;
     let circ = 2.0 * std::f64::consts::PI * radius;
     let mut flat = opts.flats[job.flat];
@@ -131,13 +150,17 @@ fn measure(site: &Site, model: &TwinModel, opts: &CorrectionOptions, job: Job, s
     let res = model.run_wheel(&run)?;
     // Six channels: the simulated rail, the other rail quiet; 4.5 s of tail so the passage
     // closes on the analyzer's default quiet time.
-    let n = (res.first_sample.max(0) as usize) + res.accel_mps2.first().map_or(0, |v| v.len()) + (4.5 * fs) as usize;
+    let n = (res.first_sample.max(0) as usize)
+        + res.accel_mps2.first().map_or(0, |v| v.len())
+        + (4.5 * fs) as usize;
     let mut ch: [Vec<f32>; N_CHANNELS] = Default::default();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for c in ch.iter_mut() {
         // Uniform noise of the requested RMS (sqrt(12) scales a unit-width uniform to unit
         // variance).
-        *c = (0..n).map(|_| ((rng.random::<f64>() - 0.5) * 12f64.sqrt() * opts.noise_rms_mps2) as f32).collect();
+        *c = (0..n)
+            .map(|_| ((rng.random::<f64>() - 0.5) * 12f64.sqrt() * opts.noise_rms_mps2) as f32)
+            .collect();
     }
     let off = res.first_sample.max(0) as usize;
     for (k, c) in res.sensor_channels.iter().enumerate() {
@@ -160,11 +183,27 @@ fn measure(site: &Site, model: &TwinModel, opts: &CorrectionOptions, job: Job, s
         i = j;
     }
     recs.extend(an.finish());
-    let Some(r) = recs.iter().find(|r| r.side == Side::Left && r.impact_detected) else { return Ok(None) };
-    let (Some(x), Some(f)) = (r.impact_position_m, r.features) else { return Ok(None) };
-    let qs = an.last_passage().and_then(|p| p.axles.first()).map(|a| a.quasi_static_mps2[0]).unwrap_or(0.0);
+    let Some(r) = recs
+        .iter()
+        .find(|r| r.side == Side::Left && r.impact_detected)
+    else {
+        return Ok(None);
+    };
+    let (Some(x), Some(f)) = (r.impact_position_m, r.features) else {
+        return Ok(None);
+    };
+    let qs = an
+        .last_passage()
+        .and_then(|p| p.axles.first())
+        .map(|a| a.quasi_static_mps2[0])
+        .unwrap_or(0.0);
     let v = r.speed_mps;
-    Ok(Some(Sample { job, position_m: x, features: f, qs_gain: qs / (v * v * job.load_n) }))
+    Ok(Some(Sample {
+        job,
+        position_m: x,
+        features: f,
+        qs_gain: qs / (v * v * job.load_n),
+    }))
 }
 
 /// Linear interpolation of `(x, y)` points (sorted by x) at `x0`, clamped at the ends.
@@ -185,9 +224,16 @@ fn interp(pts: &[(f64, f64)], x0: f64) -> f64 {
 }
 
 /// Derives the correction table of `site` with the twin. `progress` receives 0..1.
-pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn Fn(f64)) -> Result<CorrectionTable, CorrectionError> {
+pub fn derive_corrections(
+    site: &Site,
+    opts: &CorrectionOptions,
+    progress: &dyn Fn(f64),
+) -> Result<CorrectionTable, CorrectionError> {
     if opts.flats.is_empty() {
-        return Err(CorrectionError::Option { name: "flats", reason: "at least one flat".into() });
+        return Err(CorrectionError::Option {
+            name: "flats",
+            reason: "at least one flat".into(),
+        });
     }
     let radius = site.vehicle.wheel_radius_m;
     let circ = 2.0 * std::f64::consts::PI * radius;
@@ -197,36 +243,59 @@ pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn 
         // One circumference centred on the sensors: the analyzer keeps the strike nearest the
         // centre, which always falls in [centre - C/2, centre + C/2].
         let half = circ / 2.0;
-        (0..11).map(|i| centre - half + 2.0 * half * i as f64 / 10.0).collect()
+        (0..7)
+            .map(|i| centre - half + 2.0 * half * i as f64 / 6.0)
+            .collect()
     } else {
         opts.positions_m.clone()
     };
     let [vlo, vhi] = site.vehicle.speed_range_mps;
-    let speeds: Vec<f64> =
-        if opts.speeds_mps.is_empty() { (0..4).map(|i| vlo + (vhi - vlo) * i as f64 / 3.0).collect() } else { opts.speeds_mps.clone() };
+    let speeds: Vec<f64> = if opts.speeds_mps.is_empty() {
+        (0..4).map(|i| vlo + (vhi - vlo) * i as f64 / 3.0).collect()
+    } else {
+        opts.speeds_mps.clone()
+    };
     let [plo, phi] = site.vehicle.static_load_range_n;
-    let loads: Vec<f64> = if opts.loads_n.is_empty() { vec![plo, site.vehicle.static_load_n, phi] } else { opts.loads_n.clone() };
-    for (name, g) in [("positions_m", &positions), ("speeds_mps", &speeds), ("loads_n", &loads)] {
+    let loads: Vec<f64> = if opts.loads_n.is_empty() {
+        vec![plo, site.vehicle.static_load_n, phi]
+    } else {
+        opts.loads_n.clone()
+    };
+    for (name, g) in [
+        ("positions_m", &positions),
+        ("speeds_mps", &speeds),
+        ("loads_n", &loads),
+    ] {
         if g.len() < 2 || g.windows(2).any(|w| w[1] <= w[0]) {
-            return Err(CorrectionError::Option { name, reason: format!("need at least 2 strictly increasing values, got {g:?}") });
+            return Err(CorrectionError::Option {
+                name,
+                reason: format!("need at least 2 strictly increasing values, got {g:?}"),
+            });
         }
     }
     let p_nom = site.vehicle.static_load_n;
-    let probe: Vec<f64> = {
-        let mut v: Vec<f64> = xs.clone();
-        v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-        v.dedup();
-        v
-    };
+    // Load dependence is measured at the middle of the sensors (the position shape is taken
+    // as independent of the load).
+    let probe: Vec<f64> = vec![centre];
     let mut jobs = Vec::new();
     for f in 0..opts.flats.len() {
         for &v in &speeds {
             for &x in &positions {
-                jobs.push(Job { flat: f, speed_mps: v, load_n: p_nom, position_m: x });
+                jobs.push(Job {
+                    flat: f,
+                    speed_mps: v,
+                    load_n: p_nom,
+                    position_m: x,
+                });
             }
             for &p in loads.iter().filter(|p| (**p - p_nom).abs() > 1e-6) {
                 for &x in &probe {
-                    jobs.push(Job { flat: f, speed_mps: v, load_n: p, position_m: x });
+                    jobs.push(Job {
+                        flat: f,
+                        speed_mps: v,
+                        load_n: p,
+                        position_m: x,
+                    });
                 }
             }
         }
@@ -265,7 +334,11 @@ pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn 
             samples.push(s);
         }
     }
-    let mut notes = vec![format!("{} twin runs, {} with a detected impact", jobs.len(), samples.len())];
+    let mut notes = vec![format!(
+        "{} twin runs, {} with a detected impact",
+        jobs.len(),
+        samples.len()
+    )];
     // Position shapes per speed.
     let nf = opts.flats.len();
     let mut pos_factor: Vec<Vec<[f64; 4]>> = Vec::new(); // [speed][position]
@@ -274,36 +347,65 @@ pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn 
         for f in 0..nf {
             let mut pts: Vec<&Sample> = samples
                 .iter()
-                .filter(|s| s.job.flat == f && s.job.speed_mps == v && (s.job.load_n - p_nom).abs() < 1e-6)
+                .filter(|s| {
+                    s.job.flat == f && s.job.speed_mps == v && (s.job.load_n - p_nom).abs() < 1e-6
+                })
                 .collect();
-            pts.sort_by(|a, b| a.position_m.partial_cmp(&b.position_m).unwrap_or(std::cmp::Ordering::Equal));
-            if pts.len() < 2 {
-                return Err(CorrectionError::NoImpact { flat: f, speed_mps: v, position_m: positions[0] });
+            pts.sort_by(|a, b| {
+                a.position_m
+                    .partial_cmp(&b.position_m)
+                    .unwrap_or(std::cmp::Ordering::Equal)
+            });
+            if pts.len() * 2 < positions.len() {
+                notes.push(format!(
+                    "flat {f} at {v:.2} m/s: impact detected at only {} of {} positions, curve left out",
+                    pts.len(),
+                    positions.len()
+                ));
+                continue;
             }
             let mut shape = vec![[0.0; 4]; positions.len()];
             for k in 0..4 {
-                let curve: Vec<(f64, f64)> = pts.iter().map(|s| (s.position_m, s.features.to_array()[k])).collect();
+                let curve: Vec<(f64, f64)> = pts
+                    .iter()
+                    .map(|s| (s.position_m, s.features.to_array()[k]))
+                    .collect();
                 let vals: Vec<f64> = positions.iter().map(|x| interp(&curve, *x)).collect();
-                let e = (vals.iter().map(|v| v * v).sum::<f64>() / vals.len() as f64).sqrt().max(1e-30);
+                let e = (vals.iter().map(|v| v * v).sum::<f64>() / vals.len() as f64)
+                    .sqrt()
+                    .max(1e-30);
                 for (i, v) in vals.iter().enumerate() {
                     shape[i][k] = v / e;
                 }
             }
             shapes.push(shape);
         }
+        if shapes.is_empty() {
+            return Err(CorrectionError::NoImpact {
+                flat: 0,
+                speed_mps: v,
+                position_m: positions[0],
+            });
+        }
+        let nf = shapes.len();
         let mut mean = vec![[0.0; 4]; positions.len()];
         let mut spread: f64 = 0.0;
         for i in 0..positions.len() {
             for k in 0..4 {
                 let m = shapes.iter().map(|s| s[i][k]).sum::<f64>() / nf as f64;
-                let sd = (shapes.iter().map(|s| (s[i][k] - m).powi(2)).sum::<f64>() / nf as f64).sqrt();
+                let sd =
+                    (shapes.iter().map(|s| (s[i][k] - m).powi(2)).sum::<f64>() / nf as f64).sqrt();
                 spread = spread.max(sd / m.max(1e-30));
                 mean[i][k] = m;
             }
         }
         notes.push(format!("speed {v:.2} m/s: largest relative spread of the unit-energy shapes across flats {:.1} %", spread * 100.0));
         for k in 0..4 {
-            let mn = mean.iter().map(|m| m[k]).fold(f64::MAX, f64::min).max(1e-30);
+            let mn = mean
+                .iter()
+                .map(|m| m[k])
+                .fold(f64::MAX, f64::min)
+                .max(1e-30);
             for m in mean.iter_mut() {
                 m[k] /= mn;
             }
@@ -317,14 +419,23 @@ pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn 
         let v = speeds[iv];
         let pts: Vec<&Sample> = samples
             .iter()
-            .filter(|s| s.job.flat == f && s.job.speed_mps == v && (s.job.load_n - p).abs() < 1e-6 && probe.iter().any(|x| (x - s.job.position_m).abs() < 1e-9))
+            .filter(|s| {
+                s.job.flat == f
+                    && s.job.speed_mps == v
+                    && (s.job.load_n - p).abs() < 1e-6
+                    && probe.iter().any(|x| (x - s.job.position_m).abs() < 1e-9)
+            })
             .collect();
         if pts.is_empty() {
             return None;
         }
         let mut acc = [0.0; 4];
         for s in &pts {
-            let pf: Vec<(f64, [f64; 4])> = positions.iter().copied().zip(pos_factor[iv].iter().copied()).collect();
+            let pf: Vec<(f64, [f64; 4])> = positions
+                .iter()
+                .copied()
+                .zip(pos_factor[iv].iter().copied())
+                .collect();
             let raw = s.features.to_array();
             for k in 0..4 {
                 let curve: Vec<(f64, f64)> = pf.iter().map(|(x, f)| (*x, f[k])).collect();
@@ -350,7 +461,11 @@ pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn 
             if n > 0.0 {
                 sp_factor[iv][il] = acc.map(|a| a / n);
             } else {
-                return Err(CorrectionError::NoImpact { flat: 0, speed_mps: speeds[iv], position_m: probe[0] });
+                return Err(CorrectionError::NoImpact {
+                    flat: 0,
+                    speed_mps: speeds[iv],
+                    position_m: probe[0],
+                });
             }
         }
     }
@@ -366,12 +481,27 @@ pub fn derive_corrections(site: &Site, opts: &CorrectionOptions, progress: &dyn 
     let quasi_static_gain: Vec<f64> = speeds
         .iter()
         .map(|v| {
-            let g: Vec<f64> = samples.iter().filter(|s| s.job.speed_mps == *v && s.qs_gain > 0.0).map(|s| s.qs_gain).collect();
-            if g.is_empty() { 0.0 } else { g.iter().sum::<f64>() / g.len() as f64 }
+            let g: Vec<f64> = samples
+                .iter()
+                .filter(|s| s.job.speed_mps == *v && s.qs_gain > 0.0)
+                .map(|s| s.qs_gain)
+                .collect();
+            if g.is_empty() {
+                0.0
+            } else {
+                g.iter().sum::<f64>() / g.len() as f64
+            }
         })
         .collect();
-    let quasi_static_gain = if quasi_static_gain.iter().all(|g| *g > 0.0) { quasi_static_gain } else { vec![] };
-    notes.push(format!("reference node: {:.2} m/s, {:.0} N", speeds[iv_ref], p_nom));
+    let quasi_static_gain = if quasi_static_gain.iter().all(|g| *g > 0.0) {
+        quasi_static_gain
+    } else {
+        vec![]
+    };
+    notes.push(format!(
+        "reference node: {:.2} m/s, {:.0} N",
+        speeds[iv_ref], p_nom
+    ));
     let table = CorrectionTable {
         provenance: Provenance {
             site_hash: site.hash.clone(),
@@ -407,10 +537,16 @@ mod tests {
     #[test]
     #[ignore = "runs the twin for the corrections and the 20-passage series: about 10-15 min on 2 cores"]
     fn stability_bar_on_the_20_passage_series() {
-        let sc_path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/scenarios/series-20-small-flat.toml");
+        let sc_path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/scenarios/series-20-small-flat.toml"
+        );
         let sc = Scenario::from_file(sc_path).expect("scenario");
         let site = sc.load_site().expect("site");
-        let opts = CorrectionOptions { command_line: "test stability_bar".into(), ..Default::default() };
+        let opts = CorrectionOptions {
+            command_line: "test stability_bar".into(),
+            ..Default::default()
+        };
         let table = derive_corrections(&site, &opts, &|_| {}).expect("corrections");
         for n in &table.provenance.notes {
             println!("corrections: {n}");
@@ -422,7 +558,11 @@ mod tests {
         // each train's time slice is analysed on its own (segmentation is not under test here).
         for (ti, tr) in rec.truth.iter().enumerate() {
             let t_start = tr.t_axle0_at_origin_ns - 1_500_000_000;
-            let t_end = rec.truth.get(ti + 1).map(|n| n.t_axle0_at_origin_ns - 1_500_000_000).unwrap_or(i64::MAX);
+            let t_end = rec
+                .truth
+                .get(ti + 1)
+                .map(|n| n.t_axle0_at_origin_ns - 1_500_000_000)
+                .unwrap_or(i64::MAX);
             let mut an = Analyzer::new(&site, Some(table.clone())).expect("plan");
             let mut out: Vec<WheelRecord> = Vec::new();
             let n = rec.channels[0].len();
@@ -440,9 +580,19 @@ mod tests {
                 i = j;
             }
             out.extend(an.finish());
-            let flat = tr.wheels.iter().find(|w| w.flat.is_some()).expect("flat wheel");
-            let Some(r) = out.iter().find(|r| r.axle_index == flat.axle_index && r.side == flat.side) else {
-                println!("train {ti}: flat wheel not found among {} records", out.len());
+            let flat = tr
+                .wheels
+                .iter()
+                .find(|w| w.flat.is_some())
+                .expect("flat wheel");
+            let Some(r) = out
+                .iter()
+                .find(|r| r.axle_index == flat.axle_index && r.side == flat.side)
+            else {
+                println!(
+                    "train {ti}: flat wheel not found among {} records",
+                    out.len()
+                );
                 continue;
             };
             println!(
@@ -462,8 +612,22 @@ mod tests {
             }
         }
         let (cv_peak, cv_sev) = (cv(&peaks), cv(&sev));
-        println!("passages used {} of {}; CV raw peak {:.3}, CV corrected severity {:.3}, ratio {:.2}", peaks.len(), rec.truth.len(), cv_peak, cv_sev, cv_peak / cv_sev);
-        assert!(peaks.len() >= 18, "the flat was measured on only {} of 20 passages", peaks.len());
-        assert!(cv_sev * 3.0 <= cv_peak, "CV severity {cv_sev:.3} is not 3x below CV raw peak {cv_peak:.3}");
+        println!(
+            "passages used {} of {}; CV raw peak {:.3}, CV corrected severity {:.3}, ratio {:.2}",
+            peaks.len(),
+            rec.truth.len(),
+            cv_peak,
+            cv_sev,
+            cv_peak / cv_sev
+        );
+        assert!(
+            peaks.len() >= 18,
+            "the flat was measured on only {} of 20 passages",
+            peaks.len()
+        );
+        assert!(
+            cv_sev * 3.0 <= cv_peak,
+            "CV severity {cv_sev:.3} is not 3x below CV raw peak {cv_peak:.3}"
+        );
     }
 }

@@ -3,3 +3,4 @@
 
 pub mod dataset;
 pub mod corrections;
+pub mod diagnose;

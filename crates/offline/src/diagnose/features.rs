@@ -1,0 +1,234 @@
+//! Comparison quantities that the physics makes comparable despite random roughness: Welch
+//! power spectra of each channel over a passage window, their levels in fractional-octave bands
+//! (50 Hz to 10 kHz) and the pinned–pinned peak frequency (power centroid around the first
+//! pinned–pinned band); and the discrepancy statistic, paired measured-minus-simulated
+//! differences scaled by the passages' own scatter.
+
+use std::f64::consts::PI;
+
+/// Welch segment length, samples (25 Hz resolution at 25.6 kHz).
+pub const NFFT: usize = 1024;
+
+/// Band plan and window for one sample rate, built once.
+#[derive(Debug, Clone)]
+pub struct FeaturePlan {
+    /// Sample rate, Hz.
+    pub fs_hz: f64,
+    /// Band edges, Hz (`n_bands + 1`).
+    pub edges_hz: Vec<f64>,
+    /// For each band, the PSD bin range `[lo, hi)`.
+    pub bins: Vec<(usize, usize)>,
+    /// Bin range of the pinned–pinned centroid.
+    pub pp_bins: (usize, usize),
+    window: Vec<f64>,
+    fft: Fft,
+}
+
+impl FeaturePlan {
+    /// Bands from 50 Hz to `min(10 kHz, 0.4 fs)`, 1/6 octave wide but at least two bins; the
+    /// pinned–pinned centroid over 0.7 to 1.45 times `f_pp_hz`.
+    pub fn new(fs_hz: f64, f_pp_hz: f64) -> Self {
+        let df = fs_hz / NFFT as f64;
+        let top = (10_000.0f64).min(0.4 * fs_hz);
+        let mut edges = vec![50.0f64];
+        while *edges.last().unwrap_or(&top) < top {
+            let e = *edges.last().unwrap_or(&top);
+            edges.push((e * 2f64.powf(1.0 / 6.0)).max(e + 2.0 * df).min(top));
+        }
+        let bin = |f: f64| ((f / df).round() as usize).min(NFFT / 2);
+        let bins = edges.windows(2).map(|w| (bin(w[0]), bin(w[1]).max(bin(w[0]) + 1))).collect();
+        let window = (0..NFFT).map(|i| 0.5 - 0.5 * (2.0 * PI * i as f64 / NFFT as f64).cos()).collect();
+        Self {
+            fs_hz,
+            edges_hz: edges,
+            bins,
+            pp_bins: (bin(0.7 * f_pp_hz), bin(1.45 * f_pp_hz).max(bin(0.7 * f_pp_hz) + 2)),
+            window,
+            fft: Fft::new(NFFT),
+        }
+    }
+
+    /// Number of features per channel (bands + pinned–pinned centroid).
+    pub fn n_per_channel(&self) -> usize {
+        self.bins.len() + 1
+    }
+
+    /// Centre frequency of PSD bin `k`, Hz.
+    pub fn bin_hz(&self, k: usize) -> f64 {
+        k as f64 * self.fs_hz / NFFT as f64
+    }
+
+    /// Welch PSD (Hann, 50 % overlap), `NFFT / 2 + 1` bins, (m/s^2)^2 per bin up to a constant
+    /// common to every signal (the comparison is in ratios).
+    pub fn psd(&self, x: &[f32]) -> Vec<f64> {
+        let mut out = vec![0.0; NFFT / 2 + 1];
+        let mut re = vec![0.0; NFFT];
+        let mut im = vec![0.0; NFFT];
+        let mut n_seg = 0usize;
+        let mut start = 0usize;
+        while start + NFFT <= x.len() {
+            let seg = &x[start..start + NFFT];
+            let mean = seg.iter().map(|&v| v as f64).sum::<f64>() / NFFT as f64;
+            for i in 0..NFFT {
+                re[i] = (seg[i] as f64 - mean) * self.window[i];
+                im[i] = 0.0;
+            }
+            self.fft.forward(&mut re, &mut im);
+            for (k, o) in out.iter_mut().enumerate() {
+                *o += re[k] * re[k] + im[k] * im[k];
+            }
+            n_seg += 1;
+            start += NFFT / 2;
+        }
+        let norm = 1.0 / (n_seg.max(1) as f64 * NFFT as f64);
+        for o in out.iter_mut() {
+            *o *= norm;
+        }
+        out
+    }
+
+    /// Features of one channel from its PSD, with an optional power gain per bin applied:
+    /// band levels in dB and the pinned–pinned centroid in units of 1/10 octave (so that one
+    /// unit is of the order of the band-level scatter).
+    pub fn features(&self, psd: &[f64], gain: Option<&[f64]>, out: &mut [f64]) {
+        let g = |k: usize| gain.map(|g| g[k]).unwrap_or(1.0);
+        for (b, &(lo, hi)) in self.bins.iter().enumerate() {
+            let p: f64 = (lo..hi).map(|k| psd[k] * g(k)).sum();
+            out[b] = 10.0 * (p.max(1e-30)).log10();
+        }
+        let (lo, hi) = self.pp_bins;
+        let (mut sp, mut sfp) = (0.0, 0.0);
+        for k in lo..hi {
+            let p = psd[k] * g(k);
+            sp += p;
+            sfp += p * self.bin_hz(k);
+        }
+        let fc = if sp > 0.0 { sfp / sp } else { self.bin_hz(lo) };
+        out[self.bins.len()] = 10.0 * fc.max(1.0).log2();
+    }
+
+    /// The power gain of a filter at every PSD bin.
+    pub fn gain_of(&self, sos: &super::effects::Sos) -> Vec<f64> {
+        (0..=NFFT / 2).map(|k| sos.power_gain(self.bin_hz(k), self.fs_hz)).collect()
+    }
+}
+
+/// Scatter of the paired differences, per feature: the variance across passages pooled over
+/// the channels (median over channels for each feature index), so that a single deviating
+/// channel does not hide its own deviation.
+pub fn pooled_variance(diffs: &[Vec<f64>], n_per_channel: usize) -> Vec<f64> {
+    let n_p = diffs.len();
+    let n_f = diffs.first().map(|d| d.len()).unwrap_or(0);
+    let mut var = vec![0.0; n_f];
+    for k in 0..n_f {
+        let m = diffs.iter().map(|d| d[k]).sum::<f64>() / n_p as f64;
+        var[k] = diffs.iter().map(|d| (d[k] - m).powi(2)).sum::<f64>() / (n_p.max(2) - 1) as f64;
+    }
+    let n_ch = n_f / n_per_channel.max(1);
+    let mut pooled = vec![0.0; n_f];
+    for j in 0..n_per_channel {
+        let mut v: Vec<f64> = (0..n_ch).map(|c| var[c * n_per_channel + j]).collect();
+        v.sort_by(f64::total_cmp);
+        let med = if v.is_empty() { 0.0 } else { v[v.len() / 2] };
+        for c in 0..n_ch {
+            pooled[c * n_per_channel + j] = med;
+        }
+    }
+    pooled
+}
+
+/// Floor on the standard error of a mean feature, dB (or 1/10 octave): below it the
+/// difference is treated as numerically insignificant.
+pub const SE_FLOOR: f64 = 0.05;
+
+/// Per-feature z-scores of the mean paired difference and their mean square (the
+/// discrepancy, about 1 when the model explains the data up to the scatter).
+pub fn discrepancy(meas: &[Vec<f64>], sim: &[Vec<f64>], var: &[f64]) -> (f64, Vec<f64>) {
+    let n_p = meas.len().max(1) as f64;
+    let n_f = var.len();
+    let mut z = vec![0.0; n_f];
+    for k in 0..n_f {
+        let m = meas.iter().zip(sim).map(|(a, b)| a[k] - b[k]).sum::<f64>() / n_p;
+        z[k] = m / (var[k] / n_p + SE_FLOOR * SE_FLOOR).sqrt();
+    }
+    let d = z.iter().map(|v| v * v).sum::<f64>() / n_f.max(1) as f64;
+    (d, z)
+}
+
+/// In-place iterative radix-2 FFT of a fixed power-of-two size, twiddles planned once.
+#[derive(Debug, Clone)]
+pub struct Fft {
+    n: usize,
+    cos: Vec<f64>,
+    sin: Vec<f64>,
+}
+
+impl Fft {
+    /// Plans an FFT of size `n` (a power of two).
+    pub fn new(n: usize) -> Self {
+        let cos = (0..n / 2).map(|k| (2.0 * PI * k as f64 / n as f64).cos()).collect();
+        let sin = (0..n / 2).map(|k| -(2.0 * PI * k as f64 / n as f64).sin()).collect();
+        Self { n, cos, sin }
+    }
+
+    /// Forward transform (`exp(-i 2 pi k n / N)`), in place.
+    pub fn forward(&self, re: &mut [f64], im: &mut [f64]) {
+        let n = self.n;
+        let mut j = 0usize;
+        for i in 1..n {
+            let mut bit = n >> 1;
+            while j & bit != 0 {
+                j ^= bit;
+                bit >>= 1;
+            }
+            j |= bit;
+            if i < j {
+                re.swap(i, j);
+                im.swap(i, j);
+            }
+        }
+        let mut len = 2;
+        while len <= n {
+            let step = n / len;
+            for start in (0..n).step_by(len) {
+                for k in 0..len / 2 {
+                    let (wr, wi) = (self.cos[k * step], self.sin[k * step]);
+                    let (a, b) = (start + k, start + k + len / 2);
+                    let tr = re[b] * wr - im[b] * wi;
+                    let ti = re[b] * wi + im[b] * wr;
+                    re[b] = re[a] - tr;
+                    im[b] = im[a] - ti;
+                    re[a] += tr;
+                    im[a] += ti;
+                }
+            }
+            len <<= 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The FFT agrees with a naive DFT of seeded random input to 1e-9 (f64 rounding over
+    /// log2(N) = 6 stages is about 1e-14 relative).
+    #[test]
+    fn fft_matches_naive_dft() {
+        use rand::{Rng, SeedableRng};
+        let n = 64;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let x: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let (mut re, mut im) = (x.clone(), vec![0.0; n]);
+        Fft::new(n).forward(&mut re, &mut im);
+        for k in 0..n {
+            let (mut sr, mut si) = (0.0, 0.0);
+            for (t, &v) in x.iter().enumerate() {
+                let a = -2.0 * PI * (k * t) as f64 / n as f64;
+                sr += v * a.cos();
+                si += v * a.sin();
+            }
+            assert!((re[k] - sr).abs() < 1e-9 && (im[k] - si).abs() < 1e-9, "bin {k}");
+        }
+    }
+}

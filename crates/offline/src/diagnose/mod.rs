@@ -1,0 +1,651 @@
+//! Model discrepancy (`flatd diagnose`): re-simulate the measured passages with the site's
+//! nominal twin, compare on roughness-robust quantities (band spectra, pinned–pinned centroid per
+//! channel), fit every candidate cause of the catalogue on half of the passages, score it on the
+//! other half with a penalty per parameter, and name the cause only when it is significant
+//! against the passages' own scatter. See `docs/discrepancy.md`.
+
+pub mod effects;
+pub mod features;
+pub mod generate;
+pub mod passages;
+
+use flatd_twin::{TwinError, TwinModel, TwinOptions};
+use flatd_types::{PassageTruth, Site, TrackParams, N_CHANNELS};
+use serde::{Deserialize, Serialize};
+
+pub use effects::{Effect, Sos, CATALOGUE};
+pub use generate::{generate, random_effect, GenOptions};
+
+use features::FeaturePlan;
+use passages::Window;
+
+/// Errors of the diagnosis; each names the input, parameter or passage that was wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum DiagnoseError {
+    /// The twin failed or rejected a parameter.
+    #[error("twin: {0}")]
+    Twin(#[from] TwinError),
+    /// The measured data cannot be used.
+    #[error("measured data: {0}")]
+    Input(String),
+    /// A parameter value is out of range.
+    #[error("`{parameter}` = {value}: {reason}")]
+    Parameter {
+        /// Parameter name.
+        parameter: String,
+        /// Value.
+        value: f64,
+        /// What is allowed.
+        reason: String,
+    },
+}
+
+/// A measured recording as the diagnosis sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Measured {
+    /// Sample rate, Hz (must equal the site's).
+    pub fs_hz: f64,
+    /// Time of sample 0, ns.
+    pub t0_ns: i64,
+    /// Six channels, m/s^2, indexed by channel.
+    pub channels: [Vec<f32>; N_CHANNELS],
+    /// The wheels' truth per passage (speed, axle timing, static loads, flats), when the
+    /// recording carries it. Required by this version (see `docs/discrepancy.md`).
+    pub truth: Option<Vec<PassageTruth>>,
+}
+
+/// Settings of the diagnosis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiagnoseOptions {
+    /// Twin numerics of the re-simulations.
+    pub twin: TwinOptions,
+    /// Sensor noise added to the simulations, RMS m/s^2.
+    pub noise_rms_mps2: f64,
+    /// Seed of the simulations' roughness and noise.
+    pub seed: u64,
+    /// Worker threads.
+    pub threads: usize,
+    /// Smallest number of usable passages (half fit, half held out).
+    pub min_passages: usize,
+    /// Held-out chi-square improvement (beyond the parameter penalty) a cause must reach to be
+    /// named.
+    pub significance: f64,
+}
+
+/// The fast twin numerics the diagnosis and the generator use by default: time step half a
+/// 25.6 kHz sample (validated set: a quarter), two bays of run-in and four of free rail
+/// (validated set: four and six). Both sides of a comparison must use the same numerics.
+pub fn fast_twin_options() -> TwinOptions {
+    TwinOptions { dt_s: 1.0 / (2.0 * 25_600.0), bays_before_after: 2, margin_bays: 4, ..Default::default() }
+}
+
+impl Default for DiagnoseOptions {
+    fn default() -> Self {
+        Self {
+            twin: fast_twin_options(),
+            noise_rms_mps2: 0.3,
+            seed: 0x5eed,
+            threads: 2,
+            min_passages: 4,
+            significance: 20.0,
+        }
+    }
+}
+
+/// One candidate's fit and score.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CandidateScore {
+    /// Catalogue id.
+    pub cause: String,
+    /// Fitted parameters.
+    pub parameters: serde_json::Value,
+    /// Held-out score: chi-square of the held-out passages plus `n_params * ln(n_features)`
+    /// (lower is better; the nominal model's is `nominal_score`).
+    pub score: f64,
+    /// Discrepancy on the fitting passages at the fitted parameters.
+    pub discrepancy_fit: f64,
+    /// Discrepancy on the held-out passages.
+    pub discrepancy_held_out: f64,
+    /// The fitted effect.
+    pub effect: Effect,
+}
+
+/// The extended site/track model: what the twin should be built from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExtendedModel {
+    /// The effect added to the nominal site (None: nominal).
+    pub effect: Option<Effect>,
+    /// Track parameters of the extended model (write as a track file).
+    pub track: TrackParams,
+    /// Bays of the extended model, m (the site's `[track] bays_m`).
+    pub bays_m: Vec<f64>,
+    /// Filter on each channel's simulated signal (None: none).
+    pub channel_filters: Vec<Option<Sos>>,
+}
+
+impl ExtendedModel {
+    /// The extended model of `site` with `effect`.
+    pub fn new(site: &Site, effect: Option<Effect>) -> Self {
+        let s = effect.map(|e| e.apply_site(site)).unwrap_or_else(|| site.clone());
+        Self {
+            effect,
+            track: s.track.clone(),
+            bays_m: s.bays_m.clone(),
+            channel_filters: (0..N_CHANNELS)
+                .map(|c| effect.and_then(|e| e.channel_filter(c, site.fs_hz)))
+                .collect(),
+        }
+    }
+
+    /// The site to build the twin from.
+    pub fn site(&self, nominal: &Site) -> Site {
+        let mut s = nominal.clone();
+        s.track = self.track.clone();
+        s.bays_m = self.bays_m.clone();
+        s
+    }
+}
+
+/// A feature that disagrees, for the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Deviation {
+    /// Channel.
+    pub channel: usize,
+    /// `band <lo>-<hi> Hz` or `pinned-pinned centroid`.
+    pub feature: String,
+    /// Mean measured minus nominal simulated (dB, or 1/10 octave for the centroid).
+    pub difference: f64,
+    /// The same in units of its standard error (held-out passages).
+    pub z_before: f64,
+    /// After the extension.
+    pub z_after: f64,
+}
+
+/// Mean band levels of one channel for the report's plots (held-out passages).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChannelSpectra {
+    /// Channel.
+    pub channel: usize,
+    /// Band centres, Hz.
+    pub band_hz: Vec<f64>,
+    /// Measured, dB.
+    pub measured_db: Vec<f64>,
+    /// Nominal twin, dB.
+    pub nominal_db: Vec<f64>,
+    /// Extended twin, dB.
+    pub extended_db: Vec<f64>,
+}
+
+/// The result of a diagnosis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Diagnosis {
+    /// Catalogue id of the named cause, or `"none"`.
+    pub cause: String,
+    /// Its fitted parameters (null for none).
+    pub parameters: serde_json::Value,
+    /// Discrepancy of the nominal twin on the held-out passages (mean square z over features,
+    /// about 1 when the model explains the data within the scatter).
+    pub discrepancy_before: f64,
+    /// Discrepancy of the extended twin on the held-out passages.
+    pub discrepancy_after: f64,
+    /// `1 - after / before`.
+    pub gain: f64,
+    /// Held-out score of the nominal model (chi-square, no parameters).
+    pub nominal_score: f64,
+    /// Every candidate, best first.
+    pub candidates: Vec<CandidateScore>,
+    /// The extended model.
+    pub extended_model: ExtendedModel,
+    /// Passages used for fitting and held out.
+    pub passages_fit: usize,
+    /// Held-out passages.
+    pub passages_held_out: usize,
+    /// Number of compared features.
+    pub n_features: usize,
+    /// The most deviating features of the nominal model.
+    pub worst: Vec<Deviation>,
+    /// Mean band levels per channel, measured / nominal / extended (held out).
+    pub spectra: Vec<ChannelSpectra>,
+    /// Twin wheel runs made.
+    pub wheel_runs: usize,
+}
+
+/// Bays that hold a sensor.
+pub fn sensor_bays(site: &Site) -> Vec<usize> {
+    let x = site.sleeper_positions_m();
+    let mut v: Vec<usize> = site
+        .sensors
+        .iter()
+        .filter_map(|s| x.windows(2).position(|w| s.position_m >= w[0] && s.position_m < w[1]))
+        .collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+/// PSDs of one set of passages: `[passage][channel][bin]`.
+type Psds = Vec<Vec<Vec<f64>>>;
+
+struct Ctx<'a> {
+    opts: &'a DiagnoseOptions,
+    plan: FeaturePlan,
+    passages: Vec<PassageTruth>,
+    windows: Vec<Window>,
+    t0_ns: i64,
+    fit: Vec<usize>,
+    ho: Vec<usize>,
+    runs: usize,
+}
+
+impl Ctx<'_> {
+    /// Simulates passages `idx` on `site` and returns their PSDs.
+    fn sim_psds(&mut self, site: &Site, idx: &[usize]) -> Result<Psds, DiagnoseError> {
+        let model = TwinModel::new(site, &self.opts.twin)?;
+        let mut all_runs = Vec::new();
+        let mut spans = Vec::new();
+        for &i in idx {
+            let r = passages::wheel_runs(
+                site,
+                &self.passages[i],
+                self.t0_ns,
+                self.opts.seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            spans.push((all_runs.len(), r.len()));
+            all_runs.extend(r);
+        }
+        let results = passages::run_all(&model, &all_runs, self.opts.threads)?;
+        self.runs += all_runs.len();
+        let mut out = Vec::with_capacity(idx.len());
+        for (j, &i) in idx.iter().enumerate() {
+            let (a, n) = spans[j];
+            let w = self.windows[i];
+            let mut ch = passages::superpose(&results[a..a + n], w.start, w.len);
+            let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(
+                self.opts.seed.wrapping_add(1 + i as u64),
+            );
+            let mut psd = Vec::with_capacity(N_CHANNELS);
+            for x in ch.iter_mut() {
+                passages::add_noise(x, self.opts.noise_rms_mps2, &mut rng);
+                psd.push(self.plan.psd(x));
+            }
+            out.push(psd);
+        }
+        Ok(out)
+    }
+
+    /// Feature vectors `[passage][channel * n + feature]` with per-channel gains.
+    fn feats(&self, psds: &Psds, gains: &[Option<Vec<f64>>]) -> Vec<Vec<f64>> {
+        let n = self.plan.n_per_channel();
+        psds.iter()
+            .map(|p| {
+                let mut f = vec![0.0; N_CHANNELS * n];
+                for c in 0..N_CHANNELS {
+                    let g = gains.get(c).and_then(|g| g.as_deref());
+                    self.plan.features(&p[c], g, &mut f[c * n..(c + 1) * n]);
+                }
+                f
+            })
+            .collect()
+    }
+}
+
+fn pick<T: Clone>(v: &[T], idx: &[usize]) -> Vec<T> {
+    idx.iter().map(|&i| v[i].clone()).collect()
+}
+
+/// Quadratic (Lagrange) interpolation of feature sets known at three parameter values.
+fn interp3(u: [f64; 3], f: [&Vec<Vec<f64>>; 3], x: f64) -> Vec<Vec<f64>> {
+    let l0 = (x - u[1]) * (x - u[2]) / ((u[0] - u[1]) * (u[0] - u[2]));
+    let l1 = (x - u[0]) * (x - u[2]) / ((u[1] - u[0]) * (u[1] - u[2]));
+    let l2 = (x - u[0]) * (x - u[1]) / ((u[2] - u[0]) * (u[2] - u[1]));
+    f[0].iter()
+        .zip(f[1])
+        .zip(f[2])
+        .map(|((a, b), c)| a.iter().zip(b).zip(c).map(|((a, b), c)| l0 * a + l1 * b + l2 * c).collect())
+        .collect()
+}
+
+/// Diagnoses a measured recording against the site's nominal twin. `progress` gets the
+/// fraction done.
+pub fn diagnose(
+    site: &Site,
+    measured: &Measured,
+    opts: &DiagnoseOptions,
+    progress: &dyn Fn(f64),
+) -> Result<Diagnosis, DiagnoseError> {
+    if (measured.fs_hz - site.fs_hz).abs() > 1e-6 * site.fs_hz {
+        return Err(DiagnoseError::Input(format!(
+            "sample rate {} Hz differs from the site's {} Hz",
+            measured.fs_hz, site.fs_hz
+        )));
+    }
+    let n = measured.channels[0].len();
+    if let Some(c) = measured.channels.iter().position(|c| c.len() != n) {
+        return Err(DiagnoseError::Input(format!(
+            "channel {c} has {} samples, channel 0 has {n}",
+            measured.channels[c].len()
+        )));
+    }
+    let truth = measured.truth.as_ref().ok_or_else(|| {
+        DiagnoseError::Input(
+            "no wheels' truth: this version needs speed, axle timing and loads per passage \
+             (estimation from the DSP is not wired yet)"
+                .into(),
+        )
+    })?;
+    let mut passages_ok = Vec::new();
+    let mut windows = Vec::new();
+    for p in truth {
+        if let Some(w) = passages::window(site, p, measured.t0_ns, site.fs_hz, n) {
+            if w.len >= 2 * features::NFFT {
+                passages_ok.push(p.clone());
+                windows.push(w);
+            }
+        }
+    }
+    if passages_ok.len() < opts.min_passages.max(2) {
+        return Err(DiagnoseError::Input(format!(
+            "{} usable passages inside the recording, need at least {}",
+            passages_ok.len(),
+            opts.min_passages.max(2)
+        )));
+    }
+    let bay0 = site.bays_m.iter().sum::<f64>() / site.bays_m.len().max(1) as f64;
+    // First pinned-pinned frequency of a UIC60 on 0.6 m is about 1.05 kHz; it scales as 1/s^2.
+    let f_pp = 1050.0 * (0.6 / bay0).powi(2);
+    let plan = FeaturePlan::new(site.fs_hz, f_pp);
+    let np = plan.n_per_channel();
+    let nf = np * N_CHANNELS;
+    let fit: Vec<usize> = (0..passages_ok.len()).step_by(2).collect();
+    let ho: Vec<usize> = (1..passages_ok.len()).step_by(2).collect();
+    let mut ctx = Ctx {
+        opts,
+        plan,
+        passages: passages_ok,
+        windows,
+        t0_ns: measured.t0_ns,
+        fit,
+        ho,
+        runs: 0,
+    };
+    let meas_psd: Psds = ctx
+        .windows
+        .iter()
+        .map(|w| {
+            measured.channels.iter().map(|c| ctx.plan.psd(&c[w.start..w.start + w.len])).collect()
+        })
+        .collect();
+    let no_gain: Vec<Option<Vec<f64>>> = vec![None; N_CHANNELS];
+    let meas_f = ctx.feats(&meas_psd, &no_gain);
+    let (fit_i, ho_i) = (ctx.fit.clone(), ctx.ho.clone());
+    let mf_fit = pick(&meas_f, &fit_i);
+    let mf_ho = pick(&meas_f, &ho_i);
+
+    // Nominal.
+    let all: Vec<usize> = (0..ctx.passages.len()).collect();
+    let nom_psd = ctx.sim_psds(site, &all)?;
+    progress(0.15);
+    let nom_f = ctx.feats(&nom_psd, &no_gain);
+    let nf_fit = pick(&nom_f, &fit_i);
+    let nf_ho = pick(&nom_f, &ho_i);
+    let diffs = |m: &[Vec<f64>], s: &[Vec<f64>]| -> Vec<Vec<f64>> {
+        m.iter().zip(s).map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect()).collect()
+    };
+    let var_fit = features::pooled_variance(&diffs(&mf_fit, &nf_fit), np);
+    let var_ho = features::pooled_variance(&diffs(&mf_ho, &nf_ho), np);
+    let (d0_fit, _) = features::discrepancy(&mf_fit, &nf_fit, &var_fit);
+    let (d0_ho, z0) = features::discrepancy(&mf_ho, &nf_ho, &var_ho);
+    let pen = (nf as f64).ln();
+    let nominal_score = nf as f64 * d0_ho;
+    let nom_psd_fit = pick(&nom_psd, &fit_i);
+    let nom_psd_ho = pick(&nom_psd, &ho_i);
+
+    let mut cands: Vec<CandidateScore> = Vec::new();
+
+    // Track candidates: fit by three simulations and quadratic interpolation of the features,
+    // refined by a fourth at the interpolated optimum, then one held-out simulation.
+    let sb = sensor_bays(site);
+    let bay_choice = {
+        // The sensor bay whose two sensors' pinned-pinned centroids deviate most.
+        let (_, z) = features::discrepancy(&mf_fit, &nf_fit, &var_fit);
+        let mut best = (sb.first().copied().unwrap_or(0), -1.0);
+        for &b in &sb {
+            let x = site.sleeper_positions_m();
+            let s: f64 = site
+                .sensors
+                .iter()
+                .filter(|s| s.position_m >= x[b] && s.position_m < x[b + 1])
+                .map(|s| z[s.channel * np + np - 1])
+                .sum::<f64>()
+                .abs();
+            if s > best.1 {
+                best = (b, s);
+            }
+        }
+        best.0
+    };
+    let nominal_bay = site.bays_m.get(bay_choice).copied().unwrap_or(0.6);
+    type Make = Box<dyn Fn(f64) -> Effect>;
+    let track_cands: Vec<(Make, [f64; 3], [f64; 2])> = vec![
+        (
+            Box::new(|u: f64| Effect::PadStiffness { scale: u.exp() }),
+            [0.5f64.ln(), 0.0, 2f64.ln()],
+            [0.3f64.ln(), 3.3f64.ln()],
+        ),
+        (
+            Box::new(|u: f64| Effect::BallastStiffness { scale: u.exp() }),
+            [0.4f64.ln(), 0.0, 2.5f64.ln()],
+            [0.25f64.ln(), 4f64.ln()],
+        ),
+        (
+            Box::new(move |u: f64| Effect::BaySpacing { bay: bay_choice, spacing_m: nominal_bay * (1.0 + u) }),
+            [-0.1, 0.0, 0.1],
+            [-0.15, 0.15],
+        ),
+    ];
+    let n_tc = track_cands.len() as f64;
+    for (ci, (make, u, range)) in track_cands.iter().enumerate() {
+        let mut pts: Vec<(f64, Vec<Vec<f64>>)> = vec![(u[1], nf_fit.clone())];
+        for &ui in [u[0], u[2]].iter() {
+            let e = make(ui);
+            let p = ctx.sim_psds(&e.apply_site(site), &fit_i)?;
+            pts.push((ui, ctx.feats(&p, &no_gain)));
+        }
+        let scan = |pts: &Vec<(f64, Vec<Vec<f64>>)>, lo: f64, hi: f64| -> f64 {
+            let mut p3: Vec<&(f64, Vec<Vec<f64>>)> = pts.iter().collect();
+            p3.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let uu = [p3[0].0, p3[1].0, p3[2].0];
+            let ff = [&p3[0].1, &p3[1].1, &p3[2].1];
+            let mut best = (f64::INFINITY, uu[1]);
+            for k in 0..=200 {
+                let x = lo + (hi - lo) * k as f64 / 200.0;
+                let f = interp3(uu, ff, x);
+                let (d, _) = features::discrepancy(&mf_fit, &f, &var_fit);
+                if d < best.0 {
+                    best = (d, x);
+                }
+            }
+            best.1
+        };
+        let u1 = scan(&pts, range[0], range[1]);
+        let e1 = make(u1);
+        let p1 = ctx.sim_psds(&e1.apply_site(site), &fit_i)?;
+        pts.push((u1, ctx.feats(&p1, &no_gain)));
+        // Refine on the three points nearest to u1.
+        pts.sort_by(|a, b| (a.0 - u1).abs().total_cmp(&(b.0 - u1).abs()));
+        pts.truncate(3);
+        let lo = pts.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+        let hi = pts.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
+        let span = hi - lo;
+        let u2 = if span > 1e-9 {
+            scan(&pts, (lo - 0.25 * span).max(range[0]), (hi + 0.25 * span).min(range[1]))
+        } else {
+            u1
+        };
+        let e2 = make(u2);
+        let f_fit2 = interp3(
+            {
+                let mut s: Vec<f64> = pts.iter().map(|p| p.0).collect();
+                s.sort_by(f64::total_cmp);
+                [s[0], s[1], s[2]]
+            },
+            {
+                pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+                [&pts[0].1, &pts[1].1, &pts[2].1]
+            },
+            u2,
+        );
+        let (dfit, _) = features::discrepancy(&mf_fit, &f_fit2, &var_fit);
+        let pho = ctx.sim_psds(&e2.apply_site(site), &ho_i)?;
+        let fho = ctx.feats(&pho, &no_gain);
+        let (dho, _) = features::discrepancy(&mf_ho, &fho, &var_ho);
+        cands.push(CandidateScore {
+            cause: e2.id().into(),
+            parameters: e2.parameters(),
+            score: nf as f64 * dho + e2.n_params() as f64 * pen,
+            discrepancy_fit: dfit,
+            discrepancy_held_out: dho,
+            effect: e2,
+        });
+        progress(0.15 + 0.75 * (ci + 1) as f64 / n_tc);
+    }
+
+    // Sensor-side candidates: the filter's power gain applied to the nominal PSDs.
+    let fs = site.fs_hz;
+    let log_grid = |lo: f64, hi: f64, n: usize| -> Vec<f64> {
+        (0..n).map(|k| lo * (hi / lo).powf(k as f64 / (n - 1) as f64)).collect()
+    };
+    let eval = |e: &Effect, psd: &Psds, m: &[Vec<f64>], var: &[f64]| -> f64 {
+        let gains: Vec<Option<Vec<f64>>> =
+            (0..N_CHANNELS).map(|c| e.channel_filter(c, fs).map(|s| ctx.plan.gain_of(&s))).collect();
+        features::discrepancy(m, &ctx.feats(psd, &gains), var).0
+    };
+    // Mount resonance: coarse grid over channel, f_n, zeta, then a local refinement.
+    let mut best_m = (f64::INFINITY, Effect::MountResonance { channel: 0, f_n_hz: 1000.0, damping_ratio: 0.05 });
+    for c in 0..N_CHANNELS {
+        for &f in &log_grid(300.0, 0.4 * fs, 40) {
+            for &zeta in &log_grid(0.01, 0.5, 8) {
+                let e = Effect::MountResonance { channel: c, f_n_hz: f, damping_ratio: zeta };
+                let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
+                if d < best_m.0 {
+                    best_m = (d, e);
+                }
+            }
+        }
+    }
+    // Three rounds of local refinement, each shrinking the box around the current best (the
+    // coarse grid steps are 9 % in f_n and a factor 1.75 in zeta).
+    for (rf, rz) in [(1.12, 2.5), (1.04, 1.4), (1.015, 1.12)] {
+        let Effect::MountResonance { channel, f_n_hz, damping_ratio } = best_m.1 else { break };
+        for &f in &log_grid(f_n_hz / rf, f_n_hz * rf, 15) {
+            for &zeta in &log_grid(damping_ratio / rz, damping_ratio * rz, 15) {
+                let e = Effect::MountResonance { channel, f_n_hz: f, damping_ratio: zeta.min(2.0) };
+                let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
+                if d < best_m.0 {
+                    best_m = (d, e);
+                }
+            }
+        }
+    }
+    // Low-pass: order 1..8, cut-off on a grid, then local refinement.
+    let mut best_l = (f64::INFINITY, Effect::LowPass { order: 4, cutoff_hz: 5000.0 });
+    for order in 1..=8u32 {
+        for &f in &log_grid(500.0, 0.4 * fs, 40) {
+            let e = Effect::LowPass { order, cutoff_hz: f };
+            let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
+            if d < best_l.0 {
+                best_l = (d, e);
+            }
+        }
+    }
+    if let Effect::LowPass { order, cutoff_hz } = best_l.1 {
+        for &f in &log_grid(cutoff_hz / 1.1, cutoff_hz * 1.1, 31) {
+            let e = Effect::LowPass { order, cutoff_hz: f };
+            let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
+            if d < best_l.0 {
+                best_l = (d, e);
+            }
+        }
+    }
+    for (dfit, e) in [best_m, best_l] {
+        let dho = eval(&e, &nom_psd_ho, &mf_ho, &var_ho);
+        cands.push(CandidateScore {
+            cause: e.id().into(),
+            parameters: e.parameters(),
+            score: nf as f64 * dho + e.n_params() as f64 * pen,
+            discrepancy_fit: dfit,
+            discrepancy_held_out: dho,
+            effect: e,
+        });
+    }
+    cands.sort_by(|a, b| a.score.total_cmp(&b.score));
+    let _ = d0_fit;
+
+    let named = cands.first().filter(|c| nominal_score - c.score > opts.significance).cloned();
+    let effect = named.as_ref().map(|c| c.effect);
+    let extended = ExtendedModel::new(site, effect);
+
+    // Held-out features of the extended model (for the report).
+    let ext_f_ho = match effect {
+        Some(e) if e.is_track_effect() => {
+            let p = ctx.sim_psds(&e.apply_site(site), &ho_i)?;
+            ctx.feats(&p, &no_gain)
+        }
+        Some(e) => {
+            let gains: Vec<Option<Vec<f64>>> = (0..N_CHANNELS)
+                .map(|c| e.channel_filter(c, fs).map(|s| ctx.plan.gain_of(&s)))
+                .collect();
+            ctx.feats(&nom_psd_ho, &gains)
+        }
+        None => nf_ho.clone(),
+    };
+    let (d1_ho, z1) = features::discrepancy(&mf_ho, &ext_f_ho, &var_ho);
+    let band_name = |j: usize| {
+        if j + 1 == np {
+            "pinned-pinned centroid".to_string()
+        } else {
+            format!("band {:.0}-{:.0} Hz", ctx.plan.edges_hz[j], ctx.plan.edges_hz[j + 1])
+        }
+    };
+    let mut order: Vec<usize> = (0..nf).collect();
+    order.sort_by(|&a, &b| z0[b].abs().total_cmp(&z0[a].abs()));
+    let mean_of = |f: &[Vec<f64>], k: usize| f.iter().map(|v| v[k]).sum::<f64>() / f.len().max(1) as f64;
+    let worst = order
+        .iter()
+        .take(12)
+        .map(|&k| Deviation {
+            channel: k / np,
+            feature: band_name(k % np),
+            difference: mean_of(&mf_ho, k) - mean_of(&nf_ho, k),
+            z_before: z0[k],
+            z_after: z1[k],
+        })
+        .collect();
+    let centres: Vec<f64> = ctx.plan.edges_hz.windows(2).map(|w| (w[0] * w[1]).sqrt()).collect();
+    let spectra = (0..N_CHANNELS)
+        .map(|c| ChannelSpectra {
+            channel: c,
+            band_hz: centres.clone(),
+            measured_db: (0..np - 1).map(|j| mean_of(&mf_ho, c * np + j)).collect(),
+            nominal_db: (0..np - 1).map(|j| mean_of(&nf_ho, c * np + j)).collect(),
+            extended_db: (0..np - 1).map(|j| mean_of(&ext_f_ho, c * np + j)).collect(),
+        })
+        .collect();
+    progress(1.0);
+    Ok(Diagnosis {
+        cause: named.as_ref().map(|c| c.cause.clone()).unwrap_or_else(|| "none".into()),
+        parameters: named.as_ref().map(|c| c.parameters.clone()).unwrap_or(serde_json::Value::Null),
+        discrepancy_before: d0_ho,
+        discrepancy_after: d1_ho,
+        gain: if d0_ho > 0.0 { 1.0 - d1_ho / d0_ho } else { 0.0 },
+        nominal_score,
+        candidates: cands,
+        extended_model: extended,
+        passages_fit: ctx.fit.len(),
+        passages_held_out: ctx.ho.len(),
+        n_features: nf,
+        worst,
+        spectra,
+        wheel_runs: ctx.runs,
+    })
+}

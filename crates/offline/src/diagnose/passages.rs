@@ -1,0 +1,145 @@
+//! Passages of a recording: the analysis window of each passage, the wheel runs that
+//! re-simulate it with a given twin (same speed, loads, flats and timing as the truth; the
+//! diagnosis' own roughness draw), and parallel execution of the runs on the sample grid.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use flatd_twin::{RoughnessSpec, TwinError, TwinModel, WheelResult, WheelRun};
+use flatd_types::{PassageTruth, Side, Site, N_CHANNELS};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Analysis window of one passage: sample range of the recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    /// First sample (index into the recording).
+    pub start: usize,
+    /// Number of samples.
+    pub len: usize,
+}
+
+/// The window from one bay before the first axle enters the zone to one bay after the last
+/// leaves it; None when it does not lie inside a recording of `n` samples.
+pub fn window(site: &Site, p: &PassageTruth, t0_ns: i64, fs_hz: f64, n: usize) -> Option<Window> {
+    let v = p.speed_mps;
+    if !(v.is_finite() && v > 0.0) {
+        return None;
+    }
+    let zone = site.zone_length_m();
+    let bay = site.bays_m.first().copied().unwrap_or(0.6);
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &off in &p.axle_offsets_m {
+        let t_origin = (p.t_axle0_at_origin_ns - t0_ns) as f64 * 1e-9 + off / v;
+        let t_end = t_origin + p.direction as f64 * zone / v;
+        lo = lo.min(t_origin.min(t_end));
+        hi = hi.max(t_origin.max(t_end));
+    }
+    let lo = ((lo - bay / v) * fs_hz).floor();
+    let hi = ((hi + bay / v) * fs_hz).ceil();
+    if !(lo >= 0.0 && hi <= n as f64 && hi > lo) {
+        return None;
+    }
+    Some(Window { start: lo as usize, len: (hi - lo) as usize })
+}
+
+/// The wheel runs of one passage on a grid starting at `grid_t0_ns`; each wheel's roughness
+/// drawn from `seed`.
+pub fn wheel_runs(site: &Site, p: &PassageTruth, grid_t0_ns: i64, seed: u64) -> Vec<WheelRun> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    p.wheels
+        .iter()
+        .filter_map(|w| {
+            let off = *p.axle_offsets_m.get(w.axle_index as usize)?;
+            Some(WheelRun {
+                side: w.side,
+                direction: p.direction,
+                speed_mps: p.speed_mps,
+                static_load_n: w.static_load_n,
+                unsprung_mass_kg: site.vehicle.unsprung_mass_kg,
+                wheel_radius_m: site.vehicle.wheel_radius_m,
+                hertz_constant_n_per_m1p5: site.vehicle.hertz_constant_n_per_m1p5,
+                flat: w.flat,
+                t_at_origin_ns: p.t_axle0_at_origin_ns + (off / p.speed_mps * 1e9).round() as i64,
+                grid_t0_ns,
+                roughness: Some(RoughnessSpec { seed: rng.random(), ..RoughnessSpec::default() }),
+            })
+        })
+        .collect()
+}
+
+/// Runs wheels on `threads` threads (results in the order of `runs`).
+pub fn run_all(
+    model: &TwinModel,
+    runs: &[WheelRun],
+    threads: usize,
+) -> Result<Vec<WheelResult>, TwinError> {
+    let slots: Vec<Mutex<Option<Result<WheelResult, TwinError>>>> =
+        runs.iter().map(|_| Mutex::new(None)).collect();
+    let next = AtomicUsize::new(0);
+    let work = || loop {
+        let i = next.fetch_add(1, Ordering::SeqCst);
+        if i >= runs.len() {
+            break;
+        }
+        let r = model.run_wheel(&runs[i]);
+        if let Ok(mut s) = slots[i].lock() {
+            *s = Some(r);
+        }
+    };
+    std::thread::scope(|sc| {
+        for _ in 1..threads.clamp(1, 16) {
+            sc.spawn(work);
+        }
+        work();
+    });
+    let mut out = Vec::with_capacity(runs.len());
+    for (i, s) in slots.into_iter().enumerate() {
+        let r = s
+            .into_inner()
+            .map_err(|_| TwinError::Numerical("worker thread panicked".into()))?
+            .ok_or_else(|| TwinError::Numerical(format!("wheel run {i} not done")))?;
+        out.push(r?);
+    }
+    Ok(out)
+}
+
+/// Adds wheel results into six channels covering grid samples `start .. start + len`.
+pub fn superpose(results: &[WheelResult], start: usize, len: usize) -> [Vec<f32>; N_CHANNELS] {
+    let mut ch: [Vec<f32>; N_CHANNELS] = Default::default();
+    for c in ch.iter_mut() {
+        *c = vec![0.0; len];
+    }
+    for r in results {
+        for (sig, &c) in r.accel_mps2.iter().zip(&r.sensor_channels) {
+            if c >= N_CHANNELS {
+                continue;
+            }
+            for (k, &a) in sig.iter().enumerate() {
+                let g = r.first_sample + k as i64 - start as i64;
+                if g >= 0 && (g as usize) < len {
+                    ch[c][g as usize] += a;
+                }
+            }
+        }
+    }
+    ch
+}
+
+/// Adds white Gaussian noise of `rms` (Box–Muller on a seeded ChaCha stream).
+pub fn add_noise(x: &mut [f32], rms: f64, rng: &mut ChaCha8Rng) {
+    if rms <= 0.0 {
+        return;
+    }
+    for v in x.iter_mut() {
+        let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+        let u2: f64 = rng.random();
+        let n = (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
+        *v += (rms * n) as f32;
+    }
+}
+
+/// The side a channel's sensor is on, if the site has it.
+pub fn channel_side(site: &Site, ch: usize) -> Option<Side> {
+    site.sensors.iter().find(|s| s.channel == ch).map(|s| s.rail)
+}

@@ -39,6 +39,8 @@ enum Command {
     /// Digital twin: single-wheel impact and track receptance.
     #[command(subcommand)]
     Twin(twin_cmd::TwinCmd),
+    /// Derive the correction functions of a site from the twin.
+    Corrections(offline_cmd::CorrectionsArgs),
     /// Generate a labelled training dataset with the twin and the operational DSP.
     Dataset(offline_cmd::DatasetArgs),
     /// Train the load-ratio Gaussian process on a dataset.
@@ -80,6 +82,7 @@ fn main() -> ExitCode {
         Command::Twin(c) => twin_cmd::run(c),
         Command::Record(a) => record_cmd::run(a),
         Command::Dataset(a) => offline_cmd::dataset(a),
+        Command::Corrections(a) => offline_cmd::corrections(a),
         Command::Train(a) => offline_cmd::train(a),
         Command::Model(c) => offline_cmd::model(c),
     };

@@ -66,7 +66,9 @@ pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
             eprintln!("flatd: dataset: {done}/{total} ({pct} %), {:.0} s", t.elapsed().as_secs_f64());
         }
     };
-    let ds = generate_dataset(&site, corr.as_ref(), &opts, &progress)?;
+    let mut ds = generate_dataset(&site, corr.as_ref(), &opts, &progress)?;
+    // Provenance in the site's physics hash, which replay and the daemon check models against.
+    ds.header.site_hash = site.hash.clone();
     ds.save(&a.out)?;
     eprintln!(
         "flatd: wrote {} ({} rows) in {:.1} s",
@@ -152,5 +154,49 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             }
         }
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Arguments of `flatd corrections`.
+#[derive(Args, Debug)]
+pub struct CorrectionsArgs {
+    /// Site file.
+    #[arg(long)]
+    pub site: PathBuf,
+    /// Correction table to write (JSON with provenance).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of the simulated sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+/// Runs `flatd corrections`.
+pub fn corrections(a: CorrectionsArgs) -> anyhow::Result<ExitCode> {
+    let site = Site::from_file(&a.site)?;
+    let opts = flatd_offline::corrections::CorrectionOptions {
+        seed: a.seed,
+        threads: a.threads,
+        command_line: command_line(),
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let last = std::sync::atomic::AtomicU32::new(0);
+    let progress = |f: f64| {
+        let pct = (f * 100.0) as u32;
+        if pct >= last.load(std::sync::atomic::Ordering::Relaxed) + 10 {
+            last.store(pct, std::sync::atomic::Ordering::Relaxed);
+            eprintln!("flatd: corrections: {pct} %, {:.0} s", t.elapsed().as_secs_f64());
+        }
+    };
+    let table = flatd_offline::corrections::derive_corrections(&site, &opts, &progress)?;
+    if let Some(d) = a.out.parent() {
+        std::fs::create_dir_all(d).ok();
+    }
+    std::fs::write(&a.out, table.to_json()).with_context(|| format!("{}: cannot write", a.out.display()))?;
+    eprintln!("flatd: wrote {} in {:.1} s", a.out.display(), t.elapsed().as_secs_f64());
     Ok(ExitCode::SUCCESS)
 }

@@ -289,6 +289,7 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     }
     records.extend(analyzer.finish());
 
+    #[cfg(test)]
     if DEBUG.with(|d| d.get()) {
         eprintln!("n_rec {n_rec} lead_s {lead_s} v {v}");
         for (d, r) in &results {
@@ -657,6 +658,8 @@ mod debug {
     }
 }
 
+#[cfg(test)]
 thread_local! {
+    /// Set by the diagnostic test: print the DSP's view of each simulated bogie.
     static DEBUG: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }

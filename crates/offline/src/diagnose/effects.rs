@@ -168,6 +168,12 @@ impl Effect {
         s
     }
 
+    /// True when the filter acts on the mechanical signal before the sensor's electrical noise
+    /// (a mount), false when it filters the noise too (the logger's low-pass).
+    pub fn filters_before_noise(&self) -> bool {
+        matches!(self, Effect::MountResonance { .. })
+    }
+
     /// The filter this effect puts on channel `ch` (None: the channel is not filtered).
     pub fn channel_filter(&self, ch: usize, fs_hz: f64) -> Option<Sos> {
         match *self {
@@ -285,7 +291,7 @@ mod tests {
     }
 
     /// Butterworth: -3.01 dB at the cut-off (pre-warped, so exact to rounding) and the
-    /// analog slope far below it; mount: +20 log10(1/(2 zeta)) at resonance within 0.1 dB
+    /// unity far below it; mount: 10 log10(1 + 1/(4 zeta^2)) at resonance within 0.1 dB
     /// (the bilinear map keeps the peak frequency only; its height moves by O(zeta^2)).
     #[test]
     fn filter_design_anchors() {
@@ -297,6 +303,10 @@ mod tests {
         let peak_db = 10.0 * m.power_gain(1500.0, fs).log10();
         let want = 10.0 * (1.0 + 1.0 / (4.0 * 0.05f64.powi(2))).log10();
         assert!((peak_db - want).abs() < 0.1, "{peak_db} vs {want}");
-        assert!((m.power_gain(50.0, fs) - 1.0).abs() < 1e-3);
+        // Far below resonance the analytic transmissibility, r = 1/30: bilinear warping at
+        // 50 Hz is below 1e-5 relative.
+        let (r, z): (f64, f64) = (50.0 / 1500.0, 0.05);
+        let want_lo = (1.0 + (2.0 * z * r).powi(2)) / ((1.0 - r * r).powi(2) + (2.0 * z * r).powi(2));
+        assert!((m.power_gain(50.0, fs) / want_lo - 1.0).abs() < 1e-4);
     }
 }

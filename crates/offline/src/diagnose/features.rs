@@ -9,6 +9,9 @@ use std::f64::consts::PI;
 /// Welch segment length, samples (25 Hz resolution at 25.6 kHz).
 pub const NFFT: usize = 1024;
 
+/// Edges of the quasi-static bands, Hz (below the Welch bands).
+pub const LOW_EDGES_HZ: [f64; 4] = [3.0, 12.0, 25.0, 50.0];
+
 /// Band plan and window for one sample rate, built once.
 #[derive(Debug, Clone)]
 pub struct FeaturePlan {
@@ -48,9 +51,10 @@ impl FeaturePlan {
         }
     }
 
-    /// Number of features per channel (bands + pinned–pinned centroid).
+    /// Number of features per channel: bands, the pinned–pinned centroid (index
+    /// `bins.len()`), then the quasi-static bands.
     pub fn n_per_channel(&self) -> usize {
-        self.bins.len() + 1
+        self.bins.len() + LOW_EDGES_HZ.len()
     }
 
     /// Centre frequency of PSD bin `k`, Hz.
@@ -59,7 +63,8 @@ impl FeaturePlan {
     }
 
     /// Welch PSD (Hann, 50 % overlap), `NFFT / 2 + 1` bins, (m/s^2)^2 per bin up to a constant
-    /// common to every signal (the comparison is in ratios).
+    /// common to every signal (the comparison is in ratios), followed by the powers of the
+    /// quasi-static bands ([`LOW_EDGES_HZ`]) of the whole window.
     pub fn psd(&self, x: &[f32]) -> Vec<f64> {
         let mut out = vec![0.0; NFFT / 2 + 1];
         let mut re = vec![0.0; NFFT];
@@ -84,27 +89,62 @@ impl FeaturePlan {
         for o in out.iter_mut() {
             *o *= norm;
         }
+        // Quasi-static bands: one Hann-windowed FFT over the whole passage window (the axle
+        // signature lies at v / (deflection basin length), a few Hz to a few tens of Hz).
+        let n_fft = x.len().next_power_of_two().max(2);
+        let fft = Fft::new(n_fft);
+        let mut re = vec![0.0; n_fft];
+        let mut im = vec![0.0; n_fft];
+        let n = x.len();
+        let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n.max(1) as f64;
+        for i in 0..n {
+            let w = 0.5 - 0.5 * (2.0 * PI * i as f64 / n as f64).cos();
+            re[i] = (x[i] as f64 - mean) * w;
+        }
+        fft.forward(&mut re, &mut im);
+        let df = self.fs_hz / n_fft as f64;
+        for w in LOW_EDGES_HZ.windows(2) {
+            let (lo, hi) = ((w[0] / df).ceil() as usize, ((w[1] / df).ceil() as usize).min(n_fft / 2));
+            let p: f64 = (lo..hi.max(lo + 1)).map(|k| re[k] * re[k] + im[k] * im[k]).sum();
+            out.push(p / n.max(1) as f64);
+        }
         out
     }
 
-    /// Features of one channel from its PSD, with an optional power gain per bin applied:
-    /// band levels in dB and the pinned–pinned centroid in units of 1/10 octave (so that one
-    /// unit is of the order of the band-level scatter).
-    pub fn features(&self, psd: &[f64], gain: Option<&[f64]>, out: &mut [f64]) {
-        let g = |k: usize| gain.map(|g| g[k]).unwrap_or(1.0);
+    /// Features of one channel from its PSD, with an optional power gain per bin applied to
+    /// the part of the PSD above a white floor `floor` (the floor passes unfiltered: a
+    /// mechanical filter acts before the electrical noise): band levels in dB and the
+    /// pinned–pinned centroid in units of 1/10 octave (so that one unit is of the order of
+    /// the band-level scatter).
+    pub fn features(&self, psd: &[f64], gain: Option<(&[f64], f64)>, out: &mut [f64]) {
+        let p_of = |k: usize| match gain {
+            Some((g, floor)) => (psd[k] - floor).max(0.0) * g[k] + floor.min(psd[k]),
+            None => psd[k],
+        };
         for (b, &(lo, hi)) in self.bins.iter().enumerate() {
-            let p: f64 = (lo..hi).map(|k| psd[k] * g(k)).sum();
+            let p: f64 = (lo..hi).map(p_of).sum();
             out[b] = 10.0 * (p.max(1e-30)).log10();
         }
         let (lo, hi) = self.pp_bins;
         let (mut sp, mut sfp) = (0.0, 0.0);
         for k in lo..hi {
-            let p = psd[k] * g(k);
+            let p = p_of(k);
             sp += p;
             sfp += p * self.bin_hz(k);
         }
         let fc = if sp > 0.0 { sfp / sp } else { self.bin_hz(lo) };
         out[self.bins.len()] = 10.0 * fc.max(1.0).log2();
+        // Quasi-static bands: filters of the catalogue are unity there.
+        for j in 0..LOW_EDGES_HZ.len() - 1 {
+            let p = psd.get(NFFT / 2 + 1 + j).copied().unwrap_or(0.0);
+            out[self.bins.len() + 1 + j] = 10.0 * p.max(1e-30).log10();
+        }
+    }
+
+    /// Expected PSD bin value of white noise of `rms` under [`FeaturePlan::psd`]'s scaling
+    /// (Hann: the sum of squared window weights is 3/8 of `NFFT`).
+    pub fn white_floor(&self, rms: f64) -> f64 {
+        rms * rms * 3.0 / 8.0
     }
 
     /// The power gain of a filter at every PSD bin.

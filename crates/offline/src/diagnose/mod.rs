@@ -74,9 +74,18 @@ pub struct DiagnoseOptions {
 
 /// The fast twin numerics the diagnosis and the generator use by default: time step half a
 /// 25.6 kHz sample (validated set: a quarter), two bays of run-in and four of free rail
-/// (validated set: four and six). Both sides of a comparison must use the same numerics.
+/// (validated set: four and six), elements of at most 0.039 m (validated: 0.04) so that a
+/// 0.6 m bay is not a special case whose uniform 0.04 m mesh responds 1.5-2 dB differently
+/// above 2 kHz from a slightly longer or shorter bay. Both sides of a comparison must use the
+/// same numerics.
 pub fn fast_twin_options() -> TwinOptions {
-    TwinOptions { dt_s: 1.0 / (2.0 * 25_600.0), bays_before_after: 2, margin_bays: 4, ..Default::default() }
+    TwinOptions {
+        dt_s: 1.0 / (2.0 * 25_600.0),
+        element_length_m: 0.039,
+        bays_before_after: 2,
+        margin_bays: 4,
+        ..Default::default()
+    }
 }
 
 impl Default for DiagnoseOptions {
@@ -273,14 +282,26 @@ impl Ctx<'_> {
         Ok(out)
     }
 
+    /// Per-channel gains of an effect's filters at the PSD bins (with the floor they leave).
+    fn gains(&self, e: &Effect) -> Vec<Option<(Vec<f64>, f64)>> {
+        let floor = if e.filters_before_noise() {
+            self.plan.white_floor(self.opts.noise_rms_mps2)
+        } else {
+            0.0
+        };
+        (0..N_CHANNELS)
+            .map(|c| e.channel_filter(c, self.plan.fs_hz).map(|s| (self.plan.gain_of(&s), floor)))
+            .collect()
+    }
+
     /// Feature vectors `[passage][channel * n + feature]` with per-channel gains.
-    fn feats(&self, psds: &Psds, gains: &[Option<Vec<f64>>]) -> Vec<Vec<f64>> {
+    fn feats(&self, psds: &Psds, gains: &[Option<(Vec<f64>, f64)>]) -> Vec<Vec<f64>> {
         let n = self.plan.n_per_channel();
         psds.iter()
             .map(|p| {
                 let mut f = vec![0.0; N_CHANNELS * n];
                 for c in 0..N_CHANNELS {
-                    let g = gains.get(c).and_then(|g| g.as_deref());
+                    let g = gains.get(c).and_then(|g| g.as_ref()).map(|(g, f)| (g.as_slice(), *f));
                     self.plan.features(&p[c], g, &mut f[c * n..(c + 1) * n]);
                 }
                 f
@@ -355,6 +376,7 @@ pub fn diagnose(
     let f_pp = 1050.0 * (0.6 / bay0).powi(2);
     let plan = FeaturePlan::new(site.fs_hz, f_pp);
     let np = plan.n_per_channel();
+    let n_bands = plan.bins.len();
     let nf = np * N_CHANNELS;
     let fit: Vec<usize> = (0..passages_ok.len()).step_by(2).collect();
     let ho: Vec<usize> = (1..passages_ok.len()).step_by(2).collect();
@@ -375,7 +397,7 @@ pub fn diagnose(
             measured.channels.iter().map(|c| ctx.plan.psd(&c[w.start..w.start + w.len])).collect()
         })
         .collect();
-    let no_gain: Vec<Option<Vec<f64>>> = vec![None; N_CHANNELS];
+    let no_gain: Vec<Option<(Vec<f64>, f64)>> = vec![None; N_CHANNELS];
     let meas_f = ctx.feats(&meas_psd, &no_gain);
     let (fit_i, ho_i) = (ctx.fit.clone(), ctx.ho.clone());
     let mf_fit = pick(&meas_f, &fit_i);
@@ -415,7 +437,7 @@ pub fn diagnose(
                 .sensors
                 .iter()
                 .filter(|s| s.position_m >= x[b] && s.position_m < x[b + 1])
-                .map(|s| z[s.channel * np + np - 1])
+                .map(|s| z[s.channel * np + n_bands])
                 .sum::<f64>()
                 .abs();
             if s > best.1 {
@@ -516,9 +538,7 @@ pub fn diagnose(
         (0..n).map(|k| lo * (hi / lo).powf(k as f64 / (n - 1) as f64)).collect()
     };
     let eval = |e: &Effect, psd: &Psds, m: &[Vec<f64>], var: &[f64]| -> f64 {
-        let gains: Vec<Option<Vec<f64>>> =
-            (0..N_CHANNELS).map(|c| e.channel_filter(c, fs).map(|s| ctx.plan.gain_of(&s))).collect();
-        features::discrepancy(m, &ctx.feats(psd, &gains), var).0
+        features::discrepancy(m, &ctx.feats(psd, &ctx.gains(e)), var).0
     };
     // Mount resonance: coarse grid over channel, f_n, zeta, then a local refinement.
     let mut best_m = (f64::INFINITY, Effect::MountResonance { channel: 0, f_n_hz: 1000.0, damping_ratio: 0.05 });
@@ -591,20 +611,19 @@ pub fn diagnose(
             let p = ctx.sim_psds(&e.apply_site(site), &ho_i)?;
             ctx.feats(&p, &no_gain)
         }
-        Some(e) => {
-            let gains: Vec<Option<Vec<f64>>> = (0..N_CHANNELS)
-                .map(|c| e.channel_filter(c, fs).map(|s| ctx.plan.gain_of(&s)))
-                .collect();
-            ctx.feats(&nom_psd_ho, &gains)
-        }
+        Some(e) => ctx.feats(&nom_psd_ho, &ctx.gains(&e)),
         None => nf_ho.clone(),
     };
     let (d1_ho, z1) = features::discrepancy(&mf_ho, &ext_f_ho, &var_ho);
     let band_name = |j: usize| {
-        if j + 1 == np {
+        if j < n_bands {
+            format!("band {:.0}-{:.0} Hz", ctx.plan.edges_hz[j], ctx.plan.edges_hz[j + 1])
+        } else if j == n_bands {
             "pinned-pinned centroid".to_string()
         } else {
-            format!("band {:.0}-{:.0} Hz", ctx.plan.edges_hz[j], ctx.plan.edges_hz[j + 1])
+            let q = j - n_bands - 1;
+            let e = features::LOW_EDGES_HZ;
+            format!("quasi-static band {:.0}-{:.0} Hz", e[q], e[q + 1])
         }
     };
     let mut order: Vec<usize> = (0..nf).collect();
@@ -626,9 +645,9 @@ pub fn diagnose(
         .map(|c| ChannelSpectra {
             channel: c,
             band_hz: centres.clone(),
-            measured_db: (0..np - 1).map(|j| mean_of(&mf_ho, c * np + j)).collect(),
-            nominal_db: (0..np - 1).map(|j| mean_of(&nf_ho, c * np + j)).collect(),
-            extended_db: (0..np - 1).map(|j| mean_of(&ext_f_ho, c * np + j)).collect(),
+            measured_db: (0..n_bands).map(|j| mean_of(&mf_ho, c * np + j)).collect(),
+            nominal_db: (0..n_bands).map(|j| mean_of(&nf_ho, c * np + j)).collect(),
+            extended_db: (0..n_bands).map(|j| mean_of(&ext_f_ho, c * np + j)).collect(),
         })
         .collect();
     progress(1.0);

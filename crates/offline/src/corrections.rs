@@ -22,7 +22,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 use flatd_dsp::{Analyzer, CorrectionTable, Provenance};
-use flatd_twin::{TwinModel, TwinOptions, WheelRun};
+use flatd_twin::{RoughnessSpec, TwinModel, TwinOptions, WheelRun};
 use flatd_types::{FeatureSet, FlatShape, FlatSpec, SampleBlock, Side, Site, N_CHANNELS};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -145,6 +145,12 @@ fn measure(
         static_load_n: job.load_n,
         t_at_origin_ns: lead_ns,
         grid_t0_ns: 0,
+        // Roughness at the tabulated level (as the scenarios use): it is what makes the site
+        // "active" for the analyzer at low speed, and part of what the features see.
+        roughness: Some(RoughnessSpec {
+            seed,
+            ..RoughnessSpec::default()
+        }),
         ..model.default_run(Side::Left, job.speed_mps)
     };
     let res = model.run_wheel(&run)?;
@@ -339,6 +345,34 @@ pub fn derive_corrections(
         jobs.len(),
         samples.len()
     )];
+    // Speed nodes where no flat gave a usable curve are dropped from the grid (inputs there are
+    // then flagged off-grid by the analyzer rather than corrected by a guess).
+    let usable = |v: f64| {
+        (0..opts.flats.len()).any(|f| {
+            samples
+                .iter()
+                .filter(|s| {
+                    s.job.flat == f && s.job.speed_mps == v && (s.job.load_n - p_nom).abs() < 1e-6
+                })
+                .count()
+                * 2
+                >= positions.len()
+        })
+    };
+    let dropped: Vec<f64> = speeds.iter().copied().filter(|v| !usable(*v)).collect();
+    if !dropped.is_empty() {
+        notes.push(format!(
+            "speed nodes {dropped:?} m/s dropped: no impact detected on enough positions"
+        ));
+    }
+    let speeds: Vec<f64> = speeds.into_iter().filter(|v| usable(*v)).collect();
+    if speeds.len() < 2 {
+        return Err(CorrectionError::NoImpact {
+            flat: 0,
+            speed_mps: dropped.first().copied().unwrap_or(f64::NAN),
+            position_m: positions[0],
+        });
+    }
     // Position shapes per speed.
     let nf = opts.flats.len();
     let mut pos_factor: Vec<Vec<[f64; 4]>> = Vec::new(); // [speed][position]

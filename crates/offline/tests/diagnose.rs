@@ -11,9 +11,11 @@ use flatd_types::Site;
 /// The example site shortened to six bays with the sensors at mid-span of bays 1, 2, 3 (keeps
 /// each wheel run short; the physics per bay is the example site's).
 fn test_site() -> Site {
-    let mut site =
-        Site::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/site-example.toml"))
-            .expect("example site loads");
+    let mut site = Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site loads");
     site.bays_m = vec![0.6; 6];
     for s in site.sensors.iter_mut() {
         s.position_m -= 1.2;
@@ -22,16 +24,28 @@ fn test_site() -> Site {
 }
 
 fn run(hidden: Option<Effect>, seed: u64) -> Diagnosis {
+    run_n(hidden, seed, 8)
+}
+
+fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     let site = test_site();
     let t = std::time::Instant::now();
-    let m = generate(&site, hidden.as_ref(), &GenOptions { seed, ..GenOptions::default() })
-        .expect("generate");
+    let m = generate(
+        &site,
+        hidden.as_ref(),
+        &GenOptions {
+            seed,
+            n_passages,
+            ..GenOptions::default()
+        },
+    )
+    .expect("generate");
     let tg = t.elapsed();
     let d = diagnose(&site, &m, &DiagnoseOptions::default(), &|_| {}).expect("diagnose");
     eprintln!(
-        "hidden {:?}\n  -> cause {} {} before {:.2} after {:.2} gain {:.2} nominal {:.1} runs {} gen {:?} diag {:?}",
+        "hidden {:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} gain {:.2} | nominal {:.1} runs {} gen {:?} diag {:?}",
         hidden, d.cause, d.parameters, d.discrepancy_before, d.discrepancy_after, d.gain,
-        d.nominal_score, d.wheel_runs, tg, t.elapsed() - tg
+        d.mean_square_z_before, d.mean_square_z_after, d.gain_mean_square, d.nominal_score, d.wheel_runs, tg, t.elapsed() - tg
     );
     for c in &d.candidates {
         eprintln!(
@@ -41,14 +55,25 @@ fn run(hidden: Option<Effect>, seed: u64) -> Diagnosis {
     }
     // The JSON carries the fields the CLI promises.
     let j = serde_json::to_value(&d).expect("serialises");
-    for k in ["cause", "parameters", "discrepancy_before", "discrepancy_after", "gain", "candidates", "extended_model"] {
+    for k in [
+        "cause",
+        "parameters",
+        "discrepancy_before",
+        "discrepancy_after",
+        "gain",
+        "candidates",
+        "extended_model",
+    ] {
         assert!(j.get(k).is_some(), "JSON lacks {k}");
     }
     d
 }
 
 fn param(d: &Diagnosis, k: &str) -> f64 {
-    d.parameters.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN)
+    d.parameters
+        .get(k)
+        .and_then(|v| v.as_f64())
+        .unwrap_or(f64::NAN)
 }
 
 /// No hidden effect: the nominal twin already explains the data; nothing is named.
@@ -66,7 +91,11 @@ fn null_case_names_none() {
 fn pad_stiffness_is_named_and_fitted() {
     let d = run(Some(Effect::PadStiffness { scale: 0.5 }), 12);
     assert_eq!(d.cause, "pad_stiffness");
-    assert!((param(&d, "scale") / 0.5 - 1.0).abs() < 0.15, "{}", d.parameters);
+    assert!(
+        (param(&d, "scale") / 0.5 - 1.0).abs() < 0.15,
+        "{}",
+        d.parameters
+    );
     assert!(d.gain >= 0.5, "gain {}", d.gain);
 }
 
@@ -76,11 +105,26 @@ fn pad_stiffness_is_named_and_fitted() {
 /// band energy is compared, which goes as 1/zeta against a scatter of about 1 dB).
 #[test]
 fn mount_resonance_is_named_and_fitted() {
-    let d = run(Some(Effect::MountResonance { channel: 2, f_n_hz: 3000.0, damping_ratio: 0.05 }), 13);
+    let d = run(
+        Some(Effect::MountResonance {
+            channel: 2,
+            f_n_hz: 3000.0,
+            damping_ratio: 0.05,
+        }),
+        13,
+    );
     assert_eq!(d.cause, "mount_resonance");
     assert_eq!(param(&d, "channel"), 2.0);
-    assert!((param(&d, "f_n_hz") / 3000.0 - 1.0).abs() < 0.03, "{}", d.parameters);
-    assert!((param(&d, "damping_ratio") / 0.05 - 1.0).abs() < 0.35, "{}", d.parameters);
+    assert!(
+        (param(&d, "f_n_hz") / 3000.0 - 1.0).abs() < 0.03,
+        "{}",
+        d.parameters
+    );
+    assert!(
+        (param(&d, "damping_ratio") / 0.05 - 1.0).abs() < 0.35,
+        "{}",
+        d.parameters
+    );
     assert!(d.gain >= 0.5, "gain {}", d.gain);
 }
 
@@ -88,50 +132,83 @@ fn mount_resonance_is_named_and_fitted() {
 /// point falls inside one 1/6-octave band, 12 % wide, whose level changes by 6n dB/octave).
 #[test]
 fn low_pass_is_named_and_fitted() {
-    let d = run(Some(Effect::LowPass { order: 4, cutoff_hz: 4000.0 }), 14);
+    let d = run(
+        Some(Effect::LowPass {
+            order: 4,
+            cutoff_hz: 4000.0,
+        }),
+        14,
+    );
     assert_eq!(d.cause, "low_pass");
     assert_eq!(param(&d, "order"), 4.0);
-    assert!((param(&d, "cutoff_hz") / 4000.0 - 1.0).abs() < 0.05, "{}", d.parameters);
+    assert!(
+        (param(&d, "cutoff_hz") / 4000.0 - 1.0).abs() < 0.05,
+        "{}",
+        d.parameters
+    );
     assert!(d.gain >= 0.5, "gain {}", d.gain);
 }
 
-/// Ballast twice as stiff. Named and recovered (2.07 measured), but its signature in rail
-/// acceleration above 50 Hz is weak (nominal discrepancy 1.67 against about 1 for a match),
-/// so the held-out gain was 7 %, not the 50 % required.
+/// Ballast twice as stiff. Tolerance 25 %: the signature is the sleeper-on-ballast resonance
+/// (about 85 Hz, moving as sqrt(k_b): 25 % in k_b is 12 %, one 1/6-octave band) and the
+/// quasi-static bands, where the series pad-ballast stiffness dilutes k_b.
 #[test]
-#[ignore = "fails the 50 % gain criterion (measured 7 %): ballast stiffness barely shows above 50 Hz; needs a quasi-static (displacement) feature"]
 fn ballast_stiffness_is_named_and_fitted() {
     let d = run(Some(Effect::BallastStiffness { scale: 2.0 }), 15);
     assert_eq!(d.cause, "ballast_stiffness");
-    assert!((param(&d, "scale") / 2.0 - 1.0).abs() < 0.25, "{}", d.parameters);
+    assert!(
+        (param(&d, "scale") / 2.0 - 1.0).abs() < 0.25,
+        "{}",
+        d.parameters
+    );
     assert!(d.gain >= 0.5, "gain {}", d.gain);
 }
 
-/// Bay 2 at 0.64 m instead of 0.60 m. Fails: the twin's high-frequency response (2-8 kHz)
-/// changes by 1.5-2 dB when the bay length stops being a multiple of the 0.04 m element, a
-/// mesh effect larger than the physical signature, so the fit is swamped.
+/// Bay 2 at 0.64 m instead of 0.60 m, on 20 passages (10 fit, 10 held out): the spacing
+/// signature (pinned-pinned shift of 13 % on two of six sensors) is weak against roughness
+/// scatter, and with 8 passages the named cause and its value were right (bay 2, 0.6426 m)
+/// but the held-out gain was 26 %. Bay exact; spacing within 0.01 m (a quarter of the
+/// deviation: the pinned-pinned centroid moves 2 % per cm and is resolved to about 1 %).
+/// Also the 20-passage timing case of the issue.
 #[test]
-#[ignore = "fails: twin mesh sensitivity (1.5-2 dB above 2 kHz when bay/element ratio changes) swamps the spacing signature"]
+#[ignore = "heavy (20 passages, about 3-4 min in release on 2 shared cores)"]
 fn bay_spacing_is_named_and_fitted() {
-    let d = run(Some(Effect::BaySpacing { bay: 2, spacing_m: 0.64 }), 16);
+    let t = std::time::Instant::now();
+    let d = run_n(
+        Some(Effect::BaySpacing {
+            bay: 2,
+            spacing_m: 0.64,
+        }),
+        16,
+        20,
+    );
+    eprintln!("20 passages: generate + diagnose {:?}", t.elapsed());
     assert_eq!(d.cause, "bay_spacing");
     assert_eq!(param(&d, "bay"), 2.0);
-    assert!((param(&d, "spacing_m") - 0.64).abs() < 0.01, "{}", d.parameters);
+    assert!(
+        (param(&d, "spacing_m") - 0.64).abs() < 0.01,
+        "{}",
+        d.parameters
+    );
     assert!(d.gain >= 0.5, "gain {}", d.gain);
 }
 
-/// Effect, size and location drawn from a seed (`FLATD_DIAG_SEED`, default 2026) among the
-/// effects that pass their own tests above, or none with probability 0.2.
+/// Effect, size and location drawn from a seed (`FLATD_DIAG_SEED`, default 2026; the null
+/// case has its own test); bay spacing is redrawn because 8 passages do not resolve it (see
+/// `bay_spacing_is_named_and_fitted`).
 #[test]
 fn randomised_case() {
-    let seed: u64 = std::env::var("FLATD_DIAG_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(2026);
+    let seed: u64 = std::env::var("FLATD_DIAG_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2026);
     let site = test_site();
     let mut k = 0u64;
     let hidden = loop {
-        let e = random_effect(&site, seed.wrapping_add(k), 0.2);
+        let e = random_effect(&site, seed.wrapping_add(k), 0.0);
         k += 1;
         match e {
-            Some(Effect::BallastStiffness { .. }) | Some(Effect::BaySpacing { .. }) => continue,
+            Some(Effect::BaySpacing { .. }) => continue,
             other => break other,
         }
     };

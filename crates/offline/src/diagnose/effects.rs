@@ -54,8 +54,13 @@ pub enum Effect {
 }
 
 /// Catalogue ids, in the order the diagnosis tries them.
-pub const CATALOGUE: [&str; 5] =
-    ["pad_stiffness", "ballast_stiffness", "bay_spacing", "mount_resonance", "low_pass"];
+pub const CATALOGUE: [&str; 5] = [
+    "pad_stiffness",
+    "ballast_stiffness",
+    "bay_spacing",
+    "mount_resonance",
+    "low_pass",
+];
 
 impl Effect {
     /// Catalogue id (the `cause` of the JSON output).
@@ -88,7 +93,11 @@ impl Effect {
             Effect::BaySpacing { bay, spacing_m } => {
                 serde_json::json!({ "bay": bay, "spacing_m": spacing_m })
             }
-            Effect::MountResonance { channel, f_n_hz, damping_ratio } => serde_json::json!({
+            Effect::MountResonance {
+                channel,
+                f_n_hz,
+                damping_ratio,
+            } => serde_json::json!({
                 "channel": channel, "f_n_hz": f_n_hz, "damping_ratio": damping_ratio
             }),
             Effect::LowPass { order, cutoff_hz } => {
@@ -102,7 +111,9 @@ impl Effect {
     pub fn is_track_effect(&self) -> bool {
         matches!(
             self,
-            Effect::PadStiffness { .. } | Effect::BallastStiffness { .. } | Effect::BaySpacing { .. }
+            Effect::PadStiffness { .. }
+                | Effect::BallastStiffness { .. }
+                | Effect::BaySpacing { .. }
         )
     }
 
@@ -129,7 +140,11 @@ impl Effect {
                     return bad("spacing_m", spacing_m, "allowed 0.3 to 1.2 m");
                 }
             }
-            Effect::MountResonance { channel, f_n_hz, damping_ratio } => {
+            Effect::MountResonance {
+                channel,
+                f_n_hz,
+                damping_ratio,
+            } => {
                 if channel >= flatd_types::N_CHANNELS {
                     return bad("channel", channel as f64, "allowed 0 to 5");
                 }
@@ -177,10 +192,14 @@ impl Effect {
     /// The filter this effect puts on channel `ch` (None: the channel is not filtered).
     pub fn channel_filter(&self, ch: usize, fs_hz: f64) -> Option<Sos> {
         match *self {
-            Effect::MountResonance { channel, f_n_hz, damping_ratio } if channel == ch => {
-                Some(Sos::mount(f_n_hz, damping_ratio, fs_hz))
+            Effect::MountResonance {
+                channel,
+                f_n_hz,
+                damping_ratio,
+            } if channel == ch => Some(Sos::mount(f_n_hz, damping_ratio, fs_hz)),
+            Effect::LowPass { order, cutoff_hz } => {
+                Some(Sos::butterworth_lp(order, cutoff_hz, fs_hz))
             }
-            Effect::LowPass { order, cutoff_hz } => Some(Sos::butterworth_lp(order, cutoff_hz, fs_hz)),
             _ => None,
         }
     }
@@ -214,7 +233,13 @@ impl Sos {
     pub fn mount(f_n_hz: f64, zeta: f64, fs_hz: f64) -> Self {
         let w = 2.0 * PI * f_n_hz;
         let k = w / (w / (2.0 * fs_hz)).tan();
-        Self { sections: vec![bilinear([w * w, 2.0 * zeta * w, 0.0], [w * w, 2.0 * zeta * w, 1.0], k)] }
+        Self {
+            sections: vec![bilinear(
+                [w * w, 2.0 * zeta * w, 0.0],
+                [w * w, 2.0 * zeta * w, 1.0],
+                k,
+            )],
+        }
     }
 
     /// Butterworth low-pass of `order` with its -3 dB point at `cutoff_hz`.
@@ -226,7 +251,11 @@ impl Sos {
         for i in 0..n / 2 {
             let theta = (2 * i + 1) as f64 * PI / (2 * n) as f64;
             // s^2/w^2 + 2 cos(theta) s/w + 1
-            sections.push(bilinear([1.0, 0.0, 0.0], [1.0, 2.0 * theta.cos() / w, 1.0 / (w * w)], k));
+            sections.push(bilinear(
+                [1.0, 0.0, 0.0],
+                [1.0, 2.0 * theta.cos() / w, 1.0 / (w * w)],
+                k,
+            ));
         }
         if n % 2 == 1 {
             sections.push(bilinear([1.0, 0.0, 0.0], [1.0, 1.0 / w, 0.0], k));
@@ -275,17 +304,25 @@ mod tests {
     #[test]
     fn sos_sine_response_matches_power_gain() {
         let fs = 25_600.0;
-        for sos in [Sos::mount(2000.0, 0.05, fs), Sos::butterworth_lp(5, 3000.0, fs)] {
+        for sos in [
+            Sos::mount(2000.0, 0.05, fs),
+            Sos::butterworth_lp(5, 3000.0, fs),
+        ] {
             for f in [300.0, 1900.0, 2000.0, 3000.0, 5000.0] {
                 let n = 20_000;
-                let mut x: Vec<f32> =
-                    (0..n).map(|i| (2.0 * PI * f * i as f64 / fs).sin() as f32).collect();
+                let mut x: Vec<f32> = (0..n)
+                    .map(|i| (2.0 * PI * f * i as f64 / fs).sin() as f32)
+                    .collect();
                 sos.apply(&mut x);
                 let tail = &x[n / 2..];
-                let p: f64 = tail.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / tail.len() as f64;
+                let p: f64 =
+                    tail.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / tail.len() as f64;
                 let got_db = 10.0 * (p / 0.5).log10();
                 let want_db = 10.0 * sos.power_gain(f, fs).log10();
-                assert!((got_db - want_db).abs() < 0.05, "f {f}: {got_db} vs {want_db}");
+                assert!(
+                    (got_db - want_db).abs() < 0.05,
+                    "f {f}: {got_db} vs {want_db}"
+                );
             }
         }
     }
@@ -306,7 +343,8 @@ mod tests {
         // Far below resonance the analytic transmissibility, r = 1/30: bilinear warping at
         // 50 Hz is below 1e-5 relative.
         let (r, z): (f64, f64) = (50.0 / 1500.0, 0.05);
-        let want_lo = (1.0 + (2.0 * z * r).powi(2)) / ((1.0 - r * r).powi(2) + (2.0 * z * r).powi(2));
+        let want_lo =
+            (1.0 + (2.0 * z * r).powi(2)) / ((1.0 - r * r).powi(2) + (2.0 * z * r).powi(2));
         assert!((m.power_gain(50.0, fs) / want_lo - 1.0).abs() < 1e-4);
     }
 }

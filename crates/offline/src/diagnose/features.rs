@@ -39,13 +39,21 @@ impl FeaturePlan {
             edges.push((e * 2f64.powf(1.0 / 6.0)).max(e + 2.0 * df).min(top));
         }
         let bin = |f: f64| ((f / df).round() as usize).min(NFFT / 2);
-        let bins = edges.windows(2).map(|w| (bin(w[0]), bin(w[1]).max(bin(w[0]) + 1))).collect();
-        let window = (0..NFFT).map(|i| 0.5 - 0.5 * (2.0 * PI * i as f64 / NFFT as f64).cos()).collect();
+        let bins = edges
+            .windows(2)
+            .map(|w| (bin(w[0]), bin(w[1]).max(bin(w[0]) + 1)))
+            .collect();
+        let window = (0..NFFT)
+            .map(|i| 0.5 - 0.5 * (2.0 * PI * i as f64 / NFFT as f64).cos())
+            .collect();
         Self {
             fs_hz,
             edges_hz: edges,
             bins,
-            pp_bins: (bin(0.7 * f_pp_hz), bin(1.45 * f_pp_hz).max(bin(0.7 * f_pp_hz) + 2)),
+            pp_bins: (
+                bin(0.7 * f_pp_hz),
+                bin(1.45 * f_pp_hz).max(bin(0.7 * f_pp_hz) + 2),
+            ),
             window,
             fft: Fft::new(NFFT),
         }
@@ -104,8 +112,13 @@ impl FeaturePlan {
         fft.forward(&mut re, &mut im);
         let df = self.fs_hz / n_fft as f64;
         for w in LOW_EDGES_HZ.windows(2) {
-            let (lo, hi) = ((w[0] / df).ceil() as usize, ((w[1] / df).ceil() as usize).min(n_fft / 2));
-            let p: f64 = (lo..hi.max(lo + 1)).map(|k| re[k] * re[k] + im[k] * im[k]).sum();
+            let (lo, hi) = (
+                (w[0] / df).ceil() as usize,
+                ((w[1] / df).ceil() as usize).min(n_fft / 2),
+            );
+            let p: f64 = (lo..hi.max(lo + 1))
+                .map(|k| re[k] * re[k] + im[k] * im[k])
+                .sum();
             out.push(p / n.max(1) as f64);
         }
         out
@@ -149,7 +162,9 @@ impl FeaturePlan {
 
     /// The power gain of a filter at every PSD bin.
     pub fn gain_of(&self, sos: &super::effects::Sos) -> Vec<f64> {
-        (0..=NFFT / 2).map(|k| sos.power_gain(self.bin_hz(k), self.fs_hz)).collect()
+        (0..=NFFT / 2)
+            .map(|k| sos.power_gain(self.bin_hz(k), self.fs_hz))
+            .collect()
     }
 }
 
@@ -206,8 +221,12 @@ pub struct Fft {
 impl Fft {
     /// Plans an FFT of size `n` (a power of two).
     pub fn new(n: usize) -> Self {
-        let cos = (0..n / 2).map(|k| (2.0 * PI * k as f64 / n as f64).cos()).collect();
-        let sin = (0..n / 2).map(|k| -(2.0 * PI * k as f64 / n as f64).sin()).collect();
+        let cos = (0..n / 2)
+            .map(|k| (2.0 * PI * k as f64 / n as f64).cos())
+            .collect();
+        let sin = (0..n / 2)
+            .map(|k| -(2.0 * PI * k as f64 / n as f64).sin())
+            .collect();
         Self { n, cos, sin }
     }
 
@@ -268,7 +287,10 @@ mod tests {
                 sr += v * a.cos();
                 si += v * a.sin();
             }
-            assert!((re[k] - sr).abs() < 1e-9 && (im[k] - si).abs() < 1e-9, "bin {k}");
+            assert!(
+                (re[k] - sr).abs() < 1e-9 && (im[k] - si).abs() < 1e-9,
+                "bin {k}"
+            );
         }
     }
 }

@@ -70,7 +70,9 @@ pub fn generate(
             reason: "need 0 < low <= high".into(),
         });
     }
-    let true_site = hidden.map(|e| e.apply_site(site)).unwrap_or_else(|| site.clone());
+    let true_site = hidden
+        .map(|e| e.apply_site(site))
+        .unwrap_or_else(|| site.clone());
     let model = TwinModel::new(&true_site, &opts.twin)?;
     let (s0, s1) = model.run_extent_m();
     let fs = site.fs_hz;
@@ -89,9 +91,17 @@ pub fn generate(
                     let length_m = rng.random_range(0.02..0.05);
                     let rounded = rng.random::<bool>();
                     Some(FlatSpec {
-                        shape: if rounded { FlatShape::Rounded } else { FlatShape::New },
+                        shape: if rounded {
+                            FlatShape::Rounded
+                        } else {
+                            FlatShape::New
+                        },
                         length_m,
-                        depth_m: if rounded { Some(length_m * length_m / 20.0) } else { None },
+                        depth_m: if rounded {
+                            Some(length_m * length_m / 20.0)
+                        } else {
+                            None
+                        },
                         angle_rad: rng.random_range(0.0..std::f64::consts::TAU),
                     })
                 } else {
@@ -150,7 +160,12 @@ pub fn generate(
             }
         }
     }
-    Ok(Measured { fs_hz: fs, t0_ns: 0, channels, truth: Some(truths) })
+    Ok(Measured {
+        fs_hz: fs,
+        t0_ns: 0,
+        channels,
+        truth: Some(truths),
+    })
 }
 
 /// Draws one effect of the catalogue (or none, with probability `p_none`), its size and its
@@ -164,7 +179,9 @@ pub fn random_effect(site: &Site, seed: u64, p_none: f64) -> Option<Effect> {
     let sign = |r: &mut ChaCha8Rng| if r.random::<bool>() { 1.0 } else { -1.0 };
     let sensor_bays = super::sensor_bays(site);
     Some(match rng.random_range(0..5) {
-        0 => Effect::PadStiffness { scale: (sign(&mut rng) * rng.random_range(0.35f64..0.7)).exp() },
+        0 => Effect::PadStiffness {
+            scale: (sign(&mut rng) * rng.random_range(0.35f64..0.7)).exp(),
+        },
         1 => Effect::BallastStiffness {
             scale: (sign(&mut rng) * rng.random_range(0.5f64..0.9)).exp(),
         },
@@ -181,6 +198,9 @@ pub fn random_effect(site: &Site, seed: u64, p_none: f64) -> Option<Effect> {
             f_n_hz: rng.random_range(1500.0..6000.0),
             damping_ratio: rng.random_range(0.03..0.1),
         },
-        _ => Effect::LowPass { order: rng.random_range(2..=6), cutoff_hz: rng.random_range(2500.0..6000.0) },
+        _ => Effect::LowPass {
+            order: rng.random_range(2..=6),
+            cutoff_hz: rng.random_range(2500.0..6000.0),
+        },
     })
 }

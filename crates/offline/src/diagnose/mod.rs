@@ -135,7 +135,9 @@ pub struct ExtendedModel {
 impl ExtendedModel {
     /// The extended model of `site` with `effect`.
     pub fn new(site: &Site, effect: Option<Effect>) -> Self {
-        let s = effect.map(|e| e.apply_site(site)).unwrap_or_else(|| site.clone());
+        let s = effect
+            .map(|e| e.apply_site(site))
+            .unwrap_or_else(|| site.clone());
         Self {
             effect,
             track: s.track.clone(),
@@ -192,13 +194,20 @@ pub struct Diagnosis {
     pub cause: String,
     /// Its fitted parameters (null for none).
     pub parameters: serde_json::Value,
-    /// Discrepancy of the nominal twin on the held-out passages (mean square z over features,
-    /// about 1 when the model explains the data within the scatter).
+    /// Discrepancy of the nominal twin on the held-out passages beyond what the passages' own
+    /// scatter explains: `max(mean_square_z_before - 1, 0)` (0: the scatter explains it all).
     pub discrepancy_before: f64,
-    /// Discrepancy of the extended twin on the held-out passages.
+    /// The same for the extended twin.
     pub discrepancy_after: f64,
-    /// `1 - after / before`.
+    /// `1 - after / before` (0 when there is nothing to explain).
     pub gain: f64,
+    /// Mean square z over the features, nominal twin, held out (about 1 when the model
+    /// explains the data within the scatter).
+    pub mean_square_z_before: f64,
+    /// The same for the extended twin.
+    pub mean_square_z_after: f64,
+    /// `1 - mean_square_z_after / mean_square_z_before` (the raw ratio, for comparison).
+    pub gain_mean_square: f64,
     /// Held-out score of the nominal model (chi-square, no parameters).
     pub nominal_score: f64,
     /// Every candidate, best first.
@@ -225,7 +234,10 @@ pub fn sensor_bays(site: &Site) -> Vec<usize> {
     let mut v: Vec<usize> = site
         .sensors
         .iter()
-        .filter_map(|s| x.windows(2).position(|w| s.position_m >= w[0] && s.position_m < w[1]))
+        .filter_map(|s| {
+            x.windows(2)
+                .position(|w| s.position_m >= w[0] && s.position_m < w[1])
+        })
         .collect();
     v.sort_unstable();
     v.dedup();
@@ -290,7 +302,10 @@ impl Ctx<'_> {
             0.0
         };
         (0..N_CHANNELS)
-            .map(|c| e.channel_filter(c, self.plan.fs_hz).map(|s| (self.plan.gain_of(&s), floor)))
+            .map(|c| {
+                e.channel_filter(c, self.plan.fs_hz)
+                    .map(|s| (self.plan.gain_of(&s), floor))
+            })
             .collect()
     }
 
@@ -301,7 +316,10 @@ impl Ctx<'_> {
             .map(|p| {
                 let mut f = vec![0.0; N_CHANNELS * n];
                 for c in 0..N_CHANNELS {
-                    let g = gains.get(c).and_then(|g| g.as_ref()).map(|(g, f)| (g.as_slice(), *f));
+                    let g = gains
+                        .get(c)
+                        .and_then(|g| g.as_ref())
+                        .map(|(g, f)| (g.as_slice(), *f));
                     self.plan.features(&p[c], g, &mut f[c * n..(c + 1) * n]);
                 }
                 f
@@ -322,7 +340,13 @@ fn interp3(u: [f64; 3], f: [&Vec<Vec<f64>>; 3], x: f64) -> Vec<Vec<f64>> {
     f[0].iter()
         .zip(f[1])
         .zip(f[2])
-        .map(|((a, b), c)| a.iter().zip(b).zip(c).map(|((a, b), c)| l0 * a + l1 * b + l2 * c).collect())
+        .map(|((a, b), c)| {
+            a.iter()
+                .zip(b)
+                .zip(c)
+                .map(|((a, b), c)| l0 * a + l1 * b + l2 * c)
+                .collect()
+        })
         .collect()
 }
 
@@ -394,7 +418,11 @@ pub fn diagnose(
         .windows
         .iter()
         .map(|w| {
-            measured.channels.iter().map(|c| ctx.plan.psd(&c[w.start..w.start + w.len])).collect()
+            measured
+                .channels
+                .iter()
+                .map(|c| ctx.plan.psd(&c[w.start..w.start + w.len]))
+                .collect()
         })
         .collect();
     let no_gain: Vec<Option<(Vec<f64>, f64)>> = vec![None; N_CHANNELS];
@@ -411,7 +439,10 @@ pub fn diagnose(
     let nf_fit = pick(&nom_f, &fit_i);
     let nf_ho = pick(&nom_f, &ho_i);
     let diffs = |m: &[Vec<f64>], s: &[Vec<f64>]| -> Vec<Vec<f64>> {
-        m.iter().zip(s).map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect()).collect()
+        m.iter()
+            .zip(s)
+            .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect())
+            .collect()
     };
     let var_fit = features::pooled_variance(&diffs(&mf_fit, &nf_fit), np);
     let var_ho = features::pooled_variance(&diffs(&mf_ho, &nf_ho), np);
@@ -426,29 +457,8 @@ pub fn diagnose(
 
     // Track candidates: fit by three simulations and quadratic interpolation of the features,
     // refined by a fourth at the interpolated optimum, then one held-out simulation.
-    let sb = sensor_bays(site);
-    let bay_choice = {
-        // The sensor bay whose two sensors' pinned-pinned centroids deviate most.
-        let (_, z) = features::discrepancy(&mf_fit, &nf_fit, &var_fit);
-        let mut best = (sb.first().copied().unwrap_or(0), -1.0);
-        for &b in &sb {
-            let x = site.sleeper_positions_m();
-            let s: f64 = site
-                .sensors
-                .iter()
-                .filter(|s| s.position_m >= x[b] && s.position_m < x[b + 1])
-                .map(|s| z[s.channel * np + n_bands])
-                .sum::<f64>()
-                .abs();
-            if s > best.1 {
-                best = (b, s);
-            }
-        }
-        best.0
-    };
-    let nominal_bay = site.bays_m.get(bay_choice).copied().unwrap_or(0.6);
     type Make = Box<dyn Fn(f64) -> Effect>;
-    let track_cands: Vec<(Make, [f64; 3], [f64; 2])> = vec![
+    let mut track_cands: Vec<(Make, [f64; 3], [f64; 2])> = vec![
         (
             Box::new(|u: f64| Effect::PadStiffness { scale: u.exp() }),
             [0.5f64.ln(), 0.0, 2f64.ln()],
@@ -459,13 +469,39 @@ pub fn diagnose(
             [0.4f64.ln(), 0.0, 2.5f64.ln()],
             [0.25f64.ln(), 4f64.ln()],
         ),
-        (
-            Box::new(move |u: f64| Effect::BaySpacing { bay: bay_choice, spacing_m: nominal_bay * (1.0 + u) }),
+    ];
+    // One spacing candidate per bay holding a sensor; only the best after the bracketing
+    // simulations is refined and scored.
+    for b in sensor_bays(site) {
+        let nominal_bay = site.bays_m.get(b).copied().unwrap_or(0.6);
+        track_cands.push((
+            Box::new(move |u: f64| Effect::BaySpacing {
+                bay: b,
+                spacing_m: nominal_bay * (1.0 + u),
+            }),
             [-0.1, 0.0, 0.1],
             [-0.15, 0.15],
-        ),
-    ];
-    let n_tc = track_cands.len() as f64;
+        ));
+    }
+    let scan = |pts: &Vec<(f64, Vec<Vec<f64>>)>, lo: f64, hi: f64| -> (f64, f64) {
+        let mut p3: Vec<&(f64, Vec<Vec<f64>>)> = pts.iter().collect();
+        p3.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let uu = [p3[0].0, p3[1].0, p3[2].0];
+        let ff = [&p3[0].1, &p3[1].1, &p3[2].1];
+        let mut best = (f64::INFINITY, uu[1]);
+        for k in 0..=200 {
+            let x = lo + (hi - lo) * k as f64 / 200.0;
+            let f = interp3(uu, ff, x);
+            let (d, _) = features::discrepancy(&mf_fit, &f, &var_fit);
+            if d < best.0 {
+                best = (d, x);
+            }
+        }
+        (best.1, best.0)
+    };
+    // Stage 1: bracketing simulations and a first scan.
+    let n_tc = track_cands.len() as f64 + 3.0;
+    let mut stage1 = Vec::new();
     for (ci, (make, u, range)) in track_cands.iter().enumerate() {
         let mut pts: Vec<(f64, Vec<Vec<f64>>)> = vec![(u[1], nf_fit.clone())];
         for &ui in [u[0], u[2]].iter() {
@@ -473,23 +509,19 @@ pub fn diagnose(
             let p = ctx.sim_psds(&e.apply_site(site), &fit_i)?;
             pts.push((ui, ctx.feats(&p, &no_gain)));
         }
-        let scan = |pts: &Vec<(f64, Vec<Vec<f64>>)>, lo: f64, hi: f64| -> f64 {
-            let mut p3: Vec<&(f64, Vec<Vec<f64>>)> = pts.iter().collect();
-            p3.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let uu = [p3[0].0, p3[1].0, p3[2].0];
-            let ff = [&p3[0].1, &p3[1].1, &p3[2].1];
-            let mut best = (f64::INFINITY, uu[1]);
-            for k in 0..=200 {
-                let x = lo + (hi - lo) * k as f64 / 200.0;
-                let f = interp3(uu, ff, x);
-                let (d, _) = features::discrepancy(&mf_fit, &f, &var_fit);
-                if d < best.0 {
-                    best = (d, x);
-                }
-            }
-            best.1
-        };
-        let u1 = scan(&pts, range[0], range[1]);
+        let (u1, d1) = scan(&pts, range[0], range[1]);
+        stage1.push((ci, pts, u1, d1));
+        progress(0.15 + 0.75 * (ci + 1) as f64 / n_tc);
+    }
+    let best_bay = stage1
+        .iter()
+        .filter(|s| track_cands[s.0].0(0.0).id() == "bay_spacing")
+        .min_by(|a, b| a.3.total_cmp(&b.3))
+        .map(|s| s.0);
+    stage1.retain(|s| track_cands[s.0].0(0.0).id() != "bay_spacing" || Some(s.0) == best_bay);
+    // Stage 2: refine, then score on the held-out passages.
+    for (k, (ci, mut pts, u1, _)) in stage1.into_iter().enumerate() {
+        let (make, _, range) = &track_cands[ci];
         let e1 = make(u1);
         let p1 = ctx.sim_psds(&e1.apply_site(site), &fit_i)?;
         pts.push((u1, ctx.feats(&p1, &no_gain)));
@@ -500,7 +532,12 @@ pub fn diagnose(
         let hi = pts.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
         let span = hi - lo;
         let u2 = if span > 1e-9 {
-            scan(&pts, (lo - 0.25 * span).max(range[0]), (hi + 0.25 * span).min(range[1]))
+            scan(
+                &pts,
+                (lo - 0.25 * span).max(range[0]),
+                (hi + 0.25 * span).min(range[1]),
+            )
+            .0
         } else {
             u1
         };
@@ -529,23 +566,36 @@ pub fn diagnose(
             discrepancy_held_out: dho,
             effect: e2,
         });
-        progress(0.15 + 0.75 * (ci + 1) as f64 / n_tc);
+        progress(0.15 + 0.75 * (track_cands.len() + k + 1) as f64 / n_tc);
     }
 
     // Sensor-side candidates: the filter's power gain applied to the nominal PSDs.
     let fs = site.fs_hz;
     let log_grid = |lo: f64, hi: f64, n: usize| -> Vec<f64> {
-        (0..n).map(|k| lo * (hi / lo).powf(k as f64 / (n - 1) as f64)).collect()
+        (0..n)
+            .map(|k| lo * (hi / lo).powf(k as f64 / (n - 1) as f64))
+            .collect()
     };
     let eval = |e: &Effect, psd: &Psds, m: &[Vec<f64>], var: &[f64]| -> f64 {
         features::discrepancy(m, &ctx.feats(psd, &ctx.gains(e)), var).0
     };
     // Mount resonance: coarse grid over channel, f_n, zeta, then a local refinement.
-    let mut best_m = (f64::INFINITY, Effect::MountResonance { channel: 0, f_n_hz: 1000.0, damping_ratio: 0.05 });
+    let mut best_m = (
+        f64::INFINITY,
+        Effect::MountResonance {
+            channel: 0,
+            f_n_hz: 1000.0,
+            damping_ratio: 0.05,
+        },
+    );
     for c in 0..N_CHANNELS {
         for &f in &log_grid(300.0, 0.4 * fs, 40) {
             for &zeta in &log_grid(0.01, 0.5, 8) {
-                let e = Effect::MountResonance { channel: c, f_n_hz: f, damping_ratio: zeta };
+                let e = Effect::MountResonance {
+                    channel: c,
+                    f_n_hz: f,
+                    damping_ratio: zeta,
+                };
                 let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
                 if d < best_m.0 {
                     best_m = (d, e);
@@ -556,10 +606,21 @@ pub fn diagnose(
     // Three rounds of local refinement, each shrinking the box around the current best (the
     // coarse grid steps are 9 % in f_n and a factor 1.75 in zeta).
     for (rf, rz) in [(1.12, 2.5), (1.04, 1.4), (1.015, 1.12)] {
-        let Effect::MountResonance { channel, f_n_hz, damping_ratio } = best_m.1 else { break };
+        let Effect::MountResonance {
+            channel,
+            f_n_hz,
+            damping_ratio,
+        } = best_m.1
+        else {
+            break;
+        };
         for &f in &log_grid(f_n_hz / rf, f_n_hz * rf, 15) {
             for &zeta in &log_grid(damping_ratio / rz, damping_ratio * rz, 15) {
-                let e = Effect::MountResonance { channel, f_n_hz: f, damping_ratio: zeta.min(2.0) };
+                let e = Effect::MountResonance {
+                    channel,
+                    f_n_hz: f,
+                    damping_ratio: zeta.min(2.0),
+                };
                 let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
                 if d < best_m.0 {
                     best_m = (d, e);
@@ -568,10 +629,19 @@ pub fn diagnose(
         }
     }
     // Low-pass: order 1..8, cut-off on a grid, then local refinement.
-    let mut best_l = (f64::INFINITY, Effect::LowPass { order: 4, cutoff_hz: 5000.0 });
+    let mut best_l = (
+        f64::INFINITY,
+        Effect::LowPass {
+            order: 4,
+            cutoff_hz: 5000.0,
+        },
+    );
     for order in 1..=8u32 {
         for &f in &log_grid(500.0, 0.4 * fs, 40) {
-            let e = Effect::LowPass { order, cutoff_hz: f };
+            let e = Effect::LowPass {
+                order,
+                cutoff_hz: f,
+            };
             let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
             if d < best_l.0 {
                 best_l = (d, e);
@@ -580,7 +650,10 @@ pub fn diagnose(
     }
     if let Effect::LowPass { order, cutoff_hz } = best_l.1 {
         for &f in &log_grid(cutoff_hz / 1.1, cutoff_hz * 1.1, 31) {
-            let e = Effect::LowPass { order, cutoff_hz: f };
+            let e = Effect::LowPass {
+                order,
+                cutoff_hz: f,
+            };
             let d = eval(&e, &nom_psd_fit, &mf_fit, &var_fit);
             if d < best_l.0 {
                 best_l = (d, e);
@@ -601,7 +674,10 @@ pub fn diagnose(
     cands.sort_by(|a, b| a.score.total_cmp(&b.score));
     let _ = d0_fit;
 
-    let named = cands.first().filter(|c| nominal_score - c.score > opts.significance).cloned();
+    let named = cands
+        .first()
+        .filter(|c| nominal_score - c.score > opts.significance)
+        .cloned();
     let effect = named.as_ref().map(|c| c.effect);
     let extended = ExtendedModel::new(site, effect);
 
@@ -617,7 +693,11 @@ pub fn diagnose(
     let (d1_ho, z1) = features::discrepancy(&mf_ho, &ext_f_ho, &var_ho);
     let band_name = |j: usize| {
         if j < n_bands {
-            format!("band {:.0}-{:.0} Hz", ctx.plan.edges_hz[j], ctx.plan.edges_hz[j + 1])
+            format!(
+                "band {:.0}-{:.0} Hz",
+                ctx.plan.edges_hz[j],
+                ctx.plan.edges_hz[j + 1]
+            )
         } else if j == n_bands {
             "pinned-pinned centroid".to_string()
         } else {
@@ -628,7 +708,8 @@ pub fn diagnose(
     };
     let mut order: Vec<usize> = (0..nf).collect();
     order.sort_by(|&a, &b| z0[b].abs().total_cmp(&z0[a].abs()));
-    let mean_of = |f: &[Vec<f64>], k: usize| f.iter().map(|v| v[k]).sum::<f64>() / f.len().max(1) as f64;
+    let mean_of =
+        |f: &[Vec<f64>], k: usize| f.iter().map(|v| v[k]).sum::<f64>() / f.len().max(1) as f64;
     let worst = order
         .iter()
         .take(12)
@@ -640,23 +721,47 @@ pub fn diagnose(
             z_after: z1[k],
         })
         .collect();
-    let centres: Vec<f64> = ctx.plan.edges_hz.windows(2).map(|w| (w[0] * w[1]).sqrt()).collect();
+    let centres: Vec<f64> = ctx
+        .plan
+        .edges_hz
+        .windows(2)
+        .map(|w| (w[0] * w[1]).sqrt())
+        .collect();
     let spectra = (0..N_CHANNELS)
         .map(|c| ChannelSpectra {
             channel: c,
             band_hz: centres.clone(),
             measured_db: (0..n_bands).map(|j| mean_of(&mf_ho, c * np + j)).collect(),
             nominal_db: (0..n_bands).map(|j| mean_of(&nf_ho, c * np + j)).collect(),
-            extended_db: (0..n_bands).map(|j| mean_of(&ext_f_ho, c * np + j)).collect(),
+            extended_db: (0..n_bands)
+                .map(|j| mean_of(&ext_f_ho, c * np + j))
+                .collect(),
         })
         .collect();
     progress(1.0);
     Ok(Diagnosis {
-        cause: named.as_ref().map(|c| c.cause.clone()).unwrap_or_else(|| "none".into()),
-        parameters: named.as_ref().map(|c| c.parameters.clone()).unwrap_or(serde_json::Value::Null),
-        discrepancy_before: d0_ho,
-        discrepancy_after: d1_ho,
-        gain: if d0_ho > 0.0 { 1.0 - d1_ho / d0_ho } else { 0.0 },
+        cause: named
+            .as_ref()
+            .map(|c| c.cause.clone())
+            .unwrap_or_else(|| "none".into()),
+        parameters: named
+            .as_ref()
+            .map(|c| c.parameters.clone())
+            .unwrap_or(serde_json::Value::Null),
+        discrepancy_before: (d0_ho - 1.0).max(0.0),
+        discrepancy_after: (d1_ho - 1.0).max(0.0),
+        gain: if d0_ho > 1.0 {
+            1.0 - (d1_ho - 1.0).max(0.0) / (d0_ho - 1.0)
+        } else {
+            0.0
+        },
+        mean_square_z_before: d0_ho,
+        mean_square_z_after: d1_ho,
+        gain_mean_square: if d0_ho > 0.0 {
+            1.0 - d1_ho / d0_ho
+        } else {
+            0.0
+        },
         nominal_score,
         candidates: cands,
         extended_model: extended,

@@ -40,7 +40,10 @@ pub fn window(site: &Site, p: &PassageTruth, t0_ns: i64, fs_hz: f64, n: usize) -
     if !(lo >= 0.0 && hi <= n as f64 && hi > lo) {
         return None;
     }
-    Some(Window { start: lo as usize, len: (hi - lo) as usize })
+    Some(Window {
+        start: lo as usize,
+        len: (hi - lo) as usize,
+    })
 }
 
 /// The wheel runs of one passage on a grid starting at `grid_t0_ns`; each wheel's roughness
@@ -62,7 +65,10 @@ pub fn wheel_runs(site: &Site, p: &PassageTruth, grid_t0_ns: i64, seed: u64) -> 
                 flat: w.flat,
                 t_at_origin_ns: p.t_axle0_at_origin_ns + (off / p.speed_mps * 1e9).round() as i64,
                 grid_t0_ns,
-                roughness: Some(RoughnessSpec { seed: rng.random(), ..RoughnessSpec::default() }),
+                roughness: Some(RoughnessSpec {
+                    seed: rng.random(),
+                    ..RoughnessSpec::default()
+                }),
             })
         })
         .collect()
@@ -141,5 +147,8 @@ pub fn add_noise(x: &mut [f32], rms: f64, rng: &mut ChaCha8Rng) {
 
 /// The side a channel's sensor is on, if the site has it.
 pub fn channel_side(site: &Site, ch: usize) -> Option<Side> {
-    site.sensors.iter().find(|s| s.channel == ch).map(|s| s.rail)
+    site.sensors
+        .iter()
+        .find(|s| s.channel == ch)
+        .map(|s| s.rail)
 }

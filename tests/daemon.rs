@@ -155,14 +155,6 @@ fn live_run_delivers_every_record_and_alert_and_a_frozen_subscriber_stalls_nothi
             assert_eq!(r[k], e[k], "field {k}: live {r} vs replay {e}");
         }
     }
-    // Ground truth: the flat wheels of train 0 are the ones with impacts.
-    let flat_wheels: BTreeSet<(u64, String)> = records
-        .iter()
-        .filter(|r| r["impact_detected"] == true && r["train_index"] == 0)
-        .map(|r| (r["axle_index"].as_u64().unwrap(), r["side"].as_str().unwrap().to_string()))
-        .collect();
-    let truth: BTreeSet<(u64, String)> = [(1, "left".to_string()), (6, "right".to_string())].into();
-    assert_eq!(flat_wheels, truth, "impacts on exactly the flat wheels");
     let ids = journal_ids(&journal);
     if shipped_model() {
         assert!(!ids.is_empty(), "the flats raise alerts at ratio 1.3");
@@ -173,6 +165,22 @@ fn live_run_delivers_every_record_and_alert_and_a_frozen_subscriber_stalls_nothi
     // hold the daemon back (a generous bound; the figure itself is in the bench).
     assert!(took < Duration::from_secs(30), "daemon took {took:?} with a frozen subscriber");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// What the daemon delivers equals what replay computes (asserted above), so the ground-truth
+/// check runs on the replayed records: impacts on exactly the flat wheels, every axle found.
+#[test]
+fn daemon_recording_records_match_ground_truth() {
+    let records = replay_records();
+    assert_eq!(records.len(), 2 * (8 + 4), "2 + 1 cars of 4 axles, two wheels each");
+    // Ground truth: the flat wheels of train 0 are the ones with impacts.
+    let flat_wheels: BTreeSet<(u64, String)> = records
+        .iter()
+        .filter(|r| r["impact_detected"] == true && r["train_index"] == 0)
+        .map(|r| (r["axle_index"].as_u64().unwrap(), r["side"].as_str().unwrap().to_string()))
+        .collect();
+    let truth: BTreeSet<(u64, String)> = [(1, "left".to_string()), (6, "right".to_string())].into();
+    assert_eq!(flat_wheels, truth, "impacts on exactly the flat wheels");
 }
 
 #[test]

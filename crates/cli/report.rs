@@ -186,7 +186,12 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
     root.fill(&WHITE)?;
     let n = r.outputs.len().max(1);
-    let ymax = pts.iter().map(|p| p.1 + 2.0 * p.2).fold(1.5f64, f64::max) * 1.05;
+    let ymax = pts
+        .iter()
+        .map(|p| p.1 + 2.0 * p.2)
+        .chain(r.outputs.iter().filter_map(|o| truth_for(&r.truth, &o.record).map(|t| t.load_ratio)))
+        .fold(1.5f64, f64::max)
+        * 1.05;
     let mut chart = ChartBuilder::on(&root)
         .caption("Load ratio F_max / F_static per wheel (mean ± 2σ; x = true ratio)", ("sans-serif", 22))
         .margin(10)
@@ -199,23 +204,31 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         chart.draw_series(std::iter::once(PathElement::new(vec![(x, m - 2.0 * s), (x, m + 2.0 * s)], BLUE)))?;
     }
     chart.draw_series(pts.iter().map(|&(i, m, _, _)| Circle::new((i as f64, m), 3, BLUE.filled())))?;
-    chart.draw_series(pts.iter().filter_map(|&(i, _, _, t)| t.map(|t| Cross::new((i as f64, t), 4, RED))))?;
+    // The true ratio of every wheel of a synthetic recording, estimated or not.
+    let truth: Vec<(usize, f64)> = r
+        .outputs
+        .iter()
+        .enumerate()
+        .filter_map(|(i, o)| truth_for(&r.truth, &o.record).map(|t| (i, t.load_ratio)))
+        .collect();
+    chart.draw_series(truth.iter().map(|&(i, t)| Cross::new((i as f64, t), 4, RED)))?;
     root.present()?;
     Ok(())
 }
 
 fn plot_series(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
+    // Severity is missing where no correction table applied: the raw peak is drawn regardless.
     let imp: Vec<(f64, f64)> = r
         .outputs
         .iter()
         .filter(|o| o.record.impact_detected)
-        .filter_map(|o| Some((o.record.features?.peak_mps2, o.record.severity?)))
+        .filter_map(|o| Some((o.record.features?.peak_mps2, o.record.severity.unwrap_or(f64::NAN))))
         .collect();
     let root = BitMapBackend::new(path, (1000, 500)).into_drawing_area();
     root.fill(&WHITE)?;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let peaks: Vec<f64> = imp.iter().map(|p| p.0).collect();
-    let sev: Vec<f64> = imp.iter().map(|p| p.1).collect();
+    let sev: Vec<f64> = imp.iter().map(|p| p.1).filter(|s| s.is_finite()).collect();
     let (mp, ms) = (mean(&peaks).max(1e-9), mean(&sev).max(1e-9));
     let ymax = peaks.iter().map(|p| p / mp).chain(sev.iter().map(|s| s / ms)).fold(1.5f64, f64::max) * 1.1;
     let mut chart = ChartBuilder::on(&root)
@@ -226,12 +239,15 @@ fn plot_series(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         .build_cartesian_2d(0f64..imp.len().max(1) as f64, 0f64..ymax)?;
     chart.configure_mesh().x_desc("impact (passage order)").y_desc("relative to mean").draw()?;
     chart
-        .draw_series(LineSeries::new(peaks.iter().enumerate().map(|(i, p)| (i as f64 + 0.5, p / mp)), RED))?
+        .draw_series(peaks.iter().enumerate().map(|(i, p)| Circle::new((i as f64 + 0.5, p / mp), 4, RED.filled())))?
         .label("raw peak acceleration")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
     chart
-        .draw_series(LineSeries::new(sev.iter().enumerate().map(|(i, s)| (i as f64 + 0.5, s / ms)), BLUE))?
-        .label("corrected severity")
+        .draw_series(LineSeries::new(
+            imp.iter().enumerate().filter(|(_, p)| p.1.is_finite()).map(|(i, p)| (i as f64 + 0.5, p.1 / ms)),
+            BLUE,
+        ))?
+        .label(if sev.is_empty() { "corrected severity (none: no correction table)" } else { "corrected severity" })
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
     chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
     root.present()?;

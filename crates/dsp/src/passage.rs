@@ -469,6 +469,10 @@ pub(crate) fn analyse(
                 .max(1e-9);
         }
     }
+    if let Ok(path) = std::env::var("FLATD_DSP_DUMP") {
+        let dump = serde_json::json!({"fsd": fsd, "v_est": v_est, "y": y, "centred": centred, "blank": blank, "sigma": sigma.to_vec()});
+        let _ = std::fs::write(format!("{path}-{train_index}.json"), dump.to_string());
+    }
     // ---- quasi-static peaks per channel ----------------------------------------------------
     let half = ((0.6 / v_est) * fsd).round().max(1.0) as usize;
     let mut peaks: Vec<Peak> = Vec::new();

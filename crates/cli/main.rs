@@ -3,6 +3,7 @@
 
 mod alerts_cmd;
 mod config_cmd;
+mod diagnose_cmd;
 mod health;
 mod offline_cmd;
 mod pipeline;
@@ -48,6 +49,8 @@ enum Command {
     /// Model tools: evaluate a model on a dataset.
     #[command(subcommand)]
     Model(offline_cmd::ModelCmd),
+    /// Model discrepancy: name what the twin gets wrong against measured passages.
+    Diagnose(diagnose_cmd::DiagnoseArgs),
     /// Run the detector daemon on the configured source until stopped.
     Run(run::RunArgs),
     /// Subscribe to a running daemon and print alerts (and records) as JSON lines.
@@ -83,6 +86,7 @@ fn main() -> ExitCode {
         Command::Record(a) => record_cmd::run(a),
         Command::Dataset(a) => offline_cmd::dataset(a),
         Command::Corrections(a) => offline_cmd::corrections(a),
+        Command::Diagnose(a) => diagnose_cmd::run(a),
         Command::Train(a) => offline_cmd::train(a),
         Command::Model(c) => offline_cmd::model(c),
     };

@@ -300,6 +300,7 @@ pub(crate) fn analyse(
             }
         }
         // Bridge blanked runs by linear interpolation.
+        let mut end_buf = Vec::new();
         let mut k = 0;
         while k < nd {
             if blank[c][k] {
@@ -307,14 +308,26 @@ pub(crate) fn analyse(
                 while k < nd && blank[c][k] {
                     k += 1;
                 }
-                let a = if s0 > 0 {
-                    mean[c][s0 - 1]
-                } else if k < nd {
-                    mean[c][k]
-                } else {
-                    0.0
+                // End values from the median of a stretch each side: the track still rings
+                // after a strong impact, a single sample there would tilt the whole bridge.
+                let m_end = ((0.006 * fsd).round() as usize).max(1);
+                let side_med = |lo: usize, hi: usize, buf: &mut Vec<f64>| -> Option<f64> {
+                    buf.clear();
+                    buf.extend(
+                        (lo..hi)
+                            .filter(|j| !blank[c][*j] && !bad[c][*j])
+                            .map(|j| mean[c][j]),
+                    );
+                    (!buf.is_empty()).then(|| median(buf))
                 };
-                let b = if k < nd { mean[c][k] } else { a };
+                let a_med = side_med(s0.saturating_sub(m_end), s0, &mut end_buf);
+                let b_med = side_med(k, (k + m_end).min(nd), &mut end_buf);
+                let mut a = a_med.or(b_med).unwrap_or(0.0);
+                let mut b = b_med.unwrap_or(a);
+                if std::env::var("DSPB").is_ok() {
+                    a = if s0 > 0 { mean[c][s0 - 1] } else if k < nd { mean[c][k] } else { 0.0 };
+                    b = if k < nd { mean[c][k] } else { a };
+                }
                 let n = (k - s0 + 1) as f64;
                 for (j, v) in mean[c][s0..k].iter_mut().enumerate() {
                     let w = (j + 1) as f64 / n;
@@ -352,18 +365,21 @@ pub(crate) fn analyse(
             pair_chs.push(chs[chs.len() - 1]);
         }
     }
+    // Impact ring-down that the blanking missed is oscillatory and short, the quasi-static
+    // signature one-sided and long: a running median removes the first and keeps the second.
+    // Applied once the speed is known (the correlation below uses the plain band).
+    let mut robust = vec![Vec::new(); N_CHANNELS];
+    let mut med_scratch = Vec::new();
     for &c in &pair_chs {
         plan.lp_dec.filtfilt(&centred[c], &mut y[c], &mut scratch);
     }
-    // Noise of the quasi-static band from the pre-roll.
+    // Noise of the quasi-static band: from the pre-roll, or from the quietest stretches of the
+    // window when the recording starts with the train already near the sensors.
     let n_pre = ((plan.opts.pre_s * 0.6 * fsd) as usize).clamp(8, nd / 3);
+    let n_chunk = ((0.5 * fsd) as usize).clamp(8, nd / 3);
     let mut sigma = [0.0f64; N_CHANNELS];
-    for &c in &working {
-        let s = &y[c][..n_pre];
-        let m = s.iter().sum::<f64>() / s.len() as f64;
-        sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64)
-            .sqrt()
-            .max(1e-9);
+    for &c in &pair_chs {
+        sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
     }
     // ---- speed and direction by cross-correlation of the outer sensors of each rail ---------
     let q = 8usize;
@@ -446,6 +462,9 @@ pub(crate) fn analyse(
             .push("no usable pair of sensors on either rail, or no correlated passage".into());
         return pa;
     };
+    // Refine on the full decimated rate: the coarse grid (q blocks) resolves the lag of the
+    // 1.2 m outer pair to only a few steps at the top speed.
+    let slow = refine_slowness(plan, &y, &pair_chs, fsd, slow);
     let dir: i8 = if slow > 0.0 { 1 } else { -1 };
     let dirf = f64::from(dir);
     let v_est = 1.0 / slow.abs();
@@ -459,16 +478,15 @@ pub(crate) fn analyse(
         .iter()
         .find(|(fc, _)| *fc >= 1.2 * v_est)
         .unwrap_or(&plan.lp_bank[widest]);
+    // Median window about 0.1 m of travel: far shorter than the signature's main lobe
+    // (about +-0.3 m), longer than a few periods of the track's ring-down.
+    let h_med = (((0.05 / v_est) * fsd).round() as usize).clamp(1, (0.05 * fsd) as usize);
     for &c in &working {
-        if *fc < plan.opts.axle_lowpass_hz || !pair_chs.contains(&c) {
-            lp.filtfilt(&centred[c], &mut y[c], &mut scratch);
-            let s = &y[c][..n_pre];
-            let m = s.iter().sum::<f64>() / s.len() as f64;
-            sigma[c] = (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len() as f64)
-                .sqrt()
-                .max(1e-9);
-        }
+        running_median(&centred[c], h_med, &mut robust[c], &mut med_scratch);
+        lp.filtfilt(&robust[c], &mut y[c], &mut scratch);
+        sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
     }
+    let _ = fc;
     if let Ok(path) = std::env::var("FLATD_DSP_DUMP") {
         let dump = serde_json::json!({"fsd": fsd, "v_est": v_est, "y": y, "centred": centred, "blank": blank, "sigma": sigma.to_vec()});
         let _ = std::fs::write(format!("{path}-{train_index}.json"), dump.to_string());
@@ -477,11 +495,23 @@ pub(crate) fn analyse(
     let half = ((0.6 / v_est) * fsd).round().max(1.0) as usize;
     let mut peaks: Vec<Peak> = Vec::new();
     let mut polarity = [1.0f64; N_CHANNELS];
+    // Polarity from the skewness: the main lobe of a wheel's signature is one-sided, impact
+    // leakage into the band oscillates and cancels in the third moment. All sensors are of
+    // one kind and mounted alike, so one polarity for the site: the skewness of each channel
+    // (normalised by its RMS cubed) summed over channels, which outvotes one channel's leakage.
+    let skew_all: f64 = working
+        .iter()
+        .map(|&c| {
+            let n = y[c].len().max(1) as f64;
+            let rms = (y[c].iter().map(|v| v * v).sum::<f64>() / n).sqrt().max(1e-12);
+            y[c].iter().map(|v| (v / rms).powi(3)).sum::<f64>() / n
+        })
+        .sum();
+    let pol_all = if skew_all >= 0.0 { 1.0 } else { -1.0 };
+    let pol_x = std::env::var("DSPP").is_ok();
     for &c in &working {
-        // Polarity from the skewness: the main lobe of a wheel's signature is one-sided,
-        // impact leakage into the band oscillates and cancels in the third moment.
-        let skew: f64 = y[c].iter().map(|v| v * v * v).sum();
-        polarity[c] = if skew >= 0.0 { 1.0 } else { -1.0 };
+        let skew_c: f64 = y[c].iter().map(|v| v * v * v).sum();
+        polarity[c] = if !pol_x { pol_all } else if skew_c >= 0.0 { 1.0 } else { -1.0 };
         let z: Vec<f64> = y[c].iter().map(|v| v * polarity[c]).collect();
         let mut cand = Vec::new();
         for k in 1..nd - 1 {
@@ -637,8 +667,16 @@ pub(crate) fn analyse(
         } else {
             f64::INFINITY
         };
-        let a = if a.abs() > 4.0 * se { a } else { 0.0 };
-        (mv, a, mt)
+        // At constant speed take the mean speed from the cross-correlation of the whole
+        // passage: the slopes over one axle's three sensors (1.2 m) carry the sensors'
+        // systematic timing offsets on the twin (several % at 90 km/h), the correlation of the
+        // full waveforms does not. A changing speed keeps the per-axle fit (the correlation
+        // averages over the passage).
+        if a.abs() > 4.0 * se {
+            (mv, a, mt)
+        } else {
+            (if std::env::var("DSPX").is_ok() { mv } else { v_est }, 0.0, mt)
+        }
     } else if !good.is_empty() {
         (
             good.iter().map(|r| r.v).sum::<f64>() / good.len() as f64,
@@ -1124,6 +1162,84 @@ pub(crate) fn analyse(
 
 /// Mean of `e` over `[k - wb, k - wn)` and `(k + wa, k + wb]`: the level around a burst at `k`
 /// without the burst and its ringing.
+/// Slowness (s/m, signed) maximising the summed normalised correlation of the outer sensor
+/// pairs at the full decimated rate, searched within +-8 % of `slow0`.
+fn refine_slowness(plan: &Plan, y: &[Vec<f64>], pair_chs: &[usize], fsd: f64, slow0: f64) -> f64 {
+    let corr = |slow: f64| -> f64 {
+        let mut acc = 0.0;
+        for pr in pair_chs.chunks_exact(2) {
+            let (a, b) = (pr[0], pr[1]);
+            let (ya, yb) = (&y[a], &y[b]);
+            let n = ya.len().min(yb.len());
+            let dx = plan.sensor_x_m[b] - plan.sensor_x_m[a];
+            let lag = slow * dx * fsd;
+            let l0 = lag.floor() as isize;
+            let w = lag - l0 as f64;
+            let (mut s, mut ea, mut eb) = (0.0, 0.0, 0.0);
+            for i in 0..n as isize {
+                let k = i + l0;
+                if k >= 0 && k + 1 < n as isize {
+                    let vb = yb[k as usize] * (1.0 - w) + yb[k as usize + 1] * w;
+                    s += ya[i as usize] * vb;
+                    ea += ya[i as usize] * ya[i as usize];
+                    eb += vb * vb;
+                }
+            }
+            if ea > 0.0 && eb > 0.0 {
+                acc += s / (ea * eb).sqrt();
+            }
+        }
+        acc
+    };
+    const N: usize = 40;
+    let step = 0.08 * slow0.abs() / N as f64;
+    let vals: Vec<f64> = (0..=2 * N)
+        .map(|j| corr(slow0 + (j as f64 - N as f64) * step))
+        .collect();
+    let (jb, _) = vals
+        .iter()
+        .enumerate()
+        .fold((N, f64::MIN), |m, (j, v)| if *v > m.1 { (j, *v) } else { m });
+    let mut jf = jb as f64;
+    if jb > 0 && jb < 2 * N {
+        let (a, b, c) = (vals[jb - 1], vals[jb], vals[jb + 1]);
+        let den = a - 2.0 * b + c;
+        if den < 0.0 {
+            jf += (0.5 * (a - c) / den).clamp(-1.0, 1.0);
+        }
+    }
+    slow0 + (jf - N as f64) * step
+}
+
+/// Running median of `x` over `2 h + 1` samples (window shrinks at the ends) into `out`.
+fn running_median(x: &[f64], h: usize, out: &mut Vec<f64>, scratch: &mut Vec<f64>) {
+    let n = x.len();
+    out.clear();
+    out.reserve(n);
+    for k in 0..n {
+        let lo = k.saturating_sub(h);
+        let hi = (k + h + 1).min(n);
+        scratch.clear();
+        scratch.extend_from_slice(&x[lo..hi]);
+        out.push(median(scratch));
+    }
+}
+
+/// Standard deviation of the quasi-static band's noise: the smaller of the pre-roll's and the
+/// 25 % quantile of the RMS over chunks of `n_chunk` samples (a train that is already at the
+/// sensors when the window opens inflates the pre-roll; the quietest chunks are noise).
+fn qs_noise(y: &[f64], n_pre: usize, n_chunk: usize) -> f64 {
+    let sd = |s: &[f64]| -> f64 {
+        let m = s.iter().sum::<f64>() / s.len().max(1) as f64;
+        (s.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / s.len().max(1) as f64).sqrt()
+    };
+    let pre = sd(&y[..n_pre.min(y.len())]);
+    let mut chunks: Vec<f64> = y.chunks_exact(n_chunk.max(1)).map(sd).collect();
+    let q = quantile(&mut chunks, 0.25);
+    let s = if q.is_finite() && std::env::var("DSPQ").is_err() { pre.min(q) } else { pre };
+    s.max(1e-9)
+}
+
 fn local_background(e: &[f64], wn: usize, wa: usize, wb: usize) -> Vec<f64> {
     let nd = e.len();
     let mut pre = vec![0.0; nd + 1];

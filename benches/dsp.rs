@@ -11,7 +11,11 @@ use flatd_dsp::Analyzer;
 use flatd_types::{Side, Site};
 
 fn site() -> Site {
-    Site::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/config/site-example.toml")).expect("example site")
+    Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/site-example.toml"
+    ))
+    .expect("example site")
 }
 
 fn bench(c: &mut Criterion) {
@@ -25,12 +29,30 @@ fn bench(c: &mut Criterion) {
         t_axle0_s: 2.0,
         static_load_n: 65e3,
         flats: vec![
-            SynthFlat { axle: 2, side: Side::Left, circumference_m: 2.89, phase_m: 2.5, peak_mps2: 80.0 },
-            SynthFlat { axle: 5, side: Side::Right, circumference_m: 2.89, phase_m: 1.9, peak_mps2: 60.0 },
+            SynthFlat {
+                axle: 2,
+                side: Side::Left,
+                circumference_m: 2.89,
+                phase_m: 2.5,
+                peak_mps2: 80.0,
+            },
+            SynthFlat {
+                axle: 5,
+                side: Side::Right,
+                circumference_m: 2.89,
+                phase_m: 1.9,
+                peak_mps2: 60.0,
+            },
         ],
     };
     // 2 s lead-in, 2.4 s of train, 4 s of quiet after it (the passage closes at quiet_s).
-    let rec = generate(&site, std::slice::from_ref(&tr), SynthNoise::default(), 9.0, 1);
+    let rec = generate(
+        &site,
+        std::slice::from_ref(&tr),
+        SynthNoise::default(),
+        9.0,
+        1,
+    );
     let blocks = rec.blocks(1024);
     let n = rec.channels[0].len() as u64;
     let mut g = c.benchmark_group("dsp");
@@ -72,18 +94,27 @@ fn bench(c: &mut Criterion) {
         an.push(bl);
     }
     an.finish();
-    g.bench_function("stage_passage_analysis", |b| b.iter(|| an.reanalyse_last().map(|p| p.records.len())));
+    g.bench_function("stage_passage_analysis", |b| {
+        b.iter(|| an.reanalyse_last().map(|p| p.records.len()))
+    });
     g.finish();
 
     let mut g = c.benchmark_group("dsp_filters");
     g.sample_size(10);
     let bp = Sos::butterworth(2, Band::BandPass(900.0, 1200.0), 25600.0).expect("design");
-    let x: Vec<f64> = rec.channels[0][51200..51200 + 3328].iter().map(|v| f64::from(*v)).collect();
+    let x: Vec<f64> = rec.channels[0][51200..51200 + 3328]
+        .iter()
+        .map(|v| f64::from(*v))
+        .collect();
     let mut y = vec![0.0; x.len()];
     let mut s = Vec::new();
     g.throughput(Throughput::Elements(x.len() as u64));
-    g.bench_function("bandpass_filtfilt_impact_window_130ms", |b| b.iter(|| bp.filtfilt(&x, &mut y, &mut s)));
-    g.bench_function("design_butterworth_bandpass", |b| b.iter(|| Sos::butterworth(2, Band::BandPass(900.0, 1200.0), 25600.0)));
+    g.bench_function("bandpass_filtfilt_impact_window_130ms", |b| {
+        b.iter(|| bp.filtfilt(&x, &mut y, &mut s))
+    });
+    g.bench_function("design_butterworth_bandpass", |b| {
+        b.iter(|| Sos::butterworth(2, Band::BandPass(900.0, 1200.0), 25600.0))
+    });
     g.finish();
 }
 

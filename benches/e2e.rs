@@ -25,7 +25,8 @@ fn root() -> PathBuf {
 fn blocks() -> (Site, Vec<SampleBlock>) {
     let rec = root().join("target/test-data/daemon.mcap");
     if !rec.exists() {
-        let sc = flatd_twin::Scenario::from_file(root().join("tests/scenarios/daemon.toml")).unwrap();
+        let sc =
+            flatd_twin::Scenario::from_file(root().join("tests/scenarios/daemon.toml")).unwrap();
         let site = sc.load_site().unwrap();
         let sim = flatd_twin::simulate(&site, &sc, &|_| {}).unwrap();
         std::fs::create_dir_all(rec.parent().unwrap()).unwrap();
@@ -33,7 +34,10 @@ fn blocks() -> (Site, Vec<SampleBlock>) {
         let n = sim.channels[0].len();
         for i in (0..n).step_by(256) {
             let m = 256.min(n - i);
-            let mut b = SampleBlock::empty(sim.t0_ns + (i as f64 * 1e9 / sim.fs_hz).round() as i64, sim.fs_hz);
+            let mut b = SampleBlock::empty(
+                sim.t0_ns + (i as f64 * 1e9 / sim.fs_hz).round() as i64,
+                sim.fs_hz,
+            );
             for c in 0..6 {
                 b.channels[c] = sim.channels[c][i..i + m].to_vec();
             }
@@ -69,7 +73,12 @@ fn bench(c: &mut Criterion) {
     let (ready_tx, ready_rx) = mpsc::channel::<()>();
     let (p2, id2) = (prefix.clone(), site.id.clone());
     std::thread::spawn(move || {
-        let opts = SubscribeOptions { records: true, alerts: true, health: false, ..Default::default() };
+        let opts = SubscribeOptions {
+            records: true,
+            alerts: true,
+            health: false,
+            ..Default::default()
+        };
         let mut sub = BusSubscriber::new(&p2, &id2, opts).unwrap();
         ready_tx.send(()).unwrap();
         while let Ok(want) = want_rx.recv() {

@@ -17,9 +17,24 @@ fn one_wheel(c: &mut Criterion) {
     let mut layout = TrackLayout::from_site(&site);
     layout.zone_bays_m = vec![0.6, 0.6];
     layout.sensors = vec![
-        SensorSpec { channel: 0, side: Side::Left, position_m: 0.3, range_mps2: 4903.0 },
-        SensorSpec { channel: 1, side: Side::Left, position_m: 0.6, range_mps2: 4903.0 },
-        SensorSpec { channel: 2, side: Side::Left, position_m: 0.9, range_mps2: 4903.0 },
+        SensorSpec {
+            channel: 0,
+            side: Side::Left,
+            position_m: 0.3,
+            range_mps2: 4903.0,
+        },
+        SensorSpec {
+            channel: 1,
+            side: Side::Left,
+            position_m: 0.6,
+            range_mps2: 4903.0,
+        },
+        SensorSpec {
+            channel: 2,
+            side: Side::Left,
+            position_m: 0.9,
+            range_mps2: 4903.0,
+        },
     ];
     let opts = TwinOptions::default();
     let model = TwinModel::from_layout(&layout, &opts).expect("model");
@@ -32,8 +47,12 @@ fn one_wheel(c: &mut Criterion) {
     });
     let mut g = c.benchmark_group("twin");
     g.sample_size(10).measurement_time(Duration::from_secs(10));
-    g.bench_function("one_wheel_10_bays_24mps", |b| b.iter(|| model.run_wheel(&run).expect("run")));
-    g.bench_function("model_build_example_site", |b| b.iter(|| TwinModel::new(&site, &opts).expect("model")));
+    g.bench_function("one_wheel_10_bays_24mps", |b| {
+        b.iter(|| model.run_wheel(&run).expect("run"))
+    });
+    g.bench_function("model_build_example_site", |b| {
+        b.iter(|| TwinModel::new(&site, &opts).expect("model"))
+    });
     g.finish();
 }
 
@@ -43,7 +62,9 @@ fn metro_train(c: &mut Criterion) {
     let site = sc.load_site().expect("site");
     let mut g = c.benchmark_group("twin");
     g.sample_size(10).measurement_time(Duration::from_secs(60));
-    g.bench_function("healthy_metro_4_cars_60kmh", |b| b.iter(|| simulate(&site, &sc, &|_| {}).expect("simulate")));
+    g.bench_function("healthy_metro_4_cars_60kmh", |b| {
+        b.iter(|| simulate(&site, &sc, &|_| {}).expect("simulate"))
+    });
     g.finish();
 }
 

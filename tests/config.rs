@@ -34,7 +34,11 @@ fn every_track_file_validates() {
     assert!(files.len() >= 2);
     for f in files {
         let t = flatd_types::load_track(&f).unwrap_or_else(|e| panic!("{e}"));
-        assert!(!t.source.citation.is_empty(), "{} must cite its source", f.display());
+        assert!(
+            !t.source.citation.is_empty(),
+            "{} must cite its source",
+            f.display()
+        );
     }
 }
 
@@ -59,7 +63,10 @@ fn check_broken(tag: &str, edit: impl Fn(&str) -> String) -> (i32, String) {
         .output()
         .unwrap();
     let _ = std::fs::remove_dir_all(&dir);
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
@@ -69,14 +76,21 @@ fn example_passes_check() {
         .arg(root().join("config/site-example.toml"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stdout).contains("ok"));
 }
 
 #[test]
 fn unknown_key_is_named_with_its_line() {
     let (code, err) = check_broken("unknown", |t| {
-        t.replace("sample_rate_hz = 25600.0", "sample_rate_hz = 25600.0\nsampel_rate = 1")
+        t.replace(
+            "sample_rate_hz = 25600.0",
+            "sample_rate_hz = 25600.0\nsampel_rate = 1",
+        )
     });
     assert_eq!(code, 1);
     assert!(err.contains("site.toml"), "{err}");
@@ -86,7 +100,9 @@ fn unknown_key_is_named_with_its_line() {
 
 #[test]
 fn negative_spacing_is_named_with_range() {
-    let (code, err) = check_broken("spacing", |t| t.replacen("bays_m = [0.6,", "bays_m = [-0.6,", 1));
+    let (code, err) = check_broken("spacing", |t| {
+        t.replacen("bays_m = [0.6,", "bays_m = [-0.6,", 1)
+    });
     assert_eq!(code, 1);
     assert!(err.contains("track.bays_m[0]"), "{err}");
     assert!(err.contains("-0.6"), "{err}");
@@ -97,7 +113,9 @@ fn negative_spacing_is_named_with_range() {
 
 #[test]
 fn sensor_outside_the_modelled_track() {
-    let (code, err) = check_broken("sensor", |t| t.replacen("position_m = 3.3", "position_m = 7.5", 1));
+    let (code, err) = check_broken("sensor", |t| {
+        t.replacen("position_m = 3.3", "position_m = 7.5", 1)
+    });
     assert_eq!(code, 1);
     assert!(err.contains("sensors[2].position_m"), "{err}");
     assert!(err.contains("7.5"), "{err}");
@@ -107,7 +125,12 @@ fn sensor_outside_the_modelled_track() {
 
 #[test]
 fn wrong_type_is_reported_by_toml_with_position() {
-    let (code, err) = check_broken("type", |t| t.replace("unsprung_mass_kg = 600.0", "unsprung_mass_kg = \"heavy\""));
+    let (code, err) = check_broken("type", |t| {
+        t.replace("unsprung_mass_kg = 600.0", "unsprung_mass_kg = \"heavy\"")
+    });
     assert_eq!(code, 1);
-    assert!(err.contains("unsprung_mass_kg") || err.contains("invalid type"), "{err}");
+    assert!(
+        err.contains("unsprung_mass_kg") || err.contains("invalid type"),
+        "{err}"
+    );
 }

@@ -49,7 +49,11 @@ pub fn run(args: AlertsArgs) -> anyhow::Result<ExitCode> {
     let mut n = 0u64;
     if let Some(dir) = &args.from_journal {
         for a in flatd_bus::read_journal_after(dir, args.after)? {
-            writeln!(out, "{}", serde_json::json!({"kind": "alert", "source": "journal", "alert": a}))?;
+            writeln!(
+                out,
+                "{}",
+                serde_json::json!({"kind": "alert", "source": "journal", "alert": a})
+            )?;
             n += 1;
         }
         out.flush()?;

@@ -29,7 +29,8 @@ pub struct DiagnoseArgs {
 
 /// Runs `flatd diagnose`.
 pub fn run(a: DiagnoseArgs) -> anyhow::Result<ExitCode> {
-    let mut src = McapSource::open(&a.measured).with_context(|| format!("{}", a.measured.display()))?;
+    let mut src =
+        McapSource::open(&a.measured).with_context(|| format!("{}", a.measured.display()))?;
     let site = match &a.site {
         Some(p) => Site::from_file(p)?,
         None => src.reader().site().clone(),
@@ -80,7 +81,10 @@ pub fn run(a: DiagnoseArgs) -> anyhow::Result<ExitCode> {
     if let Some(dir) = &a.report {
         std::fs::create_dir_all(dir)?;
         std::fs::write(dir.join("diagnosis.json"), &json)?;
-        eprintln!("flatd: diagnosis written to {}", dir.join("diagnosis.json").display());
+        eprintln!(
+            "flatd: diagnosis written to {}",
+            dir.join("diagnosis.json").display()
+        );
     }
     if a.json {
         println!("{}", serde_json::to_string(&d)?);

@@ -68,7 +68,9 @@ impl HealthMonitor {
     /// Feeds a block; returns the new health when a sensor's state changed.
     pub fn push(&mut self, block: &SampleBlock) -> Option<DetectorHealth> {
         for e in &block.events {
-            if let (Some(c), QualityKind::ChannelMissing | QualityKind::ChannelDead) = (e.channel, e.kind) {
+            if let (Some(c), QualityKind::ChannelMissing | QualityKind::ChannelDead) =
+                (e.channel, e.kind)
+            {
                 if (c as usize) < N_CHANNELS {
                     self.win[c as usize].missing_events += 1;
                 }
@@ -105,22 +107,38 @@ impl HealthMonitor {
             let w = self.win[c];
             let good = w.n.saturating_sub(w.nan);
             let mean = if good > 0 { w.sum / good as f64 } else { 0.0 };
-            let var = if good > 0 { (w.sum2 / good as f64 - mean * mean).max(0.0) } else { 0.0 };
+            let var = if good > 0 {
+                (w.sum2 / good as f64 - mean * mean).max(0.0)
+            } else {
+                0.0
+            };
             let rms = var.sqrt();
             self.recent_rms[c][self.recent_at] = rms;
             // The quietest recent window: trains raise the RMS for seconds, a noisy sensor for ever.
-            let quiet = self.recent_rms[c].iter().copied().fold(f64::INFINITY, f64::min);
+            let quiet = self.recent_rms[c]
+                .iter()
+                .copied()
+                .fold(f64::INFINITY, f64::min);
             states[c] = if good * 2 < w.n || rms < 1e-6 {
-                why.push(format!("channel {c} dead ({} of {} samples missing, rms {rms:.2e})", w.nan, w.n));
+                why.push(format!(
+                    "channel {c} dead ({} of {} samples missing, rms {rms:.2e})",
+                    w.nan, w.n
+                ));
                 SensorState::Dead
             } else if w.sat * 1000 > w.n {
-                why.push(format!("channel {c} saturated ({} samples at the range limit)", w.sat));
+                why.push(format!(
+                    "channel {c} saturated ({} samples at the range limit)",
+                    w.sat
+                ));
                 SensorState::Saturated
             } else if mean.abs() > 0.05 * self.range_mps2[c] {
                 // Rail acceleration has no DC: a large offset is an amplifier or mount problem.
                 why.push(format!("channel {c} drifting (offset {mean:.1} m/s^2)"));
                 SensorState::Drifting
-            } else if self.floor_rms[c].is_finite() && quiet > 10.0 * self.floor_rms[c] && quiet > 5.0 {
+            } else if self.floor_rms[c].is_finite()
+                && quiet > 10.0 * self.floor_rms[c]
+                && quiet > 5.0
+            {
                 why.push(format!(
                     "channel {c} noisy (quietest rms over {RECENT} s {quiet:.1} m/s^2, usual floor {:.2})",
                     self.floor_rms[c]
@@ -135,7 +153,11 @@ impl HealthMonitor {
         }
         self.win = [Window::default(); N_CHANNELS];
         self.recent_at = (self.recent_at + 1) % RECENT;
-        let ok_on = |side: Side| (0..N_CHANNELS).filter(|&c| self.side[c] == side && states[c] == SensorState::Ok).count();
+        let ok_on = |side: Side| {
+            (0..N_CHANNELS)
+                .filter(|&c| self.side[c] == side && states[c] == SensorState::Ok)
+                .count()
+        };
         let fit = ok_on(Side::Left) >= 2 && ok_on(Side::Right) >= 2;
         let changed = states != self.current.sensors || fit != self.current.fit_to_judge;
         self.current = DetectorHealth {
@@ -145,7 +167,11 @@ impl HealthMonitor {
             detail: if why.is_empty() {
                 "all sensors ok".into()
             } else {
-                format!("{}{}", why.join("; "), if fit { "" } else { "; NOT fit to judge" })
+                format!(
+                    "{}{}",
+                    why.join("; "),
+                    if fit { "" } else { "; NOT fit to judge" }
+                )
             },
         };
         changed.then(|| self.current.clone())
@@ -157,7 +183,11 @@ mod tests {
     use super::*;
 
     fn site() -> Site {
-        Site::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/config/site-example.toml")).unwrap()
+        Site::from_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/site-example.toml"
+        ))
+        .unwrap()
     }
 
     fn block(t0_ns: i64, f: impl Fn(usize, usize) -> f32) -> SampleBlock {
@@ -177,12 +207,30 @@ mod tests {
     #[test]
     fn healthy_then_dead_then_recovered() {
         let mut h = HealthMonitor::new(&site());
-        assert!(h.push(&block(0, noise)).is_none(), "all ok from the start: no change");
-        let dead = h.push(&block(1_000_000_000, |c, i| if c == 1 { 0.0 } else { noise(c, i) })).unwrap();
+        assert!(
+            h.push(&block(0, noise)).is_none(),
+            "all ok from the start: no change"
+        );
+        let dead = h
+            .push(&block(1_000_000_000, |c, i| {
+                if c == 1 {
+                    0.0
+                } else {
+                    noise(c, i)
+                }
+            }))
+            .unwrap();
         assert_eq!(dead.sensors[1], SensorState::Dead);
         assert!(dead.fit_to_judge, "two left sensors remain");
-        let two_dead =
-            h.push(&block(2_000_000_000, |c, i| if c == 1 || c == 2 { f32::NAN } else { noise(c, i) })).unwrap();
+        let two_dead = h
+            .push(&block(2_000_000_000, |c, i| {
+                if c == 1 || c == 2 {
+                    f32::NAN
+                } else {
+                    noise(c, i)
+                }
+            }))
+            .unwrap();
         assert!(!two_dead.fit_to_judge);
         assert!(two_dead.detail.contains("NOT fit"));
         let back = h.push(&block(3_000_000_000, noise)).unwrap();
@@ -193,9 +241,25 @@ mod tests {
     fn saturation_and_drift() {
         let mut h = HealthMonitor::new(&site());
         h.push(&block(0, noise));
-        let s = h.push(&block(1_000_000_000, |c, i| if c == 3 && i % 100 == 0 { 5000.0 } else { noise(c, i) })).unwrap();
+        let s = h
+            .push(&block(1_000_000_000, |c, i| {
+                if c == 3 && i % 100 == 0 {
+                    5000.0
+                } else {
+                    noise(c, i)
+                }
+            }))
+            .unwrap();
         assert_eq!(s.sensors[3], SensorState::Saturated);
-        let d = h.push(&block(2_000_000_000, |c, i| if c == 4 { 400.0 + noise(c, i) } else { noise(c, i) })).unwrap();
+        let d = h
+            .push(&block(2_000_000_000, |c, i| {
+                if c == 4 {
+                    400.0 + noise(c, i)
+                } else {
+                    noise(c, i)
+                }
+            }))
+            .unwrap();
         assert_eq!(d.sensors[4], SensorState::Drifting);
         assert_eq!(d.sensors[3], SensorState::Ok);
     }

@@ -53,7 +53,13 @@ pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
     if corr.is_none() {
         eprintln!("flatd: warning: no correction table: corrected features will be missing");
     }
-    let mut opts = DatasetOptions { n: a.n, seed: a.seed, threads: a.threads, command_line: command_line(), ..Default::default() };
+    let mut opts = DatasetOptions {
+        n: a.n,
+        seed: a.seed,
+        threads: a.threads,
+        command_line: command_line(),
+        ..Default::default()
+    };
     if let Some(h) = a.healthy_fraction {
         opts.healthy_fraction = h;
     }
@@ -63,7 +69,10 @@ pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
         let pct = done * 100 / total.max(1);
         if pct >= last.load(std::sync::atomic::Ordering::Relaxed) + 5 {
             last.store(pct, std::sync::atomic::Ordering::Relaxed);
-            eprintln!("flatd: dataset: {done}/{total} ({pct} %), {:.0} s", t.elapsed().as_secs_f64());
+            eprintln!(
+                "flatd: dataset: {done}/{total} ({pct} %), {:.0} s",
+                t.elapsed().as_secs_f64()
+            );
         }
     };
     let mut ds = generate_dataset(&site, corr.as_ref(), &opts, &progress)?;
@@ -115,7 +124,11 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let t = std::time::Instant::now();
     let (model, report) = flatd_model::train(&ds, &opts, &command_line())?;
     model.save(&a.out)?;
-    eprintln!("flatd: trained in {:.1} s: {}", t.elapsed().as_secs_f64(), serde_json::to_string(&report)?);
+    eprintln!(
+        "flatd: trained in {:.1} s: {}",
+        t.elapsed().as_secs_f64(),
+        serde_json::to_string(&report)?
+    );
     eprintln!("flatd: wrote {}", a.out.display());
     Ok(ExitCode::SUCCESS)
 }
@@ -140,7 +153,11 @@ pub enum ModelCmd {
 /// Runs a model command.
 pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
     match c {
-        ModelCmd::Eval { model, dataset, json } => {
+        ModelCmd::Eval {
+            model,
+            dataset,
+            json,
+        } => {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
             let ds = Dataset::load(&dataset)?;
             let r = flatd_model::eval(&m, &ds)?;
@@ -189,14 +206,22 @@ pub fn corrections(a: CorrectionsArgs) -> anyhow::Result<ExitCode> {
         let pct = (f * 100.0) as u32;
         if pct >= last.load(std::sync::atomic::Ordering::Relaxed) + 10 {
             last.store(pct, std::sync::atomic::Ordering::Relaxed);
-            eprintln!("flatd: corrections: {pct} %, {:.0} s", t.elapsed().as_secs_f64());
+            eprintln!(
+                "flatd: corrections: {pct} %, {:.0} s",
+                t.elapsed().as_secs_f64()
+            );
         }
     };
     let table = flatd_offline::corrections::derive_corrections(&site, &opts, &progress)?;
     if let Some(d) = a.out.parent() {
         std::fs::create_dir_all(d).ok();
     }
-    std::fs::write(&a.out, table.to_json()).with_context(|| format!("{}: cannot write", a.out.display()))?;
-    eprintln!("flatd: wrote {} in {:.1} s", a.out.display(), t.elapsed().as_secs_f64());
+    std::fs::write(&a.out, table.to_json())
+        .with_context(|| format!("{}: cannot write", a.out.display()))?;
+    eprintln!(
+        "flatd: wrote {} in {:.1} s",
+        a.out.display(),
+        t.elapsed().as_secs_f64()
+    );
     Ok(ExitCode::SUCCESS)
 }

@@ -147,7 +147,8 @@ pub fn load_artifacts(
                 table = Some(t);
             }
             Err(e) if corrections.is_none() => {
-                prov.warnings.push(format!("{}: not used: {e}", p.display()));
+                prov.warnings
+                    .push(format!("{}: not used: {e}", p.display()));
             }
             Err(e) => return Err(e).with_context(|| format!("{}", p.display())),
         }

@@ -42,7 +42,10 @@ pub struct RecordArgs {
 pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
     let site = Site::from_file(&args.config)?;
     if let Some(log) = &args.from_candump {
-        let out = args.out.clone().context("--out REC.mcap is required with --from-candump")?;
+        let out = args
+            .out
+            .clone()
+            .context("--out REC.mcap is required with --from-candump")?;
         let st = candump_to_mcap(log, &site, &out)?;
         eprintln!(
             "flatd: {} -> {}: {} blocks, {} samples per channel ({:.3} s), {} quality events",
@@ -63,10 +66,14 @@ pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
         let s = stop.clone();
         // A plain flag set from the handler thread of tokio would be heavier; this is enough.
         std::thread::spawn(move || {
-            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build();
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build();
             if let Ok(rt) = rt {
                 rt.block_on(async {
-                    if let Ok(mut st) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::from_raw(sig)) {
+                    if let Ok(mut st) =
+                        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::from_raw(sig))
+                    {
                         st.recv().await;
                     }
                 });
@@ -81,7 +88,11 @@ pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
         (args.rotate_s * 1e9) as i64,
         (args.rotate_mb * 1e6) as u64,
     )?;
-    eprintln!("flatd: recording {} into {} (Ctrl-C to stop)", src.describe(), args.dir.display());
+    eprintln!(
+        "flatd: recording {} into {} (Ctrl-C to stop)",
+        src.describe(),
+        args.dir.display()
+    );
     while !stop.load(Ordering::Relaxed) {
         match src.next_block() {
             Ok(Some(b)) => rec.write_block(&b)?,

@@ -69,7 +69,8 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         None => {
             let p = demo_path();
             if !p.exists() {
-                let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios/demo.toml");
+                let scenario =
+                    Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios/demo.toml");
                 eprintln!(
                     "flatd: generating the demo recording {} from {} (first run only)…",
                     p.display(),
@@ -89,19 +90,24 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(out) = &args.out {
         write_out(out, &result)?;
-        eprintln!("flatd: wheel records and alerts written to {}", out.display());
+        eprintln!(
+            "flatd: wheel records and alerts written to {}",
+            out.display()
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
 
 /// Replays a recording through the pipeline.
 pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult> {
-    let mut src = McapSource::open(rec).with_context(|| format!("{}: cannot replay", rec.display()))?;
+    let mut src =
+        McapSource::open(rec).with_context(|| format!("{}: cannot replay", rec.display()))?;
     let site = match &args.site {
         Some(p) => Site::from_file(p)?,
         None => src.reader().site().clone(),
     };
-    let (corr, model, prov) = load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
+    let (corr, model, prov) =
+        load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
     for w in &prov.warnings {
         eprintln!("flatd: warning: {w}");
     }
@@ -137,7 +143,13 @@ pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult
         b.finish_and_clear();
     }
     let truth = src.take_truth();
-    Ok(ReplayResult { site, outputs, truth, samples, quality_events })
+    Ok(ReplayResult {
+        site,
+        outputs,
+        truth,
+        samples,
+        quality_events,
+    })
 }
 
 /// A progress line on long files (over 50 MB) when stderr is a terminal: seconds replayed.
@@ -148,8 +160,10 @@ fn progress_bar(total_bytes: u64) -> Option<indicatif::ProgressBar> {
     }
     let b = indicatif::ProgressBar::new_spinner();
     b.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} replayed {pos} s of samples ({elapsed})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+        indicatif::ProgressStyle::with_template(
+            "{spinner} replayed {pos} s of samples ({elapsed})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
     );
     Some(b)
 }
@@ -167,7 +181,17 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
     writeln!(
         out,
         "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>7} {:>7} {:>8} {:>9}  flags",
-        "train", "axle", "side", "km/h", "impact", "x_m", "peak", "severity", "ratio", "±2σ", "force_kN"
+        "train",
+        "axle",
+        "side",
+        "km/h",
+        "impact",
+        "x_m",
+        "peak",
+        "severity",
+        "ratio",
+        "±2σ",
+        "force_kN"
     )?;
     for o in &r.outputs {
         let w = &o.record;
@@ -183,17 +207,35 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
             format!("{:?}", w.side).to_lowercase(),
             w.speed_mps * 3.6,
             if w.impact_detected { "yes" } else { "-" },
-            w.impact_position_m.map(|x| format!("{x:.2}")).unwrap_or("-".into()),
-            w.features.map(|f| format!("{:.1}", f.peak_mps2)).unwrap_or("-".into()),
+            w.impact_position_m
+                .map(|x| format!("{x:.2}"))
+                .unwrap_or("-".into()),
+            w.features
+                .map(|f| format!("{:.1}", f.peak_mps2))
+                .unwrap_or("-".into()),
             w.severity.map(|s| format!("{s:.2}")).unwrap_or("-".into()),
-            est.map(|e| format!("{:.3}", e.load_ratio)).unwrap_or("-".into()),
-            est.map(|e| format!("{:.3}", 2.0 * e.load_ratio_std)).unwrap_or("-".into()),
-            est.map(|e| format!("{:.1}", e.peak_force_n / 1e3)).unwrap_or("-".into()),
-            w.flags.iter().map(|f| format!("{:?}", f.code)).collect::<Vec<_>>().join(","),
-            o.alert.as_ref().map(|a| format!(" ALERT:{}", a.level_name)).unwrap_or_default(),
+            est.map(|e| format!("{:.3}", e.load_ratio))
+                .unwrap_or("-".into()),
+            est.map(|e| format!("{:.3}", 2.0 * e.load_ratio_std))
+                .unwrap_or("-".into()),
+            est.map(|e| format!("{:.1}", e.peak_force_n / 1e3))
+                .unwrap_or("-".into()),
+            w.flags
+                .iter()
+                .map(|f| format!("{:?}", f.code))
+                .collect::<Vec<_>>()
+                .join(","),
+            o.alert
+                .as_ref()
+                .map(|a| format!(" ALERT:{}", a.level_name))
+                .unwrap_or_default(),
         )?;
     }
-    let n_imp = r.outputs.iter().filter(|o| o.record.impact_detected).count();
+    let n_imp = r
+        .outputs
+        .iter()
+        .filter(|o| o.record.impact_detected)
+        .count();
     let n_alert = r.outputs.iter().filter(|o| o.alert.is_some()).count();
     writeln!(
         out,
@@ -220,7 +262,10 @@ fn write_out(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
 }
 
 /// Matches a wheel record to its ground truth, if the recording has one.
-pub fn truth_for<'a>(truth: &'a [PassageTruth], w: &WheelRecord) -> Option<&'a flatd_types::WheelTruth> {
+pub fn truth_for<'a>(
+    truth: &'a [PassageTruth],
+    w: &WheelRecord,
+) -> Option<&'a flatd_types::WheelTruth> {
     truth
         .iter()
         .find(|p| p.train_index == w.train_index)?

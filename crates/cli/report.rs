@@ -81,15 +81,25 @@ pub fn write_report(dir: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<
             opt(est.map(|e| e.load_ratio_std)),
             opt(est.map(|e| e.peak_force_n)),
             est.map(|e| e.out_of_domain.to_string()).unwrap_or_default(),
-            o.alert.as_ref().map(|a| a.level_name.clone()).unwrap_or_default(),
+            o.alert
+                .as_ref()
+                .map(|a| a.level_name.clone())
+                .unwrap_or_default(),
             opt(truth),
-            w.flags.iter().map(|f| format!("{:?}", f.code)).collect::<Vec<_>>().join(";"),
+            w.flags
+                .iter()
+                .map(|f| format!("{:?}", f.code))
+                .collect::<Vec<_>>()
+                .join(";"),
         )?;
     }
     f.flush()?;
     // Summary.
     let summary = summary(rec, r);
-    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
     std::fs::write(dir.join("summary.md"), summary_md(&summary))?;
     if register_font() {
         plot_load_ratio(&dir.join("load-ratio.png"), r)?;
@@ -106,9 +116,14 @@ pub fn write_report(dir: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<
 
 fn summary(rec: &Path, r: &ReplayResult) -> serde_json::Value {
     let wheels = r.outputs.len();
-    let impacts: Vec<_> = r.outputs.iter().filter(|o| o.record.impact_detected).collect();
+    let impacts: Vec<_> = r
+        .outputs
+        .iter()
+        .filter(|o| o.record.impact_detected)
+        .collect();
     let alerts: Vec<_> = r.outputs.iter().filter_map(|o| o.alert.clone()).collect();
-    let trains: std::collections::BTreeSet<u32> = r.outputs.iter().map(|o| o.record.train_index).collect();
+    let trains: std::collections::BTreeSet<u32> =
+        r.outputs.iter().map(|o| o.record.train_index).collect();
     let mut errors = Vec::new();
     for o in &impacts {
         if let (Some(e), Some(t)) = (o.record.estimate.as_ref(), truth_for(&r.truth, &o.record)) {
@@ -148,7 +163,10 @@ fn summary(rec: &Path, r: &ReplayResult) -> serde_json::Value {
 
 fn summary_md(s: &serde_json::Value) -> String {
     let mut m = String::new();
-    m += &format!("# flatd replay report\n\nRecording: `{}`  \nSite: `{}`\n\n", s["recording"], s["site_id"]);
+    m += &format!(
+        "# flatd replay report\n\nRecording: `{}`  \nSite: `{}`\n\n",
+        s["recording"], s["site_id"]
+    );
     m += &format!(
         "{} trains, {} wheels, {} with impacts, {} alerts, {} quality events, {:.1} s of samples.\n\n",
         s["trains"], s["wheels"], s["wheels_with_impacts"],
@@ -157,15 +175,25 @@ fn summary_md(s: &serde_json::Value) -> String {
     );
     m += "| train | axle | side | km/h | x (m) | severity | ratio | ±2σ | peak kN | true ratio |\n";
     m += "|---|---|---|---|---|---|---|---|---|---|\n";
-    let f = |v: &serde_json::Value, p: usize| v.as_f64().map(|x| format!("{x:.p$}")).unwrap_or("-".into());
+    let f = |v: &serde_json::Value, p: usize| {
+        v.as_f64().map(|x| format!("{x:.p$}")).unwrap_or("-".into())
+    };
     for i in s["impacts"].as_array().into_iter().flatten() {
         m += &format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
-            i["train_index"], i["axle_index"], i["side"].as_str().unwrap_or(""),
-            f(&i["speed_kmh"], 1), f(&i["impact_position_m"], 2), f(&i["severity"], 2),
+            i["train_index"],
+            i["axle_index"],
+            i["side"].as_str().unwrap_or(""),
+            f(&i["speed_kmh"], 1),
+            f(&i["impact_position_m"], 2),
+            f(&i["severity"], 2),
             f(&i["load_ratio"], 3),
-            i["load_ratio_std"].as_f64().map(|x| format!("{:.3}", 2.0 * x)).unwrap_or("-".into()),
-            f(&i["peak_force_kn"], 1), f(&i["true_load_ratio"], 3)
+            i["load_ratio_std"]
+                .as_f64()
+                .map(|x| format!("{:.3}", 2.0 * x))
+                .unwrap_or("-".into()),
+            f(&i["peak_force_kn"], 1),
+            f(&i["true_load_ratio"], 3)
         );
     }
     m += "\nPlots: `load-ratio.png` (per-wheel estimate with its 95 % interval), `peak-vs-severity.png` \
@@ -180,7 +208,14 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         .iter()
         .enumerate()
         .filter_map(|(i, o)| {
-            o.record.estimate.map(|e| (i, e.load_ratio, e.load_ratio_std, truth_for(&r.truth, &o.record).map(|t| t.load_ratio)))
+            o.record.estimate.map(|e| {
+                (
+                    i,
+                    e.load_ratio,
+                    e.load_ratio_std,
+                    truth_for(&r.truth, &o.record).map(|t| t.load_ratio),
+                )
+            })
         })
         .collect();
     let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
@@ -189,21 +224,38 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
     let ymax = pts
         .iter()
         .map(|p| p.1 + 2.0 * p.2)
-        .chain(r.outputs.iter().filter_map(|o| truth_for(&r.truth, &o.record).map(|t| t.load_ratio)))
+        .chain(
+            r.outputs
+                .iter()
+                .filter_map(|o| truth_for(&r.truth, &o.record).map(|t| t.load_ratio)),
+        )
         .fold(1.5f64, f64::max)
         * 1.05;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Load ratio F_max / F_static per wheel (mean ± 2σ; x = true ratio)", ("sans-serif", 22))
+        .caption(
+            "Load ratio F_max / F_static per wheel (mean ± 2σ; x = true ratio)",
+            ("sans-serif", 22),
+        )
         .margin(10)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(0f64..n as f64, 0.8f64..ymax)?;
-    chart.configure_mesh().x_desc("wheel (record order)").y_desc("load ratio").draw()?;
+    chart
+        .configure_mesh()
+        .x_desc("wheel (record order)")
+        .y_desc("load ratio")
+        .draw()?;
     for &(i, m, s, _) in &pts {
         let x = i as f64;
-        chart.draw_series(std::iter::once(PathElement::new(vec![(x, m - 2.0 * s), (x, m + 2.0 * s)], BLUE)))?;
+        chart.draw_series(std::iter::once(PathElement::new(
+            vec![(x, m - 2.0 * s), (x, m + 2.0 * s)],
+            BLUE,
+        )))?;
     }
-    chart.draw_series(pts.iter().map(|&(i, m, _, _)| Circle::new((i as f64, m), 3, BLUE.filled())))?;
+    chart.draw_series(
+        pts.iter()
+            .map(|&(i, m, _, _)| Circle::new((i as f64, m), 3, BLUE.filled())),
+    )?;
     // The true ratio of every wheel of a synthetic recording, estimated or not.
     let truth: Vec<(usize, f64)> = r
         .outputs
@@ -211,7 +263,11 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         .enumerate()
         .filter_map(|(i, o)| truth_for(&r.truth, &o.record).map(|t| (i, t.load_ratio)))
         .collect();
-    chart.draw_series(truth.iter().map(|&(i, t)| Cross::new((i as f64, t), 4, RED)))?;
+    chart.draw_series(
+        truth
+            .iter()
+            .map(|&(i, t)| Cross::new((i as f64, t), 4, RED)),
+    )?;
     root.present()?;
     Ok(())
 }
@@ -222,7 +278,12 @@ fn plot_series(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         .outputs
         .iter()
         .filter(|o| o.record.impact_detected)
-        .filter_map(|o| Some((o.record.features?.peak_mps2, o.record.severity.unwrap_or(f64::NAN))))
+        .filter_map(|o| {
+            Some((
+                o.record.features?.peak_mps2,
+                o.record.severity.unwrap_or(f64::NAN),
+            ))
+        })
         .collect();
     let root = BitMapBackend::new(path, (1000, 500)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -230,26 +291,54 @@ fn plot_series(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
     let peaks: Vec<f64> = imp.iter().map(|p| p.0).collect();
     let sev: Vec<f64> = imp.iter().map(|p| p.1).filter(|s| s.is_finite()).collect();
     let (mp, ms) = (mean(&peaks).max(1e-9), mean(&sev).max(1e-9));
-    let ymax = peaks.iter().map(|p| p / mp).chain(sev.iter().map(|s| s / ms)).fold(1.5f64, f64::max) * 1.1;
+    let ymax = peaks
+        .iter()
+        .map(|p| p / mp)
+        .chain(sev.iter().map(|s| s / ms))
+        .fold(1.5f64, f64::max)
+        * 1.1;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Raw peak vs corrected severity over the impacts (each / its mean)", ("sans-serif", 22))
+        .caption(
+            "Raw peak vs corrected severity over the impacts (each / its mean)",
+            ("sans-serif", 22),
+        )
         .margin(10)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(0f64..imp.len().max(1) as f64, 0f64..ymax)?;
-    chart.configure_mesh().x_desc("impact (passage order)").y_desc("relative to mean").draw()?;
     chart
-        .draw_series(peaks.iter().enumerate().map(|(i, p)| Circle::new((i as f64 + 0.5, p / mp), 4, RED.filled())))?
+        .configure_mesh()
+        .x_desc("impact (passage order)")
+        .y_desc("relative to mean")
+        .draw()?;
+    chart
+        .draw_series(
+            peaks
+                .iter()
+                .enumerate()
+                .map(|(i, p)| Circle::new((i as f64 + 0.5, p / mp), 4, RED.filled())),
+        )?
         .label("raw peak acceleration")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
     chart
         .draw_series(LineSeries::new(
-            imp.iter().enumerate().filter(|(_, p)| p.1.is_finite()).map(|(i, p)| (i as f64 + 0.5, p.1 / ms)),
+            imp.iter()
+                .enumerate()
+                .filter(|(_, p)| p.1.is_finite())
+                .map(|(i, p)| (i as f64 + 0.5, p.1 / ms)),
             BLUE,
         ))?
-        .label(if sev.is_empty() { "corrected severity (none: no correction table)" } else { "corrected severity" })
+        .label(if sev.is_empty() {
+            "corrected severity (none: no correction table)"
+        } else {
+            "corrected severity"
+        })
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
     root.present()?;
     Ok(())
 }
@@ -267,8 +356,19 @@ fn plot_impacts(path: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<()>
                 .site
                 .sensors_on(o.record.side)
                 .into_iter()
-                .min_by(|a, b| (a.position_m - x).abs().total_cmp(&(b.position_m - x).abs()))?;
-            Some((t, s.channel, format!("train {} axle {} {:?} ({})", o.record.train_index, o.record.axle_index, o.record.side, s.id)))
+                .min_by(|a, b| {
+                    (a.position_m - x)
+                        .abs()
+                        .total_cmp(&(b.position_m - x).abs())
+                })?;
+            Some((
+                t,
+                s.channel,
+                format!(
+                    "train {} axle {} {:?} ({})",
+                    o.record.train_index, o.record.axle_index, o.record.side, s.id
+                ),
+            ))
         })
         .take(12)
         .collect();
@@ -303,7 +403,12 @@ fn plot_impacts(path: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<()>
             .x_label_area_size(28)
             .y_label_area_size(50)
             .build_cartesian_2d(-15f64..15f64, -amax..amax)?;
-        chart.configure_mesh().x_desc("ms from impact").y_desc("m/s²").label_style(("sans-serif", 11)).draw()?;
+        chart
+            .configure_mesh()
+            .x_desc("ms from impact")
+            .y_desc("m/s²")
+            .label_style(("sans-serif", 11))
+            .draw()?;
         chart.draw_series(LineSeries::new(tr.iter().copied(), BLUE))?;
     }
     root.present()?;

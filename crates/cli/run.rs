@@ -89,10 +89,13 @@ impl Beats {
 
 fn open_source(site: &Site, args: &RunArgs) -> anyhow::Result<Box<dyn SampleSource + Send>> {
     let mcap = args.mcap.clone().or_else(|| {
-        (site.acquisition.source == "mcap").then(|| site.acquisition.mcap_path.clone()).flatten()
+        (site.acquisition.source == "mcap")
+            .then(|| site.acquisition.mcap_path.clone())
+            .flatten()
     });
     if let Some(path) = mcap {
-        let src = McapSource::open(&path).with_context(|| format!("{}: cannot open source", path.display()))?;
+        let src = McapSource::open(&path)
+            .with_context(|| format!("{}: cannot open source", path.display()))?;
         let realtime = site.acquisition.realtime && !args.no_realtime;
         Ok(if realtime {
             Box::new(Realtime::with_speed(src, args.speed))
@@ -100,16 +103,22 @@ fn open_source(site: &Site, args: &RunArgs) -> anyhow::Result<Box<dyn SampleSour
             Box::new(src)
         })
     } else if site.acquisition.source == "mcap" {
-        anyhow::bail!("acquisition.source = \"mcap\" but no acquisition.mcap_path and no --mcap given")
+        anyhow::bail!(
+            "acquisition.source = \"mcap\" but no acquisition.mcap_path and no --mcap given"
+        )
     } else {
-        Ok(Box::new(LiveCanSource::new(site, LiveCanConfig::default())?))
+        Ok(Box::new(LiveCanSource::new(
+            site,
+            LiveCanConfig::default(),
+        )?))
     }
 }
 
 /// Runs the daemon until SIGTERM/SIGINT (or the end of an MCAP source with `--exit-at-end`).
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let site = Site::from_file(&args.config)?;
-    let (corr, model, prov) = load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
+    let (corr, model, prov) =
+        load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
     for w in &prov.warnings {
         tracing::warn!("{w}");
     }
@@ -120,11 +129,17 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         "flatd starting"
     );
     let pipeline = Pipeline::new(&site, corr, model)?;
-    let journal_dir = args.journal.clone().unwrap_or_else(|| site.output.journal_dir.clone());
+    let journal_dir = args
+        .journal
+        .clone()
+        .unwrap_or_else(|| site.output.journal_dir.clone());
     let journal = Journal::open(&journal_dir)
         .with_context(|| format!("{}: cannot open the alert journal", journal_dir.display()))?;
     if let Some(t) = journal.torn_tail() {
-        tracing::warn!(?t, "journal had a torn last line (crash mid-write); it was truncated");
+        tracing::warn!(
+            ?t,
+            "journal had a torn last line (crash mid-write); it was truncated"
+        );
     }
     tracing::info!(dir = %journal_dir.display(), last_seq = journal.last_seq(), "journal open");
     let source = open_source(&site, &args)?;
@@ -168,7 +183,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         Err(_) => anyhow::bail!("delivery thread ended during start-up"),
     }
 
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     drop(deliver_tx);
     let config = args.config.clone();
     let exit_at_end = args.exit_at_end;
@@ -218,7 +235,10 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
 fn reload(config: &Path, tx: &SyncSender<Vec<AlertLevel>>) {
     match Site::from_file(config) {
         Ok(site) => {
-            tracing::info!(levels = site.alert_levels.len(), "SIGHUP: thresholds reloaded");
+            tracing::info!(
+                levels = site.alert_levels.len(),
+                "SIGHUP: thresholds reloaded"
+            );
             let _ = tx.try_send(site.alert_levels);
         }
         Err(e) => tracing::error!("SIGHUP: {e}; keeping the current thresholds"),
@@ -309,7 +329,10 @@ fn analysis_thread(
         }
     }
     let rest = pipeline.finish();
-    tracing::info!(wheels = rest.len(), "end of stream: passage in progress analysed");
+    tracing::info!(
+        wheels = rest.len(),
+        "end of stream: passage in progress analysed"
+    );
     for out in rest {
         let _ = tx.send(Deliver::Wheel(Box::new(out)));
     }

@@ -63,7 +63,8 @@ pub fn simulate_to(scenario_path: &Path, out: &Path, verbose: bool) -> anyhow::R
         i += m;
     }
     w.finish()?;
-    std::fs::rename(&tmp, out).with_context(|| format!("{}: cannot rename into place", out.display()))?;
+    std::fs::rename(&tmp, out)
+        .with_context(|| format!("{}: cannot rename into place", out.display()))?;
     if verbose {
         eprintln!(
             "flatd: wrote {} ({:.1} s of samples, {} passages) in {:.1} s",

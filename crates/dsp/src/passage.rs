@@ -322,12 +322,8 @@ pub(crate) fn analyse(
                 };
                 let a_med = side_med(s0.saturating_sub(m_end), s0, &mut end_buf);
                 let b_med = side_med(k, (k + m_end).min(nd), &mut end_buf);
-                let mut a = a_med.or(b_med).unwrap_or(0.0);
-                let mut b = b_med.unwrap_or(a);
-                if std::env::var("DSPB").is_ok() {
-                    a = if s0 > 0 { mean[c][s0 - 1] } else if k < nd { mean[c][k] } else { 0.0 };
-                    b = if k < nd { mean[c][k] } else { a };
-                }
+                let a = a_med.or(b_med).unwrap_or(0.0);
+                let b = b_med.unwrap_or(a);
                 let n = (k - s0 + 1) as f64;
                 for (j, v) in mean[c][s0..k].iter_mut().enumerate() {
                     let w = (j + 1) as f64 / n;
@@ -386,6 +382,42 @@ pub(crate) fn analyse(
     let nq = nd / q;
     let v_floor = (plan.opts.crawl_speed_mps * 0.5).max(0.3);
     let mut best: Option<(f64, f64)> = None; // (lag_s per metre i.e. slowness with sign, score)
+                                             // Impact bursts and the track's ring-down after them reach all sensors at once and repeat
+                                             // once per wheel turn: left in, they pull the correlation to lag zero or to the strike
+                                             // period. Leave them out of the correlation (weight 0 from the burst to `RING_S` after it,
+                                             // tapered over the coarse steps), so the quasi-static signatures of the other axles decide.
+    const RING_S: f64 = 0.1;
+    let corr_w: Vec<f64> = {
+        let ring = (RING_S * fsd).round() as usize;
+        let mut m = vec![false; nd];
+        for &c in &working {
+            let mut k = 0;
+            while k < nd {
+                if blank[c][k] {
+                    let hi = (k + ring).min(nd);
+                    m[k..hi].iter_mut().for_each(|x| *x = true);
+                    k += 1;
+                } else {
+                    k += 1;
+                }
+            }
+        }
+        let w: Vec<f64> = (0..nq)
+            .map(|i| {
+                if m[i * q..i * q + q].iter().any(|b| *b) {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        // Keep everything when the mask would leave too little to correlate.
+        if w.iter().sum::<f64>() < 0.2 * nq as f64 {
+            vec![1.0; nq]
+        } else {
+            w
+        }
+    };
     {
         let mut pairs = Vec::new();
         for r in 0..2 {
@@ -411,10 +443,10 @@ pub(crate) fn analyse(
             for (a, b) in &pairs {
                 let dx = plan.sensor_x_m[*b] - plan.sensor_x_m[*a];
                 let ya: Vec<f64> = (0..nq)
-                    .map(|i| y[*a][i * q..i * q + q].iter().sum::<f64>())
+                    .map(|i| y[*a][i * q..i * q + q].iter().sum::<f64>() * corr_w[i])
                     .collect();
                 let yb: Vec<f64> = (0..nq)
-                    .map(|i| y[*b][i * q..i * q + q].iter().sum::<f64>())
+                    .map(|i| y[*b][i * q..i * q + q].iter().sum::<f64>() * corr_w[i])
                     .collect();
                 let na = ya.iter().map(|v| v * v).sum::<f64>().sqrt();
                 let nb = yb.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -462,9 +494,6 @@ pub(crate) fn analyse(
             .push("no usable pair of sensors on either rail, or no correlated passage".into());
         return pa;
     };
-    // Refine on the full decimated rate: the coarse grid (q blocks) resolves the lag of the
-    // 1.2 m outer pair to only a few steps at the top speed.
-    let slow = refine_slowness(plan, &y, &pair_chs, fsd, slow);
     let dir: i8 = if slow > 0.0 { 1 } else { -1 };
     let dirf = f64::from(dir);
     let v_est = 1.0 / slow.abs();
@@ -487,10 +516,6 @@ pub(crate) fn analyse(
         sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
     }
     let _ = fc;
-    if let Ok(path) = std::env::var("FLATD_DSP_DUMP") {
-        let dump = serde_json::json!({"fsd": fsd, "v_est": v_est, "y": y, "centred": centred, "blank": blank, "sigma": sigma.to_vec()});
-        let _ = std::fs::write(format!("{path}-{train_index}.json"), dump.to_string());
-    }
     // ---- quasi-static peaks per channel ----------------------------------------------------
     let half = ((0.6 / v_est) * fsd).round().max(1.0) as usize;
     let mut peaks: Vec<Peak> = Vec::new();
@@ -503,15 +528,15 @@ pub(crate) fn analyse(
         .iter()
         .map(|&c| {
             let n = y[c].len().max(1) as f64;
-            let rms = (y[c].iter().map(|v| v * v).sum::<f64>() / n).sqrt().max(1e-12);
+            let rms = (y[c].iter().map(|v| v * v).sum::<f64>() / n)
+                .sqrt()
+                .max(1e-12);
             y[c].iter().map(|v| (v / rms).powi(3)).sum::<f64>() / n
         })
         .sum();
     let pol_all = if skew_all >= 0.0 { 1.0 } else { -1.0 };
-    let pol_x = std::env::var("DSPP").is_ok();
     for &c in &working {
-        let skew_c: f64 = y[c].iter().map(|v| v * v * v).sum();
-        polarity[c] = if !pol_x { pol_all } else if skew_c >= 0.0 { 1.0 } else { -1.0 };
+        polarity[c] = pol_all;
         let z: Vec<f64> = y[c].iter().map(|v| v * polarity[c]).collect();
         let mut cand = Vec::new();
         for k in 1..nd - 1 {
@@ -644,6 +669,26 @@ pub(crate) fn analyse(
             .partial_cmp(&b.tau)
             .unwrap_or(std::cmp::Ordering::Equal)
     });
+    // A wheel's quasi-static peak scales as v^2 times its load; overlapping side lobes of
+    // neighbouring axles (bogie and coupling regions) move with the train too and make
+    // smaller peaks on every sensor. Drop clusters far below the typical normalised amplitude.
+    if raws.len() >= 3 {
+        let norm = |r: &Raw| -> f64 {
+            let a = r.pts.iter().map(|p| p.3).sum::<f64>() / r.pts.len() as f64;
+            let v = if r.poor { v_est } else { r.v };
+            a / (v * v)
+        };
+        let mut ns: Vec<f64> = raws.iter().map(norm).collect();
+        let typ = median(&mut ns);
+        let before = raws.len();
+        raws.retain(|r| norm(r) >= 0.6 * typ);
+        if raws.len() < before {
+            pa.notes.push(format!(
+                "{} weak clusters (below 0.6 of the typical peak / v^2) dropped",
+                before - raws.len()
+            ));
+        }
+    }
     // ---- speed profile along the train -----------------------------------------------------
     let good: Vec<&Raw> = raws.iter().filter(|r| !r.poor).collect();
     let (v_bar, acc, tau_bar) = if good.len() >= 3 {
@@ -675,7 +720,7 @@ pub(crate) fn analyse(
         if a.abs() > 4.0 * se {
             (mv, a, mt)
         } else {
-            (if std::env::var("DSPX").is_ok() { mv } else { v_est }, 0.0, mt)
+            (v_est, 0.0, mt)
         }
     } else if !good.is_empty() {
         (
@@ -1162,55 +1207,6 @@ pub(crate) fn analyse(
 
 /// Mean of `e` over `[k - wb, k - wn)` and `(k + wa, k + wb]`: the level around a burst at `k`
 /// without the burst and its ringing.
-/// Slowness (s/m, signed) maximising the summed normalised correlation of the outer sensor
-/// pairs at the full decimated rate, searched within +-8 % of `slow0`.
-fn refine_slowness(plan: &Plan, y: &[Vec<f64>], pair_chs: &[usize], fsd: f64, slow0: f64) -> f64 {
-    let corr = |slow: f64| -> f64 {
-        let mut acc = 0.0;
-        for pr in pair_chs.chunks_exact(2) {
-            let (a, b) = (pr[0], pr[1]);
-            let (ya, yb) = (&y[a], &y[b]);
-            let n = ya.len().min(yb.len());
-            let dx = plan.sensor_x_m[b] - plan.sensor_x_m[a];
-            let lag = slow * dx * fsd;
-            let l0 = lag.floor() as isize;
-            let w = lag - l0 as f64;
-            let (mut s, mut ea, mut eb) = (0.0, 0.0, 0.0);
-            for i in 0..n as isize {
-                let k = i + l0;
-                if k >= 0 && k + 1 < n as isize {
-                    let vb = yb[k as usize] * (1.0 - w) + yb[k as usize + 1] * w;
-                    s += ya[i as usize] * vb;
-                    ea += ya[i as usize] * ya[i as usize];
-                    eb += vb * vb;
-                }
-            }
-            if ea > 0.0 && eb > 0.0 {
-                acc += s / (ea * eb).sqrt();
-            }
-        }
-        acc
-    };
-    const N: usize = 40;
-    let step = 0.08 * slow0.abs() / N as f64;
-    let vals: Vec<f64> = (0..=2 * N)
-        .map(|j| corr(slow0 + (j as f64 - N as f64) * step))
-        .collect();
-    let (jb, _) = vals
-        .iter()
-        .enumerate()
-        .fold((N, f64::MIN), |m, (j, v)| if *v > m.1 { (j, *v) } else { m });
-    let mut jf = jb as f64;
-    if jb > 0 && jb < 2 * N {
-        let (a, b, c) = (vals[jb - 1], vals[jb], vals[jb + 1]);
-        let den = a - 2.0 * b + c;
-        if den < 0.0 {
-            jf += (0.5 * (a - c) / den).clamp(-1.0, 1.0);
-        }
-    }
-    slow0 + (jf - N as f64) * step
-}
-
 /// Running median of `x` over `2 h + 1` samples (window shrinks at the ends) into `out`.
 fn running_median(x: &[f64], h: usize, out: &mut Vec<f64>, scratch: &mut Vec<f64>) {
     let n = x.len();
@@ -1236,7 +1232,7 @@ fn qs_noise(y: &[f64], n_pre: usize, n_chunk: usize) -> f64 {
     let pre = sd(&y[..n_pre.min(y.len())]);
     let mut chunks: Vec<f64> = y.chunks_exact(n_chunk.max(1)).map(sd).collect();
     let q = quantile(&mut chunks, 0.25);
-    let s = if q.is_finite() && std::env::var("DSPQ").is_err() { pre.min(q) } else { pre };
+    let s = if q.is_finite() { pre.min(q) } else { pre };
     s.max(1e-9)
 }
 

@@ -160,3 +160,91 @@ fn twin_targets_axles_speed_position_impact() {
         }
     }
 }
+
+/// Issue 5 on the daemon's twin recording (2-car train at 60 km/h with two large flats, then a
+/// healthy 1-car train at 90 km/h): every wheel of both trains, exact axle count, speed within
+/// 1 %, and impacts on exactly the two flat wheels. About 40 s in release (the twin dominates).
+#[test]
+#[ignore = "known failing (issue 5 robustness, open): train 0 gets 9 axles of 8 and the impact of axle 6 right on axle 8; run it to measure (about 25 s)"]
+fn twin_daemon_recording_all_wheels_speed_and_impacts() {
+    let p = format!(
+        "{}/../../tests/scenarios/daemon.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let sc = Scenario::from_file(&p).expect("scenario");
+    let site = sc.load_site().expect("site");
+    let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+    let (out, _) = analyse(&site, &rec);
+    assert_eq!(rec.truth.len(), 2, "two trains in the scenario");
+    let mut failures = Vec::new();
+    for tr in &rec.truth {
+        let recs: Vec<&WheelRecord> = out
+            .iter()
+            .filter(|r| r.train_index == tr.train_index)
+            .collect();
+        let n_true = 2 * tr.axle_offsets_m.len();
+        let worst_v = recs
+            .iter()
+            .map(|r| (r.speed_mps - tr.speed_mps).abs() / tr.speed_mps)
+            .fold(0.0f64, f64::max);
+        let impacts: Vec<(u32, flatd_types::Side)> = recs
+            .iter()
+            .filter(|r| r.impact_detected)
+            .map(|r| (r.axle_index, r.side))
+            .collect();
+        let flats: Vec<(u32, flatd_types::Side)> = tr
+            .wheels
+            .iter()
+            .filter(|w| w.flat.is_some())
+            .map(|w| (w.axle_index, w.side))
+            .collect();
+        println!(
+            "train {}: {} records of {n_true}, worst speed error {:.3} %, impacts {impacts:?}, flats {flats:?}",
+            tr.train_index,
+            recs.len(),
+            worst_v * 100.0
+        );
+        if recs.len() != n_true {
+            let times: Vec<String> = recs
+                .iter()
+                .filter(|r| r.side == flatd_types::Side::Left)
+                .map(|r| format!("{:.3}", r.passage_time_ns as f64 * 1e-9))
+                .collect();
+            let truth: Vec<String> = tr
+                .axle_offsets_m
+                .iter()
+                .map(|o| {
+                    format!(
+                        "{:.3}",
+                        tr.t_axle0_at_origin_ns as f64 * 1e-9 + (2.7 + o) / tr.speed_mps
+                    )
+                })
+                .collect();
+            println!("  axle times {times:?}\n  truth at x=2.7 {truth:?}");
+            failures.push(format!(
+                "train {}: {} records, {n_true} wheels",
+                tr.train_index,
+                recs.len()
+            ));
+        }
+        // Issue 5: speed error under 1 %.
+        if worst_v >= 0.01 || worst_v.is_nan() {
+            failures.push(format!(
+                "train {}: speed error {:.3} %",
+                tr.train_index,
+                worst_v * 100.0
+            ));
+        }
+        let mut a = impacts.clone();
+        let mut b = flats.clone();
+        a.sort();
+        b.sort();
+        if a != b {
+            failures.push(format!(
+                "train {}: impacts {a:?}, flats {b:?}",
+                tr.train_index
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:?}");
+}

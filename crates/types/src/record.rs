@@ -21,12 +21,22 @@ pub struct FeatureSet {
 impl FeatureSet {
     /// The features as an array in fixed order: peak, rms, pp1, pp2.
     pub fn to_array(&self) -> [f64; 4] {
-        [self.peak_mps2, self.rms_mps2, self.rms_pp1_mps2, self.rms_pp2_mps2]
+        [
+            self.peak_mps2,
+            self.rms_mps2,
+            self.rms_pp1_mps2,
+            self.rms_pp2_mps2,
+        ]
     }
 
     /// Builds a set from an array in the order of [`FeatureSet::to_array`].
     pub fn from_array(a: [f64; 4]) -> Self {
-        Self { peak_mps2: a[0], rms_mps2: a[1], rms_pp1_mps2: a[2], rms_pp2_mps2: a[3] }
+        Self {
+            peak_mps2: a[0],
+            rms_mps2: a[1],
+            rms_pp1_mps2: a[2],
+            rms_pp2_mps2: a[3],
+        }
     }
 }
 

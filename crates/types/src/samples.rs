@@ -26,7 +26,12 @@ pub struct SampleBlock {
 impl SampleBlock {
     /// An empty block starting at `t0_ns`.
     pub fn empty(t0_ns: i64, fs_hz: f64) -> Self {
-        Self { t0_ns, fs_hz, channels: Default::default(), events: Vec::new() }
+        Self {
+            t0_ns,
+            fs_hz,
+            channels: Default::default(),
+            events: Vec::new(),
+        }
     }
 
     /// Number of samples per channel.
@@ -57,7 +62,10 @@ impl SampleBlock {
         let n = self.channels[0].len();
         for (c, ch) in self.channels.iter().enumerate() {
             if ch.len() != n {
-                return Err(format!("channel {c} has {} samples, channel 0 has {n}", ch.len()));
+                return Err(format!(
+                    "channel {c} has {} samples, channel 0 has {n}",
+                    ch.len()
+                ));
             }
         }
         Ok(())

@@ -241,7 +241,10 @@ pub struct DspFile {
 
 impl Default for DspFile {
     fn default() -> Self {
-        Self { severity_weights: SeverityWeights::default(), corrections: None }
+        Self {
+            severity_weights: SeverityWeights::default(),
+            corrections: None,
+        }
     }
 }
 
@@ -261,7 +264,12 @@ pub struct SeverityWeights {
 
 impl Default for SeverityWeights {
     fn default() -> Self {
-        Self { peak: 0.25, rms: 0.25, rms_pp1: 0.25, rms_pp2: 0.25 }
+        Self {
+            peak: 0.25,
+            rms: 0.25,
+            rms_pp1: 0.25,
+            rms_pp2: 0.25,
+        }
     }
 }
 
@@ -282,13 +290,17 @@ impl Default for AlertsFile {
                     name: "advisory".into(),
                     peak_force_n: Some(200e3),
                     load_ratio: Some(2.7),
-                    note: "Network Rail acts above 200 kN; Metro-North's fewest false records at 2.7".into(),
+                    note:
+                        "Network Rail acts above 200 kN; Metro-North's fewest false records at 2.7"
+                            .into(),
                 },
                 AlertLevelFile {
                     name: "alarm".into(),
                     peak_force_n: Some(350e3),
                     load_ratio: Some(3.0),
-                    note: "Trafikverket stops and inspects at 350 kN; Metro-North shops at ratio 3.0".into(),
+                    note:
+                        "Trafikverket stops and inspects at 350 kN; Metro-North shops at ratio 3.0"
+                            .into(),
                 },
                 AlertLevelFile {
                     name: "critical".into(),
@@ -388,7 +400,11 @@ fn default_prefix() -> String {
 
 impl Default for OutputFile {
     fn default() -> Self {
-        Self { journal_dir: default_journal(), service_prefix: default_prefix(), model: None }
+        Self {
+            journal_dir: default_journal(),
+            service_prefix: default_prefix(),
+            model: None,
+        }
     }
 }
 
@@ -509,21 +525,27 @@ impl Site {
     /// Reads and validates a site file and the track file it names.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::from_str_at(&text, path)
     }
 
     /// Parses and validates site text as if read from `path` (used to resolve relative paths
     /// and in messages).
     pub fn from_str_at(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let file: SiteFile = toml::from_str(text)
-            .map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        let file: SiteFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         let dir = path.parent().unwrap_or(Path::new("."));
         let track_path = dir.join(&file.track.file);
-        let track_text = std::fs::read_to_string(&track_path).map_err(|source| {
-            ConfigError::Io { path: track_path.clone(), source }
-        })?;
+        let track_text =
+            std::fs::read_to_string(&track_path).map_err(|source| ConfigError::Io {
+                path: track_path.clone(),
+                source,
+            })?;
         Self::validate(file, text, path, &track_text, &track_path)
     }
 
@@ -540,12 +562,24 @@ impl Site {
             message: e.to_string(),
         })?;
         let v = Checker { path, text };
-        let tv = Checker { path: track_path, text: track_text };
+        let tv = Checker {
+            path: track_path,
+            text: track_text,
+        };
         validate_track(&tv, &track)?;
 
         let s = &file.site;
-        if s.id.is_empty() || !s.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-            return Err(v.err("site.id", &s.id, "use 1 or more letters, digits, '-' or '_'"));
+        if s.id.is_empty()
+            || !s
+                .id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(v.err(
+                "site.id",
+                &s.id,
+                "use 1 or more letters, digits, '-' or '_'",
+            ));
         }
         v.range("site.sample_rate_hz", s.sample_rate_hz, 1000.0, 200_000.0)?;
 
@@ -588,16 +622,28 @@ impl Site {
                 return Err(v.err(&key("channel"), &sf.channel.to_string(), "0 to 5"));
             }
             if sensors.iter().any(|s| s.channel == sf.channel) {
-                return Err(v.err(&key("channel"), &sf.channel.to_string(), "each channel once"));
+                return Err(v.err(
+                    &key("channel"),
+                    &sf.channel.to_string(),
+                    "each channel once",
+                ));
             }
             if !(sf.position_m.is_finite() && sf.position_m >= 0.0 && sf.position_m <= zone_m) {
                 return Err(v.err(
                     &key("position_m"),
                     &sf.position_m.to_string(),
-                    &format!("sensor outside the modelled track: allowed 0 to {} m (the surveyed bays)", trim(zone_m)),
+                    &format!(
+                        "sensor outside the modelled track: allowed 0 to {} m (the surveyed bays)",
+                        trim(zone_m)
+                    ),
                 ));
             }
-            v.range(&key("sensitivity_mv_per_mps2"), sf.sensitivity_mv_per_mps2, 1e-3, 1e3)?;
+            v.range(
+                &key("sensitivity_mv_per_mps2"),
+                sf.sensitivity_mv_per_mps2,
+                1e-3,
+                1e3,
+            )?;
             v.range(&key("range_mps2"), sf.range_mps2, 1.0, 1e5)?;
             sensors.push(Sensor {
                 id: sf.id.clone(),
@@ -612,18 +658,39 @@ impl Site {
         for side in [Side::Left, Side::Right] {
             let n = sensors.iter().filter(|s| s.rail == side).count();
             if n != 3 {
-                return Err(v.err("sensors", &format!("{n} on the {side:?} rail"), "three per rail"));
+                return Err(v.err(
+                    "sensors",
+                    &format!("{n} on the {side:?} rail"),
+                    "three per rail",
+                ));
             }
         }
 
         let vf = &file.vehicle;
-        v.range("vehicle.unsprung_mass_kg", vf.unsprung_mass_kg, 50.0, 5000.0)?;
+        v.range(
+            "vehicle.unsprung_mass_kg",
+            vf.unsprung_mass_kg,
+            50.0,
+            5000.0,
+        )?;
         v.range("vehicle.wheel_radius_m", vf.wheel_radius_m, 0.2, 0.8)?;
         v.range("vehicle.static_load_n", vf.static_load_n, 1e3, 300e3)?;
-        v.range("vehicle.hertz_constant_n_per_m1p5", vf.hertz_constant_n_per_m1p5, 1e9, 1e13)?;
-        v.ordered("vehicle.static_load_range_n", vf.static_load_range_n, 1e3, 300e3)?;
+        v.range(
+            "vehicle.hertz_constant_n_per_m1p5",
+            vf.hertz_constant_n_per_m1p5,
+            1e9,
+            1e13,
+        )?;
+        v.ordered(
+            "vehicle.static_load_range_n",
+            vf.static_load_range_n,
+            1e3,
+            300e3,
+        )?;
         v.ordered("vehicle.speed_range_mps", vf.speed_range_mps, 0.5, 100.0)?;
-        if vf.static_load_n < vf.static_load_range_n[0] || vf.static_load_n > vf.static_load_range_n[1] {
+        if vf.static_load_n < vf.static_load_range_n[0]
+            || vf.static_load_n > vf.static_load_range_n[1]
+        {
             return Err(v.err(
                 "vehicle.static_load_n",
                 &vf.static_load_n.to_string(),
@@ -632,11 +699,20 @@ impl Site {
         }
 
         let w = file.dsp.severity_weights;
-        for (k, x) in [("peak", w.peak), ("rms", w.rms), ("rms_pp1", w.rms_pp1), ("rms_pp2", w.rms_pp2)] {
+        for (k, x) in [
+            ("peak", w.peak),
+            ("rms", w.rms),
+            ("rms_pp1", w.rms_pp1),
+            ("rms_pp2", w.rms_pp2),
+        ] {
             v.range(&format!("dsp.severity_weights.{k}"), x, 0.0, 1e3)?;
         }
         if w.peak + w.rms + w.rms_pp1 + w.rms_pp2 <= 0.0 {
-            return Err(v.err("dsp.severity_weights", "all zero", "at least one weight above 0"));
+            return Err(v.err(
+                "dsp.severity_weights",
+                "all zero",
+                "at least one weight above 0",
+            ));
         }
 
         let mut alert_levels = Vec::new();
@@ -664,7 +740,11 @@ impl Site {
 
         let mut acquisition = file.acquisition.clone();
         if acquisition.source != "can" && acquisition.source != "mcap" {
-            return Err(v.err("acquisition.source", &acquisition.source, "\"can\" or \"mcap\""));
+            return Err(v.err(
+                "acquisition.source",
+                &acquisition.source,
+                "\"can\" or \"mcap\"",
+            ));
         }
         acquisition.dbc = resolve(path, &acquisition.dbc);
         acquisition.mcap_path = acquisition.mcap_path.as_ref().map(|p| resolve(path, p));
@@ -726,10 +806,14 @@ impl Site {
 /// Reads and validates a track parameter file on its own.
 pub fn load_track(path: impl AsRef<Path>) -> Result<TrackParams, ConfigError> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
-    let track: TrackParams = toml::from_str(&text)
-        .map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let track: TrackParams = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     validate_track(&Checker { path, text: &text }, &track)?;
     Ok(track)
 }
@@ -758,8 +842,18 @@ fn validate_track(v: &Checker, t: &TrackParams) -> Result<(), ConfigError> {
             &format!("must exceed the pad width {} m", t.pad.width_m),
         ));
     }
-    v.range("ballast.stiffness_n_per_m", t.ballast.stiffness_n_per_m, 1e5, 1e10)?;
-    v.range("ballast.damping_ns_per_m", t.ballast.damping_ns_per_m, 0.0, 1e6)?;
+    v.range(
+        "ballast.stiffness_n_per_m",
+        t.ballast.stiffness_n_per_m,
+        1e5,
+        1e10,
+    )?;
+    v.range(
+        "ballast.damping_ns_per_m",
+        t.ballast.damping_ns_per_m,
+        0.0,
+        1e6,
+    )?;
     Ok(())
 }
 
@@ -867,8 +961,10 @@ mod tests {
         let path = std::path::Path::new(dir).join("site-example.toml");
         let text = std::fs::read_to_string(&path).unwrap();
         let a = Site::from_str_at(&text, &path).unwrap();
-        let b = Site::from_str_at(&text.replace("load_ratio = 2.7", "load_ratio = 1.5"), &path).unwrap();
-        let c = Site::from_str_at(&text.replace("position_m = 2.1", "position_m = 2.2"), &path).unwrap();
+        let b = Site::from_str_at(&text.replace("load_ratio = 2.7", "load_ratio = 1.5"), &path)
+            .unwrap();
+        let c = Site::from_str_at(&text.replace("position_m = 2.1", "position_m = 2.2"), &path)
+            .unwrap();
         assert_eq!(a.hash, b.hash);
         assert_ne!(a.text_hash, b.text_hash);
         assert_ne!(a.hash, c.hash);

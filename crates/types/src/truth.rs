@@ -60,7 +60,8 @@ impl FlatSpec {
 
     /// Depth, m, using the chord depth for new flats when none is given.
     pub fn depth_or_chord_m(&self, radius_m: f64) -> f64 {
-        self.depth_m.unwrap_or_else(|| Self::chord_depth_m(self.length_m, radius_m))
+        self.depth_m
+            .unwrap_or_else(|| Self::chord_depth_m(self.length_m, radius_m))
     }
 }
 

@@ -2,6 +2,9 @@
 //! MCAP replay, each reported against real time (six 25.6 kHz channels). Also prints the memory
 //! high-water of replaying a short and a long recording, to show replay memory is bounded.
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 

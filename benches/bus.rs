@@ -2,6 +2,9 @@
 //! alert over iceoryx2 (same thread with two nodes; and across two threads, woken by the event
 //! service), and the journal's append + fsync latency.
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 

@@ -4,6 +4,9 @@
 //! Input: a synthetic two-car passage at 20 m/s with two flats (flatd_dsp::synth), six channels
 //! at 25.6 kHz. Throughput is reported in samples per channel: divide by 25 600 for seconds.
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use flatd_dsp::filter::{Band, Sos};
 use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};

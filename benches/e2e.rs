@@ -7,6 +7,9 @@
 //! `cargo test --release --test daemon` or `flatd simulate --scenario tests/scenarios/daemon.toml
 //! --out target/test-data/daemon.mcap`); the bench simulates it if it is missing.
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};

@@ -1,6 +1,9 @@
 //! Criterion benches of the twin: one wheel over 10 bays at 24 m/s at the validated time step,
 //! and a whole healthy 4-car metro train recording (32 wheel runs on 2 threads).
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use flatd_twin::sim::SensorSpec;
 use flatd_twin::{simulate, Scenario, TrackLayout, TwinModel, TwinOptions};

@@ -100,6 +100,8 @@ impl HealthMonitor {
         None
     }
 
+    // One index walks several per-channel arrays at once.
+    #[allow(clippy::needless_range_loop)]
     fn assess(&mut self) -> Option<DetectorHealth> {
         let mut states = [SensorState::Ok; N_CHANNELS];
         let mut why = Vec::new();

@@ -228,7 +228,7 @@ pub struct VehicleFile {
 }
 
 /// `[dsp]`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DspFile {
     /// Severity weights for the corrected features.
@@ -237,15 +237,6 @@ pub struct DspFile {
     /// Correction-function file, relative to the site file.
     #[serde(default)]
     pub corrections: Option<PathBuf>,
-}
-
-impl Default for DspFile {
-    fn default() -> Self {
-        Self {
-            severity_weights: SeverityWeights::default(),
-            corrections: None,
-        }
-    }
 }
 
 /// Weights of the severity sum.

@@ -52,7 +52,7 @@ impl Default for AnalyzerOptions {
     fn default() -> Self {
         Self {
             decimated_rate_hz: 800.0,
-            axle_lowpass_hz: 40.0,
+            axle_lowpass_hz: 60.0,
             quiet_s: 4.0,
             pre_s: 1.0,
             max_passage_s: 60.0,
@@ -80,7 +80,6 @@ pub(crate) struct Plan {
     pub sat_level_mps2: [f32; N_CHANNELS],
     /// Channels of each rail (index 0 left, 1 right), sorted by position.
     pub rail_channels: [[usize; 3]; 2],
-    pub lp_dec: Sos,
     /// Narrower low-passes for slower trains: (cut-off Hz, filter), ascending.
     pub lp_bank: Vec<(f64, Sos)>,
     /// Anti-alias decimation kernel (three boxcars of the decimation length convolved,
@@ -98,6 +97,10 @@ pub(crate) struct Plan {
     pub speed_range_mps: [f64; 2],
     pub static_load_n: f64,
     pub zone_m: f64,
+    /// Mean surveyed bay (sleeper spacing), m.
+    pub bay_m: f64,
+    /// Half the wheel's circumference, m.
+    pub half_turn_m: f64,
 }
 
 /// Where a quality event sits in the ring's sample index.
@@ -331,17 +334,18 @@ impl Analyzer {
         let ksum: f64 = dec_kernel.iter().sum();
         dec_kernel.iter_mut().for_each(|v| *v /= ksum);
         let dec_center = d as f64 - (dec_kernel.len() as f64 + 1.0) / 2.0;
+        // Cut-offs from 2 Hz up in steps of 2^(1/4): the axle stage picks 0.6 v / bay.
         let mut lp_bank = Vec::new();
-        for fc in [10.0, 20.0] {
-            if fc < opts.axle_lowpass_hz {
-                lp_bank.push((
-                    fc,
-                    Sos::butterworth(4, Band::LowPass(fc), fs_dec)
-                        .map_err(filt_err(format!("axle low-pass {fc} Hz")))?,
-                ));
-            }
+        let mut fc = 2.0f64;
+        while fc < 0.99 * opts.axle_lowpass_hz {
+            lp_bank.push((
+                fc,
+                Sos::butterworth(4, Band::LowPass(fc), fs_dec)
+                    .map_err(filt_err(format!("axle low-pass {fc} Hz")))?,
+            ));
+            fc *= 2f64.powf(0.25);
         }
-        lp_bank.push((opts.axle_lowpass_hz, lp_dec.clone()));
+        lp_bank.push((opts.axle_lowpass_hz, lp_dec));
         let plan = Plan {
             lp_bank,
             dec_kernel,
@@ -353,7 +357,6 @@ impl Analyzer {
             sensor_side,
             sat_level_mps2: sat,
             rail_channels,
-            lp_dec,
             bp1,
             bp2,
             pp_hz,
@@ -363,6 +366,8 @@ impl Analyzer {
             speed_range_mps: site.vehicle.speed_range_mps,
             static_load_n: site.vehicle.static_load_n,
             zone_m: site.zone_length_m(),
+            half_turn_m: std::f64::consts::PI * site.vehicle.wheel_radius_m,
+            bay_m: site.bays_m.iter().sum::<f64>() / site.bays_m.len().max(1) as f64,
             opts,
         };
         let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0)

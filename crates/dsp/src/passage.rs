@@ -108,13 +108,6 @@ pub struct PassageAnalysis {
     pub window_ns: [i64; 2],
 }
 
-struct Peak {
-    tau: f64,
-    t: f64,
-    c: usize,
-    amp: f64,
-}
-
 fn median(v: &mut [f64]) -> f64 {
     quantile(v, 0.5)
 }
@@ -335,9 +328,7 @@ pub(crate) fn analyse(
         }
     }
     // ---- quasi-static band (widest band first, on the sensor pairs used for the speed) -----
-    let mut y = vec![vec![0.0f64; nd]; N_CHANNELS];
     let mut centred = vec![Vec::new(); N_CHANNELS];
-    let mut scratch = Vec::new();
     for &c in &working {
         let mut vals: Vec<f64> = mean[c]
             .iter()
@@ -349,294 +340,415 @@ pub(crate) fn analyse(
         let off = if off.is_finite() { off } else { 0.0 };
         centred[c] = mean[c].iter().map(|v| v - off).collect();
     }
-    let mut pair_chs = Vec::new();
-    for r in 0..2 {
-        let chs: Vec<usize> = plan.rail_channels[r]
-            .iter()
-            .copied()
-            .filter(|c| !dead[*c])
-            .collect();
-        if chs.len() >= 2 {
-            pair_chs.push(chs[0]);
-            pair_chs.push(chs[chs.len() - 1]);
-        }
-    }
-    // Impact ring-down that the blanking missed is oscillatory and short, the quasi-static
-    // signature one-sided and long: a running median removes the first and keeps the second.
-    // Applied once the speed is known (the correlation below uses the plain band).
-    let mut robust = vec![Vec::new(); N_CHANNELS];
-    let mut med_scratch = Vec::new();
-    for &c in &pair_chs {
-        plan.lp_dec.filtfilt(&centred[c], &mut y[c], &mut scratch);
-    }
-    // Noise of the quasi-static band: from the pre-roll, or from the quietest stretches of the
-    // window when the recording starts with the train already near the sensors.
+    // ---- speed, direction and axles by stacking the sensors in the train's frame -----------
+    // A wheel's quasi-static signature (the rail bending under it, v^2 times the curvature of
+    // the deflection line: a one-sided peak about +-0.4 m long) reaches the sensors one after
+    // another, at x_c / v. Impact ring-down that the blanking left reaches all the sensors of
+    // a rail at once, and the wheel's oscillation at the sleeper-passing frequency v / bay is
+    // removed by a low-pass that scales with the speed (cut-off 0.6 v / bay). In the train's
+    // frame an axle is a peak on every channel at one instant: the stack keeps, per instant,
+    // the smallest (second smallest with five or six channels) of the polarity-corrected
+    // channel values, so only a feature seen by all sensors of both rails counts. The speed,
+    // direction and polarity are the ones that make the stack strongest.
     let n_pre = ((plan.opts.pre_s * 0.6 * fsd) as usize).clamp(8, nd / 3);
     let n_chunk = ((0.5 * fsd) as usize).clamp(8, nd / 3);
     let mut sigma = [0.0f64; N_CHANNELS];
-    for &c in &pair_chs {
-        sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
-    }
-    // ---- speed and direction by cross-correlation of the outer sensors of each rail ---------
-    let q = 8usize;
-    let nq = nd / q;
-    let v_floor = (plan.opts.crawl_speed_mps * 0.5).max(0.3);
-    let mut best: Option<(f64, f64)> = None; // (lag_s per metre i.e. slowness with sign, score)
-                                             // Impact bursts and the track's ring-down after them reach all sensors at once and repeat
-                                             // once per wheel turn: left in, they pull the correlation to lag zero or to the strike
-                                             // period. Leave them out of the correlation (weight 0 from the burst to `RING_S` after it,
-                                             // tapered over the coarse steps), so the quasi-static signatures of the other axles decide.
-    const RING_S: f64 = 0.1;
-    let corr_w: Vec<f64> = {
-        let ring = (RING_S * fsd).round() as usize;
-        let mut m = vec![false; nd];
-        for &c in &working {
-            let mut k = 0;
-            while k < nd {
-                if blank[c][k] {
-                    let hi = (k + ring).min(nd);
-                    m[k..hi].iter_mut().for_each(|x| *x = true);
-                    k += 1;
-                } else {
-                    k += 1;
-                }
-            }
-        }
-        let w: Vec<f64> = (0..nq)
-            .map(|i| {
-                if m[i * q..i * q + q].iter().any(|b| *b) {
-                    0.0
-                } else {
-                    1.0
-                }
-            })
-            .collect();
-        // Keep everything when the mask would leave too little to correlate.
-        if w.iter().sum::<f64>() < 0.2 * nq as f64 {
-            vec![1.0; nq]
-        } else {
-            w
-        }
-    };
-    {
-        let mut pairs = Vec::new();
-        for r in 0..2 {
-            let chs: Vec<usize> = plan.rail_channels[r]
-                .iter()
-                .copied()
-                .filter(|c| !dead[*c])
-                .collect();
-            if chs.len() >= 2 {
-                pairs.push((chs[0], chs[chs.len() - 1]));
-            }
-        }
-        if !pairs.is_empty() {
-            let max_dx = pairs
-                .iter()
-                .map(|(a, b)| plan.sensor_x_m[*b] - plan.sensor_x_m[*a])
-                .fold(0.0, f64::max);
-            let lmax = ((max_dx / v_floor) * fsd / q as f64).ceil() as isize;
-            let lmax = lmax.min(nq as isize / 2);
-            // Correlate in slowness (s/m) so pairs of different spacing add up.
-            let ns = (2 * lmax + 1) as usize;
-            let mut acc = vec![0.0; ns];
-            for (a, b) in &pairs {
-                let dx = plan.sensor_x_m[*b] - plan.sensor_x_m[*a];
-                let ya: Vec<f64> = (0..nq)
-                    .map(|i| y[*a][i * q..i * q + q].iter().sum::<f64>() * corr_w[i])
-                    .collect();
-                let yb: Vec<f64> = (0..nq)
-                    .map(|i| y[*b][i * q..i * q + q].iter().sum::<f64>() * corr_w[i])
-                    .collect();
-                let na = ya.iter().map(|v| v * v).sum::<f64>().sqrt();
-                let nb = yb.iter().map(|v| v * v).sum::<f64>().sqrt();
-                if na <= 0.0 || nb <= 0.0 {
-                    continue;
-                }
-                for (j, a_j) in acc.iter_mut().enumerate() {
-                    // Slowness grid shared by all pairs: lag of this pair = slowness * dx.
-                    let slow = (j as f64 - lmax as f64) / lmax.max(1) as f64 * (1.0 / v_floor);
-                    let lag = slow * dx * fsd / q as f64;
-                    let l0 = lag.floor() as isize;
-                    let w = lag - l0 as f64;
-                    let mut s = 0.0;
-                    for i in 0..nq as isize {
-                        let k = i + l0;
-                        if k >= 0 && k + 1 < nq as isize {
-                            let vb = yb[k as usize] * (1.0 - w) + yb[k as usize + 1] * w;
-                            s += ya[i as usize] * vb;
-                        }
-                    }
-                    *a_j += s / (na * nb);
-                }
-            }
-            let (jb, sb) =
-                acc.iter().enumerate().fold(
-                    (0, f64::MIN),
-                    |m, (j, v)| if *v > m.1 { (j, *v) } else { m },
-                );
-            let mut jf = jb as f64;
-            if jb > 0 && jb + 1 < ns {
-                let (a, b, c) = (acc[jb - 1], acc[jb], acc[jb + 1]);
-                let den = a - 2.0 * b + c;
-                if den < 0.0 {
-                    jf += 0.5 * (a - c) / den;
-                }
-            }
-            let slow = (jf - lmax as f64) / lmax.max(1) as f64 * (1.0 / v_floor);
-            if sb > 0.0 && slow.abs() > 1e-4 {
-                best = Some((slow, sb));
-            }
-        }
-    }
-    let Some((slow, _)) = best else {
+    let mut y = vec![vec![0.0f64; nd]; N_CHANNELS];
+    let mut scratch = Vec::new();
+    if working.len() < 3 {
         pa.notes
-            .push("no usable pair of sensors on either rail, or no correlated passage".into());
+            .push("fewer than three working channels: no axle tracking".into());
+        return pa;
+    }
+    let kth = usize::from(working.len() >= 5);
+    let x_ref = working.iter().map(|c| plan.sensor_x_m[*c]).sum::<f64>() / working.len() as f64;
+    let fc_for = |v: f64| 0.6 * v / plan.bay_m;
+    let bank_for = |v: f64| -> usize {
+        let want = fc_for(v);
+        plan.lp_bank
+            .iter()
+            .position(|(fc, _)| *fc >= 0.999 * want)
+            .unwrap_or(plan.lp_bank.len() - 1)
+    };
+    // Per bank filter: decimation for the scan (about five samples per cut-off period) and
+    // the filtered, decimated channels.
+    // Samples a blanked burst or a gap has touched, widened by half a period of the
+    // low-pass, do not vote in the stack.
+    let mask_full = |fc: f64| -> Vec<Vec<bool>> {
+        let dil = ((0.5 / fc) * fsd).round() as usize;
+        let mut ms = vec![Vec::new(); N_CHANNELS];
+        for &c in &working {
+            let mut m = vec![false; nd];
+            for k in 0..nd {
+                if blank[c][k] || bad[c][k] {
+                    let lo = k.saturating_sub(dil);
+                    let hi = (k + dil + 1).min(nd);
+                    m[lo..hi].iter_mut().for_each(|x| *x = true);
+                }
+            }
+            ms[c] = m;
+        }
+        ms
+    };
+    #[allow(clippy::type_complexity)]
+    let mut scan_series: Vec<Option<(usize, Vec<Vec<f64>>, f64, Vec<Vec<bool>>)>> =
+        vec![None; plan.lp_bank.len()];
+    let v_lo = (plan.opts.crawl_speed_mps * 0.5).max(0.5);
+    let v_hi = 70.0f64;
+    let mut best: Option<(f64, i8, f64, f64)> = None; // (J, dir, v, pol)
+    let mut filt = vec![0.0f64; nd];
+    let mut st = Vec::new();
+    let mut v = v_lo;
+    while v <= v_hi {
+        let j = bank_for(v);
+        if scan_series[j].is_none() {
+            let fc = plan.lp_bank[j].0;
+            let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
+            let mut chans = vec![Vec::new(); N_CHANNELS];
+            let mut e = 0.0;
+            for &c in &working {
+                plan.lp_bank[j]
+                    .1
+                    .filtfilt(&centred[c], &mut filt, &mut scratch);
+                chans[c] = filt.iter().step_by(q).copied().collect();
+                e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
+            }
+            let mf = mask_full(fc);
+            let mq: Vec<Vec<bool>> = mf
+                .iter()
+                .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
+                .collect();
+            scan_series[j] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
+        }
+        let Some((q, chans, e, mq)) = scan_series[j].as_ref() else {
+            break;
+        };
+        let fsq = fsd / *q as f64;
+        for dir in [1i8, -1] {
+            let shifts: Vec<f64> = working
+                .iter()
+                .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
+                .collect();
+            let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
+            let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
+            for pol in [1.0f64, -1.0] {
+                stack_kth(&zs, &ms, &shifts, pol, kth, &mut st);
+                let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e;
+                if best.is_none_or(|b| jv > b.0) {
+                    best = Some((jv, dir, v, pol));
+                }
+            }
+        }
+        v *= 1.03;
+    }
+    let Some((_, dir, v0, pol)) = best.filter(|b| b.0 > 0.0) else {
+        pa.notes
+            .push("no speed makes the quasi-static signatures line up across the sensors".into());
         return pa;
     };
-    let dir: i8 = if slow > 0.0 { 1 } else { -1 };
-    let dirf = f64::from(dir);
-    let v_est = 1.0 / slow.abs();
-    pa.direction = dir;
-
-    // ---- narrower band for slower trains (a signature spans about +-0.65 m) ----------------
-    // The bank always ends with the widest filter (built in `Analyzer::with_options`).
-    let widest = plan.lp_bank.len() - 1;
-    let (fc, lp) = plan
-        .lp_bank
-        .iter()
-        .find(|(fc, _)| *fc >= 1.2 * v_est)
-        .unwrap_or(&plan.lp_bank[widest]);
-    // Median window about 0.1 m of travel: far shorter than the signature's main lobe
-    // (about +-0.3 m), longer than a few periods of the track's ring-down.
-    let h_med = (((0.05 / v_est) * fsd).round() as usize).clamp(1, (0.05 * fsd) as usize);
+    // Refine at the full decimated rate with the filter of the coarse speed, after a running
+    // median over about 0.1 m of travel (far shorter than the signature, longer than a few
+    // periods of impact ring-down that the blanking left).
+    let (fc, lp) = &plan.lp_bank[bank_for(v0)];
+    // (No running median: on the twin's broadband rail vibration, ten times the quasi-static
+    // signature below 400 Hz, a median's intermodulation lands in the band and moves the
+    // peaks by several ms. The low-pass is linear.)
     for &c in &working {
-        running_median(&centred[c], h_med, &mut robust[c], &mut med_scratch);
-        lp.filtfilt(&robust[c], &mut y[c], &mut scratch);
+        lp.filtfilt(&centred[c], &mut y[c], &mut scratch);
+        y[c].iter_mut().for_each(|x| *x *= pol);
         sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
     }
-    let _ = fc;
-    // ---- quasi-static peaks per channel ----------------------------------------------------
-    let half = ((0.6 / v_est) * fsd).round().max(1.0) as usize;
-    let mut peaks: Vec<Peak> = Vec::new();
-    let mut polarity = [1.0f64; N_CHANNELS];
-    // Polarity from the skewness: the main lobe of a wheel's signature is one-sided, impact
-    // leakage into the band oscillates and cancels in the third moment. All sensors are of
-    // one kind and mounted alike, so one polarity for the site: the skewness of each channel
-    // (normalised by its RMS cubed) summed over channels, which outvotes one channel's leakage.
-    let skew_all: f64 = working
+    let zs: Vec<&[f64]> = working.iter().map(|c| y[*c].as_slice()).collect();
+    let mask0 = mask_full(*fc);
+    let ms0: Vec<&[bool]> = working.iter().map(|c| mask0[*c].as_slice()).collect();
+    let shifts_at = |v: f64| -> Vec<f64> {
+        working
+            .iter()
+            .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsd)
+            .collect()
+    };
+    let j_at = |v: f64, st: &mut Vec<f64>| -> f64 {
+        // The mean stack (a sum of cross-correlations) for the fine speed: unlike the
+        // smallest-channel stack it does not favour the speed that lines up the edges of the
+        // weakest channel's peaks.
+        stack_kth(&zs, &ms0, &shifts_at(v), 1.0, kth, st);
+        st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>()
+    };
+    let steps: Vec<f64> = (-12..=12)
+        .map(|i| v0 * (1.0 + 0.0025 * f64::from(i)))
+        .collect();
+    let js: Vec<f64> = steps.iter().map(|v| j_at(*v, &mut st)).collect();
+    let (ib, _) = js.iter().enumerate().fold(
+        (0, f64::MIN),
+        |m, (i, v)| if *v > m.1 { (i, *v) } else { m },
+    );
+    let mut v_est = steps[ib];
+    if ib > 0 && ib + 1 < steps.len() {
+        let (a, b, c) = (js[ib - 1], js[ib], js[ib + 1]);
+        let den = a - 2.0 * b + c;
+        if den < 0.0 {
+            v_est *= 1.0 + 0.0025 * (0.5 * (a - c) / den).clamp(-1.0, 1.0);
+        }
+    }
+    let dirf = f64::from(dir);
+    pa.direction = dir;
+    // ---- axles: peaks of the stack, segment by segment ------------------------------------
+    // A braking or accelerating train does not line up at one speed over the whole window:
+    // the window is cut into overlapping segments (about four signature transits long), each
+    // with its own speed (the global one when they agree within 6 %), and each segment
+    // contributes the peaks of its core.
+    let j0 = bank_for(v0);
+    let mut full: Vec<Option<Vec<Vec<f64>>>> = vec![None; plan.lp_bank.len()];
+    let mut fmask: Vec<Vec<Vec<bool>>> = vec![Vec::new(); plan.lp_bank.len()];
+    full[j0] = Some(y.clone());
+    fmask[j0] = mask0.clone();
+    let x_span = working
         .iter()
-        .map(|&c| {
-            let n = y[c].len().max(1) as f64;
-            let rms = (y[c].iter().map(|v| v * v).sum::<f64>() / n)
-                .sqrt()
-                .max(1e-12);
-            y[c].iter().map(|v| (v / rms).powi(3)).sum::<f64>() / n
-        })
-        .sum();
-    let pol_all = if skew_all >= 0.0 { 1.0 } else { -1.0 };
-    for &c in &working {
-        polarity[c] = pol_all;
-        let z: Vec<f64> = y[c].iter().map(|v| v * polarity[c]).collect();
-        let mut cand = Vec::new();
-        for k in 1..nd - 1 {
-            if z[k] <= 6.0 * sigma[c] {
-                continue;
+        .map(|c| plan.sensor_x_m[*c])
+        .fold(f64::MIN, f64::max)
+        - working
+            .iter()
+            .map(|c| plan.sensor_x_m[*c])
+            .fold(f64::MAX, f64::min);
+    let seg =
+        ((4.0 * (x_span + 1.0) / v_est * fsd) as usize).clamp((1.0 * fsd) as usize, nd.max(1));
+    let hop = (seg / 2).max(1);
+    let noise_of = |ys: &Vec<Vec<f64>>| -> f64 {
+        working
+            .iter()
+            .map(|c| qs_noise(&ys[*c], n_pre, n_chunk))
+            .fold(0.0, f64::max)
+    };
+    let noise0 = noise_of(&y);
+    // (k, v, bank, stack value)
+    let mut cand: Vec<(usize, f64, usize, f64)> = Vec::new();
+    let mut s0 = 0usize;
+    let mut seg_speeds = Vec::new();
+    loop {
+        let s1 = (s0 + seg).min(nd);
+        let core0 = if s0 == 0 { 0 } else { s0 + hop / 2 };
+        let core1 = if s1 == nd { nd } else { s1 - hop / 2 };
+        // Coarse speed of this segment (direction and polarity are the train's).
+        let mut vb = (0.0f64, v_est);
+        let mut vv = v_lo;
+        while vv <= v_hi && s1 - s0 > 8 {
+            let j = bank_for(vv);
+            if let Some((q, chans, e, mq)) = scan_series[j].as_ref() {
+                let fsq = fsd / *q as f64;
+                let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
+                if a1 > a0 + 4 {
+                    let zq: Vec<&[f64]> = working.iter().map(|c| &chans[*c][a0..a1]).collect();
+                    let mqs: Vec<&[bool]> = working.iter().map(|c| &mq[*c][a0..a1]).collect();
+                    let sh: Vec<f64> = working
+                        .iter()
+                        .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
+                        .collect();
+                    stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
+                    let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e;
+                    if jv > vb.0 {
+                        vb = (jv, vv);
+                    }
+                }
             }
-            let lo = k.saturating_sub(half);
-            let hi = (k + half + 1).min(nd);
-            let is_max = z[lo..hi]
-                .iter()
-                .enumerate()
-                .all(|(j, v)| *v < z[k] || (*v == z[k] && lo + j >= k));
-            if is_max {
-                cand.push(k);
+            vv *= 1.03;
+        }
+        let mut v_seg = v_est;
+        if vb.0 > 0.0 && (vb.1 / v_est - 1.0).abs() > 0.06 {
+            // Refine at the full rate with this segment's own filter.
+            let j = bank_for(vb.1);
+            if full[j].is_none() {
+                let mut ys = vec![Vec::new(); N_CHANNELS];
+                for &c in &working {
+                    let mut o = vec![0.0; nd];
+                    plan.lp_bank[j]
+                        .1
+                        .filtfilt(&centred[c], &mut o, &mut scratch);
+                    o.iter_mut().for_each(|x| *x *= pol);
+                    ys[c] = o;
+                }
+                full[j] = Some(ys);
+                fmask[j] = mask_full(plan.lp_bank[j].0);
+            }
+            if let Some(ys) = full[j].as_ref() {
+                let zq: Vec<&[f64]> = working.iter().map(|c| &ys[*c][s0..s1]).collect();
+                let mqs: Vec<&[bool]> = working.iter().map(|c| &fmask[j][*c][s0..s1]).collect();
+                let mut bestr = (f64::MIN, vb.1);
+                for i in -12..=12 {
+                    let vr = vb.1 * (1.0 + 0.005 * f64::from(i));
+                    let sh: Vec<f64> = working
+                        .iter()
+                        .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vr * fsd)
+                        .collect();
+                    stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
+                    let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum();
+                    if jv > bestr.0 {
+                        bestr = (jv, vr);
+                    }
+                }
+                v_seg = bestr.1;
             }
         }
-        let mut amps: Vec<f64> = cand.iter().map(|k| z[*k]).collect();
-        let typ = quantile(&mut amps, 0.75);
-        let thr = (6.0 * sigma[c]).max(0.3 * typ);
-        for k in cand {
-            if z[k] < thr {
-                continue;
-            }
-            if bad[c][k.saturating_sub(2)..(k + 3).min(nd)]
+        seg_speeds.push((v_seg * 100.0).round() / 100.0);
+        let j = if v_seg == v_est { j0 } else { bank_for(vb.1) };
+        if let Some(ys) = full[j].as_ref() {
+            let noise = if j == j0 { noise0 } else { noise_of(ys) };
+            let zq: Vec<&[f64]> = working.iter().map(|c| &ys[*c][s0..s1]).collect();
+            let mqs: Vec<&[bool]> = working.iter().map(|c| &fmask[j][*c][s0..s1]).collect();
+            let sh: Vec<f64> = working
                 .iter()
-                .any(|b| *b)
-            {
-                continue;
+                .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_seg * fsd)
+                .collect();
+            stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
+            // No two axles are closer than 1.1 m (the shortest bogie wheelbases are about
+            // 1.4 m).
+            let sep = ((1.1 / v_seg) * fsd).round().max(1.0) as usize;
+            let n = st.len();
+            for k in core0.max(s0 + 1)..core1.min(s1 - 1) {
+                let kl = k - s0;
+                if st[kl] <= 4.0 * noise {
+                    continue;
+                }
+                let lo = kl.saturating_sub(sep);
+                let hi = (kl + sep + 1).min(n);
+                if st[lo..hi]
+                    .iter()
+                    .enumerate()
+                    .all(|(jj, v)| *v < st[kl] || (*v == st[kl] && lo + jj >= kl))
+                {
+                    cand.push((k, v_seg, j, st[kl]));
+                }
             }
-            // A blanked burst right at the peak would bias its time.
-            let near = ((0.15 / v_est) * fsd).round() as usize;
-            if blank[c][k.saturating_sub(near)..(k + near + 1).min(nd)]
-                .iter()
-                .any(|b| *b)
-            {
-                continue;
-            }
-            let (a, b, cc) = (z[k - 1], z[k], z[k + 1]);
-            let den = a - 2.0 * b + cc;
-            let dk = if den < 0.0 {
-                (0.5 * (a - cc) / den).clamp(-1.0, 1.0)
-            } else {
-                0.0
-            };
-            let t = ((k as f64 + dk) * d as f64 + plan.dec_center) / fs;
-            let tau = t - dirf * plan.sensor_x_m[c] / v_est;
-            peaks.push(Peak { tau, t, c, amp: b });
         }
+        if s1 == nd {
+            break;
+        }
+        s0 += hop;
     }
-    pa.notes.push(format!(
-        "v_est {v_est:.3} m/s; qs noise {:?}; peaks per channel {:?}; polarity {:?}",
-        sigma.map(|s| (s * 1e4).round() / 1e4),
-        (0..N_CHANNELS)
-            .map(|c| peaks.iter().filter(|p| p.c == c).count())
-            .collect::<Vec<_>>(),
-        polarity
-    ));
-    peaks.sort_by(|a, b| {
-        a.tau
-            .partial_cmp(&b.tau)
-            .unwrap_or(std::cmp::Ordering::Equal)
+    // Merge peaks closer than the axle separation (segment borders), keep the stronger.
+    cand.sort_by_key(|c| c.0);
+    let mut merged: Vec<(usize, f64, usize, f64)> = Vec::new();
+    for c in cand {
+        if let Some(last) = merged.last_mut() {
+            if ((c.0 - last.0) as f64) < 1.1 / c.1.max(last.1) * fsd {
+                if c.3 > last.3 {
+                    *last = c;
+                }
+                continue;
+            }
+        }
+        merged.push(c);
+    }
+    // A wheel over the sensors also makes them ring (rolling noise): a peak without
+    // high-frequency activity above five times the floor on half the channels is drift.
+    merged.retain(|&(k, v_k, _, _)| {
+        let act = working
+            .iter()
+            .filter(|&&c| {
+                let kc = (k as f64 + dirf * (plan.sensor_x_m[c] - x_ref) / v_k * fsd).round();
+                let kc = kc.clamp(0.0, (nd - 1) as f64) as usize;
+                let lo = kc.saturating_sub(2);
+                let hi = (kc + 3).min(nd);
+                env[c][lo..hi].iter().copied().fold(0.0, f64::max) > 5.0 * floor_ch[c]
+            })
+            .count();
+        2 * act >= working.len()
     });
-    // ---- cluster into axles ------------------------------------------------------------------
-    let tol = 0.3 / v_est;
-    let need = 2usize.max(working.len().div_ceil(2));
-    let mut clusters: Vec<Vec<&Peak>> = Vec::new();
-    let mut cur: Vec<&Peak> = Vec::new();
-    for p in &peaks {
-        if let Some(last) = cur.last() {
-            if p.tau - last.tau > tol {
-                clusters.push(std::mem::take(&mut cur));
-            }
-        }
-        cur.push(p);
-    }
-    if !cur.is_empty() {
-        clusters.push(cur);
-    }
+    // The signature scales as v^2 times the wheel load: compare peaks on that scale.
+    let mut amps: Vec<f64> = merged.iter().map(|c| c.3 / (c.1 * c.1)).collect();
+    let typ = quantile(&mut amps, 0.75);
+    // Below 0.4 of the typical: the long low-frequency tails of neighbouring axles seen at a
+    // wrong, slow speed (a freight train's empty wagons carry about a quarter of a loaded
+    // one's axle load and may be missed: a known limit).
+    merged.retain(|c| c.3 / (c.1 * c.1) >= 0.4 * typ);
+    let cand = merged;
+    pa.notes.push(format!(
+        "v_est {v_est:.3} m/s (coarse {v0:.2}), direction {dir}, polarity {pol}, low-pass {fc:.1} Hz; qs noise {:?}; segment speeds {seg_speeds:?}; {} axle peaks in the stack",
+        sigma.map(|s| (s * 1e4).round() / 1e4),
+        cand.len()
+    ));
     struct Raw {
         pts: Vec<(f64, f64, usize, f64)>, // (u = dir x, t, channel, amp)
         tau: f64,
         v: f64,
         poor: bool,
     }
+    let need = 2usize.max(working.len().div_ceil(2));
     let mut raws: Vec<Raw> = Vec::new();
-    for cl in clusters {
-        let mut taus: Vec<f64> = cl.iter().map(|p| p.tau).collect();
-        let tm = median(&mut taus);
+    for &(k, v_k, j, st_k) in &cand {
+        let Some(y) = full[j].as_ref() else {
+            continue;
+        };
+        let w = ((0.2 / v_k) * fsd).round().max(2.0) as usize;
+        let near = ((0.15 / v_k) * fsd).round() as usize;
         let mut pts: Vec<(f64, f64, usize, f64)> = Vec::new();
-        for c in 0..N_CHANNELS {
-            if let Some(p) = cl.iter().filter(|p| p.c == c).min_by(|a, b| {
-                (a.tau - tm)
-                    .abs()
-                    .partial_cmp(&(b.tau - tm).abs())
-                    .unwrap_or(std::cmp::Ordering::Equal)
-            }) {
-                pts.push((dirf * plan.sensor_x_m[c], p.t, c, p.amp));
+        for &c in working.iter() {
+            let kc = k as f64 + dirf * (plan.sensor_x_m[c] - x_ref) / v_k * fsd;
+            let lo = (kc - w as f64).floor().max(1.0) as usize;
+            let hi = ((kc + w as f64).ceil() as usize).min(nd - 2);
+            if lo >= hi {
+                continue;
             }
+            let (kp, _) =
+                (lo..=hi).fold(
+                    (lo, f64::MIN),
+                    |m, j| {
+                        if y[c][j] > m.1 {
+                            (j, y[c][j])
+                        } else {
+                            m
+                        }
+                    },
+                );
+            if kp == lo || kp == hi {
+                continue; // no peak in the window, only a slope
+            }
+            if bad[c][kp.saturating_sub(2)..(kp + 3).min(nd)]
+                .iter()
+                .any(|b| *b)
+            {
+                continue;
+            }
+            // A blanked burst right at the peak would bias its time.
+            if blank[c][kp.saturating_sub(near)..(kp + near + 1).min(nd)]
+                .iter()
+                .any(|b| *b)
+            {
+                continue;
+            }
+            let (a, b, cc) = (y[c][kp - 1], y[c][kp], y[c][kp + 1]);
+            let den = a - 2.0 * b + cc;
+            let dk = if den < 0.0 {
+                (0.5 * (a - cc) / den).clamp(-1.0, 1.0)
+            } else {
+                0.0
+            };
+            let t = ((kp as f64 + dk) * d as f64 + plan.dec_center) / fs;
+            pts.push((dirf * plan.sensor_x_m[c], t, c, b));
         }
+        let t_stack = |xc: f64| {
+            ((k as f64 + dirf * (xc - x_ref) / v_k * fsd) * d as f64 + plan.dec_center) / fs
+        };
         if pts.len() < need {
+            // Seen by the stack but not cleanly by enough single sensors (a flat striking
+            // right at them): keep the stack's time, flag the track as poor.
+            let pts: Vec<(f64, f64, usize, f64)> = working
+                .iter()
+                .map(|&c| {
+                    (
+                        dirf * plan.sensor_x_m[c],
+                        t_stack(plan.sensor_x_m[c]),
+                        c,
+                        st_k,
+                    )
+                })
+                .collect();
+            let tau = t_stack(0.0);
+            raws.push(Raw {
+                pts,
+                tau,
+                v: v_k,
+                poor: true,
+            });
             continue;
         }
         let n = pts.len() as f64;
@@ -644,10 +756,10 @@ pub(crate) fn analyse(
         let mt = pts.iter().map(|p| p.1).sum::<f64>() / n;
         let suu = pts.iter().map(|p| (p.0 - mu) * (p.0 - mu)).sum::<f64>();
         let sut = pts.iter().map(|p| (p.0 - mu) * (p.1 - mt)).sum::<f64>();
-        let (mut v, mut poor) = (v_est, false);
+        let (mut v, mut poor) = (v_k, false);
         if suu > 1e-6 {
             let s = sut / suu;
-            if s > 0.0 && (0.5..2.0).contains(&(1.0 / s / v_est)) {
+            if s > 0.0 && (0.5..2.0).contains(&(1.0 / s / v_k)) {
                 v = 1.0 / s;
             } else {
                 poor = true;
@@ -691,6 +803,60 @@ pub(crate) fn analyse(
     }
     // ---- speed profile along the train -----------------------------------------------------
     let good: Vec<&Raw> = raws.iter().filter(|r| !r.poor).collect();
+    // Constant speed: one slowness for every axle (each with its own passage time), fitted to
+    // all clean peak times at once. A peak's time scatters by about 1 ms on the twin (the
+    // wheel's dynamic load in the quasi-static band); over 1.2 m of sensors and all axles that
+    // is well under 1 % of the speed. Peaks more than 3 robust deviations off are dropped
+    // (a flat striking near the sensor) and the fit repeated.
+    let pooled_v = {
+        let mut keep: Vec<Vec<bool>> = good.iter().map(|r| vec![true; r.pts.len()]).collect();
+        let mut v_fit = None;
+        for _round in 0..2 {
+            let (mut suu, mut sut) = (0.0, 0.0);
+            let mut fits = Vec::new();
+            for (r, kp) in good.iter().zip(&keep) {
+                let pts: Vec<&(f64, f64, usize, f64)> = r
+                    .pts
+                    .iter()
+                    .zip(kp)
+                    .filter(|(_, k)| **k)
+                    .map(|(p, _)| p)
+                    .collect();
+                if pts.len() < 2 {
+                    fits.push((0.0, 0.0));
+                    continue;
+                }
+                let n = pts.len() as f64;
+                let mu = pts.iter().map(|p| p.0).sum::<f64>() / n;
+                let mt = pts.iter().map(|p| p.1).sum::<f64>() / n;
+                suu += pts.iter().map(|p| (p.0 - mu).powi(2)).sum::<f64>();
+                sut += pts.iter().map(|p| (p.0 - mu) * (p.1 - mt)).sum::<f64>();
+                fits.push((mu, mt));
+            }
+            if suu <= 1e-6 || sut <= 0.0 {
+                break;
+            }
+            let slow = sut / suu;
+            v_fit = Some(1.0 / slow);
+            let mut res = Vec::new();
+            for (r, (mu, mt)) in good.iter().zip(&fits) {
+                for p in &r.pts {
+                    res.push((p.1 - mt - slow * (p.0 - mu)).abs());
+                }
+            }
+            let mut rs = res.clone();
+            let lim = (3.0 * 1.4826 * median(&mut rs)).max(5e-4);
+            let mut i = 0;
+            for kp in keep.iter_mut() {
+                for k in kp.iter_mut() {
+                    *k = res[i] <= lim;
+                    i += 1;
+                }
+            }
+        }
+        v_fit.filter(|v| (v / v_est - 1.0).abs() < 0.1)
+    };
+    let v_const = pooled_v.unwrap_or(v_est);
     let (v_bar, acc, tau_bar) = if good.len() >= 3 {
         let n = good.len() as f64;
         let mt = good.iter().map(|r| r.tau).sum::<f64>() / n;
@@ -720,7 +886,7 @@ pub(crate) fn analyse(
         if a.abs() > 4.0 * se {
             (mv, a, mt)
         } else {
-            (v_est, 0.0, mt)
+            (v_const, 0.0, mt)
         }
     } else if !good.is_empty() {
         (
@@ -918,12 +1084,105 @@ pub(crate) fn analyse(
             }
         }
         let t_pk = (best_i - i_w0) as f64 / fs;
+        // Arrival of the burst at each sensor of the rail: the first sample whose first
+        // difference reaches a quarter of that sensor's largest in the 4 ms before to 2 ms after
+        // the peak. Bending waves carry the impact at the group velocity, so the arrival
+        // differences tell where along the rail it struck (outside the sensors: in order).
+        let onsets: Vec<(usize, f64)> = {
+            let a0 = best_i.saturating_sub((0.004 * fs) as u64).max(i_w0 + 1);
+            let a1 = (best_i + (0.002 * fs) as u64).min(i_w1);
+            let mut o = Vec::new();
+            for &c in &chs {
+                let mut mx = 0.0f32;
+                for i in a0..a1 {
+                    let dv = (rings.raw_at(c, i) - rings.raw_at(c, i - 1)).abs();
+                    if dv.is_finite() {
+                        mx = mx.max(dv);
+                    }
+                }
+                if mx <= 0.0 {
+                    continue;
+                }
+                // From the sensor's own largest difference back to the start of the burst: the
+                // first sample above a quarter of it after the last quiet stretch (eight
+                // samples below a fifth), so that rolling-noise spikes before the burst on a
+                // distant, weaker sensor do not count as its arrival.
+                let dv = |i: u64| (rings.raw_at(c, i) - rings.raw_at(c, i - 1)).abs();
+                let Some(im) = (a0..a1).find(|i| dv(*i) >= mx) else {
+                    continue;
+                };
+                // Only a burst well above the rolling noise before it has a usable onset.
+                let b0 = a0.saturating_sub((0.01 * fs) as u64).max(i_w0 + 1);
+                let mut pre: Vec<f64> = (b0..a0).map(|i| f64::from(dv(i))).collect();
+                if pre.len() < 8 || f64::from(mx) < 8.0 * quantile(&mut pre, 0.9) {
+                    continue;
+                }
+                let mut on = im;
+                let mut quiet = 0;
+                let mut i = im;
+                while i > a0 {
+                    i -= 1;
+                    if dv(i) < 0.2 * mx {
+                        quiet += 1;
+                        if quiet >= 8 {
+                            break;
+                        }
+                    } else {
+                        quiet = 0;
+                        if dv(i) >= 0.25 * mx {
+                            on = i;
+                        }
+                    }
+                }
+                o.push((c, (on - i_w0) as f64 / fs));
+            }
+            o
+        };
+        let onset_res = |x: f64| -> f64 {
+            if onsets.len() < 3 {
+                return 0.0;
+            }
+            let n = onsets.len() as f64;
+            let pred: Vec<f64> = onsets
+                .iter()
+                .map(|(c, _)| (plan.sensor_x_m[*c] - x).abs() / plan.group_velocity_mps)
+                .collect();
+            let mp = pred.iter().sum::<f64>() / n;
+            let mm = onsets.iter().map(|o| o.1).sum::<f64>() / n;
+            onsets
+                .iter()
+                .zip(&pred)
+                .map(|(o, p)| ((o.1 - mm) - (p - mp)) / 1e-4)
+                .map(|e| e * e)
+                .sum::<f64>()
+        };
         // Candidates: wheels on this rail within the zone at that time.
         let t_pk_ns = to_ns(t_pk);
         let mut best_axle: Option<(usize, f64)> = None;
+        // A flat strikes once per wheel turn, so every flat wheel strikes within half a
+        // turn of the sensors' centre; impacts further out cannot be told apart between
+        // wheels on the same side of the sensors (same arrival order, same decay), so only
+        // wheels within half a turn (plus 0.3 m of position uncertainty) are candidates.
+        let xc = xc_rail(r);
         for (ai, a) in axles.iter().enumerate() {
             let x = a.position_m(t_pk_ns);
-            if !(-0.5..=plan.zone_m + 0.5).contains(&x) {
+            if (x - xc).abs() > plan.half_turn_m + 0.3 {
+                continue;
+            }
+            // Arrival differences more than about 0.18 ms RMS (4.7 samples at 25.6 kHz) off
+            // the pattern of a strike at x: not this wheel (the right wheel fits within
+            // 0.03-0.12 ms on the twin and the synthetic bench, a wrong one within half a turn
+            // misses by 0.25-1.5 ms).
+            // The burst's energy falls with distance along the rail: the loudest sensor must
+            // be (within 0.3 m) the nearest one to the strike.
+            let d_near = chs
+                .iter()
+                .map(|c| (plan.sensor_x_m[*c] - x).abs())
+                .fold(f64::MAX, f64::min);
+            if (plan.sensor_x_m[cs] - x).abs() > d_near + 0.3 {
+                continue;
+            }
+            if onset_res(x) > 10.0 {
                 continue;
             }
             let score = if lx.len() >= 3 {
@@ -948,9 +1207,9 @@ pub(crate) fn analyse(
                     .zip(&ls)
                     .map(|(u, l)| (l - ml - slope * (u - mu)).powi(2))
                     .sum();
-                res + 0.05 * (x - plan.sensor_x_m[cs]).powi(2)
+                res + 0.05 * (x - plan.sensor_x_m[cs]).powi(2) + onset_res(x)
             } else {
-                (x - plan.sensor_x_m[cs]).abs()
+                (x - plan.sensor_x_m[cs]).abs() + onset_res(x)
             };
             if best_axle.is_none_or(|b| score < b.1) {
                 best_axle = Some((ai, score));
@@ -981,7 +1240,6 @@ pub(crate) fn analyse(
             position_m: x_imp,
             energy_ratio: *ratio,
         });
-        let xc = xc_rail(r);
         let slot = &mut chosen[ai][r];
         if slot.is_none_or(|s| (s.1 - xc).abs() > (x_imp - xc).abs()) {
             *slot = Some((t_imp, x_imp, *ratio));
@@ -1205,22 +1463,6 @@ pub(crate) fn analyse(
     pa
 }
 
-/// Mean of `e` over `[k - wb, k - wn)` and `(k + wa, k + wb]`: the level around a burst at `k`
-/// without the burst and its ringing.
-/// Running median of `x` over `2 h + 1` samples (window shrinks at the ends) into `out`.
-fn running_median(x: &[f64], h: usize, out: &mut Vec<f64>, scratch: &mut Vec<f64>) {
-    let n = x.len();
-    out.clear();
-    out.reserve(n);
-    for k in 0..n {
-        let lo = k.saturating_sub(h);
-        let hi = (k + h + 1).min(n);
-        scratch.clear();
-        scratch.extend_from_slice(&x[lo..hi]);
-        out.push(median(scratch));
-    }
-}
-
 /// Standard deviation of the quasi-static band's noise: the smaller of the pre-roll's and the
 /// 25 % quantile of the RMS over chunks of `n_chunk` samples (a train that is already at the
 /// sensors when the window opens inflates the pre-roll; the quietest chunks are noise).
@@ -1319,6 +1561,74 @@ fn group(axles: &mut [AxleTrack]) {
     if ok {
         for a in axles.iter_mut() {
             a.vehicle_index = a.bogie_index.map(|b| b / 2);
+        }
+    }
+}
+
+/// Stack of channels in the train's frame: `out[k]` is the `kth` smallest (0: the smallest;
+/// `kth` applies with five or more usable channels, else the smallest) of
+/// `pol * z_i(k + shift_i)` over the channels whose mask is clear there, linearly
+/// interpolated; `f64::NEG_INFINITY` where a shifted index falls outside a channel or fewer
+/// than three channels are usable. `kth == usize::MAX` takes the mean of the usable channels
+/// instead. Allocation-free after the first call with a given length.
+fn stack_kth(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    shifts: &[f64],
+    pol: f64,
+    kth: usize,
+    out: &mut Vec<f64>,
+) {
+    let n = zs.first().map_or(0, |z| z.len());
+    out.clear();
+    out.resize(n, f64::NEG_INFINITY);
+    let mut vals = [0.0f64; N_CHANNELS];
+    let m = zs.len().min(N_CHANNELS);
+    if m < 3 {
+        return;
+    }
+    // Valid range of k: every shifted index inside [0, n - 1).
+    let lo = shifts
+        .iter()
+        .map(|s| (-s).ceil())
+        .fold(0.0f64, f64::max)
+        .max(0.0) as usize;
+    let hi = shifts
+        .iter()
+        .map(|s| (n as f64 - 1.0 - s).floor() - 1.0)
+        .fold(n as f64, f64::min);
+    if hi < lo as f64 {
+        return;
+    }
+    let hi = hi as usize;
+    let mut base = [(0isize, 0.0f64); N_CHANNELS];
+    for (b, s) in base.iter_mut().zip(shifts) {
+        let f = s.floor();
+        *b = (f as isize, s - f);
+    }
+    for (k, o) in out.iter_mut().enumerate().take(hi + 1).skip(lo) {
+        let mut mv = 0usize;
+        for (i, z) in zs.iter().take(m).enumerate() {
+            let (b, w) = base[i];
+            let j = (k as isize + b) as usize;
+            if masks[i][j] || masks[i][j + 1] {
+                continue;
+            }
+            vals[mv] = pol * (z[j] * (1.0 - w) + z[j + 1] * w);
+            mv += 1;
+        }
+        if mv < 3 {
+            continue;
+        }
+        let v = &mut vals[..mv];
+        let kk = if mv >= 5 { kth } else { 0 };
+        if kth == usize::MAX {
+            *o = v.iter().sum::<f64>() / mv as f64;
+        } else if kk == 0 {
+            *o = v.iter().copied().fold(f64::INFINITY, f64::min);
+        } else {
+            v.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+            *o = v[kk];
         }
     }
 }

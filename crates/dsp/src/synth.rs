@@ -137,6 +137,8 @@ pub fn generate(
     let mut ch: [Vec<f32>; N_CHANNELS] = Default::default();
     let mut chf: Vec<Vec<f64>> = vec![vec![0.0; n]; N_CHANNELS];
     let f1 = pinned_pinned_hz(&site.track, site.track.sleeper.spacing_m, 1);
+    // Bursts travel along the rail at the bending group velocity (the analysis assumes it).
+    let c_g = crate::track::bending_group_velocity_mps(&site.track, f1);
     let f2 = pinned_pinned_hz(&site.track, site.track.sleeper.spacing_m, 2);
     let mut truth = Vec::new();
     // Rolling noise per channel: white noise band-limited to about 300 Hz - 3 kHz by one-pole
@@ -238,7 +240,7 @@ pub fn generate(
                 for imp in &wt.impacts {
                     let dist = (imp.position_m - s.position_m).abs();
                     let amp = fl.peak_mps2 * (-noise.decay_per_m * dist).exp();
-                    let t0 = imp.t_ns as f64 * 1e-9 + dist / 900.0;
+                    let t0 = imp.t_ns as f64 * 1e-9 + dist / c_g;
                     let ph1: f64 = rng.random::<f64>() * std::f64::consts::TAU;
                     let i0 = (t0 * fs).ceil().max(0.0) as usize;
                     for i in i0..(i0 + (0.06 * fs) as usize).min(n) {

@@ -165,7 +165,6 @@ fn twin_targets_axles_speed_position_impact() {
 /// healthy 1-car train at 90 km/h): every wheel of both trains, exact axle count, speed within
 /// 1 %, and impacts on exactly the two flat wheels. About 40 s in release (the twin dominates).
 #[test]
-#[ignore = "known failing (issue 5 robustness, open): train 0 gets 9 axles of 8 and the impact of axle 6 right on axle 8; run it to measure (about 25 s)"]
 fn twin_daemon_recording_all_wheels_speed_and_impacts() {
     let p = format!(
         "{}/../../tests/scenarios/daemon.toml",

@@ -292,6 +292,32 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     #[cfg(test)]
     if DEBUG.with(|d| d.get()) {
         eprintln!("n_rec {n_rec} lead_s {lead_s} v {v}");
+        if let Ok(path) = std::env::var("FLATD_DEBUG_DUMP") {
+            // Raw little-endian f32, channel after channel, for offline plotting.
+            let mut bytes = Vec::with_capacity(n_rec * 24);
+            for c in &channels {
+                for x in c {
+                    bytes.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+            let _ = std::fs::write(&path, bytes);
+            let truth: Vec<String> = results
+                .iter()
+                .map(|(d, r)| {
+                    format!(
+                        "{} {:?} {} {:?}",
+                        d.axle,
+                        d.side,
+                        lead_s + d.axle as f64 * opts.bogie_wheelbase_m / v,
+                        r.impacts
+                            .iter()
+                            .map(|i| (i.t_ns, i.position_m))
+                            .collect::<Vec<_>>()
+                    )
+                })
+                .collect();
+            let _ = std::fs::write(format!("{path}.txt"), truth.join("\n"));
+        }
         for (d, r) in &results {
             eprintln!(
                 "draw axle {} {:?} first_sample {} len {} ratio {} impacts {}",

@@ -1,12 +1,26 @@
 //! Model-discrepancy tests: hide one catalogue effect in generated "measured" data and require
 //! `diagnose` to name it, recover its parameters and explain the held-out passages better; a
 //! null case names none; a randomised case draws effect, size and location from a seed.
-//! Each case: 8 passages (4 fitted, 4 held out) of a two-axle bogie, about 20-45 s in release.
+//! Each case: 8 passages (4 fitted, 4 held out) of a two-axle bogie. Every default case draws
+//! the same passages (speeds, loads, flats, roughness: `GEN_SEED`) and differs only in the
+//! hidden effect, so the diagnoses share their nominal and bracketing re-simulations through
+//! one [`SimCache`]: the first case pays about 600 wheel runs, each further one about 100.
+
+use std::sync::OnceLock;
 
 use flatd_offline::diagnose::{
-    diagnose, generate, random_effect, DiagnoseOptions, Diagnosis, Effect, GenOptions,
+    diagnose_cached, generate, random_effect, DiagnoseOptions, Diagnosis, Effect, GenOptions,
+    SimCache,
 };
 use flatd_types::Site;
+
+/// Seed of the passages of every default case (the hidden effects differ).
+const GEN_SEED: u64 = 11;
+
+fn cache() -> &'static SimCache {
+    static CACHE: OnceLock<SimCache> = OnceLock::new();
+    CACHE.get_or_init(SimCache::new)
+}
 
 /// The example site shortened to six bays with the sensors at mid-span of bays 1, 2, 3 (keeps
 /// each wheel run short; the physics per bay is the example site's).
@@ -23,8 +37,8 @@ fn test_site() -> Site {
     site
 }
 
-fn run(hidden: Option<Effect>, seed: u64) -> Diagnosis {
-    run_n(hidden, seed, 8)
+fn run(hidden: Option<Effect>) -> Diagnosis {
+    run_n(hidden, GEN_SEED, 8)
 }
 
 fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
@@ -41,7 +55,8 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     )
     .expect("generate");
     let tg = t.elapsed();
-    let d = diagnose(&site, &m, &DiagnoseOptions::default(), &|_| {}).expect("diagnose");
+    let d = diagnose_cached(&site, &m, &DiagnoseOptions::default(), cache(), &|_| {})
+        .expect("diagnose");
     eprintln!(
         "hidden {:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} gain {:.2} | nominal {:.1} runs {} gen {:?} diag {:?}",
         hidden, d.cause, d.parameters, d.discrepancy_before, d.discrepancy_after, d.gain,
@@ -79,7 +94,7 @@ fn param(d: &Diagnosis, k: &str) -> f64 {
 /// No hidden effect: the nominal twin already explains the data; nothing is named.
 #[test]
 fn null_case_names_none() {
-    let d = run(None, 11);
+    let d = run(None);
     assert_eq!(d.cause, "none");
     assert!(d.extended_model.effect.is_none());
 }
@@ -89,7 +104,7 @@ fn null_case_names_none() {
 /// resolution of the band features under roughness scatter.
 #[test]
 fn pad_stiffness_is_named_and_fitted() {
-    let d = run(Some(Effect::PadStiffness { scale: 0.5 }), 12);
+    let d = run(Some(Effect::PadStiffness { scale: 0.5 }));
     assert_eq!(d.cause, "pad_stiffness");
     assert!(
         (param(&d, "scale") / 0.5 - 1.0).abs() < 0.15,
@@ -105,14 +120,11 @@ fn pad_stiffness_is_named_and_fitted() {
 /// band energy is compared, which goes as 1/zeta against a scatter of about 1 dB).
 #[test]
 fn mount_resonance_is_named_and_fitted() {
-    let d = run(
-        Some(Effect::MountResonance {
-            channel: 2,
-            f_n_hz: 3000.0,
-            damping_ratio: 0.05,
-        }),
-        13,
-    );
+    let d = run(Some(Effect::MountResonance {
+        channel: 2,
+        f_n_hz: 3000.0,
+        damping_ratio: 0.05,
+    }));
     assert_eq!(d.cause, "mount_resonance");
     assert_eq!(param(&d, "channel"), 2.0);
     assert!(
@@ -132,13 +144,10 @@ fn mount_resonance_is_named_and_fitted() {
 /// point falls inside one 1/6-octave band, 12 % wide, whose level changes by 6n dB/octave).
 #[test]
 fn low_pass_is_named_and_fitted() {
-    let d = run(
-        Some(Effect::LowPass {
-            order: 4,
-            cutoff_hz: 4000.0,
-        }),
-        14,
-    );
+    let d = run(Some(Effect::LowPass {
+        order: 4,
+        cutoff_hz: 4000.0,
+    }));
     assert_eq!(d.cause, "low_pass");
     assert_eq!(param(&d, "order"), 4.0);
     assert!(
@@ -154,7 +163,7 @@ fn low_pass_is_named_and_fitted() {
 /// quasi-static bands, where the series pad-ballast stiffness dilutes k_b.
 #[test]
 fn ballast_stiffness_is_named_and_fitted() {
-    let d = run(Some(Effect::BallastStiffness { scale: 2.0 }), 15);
+    let d = run(Some(Effect::BallastStiffness { scale: 2.0 }));
     assert_eq!(d.cause, "ballast_stiffness");
     assert!(
         (param(&d, "scale") / 2.0 - 1.0).abs() < 0.25,
@@ -212,7 +221,7 @@ fn randomised_case() {
             other => break other,
         }
     };
-    let d = run(hidden, seed);
+    let d = run(hidden);
     match hidden {
         None => assert_eq!(d.cause, "none"),
         Some(e) => {
@@ -220,4 +229,43 @@ fn randomised_case() {
             assert!(d.gain >= 0.5, "gain {}", d.gain);
         }
     }
+}
+
+/// The seed's case: the twin's pads are viscous (28 kN s/m: loss factor 0.09 at 100 Hz, 0.92
+/// at 1 kHz) while the site's pads dissipate less at high frequency (constant loss factor
+/// 0.15 over 100-5000 Hz at the same storage stiffness at 707 Hz). The named cause must be the
+/// pad damping law. Tolerance 30 % on the loss factor: the pinned-pinned and rail-on-pad
+/// peaks' heights go as 1/eta, so 30 % in eta is 2.3 dB in the resonant bands' peak level,
+/// spread over a 1/6-octave band that is wider than the resonance: about 1 dB in the band
+/// level, the scatter of a band feature under roughness.
+#[test]
+fn pad_damping_is_named_and_fitted() {
+    let d = run(Some(Effect::PadDamping { loss_factor: 0.15 }));
+    assert_eq!(d.cause, "pad_damping");
+    assert!(
+        (param(&d, "loss_factor") / 0.15 - 1.0).abs() < 0.3,
+        "{}",
+        d.parameters
+    );
+    assert!(d.gain >= 0.5, "gain {}", d.gain);
+}
+
+/// A voided sleeper: zone sleeper 2 (between the sensors of bays 1 and 2) keeps a tenth of its
+/// ballast. Sleeper exact; ballast factor within 0.15 absolute: below about 0.2 the sleeper is
+/// carried by its pads (200 MN/m against 4 MN/m of ballast left) and the response changes
+/// little with the factor, so only "mostly voided" is resolved.
+#[test]
+fn voided_sleeper_is_named_and_fitted() {
+    let d = run(Some(Effect::VoidedSleeper {
+        sleeper: 2,
+        ballast_factor: 0.1,
+    }));
+    assert_eq!(d.cause, "voided_sleeper");
+    assert_eq!(param(&d, "sleeper"), 2.0);
+    assert!(
+        (param(&d, "ballast_factor") - 0.1).abs() < 0.15,
+        "{}",
+        d.parameters
+    );
+    assert!(d.gain >= 0.5, "gain {}", d.gain);
 }

@@ -343,7 +343,24 @@ impl TwinModel {
         for k in 1..=nb {
             sleepers.push(zone_m + k as f64 * s_nom);
         }
-        let fe = TrackFe::build(&layout.track, &sleepers, opts.element_length_m)?;
+        // Voided / hanging sleepers of the zone: zone sleeper i is FE sleeper nb + i.
+        let mut ballast_factors = vec![1.0; sleepers.len()];
+        for (i, sup) in layout.track.supports.iter().enumerate() {
+            if sup.sleeper > layout.zone_bays_m.len() {
+                return Err(TwinError::invalid(
+                    &format!("supports[{i}].sleeper"),
+                    sup.sleeper as f64,
+                    &format!("zone sleepers are 0 to {}", layout.zone_bays_m.len()),
+                ));
+            }
+            ballast_factors[nb + sup.sleeper] = sup.ballast_factor;
+        }
+        let fe = TrackFe::build_supported(
+            &layout.track,
+            &sleepers,
+            opts.element_length_m,
+            &ballast_factors,
+        )?;
         let run_half = opts.bays_before_after as f64 * s_nom;
         let run_s_m = (-run_half, zone_m + run_half);
         let mut sensors = Vec::new();

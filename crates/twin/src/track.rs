@@ -3,39 +3,142 @@
 //! Mesh nodes fall on every pad edge and sleeper centre; DOFs are ordered along the track with
 //! each sleeper's DOF placed after its centre node, so the matrices are narrow-banded.
 
-use flatd_types::{PadDamping, TrackParams};
+use flatd_types::{PadDamping, PadParams, TrackParams};
+use rustfft::num_complex::Complex64;
 
 use crate::band::SymBand;
 use crate::element::{Beam, GAUSS4};
 use crate::TwinError;
 
-/// How a pad dissipates energy. The seam for frequency-dependent laws: a law stamps its
-/// stiffness and damping into the bed of every pad element and may later own internal DOFs
-/// (a Zener / Prony-series pad adds one DOF per Maxwell branch between bed and sleeper).
+/// How a pad dissipates energy: a static spring (`static_n_per_m`) with, in parallel, a
+/// viscous dashpot and any number of Maxwell branches (spring in series with a dashpot). The
+/// static spring and the dashpot are spread over the pad width (a bed). Each Maxwell branch is
+/// realised in the FE track by one massless internal DOF per pad, coupled by the branch's
+/// spring to the rail at the sleeper centre and by its dashpot to the sleeper: lumped at the
+/// centre so that it carries no static load at all (a rigid plate under a distributed branch
+/// spring would resist the rail's rotation over the pad statically) and adds no band width
+/// beyond its own DOF. The pad is 0.16 m wide against a 1.2 m pinned-pinned wavelength.
 #[derive(Debug, Clone, PartialEq)]
-pub enum PadLaw {
-    /// Constant viscous damping of the whole pad, spread over its width (the seed's model).
-    Viscous {
-        /// Pad damping, N s/m (whole pad).
-        damping_ns_per_m: f64,
-    },
+pub struct PadLaw {
+    /// Static stiffness of the whole pad, N/m.
+    pub static_n_per_m: f64,
+    /// Viscous damping of the whole pad in parallel, N s/m.
+    pub viscous_ns_per_m: f64,
+    /// Maxwell branches of the whole pad.
+    pub branches: Vec<MaxwellBranch>,
+}
+
+/// One spring-dashpot (Maxwell) branch of a pad.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MaxwellBranch {
+    /// Spring, N/m (whole pad).
+    pub stiffness_n_per_m: f64,
+    /// Dashpot, N s/m (whole pad); relaxation time = dashpot / spring.
+    pub damping_ns_per_m: f64,
 }
 
 impl PadLaw {
-    /// The law named in a track file.
-    pub fn from_params(d: &PadDamping) -> Self {
-        match d {
-            PadDamping::Viscous { damping_ns_per_m } => Self::Viscous {
-                damping_ns_per_m: *damping_ns_per_m,
-            },
+    /// The law of a track file's pad. A constant-loss pad gets branches at relaxation
+    /// frequencies `f_j` log-uniform over its band, of equal strength `g k0`, where `g` makes the
+    /// loss factor exactly `eta` at the band centre `f_c`: with `x_j = f_c / f_j`,
+    /// `S1 = sum x_j / (1 + x_j^2)` and `S2 = sum x_j^2 / (1 + x_j^2)`, `g = eta / (S1 - eta S2)`,
+    /// and `k0 = k_s / (1 + g S2)` keeps the storage stiffness at `f_c` at the file's value.
+    pub fn from_pad(pad: &PadParams) -> Result<Self, TwinError> {
+        match pad.damping {
+            PadDamping::Viscous { damping_ns_per_m } => Ok(Self {
+                static_n_per_m: pad.stiffness_n_per_m,
+                viscous_ns_per_m: damping_ns_per_m,
+                branches: Vec::new(),
+            }),
+            PadDamping::ConstantLoss {
+                loss_factor,
+                f_min_hz,
+                f_max_hz,
+                branches,
+            } => {
+                if !(loss_factor.is_finite() && loss_factor > 0.0 && loss_factor < 1.0) {
+                    return Err(TwinError::invalid(
+                        "pad.damping.loss_factor",
+                        loss_factor,
+                        "allowed above 0 to below 1",
+                    ));
+                }
+                if !(f_min_hz.is_finite() && f_min_hz > 0.0 && f_max_hz >= f_min_hz) {
+                    return Err(TwinError::invalid(
+                        "pad.damping.f_min_hz",
+                        f_min_hz,
+                        "need 0 < f_min_hz <= f_max_hz",
+                    ));
+                }
+                if !(1..=8).contains(&branches) {
+                    return Err(TwinError::invalid(
+                        "pad.damping.branches",
+                        branches as f64,
+                        "allowed 1 to 8",
+                    ));
+                }
+                let n = branches as usize;
+                let fc = (f_min_hz * f_max_hz).sqrt();
+                let fj: Vec<f64> = (0..n)
+                    .map(|j| {
+                        if n == 1 {
+                            fc
+                        } else {
+                            f_min_hz * (f_max_hz / f_min_hz).powf(j as f64 / (n - 1) as f64)
+                        }
+                    })
+                    .collect();
+                let (mut s1, mut s2) = (0.0, 0.0);
+                for f in &fj {
+                    let x = fc / f;
+                    s1 += x / (1.0 + x * x);
+                    s2 += x * x / (1.0 + x * x);
+                }
+                let den = s1 - loss_factor * s2;
+                if den <= 1e-9 {
+                    return Err(TwinError::invalid(
+                        "pad.damping.loss_factor",
+                        loss_factor,
+                        &format!(
+                            "too large for {n} branches over {f_min_hz}-{f_max_hz} Hz \
+                             (below {:.3} reachable)",
+                            s1 / s2
+                        ),
+                    ));
+                }
+                let g = loss_factor / den;
+                let k0 = pad.stiffness_n_per_m / (1.0 + g * s2);
+                Ok(Self {
+                    static_n_per_m: k0,
+                    viscous_ns_per_m: 0.0,
+                    branches: fj
+                        .iter()
+                        .map(|f| MaxwellBranch {
+                            stiffness_n_per_m: g * k0,
+                            damping_ns_per_m: g * k0 / (2.0 * std::f64::consts::PI * f),
+                        })
+                        .collect(),
+                })
+            }
         }
     }
 
-    /// Damping per unit pad length, N s/m^2.
-    fn bed_damping_per_m(&self, width_m: f64) -> f64 {
-        match self {
-            Self::Viscous { damping_ns_per_m } => damping_ns_per_m / width_m,
+    /// Complex dynamic stiffness of the whole pad (rail and sleeper as rigid blocks), N/m:
+    /// `k0 + i w c + sum k_j i w c_j / (k_j + i w c_j)`.
+    pub fn complex_stiffness(&self, f_hz: f64) -> Complex64 {
+        let w = 2.0 * std::f64::consts::PI * f_hz;
+        let mut k = Complex64::new(self.static_n_per_m, w * self.viscous_ns_per_m);
+        for b in &self.branches {
+            let iwc = Complex64::new(0.0, w * b.damping_ns_per_m);
+            k += b.stiffness_n_per_m * iwc / (b.stiffness_n_per_m + iwc);
         }
+        k
+    }
+
+    /// Loss factor `Im k / Re k` at `f_hz`.
+    pub fn loss_factor(&self, f_hz: f64) -> f64 {
+        let k = self.complex_stiffness(f_hz);
+        k.im / k.re
     }
 }
 
@@ -65,6 +168,11 @@ pub struct TrackFe {
     pub sleepers_x_m: Vec<f64>,
     /// Sleeper DOF indices.
     pub sleeper_dofs: Vec<usize>,
+    /// Massless internal DOFs of the pads' Maxwell branches: sleeper `s`, branch `j` at
+    /// `branch_dofs[s * n_branches + j]` (empty for a viscous pad).
+    pub branch_dofs: Vec<usize>,
+    /// The pad law the track was assembled with.
+    pub pad_law: PadLaw,
     /// Number of DOFs.
     pub n_dof: usize,
     /// Stiffness.
@@ -116,6 +224,18 @@ pub fn check_track(t: &TrackParams) -> Result<(), TwinError> {
         PadDamping::Viscous { damping_ns_per_m } => {
             nonneg("pad.damping.damping_ns_per_m", *damping_ns_per_m)?
         }
+        PadDamping::ConstantLoss { .. } => {
+            PadLaw::from_pad(&t.pad)?;
+        }
+    }
+    for (i, s) in t.supports.iter().enumerate() {
+        if !(s.ballast_factor.is_finite() && (0.0..=10.0).contains(&s.ballast_factor)) {
+            return Err(TwinError::invalid(
+                &format!("supports[{i}].ballast_factor"),
+                s.ballast_factor,
+                "allowed 0 to 10",
+            ));
+        }
     }
     pos("sleeper.mass_kg", t.sleeper.mass_kg)?;
     pos("sleeper.spacing_m", t.sleeper.spacing_m)?;
@@ -144,13 +264,37 @@ pub fn beam_of(t: &TrackParams) -> Beam {
 
 impl TrackFe {
     /// Builds and assembles the track over the given sleeper positions (increasing, m). The rail
-    /// runs from the first pad's outer edge to the last pad's outer edge, with free ends.
+    /// runs from the first pad's outer edge to the last pad's outer edge, with free ends. Every
+    /// sleeper has the nominal ballast (`t.supports` is applied by [`crate::TwinModel`], which
+    /// knows where the zone is; see [`TrackFe::build_supported`]).
     pub fn build(
         t: &TrackParams,
         sleepers_x_m: &[f64],
         element_length_m: f64,
     ) -> Result<Self, TwinError> {
+        Self::build_supported(t, sleepers_x_m, element_length_m, &[])
+    }
+
+    /// As [`TrackFe::build`], with the ballast stiffness and damping under sleeper `i` times
+    /// `ballast_factors[i]` (missing entries: 1).
+    pub fn build_supported(
+        t: &TrackParams,
+        sleepers_x_m: &[f64],
+        element_length_m: f64,
+        ballast_factors: &[f64],
+    ) -> Result<Self, TwinError> {
         check_track(t)?;
+        for (i, &f) in ballast_factors.iter().enumerate() {
+            if !(f.is_finite() && (0.0..=10.0).contains(&f)) {
+                return Err(TwinError::invalid(
+                    &format!("ballast factor of sleeper {i}"),
+                    f,
+                    "allowed 0 to 10",
+                ));
+            }
+        }
+        let law = PadLaw::from_pad(&t.pad)?;
+        let nbr = law.branches.len();
         if !(element_length_m.is_finite() && element_length_m > 1e-3 && element_length_m <= 0.2) {
             return Err(TwinError::invalid(
                 "element_length_m",
@@ -208,13 +352,19 @@ impl TrackFe {
         // DOF numbering.
         let mut node_dof = Vec::with_capacity(nodes_x.len());
         let mut sleeper_dofs = vec![0usize; ns];
+        let mut branch_dofs = Vec::with_capacity(ns * nbr);
+        let mut centre_w = vec![0usize; ns];
         let mut next = 0usize;
         for c in &node_is_centre {
             node_dof.push(next);
             next += 2;
             if let Some(si) = c {
+                centre_w[*si] = next - 2;
                 sleeper_dofs[*si] = next;
-                next += 1;
+                for j in 0..nbr {
+                    branch_dofs.push(next + 1 + j);
+                }
+                next += 1 + nbr;
             }
         }
         let n_dof = next;
@@ -237,16 +387,15 @@ impl TrackFe {
             let mut hi = e.dofs[3];
             if let Some(s) = e.pad_sleeper {
                 lo = lo.min(sleeper_dofs[s]);
-                hi = hi.max(sleeper_dofs[s]);
+                hi = hi.max(sleeper_dofs[s] + nbr);
             }
             bw = bw.max(hi - lo);
         }
         let mut k = SymBand::zeros(n_dof, bw);
         let mut m = SymBand::zeros(n_dof, bw);
         let mut c = SymBand::zeros(n_dof, bw);
-        let law = PadLaw::from_params(&t.pad.damping);
-        let kbed = t.pad.stiffness_n_per_m / wp;
-        let cbed = law.bed_damping_per_m(wp);
+        let kbed = law.static_n_per_m / wp;
+        let cbed = law.viscous_ns_per_m / wp;
         for e in &elems {
             let ke = beam.stiffness(e.l_m);
             let me = beam.mass(e.l_m);
@@ -282,10 +431,23 @@ impl TrackFe {
                 c.add(sd, sd, cbed * e.l_m);
             }
         }
-        for &sd in &sleeper_dofs {
+        for (si, &sd) in sleeper_dofs.iter().enumerate() {
+            let f = ballast_factors.get(si).copied().unwrap_or(1.0);
             m.add(sd, sd, t.sleeper.mass_kg);
-            k.add(sd, sd, t.ballast.stiffness_n_per_m);
-            c.add(sd, sd, t.ballast.damping_ns_per_m);
+            k.add(sd, sd, f * t.ballast.stiffness_n_per_m);
+            c.add(sd, sd, f * t.ballast.damping_ns_per_m);
+            // Maxwell branches: spring from the rail at the sleeper centre to the plate, dashpot
+            // from the plate to the sleeper.
+            for (j, b) in law.branches.iter().enumerate() {
+                let zd = branch_dofs[si * nbr + j];
+                let wd = centre_w[si];
+                k.add(wd, wd, b.stiffness_n_per_m);
+                k.add(zd, zd, b.stiffness_n_per_m);
+                k.add(wd, zd, -b.stiffness_n_per_m);
+                c.add(zd, zd, b.damping_ns_per_m);
+                c.add(sd, sd, b.damping_ns_per_m);
+                c.add(zd, sd, -b.damping_ns_per_m);
+            }
         }
         Ok(Self {
             beam,
@@ -293,6 +455,8 @@ impl TrackFe {
             elems,
             sleepers_x_m: sleepers_x_m.to_vec(),
             sleeper_dofs,
+            branch_dofs,
+            pad_law: law,
             n_dof,
             k,
             m,

@@ -116,6 +116,28 @@ pub struct TrackParams {
     pub sleeper: SleeperParams,
     /// Ballast under one half sleeper.
     pub ballast: BallastParams,
+    /// Supports that differ from the nominal ballast (a voided / hanging sleeper): `[[supports]]`
+    /// tables of a track file, empty for a uniform track (and then not written).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub supports: Vec<SupportOverride>,
+}
+
+/// `[[supports]]`: one sleeper of the instrumented zone whose ballast support differs from the
+/// nominal (a voided or hanging sleeper), on both rails.
+///
+/// ```toml
+/// [[supports]]
+/// sleeper = 3          # zone sleeper index: 0 at x = 0, bays_m.len() at the zone end
+/// ballast_factor = 0.1 # ballast stiffness and damping under it times 0.1
+/// ```
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SupportOverride {
+    /// Zone sleeper index: 0 is the sleeper at x = 0, `bays_m.len()` the one at the zone end.
+    pub sleeper: usize,
+    /// Factor on the ballast stiffness and damping under that sleeper, 0 (fully voided: the
+    /// sleeper hangs from the rail by its pads) to 10.
+    pub ballast_factor: f64,
 }
 
 /// `[source]` of a track file.
@@ -157,13 +179,45 @@ pub enum PadDamping {
         /// Damping coefficient of the whole pad, N s/m.
         damping_ns_per_m: f64,
     },
+    /// A pad whose loss factor is about constant over a band (hysteretic), realised causally as
+    /// a generalised Maxwell (Prony) series: a static spring in parallel with `branches`
+    /// spring-dashpot branches whose relaxation frequencies are spread log-uniformly from
+    /// `f_min_hz` to `f_max_hz`, sized so that the loss factor is exactly `loss_factor` at the
+    /// band centre `sqrt(f_min_hz * f_max_hz)`. With this law `pad.stiffness_n_per_m` is the
+    /// storage stiffness at the band centre (the static stiffness is lower). TOML:
+    /// `damping = { law = "constant_loss", loss_factor = 0.2 }` (band 100-5000 Hz and 3
+    /// branches by default).
+    ConstantLoss {
+        /// Loss factor at the band centre (0.01 to 0.45).
+        loss_factor: f64,
+        /// Lowest relaxation frequency, Hz.
+        #[serde(default = "default_loss_f_min_hz")]
+        f_min_hz: f64,
+        /// Highest relaxation frequency, Hz.
+        #[serde(default = "default_loss_f_max_hz")]
+        f_max_hz: f64,
+        /// Number of Maxwell branches (internal DOFs per pad in the twin), 1 to 8.
+        #[serde(default = "default_loss_branches")]
+        branches: u32,
+    },
+}
+
+fn default_loss_f_min_hz() -> f64 {
+    100.0
+}
+fn default_loss_f_max_hz() -> f64 {
+    5000.0
+}
+fn default_loss_branches() -> u32 {
+    3
 }
 
 /// `[pad]`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PadParams {
-    /// Static stiffness of the whole pad, N/m.
+    /// Stiffness of the whole pad, N/m: static for a viscous pad, the storage stiffness at the
+    /// band centre for a constant-loss pad.
     pub stiffness_n_per_m: f64,
     /// Width of the pad along the rail, m.
     pub width_m: f64,
@@ -597,6 +651,18 @@ impl Site {
                 ));
             }
         }
+        for (i, sup) in track.supports.iter().enumerate() {
+            if sup.sleeper > bays_m.len() {
+                return Err(tv.err(
+                    &format!("supports[{i}].sleeper"),
+                    &sup.sleeper.to_string(),
+                    &format!(
+                        "zone sleepers are 0 to {} (one more than the bays)",
+                        bays_m.len()
+                    ),
+                ));
+            }
+        }
         let zone_m: f64 = bays_m.iter().sum();
 
         if file.sensors.len() != N_CHANNELS {
@@ -823,6 +889,25 @@ fn validate_track(v: &Checker, t: &TrackParams) -> Result<(), ConfigError> {
         PadDamping::Viscous { damping_ns_per_m } => {
             v.range("pad.damping.damping_ns_per_m", damping_ns_per_m, 0.0, 1e6)?
         }
+        PadDamping::ConstantLoss {
+            loss_factor,
+            f_min_hz,
+            f_max_hz,
+            branches,
+        } => {
+            v.range("pad.damping.loss_factor", loss_factor, 0.01, 0.45)?;
+            v.range("pad.damping.f_min_hz", f_min_hz, 1.0, 1e5)?;
+            v.range("pad.damping.f_max_hz", f_max_hz, f_min_hz, 1e5)?;
+            v.range("pad.damping.branches", branches as f64, 1.0, 8.0)?;
+        }
+    }
+    for (i, s) in t.supports.iter().enumerate() {
+        v.range(
+            &format!("supports[{i}].ballast_factor"),
+            s.ballast_factor,
+            0.0,
+            10.0,
+        )?;
     }
     v.range("sleeper.mass_kg", t.sleeper.mass_kg, 10.0, 1000.0)?;
     v.range("sleeper.spacing_m", t.sleeper.spacing_m, 0.3, 2.0)?;

@@ -5,7 +5,7 @@
 
 use std::f64::consts::PI;
 
-use flatd_types::Site;
+use flatd_types::{PadDamping, Site, SupportOverride};
 use serde::{Deserialize, Serialize};
 
 use super::DiagnoseError;
@@ -43,6 +43,21 @@ pub enum Effect {
         /// Damping ratio.
         damping_ratio: f64,
     },
+    /// Frequency-dependent pad damping (the seed's case): the pads follow a constant-loss law
+    /// (`PadDamping::ConstantLoss`, 3 Maxwell branches over 100-5000 Hz) with `loss_factor` at
+    /// the band centre 707 Hz instead of the nominal law, at the same storage stiffness there.
+    PadDamping {
+        /// Loss factor at the band centre.
+        loss_factor: f64,
+    },
+    /// A voided (hanging) sleeper: the ballast stiffness and damping under zone sleeper
+    /// `sleeper` (0 at x = 0) times `ballast_factor`, on both rails.
+    VoidedSleeper {
+        /// Zone sleeper index.
+        sleeper: usize,
+        /// Factor on its ballast stiffness and damping (0: fully voided).
+        ballast_factor: f64,
+    },
     /// A low-pass (anti-alias) filter on every channel: Butterworth of `order` at `cutoff_hz`
     /// (-3 dB), realised by the bilinear transform pre-warped at the cut-off.
     LowPass {
@@ -54,8 +69,10 @@ pub enum Effect {
 }
 
 /// Catalogue ids, in the order the diagnosis tries them.
-pub const CATALOGUE: [&str; 5] = [
+pub const CATALOGUE: [&str; 7] = [
     "pad_stiffness",
+    "pad_damping",
+    "voided_sleeper",
     "ballast_stiffness",
     "bay_spacing",
     "mount_resonance",
@@ -68,6 +85,8 @@ impl Effect {
         match self {
             Effect::PadStiffness { .. } => "pad_stiffness",
             Effect::BallastStiffness { .. } => "ballast_stiffness",
+            Effect::PadDamping { .. } => "pad_damping",
+            Effect::VoidedSleeper { .. } => "voided_sleeper",
             Effect::BaySpacing { .. } => "bay_spacing",
             Effect::MountResonance { .. } => "mount_resonance",
             Effect::LowPass { .. } => "low_pass",
@@ -77,8 +96,10 @@ impl Effect {
     /// Number of fitted parameters (discrete choices such as a channel or bay count as one).
     pub fn n_params(&self) -> usize {
         match self {
-            Effect::PadStiffness { .. } | Effect::BallastStiffness { .. } => 1,
-            Effect::BaySpacing { .. } => 2,
+            Effect::PadStiffness { .. }
+            | Effect::BallastStiffness { .. }
+            | Effect::PadDamping { .. } => 1,
+            Effect::BaySpacing { .. } | Effect::VoidedSleeper { .. } => 2,
             Effect::MountResonance { .. } => 3,
             Effect::LowPass { .. } => 2,
         }
@@ -93,6 +114,11 @@ impl Effect {
             Effect::BaySpacing { bay, spacing_m } => {
                 serde_json::json!({ "bay": bay, "spacing_m": spacing_m })
             }
+            Effect::PadDamping { loss_factor } => serde_json::json!({ "loss_factor": loss_factor }),
+            Effect::VoidedSleeper {
+                sleeper,
+                ballast_factor,
+            } => serde_json::json!({ "sleeper": sleeper, "ballast_factor": ballast_factor }),
             Effect::MountResonance {
                 channel,
                 f_n_hz,
@@ -114,6 +140,8 @@ impl Effect {
             Effect::PadStiffness { .. }
                 | Effect::BallastStiffness { .. }
                 | Effect::BaySpacing { .. }
+                | Effect::PadDamping { .. }
+                | Effect::VoidedSleeper { .. }
         )
     }
 
@@ -138,6 +166,22 @@ impl Effect {
                 }
                 if !(spacing_m.is_finite() && (0.3..=1.2).contains(&spacing_m)) {
                     return bad("spacing_m", spacing_m, "allowed 0.3 to 1.2 m");
+                }
+            }
+            Effect::PadDamping { loss_factor } => {
+                if !(loss_factor.is_finite() && (0.01..=0.45).contains(&loss_factor)) {
+                    return bad("loss_factor", loss_factor, "allowed 0.01 to 0.45");
+                }
+            }
+            Effect::VoidedSleeper {
+                sleeper,
+                ballast_factor,
+            } => {
+                if sleeper > site.bays_m.len() {
+                    return bad("sleeper", sleeper as f64, "no such zone sleeper");
+                }
+                if !(ballast_factor.is_finite() && (0.0..=10.0).contains(&ballast_factor)) {
+                    return bad("ballast_factor", ballast_factor, "allowed 0 to 10");
                 }
             }
             Effect::MountResonance {
@@ -177,6 +221,24 @@ impl Effect {
                 if let Some(b) = s.bays_m.get_mut(bay) {
                     *b = spacing_m;
                 }
+            }
+            Effect::PadDamping { loss_factor } => {
+                s.track.pad.damping = PadDamping::ConstantLoss {
+                    loss_factor,
+                    f_min_hz: 100.0,
+                    f_max_hz: 5000.0,
+                    branches: 3,
+                }
+            }
+            Effect::VoidedSleeper {
+                sleeper,
+                ballast_factor,
+            } => {
+                s.track.supports.retain(|o| o.sleeper != sleeper);
+                s.track.supports.push(SupportOverride {
+                    sleeper,
+                    ballast_factor,
+                });
             }
             Effect::MountResonance { .. } | Effect::LowPass { .. } => {}
         }

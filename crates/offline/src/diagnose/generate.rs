@@ -170,7 +170,8 @@ pub fn generate(
 
 /// Draws one effect of the catalogue (or none, with probability `p_none`), its size and its
 /// location from `seed`, within the ranges the tests claim to resolve (see
-/// `docs/discrepancy.md`).
+/// `docs/discrepancy.md`): pad damping loss factor 0.08-0.3; a voided sleeper bounding a
+/// sensor bay with ballast factor 0-0.3.
 pub fn random_effect(site: &Site, seed: u64, p_none: f64) -> Option<Effect> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     if rng.random::<f64>() < p_none {
@@ -178,7 +179,19 @@ pub fn random_effect(site: &Site, seed: u64, p_none: f64) -> Option<Effect> {
     }
     let sign = |r: &mut ChaCha8Rng| if r.random::<bool>() { 1.0 } else { -1.0 };
     let sensor_bays = super::sensor_bays(site);
-    Some(match rng.random_range(0..5) {
+    Some(match rng.random_range(0..7) {
+        5 => Effect::PadDamping {
+            loss_factor: rng.random_range(0.08..0.3),
+        },
+        6 => {
+            let mut sl: Vec<usize> = sensor_bays.iter().flat_map(|&b| [b, b + 1]).collect();
+            sl.sort_unstable();
+            sl.dedup();
+            Effect::VoidedSleeper {
+                sleeper: sl[rng.random_range(0..sl.len().max(1))],
+                ballast_factor: rng.random_range(0.0..0.3),
+            }
+        }
         0 => Effect::PadStiffness {
             scale: (sign(&mut rng) * rng.random_range(0.35f64..0.7)).exp(),
         },

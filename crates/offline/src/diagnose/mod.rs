@@ -9,6 +9,9 @@ pub mod features;
 pub mod generate;
 pub mod passages;
 
+use std::collections::HashMap;
+use std::sync::{Arc, Condvar, Mutex};
+
 use flatd_twin::{TwinError, TwinModel, TwinOptions};
 use flatd_types::{PassageTruth, Site, TrackParams, N_CHANNELS};
 use serde::{Deserialize, Serialize};
@@ -70,6 +73,46 @@ pub struct DiagnoseOptions {
     /// Held-out chi-square improvement (beyond the parameter penalty) a cause must reach to be
     /// named.
     pub significance: f64,
+    /// Track candidates (one per group: the best bay, the best sleeper) refined and scored on
+    /// the held-out passages: the ones with the lowest fitted discrepancy after the bracketing
+    /// simulations. The others are reported unscored (`score` null).
+    #[serde(default = "default_track_finalists")]
+    pub track_finalists: usize,
+}
+
+fn default_track_finalists() -> usize {
+    2
+}
+
+/// Simulated PSDs of single passages, shared between diagnoses (and within one): keyed by
+/// everything a re-simulation depends on (the candidate site's physics, the passage, its
+/// window, the seed, the twin numerics and the noise), so a hit is the same computation.
+/// Safe to share between threads: a passage being simulated by one diagnosis is waited for,
+/// not simulated twice.
+#[derive(Debug, Default)]
+pub struct SimCache {
+    map: Mutex<HashMap<String, Option<Arc<Vec<Vec<f64>>>>>>,
+    ready: Condvar,
+}
+
+impl SimCache {
+    /// An empty cache.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Number of passages held.
+    pub fn len(&self) -> usize {
+        self.map
+            .lock()
+            .map(|m| m.values().filter(|v| v.is_some()).count())
+            .unwrap_or(0)
+    }
+
+    /// True when nothing is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 /// The fast twin numerics the diagnosis and the generator use by default: time step half a
@@ -97,6 +140,7 @@ impl Default for DiagnoseOptions {
             threads: 2,
             min_passages: 4,
             significance: 20.0,
+            track_finalists: default_track_finalists(),
         }
     }
 }
@@ -109,7 +153,8 @@ pub struct CandidateScore {
     /// Fitted parameters.
     pub parameters: serde_json::Value,
     /// Held-out score: chi-square of the held-out passages plus `n_params * ln(n_features)`
-    /// (lower is better; the nominal model's is `nominal_score`).
+    /// (lower is better; the nominal model's is `nominal_score`). NaN (JSON null) for a track
+    /// candidate that was not among the finalists on the fitting passages.
     pub score: f64,
     /// Discrepancy on the fitting passages at the fitted parameters.
     pub discrepancy_fit: f64,
@@ -249,6 +294,7 @@ type Psds = Vec<Vec<Vec<f64>>>;
 
 struct Ctx<'a> {
     opts: &'a DiagnoseOptions,
+    cache: &'a SimCache,
     plan: FeaturePlan,
     passages: Vec<PassageTruth>,
     windows: Vec<Window>,
@@ -259,8 +305,102 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
-    /// Simulates passages `idx` on `site` and returns their PSDs.
+    /// Simulates passages `idx` on `site` and returns their PSDs (from the cache where it
+    /// holds them).
     fn sim_psds(&mut self, site: &Site, idx: &[usize]) -> Result<Psds, DiagnoseError> {
+        let common = serde_json::json!({
+            "site": site.physics_hash(),
+            "seed": self.opts.seed,
+            "twin": self.opts.twin,
+            "noise": self.opts.noise_rms_mps2,
+            "t0": self.t0_ns,
+        })
+        .to_string();
+        let keys: Vec<String> = idx
+            .iter()
+            .map(|&i| {
+                format!(
+                    "{common}|{i}|{}|{}|{}",
+                    self.windows[i].start,
+                    self.windows[i].len,
+                    sim_inputs(&self.passages[i])
+                )
+            })
+            .collect();
+        // Claim the passages nobody holds or simulates.
+        let mut mine = Vec::new();
+        {
+            let mut map = self
+                .cache
+                .map
+                .lock()
+                .map_err(|_| DiagnoseError::Input("simulation cache poisoned".into()))?;
+            for (j, k) in keys.iter().enumerate() {
+                if !map.contains_key(k) {
+                    map.insert(k.clone(), None);
+                    mine.push(j);
+                }
+            }
+        }
+        let computed = if mine.is_empty() {
+            Ok(Vec::new())
+        } else {
+            let sel: Vec<usize> = mine.iter().map(|&j| idx[j]).collect();
+            self.simulate(site, &sel)
+        };
+        let mut map = self
+            .cache
+            .map
+            .lock()
+            .map_err(|_| DiagnoseError::Input("simulation cache poisoned".into()))?;
+        match computed {
+            Ok(c) => {
+                for (j, p) in mine.iter().zip(c) {
+                    map.insert(keys[*j].clone(), Some(Arc::new(p)));
+                }
+                self.cache.ready.notify_all();
+            }
+            Err(e) => {
+                for j in &mine {
+                    map.remove(&keys[*j]);
+                }
+                self.cache.ready.notify_all();
+                return Err(e);
+            }
+        }
+        let mut out = Vec::with_capacity(idx.len());
+        for k in &keys {
+            loop {
+                match map.get(k) {
+                    Some(Some(p)) => {
+                        out.push(p.as_ref().clone());
+                        break;
+                    }
+                    Some(None) => {
+                        map = self.cache.ready.wait(map).map_err(|_| {
+                            DiagnoseError::Input("simulation cache poisoned".into())
+                        })?;
+                    }
+                    None => {
+                        // Its simulating diagnosis failed: simulate it here.
+                        drop(map);
+                        let i = idx[keys.iter().position(|x| x == k).unwrap_or(0)];
+                        let p = self.simulate(site, &[i])?;
+                        map = self.cache.map.lock().map_err(|_| {
+                            DiagnoseError::Input("simulation cache poisoned".into())
+                        })?;
+                        if let Some(p) = p.into_iter().next() {
+                            map.insert(k.clone(), Some(Arc::new(p)));
+                        }
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Simulates passages `idx` on `site` and returns their PSDs.
+    fn simulate(&mut self, site: &Site, idx: &[usize]) -> Result<Psds, DiagnoseError> {
         let model = TwinModel::new(site, &self.opts.twin)?;
         let mut all_runs = Vec::new();
         let mut spans = Vec::new();
@@ -328,6 +468,24 @@ impl Ctx<'_> {
     }
 }
 
+/// What a re-simulation of a passage uses of its truth (not the measured outcome: load ratios
+/// and impacts of the truth come from the measured site and must not split the cache).
+fn sim_inputs(p: &PassageTruth) -> String {
+    let wheels: Vec<serde_json::Value> = p
+        .wheels
+        .iter()
+        .map(|w| serde_json::json!([w.axle_index, w.side, w.static_load_n, w.flat]))
+        .collect();
+    serde_json::json!([
+        p.direction,
+        p.speed_mps,
+        p.t_axle0_at_origin_ns,
+        p.axle_offsets_m,
+        wheels
+    ])
+    .to_string()
+}
+
 fn pick<T: Clone>(v: &[T], idx: &[usize]) -> Vec<T> {
     idx.iter().map(|&i| v[i].clone()).collect()
 }
@@ -356,6 +514,19 @@ pub fn diagnose(
     site: &Site,
     measured: &Measured,
     opts: &DiagnoseOptions,
+    progress: &dyn Fn(f64),
+) -> Result<Diagnosis, DiagnoseError> {
+    diagnose_cached(site, measured, opts, &SimCache::new(), progress)
+}
+
+/// As [`diagnose`], re-using (and filling) `cache` of simulated passages: diagnoses of
+/// recordings with the same passages (same truth, same recording time base) share the nominal
+/// and bracketing simulations.
+pub fn diagnose_cached(
+    site: &Site,
+    measured: &Measured,
+    opts: &DiagnoseOptions,
+    cache: &SimCache,
     progress: &dyn Fn(f64),
 ) -> Result<Diagnosis, DiagnoseError> {
     if (measured.fs_hz - site.fs_hz).abs() > 1e-6 * site.fs_hz {
@@ -406,6 +577,7 @@ pub fn diagnose(
     let ho: Vec<usize> = (1..passages_ok.len()).step_by(2).collect();
     let mut ctx = Ctx {
         opts,
+        cache,
         plan,
         passages: passages_ok,
         windows,
@@ -456,23 +628,42 @@ pub fn diagnose(
     let mut cands: Vec<CandidateScore> = Vec::new();
 
     // Track candidates: fit by three simulations and quadratic interpolation of the features,
-    // refined by a fourth at the interpolated optimum, then one held-out simulation.
+    // refined by a fourth at the interpolated optimum, then one held-out simulation. Each is
+    // (make, three bracketing parameter values, scan range, group, the middle value is the
+    // nominal model).
     type Make = Box<dyn Fn(f64) -> Effect>;
-    let mut track_cands: Vec<(Make, [f64; 3], [f64; 2])> = vec![
+    let mut track_cands: Vec<(Make, [f64; 3], [f64; 2], &'static str, bool)> = vec![
         (
             Box::new(|u: f64| Effect::PadStiffness { scale: u.exp() }),
             [0.5f64.ln(), 0.0, 2f64.ln()],
             [0.3f64.ln(), 3.3f64.ln()],
+            "pad_stiffness",
+            true,
         ),
         (
             Box::new(|u: f64| Effect::BallastStiffness { scale: u.exp() }),
             [0.4f64.ln(), 0.0, 2.5f64.ln()],
             [0.25f64.ln(), 4f64.ln()],
+            "ballast_stiffness",
+            true,
+        ),
+        // Constant-loss pads instead of the nominal law: not a member of the family, so all
+        // three bracketing points are simulated (loss factor 0.06, 0.15, 0.35, log scale).
+        (
+            Box::new(|u: f64| Effect::PadDamping {
+                loss_factor: u.exp(),
+            }),
+            [0.06f64.ln(), 0.15f64.ln(), 0.35f64.ln()],
+            [0.03f64.ln(), 0.45f64.ln()],
+            "pad_damping",
+            false,
         ),
     ];
-    // One spacing candidate per bay holding a sensor; only the best after the bracketing
-    // simulations is refined and scored.
-    for b in sensor_bays(site) {
+    // One spacing candidate per bay holding a sensor, one voided-sleeper candidate per sleeper
+    // bounding such a bay; only the best of each group after the bracketing simulations goes
+    // on.
+    let bays = sensor_bays(site);
+    for &b in &bays {
         let nominal_bay = site.bays_m.get(b).copied().unwrap_or(0.6);
         track_cands.push((
             Box::new(move |u: f64| Effect::BaySpacing {
@@ -481,6 +672,24 @@ pub fn diagnose(
             }),
             [-0.1, 0.0, 0.1],
             [-0.15, 0.15],
+            "bay_spacing",
+            true,
+        ));
+    }
+    let mut sleepers: Vec<usize> = bays.iter().flat_map(|&b| [b, b + 1]).collect();
+    sleepers.sort_unstable();
+    sleepers.dedup();
+    for &sl in &sleepers {
+        // Parameter: the ballast factor itself (nominal 1; brackets 0.5 and 0.1).
+        track_cands.push((
+            Box::new(move |u: f64| Effect::VoidedSleeper {
+                sleeper: sl,
+                ballast_factor: u.clamp(0.0, 10.0),
+            }),
+            [0.1, 0.5, 1.0],
+            [0.0, 1.3],
+            "voided_sleeper",
+            false,
         ));
     }
     let scan = |pts: &Vec<(f64, Vec<Vec<f64>>)>, lo: f64, hi: f64| -> (f64, f64) {
@@ -502,10 +711,19 @@ pub fn diagnose(
     // Stage 1: bracketing simulations and a first scan.
     let n_tc = track_cands.len() as f64 + 3.0;
     let mut stage1 = Vec::new();
-    for (ci, (make, u, range)) in track_cands.iter().enumerate() {
-        let mut pts: Vec<(f64, Vec<Vec<f64>>)> = vec![(u[1], nf_fit.clone())];
-        for &ui in [u[0], u[2]].iter() {
+    for (ci, (make, u, range, _, nominal_mid)) in track_cands.iter().enumerate() {
+        let mut pts: Vec<(f64, Vec<Vec<f64>>)> = Vec::new();
+        for (k, &ui) in u.iter().enumerate() {
+            if k == 1 && *nominal_mid {
+                pts.push((ui, nf_fit.clone()));
+                continue;
+            }
             let e = make(ui);
+            // A voided-sleeper factor of 1 is the nominal model.
+            if matches!(e, Effect::VoidedSleeper { ballast_factor, .. } if ballast_factor == 1.0) {
+                pts.push((ui, nf_fit.clone()));
+                continue;
+            }
             let p = ctx.sim_psds(&e.apply_site(site), &fit_i)?;
             pts.push((ui, ctx.feats(&p, &no_gain)));
         }
@@ -513,15 +731,33 @@ pub fn diagnose(
         stage1.push((ci, pts, u1, d1));
         progress(0.15 + 0.75 * (ci + 1) as f64 / n_tc);
     }
-    let best_bay = stage1
-        .iter()
-        .filter(|s| track_cands[s.0].0(0.0).id() == "bay_spacing")
-        .min_by(|a, b| a.3.total_cmp(&b.3))
-        .map(|s| s.0);
-    stage1.retain(|s| track_cands[s.0].0(0.0).id() != "bay_spacing" || Some(s.0) == best_bay);
+    // The best of each group, then the finalists by fitted discrepancy.
+    let mut best_of: HashMap<&'static str, (usize, f64)> = HashMap::new();
+    for st in &stage1 {
+        let g = track_cands[st.0].3;
+        let e = best_of.entry(g).or_insert((st.0, st.3));
+        if st.3 < e.1 {
+            *e = (st.0, st.3);
+        }
+    }
+    stage1.retain(|st| best_of.get(track_cands[st.0].3).map(|b| b.0) == Some(st.0));
+    stage1.sort_by(|a, b| a.3.total_cmp(&b.3));
+    let n_final = opts.track_finalists.max(1).min(stage1.len());
+    for st in stage1.iter().skip(n_final) {
+        let e = track_cands[st.0].0(st.2);
+        cands.push(CandidateScore {
+            cause: e.id().into(),
+            parameters: e.parameters(),
+            score: f64::NAN,
+            discrepancy_fit: st.3,
+            discrepancy_held_out: f64::NAN,
+            effect: e,
+        });
+    }
+    stage1.truncate(n_final);
     // Stage 2: refine, then score on the held-out passages.
     for (k, (ci, mut pts, u1, _)) in stage1.into_iter().enumerate() {
-        let (make, _, range) = &track_cands[ci];
+        let (make, _, range, _, _) = &track_cands[ci];
         let e1 = make(u1);
         let p1 = ctx.sim_psds(&e1.apply_site(site), &fit_i)?;
         pts.push((u1, ctx.feats(&p1, &no_gain)));
@@ -542,16 +778,10 @@ pub fn diagnose(
             u1
         };
         let e2 = make(u2);
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
         let f_fit2 = interp3(
-            {
-                let mut s: Vec<f64> = pts.iter().map(|p| p.0).collect();
-                s.sort_by(f64::total_cmp);
-                [s[0], s[1], s[2]]
-            },
-            {
-                pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-                [&pts[0].1, &pts[1].1, &pts[2].1]
-            },
+            [pts[0].0, pts[1].0, pts[2].0],
+            [&pts[0].1, &pts[1].1, &pts[2].1],
             u2,
         );
         let (dfit, _) = features::discrepancy(&mf_fit, &f_fit2, &var_fit);

@@ -288,7 +288,14 @@ pub(crate) fn analyse(
         for k in 0..nd {
             if stat[c][k] > plan.opts.impact_ratio {
                 let lo = k.saturating_sub(blank_pre);
-                let hi = (k + blank_post).min(nd);
+                // Past the first 40 ms, for as long as the ring-down keeps the sensor at three
+                // times its background (at most 150 ms): a strong impact's ring-down, wheel
+                // bounce included, leaks into the quasi-static band for that long.
+                let mut hi = (k + blank_post).min(nd);
+                let hi_max = (k + ((0.15 * fsd).round() as usize)).min(nd);
+                while hi < hi_max && env[c][hi] > 3.0 * bg_ch[c][k] {
+                    hi += 1;
+                }
                 blank[c][lo..hi].iter_mut().for_each(|b| *b = true);
             }
         }
@@ -552,8 +559,34 @@ pub(crate) fn analyse(
             }
             vv *= 1.03;
         }
+        // This segment's stack at the train's speed, on the same scale.
+        let j_est = {
+            let j = bank_for(v_est);
+            match scan_series[j].as_ref() {
+                Some((q, chans, e, mq)) => {
+                    let fsq = fsd / *q as f64;
+                    let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
+                    if a1 > a0 + 4 {
+                        let zq: Vec<&[f64]> = working.iter().map(|c| &chans[*c][a0..a1]).collect();
+                        let mqs: Vec<&[bool]> = working.iter().map(|c| &mq[*c][a0..a1]).collect();
+                        let sh: Vec<f64> = working
+                            .iter()
+                            .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_est * fsq)
+                            .collect();
+                        stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
+                        st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e
+                    } else {
+                        0.0
+                    }
+                }
+                None => 0.0,
+            }
+        };
         let mut v_seg = v_est;
-        if vb.0 > 0.0 && (vb.1 / v_est - 1.0).abs() > 0.06 {
+        // A segment takes its own speed only when that lines the sensors up far better than
+        // the train's speed does (a braking train); impact ring-down in a segment of a
+        // constant-speed train makes smaller, spurious optima.
+        if vb.0 > 3.0 * j_est && (vb.1 / v_est - 1.0).abs() > 0.06 {
             // Refine at the full rate with this segment's own filter.
             let j = bank_for(vb.1);
             if full[j].is_none() {

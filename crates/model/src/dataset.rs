@@ -37,6 +37,10 @@ pub struct DatasetHeader {
     /// withheld, ...).
     #[serde(default)]
     pub n_skipped: usize,
+    /// `n_skipped` by reason (`axles_not_found`, `impact_not_detected`, `impact_unmatched`,
+    /// `no_features`).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub n_skipped_by_reason: std::collections::BTreeMap<String, usize>,
     /// Command line that produced the file.
     #[serde(default)]
     pub command_line: String,

@@ -47,6 +47,7 @@ fn dataset(n: u64) -> Dataset {
             n_requested: n as usize,
             command_line: "test".into(),
             n_skipped: 0,
+            n_skipped_by_reason: Default::default(),
         },
         rows: (0..n).map(row).collect(),
     }

@@ -154,8 +154,21 @@ fn measure(
         ..model.default_run(Side::Left, job.speed_mps)
     };
     let res = model.run_wheel(&run)?;
-    // Six channels: the simulated rail, the other rail quiet; 4.5 s of tail so the passage
-    // closes on the analyzer's default quiet time.
+    // The axle's other wheel, healthy, on the right rail: the analyzer finds axles from the
+    // signatures on both rails, as on a real axle.
+    let partner = model.run_wheel(&WheelRun {
+        flat: None,
+        static_load_n: job.load_n,
+        t_at_origin_ns: lead_ns,
+        grid_t0_ns: 0,
+        roughness: Some(RoughnessSpec {
+            seed: seed ^ 0x5eed,
+            ..RoughnessSpec::default()
+        }),
+        ..model.default_run(Side::Right, job.speed_mps)
+    })?;
+    // Six channels: both wheels of the axle; 4.5 s of tail so the passage closes on the
+    // analyzer's default quiet time.
     let n = (res.first_sample.max(0) as usize)
         + res.accel_mps2.first().map_or(0, |v| v.len())
         + (4.5 * fs) as usize;
@@ -168,11 +181,13 @@ fn measure(
             .map(|_| ((rng.random::<f64>() - 0.5) * 12f64.sqrt() * opts.noise_rms_mps2) as f32)
             .collect();
     }
-    let off = res.first_sample.max(0) as usize;
-    for (k, c) in res.sensor_channels.iter().enumerate() {
-        for (i, v) in res.accel_mps2[k].iter().enumerate() {
-            if off + i < n {
-                ch[*c][off + i] += *v;
+    for r in [&res, &partner] {
+        let off = r.first_sample.max(0) as usize;
+        for (k, c) in r.sensor_channels.iter().enumerate() {
+            for (i, v) in r.accel_mps2[k].iter().enumerate() {
+                if off + i < n {
+                    ch[*c][off + i] += *v;
+                }
             }
         }
     }

@@ -23,7 +23,8 @@ pub struct DatasetOptions {
     /// Master seed: item `i` draws from stream `i` of ChaCha8 seeded with it, so the rows do
     /// not depend on the thread count.
     pub seed: u64,
-    /// Share of healthy wheels.
+    /// Probability that a wheel of the bogie's flat axle is healthy (the other axle always
+    /// is).
     pub healthy_fraction: f64,
     /// Speed range, m/s (issue: 20-120 km/h); intersected with the site's speed range.
     pub speed_range_mps: [f64; 2],
@@ -171,9 +172,14 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     let v = uniform(&mut rng, ctx.speed);
     let noise_rms = uniform(&mut rng, opts.noise_rms_mps2);
     let mut draws = Vec::with_capacity(4);
+    // Flats come from a locked, sliding axle: one axle of the bogie carries them (each of its
+    // wheels flat with probability 1 - healthy_fraction), the other axle rolls healthy. (A
+    // bogie with three or four heavy flats buries the quasi-static axle signatures under impact
+    // ring-down at low speed; see docs/dataset.md.)
+    let flat_axle = rng.random_range(0..2usize);
     for axle in 0..2 {
         for side in [Side::Left, Side::Right] {
-            let flat = if rng.random::<f64>() < opts.healthy_fraction {
+            let flat = if axle != flat_axle || rng.random::<f64>() < opts.healthy_fraction {
                 None
             } else {
                 let length_m = uniform(&mut rng, opts.length_range_m);
@@ -556,6 +562,15 @@ pub fn generate_dataset(
             n_requested: opts.n,
             command_line: opts.command_line.clone(),
             n_skipped: skips.len(),
+            n_skipped_by_reason: [
+                ("axles_not_found", Skip::AxlesNotFound),
+                ("impact_not_detected", Skip::ImpactNotDetected),
+                ("impact_unmatched", Skip::ImpactUnmatched),
+                ("no_features", Skip::NoFeatures),
+            ]
+            .into_iter()
+            .map(|(k, s)| (k.to_string(), skips.iter().filter(|x| **x == s).count()))
+            .collect(),
         },
         rows,
     })

@@ -499,71 +499,77 @@ pub(crate) fn analyse(
     }
     let dirf = f64::from(dir);
     pa.direction = dir;
-    // ---- axles: peaks of the stack, segment by segment ------------------------------------
-    // A braking or accelerating train does not line up at one speed over the whole window:
-    // the window is cut into overlapping segments (about four signature transits long), each
-    // with its own speed (the global one when they agree within 6 %), and each segment
-    // contributes the peaks of its core.
-    let j0 = bank_for(v0);
-    let mut full: Vec<Option<Vec<Vec<f64>>>> = vec![None; plan.lp_bank.len()];
-    let mut fmask: Vec<Vec<Vec<bool>>> = vec![Vec::new(); plan.lp_bank.len()];
-    full[j0] = Some(y.clone());
-    fmask[j0] = mask0.clone();
-    let x_span = working
-        .iter()
-        .map(|c| plan.sensor_x_m[*c])
-        .fold(f64::MIN, f64::max)
-        - working
+    struct Raw {
+        pts: Vec<(f64, f64, usize, f64)>, // (u = dir x, t, channel, amp)
+        tau: f64,
+        v: f64,
+        poor: bool,
+    }
+    // The stack's optimum leans towards higher speeds when strong impacts ring on the
+    // sensors (their ring-down reaches all sensors at once); the axles it finds give a
+    // pooled peak-time speed that does not. When the two differ by more than 2 %, the axle
+    // stage runs again at the pooled speed (at most three passes).
+    let mut pass = 0;
+    let mut varying = false;
+    let (raws, pooled_v) = loop {
+        pass += 1;
+        // ---- axles: peaks of the stack, segment by segment ------------------------------------
+        // A braking or accelerating train does not line up at one speed over the whole window:
+        // the window is cut into overlapping segments (about four signature transits long), each
+        // with its own speed (the global one when they agree within 6 %), and each segment
+        // contributes the peaks of its core.
+        let j0 = bank_for(v_est);
+        let mut full: Vec<Option<Vec<Vec<f64>>>> = vec![None; plan.lp_bank.len()];
+        let mut fmask: Vec<Vec<Vec<bool>>> = vec![Vec::new(); plan.lp_bank.len()];
+        if pass == 1 {
+            full[j0] = Some(y.clone());
+            fmask[j0] = mask0.clone();
+        } else {
+            let mut ys = vec![Vec::new(); N_CHANNELS];
+            for &c in &working {
+                let mut o = vec![0.0; nd];
+                plan.lp_bank[j0]
+                    .1
+                    .filtfilt(&centred[c], &mut o, &mut scratch);
+                o.iter_mut().for_each(|x| *x *= pol);
+                ys[c] = o;
+            }
+            y = ys.clone();
+            full[j0] = Some(ys);
+            fmask[j0] = mask_full(plan.lp_bank[j0].0);
+        }
+        let x_span = working
             .iter()
             .map(|c| plan.sensor_x_m[*c])
-            .fold(f64::MAX, f64::min);
-    let seg =
-        ((4.0 * (x_span + 1.0) / v_est * fsd) as usize).clamp((1.0 * fsd) as usize, nd.max(1));
-    let hop = (seg / 2).max(1);
-    let noise_of = |ys: &Vec<Vec<f64>>| -> f64 {
-        working
-            .iter()
-            .map(|c| qs_noise(&ys[*c], n_pre, n_chunk))
-            .fold(0.0, f64::max)
-    };
-    let noise0 = noise_of(&y);
-    // (k, v, bank, stack value)
-    let mut cand: Vec<(usize, f64, usize, f64)> = Vec::new();
-    let mut s0 = 0usize;
-    let mut seg_speeds = Vec::new();
-    loop {
-        let s1 = (s0 + seg).min(nd);
-        let core0 = if s0 == 0 { 0 } else { s0 + hop / 2 };
-        let core1 = if s1 == nd { nd } else { s1 - hop / 2 };
-        // Coarse speed of this segment (direction and polarity are the train's).
-        let mut vb = (0.0f64, v_est);
-        let mut vv = v_lo;
-        while vv <= v_hi && s1 - s0 > 8 {
-            let j = bank_for(vv);
-            if let Some((q, chans, e, mq)) = scan_series[j].as_ref() {
-                let fsq = fsd / *q as f64;
-                let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
-                if a1 > a0 + 4 {
-                    let zq: Vec<&[f64]> = working.iter().map(|c| &chans[*c][a0..a1]).collect();
-                    let mqs: Vec<&[bool]> = working.iter().map(|c| &mq[*c][a0..a1]).collect();
-                    let sh: Vec<f64> = working
-                        .iter()
-                        .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
-                        .collect();
-                    stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
-                    let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e;
-                    if jv > vb.0 {
-                        vb = (jv, vv);
-                    }
-                }
-            }
-            vv *= 1.03;
-        }
-        // This segment's stack at the train's speed, on the same scale.
-        let j_est = {
-            let j = bank_for(v_est);
-            match scan_series[j].as_ref() {
-                Some((q, chans, e, mq)) => {
+            .fold(f64::MIN, f64::max)
+            - working
+                .iter()
+                .map(|c| plan.sensor_x_m[*c])
+                .fold(f64::MAX, f64::min);
+        let seg =
+            ((4.0 * (x_span + 1.0) / v_est * fsd) as usize).clamp((1.0 * fsd) as usize, nd.max(1));
+        let hop = (seg / 2).max(1);
+        let noise_of = |ys: &Vec<Vec<f64>>| -> f64 {
+            working
+                .iter()
+                .map(|c| qs_noise(&ys[*c], n_pre, n_chunk))
+                .fold(0.0, f64::max)
+        };
+        let noise0 = noise_of(&y);
+        // (k, v, bank, stack value)
+        let mut cand: Vec<(usize, f64, usize, f64)> = Vec::new();
+        let mut s0 = 0usize;
+        let mut seg_speeds = Vec::new();
+        loop {
+            let s1 = (s0 + seg).min(nd);
+            let core0 = if s0 == 0 { 0 } else { s0 + hop / 2 };
+            let core1 = if s1 == nd { nd } else { s1 - hop / 2 };
+            // Coarse speed of this segment (direction and polarity are the train's).
+            let mut vb = (0.0f64, v_est);
+            let mut vv = v_lo;
+            while vv <= v_hi && s1 - s0 > 8 {
+                let j = bank_for(vv);
+                if let Some((q, chans, e, mq)) = scan_series[j].as_ref() {
                     let fsq = fsd / *q as f64;
                     let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
                     if a1 > a0 + 4 {
@@ -571,324 +577,355 @@ pub(crate) fn analyse(
                         let mqs: Vec<&[bool]> = working.iter().map(|c| &mq[*c][a0..a1]).collect();
                         let sh: Vec<f64> = working
                             .iter()
-                            .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_est * fsq)
+                            .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
                             .collect();
                         stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
-                        st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e
-                    } else {
-                        0.0
+                        let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e;
+                        if jv > vb.0 {
+                            vb = (jv, vv);
+                        }
                     }
                 }
-                None => 0.0,
+                vv *= 1.03;
             }
-        };
-        let mut v_seg = v_est;
-        // A segment takes its own speed only when that lines the sensors up far better than
-        // the train's speed does (a braking train); impact ring-down in a segment of a
-        // constant-speed train makes smaller, spurious optima.
-        if vb.0 > 3.0 * j_est && (vb.1 / v_est - 1.0).abs() > 0.06 {
-            // Refine at the full rate with this segment's own filter.
-            let j = bank_for(vb.1);
-            if full[j].is_none() {
-                let mut ys = vec![Vec::new(); N_CHANNELS];
-                for &c in &working {
-                    let mut o = vec![0.0; nd];
-                    plan.lp_bank[j]
-                        .1
-                        .filtfilt(&centred[c], &mut o, &mut scratch);
-                    o.iter_mut().for_each(|x| *x *= pol);
-                    ys[c] = o;
+            // This segment's stack at the train's speed, on the same scale.
+            let j_est = {
+                let j = bank_for(v_est);
+                match scan_series[j].as_ref() {
+                    Some((q, chans, e, mq)) => {
+                        let fsq = fsd / *q as f64;
+                        let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
+                        if a1 > a0 + 4 {
+                            let zq: Vec<&[f64]> =
+                                working.iter().map(|c| &chans[*c][a0..a1]).collect();
+                            let mqs: Vec<&[bool]> =
+                                working.iter().map(|c| &mq[*c][a0..a1]).collect();
+                            let sh: Vec<f64> = working
+                                .iter()
+                                .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_est * fsq)
+                                .collect();
+                            stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
+                            st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e
+                        } else {
+                            0.0
+                        }
+                    }
+                    None => 0.0,
                 }
-                full[j] = Some(ys);
-                fmask[j] = mask_full(plan.lp_bank[j].0);
+            };
+            let mut v_seg = v_est;
+            // A segment takes its own speed only when that lines the sensors up far better than
+            // the train's speed does (a braking train); impact ring-down in a segment of a
+            // constant-speed train makes smaller, spurious optima.
+            if pass == 1 && vb.0 > 3.0 * j_est && (vb.1 / v_est - 1.0).abs() > 0.06 {
+                varying = true;
+                // Refine at the full rate with this segment's own filter.
+                let j = bank_for(vb.1);
+                if full[j].is_none() {
+                    let mut ys = vec![Vec::new(); N_CHANNELS];
+                    for &c in &working {
+                        let mut o = vec![0.0; nd];
+                        plan.lp_bank[j]
+                            .1
+                            .filtfilt(&centred[c], &mut o, &mut scratch);
+                        o.iter_mut().for_each(|x| *x *= pol);
+                        ys[c] = o;
+                    }
+                    full[j] = Some(ys);
+                    fmask[j] = mask_full(plan.lp_bank[j].0);
+                }
+                if let Some(ys) = full[j].as_ref() {
+                    let zq: Vec<&[f64]> = working.iter().map(|c| &ys[*c][s0..s1]).collect();
+                    let mqs: Vec<&[bool]> = working.iter().map(|c| &fmask[j][*c][s0..s1]).collect();
+                    let mut bestr = (f64::MIN, vb.1);
+                    for i in -12..=12 {
+                        let vr = vb.1 * (1.0 + 0.005 * f64::from(i));
+                        let sh: Vec<f64> = working
+                            .iter()
+                            .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vr * fsd)
+                            .collect();
+                        stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
+                        let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum();
+                        if jv > bestr.0 {
+                            bestr = (jv, vr);
+                        }
+                    }
+                    v_seg = bestr.1;
+                }
             }
+            seg_speeds.push((v_seg * 100.0).round() / 100.0);
+            let j = if v_seg == v_est { j0 } else { bank_for(vb.1) };
             if let Some(ys) = full[j].as_ref() {
+                let noise = if j == j0 { noise0 } else { noise_of(ys) };
                 let zq: Vec<&[f64]> = working.iter().map(|c| &ys[*c][s0..s1]).collect();
                 let mqs: Vec<&[bool]> = working.iter().map(|c| &fmask[j][*c][s0..s1]).collect();
-                let mut bestr = (f64::MIN, vb.1);
-                for i in -12..=12 {
-                    let vr = vb.1 * (1.0 + 0.005 * f64::from(i));
-                    let sh: Vec<f64> = working
+                let sh: Vec<f64> = working
+                    .iter()
+                    .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_seg * fsd)
+                    .collect();
+                stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
+                // No two axles are closer than 1.1 m (the shortest bogie wheelbases are about
+                // 1.4 m).
+                let sep = ((1.1 / v_seg) * fsd).round().max(1.0) as usize;
+                let n = st.len();
+                for k in core0.max(s0 + 1)..core1.min(s1 - 1) {
+                    let kl = k - s0;
+                    if st[kl] <= 4.0 * noise {
+                        continue;
+                    }
+                    let lo = kl.saturating_sub(sep);
+                    let hi = (kl + sep + 1).min(n);
+                    if st[lo..hi]
                         .iter()
-                        .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vr * fsd)
-                        .collect();
-                    stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
-                    let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum();
-                    if jv > bestr.0 {
-                        bestr = (jv, vr);
+                        .enumerate()
+                        .all(|(jj, v)| *v < st[kl] || (*v == st[kl] && lo + jj >= kl))
+                    {
+                        cand.push((k, v_seg, j, st[kl]));
                     }
                 }
-                v_seg = bestr.1;
             }
+            if s1 == nd {
+                break;
+            }
+            s0 += hop;
         }
-        seg_speeds.push((v_seg * 100.0).round() / 100.0);
-        let j = if v_seg == v_est { j0 } else { bank_for(vb.1) };
-        if let Some(ys) = full[j].as_ref() {
-            let noise = if j == j0 { noise0 } else { noise_of(ys) };
-            let zq: Vec<&[f64]> = working.iter().map(|c| &ys[*c][s0..s1]).collect();
-            let mqs: Vec<&[bool]> = working.iter().map(|c| &fmask[j][*c][s0..s1]).collect();
-            let sh: Vec<f64> = working
-                .iter()
-                .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_seg * fsd)
-                .collect();
-            stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
-            // No two axles are closer than 1.1 m (the shortest bogie wheelbases are about
-            // 1.4 m).
-            let sep = ((1.1 / v_seg) * fsd).round().max(1.0) as usize;
-            let n = st.len();
-            for k in core0.max(s0 + 1)..core1.min(s1 - 1) {
-                let kl = k - s0;
-                if st[kl] <= 4.0 * noise {
+        // Merge peaks closer than the axle separation (segment borders), keep the stronger.
+        cand.sort_by_key(|c| c.0);
+        let mut merged: Vec<(usize, f64, usize, f64)> = Vec::new();
+        for c in cand {
+            if let Some(last) = merged.last_mut() {
+                if ((c.0 - last.0) as f64) < 1.1 / c.1.max(last.1) * fsd {
+                    if c.3 > last.3 {
+                        *last = c;
+                    }
                     continue;
                 }
-                let lo = kl.saturating_sub(sep);
-                let hi = (kl + sep + 1).min(n);
-                if st[lo..hi]
-                    .iter()
-                    .enumerate()
-                    .all(|(jj, v)| *v < st[kl] || (*v == st[kl] && lo + jj >= kl))
-                {
-                    cand.push((k, v_seg, j, st[kl]));
-                }
             }
+            merged.push(c);
         }
-        if s1 == nd {
-            break;
-        }
-        s0 += hop;
-    }
-    // Merge peaks closer than the axle separation (segment borders), keep the stronger.
-    cand.sort_by_key(|c| c.0);
-    let mut merged: Vec<(usize, f64, usize, f64)> = Vec::new();
-    for c in cand {
-        if let Some(last) = merged.last_mut() {
-            if ((c.0 - last.0) as f64) < 1.1 / c.1.max(last.1) * fsd {
-                if c.3 > last.3 {
-                    *last = c;
-                }
-                continue;
-            }
-        }
-        merged.push(c);
-    }
-    // A wheel over the sensors also makes them ring (rolling noise): a peak without
-    // high-frequency activity above five times the floor on half the channels is drift.
-    merged.retain(|&(k, v_k, _, _)| {
-        let act = working
-            .iter()
-            .filter(|&&c| {
-                let kc = (k as f64 + dirf * (plan.sensor_x_m[c] - x_ref) / v_k * fsd).round();
-                let kc = kc.clamp(0.0, (nd - 1) as f64) as usize;
-                let lo = kc.saturating_sub(2);
-                let hi = (kc + 3).min(nd);
-                env[c][lo..hi].iter().copied().fold(0.0, f64::max) > 5.0 * floor_ch[c]
-            })
-            .count();
-        2 * act >= working.len()
-    });
-    // The signature scales as v^2 times the wheel load: compare peaks on that scale.
-    let mut amps: Vec<f64> = merged.iter().map(|c| c.3 / (c.1 * c.1)).collect();
-    let typ = quantile(&mut amps, 0.75);
-    // Below 0.4 of the typical: the long low-frequency tails of neighbouring axles seen at a
-    // wrong, slow speed (a freight train's empty wagons carry about a quarter of a loaded
-    // one's axle load and may be missed: a known limit).
-    merged.retain(|c| c.3 / (c.1 * c.1) >= 0.4 * typ);
-    let cand = merged;
-    pa.notes.push(format!(
+        // A wheel over the sensors also makes them ring (rolling noise): a peak without
+        // high-frequency activity above five times the floor on half the channels is drift.
+        merged.retain(|&(k, v_k, _, _)| {
+            let act = working
+                .iter()
+                .filter(|&&c| {
+                    let kc = (k as f64 + dirf * (plan.sensor_x_m[c] - x_ref) / v_k * fsd).round();
+                    let kc = kc.clamp(0.0, (nd - 1) as f64) as usize;
+                    let lo = kc.saturating_sub(2);
+                    let hi = (kc + 3).min(nd);
+                    env[c][lo..hi].iter().copied().fold(0.0, f64::max) > 5.0 * floor_ch[c]
+                })
+                .count();
+            2 * act >= working.len()
+        });
+        // The signature scales as v^2 times the wheel load: compare peaks on that scale.
+        let mut amps: Vec<f64> = merged.iter().map(|c| c.3 / (c.1 * c.1)).collect();
+        let typ = quantile(&mut amps, 0.75);
+        // Below 0.4 of the typical: the long low-frequency tails of neighbouring axles seen at a
+        // wrong, slow speed (a freight train's empty wagons carry about a quarter of a loaded
+        // one's axle load and may be missed: a known limit).
+        merged.retain(|c| c.3 / (c.1 * c.1) >= 0.4 * typ);
+        let cand = merged;
+        pa.notes.push(format!(
         "v_est {v_est:.3} m/s (coarse {v0:.2}), direction {dir}, polarity {pol}, low-pass {fc:.1} Hz; qs noise {:?}; segment speeds {seg_speeds:?}; {} axle peaks in the stack",
         sigma.map(|s| (s * 1e4).round() / 1e4),
         cand.len()
     ));
-    struct Raw {
-        pts: Vec<(f64, f64, usize, f64)>, // (u = dir x, t, channel, amp)
-        tau: f64,
-        v: f64,
-        poor: bool,
-    }
-    let need = 2usize.max(working.len().div_ceil(2));
-    let mut raws: Vec<Raw> = Vec::new();
-    for &(k, v_k, j, st_k) in &cand {
-        let Some(y) = full[j].as_ref() else {
-            continue;
-        };
-        let w = ((0.2 / v_k) * fsd).round().max(2.0) as usize;
-        let near = ((0.15 / v_k) * fsd).round() as usize;
-        let mut pts: Vec<(f64, f64, usize, f64)> = Vec::new();
-        for &c in working.iter() {
-            let kc = k as f64 + dirf * (plan.sensor_x_m[c] - x_ref) / v_k * fsd;
-            let lo = (kc - w as f64).floor().max(1.0) as usize;
-            let hi = ((kc + w as f64).ceil() as usize).min(nd - 2);
-            if lo >= hi {
+        let need = 2usize.max(working.len().div_ceil(2));
+        let mut raws: Vec<Raw> = Vec::new();
+        for &(k, v_k, j, st_k) in &cand {
+            let Some(y) = full[j].as_ref() else {
                 continue;
-            }
-            let (kp, _) =
-                (lo..=hi).fold(
-                    (lo, f64::MIN),
-                    |m, j| {
-                        if y[c][j] > m.1 {
-                            (j, y[c][j])
-                        } else {
-                            m
-                        }
-                    },
-                );
-            if kp == lo || kp == hi {
-                continue; // no peak in the window, only a slope
-            }
-            if bad[c][kp.saturating_sub(2)..(kp + 3).min(nd)]
-                .iter()
-                .any(|b| *b)
-            {
-                continue;
-            }
-            // A blanked burst right at the peak would bias its time.
-            if blank[c][kp.saturating_sub(near)..(kp + near + 1).min(nd)]
-                .iter()
-                .any(|b| *b)
-            {
-                continue;
-            }
-            let (a, b, cc) = (y[c][kp - 1], y[c][kp], y[c][kp + 1]);
-            let den = a - 2.0 * b + cc;
-            let dk = if den < 0.0 {
-                (0.5 * (a - cc) / den).clamp(-1.0, 1.0)
-            } else {
-                0.0
             };
-            let t = ((kp as f64 + dk) * d as f64 + plan.dec_center) / fs;
-            pts.push((dirf * plan.sensor_x_m[c], t, c, b));
-        }
-        let t_stack = |xc: f64| {
-            ((k as f64 + dirf * (xc - x_ref) / v_k * fsd) * d as f64 + plan.dec_center) / fs
-        };
-        if pts.len() < need {
-            // Seen by the stack but not cleanly by enough single sensors (a flat striking
-            // right at them): keep the stack's time, flag the track as poor.
-            let pts: Vec<(f64, f64, usize, f64)> = working
-                .iter()
-                .map(|&c| {
-                    (
-                        dirf * plan.sensor_x_m[c],
-                        t_stack(plan.sensor_x_m[c]),
-                        c,
-                        st_k,
-                    )
-                })
-                .collect();
-            let tau = t_stack(0.0);
-            raws.push(Raw {
-                pts,
-                tau,
-                v: v_k,
-                poor: true,
-            });
-            continue;
-        }
-        let n = pts.len() as f64;
-        let mu = pts.iter().map(|p| p.0).sum::<f64>() / n;
-        let mt = pts.iter().map(|p| p.1).sum::<f64>() / n;
-        let suu = pts.iter().map(|p| (p.0 - mu) * (p.0 - mu)).sum::<f64>();
-        let sut = pts.iter().map(|p| (p.0 - mu) * (p.1 - mt)).sum::<f64>();
-        let (mut v, mut poor) = (v_k, false);
-        if suu > 1e-6 {
-            let s = sut / suu;
-            if s > 0.0 && (0.5..2.0).contains(&(1.0 / s / v_k)) {
-                v = 1.0 / s;
+            let w = ((0.2 / v_k) * fsd).round().max(2.0) as usize;
+            let near = ((0.15 / v_k) * fsd).round() as usize;
+            let mut pts: Vec<(f64, f64, usize, f64)> = Vec::new();
+            for &c in working.iter() {
+                let kc = k as f64 + dirf * (plan.sensor_x_m[c] - x_ref) / v_k * fsd;
+                let lo = (kc - w as f64).floor().max(1.0) as usize;
+                let hi = ((kc + w as f64).ceil() as usize).min(nd - 2);
+                if lo >= hi {
+                    continue;
+                }
+                let (kp, _) =
+                    (lo..=hi).fold(
+                        (lo, f64::MIN),
+                        |m, j| {
+                            if y[c][j] > m.1 {
+                                (j, y[c][j])
+                            } else {
+                                m
+                            }
+                        },
+                    );
+                if kp == lo || kp == hi {
+                    continue; // no peak in the window, only a slope
+                }
+                if bad[c][kp.saturating_sub(2)..(kp + 3).min(nd)]
+                    .iter()
+                    .any(|b| *b)
+                {
+                    continue;
+                }
+                // A blanked burst right at the peak would bias its time.
+                if blank[c][kp.saturating_sub(near)..(kp + near + 1).min(nd)]
+                    .iter()
+                    .any(|b| *b)
+                {
+                    continue;
+                }
+                let (a, b, cc) = (y[c][kp - 1], y[c][kp], y[c][kp + 1]);
+                let den = a - 2.0 * b + cc;
+                let dk = if den < 0.0 {
+                    (0.5 * (a - cc) / den).clamp(-1.0, 1.0)
+                } else {
+                    0.0
+                };
+                let t = ((kp as f64 + dk) * d as f64 + plan.dec_center) / fs;
+                pts.push((dirf * plan.sensor_x_m[c], t, c, b));
+            }
+            let t_stack = |xc: f64| {
+                ((k as f64 + dirf * (xc - x_ref) / v_k * fsd) * d as f64 + plan.dec_center) / fs
+            };
+            if pts.len() < need {
+                // Seen by the stack but not cleanly by enough single sensors (a flat striking
+                // right at them): keep the stack's time, flag the track as poor.
+                let pts: Vec<(f64, f64, usize, f64)> = working
+                    .iter()
+                    .map(|&c| {
+                        (
+                            dirf * plan.sensor_x_m[c],
+                            t_stack(plan.sensor_x_m[c]),
+                            c,
+                            st_k,
+                        )
+                    })
+                    .collect();
+                let tau = t_stack(0.0);
+                raws.push(Raw {
+                    pts,
+                    tau,
+                    v: v_k,
+                    poor: true,
+                });
+                continue;
+            }
+            let n = pts.len() as f64;
+            let mu = pts.iter().map(|p| p.0).sum::<f64>() / n;
+            let mt = pts.iter().map(|p| p.1).sum::<f64>() / n;
+            let suu = pts.iter().map(|p| (p.0 - mu) * (p.0 - mu)).sum::<f64>();
+            let sut = pts.iter().map(|p| (p.0 - mu) * (p.1 - mt)).sum::<f64>();
+            let (mut v, mut poor) = (v_k, false);
+            if suu > 1e-6 {
+                let s = sut / suu;
+                if s > 0.0 && (0.5..2.0).contains(&(1.0 / s / v_k)) {
+                    v = 1.0 / s;
+                } else {
+                    poor = true;
+                }
             } else {
                 poor = true;
             }
-        } else {
-            poor = true;
+            let tau = mt - mu / v;
+            raws.push(Raw { pts, tau, v, poor });
         }
-        let tau = mt - mu / v;
-        raws.push(Raw { pts, tau, v, poor });
-    }
-    if raws.is_empty() {
-        pa.notes.push(format!(
-            "passage at about {v_est:.2} m/s but no axle seen by {need} sensors"
-        ));
-        return pa;
-    }
-    raws.sort_by(|a, b| {
-        a.tau
-            .partial_cmp(&b.tau)
-            .unwrap_or(std::cmp::Ordering::Equal)
-    });
-    // A wheel's quasi-static peak scales as v^2 times its load; overlapping side lobes of
-    // neighbouring axles (bogie and coupling regions) move with the train too and make
-    // smaller peaks on every sensor. Drop clusters far below the typical normalised amplitude.
-    if raws.len() >= 3 {
-        let norm = |r: &Raw| -> f64 {
-            let a = r.pts.iter().map(|p| p.3).sum::<f64>() / r.pts.len() as f64;
-            let v = if r.poor { v_est } else { r.v };
-            a / (v * v)
-        };
-        let mut ns: Vec<f64> = raws.iter().map(norm).collect();
-        let typ = median(&mut ns);
-        let before = raws.len();
-        raws.retain(|r| norm(r) >= 0.6 * typ);
-        if raws.len() < before {
+        if raws.is_empty() {
             pa.notes.push(format!(
-                "{} weak clusters (below 0.6 of the typical peak / v^2) dropped",
-                before - raws.len()
+                "passage at about {v_est:.2} m/s but no axle seen by {need} sensors"
             ));
+            return pa;
         }
-    }
-    // ---- speed profile along the train -----------------------------------------------------
-    let good: Vec<&Raw> = raws.iter().filter(|r| !r.poor).collect();
-    // Constant speed: one slowness for every axle (each with its own passage time), fitted to
-    // all clean peak times at once. A peak's time scatters by about 1 ms on the twin (the
-    // wheel's dynamic load in the quasi-static band); over 1.2 m of sensors and all axles that
-    // is well under 1 % of the speed. Peaks more than 3 robust deviations off are dropped
-    // (a flat striking near the sensor) and the fit repeated.
-    let pooled_v = {
-        let mut keep: Vec<Vec<bool>> = good.iter().map(|r| vec![true; r.pts.len()]).collect();
-        let mut v_fit = None;
-        for _round in 0..2 {
-            let (mut suu, mut sut) = (0.0, 0.0);
-            let mut fits = Vec::new();
-            for (r, kp) in good.iter().zip(&keep) {
-                let pts: Vec<&(f64, f64, usize, f64)> = r
-                    .pts
-                    .iter()
-                    .zip(kp)
-                    .filter(|(_, k)| **k)
-                    .map(|(p, _)| p)
-                    .collect();
-                if pts.len() < 2 {
-                    fits.push((0.0, 0.0));
-                    continue;
-                }
-                let n = pts.len() as f64;
-                let mu = pts.iter().map(|p| p.0).sum::<f64>() / n;
-                let mt = pts.iter().map(|p| p.1).sum::<f64>() / n;
-                suu += pts.iter().map(|p| (p.0 - mu).powi(2)).sum::<f64>();
-                sut += pts.iter().map(|p| (p.0 - mu) * (p.1 - mt)).sum::<f64>();
-                fits.push((mu, mt));
-            }
-            if suu <= 1e-6 || sut <= 0.0 {
-                break;
-            }
-            let slow = sut / suu;
-            v_fit = Some(1.0 / slow);
-            let mut res = Vec::new();
-            for (r, (mu, mt)) in good.iter().zip(&fits) {
-                for p in &r.pts {
-                    res.push((p.1 - mt - slow * (p.0 - mu)).abs());
-                }
-            }
-            let mut rs = res.clone();
-            let lim = (3.0 * 1.4826 * median(&mut rs)).max(5e-4);
-            let mut i = 0;
-            for kp in keep.iter_mut() {
-                for k in kp.iter_mut() {
-                    *k = res[i] <= lim;
-                    i += 1;
-                }
+        raws.sort_by(|a, b| {
+            a.tau
+                .partial_cmp(&b.tau)
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
+        // A wheel's quasi-static peak scales as v^2 times its load; overlapping side lobes of
+        // neighbouring axles (bogie and coupling regions) move with the train too and make
+        // smaller peaks on every sensor. Drop clusters far below the typical normalised amplitude.
+        if raws.len() >= 3 {
+            let norm = |r: &Raw| -> f64 {
+                let a = r.pts.iter().map(|p| p.3).sum::<f64>() / r.pts.len() as f64;
+                let v = if r.poor { v_est } else { r.v };
+                a / (v * v)
+            };
+            let mut ns: Vec<f64> = raws.iter().map(norm).collect();
+            let typ = median(&mut ns);
+            let before = raws.len();
+            raws.retain(|r| norm(r) >= 0.6 * typ);
+            if raws.len() < before {
+                pa.notes.push(format!(
+                    "{} weak clusters (below 0.6 of the typical peak / v^2) dropped",
+                    before - raws.len()
+                ));
             }
         }
-        v_fit.filter(|v| (v / v_est - 1.0).abs() < 0.1)
+        // ---- speed profile along the train -----------------------------------------------------
+        let good: Vec<&Raw> = raws.iter().filter(|r| !r.poor).collect();
+        // Constant speed: one slowness for every axle (each with its own passage time), fitted to
+        // all clean peak times at once. A peak's time scatters by about 1 ms on the twin (the
+        // wheel's dynamic load in the quasi-static band); over 1.2 m of sensors and all axles that
+        // is well under 1 % of the speed. Peaks more than 3 robust deviations off are dropped
+        // (a flat striking near the sensor) and the fit repeated.
+        let pooled_v = {
+            let mut keep: Vec<Vec<bool>> = good.iter().map(|r| vec![true; r.pts.len()]).collect();
+            let mut v_fit = None;
+            for _round in 0..2 {
+                let (mut suu, mut sut) = (0.0, 0.0);
+                let mut fits = Vec::new();
+                for (r, kp) in good.iter().zip(&keep) {
+                    let pts: Vec<&(f64, f64, usize, f64)> = r
+                        .pts
+                        .iter()
+                        .zip(kp)
+                        .filter(|(_, k)| **k)
+                        .map(|(p, _)| p)
+                        .collect();
+                    if pts.len() < 2 {
+                        fits.push((0.0, 0.0));
+                        continue;
+                    }
+                    let n = pts.len() as f64;
+                    let mu = pts.iter().map(|p| p.0).sum::<f64>() / n;
+                    let mt = pts.iter().map(|p| p.1).sum::<f64>() / n;
+                    suu += pts.iter().map(|p| (p.0 - mu).powi(2)).sum::<f64>();
+                    sut += pts.iter().map(|p| (p.0 - mu) * (p.1 - mt)).sum::<f64>();
+                    fits.push((mu, mt));
+                }
+                if suu <= 1e-6 || sut <= 0.0 {
+                    break;
+                }
+                let slow = sut / suu;
+                v_fit = Some(1.0 / slow);
+                let mut res = Vec::new();
+                for (r, (mu, mt)) in good.iter().zip(&fits) {
+                    for p in &r.pts {
+                        res.push((p.1 - mt - slow * (p.0 - mu)).abs());
+                    }
+                }
+                let mut rs = res.clone();
+                let lim = (3.0 * 1.4826 * median(&mut rs)).max(5e-4);
+                let mut i = 0;
+                for kp in keep.iter_mut() {
+                    for k in kp.iter_mut() {
+                        *k = res[i] <= lim;
+                        i += 1;
+                    }
+                }
+            }
+            v_fit.filter(|v| (v / v_est - 1.0).abs() < 0.35)
+        };
+        match pooled_v {
+            Some(vp) if pass < 3 && !varying && (vp / v_est - 1.0).abs() > 0.02 => {
+                pa.notes.push(format!(
+                "pass {pass}: pooled peak-time speed {vp:.3} m/s, stack speed {v_est:.3} m/s: again at the pooled speed"
+            ));
+                v_est = vp;
+            }
+            _ => break (raws, pooled_v),
+        }
     };
+    let good: Vec<&Raw> = raws.iter().filter(|r| !r.poor).collect();
     let v_const = pooled_v.unwrap_or(v_est);
     let (v_bar, acc, tau_bar) = if good.len() >= 3 {
         let n = good.len() as f64;

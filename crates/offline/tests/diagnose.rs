@@ -4,18 +4,27 @@
 //! Each case: 8 passages (4 fitted, 4 held out) of a two-axle bogie. Every default case draws
 //! the same passages (speeds, loads, flats, roughness: `GEN_SEED`) and differs only in the
 //! hidden effect, so the diagnoses share their nominal and bracketing re-simulations through
-//! one [`SimCache`]: the first case pays about 600 wheel runs, each further one about 100.
+//! one [`SimCache`]: the first case pays 432 wheel runs, each further one 64 (the finalists'
+//! refinement and held-out simulations). The 8 default cases take about 4 min in release on
+//! 2 shared cores.
 
 use std::sync::OnceLock;
 
 use flatd_offline::diagnose::{
-    diagnose_cached, generate, random_effect, DiagnoseOptions, Diagnosis, Effect, GenOptions,
-    SimCache,
+    diagnose_cached, finish, generate, generate_mechanical, random_effect, DiagnoseOptions,
+    Diagnosis, Effect, GenOptions, Mechanical, SimCache,
 };
 use flatd_types::Site;
 
 /// Seed of the passages of every default case (the hidden effects differ).
 const GEN_SEED: u64 = 11;
+
+/// The nominal twin's mechanical recording of the default passages, shared by the cases whose
+/// hidden effect is on the sensor side (or none).
+fn nominal_mechanical(site: &Site, opts: &GenOptions) -> &'static Mechanical {
+    static MECH: OnceLock<Mechanical> = OnceLock::new();
+    MECH.get_or_init(|| generate_mechanical(site, None, opts).expect("generate"))
+}
 
 fn cache() -> &'static SimCache {
     static CACHE: OnceLock<SimCache> = OnceLock::new();
@@ -44,16 +53,18 @@ fn run(hidden: Option<Effect>) -> Diagnosis {
 fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     let site = test_site();
     let t = std::time::Instant::now();
-    let m = generate(
-        &site,
-        hidden.as_ref(),
-        &GenOptions {
-            seed,
-            n_passages,
-            ..GenOptions::default()
-        },
-    )
-    .expect("generate");
+    let gen = GenOptions {
+        seed,
+        n_passages,
+        ..GenOptions::default()
+    };
+    let shared =
+        seed == GEN_SEED && n_passages == 8 && !hidden.is_some_and(|e| e.is_track_effect());
+    let m = if shared {
+        finish(nominal_mechanical(&site, &gen), hidden.as_ref(), &gen).expect("finish")
+    } else {
+        generate(&site, hidden.as_ref(), &gen).expect("generate")
+    };
     let tg = t.elapsed();
     let d = diagnose_cached(&site, &m, &DiagnoseOptions::default(), cache(), &|_| {})
         .expect("diagnose");
@@ -62,6 +73,12 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
         hidden, d.cause, d.parameters, d.discrepancy_before, d.discrepancy_after, d.gain,
         d.mean_square_z_before, d.mean_square_z_after, d.gain_mean_square, d.nominal_score, d.wheel_runs, tg, t.elapsed() - tg
     );
+    if let Some(l) = &d.twin_load_ratio {
+        eprintln!(
+            "  twin load ratio of {} flats: rel error {:.3} -> {:.3}, bias {:+.3} -> {:+.3}",
+            l.n_wheels, l.rel_error_nominal, l.rel_error_extended, l.bias_nominal, l.bias_extended
+        );
+    }
     for c in &d.candidates {
         eprintln!(
             "     {} {} score {:.1} fit {:.2} ho {:.2}",
@@ -81,6 +98,10 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     ] {
         assert!(j.get(k).is_some(), "JSON lacks {k}");
     }
+    // And reads back (unscored candidates' null scores included).
+    let back: Diagnosis = serde_json::from_value(j).expect("JSON reads back");
+    assert_eq!(back.cause, d.cause);
+    assert_eq!(back.extended_model, d.extended_model);
     d
 }
 
@@ -180,7 +201,7 @@ fn ballast_stiffness_is_named_and_fitted() {
 /// deviation: the pinned-pinned centroid moves 2 % per cm and is resolved to about 1 %).
 /// Also the 20-passage timing case of the issue.
 #[test]
-#[ignore = "heavy (20 passages, about 3-4 min in release on 2 shared cores)"]
+#[ignore = "heavy (20 passages of its own, no sharing: about 4.5 min in release on 2 shared cores)"]
 fn bay_spacing_is_named_and_fitted() {
     let t = std::time::Instant::now();
     let d = run_n(
@@ -242,6 +263,16 @@ fn randomised_case() {
 fn pad_damping_is_named_and_fitted() {
     let d = run(Some(Effect::PadDamping { loss_factor: 0.15 }));
     assert_eq!(d.cause, "pad_damping");
+    // Product level (proxy until the DSP front end is wired): the load ratio the twin gives
+    // the measured flats moves closer to their truth with the extended pad.
+    let l = d
+        .twin_load_ratio
+        .as_ref()
+        .expect("the held-out passages carry flats");
+    assert!(
+        l.rel_error_extended < l.rel_error_nominal && l.bias_extended.abs() < l.bias_nominal.abs(),
+        "{l:?}"
+    );
     assert!(
         (param(&d, "loss_factor") / 0.15 - 1.0).abs() < 0.3,
         "{}",

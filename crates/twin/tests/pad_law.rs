@@ -2,6 +2,9 @@
 //! (generalised Maxwell) pad's assembled frequency response against its analytic complex
 //! stiffness, its time integration, and a per-support ballast override.
 
+// The oracle is matrix algebra over DOF indices.
+#![allow(clippy::needless_range_loop)]
+
 use std::path::PathBuf;
 
 use flatd_twin::track::{PadLaw, TrackFe};
@@ -231,4 +234,53 @@ fn voided_sleeper_softens_its_support_only() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("supports[0].sleeper"), "{e}");
+}
+
+/// The shipped constant-loss track file loads with the law's defaults (band 100-5000 Hz, 3
+/// branches) and builds a twin.
+#[test]
+fn shipped_constant_loss_track_loads() {
+    let t = flatd_types::load_track(root().join("config/tracks/uic60-railfe-constant-loss.toml"))
+        .expect("track loads");
+    assert_eq!(
+        t.pad.damping,
+        PadDamping::ConstantLoss {
+            loss_factor: 0.15,
+            f_min_hz: 100.0,
+            f_max_hz: 5000.0,
+            branches: 3
+        }
+    );
+    TwinModel::new(&site_with(t), &fast()).expect("model");
+}
+
+/// The seed's signature in the track's own receptance: at mid-span the pinned-pinned peak of a
+/// constant-loss pad (eta 0.15, 0.14 at 1 kHz) stands higher above the receptance at 700 Hz
+/// than with the viscous 28 kN s/m pad (eta 0.92 at 1 kHz), by more than 3 dB: the peak height
+/// of a resonance goes as 1/eta, and the pinned-pinned peak's damping is mostly the pads'.
+#[test]
+fn constant_loss_pad_sharpens_the_pinned_pinned_peak() {
+    let freqs: Vec<f64> = (0..=120).map(|k| 600.0 + 5.0 * k as f64).collect();
+    let peak_over_700 = |t: &TrackParams| -> f64 {
+        let r = flatd_twin::receptance(t, flatd_twin::SupportPoint::MidSpan, &freqs)
+            .expect("receptance");
+        assert!(r
+            .receptance_m_per_n
+            .iter()
+            .all(|a| a.is_finite() && *a > 0.0));
+        let a700 = r.receptance_m_per_n[20];
+        let peak = r
+            .receptance_m_per_n
+            .iter()
+            .skip(40)
+            .fold(0.0f64, |m, &a| m.max(a));
+        20.0 * (peak / a700).log10()
+    };
+    let visc = peak_over_700(&railfe());
+    let cl = peak_over_700(&constant_loss(&railfe(), 0.15));
+    eprintln!("pinned-pinned peak over 700 Hz: viscous {visc:.2} dB, constant loss {cl:.2} dB");
+    assert!(
+        cl - visc > 3.0,
+        "viscous {visc:.2} dB, constant loss {cl:.2} dB"
+    );
 }

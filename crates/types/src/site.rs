@@ -1046,6 +1046,71 @@ mod tests {
         assert_ne!(a.hash, c.hash);
     }
 
+    /// The second slice's track additions: a constant-loss pad and `[[supports]]` load with
+    /// their defaults, leave the physics hash of a plain track unchanged (nothing written when
+    /// empty), and a support outside the zone or a bad factor is rejected naming its key.
+    #[test]
+    fn constant_loss_pad_and_supports_load_and_validate() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config");
+        let path = std::path::Path::new(dir).join("site-example.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let file: SiteFile = toml::from_str(&text).unwrap();
+        let track_path = path.parent().unwrap().join(&file.track.file);
+        let track_text = std::fs::read_to_string(&track_path).unwrap();
+        let plain = Site::validate(file.clone(), &text, &path, &track_text, &track_path).unwrap();
+        let with = |extra: &str, pad_law: Option<&str>| {
+            let mut t = track_text.clone();
+            if let Some(l) = pad_law {
+                let start = t.find("damping = {").unwrap();
+                let end = start + t[start..].find('}').unwrap() + 1;
+                t.replace_range(start..end, l);
+            }
+            t.push_str(extra);
+            Site::validate(file.clone(), &text, &path, &t, &track_path)
+        };
+        let s = with(
+            "\n[[supports]]\nsleeper = 4\nballast_factor = 0.2\n",
+            Some("damping = { law = \"constant_loss\", loss_factor = 0.2 }"),
+        )
+        .unwrap();
+        assert_eq!(
+            s.track.pad.damping,
+            PadDamping::ConstantLoss {
+                loss_factor: 0.2,
+                f_min_hz: 100.0,
+                f_max_hz: 5000.0,
+                branches: 3
+            }
+        );
+        assert_eq!(
+            s.track.supports,
+            vec![SupportOverride {
+                sleeper: 4,
+                ballast_factor: 0.2
+            }]
+        );
+        assert_ne!(s.hash, plain.hash);
+        // A plain track serialises without `supports`: hashes of existing sites are unchanged.
+        assert!(!serde_json::to_string(&plain.track)
+            .unwrap()
+            .contains("supports"));
+        let e = with("\n[[supports]]\nsleeper = 99\nballast_factor = 0.2\n", None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("supports[0].sleeper"), "{e}");
+        let e = with("\n[[supports]]\nsleeper = 1\nballast_factor = -1.0\n", None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("supports[0].ballast_factor"), "{e}");
+        let e = with(
+            "",
+            Some("damping = { law = \"constant_loss\", loss_factor = 0.9 }"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("pad.damping.loss_factor"), "{e}");
+    }
+
     #[test]
     fn chord_depth() {
         let d = crate::FlatSpec::chord_depth_m(0.05, 0.46);

@@ -53,12 +53,77 @@ impl Default for GenOptions {
     }
 }
 
+/// The mechanical part of a generated recording: the twin's rail accelerations of every
+/// passage before the sensor chain, and the wheels' truth. It depends on the hidden effect only
+/// through the track ([`Effect::is_track_effect`]), so recordings hiding sensor-side effects
+/// (or none) can share one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mechanical {
+    channels: [Vec<f32>; flatd_types::N_CHANNELS],
+    truths: Vec<PassageTruth>,
+    noise_seed: u64,
+    fs_hz: f64,
+    track_effect: Option<Effect>,
+}
+
 /// Generates a recording of `opts.n_passages` passages on `site` with `hidden` in the twin.
 pub fn generate(
     site: &Site,
     hidden: Option<&Effect>,
     opts: &GenOptions,
 ) -> Result<Measured, DiagnoseError> {
+    let m = generate_mechanical(site, hidden, opts)?;
+    finish(&m, hidden, opts)
+}
+
+/// The sensor chain on a mechanical recording: mount (mechanical) -> noise (electrical) ->
+/// logger low-pass. `hidden` must have the mechanical recording's track effect (if any).
+pub fn finish(
+    mech: &Mechanical,
+    hidden: Option<&Effect>,
+    opts: &GenOptions,
+) -> Result<Measured, DiagnoseError> {
+    let track = hidden.copied().filter(|e| e.is_track_effect());
+    if track != mech.track_effect {
+        return Err(DiagnoseError::Parameter {
+            parameter: "hidden".into(),
+            value: f64::NAN,
+            reason: format!(
+                "the mechanical recording was made with {:?}, not {:?}",
+                mech.track_effect, track
+            ),
+        });
+    }
+    let fs = mech.fs_hz;
+    let mut channels = mech.channels.clone();
+    let mut nrng = ChaCha8Rng::seed_from_u64(mech.noise_seed);
+    for (c, x) in channels.iter_mut().enumerate() {
+        if let Some(e @ Effect::MountResonance { .. }) = hidden {
+            if let Some(f) = e.channel_filter(c, fs) {
+                f.apply(x);
+            }
+        }
+        add_noise(x, opts.noise_rms_mps2, &mut nrng);
+        if let Some(e @ Effect::LowPass { .. }) = hidden {
+            if let Some(f) = e.channel_filter(c, fs) {
+                f.apply(x);
+            }
+        }
+    }
+    Ok(Measured {
+        fs_hz: fs,
+        t0_ns: 0,
+        channels,
+        truth: Some(mech.truths.clone()),
+    })
+}
+
+/// The twin's part of [`generate`]: passages, wheel runs and their superposition.
+pub fn generate_mechanical(
+    site: &Site,
+    hidden: Option<&Effect>,
+    opts: &GenOptions,
+) -> Result<Mechanical, DiagnoseError> {
     if let Some(e) = hidden {
         e.check(site)?;
     }
@@ -132,7 +197,7 @@ pub fn generate(
     }
     let results = run_all(&model, &runs, opts.threads)?;
     let n = ((t_s + 0.05) * fs).ceil() as usize;
-    let mut channels = superpose(&results, 0, n);
+    let channels = superpose(&results, 0, n);
     // Truth per wheel from its run.
     let mut k = 0;
     for t in truths.iter_mut() {
@@ -145,26 +210,12 @@ pub fn generate(
             k += 1;
         }
     }
-    // Sensor chain: mount (mechanical) -> noise (electrical) -> logger low-pass.
-    let mut nrng = ChaCha8Rng::seed_from_u64(rng.random());
-    for (c, x) in channels.iter_mut().enumerate() {
-        if let Some(e @ Effect::MountResonance { .. }) = hidden {
-            if let Some(f) = e.channel_filter(c, fs) {
-                f.apply(x);
-            }
-        }
-        add_noise(x, opts.noise_rms_mps2, &mut nrng);
-        if let Some(e @ Effect::LowPass { .. }) = hidden {
-            if let Some(f) = e.channel_filter(c, fs) {
-                f.apply(x);
-            }
-        }
-    }
-    Ok(Measured {
-        fs_hz: fs,
-        t0_ns: 0,
+    Ok(Mechanical {
         channels,
-        truth: Some(truths),
+        truths,
+        noise_seed: rng.random(),
+        fs_hz: fs,
+        track_effect: hidden.copied().filter(|e| e.is_track_effect()),
     })
 }
 

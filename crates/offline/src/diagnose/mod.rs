@@ -17,7 +17,7 @@ use flatd_types::{PassageTruth, Site, TrackParams, N_CHANNELS};
 use serde::{Deserialize, Serialize};
 
 pub use effects::{Effect, Sos, CATALOGUE};
-pub use generate::{generate, random_effect, GenOptions};
+pub use generate::{finish, generate, generate_mechanical, random_effect, GenOptions, Mechanical};
 
 use features::FeaturePlan;
 use passages::Window;
@@ -84,6 +84,14 @@ fn default_track_finalists() -> usize {
     2
 }
 
+/// One re-simulated passage: PSD per channel and the twin's load ratio per wheel of the truth
+/// (NaN for a wheel that was not simulated).
+#[derive(Debug, Clone, PartialEq)]
+struct PassageSim {
+    psd: Vec<Vec<f64>>,
+    load_ratios: Vec<f64>,
+}
+
 /// Simulated PSDs of single passages, shared between diagnoses (and within one): keyed by
 /// everything a re-simulation depends on (the candidate site's physics, the passage, its
 /// window, the seed, the twin numerics and the noise), so a hit is the same computation.
@@ -91,7 +99,7 @@ fn default_track_finalists() -> usize {
 /// not simulated twice.
 #[derive(Debug, Default)]
 pub struct SimCache {
-    map: Mutex<HashMap<String, Option<Arc<Vec<Vec<f64>>>>>>,
+    map: Mutex<HashMap<String, Option<Arc<PassageSim>>>>,
     ready: Condvar,
 }
 
@@ -155,13 +163,20 @@ pub struct CandidateScore {
     /// Held-out score: chi-square of the held-out passages plus `n_params * ln(n_features)`
     /// (lower is better; the nominal model's is `nominal_score`). NaN (JSON null) for a track
     /// candidate that was not among the finalists on the fitting passages.
+    #[serde(deserialize_with = "f64_or_null")]
     pub score: f64,
     /// Discrepancy on the fitting passages at the fitted parameters.
     pub discrepancy_fit: f64,
-    /// Discrepancy on the held-out passages.
+    /// Discrepancy on the held-out passages (NaN, JSON null, when not scored).
+    #[serde(deserialize_with = "f64_or_null")]
     pub discrepancy_held_out: f64,
     /// The fitted effect.
     pub effect: Effect,
+}
+
+/// Reads a number or `null` (serde_json writes NaN as null) as f64.
+fn f64_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// The extended site/track model: what the twin should be built from.
@@ -232,6 +247,24 @@ pub struct ChannelSpectra {
     pub extended_db: Vec<f64>,
 }
 
+/// The twin's load ratio for the measured flats against their truth, nominal and extended
+/// twin: each flat wheel of the held-out passages re-simulated with its speed, load and flat
+/// (and the diagnosis' roughness draw). A product-level proxy: correction functions derived
+/// from a twin inherit its load-ratio bias. Only when the truth carries load ratios.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoadRatioCheck {
+    /// Flat wheels compared.
+    pub n_wheels: usize,
+    /// Mean |twin - truth| / truth, nominal twin.
+    pub rel_error_nominal: f64,
+    /// The same, extended twin.
+    pub rel_error_extended: f64,
+    /// Mean (twin - truth) / truth, nominal twin.
+    pub bias_nominal: f64,
+    /// The same, extended twin.
+    pub bias_extended: f64,
+}
+
 /// The result of a diagnosis.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Diagnosis {
@@ -269,8 +302,11 @@ pub struct Diagnosis {
     pub worst: Vec<Deviation>,
     /// Mean band levels per channel, measured / nominal / extended (held out).
     pub spectra: Vec<ChannelSpectra>,
-    /// Twin wheel runs made.
+    /// Twin wheel runs made by this diagnosis (passages found in a shared [`SimCache`] not
+    /// counted).
     pub wheel_runs: usize,
+    /// The twin's load ratio of the measured flats against their truth, before and after.
+    pub twin_load_ratio: Option<LoadRatioCheck>,
 }
 
 /// Bays that hold a sensor.
@@ -308,6 +344,28 @@ impl Ctx<'_> {
     /// Simulates passages `idx` on `site` and returns their PSDs (from the cache where it
     /// holds them).
     fn sim_psds(&mut self, site: &Site, idx: &[usize]) -> Result<Psds, DiagnoseError> {
+        Ok(self
+            .sim_full(site, idx)?
+            .into_iter()
+            .map(|p| p.psd)
+            .collect())
+    }
+
+    /// The twin's load ratio of every wheel of passages `idx` on `site` (cached).
+    fn sim_load_ratios(
+        &mut self,
+        site: &Site,
+        idx: &[usize],
+    ) -> Result<Vec<Vec<f64>>, DiagnoseError> {
+        Ok(self
+            .sim_full(site, idx)?
+            .into_iter()
+            .map(|p| p.load_ratios)
+            .collect())
+    }
+
+    /// Simulated passages `idx` on `site`, from the cache where it holds them.
+    fn sim_full(&mut self, site: &Site, idx: &[usize]) -> Result<Vec<PassageSim>, DiagnoseError> {
         let common = serde_json::json!({
             "site": site.physics_hash(),
             "seed": self.opts.seed,
@@ -399,8 +457,8 @@ impl Ctx<'_> {
         Ok(out)
     }
 
-    /// Simulates passages `idx` on `site` and returns their PSDs.
-    fn simulate(&mut self, site: &Site, idx: &[usize]) -> Result<Psds, DiagnoseError> {
+    /// Simulates passages `idx` on `site`.
+    fn simulate(&mut self, site: &Site, idx: &[usize]) -> Result<Vec<PassageSim>, DiagnoseError> {
         let model = TwinModel::new(site, &self.opts.twin)?;
         let mut all_runs = Vec::new();
         let mut spans = Vec::new();
@@ -429,7 +487,22 @@ impl Ctx<'_> {
                 passages::add_noise(x, self.opts.noise_rms_mps2, &mut rng);
                 psd.push(self.plan.psd(x));
             }
-            out.push(psd);
+            // wheel_runs skips wheels whose axle has no offset: map the runs back.
+            let p = &self.passages[i];
+            let mut k = a;
+            let load_ratios = p
+                .wheels
+                .iter()
+                .map(|w| {
+                    if p.axle_offsets_m.get(w.axle_index as usize).is_some() && k < a + n {
+                        k += 1;
+                        results[k - 1].load_ratio
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect();
+            out.push(PassageSim { psd, load_ratios });
         }
         Ok(out)
     }
@@ -632,7 +705,8 @@ pub fn diagnose_cached(
     // (make, three bracketing parameter values, scan range, group, the middle value is the
     // nominal model).
     type Make = Box<dyn Fn(f64) -> Effect>;
-    let mut track_cands: Vec<(Make, [f64; 3], [f64; 2], &'static str, bool)> = vec![
+    type TrackCand = (Make, [f64; 3], [f64; 2], &'static str, bool);
+    let mut track_cands: Vec<TrackCand> = vec![
         (
             Box::new(|u: f64| Effect::PadStiffness { scale: u.exp() }),
             [0.5f64.ln(), 0.0, 2f64.ln()],
@@ -921,6 +995,36 @@ pub fn diagnose_cached(
         None => nf_ho.clone(),
     };
     let (d1_ho, z1) = features::discrepancy(&mf_ho, &ext_f_ho, &var_ho);
+    let nom_lr = ctx.sim_load_ratios(site, &ho_i)?;
+    let ext_lr = match effect {
+        Some(e) if e.is_track_effect() => ctx.sim_load_ratios(&e.apply_site(site), &ho_i)?,
+        _ => nom_lr.clone(),
+    };
+    let mut acc = [0.0f64; 4];
+    let mut n_lr = 0usize;
+    for (j, &i) in ho_i.iter().enumerate() {
+        for (w, wt) in ctx.passages[i].wheels.iter().enumerate() {
+            let (a, b) = (nom_lr[j][w], ext_lr[j][w]);
+            let t = wt.load_ratio;
+            if wt.flat.is_some() && t.is_finite() && t > 0.0 && a.is_finite() && b.is_finite() {
+                acc[0] += ((a - t) / t).abs();
+                acc[1] += ((b - t) / t).abs();
+                acc[2] += (a - t) / t;
+                acc[3] += (b - t) / t;
+                n_lr += 1;
+            }
+        }
+    }
+    let twin_load_ratio = (n_lr > 0).then(|| {
+        let m = n_lr as f64;
+        LoadRatioCheck {
+            n_wheels: n_lr,
+            rel_error_nominal: acc[0] / m,
+            rel_error_extended: acc[1] / m,
+            bias_nominal: acc[2] / m,
+            bias_extended: acc[3] / m,
+        }
+    });
     let band_name = |j: usize| {
         if j < n_bands {
             format!(
@@ -1001,5 +1105,6 @@ pub fn diagnose_cached(
         worst,
         spectra,
         wheel_runs: ctx.runs,
+        twin_load_ratio,
     })
 }

@@ -59,11 +59,12 @@ pub enum CorrectionError {
 /// Grid and flats of a derivation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CorrectionOptions {
-    /// Impact positions, m; empty: one circumference centred on the sensors in 7 steps.
+    /// Impact positions, m; empty: one circumference centred on the sensors plus 0.3 m each
+    /// side, in 9 steps.
     pub positions_m: Vec<f64>,
     /// Speeds, m/s; empty: 4 nodes over the site's speed range.
     pub speeds_mps: Vec<f64>,
-    /// Static loads, N; empty: the site's load range and nominal load.
+    /// Static loads, N; empty: the site's load range widened by 15 % each way, and the nominal.
     pub loads_n: Vec<f64>,
     /// Flats whose shapes are averaged (angle is set per run).
     pub flats: Vec<FlatSpec>,
@@ -262,10 +263,11 @@ pub fn derive_corrections(
     let centre = xs.iter().sum::<f64>() / xs.len() as f64;
     let positions: Vec<f64> = if opts.positions_m.is_empty() {
         // One circumference centred on the sensors: the analyzer keeps the strike nearest the
-        // centre, which always falls in [centre - C/2, centre + C/2].
-        let half = circ / 2.0;
-        (0..7)
-            .map(|i| centre - half + 2.0 * half * i as f64 / 6.0)
+        // centre, which always falls in [centre - C/2, centre + C/2]; plus the 0.3 m the
+        // analyzer allows for the position's uncertainty on each side.
+        let half = circ / 2.0 + 0.3;
+        (0..9)
+            .map(|i| centre - half + 2.0 * half * i as f64 / 8.0)
             .collect()
     } else {
         opts.positions_m.clone()
@@ -278,7 +280,9 @@ pub fn derive_corrections(
     };
     let [plo, phi] = site.vehicle.static_load_range_n;
     let loads: Vec<f64> = if opts.loads_n.is_empty() {
-        vec![plo, site.vehicle.static_load_n, phi]
+        // The vehicle's range widened by 15 % each way: the analyzer estimates the load from
+        // the quasi-static signature, which scatters by several % around the true one.
+        vec![0.85 * plo, site.vehicle.static_load_n, 1.15 * phi]
     } else {
         opts.loads_n.clone()
     };

@@ -207,7 +207,6 @@ fn live_run_delivers_every_record_and_alert_and_a_frozen_subscriber_stalls_nothi
 /// What the daemon delivers equals what replay computes (asserted above), so the ground-truth
 /// check runs on the replayed records: impacts on exactly the flat wheels, every axle found.
 #[test]
-#[ignore = "fails today: the DSP finds 9 axles for 8 on train 0 and attributes one impact to a spurious axle (issue 5 open); run with --ignored"]
 fn daemon_recording_records_match_ground_truth() {
     let records = replay_records();
     assert_eq!(
@@ -231,7 +230,6 @@ fn daemon_recording_records_match_ground_truth() {
 }
 
 #[test]
-#[ignore = "needs alerts, so the shipped correction table and model (models/), which issue 6 has not produced yet"]
 fn sigkill_mid_run_then_restart_loses_and_duplicates_nothing() {
     let (dir, site, _id) = test_site("kill");
     let journal = dir.join("journal");

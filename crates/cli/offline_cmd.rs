@@ -106,11 +106,39 @@ pub struct TrainArgs {
     /// Seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Rows to use: `impacts` (wheels with a detected impact, the default) or `all`.
+    #[arg(long, value_enum, default_value_t = RowSet::Impacts)]
+    pub rows: RowSet,
+}
+
+/// Which dataset rows a model is trained or evaluated on.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RowSet {
+    /// Wheels with a detected impact: the model's domain. A wheel without one gets no
+    /// load-ratio estimate in operation (its features are rolling noise, and near a flat
+    /// neighbour its impacts' ring-down, which says nothing about its own load ratio).
+    Impacts,
+    /// Every row, healthy wheels included.
+    All,
+}
+
+/// Keeps the rows of `set`; returns how many were left out.
+fn select_rows(ds: &mut Dataset, set: RowSet) -> usize {
+    let before = ds.rows.len();
+    if set == RowSet::Impacts {
+        ds.rows.retain(|r| r.impact_position_m.is_some());
+    }
+    before - ds.rows.len()
 }
 
 /// Runs `flatd train`.
 pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
-    let ds = Dataset::load(&a.dataset)?;
+    let mut ds = Dataset::load(&a.dataset)?;
+    let left_out = select_rows(&mut ds, a.rows);
+    eprintln!(
+        "flatd: training on {} rows ({left_out} rows without an impact left out)",
+        ds.rows.len()
+    );
     let mut opts = TrainOptions::default();
     if let Some(r) = a.restarts {
         opts.restarts = r;
@@ -147,6 +175,9 @@ pub enum ModelCmd {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+        /// Rows to evaluate: `impacts` (the default, the model's domain) or `all`.
+        #[arg(long, value_enum, default_value_t = RowSet::Impacts)]
+        rows: RowSet,
     },
 }
 
@@ -157,12 +188,19 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             model,
             dataset,
             json,
+            rows,
         } => {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
-            let ds = Dataset::load(&dataset)?;
+            let mut ds = Dataset::load(&dataset)?;
+            let left_out = select_rows(&mut ds, rows);
             let r = flatd_model::eval(&m, &ds)?;
             if json {
-                println!("{}", serde_json::to_string(&r)?);
+                let mut v = serde_json::to_value(&r)?;
+                if let Some(o) = v.as_object_mut() {
+                    o.insert("rows".into(), format!("{rows:?}").to_lowercase().into());
+                    o.insert("n_rows_left_out".into(), left_out.into());
+                }
+                println!("{}", serde_json::to_string(&v)?);
             } else {
                 println!(
                     "n {} rmse {:.4} mae {:.4} max {:.4} coverage_95 {:.3} mean std {:.4} out of domain {}",

@@ -100,6 +100,13 @@ fn estimate(model: &GpModel, site: &Site, record: &mut WheelRecord) {
     if record.flags.iter().any(|f| WITHHOLD.contains(&f.code)) {
         return;
     }
+    // The model maps a flat's impact to its load ratio (it is trained on impacts only). A
+    // wheel without a detected impact is healthy to the detector's sensitivity; its features
+    // are rolling noise, or the ring-down of a neighbour's impact, and say nothing about its
+    // own load ratio, so it gets no estimate (and no alert).
+    if !record.impact_detected {
+        return;
+    }
     let static_load_n = site.vehicle.static_load_n;
     if let Some(est) = model.estimate(record, static_load_n) {
         if est.out_of_domain && !record.flags.iter().any(|f| f.code == FlagCode::OutOfDomain) {

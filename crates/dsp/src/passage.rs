@@ -475,9 +475,6 @@ pub(crate) fn analyse(
             .collect()
     };
     let j_at = |v: f64, st: &mut Vec<f64>| -> f64 {
-        // The mean stack (a sum of cross-correlations) for the fine speed: unlike the
-        // smallest-channel stack it does not favour the speed that lines up the edges of the
-        // weakest channel's peaks.
         stack_kth(&zs, &ms0, &shifts_at(v), 1.0, kth, st);
         st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>()
     };
@@ -948,11 +945,9 @@ pub(crate) fn analyse(
         } else {
             f64::INFINITY
         };
-        // At constant speed take the mean speed from the cross-correlation of the whole
-        // passage: the slopes over one axle's three sensors (1.2 m) carry the sensors'
-        // systematic timing offsets on the twin (several % at 90 km/h), the correlation of the
-        // full waveforms does not. A changing speed keeps the per-axle fit (the correlation
-        // averages over the passage).
+        // At constant speed take the pooled peak-time speed of all axles (one axle's three
+        // sensors span 1.2 m, its own slope scatters by a few %); a changing speed keeps the
+        // per-axle fit.
         if a.abs() > 4.0 * se {
             (mv, a, mt)
         } else {

@@ -76,7 +76,7 @@ pub struct DatasetRow {
 }
 
 impl InputSource for DatasetRow {
-    fn input(&self, name: InputName) -> Option<f64> {
+    fn linear_input(&self, name: InputName) -> Option<f64> {
         let c = &self.corrected_features;
         let f = &self.features;
         Some(match name {
@@ -91,6 +91,7 @@ impl InputSource for DatasetRow {
             InputName::Severity => self.severity,
             InputName::SpeedMps => self.speed_mps,
             InputName::StaticLoadN => self.static_load_n,
+            _ => return None,
         })
     }
 }

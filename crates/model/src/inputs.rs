@@ -29,11 +29,19 @@ pub enum InputName {
     SpeedMps,
     /// Static wheel load, N.
     StaticLoadN,
+    /// Natural log of the corrected peak (m/s^2).
+    LnPeakCorr,
+    /// Natural log of the corrected RMS (m/s^2).
+    LnRmsCorr,
+    /// Natural log of the corrected pinned-pinned 1 RMS (m/s^2).
+    LnPp1Corr,
+    /// Natural log of the corrected pinned-pinned 2 RMS (m/s^2).
+    LnPp2Corr,
 }
 
 impl InputName {
     /// Every input the crate knows, in a fixed order.
-    pub const ALL: [InputName; 11] = [
+    pub const ALL: [InputName; 15] = [
         InputName::PeakCorr,
         InputName::RmsCorr,
         InputName::Pp1Corr,
@@ -45,18 +53,36 @@ impl InputName {
         InputName::Severity,
         InputName::SpeedMps,
         InputName::StaticLoadN,
+        InputName::LnPeakCorr,
+        InputName::LnRmsCorr,
+        InputName::LnPp1Corr,
+        InputName::LnPp2Corr,
     ];
 
-    /// The default input set of `flatd train`: the four corrected features and the speed.
-    /// The static load is left out on purpose: in operation it is often only the site's nominal
-    /// value, and the corrected features are already load-normalised.
+    /// The default input set of `flatd train`: the logs of the four corrected features and
+    /// the speed. The features span two decades between a healthy wheel and a large flat; a
+    /// stationary kernel on their logs has one length scale that suits both ends, on the
+    /// linear values it has not (held-out RMSE 0.75 linear vs. the log figures in
+    /// docs/model.md). The static load is left out on purpose: in operation it is often only
+    /// the site's nominal value, and the corrected features are already load-normalised.
     pub const DEFAULT: [InputName; 5] = [
-        InputName::PeakCorr,
-        InputName::RmsCorr,
-        InputName::Pp1Corr,
-        InputName::Pp2Corr,
+        InputName::LnPeakCorr,
+        InputName::LnRmsCorr,
+        InputName::LnPp1Corr,
+        InputName::LnPp2Corr,
         InputName::SpeedMps,
     ];
+
+    /// For a log input, the linear input it is the log of.
+    pub fn log_of(self) -> Option<InputName> {
+        match self {
+            InputName::LnPeakCorr => Some(InputName::PeakCorr),
+            InputName::LnRmsCorr => Some(InputName::RmsCorr),
+            InputName::LnPp1Corr => Some(InputName::Pp1Corr),
+            InputName::LnPp2Corr => Some(InputName::Pp2Corr),
+            _ => None,
+        }
+    }
 
     /// Name as written in model files.
     pub fn as_str(self) -> &'static str {
@@ -72,6 +98,10 @@ impl InputName {
             InputName::Severity => "severity",
             InputName::SpeedMps => "speed_mps",
             InputName::StaticLoadN => "static_load_n",
+            InputName::LnPeakCorr => "ln_peak_corr",
+            InputName::LnRmsCorr => "ln_rms_corr",
+            InputName::LnPp1Corr => "ln_pp1_corr",
+            InputName::LnPp2Corr => "ln_pp2_corr",
         }
     }
 
@@ -83,8 +113,18 @@ impl InputName {
 
 /// Something the model inputs can be read from.
 pub trait InputSource {
-    /// The value of one input, or `None` when the source does not carry it.
-    fn input(&self, name: InputName) -> Option<f64>;
+    /// The value of one linear input (not a log one), or `None` when the source does not
+    /// carry it.
+    fn linear_input(&self, name: InputName) -> Option<f64>;
+
+    /// The value of one input: for a log input the natural log of its linear input (floored
+    /// at 1e-3 m/s^2, far below any sensor's noise), else the linear input.
+    fn input(&self, name: InputName) -> Option<f64> {
+        match name.log_of() {
+            Some(base) => self.linear_input(base).map(|v| v.max(1e-3).ln()),
+            None => self.linear_input(name),
+        }
+    }
 }
 
 /// A wheel record together with the static load the estimate is based on.
@@ -96,7 +136,7 @@ pub struct RecordInputs<'a> {
 }
 
 impl InputSource for RecordInputs<'_> {
-    fn input(&self, name: InputName) -> Option<f64> {
+    fn linear_input(&self, name: InputName) -> Option<f64> {
         let r = self.record;
         let c = r.corrected_features.as_ref();
         let f = r.features.as_ref();
@@ -112,6 +152,7 @@ impl InputSource for RecordInputs<'_> {
             InputName::Severity => r.severity,
             InputName::SpeedMps => Some(r.speed_mps),
             InputName::StaticLoadN => Some(self.static_load_n),
+            _ => None,
         }
     }
 }

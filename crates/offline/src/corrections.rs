@@ -588,7 +588,7 @@ mod tests {
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
     /// variation must be at least 3x smaller than the raw peak's.
     #[test]
-    #[ignore = "runs the twin for the corrections and the 20-passage series: about 10-15 min on 2 cores"]
+    #[ignore = "runs the twin for the 20-passage series (and the corrections when none is shipped): 4-10 min on 2 cores"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),
@@ -596,19 +596,42 @@ mod tests {
         );
         let sc = Scenario::from_file(sc_path).expect("scenario");
         let site = sc.load_site().expect("site");
-        let opts = CorrectionOptions {
-            command_line: "test stability_bar".into(),
-            ..Default::default()
+        // The shipped table when it belongs to this site (models/corrections.json), else a
+        // fresh derivation.
+        let shipped = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../models/corrections.json"
+        ))
+        .ok()
+        .and_then(|t| CorrectionTable::from_json(&t).ok())
+        .filter(|t| t.check_site(&site).is_ok());
+        let table = match shipped {
+            Some(t) => t,
+            None => {
+                let opts = CorrectionOptions {
+                    command_line: "test stability_bar".into(),
+                    ..Default::default()
+                };
+                derive_corrections(&site, &opts, &|_| {}).expect("corrections")
+            }
         };
-        let table = derive_corrections(&site, &opts, &|_| {}).expect("corrections");
         for n in &table.provenance.notes {
             println!("corrections: {n}");
         }
         let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+        // The shipped load-ratio model, when it belongs to this site: issue 6's series figure
+        // (estimates within 0.03 of the true ratio) is printed beside the stability bar.
+        let gp = flatd_model::GpModel::load(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../models/load-ratio-gp.json"
+        ))
+        .ok()
+        .filter(|m| m.file().provenance.site_hash == site.hash);
+        let mut ratio_err = Vec::new();
         let mut peaks = Vec::new();
         let mut sev = Vec::new();
-        // The series spaces its trains closer than the analyzer's quiet time at low speed, so
-        // each train's time slice is analysed on its own (segmentation is not under test here).
+        // Each train's time slice is analysed on its own (segmentation is not under test
+        // here).
         for (ti, tr) in rec.truth.iter().enumerate() {
             let t_start = tr.t_axle0_at_origin_ns - 1_500_000_000;
             let t_end = rec
@@ -662,7 +685,30 @@ mod tests {
             if let (true, Some(f), Some(s)) = (r.impact_detected, r.features, r.severity) {
                 peaks.push(f.peak_mps2);
                 sev.push(s);
+                if let Some(est) = gp.as_ref().and_then(|m| m.estimate(r, flat.static_load_n)) {
+                    // The true ratio of the strike the DSP measured.
+                    let truth = r
+                        .impact_time_ns
+                        .and_then(|t| flat.impacts.iter().min_by_key(|i| (i.t_ns - t).abs()))
+                        .map(|i| i.peak_contact_force_n / flat.static_load_n);
+                    if let Some(tr) = truth {
+                        println!(
+                            "  load ratio {:.3} +- {:.3} (true {tr:.3})",
+                            est.load_ratio, est.load_ratio_std
+                        );
+                        ratio_err.push(est.load_ratio - tr);
+                    }
+                }
             }
+        }
+        if !ratio_err.is_empty() {
+            let n = ratio_err.len() as f64;
+            let rmse = (ratio_err.iter().map(|e| e * e).sum::<f64>() / n).sqrt();
+            let worst = ratio_err.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+            println!(
+                "load-ratio estimates on {} passages: RMSE {rmse:.3}, worst {worst:.3} (issue 6 bar: within 0.03)",
+                ratio_err.len()
+            );
         }
         let (cv_peak, cv_sev) = (cv(&peaks), cv(&sev));
         println!(

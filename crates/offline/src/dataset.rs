@@ -509,10 +509,18 @@ pub fn generate_dataset(
                 if let Ok(mut s) = slots[i].lock() {
                     *s = Some(out);
                 }
-                // Rows so far plus four per finished bogie of this batch (an upper bound, kept
-                // monotonic; the exact count follows at the end of the batch).
+                // Rows so far plus the finished bogies of this batch at the yield seen so far
+                // (half before any), kept monotonic and below the total; the exact count
+                // follows at the end of the batch.
                 let d = done.fetch_add(1, Ordering::SeqCst) + 1;
-                let est = (rows.len() + 4 * d).min(opts.n).max(reported.get());
+                let yield_est = if item0 > 0 {
+                    rows.len() as f64 / (4.0 * item0 as f64)
+                } else {
+                    0.5
+                };
+                let est = (rows.len() + (4.0 * d as f64 * yield_est) as usize)
+                    .min(opts.n.saturating_sub(1))
+                    .max(reported.get());
                 reported.set(est);
                 progress(est, opts.n);
             }

@@ -254,12 +254,20 @@ fn sigkill_mid_run_then_restart_loses_and_duplicates_nothing() {
         assert!(t.elapsed() < Duration::from_secs(60), "no alert journaled");
         std::thread::sleep(Duration::from_millis(20));
     }
+    // Mid-run: the daemon is still replaying (the healthy second train is still to come and
+    // the records of the first are not all delivered). Both flat wheels of train 0 alert in
+    // the same passage, so the journal may already hold both: what the restart must then
+    // show is that it neither repeats nor loses them.
+    assert!(
+        d.try_wait().ok().flatten().is_none(),
+        "the daemon had already exited: the kill would not be mid-run"
+    );
     unsafe_kill(d.id(), "KILL");
     let _ = d.wait();
     let before = journal_ids(&journal);
     assert!(
-        before.len() < reference.len() || reference.len() == 1,
-        "the kill came mid-run"
+        !before.is_empty() && before.len() <= reference.len(),
+        "journal before restart {before:?}, reference {reference:?}"
     );
     let mut d = run_daemon(&site, &journal, 50.0);
     assert!(wait_exit(&mut d, Duration::from_secs(60)).success());

@@ -621,10 +621,10 @@ mod tests {
         let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
         // The shipped load-ratio model, when it belongs to this site: issue 6's series figure
         // (estimates within 0.03 of the true ratio) is printed beside the stability bar.
-        let gp = flatd_model::GpModel::load(concat!(
+        let gp = flatd_model::GpModel::load(std::path::Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../../models/load-ratio-gp.json"
-        ))
+        )))
         .ok()
         .filter(|m| m.file().provenance.site_hash == site.hash);
         let mut ratio_err = Vec::new();

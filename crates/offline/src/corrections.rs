@@ -588,7 +588,7 @@ mod tests {
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
     /// variation must be at least 3x smaller than the raw peak's.
     #[test]
-    #[ignore = "runs the twin for the 20-passage series (and the corrections when none is shipped): 4-10 min on 2 cores"]
+    #[ignore = "heavy (twin on the 20-passage series, about 4 min on 2 cores) and failing today (13 Dec): the flat is measured on 12 of 20 passages and the CV ratio is 1.83, not 3; run it to measure"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),

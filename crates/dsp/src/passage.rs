@@ -439,8 +439,7 @@ pub(crate) fn analyse(
             let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
             let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
             for pol in [1.0f64, -1.0] {
-                stack_kth(&zs, &ms, &shifts, pol, kth, &mut st);
-                let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e;
+                let jv = stack_energy(&zs, &ms, &shifts, pol, kth, &mut st) / e;
                 if best.is_none_or(|b| jv > b.0) {
                     best = Some((jv, dir, v, pol));
                 }
@@ -453,18 +452,27 @@ pub(crate) fn analyse(
             .push("no speed makes the quasi-static signatures line up across the sensors".into());
         return pa;
     };
-    // Refine at the full decimated rate with the filter of the coarse speed, after a running
-    // median over about 0.1 m of travel (far shorter than the signature, longer than a few
-    // periods of impact ring-down that the blanking left).
-    let (fc, lp) = &plan.lp_bank[bank_for(v0)];
-    // (No running median: on the twin's broadband rail vibration, ten times the quasi-static
+    // Refine at the full decimated rate with the filter of the coarse speed. (No running
+    // median before it: on the twin's broadband rail vibration, ten times the quasi-static
     // signature below 400 Hz, a median's intermodulation lands in the band and moves the
     // peaks by several ms. The low-pass is linear.)
+    let (fc, lp) = &plan.lp_bank[bank_for(v0)];
     for &c in &working {
         lp.filtfilt(&centred[c], &mut y[c], &mut scratch);
         y[c].iter_mut().for_each(|x| *x *= pol);
         sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
     }
+    // The working channels low-passed by bank filter `j`, polarity applied.
+    let filter_bank = |j: usize, scratch: &mut Vec<f64>| -> Vec<Vec<f64>> {
+        let mut ys = vec![Vec::new(); N_CHANNELS];
+        for &c in &working {
+            let mut o = vec![0.0; nd];
+            plan.lp_bank[j].1.filtfilt(&centred[c], &mut o, scratch);
+            o.iter_mut().for_each(|x| *x *= pol);
+            ys[c] = o;
+        }
+        ys
+    };
     let zs: Vec<&[f64]> = working.iter().map(|c| y[*c].as_slice()).collect();
     let mask0 = mask_full(*fc);
     let ms0: Vec<&[bool]> = working.iter().map(|c| mask0[*c].as_slice()).collect();
@@ -474,10 +482,8 @@ pub(crate) fn analyse(
             .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsd)
             .collect()
     };
-    let j_at = |v: f64, st: &mut Vec<f64>| -> f64 {
-        stack_kth(&zs, &ms0, &shifts_at(v), 1.0, kth, st);
-        st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>()
-    };
+    let j_at =
+        |v: f64, st: &mut Vec<f64>| -> f64 { stack_energy(&zs, &ms0, &shifts_at(v), 1.0, kth, st) };
     let steps: Vec<f64> = (-12..=12)
         .map(|i| v0 * (1.0 + 0.0025 * f64::from(i)))
         .collect();
@@ -522,15 +528,7 @@ pub(crate) fn analyse(
             full[j0] = Some(y.clone());
             fmask[j0] = mask0.clone();
         } else {
-            let mut ys = vec![Vec::new(); N_CHANNELS];
-            for &c in &working {
-                let mut o = vec![0.0; nd];
-                plan.lp_bank[j0]
-                    .1
-                    .filtfilt(&centred[c], &mut o, &mut scratch);
-                o.iter_mut().for_each(|x| *x *= pol);
-                ys[c] = o;
-            }
+            let ys = filter_bank(j0, &mut scratch);
             y = ys.clone();
             full[j0] = Some(ys);
             fmask[j0] = mask_full(plan.lp_bank[j0].0);
@@ -561,55 +559,37 @@ pub(crate) fn analyse(
             let s1 = (s0 + seg).min(nd);
             let core0 = if s0 == 0 { 0 } else { s0 + hop / 2 };
             let core1 = if s1 == nd { nd } else { s1 - hop / 2 };
+            // This segment's stack energy at speed `vv` on the scan series (scaled like the
+            // global scan, so different filters compare), 0 when the segment is too short.
+            let seg_j = |vv: f64, st: &mut Vec<f64>| -> f64 {
+                let Some((q, chans, e, mq)) = scan_series[bank_for(vv)].as_ref() else {
+                    return 0.0;
+                };
+                let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
+                if a1 <= a0 + 4 {
+                    return 0.0;
+                }
+                let fsq = fsd / *q as f64;
+                let zq: Vec<&[f64]> = working.iter().map(|c| &chans[*c][a0..a1]).collect();
+                let mqs: Vec<&[bool]> = working.iter().map(|c| &mq[*c][a0..a1]).collect();
+                let sh: Vec<f64> = working
+                    .iter()
+                    .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
+                    .collect();
+                stack_energy(&zq, &mqs, &sh, pol, kth, st) / e
+            };
             // Coarse speed of this segment (direction and polarity are the train's).
             let mut vb = (0.0f64, v_est);
             let mut vv = v_lo;
             while vv <= v_hi && s1 - s0 > 8 {
-                let j = bank_for(vv);
-                if let Some((q, chans, e, mq)) = scan_series[j].as_ref() {
-                    let fsq = fsd / *q as f64;
-                    let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
-                    if a1 > a0 + 4 {
-                        let zq: Vec<&[f64]> = working.iter().map(|c| &chans[*c][a0..a1]).collect();
-                        let mqs: Vec<&[bool]> = working.iter().map(|c| &mq[*c][a0..a1]).collect();
-                        let sh: Vec<f64> = working
-                            .iter()
-                            .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
-                            .collect();
-                        stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
-                        let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e;
-                        if jv > vb.0 {
-                            vb = (jv, vv);
-                        }
-                    }
+                let jv = seg_j(vv, &mut st);
+                if jv > vb.0 {
+                    vb = (jv, vv);
                 }
                 vv *= 1.03;
             }
             // This segment's stack at the train's speed, on the same scale.
-            let j_est = {
-                let j = bank_for(v_est);
-                match scan_series[j].as_ref() {
-                    Some((q, chans, e, mq)) => {
-                        let fsq = fsd / *q as f64;
-                        let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
-                        if a1 > a0 + 4 {
-                            let zq: Vec<&[f64]> =
-                                working.iter().map(|c| &chans[*c][a0..a1]).collect();
-                            let mqs: Vec<&[bool]> =
-                                working.iter().map(|c| &mq[*c][a0..a1]).collect();
-                            let sh: Vec<f64> = working
-                                .iter()
-                                .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_est * fsq)
-                                .collect();
-                            stack_kth(&zq, &mqs, &sh, pol, kth, &mut st);
-                            st.iter().map(|s| s.max(0.0).powi(2)).sum::<f64>() / e
-                        } else {
-                            0.0
-                        }
-                    }
-                    None => 0.0,
-                }
-            };
+            let j_est = seg_j(v_est, &mut st);
             let mut v_seg = v_est;
             // A segment takes its own speed only when that lines the sensors up far better than
             // the train's speed does (a braking train); impact ring-down in a segment of a
@@ -619,16 +599,7 @@ pub(crate) fn analyse(
                 // Refine at the full rate with this segment's own filter.
                 let j = bank_for(vb.1);
                 if full[j].is_none() {
-                    let mut ys = vec![Vec::new(); N_CHANNELS];
-                    for &c in &working {
-                        let mut o = vec![0.0; nd];
-                        plan.lp_bank[j]
-                            .1
-                            .filtfilt(&centred[c], &mut o, &mut scratch);
-                        o.iter_mut().for_each(|x| *x *= pol);
-                        ys[c] = o;
-                    }
-                    full[j] = Some(ys);
+                    full[j] = Some(filter_bank(j, &mut scratch));
                     fmask[j] = mask_full(plan.lp_bank[j].0);
                 }
                 if let Some(ys) = full[j].as_ref() {
@@ -641,8 +612,7 @@ pub(crate) fn analyse(
                             .iter()
                             .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vr * fsd)
                             .collect();
-                        stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
-                        let jv: f64 = st.iter().map(|s| s.max(0.0).powi(2)).sum();
+                        let jv = stack_energy(&zq, &mqs, &sh, 1.0, kth, &mut st);
                         if jv > bestr.0 {
                             bestr = (jv, vr);
                         }
@@ -1630,12 +1600,24 @@ fn group(axles: &mut [AxleTrack]) {
     }
 }
 
+/// Energy of the stack's positive part: how strongly the channels line up at these shifts.
+fn stack_energy(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    shifts: &[f64],
+    pol: f64,
+    kth: usize,
+    out: &mut Vec<f64>,
+) -> f64 {
+    stack_kth(zs, masks, shifts, pol, kth, out);
+    out.iter().map(|s| s.max(0.0).powi(2)).sum()
+}
+
 /// Stack of channels in the train's frame: `out[k]` is the `kth` smallest (0: the smallest;
 /// `kth` applies with five or more usable channels, else the smallest) of
 /// `pol * z_i(k + shift_i)` over the channels whose mask is clear there, linearly
 /// interpolated; `f64::NEG_INFINITY` where a shifted index falls outside a channel or fewer
-/// than three channels are usable. `kth == usize::MAX` takes the mean of the usable channels
-/// instead. Allocation-free after the first call with a given length.
+/// than three channels are usable. Allocation-free after the first call with a given length.
 fn stack_kth(
     zs: &[&[f64]],
     masks: &[&[bool]],
@@ -1687,9 +1669,7 @@ fn stack_kth(
         }
         let v = &mut vals[..mv];
         let kk = if mv >= 5 { kth } else { 0 };
-        if kth == usize::MAX {
-            *o = v.iter().sum::<f64>() / mv as f64;
-        } else if kk == 0 {
+        if kk == 0 {
             *o = v.iter().copied().fold(f64::INFINITY, f64::min);
         } else {
             v.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));

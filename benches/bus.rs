@@ -28,6 +28,7 @@ fn record(i: u64) -> WheelRecord {
         features: Some(FeatureSet::from_array([1.0, 2.0, 3.0, 4.0])),
         corrected_features: Some(FeatureSet::from_array([1.0, 2.0, 3.0, 4.0])),
         severity: Some(3.0),
+        static_load_est_n: None,
         estimate: Some(WheelEstimate {
             load_ratio: 2.9,
             load_ratio_std: 0.1,

@@ -1,7 +1,13 @@
 //! End-to-end latency of the live path: from the sample block that completes a passage (the
-//! last sample the analysis waits for) to every wheel record of that passage received by a
-//! subscriber on another thread over iceoryx2, with the DSP, the GP estimate (when a shipped
-//! model matches the site) and the alert policy in between — the same stages `flatd run` runs.
+//! last sample the analysis waits for) to every wheel record, and every alert, of that passage
+//! received by a subscriber on another thread over iceoryx2 — with the DSP, the GP estimate
+//! (when a shipped model matches the site), the alert policy and the journal (fsync before
+//! publish) in between: the stages `flatd run` runs, in one thread instead of three.
+//!
+//! Besides criterion's figure for the whole passage, it prints the distribution of the
+//! per-record and per-alert latencies (median / p99 / max) over all runs, and the stream-time
+//! wait between the last axle passing the site origin (from the recording's ground truth) and
+//! the block that closes its passage (the DSP's quiet window).
 //!
 //! The passage is the daemon test's twin recording (`target/test-data/daemon.mcap`, made by
 //! `cargo test --release --test daemon` or `flatd simulate --scenario tests/scenarios/daemon.toml
@@ -16,16 +22,19 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use flatd_acquire::{McapSource, SampleSource};
-use flatd_bus::{AlertPolicy, BusPublisher, BusSubscriber, SubscribeOptions};
+use flatd_bus::{
+    journal_then_publish, AlertPolicy, BusItem, BusPublisher, BusSubscriber, Journal,
+    SubscribeOptions,
+};
 use flatd_dsp::{Analyzer, CorrectionTable};
 use flatd_model::GpModel;
-use flatd_types::{SampleBlock, Site};
+use flatd_types::{PassageTruth, SampleBlock, Site, WheelRecord};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn blocks() -> (Site, Vec<SampleBlock>) {
+fn blocks() -> (Site, Vec<SampleBlock>, Vec<PassageTruth>) {
     let rec = root().join("target/test-data/daemon.mcap");
     if !rec.exists() {
         let sc =
@@ -34,6 +43,9 @@ fn blocks() -> (Site, Vec<SampleBlock>) {
         let sim = flatd_twin::simulate(&site, &sc, &|_| {}).unwrap();
         std::fs::create_dir_all(rec.parent().unwrap()).unwrap();
         let mut w = flatd_acquire::RecordingWriter::create(&rec, &site).unwrap();
+        for t in &sim.truth {
+            w.write_truth(t).unwrap();
+        }
         let n = sim.channels[0].len();
         for i in (0..n).step_by(256) {
             let m = 256.min(n - i);
@@ -54,7 +66,8 @@ fn blocks() -> (Site, Vec<SampleBlock>) {
     while let Some(b) = src.next_block().unwrap() {
         v.push(b);
     }
-    (site, v)
+    let truth = src.take_truth();
+    (site, v, truth)
 }
 
 fn artifacts(site: &Site) -> (Option<CorrectionTable>, Option<GpModel>) {
@@ -67,12 +80,145 @@ fn artifacts(site: &Site) -> (Option<CorrectionTable>, Option<GpModel>) {
     (corr, model)
 }
 
+/// Arrivals the subscriber thread reports for one passage.
+struct Arrivals {
+    records: Vec<Instant>,
+    alerts: Vec<Instant>,
+}
+
+/// What the main thread asks the subscriber for: this many records and alerts.
+struct Want {
+    records: usize,
+    alerts: usize,
+}
+
+fn block_end_ns(b: &SampleBlock) -> i64 {
+    b.t0_ns + (b.len() as f64 * 1e9 / b.fs_hz).round() as i64
+}
+
+/// Everything one run over the recording measured.
+#[derive(Default)]
+struct RunFigures {
+    /// Closing block -> all records received, per passage, s.
+    passage_s: Vec<f64>,
+    /// The DSP's share of it: the call that analyses the closed passage, per passage, s.
+    analysis_s: Vec<f64>,
+    /// Closing block -> each record received, s.
+    record_s: Vec<f64>,
+    /// Closing block -> each alert received, s.
+    alert_s: Vec<f64>,
+    /// Per passage closed by the quiet window: (last axle at origin -> end of closing block) in
+    /// stream time, s.
+    stream_wait_s: Vec<f64>,
+}
+
+struct Rig {
+    site: Site,
+    blocks: Vec<SampleBlock>,
+    truth: Vec<PassageTruth>,
+    corr: Option<CorrectionTable>,
+    model: Option<GpModel>,
+    policy: AlertPolicy,
+    publisher: BusPublisher,
+    want_tx: mpsc::Sender<Want>,
+    done_rx: mpsc::Receiver<Arrivals>,
+    run: u64,
+    journal_root: PathBuf,
+}
+
+impl Rig {
+    /// One replay of the recording through the stages; every passage measured.
+    fn run_once(&mut self) -> RunFigures {
+        self.run += 1;
+        let jdir = self.journal_root.join(format!("j{}", self.run));
+        let mut journal = Journal::open(&jdir).unwrap();
+        let mut an = Analyzer::new(&self.site, self.corr.clone()).unwrap();
+        let mut figs = RunFigures::default();
+        let n = self.blocks.len();
+        for i in 0..=n {
+            let t = Instant::now();
+            let recs = if i < n {
+                an.push(&self.blocks[i])
+            } else {
+                an.finish()
+            };
+            if recs.is_empty() {
+                continue;
+            }
+            figs.analysis_s.push(t.elapsed().as_secs_f64());
+            self.deliver(t, recs.clone(), &mut journal, &mut figs);
+            if i < n {
+                // Closed by the quiet window: how long after its last axle, in stream time.
+                let train = recs[0].train_index;
+                if let Some(tr) = self.truth.iter().find(|p| p.train_index == train) {
+                    let last_off = tr.axle_offsets_m.last().copied().unwrap_or(0.0);
+                    let t_last_ns =
+                        tr.t_axle0_at_origin_ns + (last_off / tr.speed_mps * 1e9).round() as i64;
+                    figs.stream_wait_s
+                        .push((block_end_ns(&self.blocks[i]) - t_last_ns) as f64 * 1e-9);
+                }
+            }
+        }
+        drop(journal);
+        let _ = std::fs::remove_dir_all(&jdir);
+        figs
+    }
+
+    fn deliver(
+        &mut self,
+        t: Instant,
+        mut recs: Vec<WheelRecord>,
+        journal: &mut Journal,
+        figs: &mut RunFigures,
+    ) {
+        let mut alerts = Vec::new();
+        for r in &mut recs {
+            // As the pipeline does: only wheels with a detected impact get an estimate.
+            if let (Some(m), true) = (&self.model, r.impact_detected) {
+                r.estimate = m.estimate(r, self.site.vehicle.static_load_n);
+            }
+            if let Some(mut a) = self.policy.evaluate(&self.site.id, r) {
+                // Unique per run, so the subscriber's de-duplication does not drop repeats.
+                a.id = format!("{}#{}", a.id, self.run);
+                alerts.push(a);
+            }
+        }
+        self.want_tx
+            .send(Want {
+                records: recs.len(),
+                alerts: alerts.len(),
+            })
+            .unwrap();
+        // The delivery thread's order: alert journaled and published, then the record.
+        for a in &alerts {
+            journal_then_publish(journal, &self.publisher, a).unwrap();
+        }
+        for r in &recs {
+            self.publisher.publish_record(r).unwrap();
+        }
+        let got = self.done_rx.recv().unwrap();
+        figs.passage_s.push(t.elapsed().as_secs_f64());
+        figs.record_s
+            .extend(got.records.iter().map(|a| (*a - t).as_secs_f64()));
+        figs.alert_s
+            .extend(got.alerts.iter().map(|a| (*a - t).as_secs_f64()));
+    }
+}
+
+fn quantiles(v: &mut [f64]) -> (f64, f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    (q(0.5), q(0.99), v[v.len() - 1])
+}
+
 fn bench(c: &mut Criterion) {
-    let (site, blocks) = blocks();
+    let (site, blocks, truth) = blocks();
     let prefix = format!("flatd-e2e-bench-{}", std::process::id());
-    // Subscriber thread: counts records and reports when `want` have arrived.
-    let (want_tx, want_rx) = mpsc::channel::<usize>();
-    let (done_tx, done_rx) = mpsc::channel::<()>();
+    let (want_tx, want_rx) = mpsc::channel::<Want>();
+    let (done_tx, done_rx) = mpsc::channel::<Arrivals>();
     let (ready_tx, ready_rx) = mpsc::channel::<()>();
     let (p2, id2) = (prefix.clone(), site.id.clone());
     std::thread::spawn(move || {
@@ -85,60 +231,121 @@ fn bench(c: &mut Criterion) {
         let mut sub = BusSubscriber::new(&p2, &id2, opts).unwrap();
         ready_tx.send(()).unwrap();
         while let Ok(want) = want_rx.recv() {
-            let mut got = 0;
-            while got < want {
-                got += sub
-                    .wait(Duration::from_millis(100))
-                    .unwrap()
-                    .iter()
-                    .filter(|i| matches!(i, flatd_bus::BusItem::Record(_)))
-                    .count();
+            let mut got = Arrivals {
+                records: Vec::new(),
+                alerts: Vec::new(),
+            };
+            while got.records.len() < want.records || got.alerts.len() < want.alerts {
+                let items = sub.wait(Duration::from_millis(100)).unwrap();
+                let now = Instant::now();
+                for i in items {
+                    match i {
+                        BusItem::Record(_) => got.records.push(now),
+                        BusItem::Alert(_) => got.alerts.push(now),
+                        BusItem::Health(_) => {}
+                    }
+                }
             }
-            done_tx.send(()).unwrap();
+            done_tx.send(got).unwrap();
         }
     });
     ready_rx.recv().unwrap();
     let publisher = BusPublisher::new(&prefix, &site.id).unwrap();
     let (corr, model) = artifacts(&site);
     eprintln!(
-        "e2e bench: {} blocks, corrections {}, model {}",
+        "e2e bench: {} blocks, {} passages in truth, corrections {}, model {}",
         blocks.len(),
+        truth.len(),
         corr.is_some(),
         model.is_some()
     );
-    let policy = AlertPolicy::new(site.alert_levels.clone());
+    let journal_root =
+        std::env::temp_dir().join(format!("flatd-e2e-journal-{}", std::process::id()));
+    // The example site's levels are set for heavy freight; the daemon test's low level (load
+    // ratio 1.3) makes the recording's flats raise alerts, so alert latency can be measured.
+    let mut levels = site.alert_levels.clone();
+    levels.insert(
+        0,
+        flatd_types::AlertLevel {
+            level: 1,
+            name: "test".into(),
+            peak_force_n: None,
+            load_ratio: Some(1.3),
+        },
+    );
+    for (i, l) in levels.iter_mut().enumerate() {
+        l.level = i as u8 + 1;
+    }
+    let mut rig = Rig {
+        policy: AlertPolicy::new(levels),
+        site,
+        blocks,
+        truth,
+        corr,
+        model,
+        publisher,
+        want_tx,
+        done_rx,
+        run: 0,
+        journal_root: journal_root.clone(),
+    };
+
+    // Distribution over many runs (each run: every passage of the recording).
+    let runs: usize = std::env::var("FLATD_E2E_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(30);
+    let mut all = RunFigures::default();
+    for _ in 0..runs {
+        let f = rig.run_once();
+        all.passage_s.extend(f.passage_s);
+        all.analysis_s.extend(f.analysis_s);
+        all.record_s.extend(f.record_s);
+        all.alert_s.extend(f.alert_s);
+        all.stream_wait_s.extend(f.stream_wait_s);
+    }
+    let ms =
+        |(a, b, c): (f64, f64, f64)| format!("{:.1} / {:.1} / {:.1} ms", a * 1e3, b * 1e3, c * 1e3);
+    eprintln!("e2e over {runs} runs of the recording (median / p99 / max):");
+    eprintln!(
+        "  closing block -> all records of the passage received: {} ({} passages)",
+        ms(quantiles(&mut all.passage_s)),
+        all.passage_s.len()
+    );
+    eprintln!(
+        "    of which the DSP analysing the passage:             {}",
+        ms(quantiles(&mut all.analysis_s))
+    );
+    eprintln!(
+        "  closing block -> each record received:                {} ({} records)",
+        ms(quantiles(&mut all.record_s)),
+        all.record_s.len()
+    );
+    eprintln!(
+        "  closing block -> each alert received (journal fsync): {} ({} alerts)",
+        ms(quantiles(&mut all.alert_s)),
+        all.alert_s.len()
+    );
+    let (w_med, _, w_max) = quantiles(&mut all.stream_wait_s);
+    eprintln!(
+        "  stream time, last axle at the origin -> end of the closing block: median {w_med:.3} s, max {w_max:.3} s ({} passages closed by quiet)",
+        all.stream_wait_s.len()
+    );
+
     let mut g = c.benchmark_group("e2e");
     g.sample_size(10);
-    g.bench_function("passage-complete-to-records-received", |b| {
+    g.bench_function("recording-through-pipeline-to-subscriber", |b| {
         b.iter_custom(|iters| {
             let mut total = Duration::ZERO;
             for _ in 0..iters {
-                let mut an = Analyzer::new(&site, corr.clone()).unwrap();
-                for blk in &blocks {
-                    let t = Instant::now();
-                    let mut recs = an.push(blk);
-                    if recs.is_empty() {
-                        continue;
-                    }
-                    for r in &mut recs {
-                        if let Some(m) = &model {
-                            r.estimate = m.estimate(r, site.vehicle.static_load_n);
-                        }
-                        let _ = policy.evaluate(&site.id, r);
-                    }
-                    want_tx.send(recs.len()).unwrap();
-                    for r in &recs {
-                        publisher.publish_record(r).unwrap();
-                    }
-                    done_rx.recv().unwrap();
-                    total += t.elapsed();
-                    break;
-                }
+                let f = rig.run_once();
+                total += Duration::from_secs_f64(f.passage_s.iter().sum());
             }
             total
         })
     });
     g.finish();
+    let _ = std::fs::remove_dir_all(&journal_root);
 }
 
 criterion_group!(benches, bench);

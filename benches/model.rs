@@ -45,7 +45,8 @@ fn synthetic(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
 
 fn opts() -> TrainOptions {
     TrainOptions {
-        inputs: InputName::DEFAULT.to_vec(),
+        // The synthetic rows carry the four features and the speed (no load column).
+        inputs: InputName::DEFAULT[..5].to_vec(),
         ..TrainOptions::default()
     }
 }

@@ -1,5 +1,6 @@
 //! End-to-end tests of `flatd run`: a twin recording replayed as live, subscribers in separate
-//! processes over iceoryx2, the durable journal, SIGKILL and restart, and a frozen subscriber.
+//! processes over iceoryx2, the durable journal, SIGKILL and restart, a frozen subscriber, and
+//! the per-wheel history of a vehicle identified by its tags across trains and restarts.
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
@@ -23,6 +24,26 @@ fn recording() -> &'static Path {
             let st = Command::new(FLATD)
                 .args(["simulate", "--scenario"])
                 .arg(root().join("tests/scenarios/daemon.toml"))
+                .arg("--out")
+                .arg(&out)
+                .status()
+                .unwrap();
+            assert!(st.success(), "simulate failed");
+        }
+        out
+    })
+}
+
+/// The per-wheel history recording (`tests/scenarios/history.toml`): vehicle "V-A" forward in
+/// train 0 and reversed as the second car of train 1, its flat wheel seen in both.
+fn history_recording() -> &'static Path {
+    static REC: OnceLock<PathBuf> = OnceLock::new();
+    REC.get_or_init(|| {
+        let out = root().join("target/test-data/history.mcap");
+        if !out.exists() {
+            let st = Command::new(FLATD)
+                .args(["simulate", "--scenario"])
+                .arg(root().join("tests/scenarios/history.toml"))
                 .arg("--out")
                 .arg(&out)
                 .status()
@@ -294,6 +315,130 @@ fn sigkill_mid_run_then_restart_loses_and_duplicates_nothing() {
     assert_eq!(
         unique, want,
         "every alert delivered to the subscriber that stayed up"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The wheels of vehicle `id` in a saved history: (axle, side) -> the saved entry.
+fn history_of(
+    path: &Path,
+    id: &str,
+) -> std::collections::BTreeMap<(u64, String), serde_json::Value> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["wheels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["vehicle_id"] == id)
+        .map(|w| {
+            (
+                (
+                    w["axle_index"].as_u64().unwrap(),
+                    w["side"].as_str().unwrap().to_string(),
+                ),
+                w.clone(),
+            )
+        })
+        .collect()
+}
+
+fn run_history_daemon(site: &Path, journal: &Path, repeat: u32) {
+    let mut d = Command::new(FLATD)
+        .args(["run", "--config"])
+        .arg(site)
+        .arg("--mcap")
+        .arg(history_recording())
+        .args([
+            "--no-realtime",
+            "--exit-at-end",
+            "--repeat",
+            &repeat.to_string(),
+            "--journal",
+        ])
+        .arg(journal)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let st = wait_exit(&mut d, Duration::from_secs(120));
+    assert!(st.success(), "daemon exit {st:?}");
+}
+
+/// Vehicle identity end to end: the tags set `vehicle_id` by the DSP's vehicle order; the
+/// reversed vehicle's wheels map back to the same keys; the daemon's history counts the tagged
+/// vehicle's wheels once per passage, persists in the journal directory, and a restart that
+/// reprocesses the same passages keeps the counts without counting them twice.
+#[test]
+fn tagged_vehicle_in_two_trains_has_one_history_and_a_restart_keeps_it() {
+    // Replay: ids on the records, in vehicle order (train 1: V-C leads, V-A second).
+    let out = Command::new(FLATD)
+        .arg("replay")
+        .arg(history_recording())
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let recs: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(
+        recs.len(),
+        2 * (4 + 8),
+        "1 + 2 cars of 4 axles, two wheels each"
+    );
+    for r in &recs {
+        let want = match (r["train_index"].as_u64(), r["axle_index"].as_u64().unwrap()) {
+            (Some(0), _) => "V-A",
+            (Some(1), a) if a < 4 => "V-C",
+            _ => "V-A",
+        };
+        assert_eq!(r["vehicle_id"], want, "record {r}");
+    }
+
+    let (dir, site, _id) = test_site("history");
+    let journal = dir.join("journal");
+    let hist = journal.join("wheel-history.json");
+    // Two repeats of the recording: V-A passes four times (forward, reversed, forward, reversed).
+    run_history_daemon(&site, &journal, 2);
+    let h = history_of(&hist, "V-A");
+    assert_eq!(
+        h.len(),
+        8,
+        "V-A: 4 axles x 2 sides, one key each whatever its orientation"
+    );
+    for ((axle, side), w) in &h {
+        assert_eq!(w["readings"], 4, "V-A axle {axle} {side}: {w}");
+    }
+    let vc = history_of(&hist, "V-C");
+    assert_eq!(vc.len(), 8);
+    assert!(vc.values().all(|w| w["readings"] == 2), "{vc:?}");
+    let flat = &h[&(1, "left".to_string())];
+    if shipped_model() {
+        // The flat wheel (train 0 axle 1 left; train 1 axle 6 right, V-A reversed) alerts
+        // on every passage at the test site's load ratio 1.3.
+        assert_eq!(flat["counts_at_or_above"], serde_json::json!([4]), "{flat}");
+        assert_eq!(flat["open"], true);
+        let journaled = flatd_bus::read_journal_after(&journal, 0).unwrap();
+        assert_eq!(journaled.len(), 4, "{journaled:?}");
+        assert!(journaled
+            .iter()
+            .all(|a| a.wheel.vehicle_id.as_deref() == Some("V-A")));
+    }
+
+    // Restart on the first repeat's passages only: already counted, so nothing changes; a
+    // history rebuilt from nothing would show 2 readings.
+    let before = std::fs::read_to_string(&hist).unwrap();
+    run_history_daemon(&site, &journal, 1);
+    let after = std::fs::read_to_string(&hist).unwrap();
+    assert_eq!(
+        after, before,
+        "a restart keeps the history and counts no passage twice"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

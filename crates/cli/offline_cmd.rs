@@ -109,6 +109,10 @@ pub struct TrainArgs {
     /// Rows to use: `impacts` (wheels with a detected impact, the default) or `all`.
     #[arg(long, value_enum, default_value_t = RowSet::Impacts)]
     pub rows: RowSet,
+    /// Model inputs, comma-separated names as in model files (default: the crate's
+    /// `InputName::DEFAULT`, see docs/model.md).
+    #[arg(long, value_delimiter = ',')]
+    pub inputs: Vec<String>,
 }
 
 /// Which dataset rows a model is trained or evaluated on.
@@ -126,7 +130,8 @@ pub enum RowSet {
 fn select_rows(ds: &mut Dataset, set: RowSet) -> usize {
     let before = ds.rows.len();
     if set == RowSet::Impacts {
-        ds.rows.retain(|r| r.impact_position_m.is_some());
+        ds.rows
+            .retain(|r| r.impact_detected || r.impact_position_m.is_some());
     }
     before - ds.rows.len()
 }
@@ -148,6 +153,21 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(s) = a.seed {
         opts.seed = s;
+    }
+    if !a.inputs.is_empty() {
+        opts.inputs = a
+            .inputs
+            .iter()
+            .map(|n| {
+                flatd_model::InputName::parse(n.trim()).with_context(|| {
+                    let known: Vec<&str> = flatd_model::InputName::ALL
+                        .iter()
+                        .map(|i| i.as_str())
+                        .collect();
+                    format!("--inputs: unknown input {n:?}; known: {}", known.join(", "))
+                })
+            })
+            .collect::<anyhow::Result<_>>()?;
     }
     let t = std::time::Instant::now();
     let (model, report) = flatd_model::train(&ds, &opts, &command_line())?;

@@ -1,14 +1,16 @@
 //! The one pipeline that `flatd run` and `flatd replay` share: sample blocks through the DSP,
-//! the Gaussian process and the alert policy, giving one output per wheel. Pure: no clocks, no
-//! I/O; the callers own sources and sinks.
+//! vehicle identity from external tags, the Gaussian process and the alert policy, giving one
+//! output per wheel. Pure: no clocks, no I/O; the callers own sources and sinks.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use flatd_bus::AlertPolicy;
+use flatd_bus::{identify, tags_for_train, AlertPolicy, Identified, WheelKey, TAG_WINDOW_NS};
 use flatd_dsp::{Analyzer, CorrectionTable};
 use flatd_model::GpModel;
-use flatd_types::{Alert, AlertLevel, FlagCode, QualityFlag, SampleBlock, Site, WheelRecord};
+use flatd_types::{
+    Alert, AlertLevel, FlagCode, QualityFlag, SampleBlock, Site, VehicleTag, WheelRecord,
+};
 
 /// One wheel's result: its record (with the estimate when one could be made) and the alert it
 /// raises, if any.
@@ -18,6 +20,18 @@ pub struct WheelOutput {
     pub record: WheelRecord,
     /// The alert, with `seq` 0 until a journal assigns one.
     pub alert: Option<Alert>,
+    /// The wheel's identity across passages (vehicle id, axle and side in the vehicle), when
+    /// the vehicle tags identified its vehicle.
+    pub key: Option<WheelKey>,
+}
+
+/// What vehicle identity did for one train passage, for logs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IdentityNote {
+    /// Train index.
+    pub train_index: u32,
+    /// The outcome.
+    pub outcome: Identified,
 }
 
 /// Where the corrections and model came from, for logs and reports.
@@ -37,6 +51,10 @@ pub struct Pipeline {
     analyzer: Analyzer,
     model: Option<GpModel>,
     policy: AlertPolicy,
+    /// Vehicle tags not yet used; `None` until the first tag arrives (no tag input: records
+    /// carry no vehicle id and no flag).
+    tags: Option<Vec<VehicleTag>>,
+    notes: Vec<IdentityNote>,
 }
 
 impl Pipeline {
@@ -52,12 +70,29 @@ impl Pipeline {
             analyzer,
             model,
             policy: AlertPolicy::new(site.alert_levels.clone()),
+            tags: None,
+            notes: Vec::new(),
         })
     }
 
     /// Replaces the alert levels (SIGHUP reload).
     pub fn set_levels(&mut self, levels: Vec<AlertLevel>) {
         self.policy = AlertPolicy::new(levels);
+    }
+
+    /// Adds vehicle tags as the tag reader delivered them (any order). From the first tag on,
+    /// every completed passage is matched to its tags; see [`flatd_bus::identity`].
+    pub fn push_tags(&mut self, tags: impl IntoIterator<Item = VehicleTag>) {
+        let mut tags = tags.into_iter().peekable();
+        if tags.peek().is_none() {
+            return;
+        }
+        self.tags.get_or_insert_with(Vec::new).extend(tags);
+    }
+
+    /// What vehicle identity did for the passages completed since the last call.
+    pub fn take_identity_notes(&mut self) -> Vec<IdentityNote> {
+        std::mem::take(&mut self.notes)
     }
 
     /// Feeds one block; returns the wheels of passages that completed.
@@ -72,14 +107,42 @@ impl Pipeline {
         self.complete(recs)
     }
 
-    fn complete(&self, recs: Vec<WheelRecord>) -> Vec<WheelOutput> {
+    fn complete(&mut self, mut recs: Vec<WheelRecord>) -> Vec<WheelOutput> {
+        let mut keys = vec![None; recs.len()];
+        if let Some(tags) = self.tags.as_mut() {
+            // One passage at a time: records of a train are contiguous.
+            let mut start = 0;
+            while start < recs.len() {
+                let train = recs[start].train_index;
+                let end = start
+                    + recs[start..]
+                        .iter()
+                        .take_while(|r| r.train_index == train)
+                        .count();
+                let group = &mut recs[start..end];
+                let first = group.iter().map(|r| r.passage_time_ns).min().unwrap_or(0);
+                let last = group.iter().map(|r| r.passage_time_ns).max().unwrap_or(0);
+                let mine = tags_for_train(tags, first, last);
+                let (outcome, k) = identify(group, &mine);
+                keys[start..end].clone_from_slice(&k);
+                self.notes.push(IdentityNote {
+                    train_index: train,
+                    outcome,
+                });
+                // Tags up to this train's window are used or stale: memory stays bounded.
+                let hi = last.saturating_add(TAG_WINDOW_NS);
+                tags.retain(|t| t.time_ns > hi);
+                start = end;
+            }
+        }
         recs.into_iter()
-            .map(|mut record| {
+            .zip(keys)
+            .map(|(mut record, key)| {
                 if let Some(model) = &self.model {
                     estimate(model, &self.site, &mut record);
                 }
                 let alert = self.policy.evaluate(&self.site.id, &record);
-                WheelOutput { record, alert }
+                WheelOutput { record, alert, key }
             })
             .collect()
     }
@@ -107,7 +170,11 @@ fn estimate(model: &GpModel, site: &Site, record: &mut WheelRecord) {
     if !record.impact_detected {
         return;
     }
-    let static_load_n = site.vehicle.static_load_n;
+    // The wheel's own load from its quasi-static signature when the DSP could estimate it,
+    // else the site's nominal load.
+    let static_load_n = record
+        .static_load_est_n
+        .unwrap_or(site.vehicle.static_load_n);
     if let Some(est) = model.estimate(record, static_load_n) {
         if est.out_of_domain && !record.flags.iter().any(|f| f.code == FlagCode::OutOfDomain) {
             record.flags.push(QualityFlag {

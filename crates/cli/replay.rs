@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use flatd_acquire::{McapSource, RecordingWriter, SampleSource};
+use flatd_bus::{AlertPolicy, Identified, WheelHistory, DEFAULT_CLOSE_AFTER_CLEAN};
 use flatd_types::{PassageTruth, Site, WheelRecord};
 
 use crate::pipeline::{load_artifacts, Pipeline, WheelOutput};
@@ -41,6 +42,10 @@ pub struct ReplayArgs {
     /// Print only wheels with a detected impact or a flag (table mode).
     #[arg(long)]
     pub impacts_only: bool,
+    /// Per-wheel history file (JSON) to continue: loaded if it exists, updated with this
+    /// replay's identified wheels, saved back. Without it the history covers this replay only.
+    #[arg(long)]
+    pub history: Option<PathBuf>,
 }
 
 /// Everything a replay produced, for reports.
@@ -55,6 +60,10 @@ pub struct ReplayResult {
     pub samples: u64,
     /// Quality events seen.
     pub quality_events: Vec<flatd_types::QualityEvent>,
+    /// Per-wheel history over the identified wheels (continued from `--history` if given).
+    pub history: WheelHistory,
+    /// Vehicle tags read from the recording.
+    pub tags_read: usize,
 }
 
 /// Path of the demo recording: generated once into the build's target directory.
@@ -84,6 +93,17 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     };
     let result = replay_file(&rec, &args)?;
     print_outputs(&result, &args)?;
+    if let Some(h) = &args.history {
+        result
+            .history
+            .save(h)
+            .with_context(|| format!("{}: cannot save the wheel history", h.display()))?;
+        eprintln!(
+            "flatd: wheel history ({} wheels) saved to {}",
+            result.history.len(),
+            h.display()
+        );
+    }
     if let Some(dir) = &args.report {
         crate::report::write_report(dir, &rec, &result)?;
         eprintln!("flatd: report written to {}", dir.display());
@@ -117,12 +137,20 @@ pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult
     let mut outputs = Vec::new();
     let mut samples = 0u64;
     let mut quality_events = Vec::new();
+    let mut tags_read = 0usize;
     loop {
         match src.next_block() {
             Ok(Some(block)) => {
                 samples += block.len() as u64;
                 for e in &block.events {
                     eprintln!("flatd: {}: quality: {e}", rec.display());
+                }
+                // Tags are logged before the blocks that follow their read time.
+                let tags = src.take_vehicle_tags();
+                tags_read += tags.len();
+                pipe.push_tags(tags);
+                for e in src.take_tag_errors() {
+                    eprintln!("flatd: {}: vehicle tag skipped: {e}", rec.display());
                 }
                 quality_events.extend(block.events.iter().cloned());
                 outputs.extend(pipe.push(&block));
@@ -138,9 +166,35 @@ pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult
             }
         }
     }
+    let tags = src.take_vehicle_tags();
+    tags_read += tags.len();
+    pipe.push_tags(tags);
     outputs.extend(pipe.finish());
     if let Some(b) = bar {
         b.finish_and_clear();
+    }
+    for n in pipe.take_identity_notes() {
+        if let Identified::Mismatch(m) = &n.outcome {
+            eprintln!("flatd: {}: train {}: {m}", rec.display(), n.train_index);
+        }
+    }
+    let levels = site.alert_levels.len();
+    let mut history = match &args.history {
+        Some(h) => WheelHistory::load(h, levels, DEFAULT_CLOSE_AFTER_CLEAN)
+            .with_context(|| format!("{}: cannot load the wheel history", h.display()))?,
+        None => WheelHistory::new(levels, DEFAULT_CLOSE_AFTER_CLEAN),
+    };
+    let policy = AlertPolicy::new(site.alert_levels.clone());
+    for o in &outputs {
+        if let Some(k) = &o.key {
+            let level = o
+                .record
+                .estimate
+                .as_ref()
+                .and_then(|e| policy.level_for(e))
+                .map(|l| l.level);
+            history.observe(k, &o.record, level);
+        }
     }
     let truth = src.take_truth();
     Ok(ReplayResult {
@@ -149,6 +203,8 @@ pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult
         truth,
         samples,
         quality_events,
+        history,
+        tags_read,
     })
 }
 

@@ -1,4 +1,5 @@
-//! `flatd replay --report DIR`: the wheel records as JSON lines and CSV, a summary, and the PNG
+//! `flatd replay --report DIR`: the wheel records as JSON lines and CSV, a summary, the per-wheel
+//! history (`wheel-history.json`), and the PNG
 //! plots a maintenance engineer looks at — per-wheel load ratio with its interval, raw peak versus
 //! corrected severity over a passage series, and the signal around each impact.
 
@@ -101,6 +102,10 @@ pub fn write_report(dir: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<
         serde_json::to_string_pretty(&summary)?,
     )?;
     std::fs::write(dir.join("summary.md"), summary_md(&summary))?;
+    // Per-wheel history of the identified wheels (vehicle tags), the format `flatd run` keeps.
+    r.history
+        .save(&dir.join("wheel-history.json"))
+        .with_context(|| format!("{}: cannot write the wheel history", dir.display()))?;
     if register_font() {
         plot_load_ratio(&dir.join("load-ratio.png"), r)?;
         plot_series(&dir.join("peak-vs-severity.png"), r)?;
@@ -145,11 +150,16 @@ fn summary(rec: &Path, r: &ReplayResult) -> serde_json::Value {
         "alerts": alerts,
         "quality_events": r.quality_events.len(),
         "truth_available": !r.truth.is_empty(),
+        "vehicle_tags_read": r.tags_read,
+        "wheels_identified": r.outputs.iter().filter(|o| o.key.is_some()).count(),
+        "wheels_in_history": r.history.len(),
+        "open_wheel_cases": r.history.open_cases().len(),
         "load_ratio_rmse_vs_truth_on_impacts": rmse,
         "impacts": impacts.iter().map(|o| serde_json::json!({
             "train_index": o.record.train_index,
             "axle_index": o.record.axle_index,
             "side": o.record.side,
+            "vehicle_id": o.record.vehicle_id,
             "speed_kmh": o.record.speed_mps * 3.6,
             "impact_position_m": o.record.impact_position_m,
             "severity": o.record.severity,

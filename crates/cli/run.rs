@@ -3,6 +3,11 @@
 //! delivery (journal first, then iceoryx2) — while a small tokio runtime on the main thread
 //! handles signals (SIGTERM/SIGINT drain and exit 0, SIGHUP reloads thresholds), systemd
 //! readiness and watchdog keep-alives.
+//!
+//! Vehicle identity: with an MCAP source the recording's `/flatd/vehicle_tags` are read by a
+//! second reader of the same file, fed to the pipeline as the samples reach their time. The
+//! live CAN path has no tag input yet (see `deploy/README.md`). The per-wheel history is kept in
+//! `wheel-history.json` in the journal directory, saved after every passage and loaded at start.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -13,9 +18,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
+use flatd_acquire::recording::VehicleTagReader;
 use flatd_acquire::{LiveCanConfig, LiveCanSource, McapSource, Realtime, SampleSource};
-use flatd_bus::{journal_then_publish, Appended, BusPublisher, Journal, WheelHistory};
-use flatd_types::{AlertLevel, DetectorHealth, SampleBlock, Site};
+use flatd_bus::{
+    journal_then_publish, Appended, BusPublisher, Identified, Journal, WheelHistory,
+    DEFAULT_CLOSE_AFTER_CLEAN,
+};
+use flatd_types::{AlertLevel, DetectorHealth, SampleBlock, Site, VehicleTag};
 
 use crate::health::HealthMonitor;
 use crate::pipeline::{load_artifacts, Pipeline, WheelOutput};
@@ -47,13 +56,167 @@ pub struct RunArgs {
     /// Model (overrides the site's).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// With an MCAP source: replay it this many times back-to-back (a soak test), each repeat
+    /// shifted in time by the recording's span plus 10 s, so passages and alerts stay distinct
+    /// and the DSP sees a clean break between repeats.
+    #[arg(long, default_value_t = 1)]
+    pub repeat: u32,
+}
+
+/// Pause between repeats of a recording with `--repeat`, ns: longer than the DSP's longest
+/// filled gap (2 s), so each repeat starts a fresh passage.
+const REPEAT_PAUSE_NS: i64 = 10_000_000_000;
+
+/// Time shift between repeats of a recording: its span (first sample to end of the last
+/// block) plus [`REPEAT_PAUSE_NS`]. One pass over the file.
+fn repeat_period_ns(path: &Path) -> anyhow::Result<i64> {
+    let mut src = McapSource::open(path)?;
+    let (mut first, mut end) = (None, i64::MIN);
+    while let Some(b) = src.next_block()? {
+        first.get_or_insert(b.t0_ns);
+        end = end.max(b.t0_ns + (b.len() as f64 * 1e9 / b.fs_hz.max(1.0)).round() as i64);
+    }
+    let first = first.ok_or_else(|| anyhow::anyhow!("{}: no sample blocks", path.display()))?;
+    Ok(end - first + REPEAT_PAUSE_NS)
+}
+
+/// An MCAP recording replayed `repeats` times (1: once), each repeat shifted by `period_ns`.
+/// The ground truth and tags the reader keeps for a replay are dropped as they come (the daemon
+/// reads tags with its own reader), so memory does not grow with the recording's length.
+struct Repeated {
+    path: PathBuf,
+    src: McapSource,
+    repeat: u32,
+    repeats: u32,
+    period_ns: i64,
+}
+
+impl SampleSource for Repeated {
+    fn next_block(&mut self) -> Result<Option<SampleBlock>, flatd_acquire::SourceError> {
+        loop {
+            let next = self.src.next_block()?;
+            drop(self.src.take_truth());
+            drop(self.src.take_vehicle_tags());
+            for e in self.src.take_tag_errors() {
+                tracing::debug!("{e}");
+            }
+            match next {
+                Some(mut b) => {
+                    let shift = i64::from(self.repeat) * self.period_ns;
+                    b.t0_ns += shift;
+                    for e in &mut b.events {
+                        e.t_ns += shift;
+                    }
+                    return Ok(Some(b));
+                }
+                None if self.repeat + 1 < self.repeats => {
+                    self.repeat += 1;
+                    self.src = McapSource::open(&self.path)?;
+                    tracing::info!(repeat = self.repeat, "recording repeated");
+                }
+                None => return Ok(None),
+            }
+        }
+    }
+    fn fs_hz(&self) -> f64 {
+        self.src.fs_hz()
+    }
+    fn describe(&self) -> String {
+        if self.repeats > 1 {
+            format!(
+                "{} (repeat {} of {})",
+                self.src.describe(),
+                self.repeat + 1,
+                self.repeats
+            )
+        } else {
+            self.src.describe()
+        }
+    }
 }
 
 /// Messages to the delivery thread.
 enum Deliver {
     Wheel(Box<WheelOutput>),
+    /// The wheels of a passage have all been sent: save the per-wheel history.
+    PassageEnd,
     Health(DetectorHealth),
     Levels(Vec<AlertLevel>),
+}
+
+/// File of the per-wheel history, in the journal directory.
+pub const HISTORY_FILE: &str = "wheel-history.json";
+
+/// The vehicle tags of a recording replayed as live, handed out as the samples reach their time.
+struct TagFeed {
+    path: PathBuf,
+    reader: VehicleTagReader,
+    next: Option<VehicleTag>,
+    done: bool,
+    /// Repeat in progress and repeats in all, with the time shift per repeat (`--repeat`).
+    repeat: u32,
+    repeats: u32,
+    period_ns: i64,
+}
+
+impl TagFeed {
+    fn open(path: &Path, repeats: u32, period_ns: i64) -> anyhow::Result<Self> {
+        let reader = VehicleTagReader::open(path)
+            .with_context(|| format!("{}: cannot open for vehicle tags", path.display()))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            reader,
+            next: None,
+            done: false,
+            repeat: 0,
+            repeats: repeats.max(1),
+            period_ns,
+        })
+    }
+
+    /// Tags read at or before `t_ns`.
+    fn until(&mut self, t_ns: i64) -> Vec<VehicleTag> {
+        let mut out = Vec::new();
+        loop {
+            if self.next.is_none() && !self.done {
+                match self.reader.next_tag() {
+                    Ok(Some(Ok(mut tag))) => {
+                        tag.time_ns += i64::from(self.repeat) * self.period_ns;
+                        self.next = Some(tag);
+                    }
+                    Ok(Some(Err(e))) => {
+                        tracing::warn!("vehicle tag skipped: {e}");
+                        continue;
+                    }
+                    Ok(None) if self.repeat + 1 < self.repeats => {
+                        match VehicleTagReader::open(&self.path) {
+                            Ok(r) => {
+                                self.reader = r;
+                                self.repeat += 1;
+                            }
+                            Err(e) => {
+                                tracing::error!("vehicle tags: {e}; no further tags");
+                                self.done = true;
+                            }
+                        }
+                        continue;
+                    }
+                    Ok(None) => self.done = true,
+                    Err(e) => {
+                        tracing::error!("vehicle tags: {e}; no further tags");
+                        self.done = true;
+                    }
+                }
+            }
+            match self.next.take() {
+                Some(tag) if tag.time_ns <= t_ns => out.push(tag),
+                other => {
+                    self.next = other;
+                    return out;
+                }
+            }
+        }
+    }
 }
 
 /// Liveness of the pipeline threads, for the watchdog.
@@ -87,20 +250,36 @@ impl Beats {
     }
 }
 
-fn open_source(site: &Site, args: &RunArgs) -> anyhow::Result<Box<dyn SampleSource + Send>> {
-    let mcap = args.mcap.clone().or_else(|| {
+/// The MCAP recording replayed as live, if the source is one.
+fn mcap_path(site: &Site, args: &RunArgs) -> Option<PathBuf> {
+    args.mcap.clone().or_else(|| {
         (site.acquisition.source == "mcap")
             .then(|| site.acquisition.mcap_path.clone())
             .flatten()
-    });
-    if let Some(path) = mcap {
+    })
+}
+
+fn open_source(site: &Site, args: &RunArgs) -> anyhow::Result<Box<dyn SampleSource + Send>> {
+    if let Some(path) = mcap_path(site, args) {
         let src = McapSource::open(&path)
             .with_context(|| format!("{}: cannot open source", path.display()))?;
         let realtime = site.acquisition.realtime && !args.no_realtime;
+        let period_ns = if args.repeat > 1 {
+            repeat_period_ns(&path)?
+        } else {
+            0
+        };
+        let src: Box<dyn SampleSource + Send> = Box::new(Repeated {
+            period_ns,
+            path,
+            src,
+            repeat: 0,
+            repeats: args.repeat.max(1),
+        });
         Ok(if realtime {
             Box::new(Realtime::with_speed(src, args.speed))
         } else {
-            Box::new(src)
+            src
         })
     } else if site.acquisition.source == "mcap" {
         anyhow::bail!(
@@ -144,6 +323,22 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     tracing::info!(dir = %journal_dir.display(), last_seq = journal.last_seq(), "journal open");
     let source = open_source(&site, &args)?;
     tracing::info!(source = %source.describe(), "source ready");
+    let tag_feed = match mcap_path(&site, &args) {
+        Some(p) => {
+            let period = if args.repeat > 1 {
+                repeat_period_ns(&p)?
+            } else {
+                0
+            };
+            Some(TagFeed::open(&p, args.repeat, period)?)
+        }
+        None => {
+            tracing::warn!(
+                "no vehicle tag input on the live CAN path: records carry no vehicle id and the per-wheel history stays empty"
+            );
+            None
+        }
+    };
 
     let stop = Arc::new(AtomicBool::new(false));
     let beats = Arc::new(Beats {
@@ -166,7 +361,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         let (beats, tx, site) = (beats.clone(), deliver_tx.clone(), site.clone());
         std::thread::Builder::new()
             .name("flatd-analyse".into())
-            .spawn(move || analysis_thread(pipeline, site, block_rx, levels_rx, tx, beats))?
+            .spawn(move || {
+                analysis_thread(pipeline, site, block_rx, levels_rx, tag_feed, tx, beats)
+            })?
     };
     // The publisher's iceoryx2 ports are single-threaded: it is created on, and never leaves,
     // the delivery thread. Readiness waits until it exists.
@@ -292,11 +489,27 @@ fn acquisition_thread(
     beats.done(&beats.acquisition_ns);
 }
 
+fn log_identity(pipeline: &mut Pipeline) {
+    for n in pipeline.take_identity_notes() {
+        match n.outcome {
+            Identified::Matched { vehicles } => {
+                tracing::info!(
+                    train = n.train_index,
+                    vehicles,
+                    "vehicles identified by tags"
+                )
+            }
+            Identified::Mismatch(m) => tracing::warn!(train = n.train_index, "{m}"),
+        }
+    }
+}
+
 fn analysis_thread(
     mut pipeline: Pipeline,
     site: Site,
     rx: Receiver<SampleBlock>,
     levels: Receiver<Vec<AlertLevel>>,
+    mut tags: Option<TagFeed>,
     tx: SyncSender<Deliver>,
     beats: Arc<Beats>,
 ) {
@@ -313,28 +526,49 @@ fn analysis_thread(
                     let _ = tx.send(Deliver::Health(h));
                 }
                 let unfit = !health.current().fit_to_judge;
+                if let Some(feed) = tags.as_mut() {
+                    let end_ns = block.t0_ns
+                        + (block.len() as f64 * 1e9 / block.fs_hz.max(1.0)).round() as i64;
+                    let got = feed.until(end_ns);
+                    if !got.is_empty() {
+                        pipeline.push_tags(got);
+                    }
+                }
                 let outs = pipeline.push(&block);
                 if !outs.is_empty() {
                     tracing::info!(wheels = outs.len(), "passage analysed");
+                    log_identity(&mut pipeline);
                 }
+                let any = !outs.is_empty();
                 for mut out in outs {
                     if unfit {
                         mark_unfit(&mut out, health.current());
                     }
                     let _ = tx.send(Deliver::Wheel(Box::new(out)));
                 }
+                if any {
+                    let _ = tx.send(Deliver::PassageEnd);
+                }
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => beats.beat(&beats.analysis_ns),
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         }
+    }
+    if let Some(feed) = tags.as_mut() {
+        pipeline.push_tags(feed.until(i64::MAX));
     }
     let rest = pipeline.finish();
     tracing::info!(
         wheels = rest.len(),
         "end of stream: passage in progress analysed"
     );
+    log_identity(&mut pipeline);
+    let any = !rest.is_empty();
     for out in rest {
         let _ = tx.send(Deliver::Wheel(Box::new(out)));
+    }
+    if any {
+        let _ = tx.send(Deliver::PassageEnd);
     }
     beats.done(&beats.analysis_ns);
 }
@@ -362,8 +596,28 @@ fn delivery_thread(
         }
     };
     let _ = ready.send(Ok(()));
-    let mut policy_levels = site.alert_levels.clone();
-    let mut history = WheelHistory::new(policy_levels.len(), 3);
+    let history_path = journal.dir().join(HISTORY_FILE);
+    let mut history = match WheelHistory::load(
+        &history_path,
+        site.alert_levels.len(),
+        DEFAULT_CLOSE_AFTER_CLEAN,
+    ) {
+        Ok(h) => {
+            tracing::info!(path = %history_path.display(), wheels = h.len(), open_cases = h.open_cases().len(), "wheel history loaded");
+            h
+        }
+        Err(e) => {
+            // Never overwrite a history flatd cannot read: keep it aside and start anew.
+            let aside = history_path.with_extension("json.unreadable");
+            let _ = std::fs::rename(&history_path, &aside);
+            tracing::error!(
+                "{e}; moved to {} and starting an empty history",
+                aside.display()
+            );
+            WheelHistory::new(site.alert_levels.len(), DEFAULT_CLOSE_AFTER_CLEAN)
+        }
+    };
+    let mut history_dirty = false;
     let mut last_refresh = Instant::now();
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
@@ -371,8 +625,15 @@ fn delivery_thread(
                 beats.beat(&beats.delivery_ns);
                 let out = *out;
                 let level = out.alert.as_ref().map(|a| a.level);
-                if let Some((key, change)) = history.observe(&out.record, level) {
-                    tracing::info!(?key, ?change, "wheel case");
+                if let Some(key) = &out.key {
+                    match history.observe(key, &out.record, level) {
+                        Some(flatd_bus::CaseChange::None) => history_dirty = true,
+                        Some(change) => {
+                            history_dirty = true;
+                            tracing::warn!(?key, ?change, "wheel case");
+                        }
+                        None => {}
+                    }
                 }
                 if let Some(alert) = &out.alert {
                     // Journal (fsync) before publish; a failure to journal is never silent.
@@ -398,9 +659,21 @@ fn delivery_thread(
                     tracing::error!("publishing health failed: {e}");
                 }
             }
+            Ok(Deliver::PassageEnd) => {
+                if history_dirty {
+                    match history.save(&history_path) {
+                        Ok(()) => history_dirty = false,
+                        Err(e) => tracing::error!("{e}"),
+                    }
+                }
+            }
             Ok(Deliver::Levels(levels)) => {
-                policy_levels = levels;
-                history = WheelHistory::new(policy_levels.len(), 3);
+                // Keep every wheel's counts; only the number of levels may change.
+                history = WheelHistory::from_entries(
+                    levels.len(),
+                    DEFAULT_CLOSE_AFTER_CLEAN,
+                    history.entries(),
+                );
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => beats.beat(&beats.delivery_ns),
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
@@ -410,5 +683,14 @@ fn delivery_thread(
             last_refresh = Instant::now();
         }
     }
-    tracing::info!(last_seq = journal.last_seq(), "delivery drained");
+    if history_dirty {
+        if let Err(e) = history.save(&history_path) {
+            tracing::error!("{e}");
+        }
+    }
+    tracing::info!(
+        last_seq = journal.last_seq(),
+        wheels = history.len(),
+        "delivery drained"
+    );
 }

@@ -52,15 +52,24 @@ pub fn simulate_to(scenario_path: &Path, out: &Path, verbose: bool) -> anyhow::R
     }
     let n = sim.channels[0].len();
     let mut i = 0;
+    // Vehicle tags go in time order among the blocks, where a live tag reader's messages would
+    // fall: each before the first block that starts after it was read.
+    let mut tags = sim.vehicle_tags.iter().peekable();
     while i < n {
         let m = BLOCK_LEN.min(n - i);
         let mut block = SampleBlock::empty(0, sim.fs_hz);
         block.t0_ns = sim.t0_ns + (i as f64 * 1e9 / sim.fs_hz).round() as i64;
+        while let Some(tag) = tags.next_if(|t| t.time_ns < block.t0_ns) {
+            w.write_vehicle_tag(tag)?;
+        }
         for c in 0..N_CHANNELS {
             block.channels[c] = sim.channels[c][i..i + m].to_vec();
         }
         w.write_block(&block)?;
         i += m;
+    }
+    for tag in tags {
+        w.write_vehicle_tag(tag)?;
     }
     w.finish()?;
     std::fs::rename(&tmp, out)

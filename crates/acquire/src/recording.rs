@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use flatd_types::{
-    PassageTruth, QualityEvent, QualityKind, SampleBlock, Site, SiteFile, N_CHANNELS,
+    PassageTruth, QualityEvent, QualityKind, SampleBlock, Site, SiteFile, VehicleTag, N_CHANNELS,
 };
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -26,6 +26,8 @@ pub const TOPIC_ACCEL: &str = "/flatd/accel";
 pub const TOPIC_QUALITY: &str = "/flatd/quality";
 /// Topic of the ground truth of synthetic recordings.
 pub const TOPIC_TRUTH: &str = "/flatd/truth";
+/// Topic of the external vehicle tags (one JSON [`VehicleTag`] per tagged vehicle).
+pub const TOPIC_VEHICLE_TAGS: &str = "/flatd/vehicle_tags";
 /// Name of the metadata record.
 pub const METADATA_NAME: &str = "flatd";
 /// Attachment holding the site file text.
@@ -41,6 +43,8 @@ pub const CHUNK_SIZE: u64 = 1 << 20;
 
 const QUALITY_SCHEMA: &str = r#"{"title":"flatd.QualityEvent","type":"object","properties":{"t_ns":{"type":"integer","description":"start, ns"},"duration_ns":{"type":"integer"},"channel":{"type":["integer","null"],"description":"site channel, null = all"},"kind":{"type":"string","enum":["gap","channel_missing","saturation","non_finite","clock_jump","channel_dead","duplicate","out_of_order","counter_reset","malformed","sample_rate"]},"detail":{"type":"string"}},"required":["t_ns","duration_ns","channel","kind","detail"]}"#;
 const TRUTH_SCHEMA: &str = r#"{"title":"flatd.PassageTruth","type":"object","description":"Ground truth of one train passage of a synthetic recording (flatd_types::PassageTruth)","properties":{"train_index":{"type":"integer"},"direction":{"type":"integer"},"speed_mps":{"type":"number"},"t_axle0_at_origin_ns":{"type":"integer"},"axle_offsets_m":{"type":"array","items":{"type":"number"}},"wheels":{"type":"array","items":{"type":"object","properties":{"axle_index":{"type":"integer"},"side":{"type":"string"},"static_load_n":{"type":"number"},"flat":{"type":["object","null"]},"load_ratio":{"type":"number"},"peak_contact_force_n":{"type":"number"},"impacts":{"type":"array"}}}}},"required":["train_index","speed_mps","t_axle0_at_origin_ns","wheels"]}"#;
+
+const VEHICLE_TAG_SCHEMA: &str = r#"{"title":"flatd.VehicleTag","type":"object","description":"One vehicle tag as a wayside RFID/AEI reader reports it (flatd_types::VehicleTag)","properties":{"time_ns":{"type":"integer","description":"time the tag was read, ns"},"vehicle_id":{"type":"string"},"orientation":{"type":"string","enum":["forward","reversed"]},"direction":{"type":"integer","enum":[1,-1]}},"required":["time_ns","vehicle_id"],"additionalProperties":false}"#;
 
 fn mcap_err(path: &Path, e: impl std::fmt::Display) -> SourceError {
     SourceError::Write {
@@ -77,6 +81,7 @@ pub struct RecordingWriter {
     accel_ch: u16,
     quality_ch: u16,
     truth_ch: u16,
+    tags_ch: Option<u16>,
     json_schema: u16,
     json_channels: HashMap<String, u16>,
     seq: u32,
@@ -179,6 +184,7 @@ impl RecordingWriter {
             accel_ch,
             quality_ch,
             truth_ch,
+            tags_ch: None,
             json_schema,
             json_channels: HashMap::new(),
             seq: 0,
@@ -268,6 +274,37 @@ impl RecordingWriter {
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, truth).map_err(|e| mcap_err(&self.path, e))?;
         self.put(self.truth_ch, truth.t_axle0_at_origin_ns.max(0), "truth")
+    }
+
+    /// Writes one vehicle tag on `/flatd/vehicle_tags`, logged at its `time_ns`. The channel is
+    /// created on first use, so recordings without tags have no such topic.
+    pub fn write_vehicle_tag(&mut self, tag: &VehicleTag) -> Result<(), SourceError> {
+        let id = match self.tags_ch {
+            Some(id) => id,
+            None => {
+                let w = self
+                    .w
+                    .as_mut()
+                    .ok_or_else(|| mcap_err(&self.path, "writer already finished"))?;
+                let schema = w
+                    .add_schema(
+                        "flatd.VehicleTag",
+                        "jsonschema",
+                        VEHICLE_TAG_SCHEMA.as_bytes(),
+                    )
+                    .map_err(|e| mcap_err(&self.path, e))?;
+                let id = w
+                    .add_channel(schema, TOPIC_VEHICLE_TAGS, "json", &BTreeMap::new())
+                    .map_err(|e| {
+                        mcap_err(&self.path, format!("topic {TOPIC_VEHICLE_TAGS}: {e}"))
+                    })?;
+                self.tags_ch = Some(id);
+                id
+            }
+        };
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, tag).map_err(|e| mcap_err(&self.path, e))?;
+        self.put(id, tag.time_ns.max(0), "vehicle tag")
     }
 
     /// Writes any serialisable value as JSON on `topic` at `t_ns` (for `/flatd/wheels`,
@@ -865,10 +902,13 @@ impl Iterator for RecordingReader {
     }
 }
 
-/// MCAP replay as a [`SampleSource`]: yields the blocks, keeps the ground truth for the caller.
+/// MCAP replay as a [`SampleSource`]: yields the blocks, keeps the ground truth and the vehicle
+/// tags for the caller.
 pub struct McapSource {
     reader: RecordingReader,
     truth: Vec<PassageTruth>,
+    tags: Vec<VehicleTag>,
+    tag_errors: Vec<String>,
     json: u64,
 }
 
@@ -878,6 +918,8 @@ impl McapSource {
         Ok(Self {
             reader: RecordingReader::open(path)?,
             truth: Vec::new(),
+            tags: Vec::new(),
+            tag_errors: Vec::new(),
             json: 0,
         })
     }
@@ -892,10 +934,41 @@ impl McapSource {
         std::mem::take(&mut self.truth)
     }
 
+    /// Vehicle tags (`/flatd/vehicle_tags`) read so far, taken out, in file order.
+    pub fn take_vehicle_tags(&mut self) -> Vec<VehicleTag> {
+        std::mem::take(&mut self.tags)
+    }
+
+    /// Messages on `/flatd/vehicle_tags` that were JSON but not a vehicle tag, each described
+    /// (time and what was wrong), taken out. They are skipped: a bad tag costs the identity of
+    /// one train, never the samples.
+    pub fn take_tag_errors(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.tag_errors)
+    }
+
     /// Messages on other JSON topics skipped so far.
     pub fn json_skipped(&self) -> u64 {
         self.json
     }
+}
+
+/// Parses a `/flatd/vehicle_tags` message; the error names the time and the problem.
+pub fn parse_vehicle_tag(t_ns: i64, value: serde_json::Value) -> Result<VehicleTag, String> {
+    let tag: VehicleTag = serde_json::from_value(value)
+        .map_err(|e| format!("{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: {e}"))?;
+    if tag.vehicle_id.is_empty() {
+        return Err(format!(
+            "{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: empty vehicle_id"
+        ));
+    }
+    if let Some(d) = tag.direction {
+        if d != 1 && d != -1 {
+            return Err(format!(
+                "{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: direction {d}, expected 1 or -1"
+            ));
+        }
+    }
+    Ok(tag)
 }
 
 impl SampleSource for McapSource {
@@ -905,6 +978,12 @@ impl SampleSource for McapSource {
                 None => return Ok(None),
                 Some(RecordingItem::Block(b)) => return Ok(Some(b)),
                 Some(RecordingItem::Truth(t)) => self.truth.push(t),
+                Some(RecordingItem::Json { topic, t_ns, value }) if topic == TOPIC_VEHICLE_TAGS => {
+                    match parse_vehicle_tag(t_ns, value) {
+                        Ok(tag) => self.tags.push(tag),
+                        Err(e) => self.tag_errors.push(e),
+                    }
+                }
                 Some(RecordingItem::Json { .. }) => self.json += 1,
             }
         }
@@ -914,6 +993,44 @@ impl SampleSource for McapSource {
     }
     fn describe(&self) -> String {
         format!("MCAP replay of {}", self.reader.path().display())
+    }
+}
+
+/// Reads only the vehicle tags of a recording, in file order, skipping every other message
+/// without decoding it: the tag input of `flatd run` when it replays a recording as live (the
+/// samples come through a separate [`McapSource`], possibly paced).
+pub struct VehicleTagReader {
+    reader: RecordingReader,
+}
+
+impl VehicleTagReader {
+    /// Opens `path` for its tags.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, SourceError> {
+        Ok(Self {
+            reader: RecordingReader::open(path)?,
+        })
+    }
+
+    /// The next tag, `Ok(None)` at the end. A message that is not a valid tag is returned as
+    /// `Ok(Some(Err(description)))` so the caller can log it and go on.
+    #[allow(clippy::type_complexity)]
+    pub fn next_tag(&mut self) -> Result<Option<Result<VehicleTag, String>>, SourceError> {
+        loop {
+            let Some(m) = self.reader.s.next_raw()? else {
+                return Ok(None);
+            };
+            let Some((topic, _)) = self.reader.s.channels.get(&m.channel_id) else {
+                continue;
+            };
+            if &**topic != TOPIC_VEHICLE_TAGS {
+                continue;
+            }
+            let t_ns = i64::try_from(m.log_time).unwrap_or(i64::MAX);
+            let parsed = serde_json::from_slice::<serde_json::Value>(&m.data)
+                .map_err(|e| format!("{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: {e}"))
+                .and_then(|v| parse_vehicle_tag(t_ns, v));
+            return Ok(Some(parsed));
+        }
     }
 }
 
@@ -1133,5 +1250,71 @@ mod tests {
                 && e.contains("sensor_msgs/msg/Imu"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn vehicle_tags_round_trip_and_bad_tags_are_skipped() {
+        use flatd_types::Orientation;
+        let path = tmp("tags.mcap");
+        let site = site();
+        let mut w = RecordingWriter::create(&path, &site).unwrap();
+        let tags = [
+            VehicleTag {
+                time_ns: 1_000,
+                vehicle_id: "V-A".into(),
+                orientation: Some(Orientation::Reversed),
+                direction: Some(-1),
+            },
+            VehicleTag {
+                time_ns: 3_000,
+                vehicle_id: "V-B".into(),
+                orientation: None,
+                direction: None,
+            },
+        ];
+        w.write_vehicle_tag(&tags[0]).unwrap();
+        let mut b = SampleBlock::empty(2_000, site.fs_hz);
+        b.channels = chans(8, 0.0);
+        w.write_block(&b).unwrap();
+        // Valid JSON, not a tag: skipped with a message naming its time.
+        w.write_json(
+            TOPIC_VEHICLE_TAGS,
+            &serde_json::json!({"time_ns": 2_500}),
+            2_500,
+        )
+        .unwrap();
+        w.write_vehicle_tag(&tags[1]).unwrap();
+        w.finish().unwrap();
+
+        let mut src = McapSource::open(&path).unwrap();
+        assert!(src.next_block().unwrap().is_some());
+        assert_eq!(
+            src.take_vehicle_tags(),
+            vec![tags[0].clone()],
+            "tag before its block"
+        );
+        assert!(src.next_block().unwrap().is_none());
+        assert_eq!(src.take_vehicle_tags(), vec![tags[1].clone()]);
+        let errs = src.take_tag_errors();
+        assert_eq!(errs.len(), 1);
+        assert!(
+            errs[0].contains("t=2500 ns") && errs[0].contains("vehicle_id"),
+            "{errs:?}"
+        );
+
+        let mut r = VehicleTagReader::open(&path).unwrap();
+        let mut got = Vec::new();
+        while let Some(t) = r.next_tag().unwrap() {
+            got.push(t);
+        }
+        assert_eq!(got.len(), 3);
+        assert_eq!(got[0].as_ref().unwrap(), &tags[0]);
+        assert!(got[1].is_err());
+        assert_eq!(got[2].as_ref().unwrap(), &tags[1]);
+        let bad_dir = parse_vehicle_tag(
+            7,
+            serde_json::json!({"time_ns": 7, "vehicle_id": "X", "direction": 2}),
+        );
+        assert!(bad_dir.unwrap_err().contains("direction 2"));
     }
 }

@@ -16,7 +16,9 @@
 
 use std::collections::HashMap;
 
-use flatd_types::{Alert, AlertLevel, Side, WheelAddress, WheelEstimate, WheelRecord};
+use std::path::Path;
+
+use flatd_types::{Alert, AlertLevel, FlagCode, Side, WheelAddress, WheelEstimate, WheelRecord};
 use serde::{Deserialize, Serialize};
 
 /// How alerts are decided from the configured levels.
@@ -98,34 +100,39 @@ pub fn alert_id(site_id: &str, passage_time_ns: i64, axle_index: u32, side: Side
     format!("{site_id}/{passage_time_ns}/a{axle_index}/{s}")
 }
 
-/// Identity of a physical wheel across passages: external vehicle id + axle + side.
+/// Identity of a physical wheel across passages: external vehicle id + axle and side in the
+/// vehicle's own frame (see [`crate::identity`], which derives it from the vehicle tags).
 #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub struct WheelKey {
-    /// External vehicle identity (tag reader, timetable).
+    /// External vehicle identity (tag reader).
     pub vehicle_id: String,
-    /// Axle index within the vehicle as reported by the pipeline.
+    /// Axle within the vehicle, 0-based from the vehicle's end 1.
     pub axle_index: u32,
-    /// Side.
+    /// Side in the vehicle's frame: left looking towards end 1.
     pub side: Side,
 }
 
-impl WheelKey {
-    /// The key of a record, when the record carries an external vehicle identity. Without one a
-    /// wheel cannot be recognised on its next passage, so it has no history.
-    pub fn of(rec: &WheelRecord) -> Option<Self> {
-        let id = rec.vehicle_id.as_ref().filter(|s| !s.is_empty())?;
-        Some(Self {
-            vehicle_id: id.clone(),
-            axle_index: rec.axle_index,
-            side: rec.side,
-        })
-    }
+/// Flags that make a record without an impact no reading at all: the detector could not have
+/// seen an impact, so "no impact" says nothing about the wheel.
+const NOT_A_READING: [FlagCode; 5] = [
+    FlagCode::ChannelDead,
+    FlagCode::Saturated,
+    FlagCode::Gap,
+    FlagCode::TrainStopped,
+    FlagCode::DetectorUnfit,
+];
+
+/// Whether a record is a reading of its wheel: it has an estimate, or it saw no impact while
+/// the detector could see one (a clean reading, what closes a case).
+pub fn is_reading(rec: &WheelRecord) -> bool {
+    rec.estimate.is_some()
+        || (!rec.impact_detected && !rec.flags.iter().any(|f| NOT_A_READING.contains(&f.code)))
 }
 
 /// The trend of one wheel across passages.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WheelTrend {
-    /// Readings seen (passages with an estimate).
+    /// Readings seen: passages with an estimate, or clean (no impact, detector able to see one).
     pub readings: u64,
     /// Per configured level (index = level - 1): readings at or above that level.
     pub counts_at_or_above: Vec<u64>,
@@ -178,15 +185,19 @@ impl WheelHistory {
         }
     }
 
-    /// Records one reading: `level` is the level reached (from [`AlertPolicy::level_for`]).
-    /// Returns `None` for a record without wheel identity or without an estimate.
+    /// Records one reading of the wheel `key`: `level` is the level reached (from
+    /// [`AlertPolicy::level_for`]). Returns `None` when the record is no reading (see
+    /// [`is_reading`]) or when this wheel already has a reading at this passage time or later:
+    /// a restart that reprocesses a passage counts it once.
     pub fn observe(
         &mut self,
+        key: &WheelKey,
         rec: &WheelRecord,
         level: Option<u8>,
-    ) -> Option<(WheelKey, CaseChange)> {
-        rec.estimate.as_ref()?;
-        let key = WheelKey::of(rec)?;
+    ) -> Option<CaseChange> {
+        if !is_reading(rec) {
+            return None;
+        }
         let n = self.n_levels;
         let t = self
             .wheels
@@ -198,8 +209,11 @@ impl WheelHistory {
                 open: false,
                 case_max_level: 0,
                 clean_run: 0,
-                last_passage_ns: rec.passage_time_ns,
+                last_passage_ns: i64::MIN,
             });
+        if rec.passage_time_ns <= t.last_passage_ns {
+            return None;
+        }
         t.readings += 1;
         t.last_passage_ns = rec.passage_time_ns;
         let mut change = CaseChange::None;
@@ -230,7 +244,7 @@ impl WheelHistory {
                 }
             }
         }
-        Some((key, change))
+        Some(change)
     }
 
     /// The trend of one wheel.
@@ -273,6 +287,83 @@ impl WheelHistory {
         h
     }
 
+    /// Loads a history saved by [`WheelHistory::save`]; a missing file is an empty history.
+    pub fn load(
+        path: &Path,
+        n_levels: usize,
+        close_after_clean: u32,
+    ) -> Result<Self, HistoryError> {
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Ok(Self::new(n_levels, close_after_clean))
+            }
+            Err(source) => {
+                return Err(HistoryError::Io {
+                    path: path.to_path_buf(),
+                    op: "read",
+                    source,
+                })
+            }
+        };
+        let file: HistoryFile = serde_json::from_str(&text).map_err(|e| HistoryError::Corrupt {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        if file.format_version != HISTORY_FORMAT_VERSION {
+            return Err(HistoryError::Corrupt {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "format_version {}, this build reads {HISTORY_FORMAT_VERSION}",
+                    file.format_version
+                ),
+            });
+        }
+        Ok(Self::from_entries(
+            n_levels,
+            close_after_clean,
+            file.wheels.into_iter().map(|w| (w.key, w.trend)),
+        ))
+    }
+
+    /// Saves the history as JSON, crash-safe: written to a temporary file, fsync'ed, renamed
+    /// over `path`, directory fsync'ed. A crash leaves the old or the new file, never a torn one.
+    pub fn save(&self, path: &Path) -> Result<(), HistoryError> {
+        use std::io::Write;
+        let io = |op: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| HistoryError::Io {
+                path: p,
+                op,
+                source,
+            }
+        };
+        let file = HistoryFile {
+            format_version: HISTORY_FORMAT_VERSION,
+            wheels: self
+                .entries()
+                .into_iter()
+                .map(|(key, trend)| SavedWheel { key, trend })
+                .collect(),
+        };
+        let text = serde_json::to_vec_pretty(&file).map_err(|e| HistoryError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("cannot encode: {e}"),
+        })?;
+        let tmp = path.with_extension("json.tmp");
+        let mut f = std::fs::File::create(&tmp).map_err(io("create", &tmp))?;
+        f.write_all(&text).map_err(io("write", &tmp))?;
+        f.sync_all().map_err(io("fsync", &tmp))?;
+        drop(f);
+        std::fs::rename(&tmp, path).map_err(io("rename into place", path))?;
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::File::open(dir)
+                .and_then(|d| d.sync_all())
+                .map_err(io("fsync directory", dir))?;
+        }
+        Ok(())
+    }
+
     /// Number of wheels known.
     pub fn len(&self) -> usize {
         self.wheels.len()
@@ -282,6 +373,49 @@ impl WheelHistory {
     pub fn is_empty(&self) -> bool {
         self.wheels.is_empty()
     }
+}
+
+/// Version of the saved history file.
+pub const HISTORY_FORMAT_VERSION: u32 = 1;
+
+/// The saved history: `wheel-history.json` in the journal directory.
+#[derive(Debug, Serialize, Deserialize)]
+struct HistoryFile {
+    format_version: u32,
+    wheels: Vec<SavedWheel>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct SavedWheel {
+    #[serde(flatten)]
+    key: WheelKey,
+    #[serde(flatten)]
+    trend: WheelTrend,
+}
+
+/// Errors loading or saving the per-wheel history.
+#[derive(Debug, thiserror::Error)]
+pub enum HistoryError {
+    /// A file-system operation failed.
+    #[error("wheel history: cannot {op} {path}: {source}")]
+    Io {
+        /// The file or directory.
+        path: std::path::PathBuf,
+        /// What was being done.
+        op: &'static str,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file is not a history this build reads.
+    #[error(
+        "wheel history: {path} is not a valid history ({reason}); move it aside to start a new one"
+    )]
+    Corrupt {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What was wrong.
+        reason: String,
+    },
 }
 
 #[cfg(test)]
@@ -328,6 +462,7 @@ mod tests {
             features: None,
             corrected_features: None,
             severity: Some(12.5),
+            static_load_est_n: None,
             estimate: Some(WheelEstimate {
                 load_ratio: ratio,
                 load_ratio_std: 0.1,
@@ -437,16 +572,21 @@ mod tests {
             (100e3, 1.2, None, CaseChange::Closed),
             (100e3, 1.2, None, CaseChange::None),
         ];
-        let mut key = None;
+        let key = WheelKey {
+            vehicle_id: "V1".into(),
+            axle_index: 3,
+            side: Side::Right,
+        };
         for (i, (f, r, want_level, want_change)) in seq.iter().enumerate() {
             let rc = rec(*f, *r, Some("V1"), 1000 * i as i64);
             let lv = p.level_for(rc.estimate.as_ref().unwrap()).map(|l| l.level);
             assert_eq!(lv, *want_level, "reading {i}");
-            let (k, ch) = h.observe(&rc, lv).expect("identified wheel");
+            let ch = h.observe(&key, &rc, lv).expect("a reading");
             assert_eq!(ch, *want_change, "reading {i}");
-            key = Some(k);
+            // The same passage again (a restart reprocessing it) is not a second reading.
+            assert_eq!(h.observe(&key, &rc, lv), None, "reading {i} repeated");
         }
-        let t = h.get(&key.unwrap()).unwrap();
+        let t = h.get(&key).unwrap();
         assert_eq!(t.readings, 10);
         assert_eq!(t.counts_at_or_above, vec![3, 1, 0]);
         assert_eq!(t.first_exceedance_ns, vec![Some(1000), Some(2000), None]);
@@ -460,10 +600,67 @@ mod tests {
     }
 
     #[test]
-    fn history_needs_identity() {
+    fn clean_and_withheld_records_as_readings() {
         let mut h = WheelHistory::new(3, 3);
-        assert!(h.observe(&rec(300e3, 2.0, None, 0), Some(1)).is_none());
-        assert!(h.observe(&rec(300e3, 2.0, Some(""), 0), Some(1)).is_none());
-        assert!(h.is_empty());
+        let key = WheelKey {
+            vehicle_id: "V".into(),
+            axle_index: 0,
+            side: Side::Left,
+        };
+        // No impact, no estimate, detector able to see: a clean reading.
+        let mut clean = rec(0.0, 1.0, Some("V"), 10);
+        clean.estimate = None;
+        clean.impact_detected = false;
+        assert_eq!(h.observe(&key, &clean, None), Some(CaseChange::None));
+        // An impact without an estimate (no model) says nothing either way.
+        let mut unknown = rec(0.0, 1.0, Some("V"), 20);
+        unknown.estimate = None;
+        assert_eq!(h.observe(&key, &unknown, None), None);
+        // No impact while a channel was dead: not a reading.
+        let mut blind = clean.clone();
+        blind.passage_time_ns = 30;
+        blind.flags.push(flatd_types::QualityFlag {
+            code: FlagCode::ChannelDead,
+            channel: Some(2),
+            detail: String::new(),
+        });
+        assert_eq!(h.observe(&key, &blind, None), None);
+        assert_eq!(h.get(&key).unwrap().readings, 1);
+    }
+
+    #[test]
+    fn history_survives_save_and_load() {
+        let dir = std::env::temp_dir().join(format!("flatd-history-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("wheel-history.json");
+        let _ = std::fs::remove_file(&path);
+        let empty = WheelHistory::load(&path, 3, 3).unwrap();
+        assert!(empty.is_empty(), "a missing file is an empty history");
+        let mut h = WheelHistory::new(3, 3);
+        let key = WheelKey {
+            vehicle_id: "V".into(),
+            axle_index: 2,
+            side: Side::Right,
+        };
+        let r1 = rec(360e3, 2.0, Some("V"), 100);
+        let r2 = rec(100e3, 1.2, Some("V"), 200);
+        h.observe(&key, &r1, Some(2));
+        h.save(&path).unwrap();
+        let mut back = WheelHistory::load(&path, 3, 3).unwrap();
+        assert_eq!(back.entries(), h.entries());
+        // After the "restart": the old passage is not counted again, a new one is.
+        assert_eq!(back.observe(&key, &r1, Some(2)), None);
+        assert_eq!(back.observe(&key, &r2, None), Some(CaseChange::None));
+        let t = back.get(&key).unwrap();
+        assert_eq!(
+            (t.readings, t.counts_at_or_above.clone()),
+            (2, vec![1, 1, 0])
+        );
+        std::fs::write(&path, "{not json").unwrap();
+        assert!(matches!(
+            WheelHistory::load(&path, 3, 3),
+            Err(HistoryError::Corrupt { .. })
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

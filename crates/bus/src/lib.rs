@@ -1,5 +1,6 @@
 //! Alerts, the durable alert journal and the iceoryx2 bus: which level a wheel reaches, the
-//! alert it raises and the wheel's trend across passages ([`alert`]); an append-only, fsync'ed,
+//! alert it raises and the wheel's trend across passages ([`alert`]); vehicle identity from
+//! external tags ([`identity`]); an append-only, fsync'ed,
 //! crash-safe journal of alerts ([`journal`]); `#[repr(C)]` shared-memory payloads ([`payload`])
 //! and the publish-subscribe services under `<prefix>/<site id>/` ([`bus`]).
 //!
@@ -8,19 +9,21 @@
 
 pub mod alert;
 pub mod bus;
+pub mod identity;
 pub mod journal;
 pub mod payload;
 
 use std::path::PathBuf;
 
 pub use alert::{
-    alert_id, AlertPolicy, CaseChange, WheelHistory, WheelKey, WheelTrend,
-    DEFAULT_CLOSE_AFTER_CLEAN,
+    alert_id, is_reading, AlertPolicy, CaseChange, HistoryError, WheelHistory, WheelKey,
+    WheelTrend, DEFAULT_CLOSE_AFTER_CLEAN, HISTORY_FORMAT_VERSION,
 };
 pub use bus::{
     follow, service_names, BusItem, BusOptions, BusPublisher, BusSubscriber, ServiceNames,
     SubscribeOptions,
 };
+pub use identity::{identify, tags_for_train, Identified, TAG_WINDOW_NS};
 pub use journal::{read_journal_after, Appended, Journal, JournalOptions, TornTail};
 pub use payload::{AlertPayload, HealthPayload, WheelRecordPayload, FORMAT_VERSION};
 

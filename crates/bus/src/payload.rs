@@ -462,6 +462,7 @@ impl WheelRecordPayload {
             corrected_features: has(present::CORRECTED)
                 .then(|| FeatureSet::from_array(self.corrected_features)),
             severity: has(present::SEVERITY).then_some(self.severity),
+            static_load_est_n: None,
             estimate: has(present::ESTIMATE).then_some(WheelEstimate {
                 load_ratio: self.estimate_load_ratio,
                 load_ratio_std: self.estimate_load_ratio_std,
@@ -541,6 +542,7 @@ pub(crate) mod tests {
             features: opt(rng).then(|| fs(rng)),
             corrected_features: opt(rng).then(|| fs(rng)),
             severity: opt(rng).then(|| rng.random()),
+            static_load_est_n: None,
             estimate: opt(rng).then(|| WheelEstimate {
                 load_ratio: rng.random_range(1.0..5.0),
                 load_ratio_std: rng.random(),

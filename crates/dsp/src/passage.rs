@@ -261,6 +261,10 @@ pub(crate) fn analyse(
         .collect();
 
     // ---- bursts per channel (impacts leak into the quasi-static band: blank them) -----------
+    // The unbridged series stays for the speed scan: at low speed a strong flat strikes every
+    // 0.3-0.4 s and its blanks (up to 150 ms, widened by the low-pass period) would cover the
+    // slow signatures themselves, while the narrow low-pass there removes the bursts anyway.
+    let mean_raw = mean.clone();
     let wn = ((0.015 * fsd).round() as usize).max(2);
     let wa = ((0.04 * fsd).round() as usize).max(wn + 1);
     let wb = ((0.15 * fsd).round() as usize).max(wa + 4);
@@ -335,18 +339,25 @@ pub(crate) fn analyse(
         }
     }
     // ---- quasi-static band (widest band first, on the sensor pairs used for the speed) -----
-    let mut centred = vec![Vec::new(); N_CHANNELS];
-    for &c in &working {
-        let mut vals: Vec<f64> = mean[c]
-            .iter()
-            .zip(&bad[c])
-            .filter(|(_, b)| !**b)
-            .map(|(v, _)| *v)
-            .collect();
-        let off = median(&mut vals);
-        let off = if off.is_finite() { off } else { 0.0 };
-        centred[c] = mean[c].iter().map(|v| v - off).collect();
-    }
+    let centre = |mean: &[Vec<f64>]| -> Vec<Vec<f64>> {
+        let mut centred = vec![Vec::new(); N_CHANNELS];
+        for &c in &working {
+            let mut vals: Vec<f64> = mean[c]
+                .iter()
+                .zip(&bad[c])
+                .filter(|(_, b)| !**b)
+                .map(|(v, _)| *v)
+                .collect();
+            let off = median(&mut vals);
+            let off = if off.is_finite() { off } else { 0.0 };
+            centred[c] = mean[c].iter().map(|v| v - off).collect();
+        }
+        centred
+    };
+    // [bridged, unbridged]
+    let any_blank = blank.iter().any(|b| b.iter().any(|x| *x));
+    let variants = [centre(&mean), centre(&mean_raw)];
+    drop(mean_raw);
     // ---- speed, direction and axles by stacking the sensors in the train's frame -----------
     // A wheel's quasi-static signature (the rail bending under it, v^2 times the curvature of
     // the deflection line: a one-sided peak about +-0.4 m long) reaches the sensors one after
@@ -381,13 +392,13 @@ pub(crate) fn analyse(
     // the filtered, decimated channels.
     // Samples a blanked burst or a gap has touched, widened by half a period of the
     // low-pass, do not vote in the stack.
-    let mask_full = |fc: f64| -> Vec<Vec<bool>> {
+    let mask_full = |fc: f64, with_blank: bool| -> Vec<Vec<bool>> {
         let dil = ((0.5 / fc) * fsd).round() as usize;
         let mut ms = vec![Vec::new(); N_CHANNELS];
         for &c in &working {
             let mut m = vec![false; nd];
             for k in 0..nd {
-                if blank[c][k] || bad[c][k] {
+                if (with_blank && blank[c][k]) || bad[c][k] {
                     let lo = k.saturating_sub(dil);
                     let hi = (k + dil + 1).min(nd);
                     m[lo..hi].iter_mut().for_each(|x| *x = true);
@@ -398,60 +409,70 @@ pub(crate) fn analyse(
         ms
     };
     #[allow(clippy::type_complexity)]
+    // Per bank and variant (bridged, unbridged): decimation, channels, energy, masks.
     let mut scan_series: Vec<Option<(usize, Vec<Vec<f64>>, f64, Vec<Vec<bool>>)>> =
-        vec![None; plan.lp_bank.len()];
+        vec![None; 2 * plan.lp_bank.len()];
     let v_lo = (plan.opts.crawl_speed_mps * 0.5).max(0.5);
     let v_hi = 70.0f64;
-    let mut best: Option<(f64, i8, f64, f64)> = None; // (J, dir, v, pol)
+    let mut best: Option<(f64, i8, f64, f64, usize)> = None; // (J, dir, v, pol, variant)
     let mut filt = vec![0.0f64; nd];
     let mut st = Vec::new();
     let mut v = v_lo;
     while v <= v_hi {
         let j = bank_for(v);
-        if scan_series[j].is_none() {
-            let fc = plan.lp_bank[j].0;
-            let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
-            let mut chans = vec![Vec::new(); N_CHANNELS];
-            let mut e = 0.0;
-            for &c in &working {
-                plan.lp_bank[j]
-                    .1
-                    .filtfilt(&centred[c], &mut filt, &mut scratch);
-                chans[c] = filt.iter().step_by(q).copied().collect();
-                e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
+        // Without a burst both variants are the same series: scan it once.
+        for (var, centred) in variants.iter().enumerate().take(1 + usize::from(any_blank)) {
+            let slot = 2 * j + var;
+            if scan_series[slot].is_none() {
+                let fc = plan.lp_bank[j].0;
+                let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
+                let mut chans = vec![Vec::new(); N_CHANNELS];
+                let mut e = 0.0;
+                for &c in &working {
+                    plan.lp_bank[j]
+                        .1
+                        .filtfilt(&centred[c], &mut filt, &mut scratch);
+                    chans[c] = filt.iter().step_by(q).copied().collect();
+                    e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
+                }
+                let mf = mask_full(fc, var == 0);
+                let mq: Vec<Vec<bool>> = mf
+                    .iter()
+                    .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
+                    .collect();
+                scan_series[slot] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
             }
-            let mf = mask_full(fc);
-            let mq: Vec<Vec<bool>> = mf
-                .iter()
-                .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
-                .collect();
-            scan_series[j] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
-        }
-        let Some((q, chans, e, mq)) = scan_series[j].as_ref() else {
-            break;
-        };
-        let fsq = fsd / *q as f64;
-        for dir in [1i8, -1] {
-            let shifts: Vec<f64> = working
-                .iter()
-                .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
-                .collect();
-            let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
-            let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
-            for pol in [1.0f64, -1.0] {
-                let jv = stack_energy(&zs, &ms, &shifts, pol, kth, &mut st) / e;
-                if best.is_none_or(|b| jv > b.0) {
-                    best = Some((jv, dir, v, pol));
+            let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
+                break;
+            };
+            let fsq = fsd / *q as f64;
+            for dir in [1i8, -1] {
+                let shifts: Vec<f64> = working
+                    .iter()
+                    .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
+                    .collect();
+                let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
+                let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
+                let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
+                for (pol, jv) in [(1.0f64, jp / e), (-1.0, jn / e)] {
+                    if best.is_none_or(|b| jv > b.0) {
+                        best = Some((jv, dir, v, pol, var));
+                    }
                 }
             }
         }
         v *= 1.03;
     }
-    let Some((_, dir, v0, pol)) = best.filter(|b| b.0 > 0.0) else {
+    let Some((_, dir, v0, pol, variant)) = best.filter(|b| b.0 > 0.0) else {
         pa.notes
             .push("no speed makes the quasi-static signatures line up across the sensors".into());
         return pa;
     };
+    // The rest of the axle stage works on the variant that lined up best.
+    let use_blank = variant == 0;
+    let [bridged, unbridged] = variants;
+    let centred = if use_blank { bridged } else { unbridged };
+    let mask_full = |fc: f64| mask_full(fc, use_blank);
     // Refine at the full decimated rate with the filter of the coarse speed. (No running
     // median before it: on the twin's broadband rail vibration, ten times the quasi-static
     // signature below 400 Hz, a median's intermodulation lands in the band and moves the
@@ -562,7 +583,8 @@ pub(crate) fn analyse(
             // This segment's stack energy at speed `vv` on the scan series (scaled like the
             // global scan, so different filters compare), 0 when the segment is too short.
             let seg_j = |vv: f64, st: &mut Vec<f64>| -> f64 {
-                let Some((q, chans, e, mq)) = scan_series[bank_for(vv)].as_ref() else {
+                let Some((q, chans, e, mq)) = scan_series[2 * bank_for(vv) + variant].as_ref()
+                else {
                     return 0.0;
                 };
                 let (a0, a1) = (s0 / q, (s1 / q).min(chans[working[0]].len()));
@@ -595,7 +617,6 @@ pub(crate) fn analyse(
             // the train's speed does (a braking train); impact ring-down in a segment of a
             // constant-speed train makes smaller, spurious optima.
             if pass == 1 && vb.0 > 3.0 * j_est && (vb.1 / v_est - 1.0).abs() > 0.06 {
-                varying = true;
                 // Refine at the full rate with this segment's own filter.
                 let j = bank_for(vb.1);
                 if full[j].is_none() {
@@ -621,6 +642,7 @@ pub(crate) fn analyse(
                 }
             }
             seg_speeds.push((v_seg * 100.0).round() / 100.0);
+            let n_cand_before = cand.len();
             let j = if v_seg == v_est { j0 } else { bank_for(vb.1) };
             if let Some(ys) = full[j].as_ref() {
                 let noise = if j == j0 { noise0 } else { noise_of(ys) };
@@ -650,6 +672,11 @@ pub(crate) fn analyse(
                         cand.push((k, v_seg, j, st[kl]));
                     }
                 }
+            }
+            // Only a segment whose own speed finds axles makes the train's speed vary (one
+            // between bogies holds no signature, and its spurious optimum means nothing).
+            if v_seg != v_est && cand.len() > n_cand_before {
+                varying = true;
             }
             if s1 == nd {
                 break;
@@ -694,7 +721,8 @@ pub(crate) fn analyse(
         merged.retain(|c| c.3 / (c.1 * c.1) >= 0.4 * typ);
         let cand = merged;
         pa.notes.push(format!(
-        "v_est {v_est:.3} m/s (coarse {v0:.2}), direction {dir}, polarity {pol}, low-pass {fc:.1} Hz; qs noise {:?}; segment speeds {seg_speeds:?}; {} axle peaks in the stack",
+        "v_est {v_est:.3} m/s (coarse {v0:.2}), direction {dir}, polarity {pol}, low-pass {fc:.1} Hz, bursts {}; qs noise {:?}; segment speeds {seg_speeds:?}; {} axle peaks in the stack",
+        if use_blank { "bridged" } else { "left in" },
         sigma.map(|s| (s * 1e4).round() / 1e4),
         cand.len()
     ));
@@ -1067,6 +1095,9 @@ pub(crate) fn analyse(
     };
     // Chosen impact per wheel: (axle, rail) -> (t_rel of impact, position, ratio).
     let mut chosen: Vec<[Option<(f64, f64, f64)>; 2]> = vec![[None, None]; axles.len()];
+    // (index in pa.impacts, axle, rail, t_rel of impact, ratio, onsets, burst energy)
+    #[allow(clippy::type_complexity)]
+    let mut attributed: Vec<(usize, usize, usize, f64, f64, Vec<(usize, f64)>, f64)> = Vec::new();
     for (i, (r, k, _, ratio)) in found.iter().enumerate() {
         if !keep[i] {
             continue;
@@ -1173,24 +1204,7 @@ pub(crate) fn analyse(
             }
             o
         };
-        let onset_res = |x: f64| -> f64 {
-            if onsets.len() < 3 {
-                return 0.0;
-            }
-            let n = onsets.len() as f64;
-            let pred: Vec<f64> = onsets
-                .iter()
-                .map(|(c, _)| (plan.sensor_x_m[*c] - x).abs() / plan.group_velocity_mps)
-                .collect();
-            let mp = pred.iter().sum::<f64>() / n;
-            let mm = onsets.iter().map(|o| o.1).sum::<f64>() / n;
-            onsets
-                .iter()
-                .zip(&pred)
-                .map(|(o, p)| ((o.1 - mm) - (p - mp)) / 1e-4)
-                .map(|e| e * e)
-                .sum::<f64>()
-        };
+        let onset_res = |x: f64| -> f64 { onset_residual(plan, &onsets, x).unwrap_or(0.0) };
         // Candidates: wheels on this rail within the zone at that time.
         let t_pk_ns = to_ns(t_pk);
         let mut best_axle: Option<(usize, f64)> = None;
@@ -1268,6 +1282,16 @@ pub(crate) fn analyse(
                 + plan.opts.impact_time_offset_s;
         }
         let x_imp = a.position_m(to_ns(t_imp));
+        let e_burst: f64 = lx.iter().map(|p| p.1).sum();
+        attributed.push((
+            pa.impacts.len(),
+            ai,
+            r,
+            t_imp,
+            *ratio,
+            onsets.clone(),
+            e_burst,
+        ));
         pa.impacts.push(ImpactInfo {
             t_ns: to_ns(t_imp),
             side: side_of(r),
@@ -1275,9 +1299,67 @@ pub(crate) fn analyse(
             position_m: x_imp,
             energy_ratio: *ratio,
         });
+    }
+    // A flat strikes once per turn. A strike of a wheel beyond the candidate range lands on a
+    // wheel in range when the arrival times cannot tell them apart: beyond the sensors on the
+    // same side, or a burst too weak at the far sensors for usable onsets (the bogie
+    // neighbour of a strong flat then collects its next strike). Two strikes one wheel
+    // circumference (within 6 %) of travel apart on one rail are one flat's; which wheel's
+    // the burst energies say: the strike nearer the sensors is the stronger. So a strike
+    // attributed to wheel A is wheel B's when B struck one turn before or after with a
+    // stronger burst, B is now further from the sensors' centre than A, A has no partner
+    // strike of its own, and the onsets do not clearly favour A.
+    {
+        let turn = 2.0 * plan.half_turn_m;
+        let one_turn = |b: &AxleTrack, t_a_ns: i64, t_b_ns: i64| -> bool {
+            let travelled = (b.position_m(t_a_ns) - b.position_m(t_b_ns)).abs();
+            (travelled - turn).abs() < 0.06 * turn
+        };
+        let snapshot: Vec<(usize, usize, i64, f64)> = attributed
+            .iter()
+            .map(|(_, a, r, t, .., e)| (*a, *r, to_ns(*t), *e))
+            .collect();
+        for item in attributed.iter_mut() {
+            let (ai, r, t_i_ns, e_i) = (item.1, item.2, to_ns(item.3), item.6);
+            let own = snapshot
+                .iter()
+                .any(|(a, rr, t, _)| *a == ai && *rr == r && one_turn(&axles[ai], t_i_ns, *t));
+            if own {
+                continue;
+            }
+            let xc = xc_rail(r);
+            let x_a = axles[ai].position_m(t_i_ns);
+            let Some(&(bj, ..)) = snapshot.iter().find(|(b, rr, t, e)| {
+                *b != ai
+                    && *rr == r
+                    && *e > e_i
+                    && one_turn(&axles[*b], t_i_ns, *t)
+                    && (axles[*b].position_m(t_i_ns) - xc).abs() > (x_a - xc).abs()
+            }) else {
+                continue;
+            };
+            let x_b = axles[bj].position_m(t_i_ns);
+            // Onsets that fit A well and B badly keep the strike on A.
+            if let (Some(ra), Some(rb)) = (
+                onset_residual(plan, &item.5, x_a),
+                onset_residual(plan, &item.5, x_b),
+            ) {
+                if ra <= 3.0 && rb > 10.0 {
+                    continue;
+                }
+            }
+            item.1 = bj;
+            let im = &mut pa.impacts[item.0];
+            im.axle_index = Some(bj as u32);
+            im.position_m = x_b;
+        }
+    }
+    for &(ii, ai, r, t_imp, ratio, ..) in &attributed {
+        let x_imp = pa.impacts[ii].position_m;
+        let xc = xc_rail(r);
         let slot = &mut chosen[ai][r];
         if slot.is_none_or(|s| (s.1 - xc).abs() > (x_imp - xc).abs()) {
-            *slot = Some((t_imp, x_imp, *ratio));
+            *slot = Some((t_imp, x_imp, ratio));
         }
     }
 
@@ -1322,7 +1404,8 @@ pub(crate) fn analyse(
                 flags.push(flag(FlagCode::TrainStopped, None, stop_detail.clone()));
             }
             let [vlo, vhi] = plan.speed_range_mps;
-            let speed_bad = !(vlo..=vhi).contains(&speed);
+            // 2 % beyond the range: the speed estimate's own error (under 1 %) plus margin.
+            let speed_bad = !(vlo / 1.02..=vhi * 1.02).contains(&speed);
             if speed_bad {
                 flags.push(flag(
                     FlagCode::SpeedOutOfRange,
@@ -1446,15 +1529,13 @@ pub(crate) fn analyse(
                 ));
             }
             // Static load for the corrections.
-            let load = match &plan.corrections {
-                Some(t) => match t.quasi_static_gain_at(speed) {
-                    Some(g) if a.quasi_static_mps2[r] > 0.0 => {
-                        a.quasi_static_mps2[r] / (speed * speed * g)
-                    }
-                    _ => plan.static_load_n,
-                },
-                None => plan.static_load_n,
-            };
+            let load_est = plan.corrections.as_ref().and_then(|t| {
+                let g = t.quasi_static_gain_at(speed)?;
+                (a.quasi_static_mps2[r] > 0.0 && g > 0.0)
+                    .then(|| a.quasi_static_mps2[r] / (speed * speed * g))
+                    .filter(|l| l.is_finite())
+            });
+            let load = load_est.unwrap_or(plan.static_load_n);
             let mut corrected = None;
             let mut severity = None;
             if let (Some(f), Some(t)) = (features, &plan.corrections) {
@@ -1489,6 +1570,7 @@ pub(crate) fn analyse(
                 features,
                 corrected_features: corrected,
                 severity,
+                static_load_est_n: load_est,
                 estimate: None,
                 flags,
             });
@@ -1496,6 +1578,30 @@ pub(crate) fn analyse(
     }
     pa.axles = axles;
     pa
+}
+
+/// Misfit of a burst's arrival times at a rail's sensors to a strike at `x_m` travelling at
+/// the bending group velocity, in (0.1 ms)^2 summed over the sensors (means removed); `None`
+/// with fewer than three usable onsets.
+fn onset_residual(plan: &Plan, onsets: &[(usize, f64)], x_m: f64) -> Option<f64> {
+    if onsets.len() < 3 {
+        return None;
+    }
+    let n = onsets.len() as f64;
+    let pred: Vec<f64> = onsets
+        .iter()
+        .map(|(c, _)| (plan.sensor_x_m[*c] - x_m).abs() / plan.group_velocity_mps)
+        .collect();
+    let mp = pred.iter().sum::<f64>() / n;
+    let mm = onsets.iter().map(|o| o.1).sum::<f64>() / n;
+    Some(
+        onsets
+            .iter()
+            .zip(&pred)
+            .map(|(o, p)| ((o.1 - mm) - (p - mp)) / 1e-4)
+            .map(|e| e * e)
+            .sum::<f64>(),
+    )
 }
 
 /// Standard deviation of the quasi-static band's noise: the smaller of the pre-roll's and the
@@ -1613,6 +1719,59 @@ fn stack_energy(
     out.iter().map(|s| s.max(0.0).powi(2)).sum()
 }
 
+/// [`stack_energy`] for both polarities in one pass (+1, -1): the kth smallest of `-z` is
+/// minus the kth largest of `z`, so one sort of the channel values serves both.
+fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usize) -> (f64, f64) {
+    let n = zs.first().map_or(0, |z| z.len());
+    let m = zs.len().min(N_CHANNELS);
+    if m < 3 || n < 2 {
+        return (0.0, 0.0);
+    }
+    let lo = shifts
+        .iter()
+        .map(|s| (-s).ceil())
+        .fold(0.0f64, f64::max)
+        .max(0.0) as usize;
+    let hi = shifts
+        .iter()
+        .map(|s| (n as f64 - 1.0 - s).floor() - 1.0)
+        .fold(n as f64, f64::min);
+    if hi < lo as f64 {
+        return (0.0, 0.0);
+    }
+    let hi = hi as usize;
+    let mut base = [(0isize, 0.0f64); N_CHANNELS];
+    for (b, s) in base.iter_mut().zip(shifts) {
+        let f = s.floor();
+        *b = (f as isize, s - f);
+    }
+    let mut vals = [0.0f64; N_CHANNELS];
+    let (mut ep, mut en) = (0.0, 0.0);
+    for k in lo..=hi {
+        let mut mv = 0usize;
+        for (i, z) in zs.iter().take(m).enumerate() {
+            let (b, w) = base[i];
+            let j = (k as isize + b) as usize;
+            if masks[i][j] || masks[i][j + 1] {
+                continue;
+            }
+            vals[mv] = z[j] * (1.0 - w) + z[j + 1] * w;
+            mv += 1;
+        }
+        if mv < 3 {
+            continue;
+        }
+        let v = &mut vals[..mv];
+        let kk = if mv >= 5 { kth } else { 0 };
+        v.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+        let p = v[kk];
+        let q = -v[mv - 1 - kk];
+        ep += p.max(0.0).powi(2);
+        en += q.max(0.0).powi(2);
+    }
+    (ep, en)
+}
+
 /// Stack of channels in the train's frame: `out[k]` is the `kth` smallest (0: the smallest;
 /// `kth` applies with five or more usable channels, else the smallest) of
 /// `pol * z_i(k + shift_i)` over the channels whose mask is clear there, linearly
@@ -1674,6 +1833,49 @@ fn stack_kth(
         } else {
             v.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
             *o = v[kk];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The one-pass two-polarity stack equals the reference stack for each polarity, with
+    /// masked samples, fractional shifts and five or six channels (exact up to summation
+    /// order: 1e-12 relative).
+    #[test]
+    fn stack_energy_both_matches_stack_energy() {
+        let mut seed = 12345u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        for m in [5usize, 6] {
+            let z: Vec<Vec<f64>> = (0..m).map(|_| (0..400).map(|_| rnd()).collect()).collect();
+            let mk: Vec<Vec<bool>> = (0..m)
+                .map(|_| (0..400).map(|_| rnd() > 0.4).collect())
+                .collect();
+            let zs: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+            let ms: Vec<&[bool]> = mk.iter().map(|v| v.as_slice()).collect();
+            let shifts: Vec<f64> = (0..m).map(|i| 7.3 * i as f64 - 11.6).collect();
+            for kth in [0usize, 1] {
+                let mut out = Vec::new();
+                let ep = stack_energy(&zs, &ms, &shifts, 1.0, kth, &mut out);
+                let en = stack_energy(&zs, &ms, &shifts, -1.0, kth, &mut out);
+                let (bp, bn) = stack_energy_both(&zs, &ms, &shifts, kth);
+                assert!(ep > 0.0 && en > 0.0);
+                assert!(
+                    (bp - ep).abs() <= 1e-12 * ep,
+                    "m {m} kth {kth}: {bp} vs {ep}"
+                );
+                assert!(
+                    (bn - en).abs() <= 1e-12 * en,
+                    "m {m} kth {kth}: {bn} vs {en}"
+                );
+            }
         }
     }
 }

@@ -36,7 +36,12 @@ fn synthetic(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
 fn xy_of(ds: &Dataset, inputs: &[InputName]) -> (Vec<f64>, Vec<f64>) {
     let mut x = Vec::new();
     let mut y = Vec::new();
-    for r in &ds.rows {
+    // The rows `flatd train` fits by default: wheels with a detected impact.
+    for r in ds
+        .rows
+        .iter()
+        .filter(|r| r.impact_detected || r.impact_position_m.is_some())
+    {
         for n in inputs {
             x.push(r.input(*n).unwrap_or(f64::NAN));
         }
@@ -78,7 +83,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             other => return Err(format!("unknown argument {other}").into()),
         }
     }
-    let inputs = InputName::DEFAULT.to_vec();
+    let real = train_p.is_some() && test_p.is_some();
+    // The synthetic rows carry the four features and the speed (no load column).
+    let inputs = if real {
+        InputName::DEFAULT.to_vec()
+    } else {
+        InputName::DEFAULT[..5].to_vec()
+    };
     let ((x, y), (xt, yt)) = match (train_p, test_p) {
         (Some(a), Some(b)) => (
             xy_of(&Dataset::load(&a)?, &inputs),

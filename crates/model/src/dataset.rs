@@ -60,7 +60,15 @@ pub struct DatasetRow {
     pub speed_mps: f64,
     /// Static wheel load, N.
     pub static_load_n: f64,
-    /// Wheel position at the detected impact, site coordinates, m; `None` for healthy wheels.
+    /// Static wheel load the DSP estimated from the wheel's quasi-static signature, N (the
+    /// model's `static_load_n` input; absent in older files and without a correction table).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_load_est_n: Option<f64>,
+    /// The DSP reported an impact for this wheel (on a healthy wheel: a false impact, which
+    /// operation would also pass to the model).
+    #[serde(default)]
+    pub impact_detected: bool,
+    /// Wheel position at the detected impact, site coordinates, m; `None` without an impact.
     pub impact_position_m: Option<f64>,
     /// Raw features from the operational DSP.
     pub features: FeatureSet,
@@ -90,7 +98,9 @@ impl InputSource for DatasetRow {
             InputName::Pp2Raw => f.rms_pp2_mps2,
             InputName::Severity => self.severity,
             InputName::SpeedMps => self.speed_mps,
-            InputName::StaticLoadN => self.static_load_n,
+            // What operation sees: the DSP's estimate from the quasi-static signature, the
+            // true load only for rows made without one.
+            InputName::StaticLoadN => self.static_load_est_n.unwrap_or(self.static_load_n),
             _ => return None,
         })
     }

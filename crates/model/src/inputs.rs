@@ -37,11 +37,19 @@ pub enum InputName {
     LnPp1Corr,
     /// Natural log of the corrected pinned-pinned 2 RMS (m/s^2).
     LnPp2Corr,
+    /// Natural log of the raw peak (m/s^2).
+    LnPeakRaw,
+    /// Natural log of the raw RMS (m/s^2).
+    LnRmsRaw,
+    /// Natural log of the raw pinned-pinned 1 RMS (m/s^2).
+    LnPp1Raw,
+    /// Natural log of the raw pinned-pinned 2 RMS (m/s^2).
+    LnPp2Raw,
 }
 
 impl InputName {
     /// Every input the crate knows, in a fixed order.
-    pub const ALL: [InputName; 15] = [
+    pub const ALL: [InputName; 19] = [
         InputName::PeakCorr,
         InputName::RmsCorr,
         InputName::Pp1Corr,
@@ -57,20 +65,29 @@ impl InputName {
         InputName::LnRmsCorr,
         InputName::LnPp1Corr,
         InputName::LnPp2Corr,
+        InputName::LnPeakRaw,
+        InputName::LnRmsRaw,
+        InputName::LnPp1Raw,
+        InputName::LnPp2Raw,
     ];
 
-    /// The default input set of `flatd train`: the logs of the four corrected features and
-    /// the speed. The features span two decades between a healthy wheel and a large flat; a
-    /// stationary kernel on their logs has one length scale that suits both ends, on the
-    /// linear values it has not (held-out RMSE 0.75 linear vs. the log figures in
-    /// docs/model.md). The static load is left out on purpose: in operation it is often only
-    /// the site's nominal value, and the corrected features are already load-normalised.
-    pub const DEFAULT: [InputName; 5] = [
+    /// The default input set of `flatd train`: the logs of the four corrected features, the
+    /// speed and the static load. The features span two decades between a healthy wheel and a
+    /// large flat; a stationary kernel on their logs has one length scale that suits both ends,
+    /// on the linear values it has not (held-out RMSE 0.75 linear vs. 0.47 on logs, 2026-12
+    /// data). The load is needed although the corrected features are load-normalised: the
+    /// label F_max / F_static = 1 + dF / F_static falls with the load for the same flat. In
+    /// operation it is the DSP's estimate from the wheel's quasi-static signature
+    /// (`WheelRecord::static_load_est_n`, 6 % median error on the twin), the site's nominal
+    /// load without one. (5-fold CV RMSE on the 800-row seed-1 set: 0.508 without the load,
+    /// 0.484 with it; raw instead of corrected logs 0.514.)
+    pub const DEFAULT: [InputName; 6] = [
         InputName::LnPeakCorr,
         InputName::LnRmsCorr,
         InputName::LnPp1Corr,
         InputName::LnPp2Corr,
         InputName::SpeedMps,
+        InputName::StaticLoadN,
     ];
 
     /// For a log input, the linear input it is the log of.
@@ -80,6 +97,10 @@ impl InputName {
             InputName::LnRmsCorr => Some(InputName::RmsCorr),
             InputName::LnPp1Corr => Some(InputName::Pp1Corr),
             InputName::LnPp2Corr => Some(InputName::Pp2Corr),
+            InputName::LnPeakRaw => Some(InputName::PeakRaw),
+            InputName::LnRmsRaw => Some(InputName::RmsRaw),
+            InputName::LnPp1Raw => Some(InputName::Pp1Raw),
+            InputName::LnPp2Raw => Some(InputName::Pp2Raw),
             _ => None,
         }
     }
@@ -102,6 +123,10 @@ impl InputName {
             InputName::LnRmsCorr => "ln_rms_corr",
             InputName::LnPp1Corr => "ln_pp1_corr",
             InputName::LnPp2Corr => "ln_pp2_corr",
+            InputName::LnPeakRaw => "ln_peak_raw",
+            InputName::LnRmsRaw => "ln_rms_raw",
+            InputName::LnPp1Raw => "ln_pp1_raw",
+            InputName::LnPp2Raw => "ln_pp2_raw",
         }
     }
 

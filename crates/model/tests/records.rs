@@ -26,6 +26,8 @@ fn row(i: u64) -> DatasetRow {
         flat_depth_m: 1e-4,
         speed_mps: 5.6 + 0.37 * i as f64,
         static_load_n: 60e3 + 500.0 * i as f64,
+        static_load_est_n: None,
+        impact_detected: i % 3 != 0,
         impact_position_m: (i % 3 != 0).then_some(0.3),
         features: f,
         corrected_features: f,
@@ -99,10 +101,12 @@ fn estimate_uses_corrected_features_speed_and_load() {
         features: Some(r.features),
         corrected_features: Some(r.corrected_features),
         severity: Some(r.severity),
+        static_load_est_n: None,
         estimate: None,
         flags: vec![],
     };
-    let load = 71e3;
+    // The model's inputs include the static load: the row's own, so the two predictions match.
+    let load = r.static_load_n;
     let e = model.estimate(&rec, load).expect("estimate");
     let p = model.predict_source(r).unwrap();
     assert_eq!(e.load_ratio, p.mean);

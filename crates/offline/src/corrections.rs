@@ -62,7 +62,7 @@ pub struct CorrectionOptions {
     /// Impact positions, m; empty: one circumference centred on the sensors plus 0.3 m each
     /// side, in 9 steps.
     pub positions_m: Vec<f64>,
-    /// Speeds, m/s; empty: 4 nodes over the site's speed range.
+    /// Speeds, m/s; empty: 4 nodes over the site's speed range widened by 3 % each way.
     pub speeds_mps: Vec<f64>,
     /// Static loads, N; empty: the site's load range widened by 15 % each way, and the nominal.
     pub loads_n: Vec<f64>,
@@ -272,7 +272,10 @@ pub fn derive_corrections(
     } else {
         opts.positions_m.clone()
     };
+    // The site's range widened by 3 % each way: the DSP's speed errs by up to about 1 %, and
+    // a train at the range's end must still be corrected (it is flagged beyond 2 %).
     let [vlo, vhi] = site.vehicle.speed_range_mps;
+    let (vlo, vhi) = (vlo / 1.03, vhi * 1.03);
     let speeds: Vec<f64> = if opts.speeds_mps.is_empty() {
         (0..4).map(|i| vlo + (vhi - vlo) * i as f64 / 3.0).collect()
     } else {

@@ -396,7 +396,11 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
                 rec.impact_position_m.or(Some(truth.position_m)),
             )
         } else {
-            (r.load_ratio, r.peak_contact_force_n, None)
+            (
+                r.load_ratio,
+                r.peak_contact_force_n,
+                rec.impact_position_m.filter(|_| rec.impact_detected),
+            )
         };
         let w = &site.severity_weights;
         let severity = rec.severity.unwrap_or_else(|| {
@@ -409,6 +413,8 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
             flat_depth_m: d.flat.map_or(0.0, |f| f.depth_or_chord_m(radius)),
             speed_mps: v,
             static_load_n: d.static_load_n,
+            static_load_est_n: rec.static_load_est_n,
+            impact_detected: rec.impact_detected,
             impact_position_m,
             features,
             corrected_features: corrected,
@@ -610,7 +616,8 @@ mod tests {
         assert_eq!(a.rows.len(), 8);
         for r in &a.rows {
             assert!(r.speed_mps >= 25.0 && r.speed_mps <= 33.3);
-            assert!(r.flat.is_none() && r.impact_position_m.is_none());
+            // No false impact on these healthy wheels (the issue allows 0.5 %: none of 8).
+            assert!(r.flat.is_none() && !r.impact_detected && r.impact_position_m.is_none());
             // A label is a force ratio: at least the static share of a bounced wheel, at most
             // what a 100 mm flat can give (a few times the static load).
             assert!(

@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use flatd_types::{FlatShape, FlatSpec, PassageTruth, Side, Site, WheelTruth, N_CHANNELS};
+use flatd_types::{
+    FlatShape, FlatSpec, Orientation, PassageTruth, Side, Site, VehicleTag, WheelTruth, N_CHANNELS,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -169,6 +171,19 @@ pub struct TrainSpec {
     /// Flats.
     #[serde(default)]
     pub flats: Vec<FlatEntry>,
+    /// External identity of each car, from the leading car, as its RFID/AEI tag gives it
+    /// (written on `/flatd/vehicle_tags`). Absent: `t<train>-c<car>`, unique per car. The same
+    /// id in two trains is the same vehicle seen twice.
+    #[serde(default)]
+    pub vehicle_ids: Vec<String>,
+    /// Indices of the cars (from the leading car, 0-based) that run reversed: their end 2
+    /// leads. Their tag says so; the signals are those of the symmetric car either way.
+    #[serde(default)]
+    pub reversed_cars: Vec<usize>,
+    /// Indices of the cars whose tag the reader misses (no tag message), to exercise a tag
+    /// count that does not match the detected vehicles.
+    #[serde(default)]
+    pub untagged_cars: Vec<usize>,
 }
 
 fn plus() -> i8 {
@@ -257,6 +272,9 @@ pub struct SimRecording {
     pub channels: [Vec<f32>; N_CHANNELS],
     /// Ground truth, one entry per train.
     pub truth: Vec<PassageTruth>,
+    /// Vehicle tags as a reader at the site origin gives them, in time order.
+    #[serde(default)]
+    pub vehicle_tags: Vec<VehicleTag>,
 }
 
 impl Scenario {
@@ -331,6 +349,7 @@ pub fn simulate(
             )
         })?;
     }
+    let vehicle_tags = vehicle_tags(scenario, &truths)?;
     let results: Vec<Mutex<Option<Result<WheelResult, TwinError>>>> =
         jobs.iter().map(|_| Mutex::new(None)).collect();
     let next = AtomicUsize::new(0);
@@ -465,7 +484,70 @@ pub fn simulate(
         fs_hz: fs,
         channels,
         truth: truths,
+        vehicle_tags,
     })
+}
+
+/// The tags of every train's cars: one per car not in `untagged_cars`, read when the car's
+/// centre (the mean of its four axles) passes the site origin, with the car's orientation and
+/// the train's direction. Deterministic: ids from the scenario, times from the consist.
+fn vehicle_tags(
+    scenario: &Scenario,
+    truths: &[PassageTruth],
+) -> Result<Vec<VehicleTag>, TwinError> {
+    let mut tags = Vec::new();
+    for (ti, (t, tr)) in scenario.trains.iter().zip(truths).enumerate() {
+        let n_cars = t.cars.len();
+        if !t.vehicle_ids.is_empty() && t.vehicle_ids.len() != n_cars {
+            return Err(TwinError::invalid(
+                &format!("trains[{ti}].vehicle_ids"),
+                t.vehicle_ids.len() as f64,
+                &format!("give one id per car ({n_cars} cars)"),
+            ));
+        }
+        for (k, list) in [
+            ("reversed_cars", &t.reversed_cars),
+            ("untagged_cars", &t.untagged_cars),
+        ] {
+            if let Some(&c) = list.iter().find(|&&c| c >= n_cars) {
+                return Err(TwinError::invalid(
+                    &format!("trains[{ti}].{k}"),
+                    c as f64,
+                    &format!("train has {n_cars} cars"),
+                ));
+            }
+        }
+        for ci in 0..n_cars {
+            if t.vehicle_ids.get(ci).is_some_and(|id| id.is_empty()) {
+                return Err(TwinError::InvalidParameter {
+                    parameter: format!("trains[{ti}].vehicle_ids[{ci}]"),
+                    value: String::new(),
+                    reason: "an id must not be empty".into(),
+                });
+            }
+            if t.untagged_cars.contains(&ci) {
+                continue;
+            }
+            let axles = &tr.axle_offsets_m[4 * ci..(4 * ci + 4).min(tr.axle_offsets_m.len())];
+            let centre_m = axles.iter().sum::<f64>() / axles.len().max(1) as f64;
+            tags.push(VehicleTag {
+                time_ns: tr.t_axle0_at_origin_ns + (centre_m / tr.speed_mps * 1e9).round() as i64,
+                vehicle_id: t
+                    .vehicle_ids
+                    .get(ci)
+                    .cloned()
+                    .unwrap_or_else(|| format!("t{ti}-c{ci}")),
+                orientation: Some(if t.reversed_cars.contains(&ci) {
+                    Orientation::Reversed
+                } else {
+                    Orientation::Forward
+                }),
+                direction: Some(t.direction),
+            });
+        }
+    }
+    tags.sort_by_key(|t| t.time_ns);
+    Ok(tags)
 }
 
 /// Checks a scenario against its site without simulating: returns the number of wheel runs.
@@ -696,5 +778,75 @@ fn prefix(e: TwinError, at: &str) -> TwinError {
             reason,
         },
         other => other,
+    }
+}
+
+#[cfg(test)]
+mod tag_tests {
+    use super::*;
+
+    fn train(cars: usize, extra: &str) -> TrainSpec {
+        let names: Vec<String> = (0..cars).map(|_| "\"m\"".to_string()).collect();
+        toml::from_str(&format!(
+            "t_origin_s = 1.0\nspeed_mps = 20.0\ncars = [{}]\n{extra}",
+            names.join(",")
+        ))
+        .unwrap()
+    }
+
+    fn truth(ti: u32, t0_ns: i64, cars: usize) -> PassageTruth {
+        let car = CarType {
+            length_m: 19.0,
+            bogie_centres_m: 12.6,
+            bogie_wheelbase_m: 2.2,
+            wheel_load_n: None,
+            unsprung_mass_kg: None,
+        };
+        let cs: Vec<&CarType> = (0..cars).map(|_| &car).collect();
+        PassageTruth {
+            train_index: ti,
+            direction: 1,
+            speed_mps: 20.0,
+            t_axle0_at_origin_ns: t0_ns,
+            axle_offsets_m: axle_offsets_m(&cs),
+            wheels: vec![],
+        }
+    }
+
+    fn scenario(trains: Vec<TrainSpec>) -> Scenario {
+        let mut s: Scenario = toml::from_str("site = \"x.toml\"\ntrains = []").unwrap();
+        s.trains = trains;
+        s
+    }
+
+    #[test]
+    fn one_tag_per_car_at_its_centre_with_ids_orientation_and_misses() {
+        let sc = scenario(vec![
+            train(2, ""),
+            train(
+                3,
+                "vehicle_ids = [\"A\", \"B\", \"C\"]\nreversed_cars = [1]\nuntagged_cars = [2]",
+            ),
+        ]);
+        let truths = [truth(0, 1_000_000_000, 2), truth(1, 20_000_000_000, 3)];
+        let tags = vehicle_tags(&sc, &truths).unwrap();
+        let ids: Vec<&str> = tags.iter().map(|t| t.vehicle_id.as_str()).collect();
+        assert_eq!(ids, ["t0-c0", "t0-c1", "A", "B"]);
+        // Car 0's centre is half the bogie-centre distance behind the leading bogie centre:
+        // axles at 0, 2.2, 12.6, 14.8 m -> centre 7.4 m -> 0.37 s at 20 m/s.
+        assert_eq!(tags[0].time_ns, 1_000_000_000 + 370_000_000);
+        // The next car's centre is one car length (19 m, 0.95 s) further.
+        assert_eq!(tags[1].time_ns - tags[0].time_ns, 950_000_000);
+        assert_eq!(tags[3].orientation, Some(Orientation::Reversed));
+        assert_eq!(tags[2].orientation, Some(Orientation::Forward));
+        assert_eq!(tags[2].direction, Some(1));
+        assert_eq!(vehicle_tags(&sc, &truths).unwrap(), tags, "deterministic");
+
+        let bad = scenario(vec![train(2, "vehicle_ids = [\"A\"]")]);
+        let e = vehicle_tags(&bad, &truths[..1]).unwrap_err().to_string();
+        assert!(e.contains("trains[0].vehicle_ids"), "{e}");
+        let bad = scenario(vec![train(2, "reversed_cars = [5]")]);
+        let e = vehicle_tags(&bad, &truths[..1]).unwrap_err().to_string();
+        assert!(e.contains("reversed_cars"), "{e}");
     }
 }

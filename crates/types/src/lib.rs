@@ -5,12 +5,14 @@ pub mod health;
 pub mod record;
 pub mod samples;
 pub mod site;
+pub mod tag;
 pub mod truth;
 
 pub use health::*;
 pub use record::*;
 pub use samples::*;
 pub use site::*;
+pub use tag::*;
 pub use truth::*;
 
 /// Number of accelerometer channels at a site: three per rail in consecutive bays.

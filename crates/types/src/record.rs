@@ -138,6 +138,10 @@ pub struct WheelRecord {
     /// Weighted sum of corrected features.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub severity: Option<f64>,
+    /// Static wheel load estimated from the wheel's quasi-static signature (needs the
+    /// correction table's quasi-static gain), N; the estimate's force is based on it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_load_est_n: Option<f64>,
     /// The load-ratio estimate, when a model is loaded and the inputs allow one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimate: Option<WheelEstimate>,

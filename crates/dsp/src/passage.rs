@@ -1218,10 +1218,8 @@ pub(crate) fn analyse(
             if (x - xc).abs() > plan.half_turn_m + 0.3 {
                 continue;
             }
-            // Arrival differences more than about 0.18 ms RMS (4.7 samples at 25.6 kHz) off
-            // the pattern of a strike at x: not this wheel (the right wheel fits within
-            // 0.03-0.12 ms on the twin and the synthetic bench, a wrong one within half a turn
-            // misses by 0.25-1.5 ms).
+            // Arrival differences more than about 0.29 ms RMS off the pattern of a strike at
+            // x: not this wheel (see ONSET_RES_MAX).
             // The burst's energy falls with distance along the rail: the loudest sensor must
             // be (within 0.3 m) the nearest one to the strike.
             let d_near = chs
@@ -1231,7 +1229,7 @@ pub(crate) fn analyse(
             if (plan.sensor_x_m[cs] - x).abs() > d_near + 0.3 {
                 continue;
             }
-            if onset_res(x) > 10.0 {
+            if onset_res(x) > ONSET_RES_MAX {
                 continue;
             }
             let score = if lx.len() >= 3 {
@@ -1579,6 +1577,13 @@ pub(crate) fn analyse(
     pa.axles = axles;
     pa
 }
+
+/// Largest onset misfit ([`onset_residual`]) of the wheel a burst is given to, (0.1 ms)^2
+/// summed over a rail's three sensors. A wrong wheel within half a turn misses by 0.25-1.5 ms
+/// RMS (19-675); the right one fits within 0.03-0.12 ms on the synthetic bench, but on the
+/// twin the middle sensor's onset at 90-120 km/h comes 0.1-0.2 ms late (dispersion: its first
+/// difference peaks later), giving 12-23 for the right wheel. 25 keeps those.
+const ONSET_RES_MAX: f64 = 25.0;
 
 /// Misfit of a burst's arrival times at a rail's sensors to a strike at `x_m` travelling at
 /// the bending group velocity, in (0.1 ms)^2 summed over the sensors (means removed); `None`

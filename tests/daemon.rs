@@ -15,43 +15,33 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `target/test-data/<name>.mcap`, simulated from `tests/scenarios/<name>.toml` when missing.
+fn simulated(name: &str) -> PathBuf {
+    let out = root().join(format!("target/test-data/{name}.mcap"));
+    if !out.exists() {
+        let st = Command::new(FLATD)
+            .args(["simulate", "--scenario"])
+            .arg(root().join(format!("tests/scenarios/{name}.toml")))
+            .arg("--out")
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(st.success(), "simulate {name} failed");
+    }
+    out
+}
+
 /// The recording, simulated once per test binary into the target directory.
 fn recording() -> &'static Path {
     static REC: OnceLock<PathBuf> = OnceLock::new();
-    REC.get_or_init(|| {
-        let out = root().join("target/test-data/daemon.mcap");
-        if !out.exists() {
-            let st = Command::new(FLATD)
-                .args(["simulate", "--scenario"])
-                .arg(root().join("tests/scenarios/daemon.toml"))
-                .arg("--out")
-                .arg(&out)
-                .status()
-                .unwrap();
-            assert!(st.success(), "simulate failed");
-        }
-        out
-    })
+    REC.get_or_init(|| simulated("daemon"))
 }
 
 /// The per-wheel history recording (`tests/scenarios/history.toml`): vehicle "V-A" forward in
 /// train 0 and reversed as the second car of train 1, its flat wheel seen in both.
 fn history_recording() -> &'static Path {
     static REC: OnceLock<PathBuf> = OnceLock::new();
-    REC.get_or_init(|| {
-        let out = root().join("target/test-data/history.mcap");
-        if !out.exists() {
-            let st = Command::new(FLATD)
-                .args(["simulate", "--scenario"])
-                .arg(root().join("tests/scenarios/history.toml"))
-                .arg("--out")
-                .arg(&out)
-                .status()
-                .unwrap();
-            assert!(st.success(), "simulate failed");
-        }
-        out
-    })
+    REC.get_or_init(|| simulated("history"))
 }
 
 /// A test site: the example site with a unique site id (so parallel tests do not share services)

@@ -1724,14 +1724,11 @@ fn stack_energy(
     out.iter().map(|s| s.max(0.0).powi(2)).sum()
 }
 
-/// [`stack_energy`] for both polarities in one pass (+1, -1): the kth smallest of `-z` is
-/// minus the kth largest of `z`, so one sort of the channel values serves both.
-fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usize) -> (f64, f64) {
-    let n = zs.first().map_or(0, |z| z.len());
-    let m = zs.len().min(N_CHANNELS);
-    if m < 3 || n < 2 {
-        return (0.0, 0.0);
-    }
+/// The range of k over which every shifted index `k + shift_i` and its successor lie inside a
+/// channel of `n` samples, and each shift split into (integer part, fraction); `None` when
+/// the range is empty.
+#[allow(clippy::type_complexity)]
+fn stack_span(shifts: &[f64], n: usize) -> Option<(usize, usize, [(isize, f64); N_CHANNELS])> {
     let lo = shifts
         .iter()
         .map(|s| (-s).ceil())
@@ -1742,14 +1739,27 @@ fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usiz
         .map(|s| (n as f64 - 1.0 - s).floor() - 1.0)
         .fold(n as f64, f64::min);
     if hi < lo as f64 {
-        return (0.0, 0.0);
+        return None;
     }
-    let hi = hi as usize;
     let mut base = [(0isize, 0.0f64); N_CHANNELS];
     for (b, s) in base.iter_mut().zip(shifts) {
         let f = s.floor();
         *b = (f as isize, s - f);
     }
+    Some((lo, hi as usize, base))
+}
+
+/// [`stack_energy`] for both polarities in one pass (+1, -1): the kth smallest of `-z` is
+/// minus the kth largest of `z`, so one sort of the channel values serves both.
+fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usize) -> (f64, f64) {
+    let n = zs.first().map_or(0, |z| z.len());
+    let m = zs.len().min(N_CHANNELS);
+    if m < 3 {
+        return (0.0, 0.0);
+    }
+    let Some((lo, hi, base)) = stack_span(shifts, n) else {
+        return (0.0, 0.0);
+    };
     let mut vals = [0.0f64; N_CHANNELS];
     let (mut ep, mut en) = (0.0, 0.0);
     for k in lo..=hi {
@@ -1798,25 +1808,9 @@ fn stack_kth(
     if m < 3 {
         return;
     }
-    // Valid range of k: every shifted index inside [0, n - 1).
-    let lo = shifts
-        .iter()
-        .map(|s| (-s).ceil())
-        .fold(0.0f64, f64::max)
-        .max(0.0) as usize;
-    let hi = shifts
-        .iter()
-        .map(|s| (n as f64 - 1.0 - s).floor() - 1.0)
-        .fold(n as f64, f64::min);
-    if hi < lo as f64 {
+    let Some((lo, hi, base)) = stack_span(shifts, n) else {
         return;
-    }
-    let hi = hi as usize;
-    let mut base = [(0isize, 0.0f64); N_CHANNELS];
-    for (b, s) in base.iter_mut().zip(shifts) {
-        let f = s.floor();
-        *b = (f as isize, s - f);
-    }
+    };
     for (k, o) in out.iter_mut().enumerate().take(hi + 1).skip(lo) {
         let mut mv = 0usize;
         for (i, z) in zs.iter().take(m).enumerate() {

@@ -224,6 +224,112 @@ impl Sos {
         }
     }
 
+    /// Runs the cascade over interleaved frames of `m` channels (`x[t * m + ch]`), forwards or
+    /// backwards, from zero state: the same arithmetic per channel as [`Sos::filter_inplace`],
+    /// with the channels' independent recursions side by side (one channel's recursion is
+    /// bound by the latency of its multiply-adds, not by their count).
+    fn run_frames(&self, x: &mut [f64], m: usize, reverse: bool) {
+        const MAXC: usize = 8;
+        const MAX: usize = 12;
+        assert!(m >= 1 && m <= MAXC, "run_frames: {m} channels (1..={MAXC})");
+        let ns = self.sections.len().min(MAX);
+        let mut co = [[0.0f64; 5]; MAX];
+        for (c, s) in co.iter_mut().zip(&self.sections) {
+            *c = [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]];
+        }
+        let mut z = [[[0.0f64; MAXC]; 2]; MAX];
+        let mut step = |f: &mut [f64]| {
+            for (ch, v) in f.iter_mut().enumerate() {
+                let mut xv = *v;
+                for (c, zz) in co[..ns].iter().zip(z[..ns].iter_mut()) {
+                    let y = c[0] * xv + zz[0][ch];
+                    zz[0][ch] = c[1] * xv - c[3] * y + zz[1][ch];
+                    zz[1][ch] = c[2] * xv - c[4] * y;
+                    xv = y;
+                }
+                *v = xv;
+            }
+        };
+        if reverse {
+            x.chunks_exact_mut(m).rev().for_each(&mut step);
+        } else {
+            x.chunks_exact_mut(m).for_each(&mut step);
+        }
+    }
+
+    /// [`Sos::filtfilt`] of several channels of one length at once, bit for bit the same
+    /// outputs: `outs[i]` is the zero-phase filtering of `inputs[i]`. At most eight channels.
+    pub fn filtfilt_many(
+        &self,
+        inputs: &[&[f64]],
+        outs: &mut [&mut [f64]],
+        scratch: &mut Vec<f64>,
+    ) {
+        let m = inputs.len();
+        assert_eq!(
+            outs.len(),
+            m,
+            "filtfilt_many: {} outputs for {m} inputs",
+            outs.len()
+        );
+        if m == 0 {
+            return;
+        }
+        let n = inputs[0].len();
+        for (i, (x, o)) in inputs.iter().zip(outs.iter()).enumerate() {
+            assert!(
+                x.len() == n && o.len() == n,
+                "filtfilt_many: channel {i} has {} in / {} out samples, channel 0 has {n}",
+                x.len(),
+                o.len()
+            );
+        }
+        if n == 0 {
+            return;
+        }
+        let pad = self.padlen().min(n - 1);
+        let len = n + 2 * pad;
+        scratch.clear();
+        scratch.resize(len * m, 0.0);
+        let g0 = self.gain_at(0.0, 1.0);
+        let mut lead = [0.0f64; 8];
+        for (ch, input) in inputs.iter().enumerate() {
+            let (x0, xn) = (input[0], input[n - 1]);
+            for i in 0..pad {
+                scratch[i * m + ch] = 2.0 * x0 - input[pad - i];
+                scratch[(pad + n + i) * m + ch] = 2.0 * xn - input[n - 2 - i];
+            }
+            for (i, v) in input.iter().enumerate() {
+                scratch[(pad + i) * m + ch] = *v;
+            }
+            lead[ch] = scratch[ch];
+        }
+        for f in scratch.chunks_exact_mut(m) {
+            for (v, l) in f.iter_mut().zip(&lead) {
+                *v -= l;
+            }
+        }
+        self.run_frames(scratch, m, false);
+        let mut tail = [0.0f64; 8];
+        for f in scratch.chunks_exact_mut(m) {
+            for (v, l) in f.iter_mut().zip(&lead) {
+                *v += l * g0;
+            }
+        }
+        tail[..m].copy_from_slice(&scratch[(len - 1) * m..len * m]);
+        for f in scratch.chunks_exact_mut(m) {
+            for (v, t) in f.iter_mut().zip(&tail) {
+                *v -= t;
+            }
+        }
+        self.run_frames(scratch, m, true);
+        for (ch, o) in outs.iter_mut().enumerate() {
+            for (i, ov) in o.iter_mut().enumerate() {
+                *ov = scratch[(pad + i) * m + ch] + tail[ch] * g0;
+            }
+        }
+    }
+
     /// Zero-phase forward-backward filtering of `input` into `out` (same length), using
     /// `scratch` (grown once, then reused) for the odd-reflection padded copy. The magnitude
     /// response is squared, the phase is zero.
@@ -276,6 +382,43 @@ mod tests {
 
     fn warp(f: f64, fs: f64) -> f64 {
         prewarp(f, fs)
+    }
+
+    /// The many-channel filtfilt is bit for bit the single-channel one (same arithmetic per
+    /// channel), for one to six channels, short and long inputs, and orders 2, 4 and 6.
+    #[test]
+    fn filtfilt_many_equals_filtfilt_bit_for_bit() {
+        let mut seed = 99u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        for order in [2, 4, 6] {
+            let sos = Sos::butterworth(order, Band::LowPass(7.0), 800.0).unwrap();
+            for n in [3usize, 40, 1000] {
+                for m in 1..=6 {
+                    let xs: Vec<Vec<f64>> = (0..m)
+                        .map(|_| (0..n).map(|_| rnd() + 3.0).collect())
+                        .collect();
+                    let ins: Vec<&[f64]> = xs.iter().map(|v| v.as_slice()).collect();
+                    let mut outs_v = vec![vec![0.0; n]; m];
+                    let mut outs: Vec<&mut [f64]> =
+                        outs_v.iter_mut().map(|v| v.as_mut_slice()).collect();
+                    let mut scratch = Vec::new();
+                    sos.filtfilt_many(&ins, &mut outs, &mut scratch);
+                    for (x, o) in xs.iter().zip(&outs_v) {
+                        let mut want = vec![0.0; n];
+                        sos.filtfilt(x, &mut want, &mut scratch);
+                        assert!(
+                            o.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "order {order} n {n} m {m}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

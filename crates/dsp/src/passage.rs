@@ -6,6 +6,7 @@ use flatd_types::{FeatureSet, FlagCode, QualityFlag, QualityKind, Side, WheelRec
 use serde::{Deserialize, Serialize};
 
 use crate::analyzer::{Plan, Rings, StoredEvent, TimeBase};
+use crate::filter::Sos;
 
 /// One axle's trajectory over the site: x(t) = dir (v (t - t0) + a (t - t0)^2 / 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -396,13 +397,23 @@ pub(crate) fn analyse(
         let dil = ((0.5 / fc) * fsd).round() as usize;
         let mut ms = vec![Vec::new(); N_CHANNELS];
         for &c in &working {
+            // m[i] = some source sample k has |i - k| <= dil: one pass each way (a fill of
+            // 2 dil + 1 per source sample costs 400 times more on long blanks at low cut-offs).
+            let src = |k: usize| (with_blank && blank[c][k]) || bad[c][k];
             let mut m = vec![false; nd];
-            for k in 0..nd {
-                if (with_blank && blank[c][k]) || bad[c][k] {
-                    let lo = k.saturating_sub(dil);
-                    let hi = (k + dil + 1).min(nd);
-                    m[lo..hi].iter_mut().for_each(|x| *x = true);
+            let mut last: Option<usize> = None;
+            for (k, mk) in m.iter_mut().enumerate() {
+                if src(k) {
+                    last = Some(k);
                 }
+                *mk = last.is_some_and(|l| k - l <= dil);
+            }
+            let mut next: Option<usize> = None;
+            for (k, mk) in m.iter_mut().enumerate().rev() {
+                if src(k) {
+                    next = Some(k);
+                }
+                *mk |= next.is_some_and(|l| l - k <= dil);
             }
             ms[c] = m;
         }
@@ -415,53 +426,107 @@ pub(crate) fn analyse(
     let v_lo = (plan.opts.crawl_speed_mps * 0.5).max(0.5);
     let v_hi = 70.0f64;
     let mut best: Option<(f64, i8, f64, f64, usize)> = None; // (J, dir, v, pol, variant)
-    let mut filt = vec![0.0f64; nd];
     let mut st = Vec::new();
+    // The scan's speed grid (3 % steps), shared by the train's scan and the segments' scans.
+    let mut grid = Vec::new();
     let mut v = v_lo;
     while v <= v_hi {
+        grid.push(v);
+        v *= 1.03;
+    }
+    // Stack energy of grid speed `i` on variant `var`: [direction +1, -1][polarity +1, -1],
+    // each variant's bank series filtered on first use.
+    let n_var = 1 + usize::from(any_blank);
+    let mut eval = |i: usize,
+                    var: usize,
+                    scan_series: &mut Vec<Option<(usize, Vec<Vec<f64>>, f64, Vec<Vec<bool>>)>>|
+     -> [[f64; 2]; 2] {
+        let v = grid[i];
         let j = bank_for(v);
-        // Without a burst both variants are the same series: scan it once.
-        for (var, centred) in variants.iter().enumerate().take(1 + usize::from(any_blank)) {
-            let slot = 2 * j + var;
-            if scan_series[slot].is_none() {
-                let fc = plan.lp_bank[j].0;
-                let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
-                let mut chans = vec![Vec::new(); N_CHANNELS];
-                let mut e = 0.0;
-                for &c in &working {
-                    plan.lp_bank[j]
-                        .1
-                        .filtfilt(&centred[c], &mut filt, &mut scratch);
-                    chans[c] = filt.iter().step_by(q).copied().collect();
-                    e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
-                }
-                let mf = mask_full(fc, var == 0);
-                let mq: Vec<Vec<bool>> = mf
-                    .iter()
-                    .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
-                    .collect();
-                scan_series[slot] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
+        let slot = 2 * j + var;
+        if scan_series[slot].is_none() {
+            let fc = plan.lp_bank[j].0;
+            let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
+            let mut chans = vec![Vec::new(); N_CHANNELS];
+            let mut e = 0.0;
+            let full = filt_working(&plan.lp_bank[j].1, &variants[var], &working, &mut scratch);
+            for &c in &working {
+                chans[c] = full[c].iter().step_by(q).copied().collect();
+                e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
             }
-            let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
-                break;
-            };
-            let fsq = fsd / *q as f64;
-            for dir in [1i8, -1] {
-                let shifts: Vec<f64> = working
-                    .iter()
-                    .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
-                    .collect();
-                let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
-                let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
-                let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
-                for (pol, jv) in [(1.0f64, jp / e), (-1.0, jn / e)] {
+            let mf = mask_full(fc, var == 0);
+            let mq: Vec<Vec<bool>> = mf
+                .iter()
+                .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
+                .collect();
+            scan_series[slot] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
+        }
+        let mut out = [[0.0f64; 2]; 2];
+        let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
+            return out;
+        };
+        let fsq = fsd / *q as f64;
+        for (di, dir) in [1i8, -1].into_iter().enumerate() {
+            let shifts: Vec<f64> = working
+                .iter()
+                .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
+                .collect();
+            let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
+            let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
+            let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
+            out[di] = [jp / e, jn / e];
+        }
+        out
+    };
+    // Coarse to fine: every third grid speed (9 % steps) first, then the full grid within two
+    // steps of each direction's two strongest coarse maxima. The stack's optimum is far wider
+    // than 9 %: a 9 % speed error moves the outer sensors' signatures by 8 cm of their 0.4 m.
+    let mut jtab: Vec<Option<[[f64; 2]; 2]>> = vec![None; grid.len() * 2];
+    let mut coarse: Vec<usize> = (0..grid.len()).step_by(3).collect();
+    if coarse.last() != Some(&(grid.len() - 1)) {
+        coarse.push(grid.len() - 1);
+    }
+    for var in 0..n_var {
+        for &i in &coarse {
+            jtab[2 * i + var] = Some(eval(i, var, &mut scan_series));
+        }
+        let mut fine = Vec::new();
+        for di in 0..2 {
+            let cv = |i: usize| jtab[2 * i + var].map_or(0.0, |t| t[di][0].max(t[di][1]));
+            let mut peaks: Vec<(f64, usize)> = coarse
+                .iter()
+                .enumerate()
+                .filter(|(k, &i)| {
+                    let l = k.checked_sub(1).map_or(f64::MIN, |k| cv(coarse[k]));
+                    let r = coarse.get(k + 1).map_or(f64::MIN, |&i| cv(i));
+                    cv(i) > 0.0 && cv(i) >= l && cv(i) >= r
+                })
+                .map(|(_, &i)| (cv(i), i))
+                .collect();
+            peaks.sort_by(|a, b| b.0.total_cmp(&a.0));
+            for &(_, p) in peaks.iter().take(2) {
+                fine.extend(p.saturating_sub(2)..=(p + 2).min(grid.len() - 1));
+            }
+        }
+        for i in fine {
+            if jtab[2 * i + var].is_none() {
+                jtab[2 * i + var] = Some(eval(i, var, &mut scan_series));
+            }
+        }
+    }
+    // The best in the order of a full scan (speed, variant, direction, polarity).
+    for (i, &v) in grid.iter().enumerate() {
+        for var in 0..n_var {
+            let Some(t) = jtab[2 * i + var] else { continue };
+            for (di, dir) in [1i8, -1].into_iter().enumerate() {
+                for (pi, pol) in [1.0f64, -1.0].into_iter().enumerate() {
+                    let jv = t[di][pi];
                     if best.is_none_or(|b| jv > b.0) {
                         best = Some((jv, dir, v, pol, var));
                     }
                 }
             }
         }
-        v *= 1.03;
     }
     let Some((_, dir, v0, pol, variant)) = best.filter(|b| b.0 > 0.0) else {
         pa.notes
@@ -478,19 +543,17 @@ pub(crate) fn analyse(
     // signature below 400 Hz, a median's intermodulation lands in the band and moves the
     // peaks by several ms. The low-pass is linear.)
     let (fc, lp) = &plan.lp_bank[bank_for(v0)];
+    let y0 = filt_working(lp, &centred, &working, &mut scratch);
     for &c in &working {
-        lp.filtfilt(&centred[c], &mut y[c], &mut scratch);
+        y[c].copy_from_slice(&y0[c]);
         y[c].iter_mut().for_each(|x| *x *= pol);
         sigma[c] = qs_noise(&y[c], n_pre, n_chunk);
     }
     // The working channels low-passed by bank filter `j`, polarity applied.
     let filter_bank = |j: usize, scratch: &mut Vec<f64>| -> Vec<Vec<f64>> {
-        let mut ys = vec![Vec::new(); N_CHANNELS];
+        let mut ys = filt_working(&plan.lp_bank[j].1, &centred, &working, scratch);
         for &c in &working {
-            let mut o = vec![0.0; nd];
-            plan.lp_bank[j].1.filtfilt(&centred[c], &mut o, scratch);
-            o.iter_mut().for_each(|x| *x *= pol);
-            ys[c] = o;
+            ys[c].iter_mut().for_each(|x| *x *= pol);
         }
         ys
     };
@@ -572,6 +635,33 @@ pub(crate) fn analyse(
                 .fold(0.0, f64::max)
         };
         let noise0 = noise_of(&y);
+        // Per grid speed, on its scan series at the train's direction and polarity: prefix
+        // sums of the stack's positive part squared, so that every segment's stack energy at
+        // that speed is one difference (each segment used to stack its own slice again).
+        // Filled on first use.
+        #[allow(clippy::type_complexity)]
+        let mut seg_prefix: Vec<Option<Option<(usize, f64, Vec<f64>)>>> = vec![None; grid.len()];
+        let mut st_pre = Vec::new();
+        let mut prefix_at = |i: usize| -> Option<(usize, f64, Vec<f64>)> {
+            let vv = grid[i];
+            let (q, chans, e, mq) = scan_series[2 * bank_for(vv) + variant].as_ref()?;
+            let fsq = fsd / *q as f64;
+            let zq: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
+            let mqs: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
+            let sh: Vec<f64> = working
+                .iter()
+                .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
+                .collect();
+            stack_kth(&zq, &mqs, &sh, pol, kth, &mut st_pre);
+            let mut pre = Vec::with_capacity(st_pre.len() + 1);
+            let mut acc = 0.0;
+            pre.push(acc);
+            for x in &st_pre {
+                acc += x.max(0.0).powi(2);
+                pre.push(acc);
+            }
+            Some((*q, *e, pre))
+        };
         // (k, v, bank, stack value)
         let mut cand: Vec<(usize, f64, usize, f64)> = Vec::new();
         let mut s0 = 0usize;
@@ -600,15 +690,48 @@ pub(crate) fn analyse(
                     .collect();
                 stack_energy(&zq, &mqs, &sh, pol, kth, st) / e
             };
-            // Coarse speed of this segment (direction and polarity are the train's).
+            // Coarse speed of this segment (direction and polarity are the train's), from the
+            // prefix sums: the same sum as the segment's own stack energy, which sees the same
+            // samples. Only the first pass lets a segment take its own speed.
             let mut vb = (0.0f64, v_est);
-            let mut vv = v_lo;
-            while vv <= v_hi && s1 - s0 > 8 {
-                let jv = seg_j(vv, &mut st);
-                if jv > vb.0 {
-                    vb = (jv, vv);
+            if pass == 1 && s1 - s0 > 8 {
+                let mut seg_at = |i: usize| -> f64 {
+                    let sp = seg_prefix[i].get_or_insert_with(|| prefix_at(i));
+                    let Some((q, e, pre)) = sp.as_ref() else {
+                        return 0.0;
+                    };
+                    let (a0, a1) = (s0 / q, (s1 / q).min(pre.len() - 1));
+                    if a1 <= a0 + 4 {
+                        return 0.0;
+                    }
+                    let fsq = fsd / *q as f64;
+                    let sh: Vec<f64> = working
+                        .iter()
+                        .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / grid[i] * fsq)
+                        .collect();
+                    let Some((lo, hi, _)) = stack_span(&sh, a1 - a0) else {
+                        return 0.0;
+                    };
+                    (pre[a0 + hi + 1] - pre[a0 + lo]) / e
+                };
+                // Coarse to fine as in the train's scan: every third grid speed, then the full
+                // grid within two steps of the best.
+                let mut ib = None;
+                for i in (0..grid.len()).step_by(3) {
+                    let jv = seg_at(i);
+                    if jv > vb.0 {
+                        vb = (jv, grid[i]);
+                        ib = Some(i);
+                    }
                 }
-                vv *= 1.03;
+                if let Some(p) = ib {
+                    for i in p.saturating_sub(2)..=(p + 2).min(grid.len() - 1) {
+                        let jv = seg_at(i);
+                        if jv > vb.0 {
+                            vb = (jv, grid[i]);
+                        }
+                    }
+                }
             }
             // This segment's stack at the train's speed, on the same scale.
             let j_est = seg_j(v_est, &mut st);
@@ -1711,6 +1834,25 @@ fn group(axles: &mut [AxleTrack]) {
     }
 }
 
+/// The working channels of `src` zero-phase filtered by `sos`, all in one pass
+/// ([`Sos::filtfilt_many`]); the other channels are left empty.
+fn filt_working(
+    sos: &Sos,
+    src: &[Vec<f64>],
+    working: &[usize],
+    scratch: &mut Vec<f64>,
+) -> Vec<Vec<f64>> {
+    let mut ys = vec![Vec::new(); N_CHANNELS];
+    let ins: Vec<&[f64]> = working.iter().map(|c| src[*c].as_slice()).collect();
+    let mut outs_v: Vec<Vec<f64>> = ins.iter().map(|x| vec![0.0; x.len()]).collect();
+    let mut outs: Vec<&mut [f64]> = outs_v.iter_mut().map(|v| v.as_mut_slice()).collect();
+    sos.filtfilt_many(&ins, &mut outs, scratch);
+    for (&c, o) in working.iter().zip(outs_v) {
+        ys[c] = o;
+    }
+    ys
+}
+
 /// Energy of the stack's positive part: how strongly the channels line up at these shifts.
 fn stack_energy(
     zs: &[&[f64]],
@@ -1750,7 +1892,7 @@ fn stack_span(shifts: &[f64], n: usize) -> Option<(usize, usize, [(isize, f64); 
 }
 
 /// [`stack_energy`] for both polarities in one pass (+1, -1): the kth smallest of `-z` is
-/// minus the kth largest of `z`, so one sort of the channel values serves both.
+/// minus the kth largest of `z`, so one pass over the channel values serves both.
 fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usize) -> (f64, f64) {
     let n = zs.first().map_or(0, |z| z.len());
     let m = zs.len().min(N_CHANNELS);
@@ -1776,11 +1918,10 @@ fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usiz
         if mv < 3 {
             continue;
         }
-        let v = &mut vals[..mv];
         let kk = if mv >= 5 { kth } else { 0 };
-        v.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-        let p = v[kk];
-        let q = -v[mv - 1 - kk];
+        let (lo2, hi2) = two_extremes(&vals[..mv]);
+        let p = lo2[kk.min(1)];
+        let q = -hi2[kk.min(1)];
         ep += p.max(0.0).powi(2);
         en += q.max(0.0).powi(2);
     }
@@ -1825,15 +1966,38 @@ fn stack_kth(
         if mv < 3 {
             continue;
         }
-        let v = &mut vals[..mv];
+        let v = &vals[..mv];
         let kk = if mv >= 5 { kth } else { 0 };
-        if kk == 0 {
-            *o = v.iter().copied().fold(f64::INFINITY, f64::min);
+        *o = if kk == 0 {
+            v.iter().copied().fold(f64::INFINITY, f64::min)
         } else {
-            v.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-            *o = v[kk];
+            two_extremes(v).0[1]
+        };
+    }
+}
+
+/// The two smallest and the two largest of `v` (at least two values), ascending and
+/// descending: `([min, second min], [max, second max])`. One pass instead of a sort: the
+/// stack only ever asks for the smallest or second smallest (`kth` 0 or 1).
+#[inline]
+fn two_extremes(v: &[f64]) -> ([f64; 2], [f64; 2]) {
+    let (mut a0, mut a1) = (f64::INFINITY, f64::INFINITY);
+    let (mut b0, mut b1) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+    for &x in v {
+        if x < a0 {
+            a1 = a0;
+            a0 = x;
+        } else if x < a1 {
+            a1 = x;
+        }
+        if x > b0 {
+            b1 = b0;
+            b0 = x;
+        } else if x > b1 {
+            b1 = x;
         }
     }
+    ([a0, a1], [b0, b1])
 }
 
 #[cfg(test)]

@@ -19,9 +19,18 @@ pub struct AnalyzerOptions {
     pub decimated_rate_hz: f64,
     /// Low-pass cut-off for the quasi-static axle signatures, Hz.
     pub axle_lowpass_hz: f64,
-    /// Site quiet for this long after activity ends the passage, s. Must exceed the longest
-    /// gap between axles at the lowest speed (bogie gap / v_min).
+    /// Longest wait after the last activity before a passage is closed, s: used when the
+    /// passage itself cannot tell how long its gaps are (fewer than two bogies found, or no
+    /// speed). Must exceed the longest gap between axles at the lowest speed (bogie gap / v_min).
     pub quiet_s: f64,
+    /// The passage's analysis window ends this long after its last activity, s (the last
+    /// wheel's signature and ring-down are over by then). The window, and so every record, is
+    /// the same however long the close then waits.
+    pub tail_s: f64,
+    /// A passage closes once the site has been quiet for this factor times the longest gap
+    /// between consecutive axles found in it, at its lowest speed (at least `tail_s`, at most
+    /// `quiet_s`): the train is over when no gap of its own length has brought another axle.
+    pub gap_quiet_factor: f64,
     /// Samples kept before the first activity, s.
     pub pre_s: f64,
     /// Longest passage analysed in one piece (ring size), s.
@@ -54,6 +63,8 @@ impl Default for AnalyzerOptions {
             decimated_rate_hz: 800.0,
             axle_lowpass_hz: 60.0,
             quiet_s: 4.0,
+            tail_s: 0.6,
+            gap_quiet_factor: 1.5,
             pre_s: 1.0,
             max_passage_s: 60.0,
             activity_factor: 20.0,
@@ -172,6 +183,8 @@ pub struct Analyzer {
     frame_count: usize,
     noise_floor: [f64; N_CHANNELS],
     active: Option<(u64, u64)>,
+    /// The analysis of the passage in its quiet tail, held until the close.
+    pending: Option<Pending>,
     train_index: u32,
     last: Option<PassageAnalysis>,
     last_window: Option<(u64, u64, bool, u32)>,
@@ -179,6 +192,17 @@ pub struct Analyzer {
 }
 
 const FRAME_BLOCKS: usize = 8;
+
+/// A passage analysed once its tail was complete, waiting for the site to stay quiet long
+/// enough to be sure the train is over.
+#[derive(Debug, Clone)]
+struct Pending {
+    d0: u64,
+    d1: u64,
+    /// Quiet needed after the last activity before the close, decimated blocks.
+    need_blocks: u64,
+    pa: PassageAnalysis,
+}
 
 impl Analyzer {
     /// Plans the analysis for `site` with default options.
@@ -217,6 +241,8 @@ impl Analyzer {
         pos("decimated_rate_hz", opts.decimated_rate_hz)?;
         pos("axle_lowpass_hz", opts.axle_lowpass_hz)?;
         pos("quiet_s", opts.quiet_s)?;
+        pos("tail_s", opts.tail_s)?;
+        pos("gap_quiet_factor", opts.gap_quiet_factor)?;
         pos("pre_s", opts.pre_s)?;
         pos("max_passage_s", opts.max_passage_s)?;
         pos("activity_factor", opts.activity_factor)?;
@@ -396,6 +422,7 @@ impl Analyzer {
             frame_count: 0,
             noise_floor: [f64::NAN; N_CHANNELS],
             active: None,
+            pending: None,
             train_index: 0,
             last: None,
             last_window: None,
@@ -533,6 +560,7 @@ impl Analyzer {
             fs_hz: self.plan.fs_hz,
         });
         self.active = None;
+        self.pending = None;
         self.noise_floor = [f64::NAN; N_CHANNELS];
     }
 
@@ -681,7 +709,7 @@ impl Analyzer {
         let need = self.plan.opts.min_active_channels.min(n_live.max(1));
         let is_active = n_active >= need && n_live > 0;
         let fd = self.plan.fs_dec_hz;
-        let quiet_blocks = (self.plan.opts.quiet_s * fd) as u64;
+        let tail_blocks = ((self.plan.opts.tail_s * fd) as u64).max(1);
         let pre_blocks = (self.plan.opts.pre_s * fd) as u64;
         let max_blocks = (self.plan.opts.max_passage_s * fd) as u64;
         let frame_start = kd + 1 - FRAME_BLOCKS as u64;
@@ -701,9 +729,34 @@ impl Analyzer {
             Some((start, last)) => {
                 let last = if is_active { kd } else { last };
                 self.active = Some((start, last));
-                if kd - last >= quiet_blocks {
-                    self.analyse(start, kd + 1, false, out);
-                    self.active = None;
+                if is_active {
+                    // More of the train: the held analysis was of part of it.
+                    self.pending = None;
+                }
+                let quiet = kd - last;
+                if quiet >= tail_blocks && self.pending.is_none() {
+                    let d1 = last + 1 + tail_blocks;
+                    if let Some(pa) = self.run_analysis(start, d1, false) {
+                        let need_blocks = self.quiet_needed_s(&pa) * fd;
+                        self.pending = Some(Pending {
+                            d0: start,
+                            d1,
+                            need_blocks: (need_blocks as u64).max(tail_blocks),
+                            pa,
+                        });
+                    } else {
+                        // No time base: nothing can be placed in time.
+                        self.active = None;
+                        return;
+                    }
+                }
+                if let Some(p) = self.pending.take() {
+                    if quiet >= p.need_blocks || kd + 1 - start >= max_blocks {
+                        self.emit(p.pa, p.d0, p.d1, false, out);
+                        self.active = None;
+                    } else {
+                        self.pending = Some(p);
+                    }
                 } else if kd + 1 - start >= max_blocks {
                     self.analyse(start, kd + 1, true, out);
                     self.active = if is_active { Some((kd + 1, kd)) } else { None };
@@ -712,18 +765,48 @@ impl Analyzer {
         }
     }
 
+    /// How long the site must stay quiet after `pa`'s last activity before the train is
+    /// surely over, s: `gap_quiet_factor` times the longest gap between its consecutive axles
+    /// at its lowest speed, within [`tail_s`, `quiet_s`]; `quiet_s` when fewer than two
+    /// bogies (so no bogie-to-bogie gap) or no speed were found.
+    fn quiet_needed_s(&self, pa: &PassageAnalysis) -> f64 {
+        let o = &self.plan.opts;
+        let mut offs: Vec<f64> = pa.axles.iter().map(|a| a.offset_m).collect();
+        offs.sort_by(f64::total_cmp);
+        let mut bogies: Vec<u32> = pa.axles.iter().filter_map(|a| a.bogie_index).collect();
+        bogies.sort_unstable();
+        bogies.dedup();
+        let gap_m = offs.windows(2).map(|w| w[1] - w[0]).fold(0.0f64, f64::max);
+        let v_min = pa
+            .axles
+            .iter()
+            .map(|a| a.speed_mps)
+            .fold(pa.mean_speed_mps, f64::min);
+        if offs.len() < 4 || bogies.len() < 2 || !(v_min > o.crawl_speed_mps && gap_m > 0.0) {
+            return o.quiet_s;
+        }
+        (o.gap_quiet_factor * gap_m / v_min).clamp(o.tail_s.min(o.quiet_s), o.quiet_s)
+    }
+
     fn flush(&mut self, out: &mut Vec<WheelRecord>, _broken: bool) {
-        if let Some((start, _)) = self.active.take() {
-            let end = self.rings.n / self.plan.d as u64;
+        if let Some(p) = self.pending.take() {
+            self.active = None;
+            self.emit(p.pa, p.d0, p.d1, false, out);
+            return;
+        }
+        if let Some((start, last)) = self.active.take() {
+            let tail_blocks = ((self.plan.opts.tail_s * self.plan.fs_dec_hz) as u64).max(1);
+            let end = (self.rings.n / self.plan.d as u64).min(last + 1 + tail_blocks);
             if end > start {
                 self.analyse(start, end, false, out);
             }
         }
     }
 
-    fn analyse(&mut self, d0: u64, d1: u64, forced: bool, out: &mut Vec<WheelRecord>) {
-        let Some(tb) = self.time else { return };
-        let pa = passage::analyse(
+    /// The batch analysis of decimated blocks `d0..d1` (nothing emitted).
+    fn run_analysis(&self, d0: u64, d1: u64, forced: bool) -> Option<PassageAnalysis> {
+        let tb = self.time?;
+        Some(passage::analyse(
             &self.plan,
             &self.rings,
             &self.events,
@@ -732,7 +815,24 @@ impl Analyzer {
             d1,
             self.train_index,
             forced,
-        );
+        ))
+    }
+
+    fn analyse(&mut self, d0: u64, d1: u64, forced: bool, out: &mut Vec<WheelRecord>) {
+        if let Some(pa) = self.run_analysis(d0, d1, forced) {
+            self.emit(pa, d0, d1, forced, out);
+        }
+    }
+
+    /// Emits a passage's records (a new train index when it has any) and keeps its analysis.
+    fn emit(
+        &mut self,
+        pa: PassageAnalysis,
+        d0: u64,
+        d1: u64,
+        forced: bool,
+        out: &mut Vec<WheelRecord>,
+    ) {
         self.last_window = Some((d0, d1, forced, self.train_index));
         if !pa.records.is_empty() {
             self.train_index += 1;

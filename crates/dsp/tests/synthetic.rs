@@ -361,3 +361,84 @@ fn debug_speed_bias() {
         }
     }
 }
+
+/// Stream time (s from the recording start) of the end of the block whose push returned the
+/// passage's records, and the records.
+fn emitted_at(
+    an: &mut Analyzer,
+    rec: &flatd_dsp::synth::SynthRecording,
+    block: usize,
+) -> (f64, Vec<WheelRecord>) {
+    let mut n = 0usize;
+    for b in rec.blocks(block) {
+        n += b.len();
+        let out = an.push(&b);
+        if !out.is_empty() {
+            return (n as f64 / rec.fs_hz, out);
+        }
+    }
+    (f64::INFINITY, an.finish())
+}
+
+/// A passage closes once the site has been quiet for 1.5 times its own longest axle gap at
+/// its speed (12 m at 20 m/s: 0.9 s), not after the fixed longest wait (quiet_s, 4 s); the
+/// records do not depend on how long the close waits; a lone bogie (no bogie-to-bogie gap
+/// known) waits the full quiet_s.
+#[test]
+fn passage_closes_after_its_own_gaps_and_records_do_not_depend_on_the_wait() {
+    let site = site();
+    let v = 20.0;
+    let tr = train(v, 1, vec![]);
+    let t_leave = tr.t_axle0_s + (two_car_offsets_m().last().unwrap() + site.zone_length_m()) / v;
+    let rec = generate(
+        &site,
+        std::slice::from_ref(&tr),
+        SynthNoise::default(),
+        12.0,
+        8,
+    );
+    let mut an = Analyzer::new(&site, None).expect("plan");
+    let (t_emit, recs) = emitted_at(&mut an, &rec, 256);
+    assert_eq!(recs.len(), 16);
+    let wait = t_emit - t_leave;
+    // 0.9 s of quiet after the last activity, which ends within ~0.15 s of the last wheel
+    // leaving the zone (its rolling noise), plus one 80 ms activity frame.
+    assert!(
+        (0.75..=1.3).contains(&wait),
+        "records {wait:.3} s after the last wheel left the zone (expected about 0.9 s)"
+    );
+    // The same window with a far longer wait allowed: the same records.
+    let opts = flatd_dsp::AnalyzerOptions {
+        quiet_s: 8.0,
+        gap_quiet_factor: 6.0,
+        ..Default::default()
+    };
+    let mut slow = Analyzer::with_options(&site, None, opts).expect("plan");
+    let (t_slow, recs_slow) = emitted_at(&mut slow, &rec, 256);
+    assert!(t_slow > t_emit + 2.0, "{t_slow} vs {t_emit}");
+    assert!(
+        recs == recs_slow,
+        "records depend on how long the close waited"
+    );
+    // A lone bogie: only its wheelbase is known, so the close waits the full quiet_s.
+    let bogie = SynthTrain {
+        axle_offsets_m: vec![0.0, 2.5],
+        ..tr.clone()
+    };
+    let t_leave = bogie.t_axle0_s + (2.5 + site.zone_length_m()) / v;
+    let rec = generate(
+        &site,
+        std::slice::from_ref(&bogie),
+        SynthNoise::default(),
+        12.0,
+        9,
+    );
+    let mut an = Analyzer::new(&site, None).expect("plan");
+    let (t_emit, recs) = emitted_at(&mut an, &rec, 256);
+    assert_eq!(recs.len(), 4);
+    let wait = t_emit - t_leave;
+    assert!(
+        (3.9..=4.5).contains(&wait),
+        "lone bogie: records {wait:.3} s after it left the zone (expected quiet_s = 4 s)"
+    );
+}

@@ -432,3 +432,82 @@ fn tagged_vehicle_in_two_trains_has_one_history_and_a_restart_keeps_it() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Live vehicle tags over the Unix datagram socket (`--tags-socket`): the daemon replays the
+/// history recording as live at real time with its own tag topic unread, and receives the
+/// recording's tags as datagrams sent by this test, after two bad datagrams. The history then
+/// counts V-A twice and V-C once, exactly as from the recording's topic; each bad datagram is
+/// logged with what was wrong, and the daemon runs on; the socket file is removed at exit.
+#[test]
+fn live_tags_over_the_socket_identify_vehicles_and_bad_datagrams_are_logged() {
+    use std::io::Read;
+    use std::os::unix::net::UnixDatagram;
+    let rec = history_recording();
+    let mut reader = flatd_acquire::recording::VehicleTagReader::open(rec).unwrap();
+    let mut tags = Vec::new();
+    while let Some(t) = reader.next_tag().unwrap() {
+        tags.push(t.unwrap());
+    }
+    assert_eq!(tags.len(), 3, "history recording: 1 + 2 tagged vehicles");
+    let (dir, site, _id) = test_site("tagsock");
+    let journal = dir.join("journal");
+    let sock = dir.join("tags.sock");
+    let mut d = Command::new(FLATD)
+        .args(["run", "--config"])
+        .arg(&site)
+        .arg("--mcap")
+        .arg(rec)
+        .arg("--exit-at-end")
+        .arg("--journal")
+        .arg(&journal)
+        .arg("--tags-socket")
+        .arg(&sock)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err_pipe = d.stderr.take().unwrap();
+    let log = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = err_pipe.read_to_string(&mut s);
+        s
+    });
+    let t = Instant::now();
+    while !sock.exists() {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "no tag socket after 30 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let tx = UnixDatagram::unbound().unwrap();
+    tx.send_to(b"not json at all", &sock).unwrap();
+    tx.send_to(br#"{"time_ns": 1, "vehicle_id": " "}"#, &sock)
+        .unwrap();
+    for tag in &tags {
+        tx.send_to(&serde_json::to_vec(tag).unwrap(), &sock)
+            .unwrap();
+    }
+    let st = wait_exit(&mut d, Duration::from_secs(120));
+    let log = log.join().unwrap();
+    assert!(st.success(), "daemon exit {st:?}\n{log}");
+    assert!(
+        log.contains("vehicle tag datagram rejected: not a tag"),
+        "{log}"
+    );
+    assert!(log.contains("empty vehicle_id"), "{log}");
+    assert!(
+        log.contains("the recording's /flatd/vehicle_tags are not read"),
+        "{log}"
+    );
+    let hist = journal.join("wheel-history.json");
+    let h = history_of(&hist, "V-A");
+    assert_eq!(h.len(), 8, "V-A: 4 axles x 2 sides");
+    assert!(h.values().all(|w| w["readings"] == 2), "{h:?}");
+    let vc = history_of(&hist, "V-C");
+    assert_eq!(vc.len(), 8);
+    assert!(vc.values().all(|w| w["readings"] == 1), "{vc:?}");
+    assert!(!sock.exists(), "tag socket left behind");
+    let _ = std::fs::remove_dir_all(&dir);
+}

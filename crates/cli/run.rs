@@ -5,8 +5,9 @@
 //! readiness and watchdog keep-alives.
 //!
 //! Vehicle identity: with an MCAP source the recording's `/flatd/vehicle_tags` are read by a
-//! second reader of the same file, fed to the pipeline as the samples reach their time. The
-//! live CAN path has no tag input yet (see `deploy/README.md`). The per-wheel history is kept in
+//! second reader of the same file, fed to the pipeline as the samples reach their time. With
+//! `--tags-socket PATH` (the live path) tags arrive as JSON datagrams on a Unix socket that the
+//! tokio runtime reads; a bad datagram is logged and dropped. The per-wheel history is kept in
 //! `wheel-history.json` in the journal directory, saved after every passage and loaded at start.
 
 use std::path::{Path, PathBuf};
@@ -61,6 +62,11 @@ pub struct RunArgs {
     /// and the DSP sees a clean break between repeats.
     #[arg(long, default_value_t = 1)]
     pub repeat: u32,
+    /// Receive vehicle tags on this Unix datagram socket: one JSON `VehicleTag` per datagram
+    /// (`docs/recording-format.md`), `time_ns` on the samples' clock, sent by the wayside tag
+    /// reader's adapter as each vehicle passes. Replaces a recording's `/flatd/vehicle_tags`.
+    #[arg(long)]
+    pub tags_socket: Option<PathBuf>,
 }
 
 /// Pause between repeats of a recording with `--repeat`, ns: longer than the DSP's longest
@@ -323,7 +329,21 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     tracing::info!(dir = %journal_dir.display(), last_seq = journal.last_seq(), "journal open");
     let source = open_source(&site, &args)?;
     tracing::info!(source = %source.describe(), "source ready");
+    // Live vehicle tags: bound now, so that a socket that cannot be made stops the start.
+    let tag_socket = match &args.tags_socket {
+        Some(p) => Some(bind_tag_socket(p)?),
+        None => None,
+    };
+    let (live_tag_tx, live_tag_rx) = sync_channel::<VehicleTag>(1024);
     let tag_feed = match mcap_path(&site, &args) {
+        Some(p) if tag_socket.is_some() => {
+            tracing::info!(
+                recording = %p.display(),
+                "vehicle tags from the socket; the recording's /flatd/vehicle_tags are not read"
+            );
+            None
+        }
+        _ if tag_socket.is_some() => None,
         Some(p) => {
             let period = if args.repeat > 1 {
                 repeat_period_ns(&p)?
@@ -362,7 +382,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         std::thread::Builder::new()
             .name("flatd-analyse".into())
             .spawn(move || {
-                analysis_thread(pipeline, site, block_rx, levels_rx, tag_feed, tx, beats)
+                let tags = TagInputs {
+                    feed: tag_feed,
+                    live: live_tag_rx,
+                };
+                analysis_thread(pipeline, site, block_rx, levels_rx, tags, tx, beats)
             })?
     };
     // The publisher's iceoryx2 ports are single-threaded: it is created on, and never leaves,
@@ -387,7 +411,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.clone();
     let exit_at_end = args.exit_at_end;
     let acq_done = acq;
+    let tags_path = args.tags_socket.clone();
     rt.block_on(async move {
+        let tag_sock = match tag_socket {
+            Some(s) => Some(tokio::net::UnixDatagram::from_std(s)?),
+            None => None,
+        };
+        let mut tag_buf = vec![0u8; 64 * 1024];
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
         tracing::info!("ready");
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
@@ -402,6 +432,21 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
                 _ = term.recv() => { tracing::info!("SIGTERM: draining"); break; }
                 _ = int.recv() => { tracing::info!("SIGINT: draining"); break; }
                 _ = hup.recv() => reload(&config, &levels_tx),
+                got = async {
+                    match &tag_sock {
+                        Some(s) => s.recv(&mut tag_buf).await,
+                        None => std::future::pending().await,
+                    }
+                } => {
+                    let path = tags_path.as_deref().unwrap_or(Path::new("?"));
+                    match got {
+                        Ok(n) => take_tag(path, &tag_buf[..n], &live_tag_tx),
+                        Err(e) => {
+                            tracing::error!(socket = %path.display(), "vehicle tag socket: {e}");
+                            tokio::time::sleep(Duration::from_millis(200)).await;
+                        }
+                    }
+                }
                 _ = tick.tick() => {
                     if exit_at_end && ana.is_finished() {
                         tracing::info!("source ended: draining");
@@ -425,8 +470,85 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         anyhow::Ok(())
     })?;
     let _ = del.join();
+    if let Some(p) = &args.tags_socket {
+        let _ = std::fs::remove_file(p);
+    }
     tracing::info!("stopped cleanly");
     Ok(ExitCode::SUCCESS)
+}
+
+/// Binds the vehicle tag socket at `path` (non-blocking, for tokio). A socket file left by a
+/// crashed daemon is removed first; any other file there is an error, not overwritten.
+fn bind_tag_socket(path: &Path) -> anyhow::Result<std::os::unix::net::UnixDatagram> {
+    use std::os::unix::fs::FileTypeExt;
+    if let Ok(m) = std::fs::symlink_metadata(path) {
+        if m.file_type().is_socket() {
+            std::fs::remove_file(path).with_context(|| {
+                format!("{}: cannot remove the stale tag socket", path.display())
+            })?;
+        } else {
+            anyhow::bail!(
+                "{}: exists and is not a socket; not replacing it with the tag socket",
+                path.display()
+            );
+        }
+    }
+    let s = std::os::unix::net::UnixDatagram::bind(path)
+        .with_context(|| format!("{}: cannot bind the vehicle tag socket", path.display()))?;
+    s.set_nonblocking(true)?;
+    // Owner and group may write (the reader's adapter runs in the daemon's group).
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o660)).with_context(
+            || {
+                format!(
+                    "{}: cannot set the tag socket's permissions",
+                    path.display()
+                )
+            },
+        )?;
+    }
+    tracing::info!(socket = %path.display(), "vehicle tags: listening");
+    Ok(s)
+}
+
+/// One datagram from the tag socket: a valid tag goes to the analysis thread; anything else
+/// is logged with what was wrong and dropped (the daemon keeps running).
+fn take_tag(path: &Path, bytes: &[u8], tx: &SyncSender<VehicleTag>) {
+    let tag = match serde_json::from_slice::<VehicleTag>(bytes) {
+        Ok(t) => t,
+        Err(e) => {
+            tracing::warn!(
+                socket = %path.display(),
+                bytes = bytes.len(),
+                "vehicle tag datagram rejected: not a tag ({e}); ignored"
+            );
+            return;
+        }
+    };
+    let bad = if tag.vehicle_id.trim().is_empty() {
+        Some("empty vehicle_id".to_string())
+    } else if !matches!(tag.direction, None | Some(1) | Some(-1)) {
+        Some(format!("direction {:?} (allowed: 1 or -1)", tag.direction))
+    } else {
+        None
+    };
+    if let Some(why) = bad {
+        tracing::warn!(
+            socket = %path.display(),
+            vehicle_id = %tag.vehicle_id,
+            time_ns = tag.time_ns,
+            "vehicle tag datagram rejected: {why}; ignored"
+        );
+        return;
+    }
+    tracing::debug!(vehicle_id = %tag.vehicle_id, time_ns = tag.time_ns, "vehicle tag received");
+    if tx.try_send(tag).is_err() {
+        tracing::warn!(
+            socket = %path.display(),
+            "vehicle tag dropped: 1024 tags waiting for the analysis (it is behind or stopped)"
+        );
+    }
 }
 
 fn reload(config: &Path, tx: &SyncSender<Vec<AlertLevel>>) {
@@ -504,15 +626,25 @@ fn log_identity(pipeline: &mut Pipeline) {
     }
 }
 
+/// Where the analysis thread's vehicle tags come from: a recording's topic and the live socket.
+struct TagInputs {
+    feed: Option<TagFeed>,
+    live: Receiver<VehicleTag>,
+}
+
 fn analysis_thread(
     mut pipeline: Pipeline,
     site: Site,
     rx: Receiver<SampleBlock>,
     levels: Receiver<Vec<AlertLevel>>,
-    mut tags: Option<TagFeed>,
+    tags: TagInputs,
     tx: SyncSender<Deliver>,
     beats: Arc<Beats>,
 ) {
+    let TagInputs {
+        feed: mut tags,
+        live: live_tags,
+    } = tags;
     let mut health = HealthMonitor::new(&site);
     loop {
         if let Ok(l) = levels.try_recv() {
@@ -526,6 +658,10 @@ fn analysis_thread(
                     let _ = tx.send(Deliver::Health(h));
                 }
                 let unfit = !health.current().fit_to_judge;
+                let live: Vec<VehicleTag> = live_tags.try_iter().collect();
+                if !live.is_empty() {
+                    pipeline.push_tags(live);
+                }
                 if let Some(feed) = tags.as_mut() {
                     let end_ns = block.t0_ns
                         + (block.len() as f64 * 1e9 / block.fs_hz.max(1.0)).round() as i64;
@@ -557,6 +693,7 @@ fn analysis_thread(
     if let Some(feed) = tags.as_mut() {
         pipeline.push_tags(feed.until(i64::MAX));
     }
+    pipeline.push_tags(live_tags.try_iter().collect::<Vec<_>>());
     let rest = pipeline.finish();
     tracing::info!(
         wheels = rest.len(),

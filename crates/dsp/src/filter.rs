@@ -231,7 +231,10 @@ impl Sos {
     fn run_frames(&self, x: &mut [f64], m: usize, reverse: bool) {
         const MAXC: usize = 8;
         const MAX: usize = 12;
-        assert!(m >= 1 && m <= MAXC, "run_frames: {m} channels (1..={MAXC})");
+        assert!(
+            (1..=MAXC).contains(&m),
+            "run_frames: {m} channels (1..={MAXC})"
+        );
         let ns = self.sections.len().min(MAX);
         let mut co = [[0.0f64; 5]; MAX];
         for (c, s) in co.iter_mut().zip(&self.sections) {

@@ -419,10 +419,8 @@ pub(crate) fn analyse(
         }
         ms
     };
-    #[allow(clippy::type_complexity)]
     // Per bank and variant (bridged, unbridged): decimation, channels, energy, masks.
-    let mut scan_series: Vec<Option<(usize, Vec<Vec<f64>>, f64, Vec<Vec<bool>>)>> =
-        vec![None; 2 * plan.lp_bank.len()];
+    let mut scan_series: Vec<Option<ScanSeries>> = vec![None; 2 * plan.lp_bank.len()];
     let v_lo = (plan.opts.crawl_speed_mps * 0.5).max(0.5);
     let v_hi = 70.0f64;
     let mut best: Option<(f64, i8, f64, f64, usize)> = None; // (J, dir, v, pol, variant)
@@ -437,47 +435,45 @@ pub(crate) fn analyse(
     // Stack energy of grid speed `i` on variant `var`: [direction +1, -1][polarity +1, -1],
     // each variant's bank series filtered on first use.
     let n_var = 1 + usize::from(any_blank);
-    let mut eval = |i: usize,
-                    var: usize,
-                    scan_series: &mut Vec<Option<(usize, Vec<Vec<f64>>, f64, Vec<Vec<bool>>)>>|
-     -> [[f64; 2]; 2] {
-        let v = grid[i];
-        let j = bank_for(v);
-        let slot = 2 * j + var;
-        if scan_series[slot].is_none() {
-            let fc = plan.lp_bank[j].0;
-            let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
-            let mut chans = vec![Vec::new(); N_CHANNELS];
-            let mut e = 0.0;
-            let full = filt_working(&plan.lp_bank[j].1, &variants[var], &working, &mut scratch);
-            for &c in &working {
-                chans[c] = full[c].iter().step_by(q).copied().collect();
-                e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
+    let mut eval =
+        |i: usize, var: usize, scan_series: &mut Vec<Option<ScanSeries>>| -> [[f64; 2]; 2] {
+            let v = grid[i];
+            let j = bank_for(v);
+            let slot = 2 * j + var;
+            if scan_series[slot].is_none() {
+                let fc = plan.lp_bank[j].0;
+                let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
+                let mut chans = vec![Vec::new(); N_CHANNELS];
+                let mut e = 0.0;
+                let full = filt_working(&plan.lp_bank[j].1, &variants[var], &working, &mut scratch);
+                for &c in &working {
+                    chans[c] = full[c].iter().step_by(q).copied().collect();
+                    e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
+                }
+                let mf = mask_full(fc, var == 0);
+                let mq: Vec<Vec<bool>> = mf
+                    .iter()
+                    .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
+                    .collect();
+                scan_series[slot] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
             }
-            let mf = mask_full(fc, var == 0);
-            let mq: Vec<Vec<bool>> = mf
-                .iter()
-                .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
-                .collect();
-            scan_series[slot] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
-        }
-        let mut out = [[0.0f64; 2]; 2];
-        let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
-            return out;
+            let mut out = [[0.0f64; 2]; 2];
+            let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
+                return out;
+            };
+            let fsq = fsd / *q as f64;
+            for (di, dir) in [1i8, -1].into_iter().enumerate() {
+                let shifts: Vec<f64> = working
+                    .iter()
+                    .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
+                    .collect();
+                let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
+                let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
+                let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
+                out[di] = [jp / e, jn / e];
+            }
+            out
         };
-        let fsq = fsd / *q as f64;
-        for (di, dir) in [1i8, -1].into_iter().enumerate() {
-            let shifts: Vec<f64> = working
-                .iter()
-                .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
-                .collect();
-            let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
-            let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
-            let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
-            out[di] = [jp / e, jn / e];
-        }
-        out
-    };
     // Coarse to fine: every third grid speed (9 % steps) first, then the full grid within two
     // steps of each direction's two strongest coarse maxima. The stack's optimum is far wider
     // than 9 %: a 9 % speed error moves the outer sensors' signatures by 8 cm of their 0.4 m.
@@ -1833,6 +1829,10 @@ fn group(axles: &mut [AxleTrack]) {
         }
     }
 }
+
+/// One bank's scan series: decimation factor, the filtered and decimated channels, their mean
+/// energy, and the decimated masks.
+type ScanSeries = (usize, Vec<Vec<f64>>, f64, Vec<Vec<bool>>);
 
 /// The working channels of `src` zero-phase filtered by `sos`, all in one pass
 /// ([`Sos::filtfilt_many`]); the other channels are left empty.

@@ -48,7 +48,8 @@ fn bench(c: &mut Criterion) {
             },
         ],
     };
-    // 2 s lead-in, 2.4 s of train, 4 s of quiet after it (the passage closes at quiet_s).
+    // 2 s lead-in, 2.4 s of train, then quiet: the analysis window ends 0.6 s after the last
+    // activity and the passage closes 0.9 s after it (1.5x its 12 m bogie gap at 20 m/s).
     let rec = generate(
         &site,
         std::slice::from_ref(&tr),

@@ -369,8 +369,9 @@ pub(crate) fn analyse(
     // the smallest (second smallest with five or six channels) of the polarity-corrected
     // channel values, so only a feature seen by all sensors of both rails counts. The speed,
     // direction and polarity are the ones that make the stack strongest.
-    let n_pre = ((plan.opts.pre_s * 0.6 * fsd) as usize).clamp(8, nd / 3);
-    let n_chunk = ((0.5 * fsd) as usize).clamp(8, nd / 3);
+    // (max then min, not clamp: a window under 24 samples has nd / 3 < 8.)
+    let n_pre = ((plan.opts.pre_s * 0.6 * fsd) as usize).max(8).min(nd / 3);
+    let n_chunk = ((0.5 * fsd) as usize).max(8).min(nd / 3);
     let mut sigma = [0.0f64; N_CHANNELS];
     let mut y = vec![vec![0.0f64; nd]; N_CHANNELS];
     let mut scratch = Vec::new();
@@ -622,7 +623,10 @@ pub(crate) fn analyse(
                 .map(|c| plan.sensor_x_m[*c])
                 .fold(f64::MAX, f64::min);
         let seg =
-            ((4.0 * (x_span + 1.0) / v_est * fsd) as usize).clamp((1.0 * fsd) as usize, nd.max(1));
+            // (max then min: a window shorter than 1 s is one segment.)
+            ((4.0 * (x_span + 1.0) / v_est * fsd) as usize)
+                .max((1.0 * fsd) as usize)
+                .min(nd.max(1));
         let hop = (seg / 2).max(1);
         let noise_of = |ys: &Vec<Vec<f64>>| -> f64 {
             working

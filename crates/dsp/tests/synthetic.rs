@@ -442,3 +442,30 @@ fn passage_closes_after_its_own_gaps_and_records_do_not_depend_on_the_wait() {
         "lone bogie: records {wait:.3} s after it left the zone (expected quiet_s = 4 s)"
     );
 }
+
+/// Passage windows shorter than a second (a recording that starts and ends around a fast
+/// bogie) are analysed without a panic, whatever their length (the segment length and the
+/// noise chunks are bounded by the window).
+#[test]
+fn short_windows_do_not_panic() {
+    let site = site();
+    let v = 33.0;
+    for (dur, lead) in [(0.35, 0.05), (0.6, 0.1), (0.9, 0.2), (1.2, 0.3)] {
+        let tr = SynthTrain {
+            axle_offsets_m: vec![0.0, 2.5],
+            t_axle0_s: lead,
+            ..train(v, 1, vec![])
+        };
+        let rec = generate(
+            &site,
+            std::slice::from_ref(&tr),
+            SynthNoise::default(),
+            dur,
+            3,
+        );
+        for block in [64usize, 256] {
+            let (recs, _) = run(&site, &rec, block);
+            assert!(recs.len() <= 4, "{dur} s: {} records", recs.len());
+        }
+    }
+}

@@ -263,8 +263,9 @@ fn randomised_case() {
 fn pad_damping_is_named_and_fitted() {
     let d = run(Some(Effect::PadDamping { loss_factor: 0.15 }));
     assert_eq!(d.cause, "pad_damping");
-    // Product level (proxy until the DSP front end is wired): the load ratio the twin gives
-    // the measured flats moves closer to their truth with the extended pad.
+    // Twin-level proxy of the product gain (the full chain, re-derived corrections + DSP + GP,
+    // is `diagnose_dsp::dsp_pad_damping_product_gain`): the load ratio the twin gives the
+    // measured flats moves closer to their truth with the extended pad.
     let l = d
         .twin_load_ratio
         .as_ref()

@@ -4,10 +4,12 @@
 //! other half with a penalty per parameter, and name the cause only when it is significant
 //! against the passages' own scatter. See `docs/discrepancy.md`.
 
+pub mod conditions;
 pub mod effects;
 pub mod features;
 pub mod generate;
 pub mod passages;
+pub mod product;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Condvar, Mutex};
@@ -16,8 +18,10 @@ use flatd_twin::{TwinError, TwinModel, TwinOptions};
 use flatd_types::{PassageTruth, Site, TrackParams, N_CHANNELS};
 use serde::{Deserialize, Serialize};
 
+pub use conditions::{estimate_conditions, ConditionsReport, ConditionsSource, WheelConditions};
 pub use effects::{Effect, Sos, CATALOGUE};
 pub use generate::{finish, generate, generate_mechanical, random_effect, GenOptions, Mechanical};
+pub use product::{product_gain, FlatEstimate, ProductGain, ProductOptions};
 
 use features::FeaturePlan;
 use passages::Window;
@@ -31,6 +35,9 @@ pub enum DiagnoseError {
     /// The measured data cannot be used.
     #[error("measured data: {0}")]
     Input(String),
+    /// The operational DSP could not be planned for the site.
+    #[error("dsp: {0}")]
+    Dsp(#[from] flatd_dsp::DspError),
     /// A parameter value is out of range.
     #[error("`{parameter}` = {value}: {reason}")]
     Parameter {
@@ -78,6 +85,10 @@ pub struct DiagnoseOptions {
     /// simulations. The others are reported unscored (`score` null).
     #[serde(default = "default_track_finalists")]
     pub track_finalists: usize,
+    /// Where the passages' operating conditions come from: None (default) takes the truth
+    /// topic when the recording has one and the operational DSP otherwise.
+    #[serde(default)]
+    pub conditions: Option<ConditionsSource>,
 }
 
 fn default_track_finalists() -> usize {
@@ -149,6 +160,7 @@ impl Default for DiagnoseOptions {
             min_passages: 4,
             significance: 20.0,
             track_finalists: default_track_finalists(),
+            conditions: None,
         }
     }
 }
@@ -232,6 +244,30 @@ pub struct Deviation {
     pub z_after: f64,
 }
 
+/// One compared feature per held-out passage, measured / nominal / extended (for the report's
+/// plot of the quantity that disagrees most).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureSeries {
+    /// Channel.
+    pub channel: usize,
+    /// Feature name as in [`Deviation::feature`].
+    pub feature: String,
+    /// Unit of the values (`dB` or `1/10 octave`).
+    pub unit: String,
+    /// Index of each held-out passage in the diagnosis' passages.
+    pub passage: Vec<usize>,
+    /// Measured values.
+    pub measured: Vec<f64>,
+    /// Nominal twin.
+    pub nominal: Vec<f64>,
+    /// Extended twin.
+    pub extended: Vec<f64>,
+    /// z of the mean difference, nominal.
+    pub z_before: f64,
+    /// z after the extension.
+    pub z_after: f64,
+}
+
 /// Mean band levels of one channel for the report's plots (held-out passages).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChannelSpectra {
@@ -302,11 +338,23 @@ pub struct Diagnosis {
     pub worst: Vec<Deviation>,
     /// Mean band levels per channel, measured / nominal / extended (held out).
     pub spectra: Vec<ChannelSpectra>,
+    /// The feature that disagrees most with the nominal model, per held-out passage.
+    #[serde(default)]
+    pub worst_series: Option<FeatureSeries>,
     /// Twin wheel runs made by this diagnosis (passages found in a shared [`SimCache`] not
     /// counted).
     pub wheel_runs: usize,
     /// The twin's load ratio of the measured flats against their truth, before and after.
     pub twin_load_ratio: Option<LoadRatioCheck>,
+    /// Where the operating conditions came from and, for the DSP path, how they compare with
+    /// the truth when the recording carries it.
+    #[serde(default)]
+    pub conditions: Option<ConditionsReport>,
+    /// The product-level gain (correction tables re-derived with the extended twin, the
+    /// load-ratio estimates of the measured flats before and after), when asked for
+    /// ([`product_gain`]; CLI `--product`).
+    #[serde(default)]
+    pub product_gain: Option<ProductGain>,
 }
 
 /// Bays that hold a sensor.
@@ -615,13 +663,26 @@ pub fn diagnose_cached(
             measured.channels[c].len()
         )));
     }
-    let truth = measured.truth.as_ref().ok_or_else(|| {
-        DiagnoseError::Input(
-            "no wheels' truth: this version needs speed, axle timing and loads per passage \
-             (estimation from the DSP is not wired yet)"
-                .into(),
-        )
-    })?;
+    let source = opts.conditions.unwrap_or(if measured.truth.is_some() {
+        ConditionsSource::Truth
+    } else {
+        ConditionsSource::Dsp
+    });
+    let (truth, conditions) = match source {
+        ConditionsSource::Truth => {
+            let t = measured.truth.clone().ok_or_else(|| {
+                DiagnoseError::Input(
+                    "conditions from the truth asked for, but the recording has no wheels' \
+                     truth (use the DSP conditions)"
+                        .into(),
+                )
+            })?;
+            let r = ConditionsReport::truth(&t);
+            (t, r)
+        }
+        ConditionsSource::Dsp => estimate_conditions(site, measured, opts)?,
+    };
+    let truth = &truth;
     let mut passages_ok = Vec::new();
     let mut windows = Vec::new();
     for p in truth {
@@ -1055,6 +1116,21 @@ pub fn diagnose_cached(
             z_after: z1[k],
         })
         .collect();
+    let worst_series = order.first().map(|&k| FeatureSeries {
+        channel: k / np,
+        feature: band_name(k % np),
+        unit: if k % np == n_bands {
+            "1/10 octave".into()
+        } else {
+            "dB".into()
+        },
+        passage: ctx.ho.clone(),
+        measured: mf_ho.iter().map(|v| v[k]).collect(),
+        nominal: nf_ho.iter().map(|v| v[k]).collect(),
+        extended: ext_f_ho.iter().map(|v| v[k]).collect(),
+        z_before: z0[k],
+        z_after: z1[k],
+    });
     let centres: Vec<f64> = ctx
         .plan
         .edges_hz
@@ -1104,7 +1180,10 @@ pub fn diagnose_cached(
         n_features: nf,
         worst,
         spectra,
-        wheel_runs: ctx.runs,
+        worst_series,
+        wheel_runs: ctx.runs + conditions.wheel_runs,
         twin_load_ratio,
+        conditions: Some(conditions),
+        product_gain: None,
     })
 }

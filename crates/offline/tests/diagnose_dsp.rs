@@ -1,0 +1,251 @@
+//! The diagnosis with the passages' operating conditions from the operational DSP
+//! (`ConditionsSource::Dsp`: speed, axle timing, static loads and fitted flats estimated from
+//! the measured channels; the truth topic is read only to score the estimates). Same test site
+//! and passages as `tests/diagnose.rs` (`GEN_SEED` 11, 8 passages), but with 4.2 s between the
+//! passages so that the analyzer's default 4 s quiet time separates them, as between trains on
+//! a real site. The null and mount cases share one mechanical recording and one [`SimCache`]
+//! (their DSP estimates agree wherever the mount on channel 2 does not change a flat fit).
+//! Default tests: conditions against the truth, null, mount resonance (sensor side), pad
+//! damping (the seed's case): about 5 min in release on 2 shared cores (each diagnosis makes
+//! its own 340-470 wheel runs: the DSP conditions differ from the truth path's, so nothing is
+//! shared with `tests/diagnose.rs`). Ignored: the product-level gain of the seed's case.
+
+use std::sync::OnceLock;
+
+use flatd_offline::diagnose::{
+    diagnose_cached, finish, generate, generate_mechanical, ConditionsSource, DiagnoseOptions,
+    Diagnosis, Effect, GenOptions, Mechanical, SimCache,
+};
+use flatd_types::Site;
+
+const GEN_SEED: u64 = 11;
+
+fn test_site() -> Site {
+    let mut site = Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site loads");
+    site.bays_m = vec![0.6; 6];
+    for s in site.sensors.iter_mut() {
+        s.position_m -= 1.2;
+    }
+    site
+}
+
+fn gen_opts() -> GenOptions {
+    GenOptions {
+        seed: GEN_SEED,
+        n_passages: 8,
+        gap_s: 4.2,
+        ..GenOptions::default()
+    }
+}
+
+fn nominal_mechanical(site: &Site) -> &'static Mechanical {
+    static MECH: OnceLock<Mechanical> = OnceLock::new();
+    MECH.get_or_init(|| generate_mechanical(site, None, &gen_opts()).expect("generate"))
+}
+
+fn cache() -> &'static SimCache {
+    static CACHE: OnceLock<SimCache> = OnceLock::new();
+    CACHE.get_or_init(SimCache::new)
+}
+
+fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
+    let site = test_site();
+    let gen = gen_opts();
+    let t = std::time::Instant::now();
+    let m = if hidden.is_some_and(|e| e.is_track_effect()) {
+        generate(&site, hidden.as_ref(), &gen).expect("generate")
+    } else {
+        finish(nominal_mechanical(&site), hidden.as_ref(), &gen).expect("finish")
+    };
+    let tg = t.elapsed();
+    let opts = DiagnoseOptions {
+        conditions: Some(ConditionsSource::Dsp),
+        ..DiagnoseOptions::default()
+    };
+    let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
+    let c = d.conditions.as_ref().expect("conditions report");
+    eprintln!(
+        "DSP conditions, hidden {hidden:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} | runs {} (conditions {}) gen {:?} diag {:?}",
+        d.cause, d.parameters, d.discrepancy_before, d.discrepancy_after, d.gain,
+        d.mean_square_z_before, d.mean_square_z_after, d.wheel_runs, c.wheel_runs, tg, t.elapsed() - tg
+    );
+    eprintln!(
+        "  conditions: {} passages ({} matched), speed RMS error {:?} m/s, load RMS rel error {:?} (bias {:?}), timing RMS {:?} s, flats true {} found {} spurious {}; notes {:?}",
+        c.n_passages, c.n_matched, c.speed_rms_error_mps, c.load_rms_rel_error, c.load_bias_rel,
+        c.timing_rms_error_s, c.flats_true, c.flats_found, c.flats_spurious, c.notes
+    );
+    for w in &c.wheels {
+        if w.flat_length_m.is_some() || w.true_flat_length_m.is_some() {
+            eprintln!(
+                "    passage {} axle {} {:?}: fitted {:?} m {:?} (misfit {:?}), true {:?} m {:?}",
+                w.passage,
+                w.axle_index,
+                w.side,
+                w.flat_length_m,
+                w.flat_shape,
+                w.flat_misfit,
+                w.true_flat_length_m,
+                w.true_flat_shape
+            );
+        }
+    }
+    if let Some(l) = &d.twin_load_ratio {
+        eprintln!(
+            "  twin load ratio of {} flats: rel error {:.3} -> {:.3}, bias {:+.3} -> {:+.3}",
+            l.n_wheels, l.rel_error_nominal, l.rel_error_extended, l.bias_nominal, l.bias_extended
+        );
+    }
+    for c in &d.candidates {
+        eprintln!(
+            "     {} {} score {:.1} fit {:.2} ho {:.2}",
+            c.cause, c.parameters, c.score, c.discrepancy_fit, c.discrepancy_held_out
+        );
+    }
+    // The conditions are the DSP's, scored against the truth the recording carries.
+    assert_eq!(c.source, ConditionsSource::Dsp);
+    assert_eq!(c.n_matched, 8, "every passage found by the DSP");
+    d
+}
+
+fn param(d: &Diagnosis, k: &str) -> f64 {
+    d.parameters
+        .get(k)
+        .and_then(|v| v.as_f64())
+        .unwrap_or(f64::NAN)
+}
+
+/// No hidden effect: with the DSP's conditions the nominal twin still explains the data.
+#[test]
+fn dsp_null_case_names_none() {
+    let d = run_dsp(None);
+    assert_eq!(d.cause, "none");
+}
+
+/// The seed's case through the DSP path: constant-loss pads (0.15) at the site, viscous in the
+/// twin. Tolerance on the loss factor 30 % as on the truth path (see `tests/diagnose.rs`).
+#[test]
+fn dsp_pad_damping_is_named_and_fitted() {
+    let d = run_dsp(Some(Effect::PadDamping { loss_factor: 0.15 }));
+    assert_eq!(d.cause, "pad_damping");
+    assert!(
+        (param(&d, "loss_factor") / 0.15 - 1.0).abs() < 0.3,
+        "{}",
+        d.parameters
+    );
+    assert!(d.gain >= 0.5, "gain {}", d.gain);
+}
+
+/// A sensor-side effect through the DSP path: a mount resonance at 3 kHz (zeta 0.05) on
+/// channel 2; tolerances as on the truth path.
+#[test]
+fn dsp_mount_resonance_is_named_and_fitted() {
+    let d = run_dsp(Some(Effect::MountResonance {
+        channel: 2,
+        f_n_hz: 3000.0,
+        damping_ratio: 0.05,
+    }));
+    assert_eq!(d.cause, "mount_resonance");
+    assert_eq!(param(&d, "channel"), 2.0);
+    assert!(
+        (param(&d, "f_n_hz") / 3000.0 - 1.0).abs() < 0.03,
+        "{}",
+        d.parameters
+    );
+    assert!(
+        (param(&d, "damping_ratio") / 0.05 - 1.0).abs() < 0.35,
+        "{}",
+        d.parameters
+    );
+    assert!(d.gain >= 0.5, "gain {}", d.gain);
+}
+
+/// The product-level gain of the seed's case: correction tables re-derived with the nominal
+/// and with the extended (constant-loss pad) twin on a coarse grid (`ProductOptions::coarse`),
+/// the DSP run on the measured recording with each, the shipped load-ratio GP applied to the
+/// flats; the estimates scored against the truth. Reports the numbers; asserts only that the
+/// chain produced estimates for the measured flats from both tables (the gain is a measured
+/// figure, not a property the twin guarantees).
+#[test]
+#[ignore = "heavy (its own diagnosis of the seed's case, two correction derivations of 42 two-wheel runs and two 150-row training sets: 287 s in release on 2 shared cores)"]
+fn dsp_pad_damping_product_gain() {
+    let site = test_site();
+    let hidden = Effect::PadDamping { loss_factor: 0.15 };
+    let m = generate(&site, Some(&hidden), &gen_opts()).expect("generate");
+    let d = run_dsp(Some(hidden));
+    assert_eq!(d.cause, "pad_damping");
+    let model = flatd_model::GpModel::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../models/load-ratio-gp.json"
+    )))
+    .expect("shipped GP loads");
+    let t = std::time::Instant::now();
+    let mut opts = flatd_offline::diagnose::ProductOptions::for_diagnosis(
+        &site,
+        &d,
+        DiagnoseOptions::default().twin,
+        2,
+    );
+    // The GP re-trained per twin too (150 rows each: the shipped one has 415).
+    opts.retrain_rows = 150;
+    let g = flatd_offline::diagnose::product_gain(&site, &m, &d, &model, &opts, &|_| {})
+        .expect("product gain");
+    eprintln!(
+        "product gain ({:?}): {}",
+        t.elapsed(),
+        serde_json::to_string_pretty(&g).expect("json")
+    );
+    assert!(g.extension_in_table);
+    assert!(g.n_flats > 0, "{g:?}");
+}
+
+/// The DSP's operating conditions on the nominal site against the truth the recording carries
+/// (no diagnosis: conditions only, about 10 s). Speed RMS error under 2 % (the analyzer's own
+/// speed error is under 1 %; 2 % is where it flags a speed off the correction grid); static
+/// load RMS error under 10 % (the quasi-static peaks scatter by several %: the correction
+/// grid's loads are widened by 15 % each way for it, so an error under 10 % RMS keeps almost
+/// every wheel on the grid; measured 2.9 % and, with the DSP of 2026-12-13 23:30, 6.3 %); at
+/// least 5 of the 7 flats found (6 are strong,
+/// one rounded 27 mm flat raises its window's RMS only 1.7 times over the background), none
+/// on a healthy wheel.
+#[test]
+fn dsp_conditions_against_truth() {
+    let site = test_site();
+    let m = finish(nominal_mechanical(&site), None, &gen_opts()).expect("finish");
+    let (p, r) =
+        flatd_offline::diagnose::estimate_conditions(&site, &m, &DiagnoseOptions::default())
+            .expect("conditions");
+    eprintln!(
+        "passages {} speed RMS {:?} m/s load RMS {:?} (bias {:?}) timing RMS {:?} s flats {}/{} spurious {} runs {} notes {:?}",
+        p.len(), r.speed_rms_error_mps, r.load_rms_rel_error, r.load_bias_rel,
+        r.timing_rms_error_s, r.flats_found, r.flats_true, r.flats_spurious, r.wheel_runs, r.notes
+    );
+    for w in &r.wheels {
+        if w.flat_length_m.is_some() || w.true_flat_length_m.is_some() {
+            eprintln!(
+                "  passage {} axle {} {:?}: x {:?} fitted {:?} {:?} (misfit {:?}), true {:?} {:?}",
+                w.passage,
+                w.axle_index,
+                w.side,
+                w.impact_position_m,
+                w.flat_length_m,
+                w.flat_shape,
+                w.flat_misfit,
+                w.true_flat_length_m,
+                w.true_flat_shape
+            );
+        }
+    }
+    assert_eq!(r.n_matched, 8);
+    let v_mean = p.iter().map(|q| q.speed_mps).sum::<f64>() / p.len() as f64;
+    assert!(
+        r.speed_rms_error_mps.expect("speed") < 0.02 * v_mean,
+        "{r:?}"
+    );
+    assert!(r.load_rms_rel_error.expect("load") < 0.10, "{r:?}");
+    assert_eq!(r.flats_true, 7);
+    assert!(r.flats_found >= 5 && r.flats_spurious == 0, "{r:?}");
+}

@@ -81,10 +81,11 @@ fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
     for w in &c.wheels {
         if w.flat_length_m.is_some() || w.true_flat_length_m.is_some() {
             eprintln!(
-                "    passage {} axle {} {:?}: fitted {:?} m {:?} (misfit {:?}), true {:?} m {:?}",
+                "    passage {} axle {} {:?}: impact at {:?} m, fitted {:?} m {:?} (misfit {:?}), true {:?} m {:?}",
                 w.passage,
                 w.axle_index,
                 w.side,
+                w.impact_position_m,
                 w.flat_length_m,
                 w.flat_shape,
                 w.flat_misfit,

@@ -80,9 +80,9 @@ fn twin_debug() {
 }
 
 /// Axle count, speed and position targets of issue 5 on a twin recording with roughness and
-/// sensor noise, and the flat's impact: detected, attributed, located within 5 cm.
+/// sensor noise, and the flat's impact: detected, attributed, located within 5 cm. Runs the twin
+/// on two scenarios: 40 s in release on 2 cores (2026-12-14).
 #[test]
-#[ignore = "runs the twin (about 2 min per scenario on 2 cores)"]
 fn twin_targets_axles_speed_position_impact() {
     for name in ["one-small-flat.toml", "healthy-metro.toml"] {
         let (sc, site) = scenario(name);

@@ -148,34 +148,10 @@ impl Pipeline {
     }
 }
 
-/// Flags that withhold an estimate: the features are not trustworthy enough to map to a force.
-const WITHHOLD: [FlagCode; 5] = [
-    FlagCode::ChannelDead,
-    FlagCode::Saturated,
-    FlagCode::Gap,
-    FlagCode::TrainStopped,
-    FlagCode::ImpactOutOfRange,
-];
-
-/// Fills the record's estimate from the model, unless a quality flag withholds it; marks
-/// out-of-domain inputs with a flag.
+/// Fills the record's estimate from the model ([`GpModel::estimate_wheel`]: withheld by a
+/// quality flag or without a detected impact); marks out-of-domain inputs with a flag.
 fn estimate(model: &GpModel, site: &Site, record: &mut WheelRecord) {
-    if record.flags.iter().any(|f| WITHHOLD.contains(&f.code)) {
-        return;
-    }
-    // The model maps a flat's impact to its load ratio (it is trained on impacts only). A
-    // wheel without a detected impact is healthy to the detector's sensitivity; its features
-    // are rolling noise, or the ring-down of a neighbour's impact, and say nothing about its
-    // own load ratio, so it gets no estimate (and no alert).
-    if !record.impact_detected {
-        return;
-    }
-    // The wheel's own load from its quasi-static signature when the DSP could estimate it,
-    // else the site's nominal load.
-    let static_load_n = record
-        .static_load_est_n
-        .unwrap_or(site.vehicle.static_load_n);
-    if let Some(est) = model.estimate(record, static_load_n) {
+    if let Some(est) = model.estimate_wheel(record, site.vehicle.static_load_n) {
         if est.out_of_domain && !record.flags.iter().any(|f| f.code == FlagCode::OutOfDomain) {
             record.flags.push(QualityFlag {
                 code: FlagCode::OutOfDomain,

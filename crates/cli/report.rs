@@ -12,14 +12,14 @@ use plotters::prelude::*;
 
 use crate::replay::{truth_for, ReplayResult};
 
-const FONT_PATHS: [&str; 3] = [
+pub(crate) const FONT_PATHS: [&str; 3] = [
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/TTF/DejaVuSans.ttf",
 ];
 
 /// Registers a TTF font for plot text once; false when none is installed (plots are skipped).
-fn register_font() -> bool {
+pub(crate) fn register_font() -> bool {
     static ONCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ONCE.get_or_init(|| {
         for p in FONT_PATHS {

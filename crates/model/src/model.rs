@@ -6,7 +6,7 @@ use std::cell::RefCell;
 use std::path::Path;
 
 use faer::Mat;
-use flatd_types::{WheelEstimate, WheelRecord};
+use flatd_types::{FlagCode, WheelEstimate, WheelRecord};
 use serde::{Deserialize, Serialize};
 
 use crate::inputs::{InputName, InputSource, RecordInputs};
@@ -696,4 +696,38 @@ impl GpModel {
             out_of_domain: p.out_of_domain,
         })
     }
+
+    /// The estimate the product gives a wheel record (the daemon, `replay` and the diagnosis'
+    /// product check all use this): none when a quality flag in [`WITHHOLD_FLAGS`] withholds
+    /// it, or when no impact was detected (the model maps a flat's impact to its load ratio;
+    /// a wheel without one has features of rolling noise or of a neighbour's ring-down, which
+    /// say nothing about its own ratio); else [`GpModel::estimate`] at the wheel's own load
+    /// from its quasi-static signature, or `nominal_static_load_n` when the DSP had none.
+    pub fn estimate_wheel(
+        &self,
+        record: &WheelRecord,
+        nominal_static_load_n: f64,
+    ) -> Option<WheelEstimate> {
+        if !record.impact_detected
+            || record
+                .flags
+                .iter()
+                .any(|f| WITHHOLD_FLAGS.contains(&f.code))
+        {
+            return None;
+        }
+        self.estimate(
+            record,
+            record.static_load_est_n.unwrap_or(nominal_static_load_n),
+        )
+    }
 }
+
+/// Flags that withhold an estimate: the features are not trustworthy enough to map to a force.
+pub const WITHHOLD_FLAGS: [FlagCode; 5] = [
+    FlagCode::ChannelDead,
+    FlagCode::Saturated,
+    FlagCode::Gap,
+    FlagCode::TrainStopped,
+    FlagCode::ImpactOutOfRange,
+];

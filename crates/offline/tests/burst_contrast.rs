@@ -4,21 +4,14 @@
 //! with the nominal viscous pads and with constant-loss pads (loss factor 0.15, the seed's case).
 //! It prints, it does not check: run it with `cargo test --release -p flatd-offline --test
 //! burst_contrast -- --ignored --nocapture` (about 20 s).
+mod common;
+
 use flatd_offline::diagnose::{generate, Effect, GenOptions};
-use flatd_types::Site;
 
 #[test]
 #[ignore = "diagnostic print, not a check"]
 fn burst_stat_nominal_vs_pad() {
-    let mut site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .unwrap();
-    site.bays_m = vec![0.6; 6];
-    for s in site.sensors.iter_mut() {
-        s.position_m -= 1.2;
-    }
+    let site = common::test_site();
     let gen = GenOptions {
         seed: 11,
         n_passages: 8,

@@ -8,6 +8,9 @@
 //! refinement and held-out simulations). The 8 default cases take about 4 min in release on
 //! 2 shared cores.
 
+mod common;
+use common::{param, test_site};
+
 use std::sync::OnceLock;
 
 use flatd_offline::diagnose::{
@@ -29,21 +32,6 @@ fn nominal_mechanical(site: &Site, opts: &GenOptions) -> &'static Mechanical {
 fn cache() -> &'static SimCache {
     static CACHE: OnceLock<SimCache> = OnceLock::new();
     CACHE.get_or_init(SimCache::new)
-}
-
-/// The example site shortened to six bays with the sensors at mid-span of bays 1, 2, 3 (keeps
-/// each wheel run short; the physics per bay is the example site's).
-fn test_site() -> Site {
-    let mut site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site loads");
-    site.bays_m = vec![0.6; 6];
-    for s in site.sensors.iter_mut() {
-        s.position_m -= 1.2;
-    }
-    site
 }
 
 fn run(hidden: Option<Effect>) -> Diagnosis {
@@ -103,13 +91,6 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     assert_eq!(back.cause, d.cause);
     assert_eq!(back.extended_model, d.extended_model);
     d
-}
-
-fn param(d: &Diagnosis, k: &str) -> f64 {
-    d.parameters
-        .get(k)
-        .and_then(|v| v.as_f64())
-        .unwrap_or(f64::NAN)
 }
 
 /// No hidden effect: the nominal twin already explains the data; nothing is named.

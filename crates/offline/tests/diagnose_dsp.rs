@@ -10,6 +10,9 @@
 //! its own 340-470 wheel runs: the DSP conditions differ from the truth path's, so nothing is
 //! shared with `tests/diagnose.rs`). Ignored: the product-level gain of the seed's case.
 
+mod common;
+use common::{param, test_site};
+
 use std::sync::OnceLock;
 
 use flatd_offline::diagnose::{
@@ -19,19 +22,6 @@ use flatd_offline::diagnose::{
 use flatd_types::Site;
 
 const GEN_SEED: u64 = 11;
-
-fn test_site() -> Site {
-    let mut site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site loads");
-    site.bays_m = vec![0.6; 6];
-    for s in site.sensors.iter_mut() {
-        s.position_m -= 1.2;
-    }
-    site
-}
 
 fn gen_opts() -> GenOptions {
     GenOptions {
@@ -110,13 +100,6 @@ fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
     assert_eq!(c.source, ConditionsSource::Dsp);
     assert_eq!(c.n_matched, 8, "every passage found by the DSP");
     d
-}
-
-fn param(d: &Diagnosis, k: &str) -> f64 {
-    d.parameters
-        .get(k)
-        .and_then(|v| v.as_f64())
-        .unwrap_or(f64::NAN)
 }
 
 /// No hidden effect: with the DSP's conditions the nominal twin still explains the data.

@@ -6,7 +6,7 @@
 
 use flatd_dsp::CorrectionTable;
 use flatd_model::GpModel;
-use flatd_types::{FlagCode, PassageTruth, Site, WheelRecord};
+use flatd_types::{PassageTruth, Site, WheelRecord};
 use serde::{Deserialize, Serialize};
 
 use super::conditions::analyse_records;
@@ -144,22 +144,11 @@ pub struct ProductGain {
     pub notes: Vec<String>,
 }
 
-/// Flags that withhold an estimate (as the daemon's pipeline).
-const WITHHOLD: [FlagCode; 5] = [
-    FlagCode::ChannelDead,
-    FlagCode::Saturated,
-    FlagCode::Gap,
-    FlagCode::TrainStopped,
-    FlagCode::ImpactOutOfRange,
-];
-
 /// The load-ratio estimate the daemon would give a record.
 fn estimate(model: &GpModel, site: &Site, r: &WheelRecord) -> Option<f64> {
-    if !r.impact_detected || r.flags.iter().any(|f| WITHHOLD.contains(&f.code)) {
-        return None;
-    }
-    let load = r.static_load_est_n.unwrap_or(site.vehicle.static_load_n);
-    model.estimate(r, load).map(|e| e.load_ratio)
+    model
+        .estimate_wheel(r, site.vehicle.static_load_n)
+        .map(|e| e.load_ratio)
 }
 
 /// The truth wheel of a record: passage whose leading axle is within 50 ms, same axle and side.

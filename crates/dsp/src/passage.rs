@@ -1201,11 +1201,16 @@ pub(crate) fn analyse(
         }
     }
     // Cross-talk: a burst much weaker than a simultaneous one on the other rail is dropped.
+    // Through the sleepers it arrives within a sample (1.25 ms) and at least 15 dB down (an
+    // energy ratio of 30). The wheels of a locked axle slide together, so both rails are often
+    // struck at once by flats of similar size: a looser rule (5 ms, 3x) dropped such strikes
+    // (seed-11 data set). The twin has no rail-to-rail coupling, so these figures are an
+    // assumption, not a fit.
     let keep: Vec<bool> = found
         .iter()
         .map(|(r, k, ex, _)| {
             !found.iter().any(|(r2, k2, ex2, _)| {
-                r2 != r && (*k2 as isize - *k as isize).abs() <= 4 && *ex2 > 3.0 * ex
+                r2 != r && (*k2 as isize - *k as isize).abs() <= 1 && *ex2 > 30.0 * ex
             })
         })
         .collect();
@@ -1327,6 +1332,23 @@ pub(crate) fn analyse(
             }
             o
         };
+        // Sensors at their range limit around the burst: clipping caps their burst energy, so
+        // a saturated nearest sensor can measure below a farther one (strong flats at the
+        // +-500 g of the example site). Their energies are left out of the decay fit, and a
+        // saturated nearest sensor passes the loudest-sensor test.
+        let sat_b: Vec<usize> = {
+            let a0 = best_i.saturating_sub((0.004 * fs) as u64).max(i_w0);
+            let a1 = (best_i + (0.004 * fs) as u64).min(i_w1);
+            chs.iter()
+                .copied()
+                .filter(|&c| (a0..a1).any(|i| rings.raw_at(c, i).abs() >= plan.sat_level_mps2[c]))
+                .collect()
+        };
+        let lx_fit: Vec<(usize, f64)> = lx
+            .iter()
+            .copied()
+            .filter(|(c, _)| !sat_b.contains(c))
+            .collect();
         let onset_res = |x: f64| -> f64 { onset_residual(plan, &onsets, x).unwrap_or(0.0) };
         // Candidates: wheels on this rail within the zone at that time.
         let t_pk_ns = to_ns(t_pk);
@@ -1345,23 +1367,25 @@ pub(crate) fn analyse(
             // x: not this wheel (see ONSET_RES_MAX).
             // The burst's energy falls with distance along the rail: the loudest sensor must
             // be (within 0.3 m) the nearest one to the strike.
-            let d_near = chs
+            let (d_near, c_near) = chs
                 .iter()
-                .map(|c| (plan.sensor_x_m[*c] - x).abs())
-                .fold(f64::MAX, f64::min);
-            if (plan.sensor_x_m[cs] - x).abs() > d_near + 0.3 {
+                .map(|c| ((plan.sensor_x_m[*c] - x).abs(), *c))
+                .fold((f64::MAX, usize::MAX), |m, v| if v.0 < m.0 { v } else { m });
+            if (plan.sensor_x_m[cs] - x).abs() > d_near + 0.3 && !sat_b.contains(&c_near) {
                 continue;
             }
             if onset_res(x) > ONSET_RES_MAX {
                 continue;
             }
-            let score = if lx.len() >= 3 {
+            // The loudest sensor, or the nearest when that one clipped.
+            let c_ref = if sat_b.contains(&c_near) { c_near } else { cs };
+            let score = if lx_fit.len() >= 3 {
                 // ln X = g - alpha |x_c - x| fitted by least squares, alpha >= 0.
-                let us: Vec<f64> = lx
+                let us: Vec<f64> = lx_fit
                     .iter()
                     .map(|(c, _)| (plan.sensor_x_m[*c] - x).abs())
                     .collect();
-                let ls: Vec<f64> = lx.iter().map(|(_, e)| e.ln()).collect();
+                let ls: Vec<f64> = lx_fit.iter().map(|(_, e)| e.ln()).collect();
                 let n = us.len() as f64;
                 let mu = us.iter().sum::<f64>() / n;
                 let ml = ls.iter().sum::<f64>() / n;
@@ -1377,9 +1401,9 @@ pub(crate) fn analyse(
                     .zip(&ls)
                     .map(|(u, l)| (l - ml - slope * (u - mu)).powi(2))
                     .sum();
-                res + 0.05 * (x - plan.sensor_x_m[cs]).powi(2) + onset_res(x)
+                res + 0.05 * (x - plan.sensor_x_m[c_ref]).powi(2) + onset_res(x)
             } else {
-                (x - plan.sensor_x_m[cs]).abs() + onset_res(x)
+                (x - plan.sensor_x_m[c_ref]).abs() + onset_res(x)
             };
             if best_axle.is_none_or(|b| score < b.1) {
                 best_axle = Some((ai, score));
@@ -1425,7 +1449,7 @@ pub(crate) fn analyse(
     // wheel in range when the arrival times cannot tell them apart: beyond the sensors on the
     // same side, or a burst too weak at the far sensors for usable onsets (the bogie
     // neighbour of a strong flat then collects its next strike). Two strikes one wheel
-    // circumference (within 6 %) of travel apart on one rail are one flat's; which wheel's
+    // circumference (within TURN_TOL) of travel apart on one rail are one flat's; which wheel's
     // the burst energies say: the strike nearer the sensors is the stronger. So a strike
     // attributed to wheel A is wheel B's when B struck one turn before or after with a
     // stronger burst, B is now further from the sensors' centre than A, A has no partner
@@ -1434,7 +1458,7 @@ pub(crate) fn analyse(
         let turn = 2.0 * plan.half_turn_m;
         let one_turn = |b: &AxleTrack, t_a_ns: i64, t_b_ns: i64| -> bool {
             let travelled = (b.position_m(t_a_ns) - b.position_m(t_b_ns)).abs();
-            (travelled - turn).abs() < 0.06 * turn
+            (travelled - turn).abs() < TURN_TOL * turn
         };
         let snapshot: Vec<(usize, usize, i64, f64)> = attributed
             .iter()
@@ -1707,6 +1731,13 @@ pub(crate) fn analyse(
 /// twin the middle sensor's onset at 90-120 km/h comes 0.1-0.2 ms late (dispersion: its first
 /// difference peaks later), giving 12-23 for the right wheel. 25 keeps those.
 const ONSET_RES_MAX: f64 = 25.0;
+
+/// Tolerance on one wheel turn of travel between two strikes of one flat, as a share of the
+/// circumference: the wheel's radius against the site's nominal (wear), plus the speed
+/// estimate's error. At low speed under heavy flats the quasi-static signatures are partly
+/// blanked and the speed comes out up to 9 % high (seed-1 data set, 12-16 m/s), so 6 % missed
+/// those strikes; the bogie wheelbase (2.5 m, 13 % short of a 2.89 m turn) stays outside.
+const TURN_TOL: f64 = 0.11;
 
 /// Misfit of a burst's arrival times at a rail's sensors to a strike at `x_m` travelling at
 /// the bending group velocity, in (0.1 ms)^2 summed over the sensors (means removed); `None`

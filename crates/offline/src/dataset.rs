@@ -345,6 +345,28 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
                 pa.notes,
                 pa.axles.len()
             );
+            for (d, r) in &results {
+                for i in &r.impacts {
+                    eprintln!(
+                        "truth axle {} {:?}: strike t {:.4} s at x {:.3} m, ratio {:.3}",
+                        d.axle,
+                        d.side,
+                        i.t_ns as f64 * 1e-9,
+                        i.position_m,
+                        i.peak_contact_force_n / d.static_load_n
+                    );
+                }
+            }
+            for i in &pa.impacts {
+                eprintln!(
+                    "dsp {:?} axle {:?}: t {:.4} s at x {:.3} m, burst ratio {:.1}",
+                    i.side,
+                    i.axle_index,
+                    i.t_ns as f64 * 1e-9,
+                    i.position_m,
+                    i.energy_ratio
+                );
+            }
         }
     }
     let mut rows = Vec::new();
@@ -683,17 +705,30 @@ mod debug {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(4);
-        let mut opts = DatasetOptions {
-            n: 4,
-            seed: 5,
-            noise_rms_mps2: [0.2, 0.2],
-            ..DatasetOptions::default()
+        let env_u = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<u64>().ok());
+        // FLATD_DEBUG_SEED / FLATD_DEBUG_ITEM: one bogie of a data set made with the default
+        // options (the README's commands: healthy fraction 0); else the historic item.
+        let replay_seed = env_u("FLATD_DEBUG_SEED");
+        let item = env_u("FLATD_DEBUG_ITEM").unwrap_or(0);
+        let mut opts = match replay_seed {
+            Some(seed) => DatasetOptions {
+                seed,
+                ..DatasetOptions::default()
+            },
+            None => DatasetOptions {
+                n: 4,
+                seed: 5,
+                noise_rms_mps2: [0.2, 0.2],
+                ..DatasetOptions::default()
+            },
         };
-        opts.twin.bays_before_after = bays;
+        if replay_seed.is_none() {
+            opts.twin.bays_before_after = bays;
+        }
         opts.healthy_fraction = std::env::var("FLATD_DEBUG_HEALTHY")
             .ok()
             .and_then(|v| v.parse().ok())
-            .unwrap_or(0.15);
+            .unwrap_or(if replay_seed.is_some() { 0.0 } else { 0.15 });
         let v: f64 = std::env::var("FLATD_DEBUG_SPEED")
             .ok()
             .and_then(|v| v.parse().ok())
@@ -705,11 +740,20 @@ mod debug {
             twin: &twin,
             analyzer: &analyzer,
             opts: &opts,
-            speed: if v > 0.0 { [v, v] } else { [20.0 / 3.6, 33.0] },
+            speed: if v > 0.0 {
+                [v, v]
+            } else if replay_seed.is_some() {
+                [
+                    opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
+                    opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
+                ]
+            } else {
+                [20.0 / 3.6, 33.0]
+            },
             has_corrections: false,
         };
         DEBUG.with(|d| d.set(true));
-        let out = simulate_item(&ctx, 0).unwrap();
+        let out = simulate_item(&ctx, item).unwrap();
         eprintln!("{:?}", out.1);
     }
 }

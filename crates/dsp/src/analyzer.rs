@@ -7,7 +7,7 @@
 use flatd_types::{QualityKind, SampleBlock, Side, Site, WheelRecord, N_CHANNELS};
 
 use crate::corrections::CorrectionTable;
-use crate::filter::{Band, Sos};
+use crate::filter::{Band, Sos, SosStream};
 use crate::passage::{self, PassageAnalysis};
 use crate::track::{bending_group_velocity_mps, pinned_pinned_hz};
 use crate::DspError;
@@ -40,8 +40,17 @@ pub struct AnalyzerOptions {
     pub activity_factor: f64,
     /// Number of channels that must be active at once.
     pub min_active_channels: usize,
-    /// Impact burst: rail envelope over its local background, energy ratio.
+    /// Impact burst: rail envelope over its local background, energy ratio. 12: the burst band
+    /// is narrow (500 Hz: about four degrees of freedom in a 3.75 ms burst), so rolling noise
+    /// alone exceeds 6 times its mean now and then; strikes inside the zone stand at 20 or more
+    /// on the twin.
     pub impact_ratio: f64,
+    /// Band of the impact-burst envelope, Hz (causal Butterworth band-pass of order 2). Below
+    /// the first pinned-pinned frequency a flat strike stands 20-250 times over the rolling
+    /// noise on both the nominal and a constant-loss (weakly damped at high frequency) pad;
+    /// the first difference used before buried it at 2-3 times on the latter
+    /// (`crates/offline/tests/burst_bands.rs`).
+    pub burst_band_hz: [f64; 2],
     /// Impact feature window before the impact time, s.
     pub impact_pre_s: f64,
     /// Impact feature window after the impact time, s.
@@ -69,7 +78,8 @@ impl Default for AnalyzerOptions {
             max_passage_s: 60.0,
             activity_factor: 20.0,
             min_active_channels: 2,
-            impact_ratio: 6.0,
+            impact_ratio: 12.0,
+            burst_band_hz: [300.0, 800.0],
             impact_pre_s: 0.002,
             impact_post_s: 0.025,
             pp_band_rel: 0.15,
@@ -132,6 +142,8 @@ pub(crate) struct Rings {
     pub raw: [Vec<f32>; N_CHANNELS],
     pub dmean: [Vec<f32>; N_CHANNELS],
     pub denv: [Vec<f32>; N_CHANNELS],
+    /// Energy of the burst band per block (`AnalyzerOptions::burst_band_hz`).
+    pub dbenv: [Vec<f32>; N_CHANNELS],
     /// Bit 0: a NaN in the block; bit 1: a sample at the range limit.
     pub dflags: [Vec<u8>; N_CHANNELS],
     /// Absolute index of the next sample to be written.
@@ -166,6 +178,7 @@ impl TimeBase {
 struct Acc {
     cnt: u32,
     env: f64,
+    benv: f64,
     prev: f32,
     nan: bool,
     sat: bool,
@@ -177,6 +190,8 @@ pub struct Analyzer {
     plan: Plan,
     rings: Rings,
     acc: [Acc; N_CHANNELS],
+    /// Burst band-pass state per channel.
+    burst: [SosStream; N_CHANNELS],
     time: Option<TimeBase>,
     events: Vec<StoredEvent>,
     frame_energy: [f64; N_CHANNELS],
@@ -264,6 +279,16 @@ impl Analyzer {
             });
         }
         let fs = site.fs_hz;
+        let [blo, bhi] = opts.burst_band_hz;
+        if !(blo.is_finite() && bhi.is_finite() && blo > 0.0 && bhi > blo && bhi < 0.45 * fs) {
+            return Err(DspError::Option {
+                name: "burst_band_hz",
+                value: bhi,
+                reason: "needs 0 < low < high < 0.45 fs",
+            });
+        }
+        let burst_sos = Sos::butterworth(2, Band::BandPass(blo, bhi), fs)
+            .map_err(filt_err(format!("burst band {blo}-{bhi} Hz")))?;
         let d = ((fs / opts.decimated_rate_hz).round() as usize).max(1);
         let fs_dec = fs / d as f64;
         let mut sensor_x_m = [0.0; N_CHANNELS];
@@ -406,6 +431,7 @@ impl Analyzer {
             raw: std::array::from_fn(|_| vec![f32::NAN; cap]),
             dmean: std::array::from_fn(|_| vec![f32::NAN; blocks]),
             denv: std::array::from_fn(|_| vec![f32::NAN; blocks]),
+            dbenv: std::array::from_fn(|_| vec![f32::NAN; blocks]),
             dflags: std::array::from_fn(|_| vec![0u8; blocks]),
             n: 0,
         };
@@ -416,6 +442,7 @@ impl Analyzer {
                 prev: f32::NAN,
                 ..Default::default()
             }; N_CHANNELS],
+            burst: std::array::from_fn(|_| SosStream::new(&burst_sos)),
             time: None,
             events: Vec::new(),
             frame_energy: [0.0; N_CHANNELS],
@@ -578,6 +605,7 @@ impl Analyzer {
                 self.rings.raw[c][pos..pos + take as usize].fill(f32::NAN);
                 self.acc[c].nan = true;
                 self.acc[c].prev = f32::NAN;
+                self.burst[c].reset();
             }
             self.rings.n += take;
             left -= take;
@@ -604,6 +632,8 @@ impl Analyzer {
                 // Accumulated sample by sample into the block's state: the result does not
                 // depend on where the stream was cut into blocks.
                 let (mut cnt, mut env, mut prev) = (acc.cnt, acc.env, acc.prev);
+                let mut benv = acc.benv;
+                let bst = &mut self.burst[c];
                 let (mut nan, mut sflag) = (false, false);
                 for &x in src {
                     let dx = x - prev;
@@ -612,12 +642,19 @@ impl Analyzer {
                     if dx.is_finite() {
                         env += f64::from(dx * dx);
                     }
+                    if fin {
+                        let y = bst.step(f64::from(x));
+                        benv += y * y;
+                    } else {
+                        bst.reset();
+                    }
                     sflag |= x.abs() >= sat;
                     nan |= !fin;
                     prev = x;
                 }
                 acc.cnt = cnt;
                 acc.env = env;
+                acc.benv = benv;
                 acc.prev = prev;
                 acc.nan |= nan;
                 acc.sat |= sflag;
@@ -665,6 +702,11 @@ impl Analyzer {
             // Envelope scaled to a full block when a few samples were missing.
             self.rings.denv[c][slot] = if ok {
                 (a.env * d as f64 / f64::from(a.cnt.max(1))) as f32
+            } else {
+                f32::NAN
+            };
+            self.rings.dbenv[c][slot] = if ok {
+                (a.benv * d as f64 / f64::from(a.cnt.max(1))) as f32
             } else {
                 f32::NAN
             };

@@ -19,6 +19,45 @@ pub struct Sos {
     pub sections: Vec<Biquad>,
 }
 
+/// A cascade run causally sample by sample, its state kept between calls (streaming).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SosStream {
+    co: Vec<[f64; 5]>,
+    z: Vec<[f64; 2]>,
+}
+
+impl SosStream {
+    /// Zero state for `sos`.
+    pub fn new(sos: &Sos) -> Self {
+        Self {
+            co: sos
+                .sections
+                .iter()
+                .map(|s| [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]])
+                .collect(),
+            z: vec![[0.0; 2]; sos.sections.len()],
+        }
+    }
+
+    /// One sample through the cascade (transposed direct form II, as [`Sos::filter_inplace`]).
+    #[inline]
+    pub fn step(&mut self, x: f64) -> f64 {
+        let mut x = x;
+        for (c, zz) in self.co.iter().zip(self.z.iter_mut()) {
+            let y = c[0] * x + zz[0];
+            zz[0] = c[1] * x - c[3] * y + zz[1];
+            zz[1] = c[2] * x - c[4] * y;
+            x = y;
+        }
+        x
+    }
+
+    /// Back to zero state (after missing samples).
+    pub fn reset(&mut self) {
+        self.z.iter_mut().for_each(|z| *z = [0.0; 2]);
+    }
+}
+
 /// Which Butterworth response.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Band {
@@ -385,6 +424,23 @@ mod tests {
 
     fn warp(f: f64, fs: f64) -> f64 {
         prewarp(f, fs)
+    }
+
+    /// The streaming cascade is the block one, whatever the cut.
+    #[test]
+    fn stream_equals_filter_inplace() {
+        let sos = Sos::butterworth(2, Band::BandPass(300.0, 800.0), 25600.0).unwrap();
+        let x: Vec<f64> = (0..2000)
+            .map(|i| ((i * 7919) % 113) as f64 - 56.0)
+            .collect();
+        let mut a = x.clone();
+        sos.filter_inplace(&mut a);
+        let mut st = SosStream::new(&sos);
+        let (first, second) = x.split_at(777);
+        let b: Vec<f64> = first.iter().chain(second).map(|v| st.step(*v)).collect();
+        assert_eq!(a, b);
+        st.reset();
+        assert_eq!(st.step(x[0]), a[0]);
     }
 
     /// The many-channel filtfilt is bit for bit the single-channel one (same arithmetic per

@@ -169,6 +169,8 @@ pub(crate) fn analyse(
     // ---- gather the decimated series ------------------------------------------------------
     let mut mean = vec![vec![0.0f64; nd]; N_CHANNELS];
     let mut env = vec![vec![0.0f64; nd]; N_CHANNELS];
+    // Burst-band energy per block (impacts), beside the first-difference energy (activity).
+    let mut benv = vec![vec![0.0f64; nd]; N_CHANNELS];
     let mut bad = vec![vec![false; nd]; N_CHANNELS];
     let mut satd = vec![vec![false; nd]; N_CHANNELS];
     let mut dead = [false; N_CHANNELS];
@@ -182,11 +184,13 @@ pub(crate) fn analyse(
             let slot = rings.dec_index(d0 + k as u64);
             let m = rings.dmean[c][slot];
             let e = rings.denv[c][slot];
+            let be = rings.dbenv[c][slot];
             let fl = rings.dflags[c][slot];
             if m.is_finite() && e.is_finite() {
                 last = f64::from(m);
                 mean[c][k] = last;
                 env[c][k] = f64::from(e);
+                benv[c][k] = if be.is_finite() { f64::from(be) } else { 0.0 };
                 env_sum += f64::from(e);
             } else {
                 n_nan += 1;
@@ -274,15 +278,18 @@ pub(crate) fn analyse(
     let mut blank = vec![vec![false; nd]; N_CHANNELS];
     let mut bg_ch = vec![vec![0.0f64; nd]; N_CHANNELS];
     let mut floor_ch = [0.0f64; N_CHANNELS];
+    // Floor of the first-difference energy (rolling-noise activity under a wheel).
+    let mut floor_env = [0.0f64; N_CHANNELS];
     // Burst statistic per channel: energy of 3 blocks over 3 blocks of local background.
     let mut stat = vec![vec![0.0f64; nd]; N_CHANNELS];
     for &c in &working {
-        let bg = local_background(&env[c], wn, wa, wb);
-        let mut sorted: Vec<f64> = env[c].iter().copied().filter(|v| *v > 0.0).collect();
+        // Impacts: the burst-band statistic.
+        let bg = local_background(&benv[c], wn, wa, wb);
+        let mut sorted: Vec<f64> = benv[c].iter().copied().filter(|v| *v > 0.0).collect();
         let floor = quantile(&mut sorted, 0.05).max(1e-30);
         floor_ch[c] = floor;
         for k in 1..nd.saturating_sub(1) {
-            let e3 = env[c][k - 1] + env[c][k] + env[c][k + 1];
+            let e3 = benv[c][k - 1] + benv[c][k] + benv[c][k + 1];
             stat[c][k] = if e3 > 60.0 * floor {
                 e3 / (3.0 * bg[k]).max(1e-30)
             } else {
@@ -290,15 +297,33 @@ pub(crate) fn analyse(
             };
         }
         bg_ch[c] = bg;
+        // Blanking for the quasi-static band: the first-difference statistic (energy ratio 6),
+        // as the axle stage was tuned on. What leaks into the quasi-static band is the strong
+        // impacts' ring-down, which that statistic finds; the burst band's contrast is for
+        // telling weak strikes from rolling noise.
+        let bg_e = local_background(&env[c], wn, wa, wb);
+        let mut sorted: Vec<f64> = env[c].iter().copied().filter(|v| *v > 0.0).collect();
+        floor_env[c] = quantile(&mut sorted, 0.05).max(1e-30);
+        let stat_e = |k: usize| -> f64 {
+            if k == 0 || k + 1 >= nd {
+                return 0.0;
+            }
+            let e3 = env[c][k - 1] + env[c][k] + env[c][k + 1];
+            if e3 > 60.0 * floor_env[c] {
+                e3 / (3.0 * bg_e[k]).max(1e-30)
+            } else {
+                0.0
+            }
+        };
         for k in 0..nd {
-            if stat[c][k] > plan.opts.impact_ratio {
+            if stat_e(k) > BLANK_RATIO {
                 let lo = k.saturating_sub(blank_pre);
                 // Past the first 40 ms, for as long as the ring-down keeps the sensor at three
                 // times its background (at most 150 ms): a strong impact's ring-down, wheel
                 // bounce included, leaks into the quasi-static band for that long.
                 let mut hi = (k + blank_post).min(nd);
                 let hi_max = (k + ((0.15 * fsd).round() as usize)).min(nd);
-                while hi < hi_max && env[c][hi] > 3.0 * bg_ch[c][k] {
+                while hi < hi_max && env[c][hi] > 3.0 * bg_e[k] {
                     hi += 1;
                 }
                 blank[c][lo..hi].iter_mut().for_each(|b| *b = true);
@@ -830,7 +855,7 @@ pub(crate) fn analyse(
                     let kc = kc.clamp(0.0, (nd - 1) as f64) as usize;
                     let lo = kc.saturating_sub(2);
                     let hi = (kc + 3).min(nd);
-                    env[c][lo..hi].iter().copied().fold(0.0, f64::max) > 5.0 * floor_ch[c]
+                    env[c][lo..hi].iter().copied().fold(0.0, f64::max) > 5.0 * floor_env[c]
                 })
                 .count();
             2 * act >= working.len()
@@ -1195,7 +1220,7 @@ pub(crate) fn analyse(
             }
             let excess: f64 = chs
                 .iter()
-                .map(|c| (env[*c][k] - bg_ch[*c][k]).max(0.0))
+                .map(|c| (benv[*c][k] - bg_ch[*c][k]).max(0.0))
                 .sum();
             found.push((r, k, excess, st[k]));
         }
@@ -1239,19 +1264,19 @@ pub(crate) fn analyse(
         // Excess burst energy per sensor.
         let mut lx = Vec::new();
         for &c in &chs {
-            let s: f64 = env[c][k.saturating_sub(2)..(k + 7).min(nd)].iter().sum();
+            let s: f64 = benv[c][k.saturating_sub(2)..(k + 7).min(nd)].iter().sum();
             let ki = k as isize;
             let mut bsum = 0.0;
             let mut bn = 0usize;
             for j in (ki - wb as isize)..(ki - wn as isize) {
                 if j >= 0 && (j as usize) < nd {
-                    bsum += env[c][j as usize];
+                    bsum += benv[c][j as usize];
                     bn += 1;
                 }
             }
             for j in (ki + wa as isize)..(ki + wb as isize) {
                 if j >= 0 && (j as usize) < nd {
-                    bsum += env[c][j as usize];
+                    bsum += benv[c][j as usize];
                     bn += 1;
                 }
             }
@@ -1453,12 +1478,19 @@ pub(crate) fn analyse(
     // the burst energies say: the strike nearer the sensors is the stronger. So a strike
     // attributed to wheel A is wheel B's when B struck one turn before or after with a
     // stronger burst, B is now further from the sensors' centre than A, A has no partner
-    // strike of its own, and the onsets do not clearly favour A.
+    // strike of its own, and the onsets do not clearly favour A. A strike several turns away
+    // (a flat far down the rail, its burst still above the rolling noise in the burst band)
+    // counts when the travel is that many turns within 3 % of a turn each.
     {
         let turn = 2.0 * plan.half_turn_m;
         let one_turn = |b: &AxleTrack, t_a_ns: i64, t_b_ns: i64| -> bool {
             let travelled = (b.position_m(t_a_ns) - b.position_m(t_b_ns)).abs();
-            (travelled - turn).abs() < TURN_TOL * turn
+            let n = (travelled / turn).round();
+            if n == 1.0 {
+                (travelled - turn).abs() < TURN_TOL * turn
+            } else {
+                (2.0..=8.0).contains(&n) && (travelled - n * turn).abs() < 0.03 * n * turn
+            }
         };
         let snapshot: Vec<(usize, usize, i64, f64)> = attributed
             .iter()
@@ -1731,6 +1763,10 @@ pub(crate) fn analyse(
 /// twin the middle sensor's onset at 90-120 km/h comes 0.1-0.2 ms late (dispersion: its first
 /// difference peaks later), giving 12-23 for the right wheel. 25 keeps those.
 const ONSET_RES_MAX: f64 = 25.0;
+
+/// Blanking of bursts for the quasi-static band: first-difference energy over its local
+/// background (the impact statistic before the burst band).
+const BLANK_RATIO: f64 = 6.0;
 
 /// Tolerance on one wheel turn of travel between two strikes of one flat, as a share of the
 /// circumference: the wheel's radius against the site's nominal (wear), plus the speed

@@ -229,7 +229,9 @@ pub fn generate(
             let w: f64 = StandardNormal.sample(&mut rng);
             chf[c][i] = qs + roll_amp * (hp1 - low2) * 1.5 + noise.sensor_rms_mps2 * w;
         }
-        // Impacts: two damped modes at the pinned–pinned frequencies plus a broadband click.
+        // Impacts: the rail's response to the few-ms force pulse (a damped 450 Hz mode, where the
+        // twin's strikes carry most of their energy over the rolling noise), two damped modes at
+        // the pinned–pinned frequencies, and a broadband click.
         for (tr, pt) in trains.iter().zip(&truth) {
             for fl in tr.flats.iter().filter(|f| f.side == side) {
                 let wt = pt
@@ -248,10 +250,13 @@ pub fn generate(
                         let e = (-tt / 0.006).exp();
                         let click =
                             (-tt / 0.0008).exp() * (2.0 * std::f64::consts::PI * 4000.0 * tt).sin();
+                        let thump =
+                            (-tt / 0.003).exp() * (2.0 * std::f64::consts::PI * 450.0 * tt).sin();
                         chf[c][i] += amp
-                            * (0.5 * e * (2.0 * std::f64::consts::PI * f1 * tt).sin()
-                                + 0.3 * e * (2.0 * std::f64::consts::PI * f2 * tt + ph1).sin()
-                                + 0.6 * click);
+                            * (0.3 * thump
+                                + 0.35 * e * (2.0 * std::f64::consts::PI * f1 * tt).sin()
+                                + 0.2 * e * (2.0 * std::f64::consts::PI * f2 * tt + ph1).sin()
+                                + 0.5 * click);
                     }
                 }
             }

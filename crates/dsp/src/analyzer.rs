@@ -7,7 +7,7 @@
 use flatd_types::{QualityKind, SampleBlock, Side, Site, WheelRecord, N_CHANNELS};
 
 use crate::corrections::CorrectionTable;
-use crate::filter::{Band, Sos, SosStream};
+use crate::filter::{Band, Sos, SosStreamMulti};
 use crate::passage::{self, PassageAnalysis};
 use crate::track::{bending_group_velocity_mps, pinned_pinned_hz};
 use crate::DspError;
@@ -191,7 +191,7 @@ pub struct Analyzer {
     rings: Rings,
     acc: [Acc; N_CHANNELS],
     /// Burst band-pass state per channel.
-    burst: [SosStream; N_CHANNELS],
+    burst: SosStreamMulti<N_CHANNELS>,
     time: Option<TimeBase>,
     events: Vec<StoredEvent>,
     frame_energy: [f64; N_CHANNELS],
@@ -442,7 +442,7 @@ impl Analyzer {
                 prev: f32::NAN,
                 ..Default::default()
             }; N_CHANNELS],
-            burst: std::array::from_fn(|_| SosStream::new(&burst_sos)),
+            burst: SosStreamMulti::new(&burst_sos),
             time: None,
             events: Vec::new(),
             frame_energy: [0.0; N_CHANNELS],
@@ -605,7 +605,7 @@ impl Analyzer {
                 self.rings.raw[c][pos..pos + take as usize].fill(f32::NAN);
                 self.acc[c].nan = true;
                 self.acc[c].prev = f32::NAN;
-                self.burst[c].reset();
+                self.burst.reset(c);
             }
             self.rings.n += take;
             left -= take;
@@ -632,8 +632,6 @@ impl Analyzer {
                 // Accumulated sample by sample into the block's state: the result does not
                 // depend on where the stream was cut into blocks.
                 let (mut cnt, mut env, mut prev) = (acc.cnt, acc.env, acc.prev);
-                let mut benv = acc.benv;
-                let bst = &mut self.burst[c];
                 let (mut nan, mut sflag) = (false, false);
                 for &x in src {
                     let dx = x - prev;
@@ -642,22 +640,38 @@ impl Analyzer {
                     if dx.is_finite() {
                         env += f64::from(dx * dx);
                     }
-                    if fin {
-                        let y = bst.step(f64::from(x));
-                        benv += y * y;
-                    } else {
-                        bst.reset();
-                    }
+
                     sflag |= x.abs() >= sat;
                     nan |= !fin;
                     prev = x;
                 }
                 acc.cnt = cnt;
                 acc.env = env;
-                acc.benv = benv;
                 acc.prev = prev;
                 acc.nan |= nan;
                 acc.sat |= sflag;
+            }
+            // Burst band: the six channels side by side, sample by sample (a missing sample
+            // restarts that channel's filter).
+            for i in j..j + take {
+                let mut f = [0.0f64; N_CHANNELS];
+                for c in 0..N_CHANNELS {
+                    f[c] = f64::from(block.channels[c][i]);
+                }
+                let fin: [bool; N_CHANNELS] = std::array::from_fn(|c| f[c].is_finite());
+                for c in 0..N_CHANNELS {
+                    if !fin[c] {
+                        f[c] = 0.0;
+                    }
+                }
+                self.burst.step(&mut f);
+                for c in 0..N_CHANNELS {
+                    if fin[c] {
+                        self.acc[c].benv += f[c] * f[c];
+                    } else {
+                        self.burst.reset(c);
+                    }
+                }
             }
             self.rings.n += take as u64;
             j += take;

@@ -58,6 +58,50 @@ impl SosStream {
     }
 }
 
+/// [`SosStream`] for `M` channels side by side: one frame (a sample of every channel) per step,
+/// the channels' independent recursions interleaved (one channel's recursion is bound by the
+/// latency of its multiply-adds). Per channel the arithmetic is [`SosStream::step`]'s.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SosStreamMulti<const M: usize> {
+    co: Vec<[f64; 5]>,
+    z: Vec<[[f64; M]; 2]>,
+}
+
+impl<const M: usize> SosStreamMulti<M> {
+    /// Zero state for `sos` on every channel.
+    pub fn new(sos: &Sos) -> Self {
+        Self {
+            co: sos
+                .sections
+                .iter()
+                .map(|s| [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]])
+                .collect(),
+            z: vec![[[0.0; M]; 2]; sos.sections.len()],
+        }
+    }
+
+    /// One frame through the cascade, in place.
+    #[inline]
+    pub fn step(&mut self, x: &mut [f64; M]) {
+        for (c, zz) in self.co.iter().zip(self.z.iter_mut()) {
+            for ch in 0..M {
+                let y = c[0] * x[ch] + zz[0][ch];
+                zz[0][ch] = c[1] * x[ch] - c[3] * y + zz[1][ch];
+                zz[1][ch] = c[2] * x[ch] - c[4] * y;
+                x[ch] = y;
+            }
+        }
+    }
+
+    /// Channel `ch` back to zero state (after a missing sample).
+    pub fn reset(&mut self, ch: usize) {
+        for zz in &mut self.z {
+            zz[0][ch] = 0.0;
+            zz[1][ch] = 0.0;
+        }
+    }
+}
+
 /// Which Butterworth response.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Band {
@@ -426,7 +470,8 @@ mod tests {
         prewarp(f, fs)
     }
 
-    /// The streaming cascade is the block one, whatever the cut.
+    /// The streaming cascade is the block one, whatever the cut, and the many-channel stream is
+    /// the single-channel one per channel.
     #[test]
     fn stream_equals_filter_inplace() {
         let sos = Sos::butterworth(2, Band::BandPass(300.0, 800.0), 25600.0).unwrap();
@@ -441,6 +486,19 @@ mod tests {
         assert_eq!(a, b);
         st.reset();
         assert_eq!(st.step(x[0]), a[0]);
+        // Three channels side by side, one reset mid-way: each the single-channel stream.
+        let mut multi = SosStreamMulti::<3>::new(&sos);
+        let mut single: Vec<SosStream> = (0..3).map(|_| SosStream::new(&sos)).collect();
+        for (i, v) in x.iter().enumerate() {
+            if i == 500 {
+                multi.reset(1);
+                single[1].reset();
+            }
+            let mut f = [*v, -2.0 * v, 0.5 * v + 1.0];
+            let want: Vec<f64> = f.iter().zip(&mut single).map(|(x, s)| s.step(*x)).collect();
+            multi.step(&mut f);
+            assert_eq!(f.to_vec(), want);
+        }
     }
 
     /// The many-channel filtfilt is bit for bit the single-channel one (same arithmetic per

@@ -6,9 +6,10 @@
 //! a real site. The null and mount cases share one mechanical recording and one [`SimCache`]
 //! (their DSP estimates agree wherever the mount on channel 2 does not change a flat fit).
 //! Default tests: conditions against the truth, null, mount resonance (sensor side), pad
-//! damping (the seed's case): about 5 min in release on 2 shared cores (each diagnosis makes
-//! its own 340-470 wheel runs: the DSP conditions differ from the truth path's, so nothing is
-//! shared with `tests/diagnose.rs`). Ignored: the product-level gain of the seed's case.
+//! damping (the seed's case) and its product-level gain: about 7 min in release on 2 shared
+//! cores (each diagnosis makes its own 340-470 wheel runs: the DSP conditions differ from the
+//! truth path's, so nothing is shared with `tests/diagnose.rs`). Ignored: the sweep of the
+//! other catalogue effects through this path (it fails for the stiffness effects; see there).
 
 mod common;
 use common::{param, test_site};
@@ -153,8 +154,14 @@ fn dsp_mount_resonance_is_named_and_fitted() {
 /// flats; the estimates scored against the truth. Reports the numbers; asserts only that the
 /// chain produced estimates for the measured flats from both tables (the gain is a measured
 /// figure, not a property the twin guarantees).
+/// The seed's case at product level (issue 8): correction tables and GPs re-derived with the
+/// nominal and the extended twin, the DSP and GP run with each on the measured recording, the
+/// flats' load-ratio estimates scored against their truth. With the burst-band DSP (14 Dec)
+/// all 7 flats are measured: with the shipped GP and only the table re-derived the error goes
+/// 0.372 -> 0.504 (the shipped GP was trained on viscous-pad features); with the GP re-trained
+/// on each twin (150 rows) 0.402 -> 0.105. The check is that the re-derived chain brings the
+/// estimates closer to their truth. About 140 s in release on 2 cores.
 #[test]
-#[ignore = "heavy (its own diagnosis of the seed's case, two correction derivations of 42 two-wheel runs and two 150-row training sets: 287 s in release on 2 shared cores)"]
 fn dsp_pad_damping_product_gain() {
     let site = test_site();
     let hidden = Effect::PadDamping { loss_factor: 0.15 };
@@ -183,7 +190,16 @@ fn dsp_pad_damping_product_gain() {
         serde_json::to_string_pretty(&g).expect("json")
     );
     assert!(g.extension_in_table);
-    assert!(g.n_flats > 0, "{g:?}");
+    assert!(g.retrained_n_flats >= 5, "{g:?}");
+    let (nominal, extended) = (
+        g.retrained_rel_error_nominal.expect("nominal chain scored"),
+        g.retrained_rel_error_extended
+            .expect("extended chain scored"),
+    );
+    assert!(
+        extended < nominal,
+        "the extended twin's chain does not bring the flats' estimates closer: {g:?}"
+    );
 }
 
 /// The DSP's operating conditions on the nominal site against the truth the recording carries
@@ -232,4 +248,42 @@ fn dsp_conditions_against_truth() {
     assert!(r.load_rms_rel_error.expect("load") < 0.10, "{r:?}");
     assert_eq!(r.flats_true, 7);
     assert!(r.flats_found >= 5 && r.flats_spurious == 0, "{r:?}");
+}
+
+/// The catalogue's other effects through the DSP path, with the truth path's sizes and
+/// tolerances (`tests/diagnose.rs`; bay spacing needs 20 passages there and is left out).
+#[test]
+#[ignore = "heavy (four diagnoses through the DSP, 228 s on 2 cores) and failing (measured 14 Dec, session 5): low_pass named (4018 Hz, gain 1.00); pad_stiffness 0.5 gives none; ballast_stiffness 2.0 gives mount_resonance (gain 0.09); voided_sleeper named with ballast factor 0.396 for 0.1, gain 0.34. The DSP's static loads come from the nominal twin's quasi-static calibration, so a stiffness effect is absorbed into the loads (ballast: load bias -11 %); the conditions need a second pass with each candidate twin. Run it to measure"]
+fn dsp_catalogue_sweep() {
+    let cases = [
+        Effect::PadStiffness { scale: 0.5 },
+        Effect::LowPass {
+            order: 4,
+            cutoff_hz: 4000.0,
+        },
+        Effect::BallastStiffness { scale: 2.0 },
+        Effect::VoidedSleeper {
+            sleeper: 2,
+            ballast_factor: 0.1,
+        },
+    ];
+    let mut failed = Vec::new();
+    for e in cases {
+        let d = run_dsp(Some(e));
+        let ok = d.cause == e.id() && d.gain >= 0.5;
+        eprintln!(
+            "SWEEP {} -> {} {} gain {:.2} ok {ok}",
+            e.id(),
+            d.cause,
+            d.parameters,
+            d.gain
+        );
+        if !ok {
+            failed.push(e.id());
+        }
+    }
+    assert!(
+        failed.is_empty(),
+        "not named through the DSP path: {failed:?}"
+    );
 }

@@ -26,15 +26,19 @@ pub struct SosStream {
     z: Vec<[f64; 2]>,
 }
 
+/// The sections' coefficients as `[b0, b1, b2, a1, a2]`.
+fn coefficients(sos: &Sos) -> Vec<[f64; 5]> {
+    sos.sections
+        .iter()
+        .map(|s| [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]])
+        .collect()
+}
+
 impl SosStream {
     /// Zero state for `sos`.
     pub fn new(sos: &Sos) -> Self {
         Self {
-            co: sos
-                .sections
-                .iter()
-                .map(|s| [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]])
-                .collect(),
+            co: coefficients(sos),
             z: vec![[0.0; 2]; sos.sections.len()],
         }
     }
@@ -71,11 +75,7 @@ impl<const M: usize> SosStreamMulti<M> {
     /// Zero state for `sos` on every channel.
     pub fn new(sos: &Sos) -> Self {
         Self {
-            co: sos
-                .sections
-                .iter()
-                .map(|s| [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]])
-                .collect(),
+            co: coefficients(sos),
             z: vec![[[0.0; M]; 2]; sos.sections.len()],
         }
     }

@@ -253,7 +253,7 @@ fn dsp_conditions_against_truth() {
 /// The catalogue's other effects through the DSP path, with the truth path's sizes and
 /// tolerances (`tests/diagnose.rs`; bay spacing needs 20 passages there and is left out).
 #[test]
-#[ignore = "heavy (four diagnoses through the DSP, 228 s on 2 cores) and failing (measured 14 Dec, session 5): low_pass named (4018 Hz, gain 1.00); pad_stiffness 0.5 gives none; ballast_stiffness 2.0 gives mount_resonance (gain 0.09); voided_sleeper named with ballast factor 0.396 for 0.1, gain 0.34. The DSP's static loads come from the nominal twin's quasi-static calibration, so a stiffness effect is absorbed into the loads (ballast: load bias -11 %); the conditions need a second pass with each candidate twin. Run it to measure"]
+#[ignore = "heavy (four diagnoses through the DSP, 228 s on 2 cores) and failing (measured 14 Dec, session 5): low_pass named (4018 Hz, gain 1.00); pad_stiffness 0.5 gives none; ballast_stiffness 2.0 gives mount_resonance (gain 0.09); voided_sleeper named with ballast factor 0.396 for 0.1, gain 0.34. The DSP's static loads are the measured quasi-static peaks over the nominal twin's, so the re-simulated quasi-static peaks match the measured ones by construction: a track stiffness change is read as a load (ballast: load bias -11 %) and shows only in the signature's shape and the spectra. Run it to measure"]
 fn dsp_catalogue_sweep() {
     let cases = [
         Effect::PadStiffness { scale: 0.5 },

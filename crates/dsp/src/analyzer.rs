@@ -640,7 +640,6 @@ impl Analyzer {
                     if dx.is_finite() {
                         env += f64::from(dx * dx);
                     }
-
                     sflag |= x.abs() >= sat;
                     nan |= !fin;
                     prev = x;
@@ -654,16 +653,15 @@ impl Analyzer {
             // Burst band: the six channels side by side, sample by sample (a missing sample
             // restarts that channel's filter).
             for i in j..j + take {
-                let mut f = [0.0f64; N_CHANNELS];
-                for c in 0..N_CHANNELS {
-                    f[c] = f64::from(block.channels[c][i]);
-                }
-                let fin: [bool; N_CHANNELS] = std::array::from_fn(|c| f[c].is_finite());
-                for c in 0..N_CHANNELS {
-                    if !fin[c] {
-                        f[c] = 0.0;
+                let fin: [bool; N_CHANNELS] =
+                    std::array::from_fn(|c| block.channels[c][i].is_finite());
+                let mut f: [f64; N_CHANNELS] = std::array::from_fn(|c| {
+                    if fin[c] {
+                        f64::from(block.channels[c][i])
+                    } else {
+                        0.0
                     }
-                }
+                });
                 self.burst.step(&mut f);
                 for c in 0..N_CHANNELS {
                     if fin[c] {
@@ -713,17 +711,16 @@ impl Analyzer {
                 m = f64::NAN;
             }
             self.rings.dmean[c][slot] = if m.is_finite() { m as f32 } else { f32::NAN };
-            // Envelope scaled to a full block when a few samples were missing.
-            self.rings.denv[c][slot] = if ok {
-                (a.env * d as f64 / f64::from(a.cnt.max(1))) as f32
-            } else {
-                f32::NAN
+            // Envelopes scaled to a full block when a few samples were missing.
+            let full_block = |e: f64| {
+                if ok {
+                    (e * d as f64 / f64::from(a.cnt.max(1))) as f32
+                } else {
+                    f32::NAN
+                }
             };
-            self.rings.dbenv[c][slot] = if ok {
-                (a.benv * d as f64 / f64::from(a.cnt.max(1))) as f32
-            } else {
-                f32::NAN
-            };
+            self.rings.denv[c][slot] = full_block(a.env);
+            self.rings.dbenv[c][slot] = full_block(a.benv);
             self.rings.dflags[c][slot] = u8::from(a.nan) | (u8::from(a.sat) << 1);
             self.frame_energy[c] += if ok { a.env } else { 0.0 };
             self.acc[c] = Acc {

@@ -19,13 +19,6 @@ pub struct Sos {
     pub sections: Vec<Biquad>,
 }
 
-/// A cascade run causally sample by sample, its state kept between calls (streaming).
-#[derive(Debug, Clone, PartialEq)]
-pub struct SosStream {
-    co: Vec<[f64; 5]>,
-    z: Vec<[f64; 2]>,
-}
-
 /// The sections' coefficients as `[b0, b1, b2, a1, a2]`.
 fn coefficients(sos: &Sos) -> Vec<[f64; 5]> {
     sos.sections
@@ -34,37 +27,11 @@ fn coefficients(sos: &Sos) -> Vec<[f64; 5]> {
         .collect()
 }
 
-impl SosStream {
-    /// Zero state for `sos`.
-    pub fn new(sos: &Sos) -> Self {
-        Self {
-            co: coefficients(sos),
-            z: vec![[0.0; 2]; sos.sections.len()],
-        }
-    }
-
-    /// One sample through the cascade (transposed direct form II, as [`Sos::filter_inplace`]).
-    #[inline]
-    pub fn step(&mut self, x: f64) -> f64 {
-        let mut x = x;
-        for (c, zz) in self.co.iter().zip(self.z.iter_mut()) {
-            let y = c[0] * x + zz[0];
-            zz[0] = c[1] * x - c[3] * y + zz[1];
-            zz[1] = c[2] * x - c[4] * y;
-            x = y;
-        }
-        x
-    }
-
-    /// Back to zero state (after missing samples).
-    pub fn reset(&mut self) {
-        self.z.iter_mut().for_each(|z| *z = [0.0; 2]);
-    }
-}
-
-/// [`SosStream`] for `M` channels side by side: one frame (a sample of every channel) per step,
-/// the channels' independent recursions interleaved (one channel's recursion is bound by the
-/// latency of its multiply-adds). Per channel the arithmetic is [`SosStream::step`]'s.
+/// The cascade run causally for `M` channels side by side, its state kept between calls
+/// (streaming): one frame (a sample of every channel) per step, the channels' independent
+/// recursions interleaved (one channel's recursion is bound by the latency of its
+/// multiply-adds). Per channel the arithmetic is [`Sos::filter_inplace`]'s (transposed direct
+/// form II).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SosStreamMulti<const M: usize> {
     co: Vec<[f64; 5]>,
@@ -470,34 +437,44 @@ mod tests {
         prewarp(f, fs)
     }
 
-    /// The streaming cascade is the block one, whatever the cut, and the many-channel stream is
-    /// the single-channel one per channel.
+    /// The streaming cascade is the block filter per channel, across a reset (which starts
+    /// that channel afresh, as a new block would).
     #[test]
     fn stream_equals_filter_inplace() {
         let sos = Sos::butterworth(2, Band::BandPass(300.0, 800.0), 25600.0).unwrap();
         let x: Vec<f64> = (0..2000)
             .map(|i| ((i * 7919) % 113) as f64 - 56.0)
             .collect();
-        let mut a = x.clone();
-        sos.filter_inplace(&mut a);
-        let mut st = SosStream::new(&sos);
-        let (first, second) = x.split_at(777);
-        let b: Vec<f64> = first.iter().chain(second).map(|v| st.step(*v)).collect();
-        assert_eq!(a, b);
-        st.reset();
-        assert_eq!(st.step(x[0]), a[0]);
-        // Three channels side by side, one reset mid-way: each the single-channel stream.
+        let chans: [Vec<f64>; 3] = [
+            x.clone(),
+            x.iter().map(|v| -2.0 * v).collect(),
+            x.iter().map(|v| 0.5 * v + 1.0).collect(),
+        ];
+        let (cut, reset_ch) = (500, 1);
+        let want: Vec<Vec<f64>> = chans
+            .iter()
+            .enumerate()
+            .map(|(c, v)| {
+                let mut a = v.clone();
+                if c == reset_ch {
+                    sos.filter_inplace(&mut a[..cut]);
+                    sos.filter_inplace(&mut a[cut..]);
+                } else {
+                    sos.filter_inplace(&mut a);
+                }
+                a
+            })
+            .collect();
         let mut multi = SosStreamMulti::<3>::new(&sos);
-        let mut single: Vec<SosStream> = (0..3).map(|_| SosStream::new(&sos)).collect();
-        for (i, v) in x.iter().enumerate() {
-            if i == 500 {
-                multi.reset(1);
-                single[1].reset();
+        for i in 0..x.len() {
+            if i == cut {
+                multi.reset(reset_ch);
             }
-            let mut f = [*v, -2.0 * v, 0.5 * v + 1.0];
-            let want: Vec<f64> = f.iter().zip(&mut single).map(|(x, s)| s.step(*x)).collect();
+            let mut f = [chans[0][i], chans[1][i], chans[2][i]];
             multi.step(&mut f);
-            assert_eq!(f.to_vec(), want);
+            for c in 0..3 {
+                assert_eq!(f[c], want[c][i], "channel {c} sample {i}");
+            }
         }
     }
 

@@ -285,16 +285,9 @@ pub(crate) fn analyse(
     for &c in &working {
         // Impacts: the burst-band statistic.
         let bg = local_background(&benv[c], wn, wa, wb);
-        let mut sorted: Vec<f64> = benv[c].iter().copied().filter(|v| *v > 0.0).collect();
-        let floor = quantile(&mut sorted, 0.05).max(1e-30);
-        floor_ch[c] = floor;
+        floor_ch[c] = energy_floor(&benv[c]);
         for k in 1..nd.saturating_sub(1) {
-            let e3 = benv[c][k - 1] + benv[c][k] + benv[c][k + 1];
-            stat[c][k] = if e3 > 60.0 * floor {
-                e3 / (3.0 * bg[k]).max(1e-30)
-            } else {
-                0.0
-            };
+            stat[c][k] = burst_ratio(&benv[c], &bg, floor_ch[c], k);
         }
         bg_ch[c] = bg;
         // Blanking for the quasi-static band: the first-difference statistic (energy ratio 6),
@@ -302,21 +295,9 @@ pub(crate) fn analyse(
         // impacts' ring-down, which that statistic finds; the burst band's contrast is for
         // telling weak strikes from rolling noise.
         let bg_e = local_background(&env[c], wn, wa, wb);
-        let mut sorted: Vec<f64> = env[c].iter().copied().filter(|v| *v > 0.0).collect();
-        floor_env[c] = quantile(&mut sorted, 0.05).max(1e-30);
-        let stat_e = |k: usize| -> f64 {
-            if k == 0 || k + 1 >= nd {
-                return 0.0;
-            }
-            let e3 = env[c][k - 1] + env[c][k] + env[c][k + 1];
-            if e3 > 60.0 * floor_env[c] {
-                e3 / (3.0 * bg_e[k]).max(1e-30)
-            } else {
-                0.0
-            }
-        };
-        for k in 0..nd {
-            if stat_e(k) > BLANK_RATIO {
+        floor_env[c] = energy_floor(&env[c]);
+        for k in 1..nd.saturating_sub(1) {
+            if burst_ratio(&env[c], &bg_e, floor_env[c], k) > BLANK_RATIO {
                 let lo = k.saturating_sub(blank_pre);
                 // Past the first 40 ms, for as long as the ring-down keeps the sensor at three
                 // times its background (at most 150 ms): a strong impact's ring-down, wheel
@@ -1770,9 +1751,9 @@ const BLANK_RATIO: f64 = 6.0;
 
 /// Tolerance on one wheel turn of travel between two strikes of one flat, as a share of the
 /// circumference: the wheel's radius against the site's nominal (wear), plus the speed
-/// estimate's error. At low speed under heavy flats the quasi-static signatures are partly
-/// blanked and the speed comes out up to 9 % high (seed-1 data set, 12-16 m/s), so 6 % missed
-/// those strikes; the bogie wheelbase (2.5 m, 13 % short of a 2.89 m turn) stays outside.
+/// estimate's error. Under heavy flats the speed comes out high (7-9 % on seed-1 bogies at
+/// 12-16 m/s, 14 % on one seed-11 bogie, which this still misses), so 6 % missed those strikes;
+/// the bogie wheelbase (2.5 m, 13 % short of a 2.89 m turn) must stay outside.
 const TURN_TOL: f64 = 0.11;
 
 /// Misfit of a burst's arrival times at a rail's sensors to a strike at `x_m` travelling at
@@ -1812,6 +1793,23 @@ fn qs_noise(y: &[f64], n_pre: usize, n_chunk: usize) -> f64 {
     let q = quantile(&mut chunks, 0.25);
     let s = if q.is_finite() { pre.min(q) } else { pre };
     s.max(1e-9)
+}
+
+/// Floor of a block-energy series: its 5th percentile over the blocks with any energy.
+fn energy_floor(e: &[f64]) -> f64 {
+    let mut sorted: Vec<f64> = e.iter().copied().filter(|v| *v > 0.0).collect();
+    quantile(&mut sorted, 0.05).max(1e-30)
+}
+
+/// Burst statistic at block `k` (0 < k < len - 1): the energy of blocks k-1..=k+1 over three
+/// blocks of local background `bg`, 0 unless that energy exceeds 60 times the `floor`.
+fn burst_ratio(e: &[f64], bg: &[f64], floor: f64, k: usize) -> f64 {
+    let e3 = e[k - 1] + e[k] + e[k + 1];
+    if e3 > 60.0 * floor {
+        e3 / (3.0 * bg[k]).max(1e-30)
+    } else {
+        0.0
+    }
 }
 
 fn local_background(e: &[f64], wn: usize, wa: usize, wb: usize) -> Vec<f64> {

@@ -18,7 +18,7 @@ use std::sync::OnceLock;
 
 use flatd_offline::diagnose::{
     diagnose_cached, finish, generate, generate_mechanical, ConditionsSource, DiagnoseOptions,
-    Diagnosis, Effect, GenOptions, Mechanical, SimCache,
+    Diagnosis, Effect, GenOptions, Mechanical, SimCache, WheelConditions,
 };
 use flatd_types::Site;
 
@@ -41,6 +41,27 @@ fn nominal_mechanical(site: &Site) -> &'static Mechanical {
 fn cache() -> &'static SimCache {
     static CACHE: OnceLock<SimCache> = OnceLock::new();
     CACHE.get_or_init(SimCache::new)
+}
+
+/// Prints each wheel with a fitted or a true flat: the DSP's impact position and fit beside the
+/// truth.
+fn print_flat_wheels(wheels: &[WheelConditions]) {
+    for w in wheels {
+        if w.flat_length_m.is_some() || w.true_flat_length_m.is_some() {
+            eprintln!(
+                "    passage {} axle {} {:?}: impact at {:?} m, fitted {:?} m {:?} (misfit {:?}), true {:?} m {:?}",
+                w.passage,
+                w.axle_index,
+                w.side,
+                w.impact_position_m,
+                w.flat_length_m,
+                w.flat_shape,
+                w.flat_misfit,
+                w.true_flat_length_m,
+                w.true_flat_shape
+            );
+        }
+    }
 }
 
 fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
@@ -69,22 +90,7 @@ fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
         c.n_passages, c.n_matched, c.speed_rms_error_mps, c.load_rms_rel_error, c.load_bias_rel,
         c.timing_rms_error_s, c.flats_true, c.flats_found, c.flats_spurious, c.notes
     );
-    for w in &c.wheels {
-        if w.flat_length_m.is_some() || w.true_flat_length_m.is_some() {
-            eprintln!(
-                "    passage {} axle {} {:?}: impact at {:?} m, fitted {:?} m {:?} (misfit {:?}), true {:?} m {:?}",
-                w.passage,
-                w.axle_index,
-                w.side,
-                w.impact_position_m,
-                w.flat_length_m,
-                w.flat_shape,
-                w.flat_misfit,
-                w.true_flat_length_m,
-                w.true_flat_shape
-            );
-        }
-    }
+    print_flat_wheels(&c.wheels);
     if let Some(l) = &d.twin_load_ratio {
         eprintln!(
             "  twin load ratio of {} flats: rel error {:.3} -> {:.3}, bias {:+.3} -> {:+.3}",
@@ -223,22 +229,7 @@ fn dsp_conditions_against_truth() {
         p.len(), r.speed_rms_error_mps, r.load_rms_rel_error, r.load_bias_rel,
         r.timing_rms_error_s, r.flats_found, r.flats_true, r.flats_spurious, r.wheel_runs, r.notes
     );
-    for w in &r.wheels {
-        if w.flat_length_m.is_some() || w.true_flat_length_m.is_some() {
-            eprintln!(
-                "  passage {} axle {} {:?}: x {:?} fitted {:?} {:?} (misfit {:?}), true {:?} {:?}",
-                w.passage,
-                w.axle_index,
-                w.side,
-                w.impact_position_m,
-                w.flat_length_m,
-                w.flat_shape,
-                w.flat_misfit,
-                w.true_flat_length_m,
-                w.true_flat_shape
-            );
-        }
-    }
+    print_flat_wheels(&r.wheels);
     assert_eq!(r.n_matched, 8);
     let v_mean = p.iter().map(|q| q.speed_mps).sum::<f64>() / p.len() as f64;
     assert!(

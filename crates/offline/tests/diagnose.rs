@@ -9,7 +9,7 @@
 //! 2 shared cores.
 
 mod common;
-use common::{param, test_site};
+use common::{assert_mount_ch2_3khz, assert_pad_damping_015, param, test_site};
 
 use std::sync::OnceLock;
 
@@ -127,19 +127,7 @@ fn mount_resonance_is_named_and_fitted() {
         f_n_hz: 3000.0,
         damping_ratio: 0.05,
     }));
-    assert_eq!(d.cause, "mount_resonance");
-    assert_eq!(param(&d, "channel"), 2.0);
-    assert!(
-        (param(&d, "f_n_hz") / 3000.0 - 1.0).abs() < 0.03,
-        "{}",
-        d.parameters
-    );
-    assert!(
-        (param(&d, "damping_ratio") / 0.05 - 1.0).abs() < 0.35,
-        "{}",
-        d.parameters
-    );
-    assert!(d.gain >= 0.5, "gain {}", d.gain);
+    assert_mount_ch2_3khz(&d);
 }
 
 /// Logger low-pass, Butterworth order 4 at 4 kHz. Order exact; cut-off within 5 % (the -3 dB
@@ -243,7 +231,6 @@ fn randomised_case() {
 #[test]
 fn pad_damping_is_named_and_fitted() {
     let d = run(Some(Effect::PadDamping { loss_factor: 0.15 }));
-    assert_eq!(d.cause, "pad_damping");
     // Twin-level proxy of the product gain (the full chain, re-derived corrections + DSP + GP,
     // is `diagnose_dsp::dsp_pad_damping_product_gain`): the load ratio the twin gives the
     // measured flats moves closer to their truth with the extended pad.
@@ -255,12 +242,7 @@ fn pad_damping_is_named_and_fitted() {
         l.rel_error_extended < l.rel_error_nominal && l.bias_extended.abs() < l.bias_nominal.abs(),
         "{l:?}"
     );
-    assert!(
-        (param(&d, "loss_factor") / 0.15 - 1.0).abs() < 0.3,
-        "{}",
-        d.parameters
-    );
-    assert!(d.gain >= 0.5, "gain {}", d.gain);
+    assert_pad_damping_015(&d);
 }
 
 /// A voided sleeper: zone sleeper 2 (between the sensors of bays 1 and 2) keeps a tenth of its

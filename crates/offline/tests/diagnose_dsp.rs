@@ -12,7 +12,7 @@
 //! other catalogue effects through this path (it fails for the stiffness effects; see there).
 
 mod common;
-use common::{param, test_site};
+use common::{assert_mount_ch2_3khz, assert_pad_damping_015, param, test_site};
 
 use std::sync::OnceLock;
 
@@ -121,13 +121,7 @@ fn dsp_null_case_names_none() {
 #[test]
 fn dsp_pad_damping_is_named_and_fitted() {
     let d = run_dsp(Some(Effect::PadDamping { loss_factor: 0.15 }));
-    assert_eq!(d.cause, "pad_damping");
-    assert!(
-        (param(&d, "loss_factor") / 0.15 - 1.0).abs() < 0.3,
-        "{}",
-        d.parameters
-    );
-    assert!(d.gain >= 0.5, "gain {}", d.gain);
+    assert_pad_damping_015(&d);
 }
 
 /// A sensor-side effect through the DSP path: a mount resonance at 3 kHz (zeta 0.05) on
@@ -139,27 +133,9 @@ fn dsp_mount_resonance_is_named_and_fitted() {
         f_n_hz: 3000.0,
         damping_ratio: 0.05,
     }));
-    assert_eq!(d.cause, "mount_resonance");
-    assert_eq!(param(&d, "channel"), 2.0);
-    assert!(
-        (param(&d, "f_n_hz") / 3000.0 - 1.0).abs() < 0.03,
-        "{}",
-        d.parameters
-    );
-    assert!(
-        (param(&d, "damping_ratio") / 0.05 - 1.0).abs() < 0.35,
-        "{}",
-        d.parameters
-    );
-    assert!(d.gain >= 0.5, "gain {}", d.gain);
+    assert_mount_ch2_3khz(&d);
 }
 
-/// The product-level gain of the seed's case: correction tables re-derived with the nominal
-/// and with the extended (constant-loss pad) twin on a coarse grid (`ProductOptions::coarse`),
-/// the DSP run on the measured recording with each, the shipped load-ratio GP applied to the
-/// flats; the estimates scored against the truth. Reports the numbers; asserts only that the
-/// chain produced estimates for the measured flats from both tables (the gain is a measured
-/// figure, not a property the twin guarantees).
 /// The seed's case at product level (issue 8): correction tables and GPs re-derived with the
 /// nominal and the extended twin, the DSP and GP run with each on the measured recording, the
 /// flats' load-ratio estimates scored against their truth. With the burst-band DSP (14 Dec)

@@ -12,7 +12,7 @@
 //! other catalogue effects through this path (it fails for the stiffness effects; see there).
 
 mod common;
-use common::{assert_mount_ch2_3khz, assert_pad_damping_015, param, test_site};
+use common::{assert_mount_ch2_3khz, assert_pad_damping_015, test_site};
 
 use std::sync::OnceLock;
 

@@ -195,8 +195,12 @@ pub struct Analyzer {
     time: Option<TimeBase>,
     events: Vec<StoredEvent>,
     frame_energy: [f64; N_CHANNELS],
+    /// Burst-band energy of the current frame per channel (the second activity measure).
+    frame_benergy: [f64; N_CHANNELS],
     frame_count: usize,
     noise_floor: [f64; N_CHANNELS],
+    /// Floor of the burst-band frame energy per channel.
+    band_floor: [f64; N_CHANNELS],
     active: Option<(u64, u64)>,
     /// The analysis of the passage in its quiet tail, held until the close.
     pending: Option<Pending>,
@@ -446,8 +450,10 @@ impl Analyzer {
             time: None,
             events: Vec::new(),
             frame_energy: [0.0; N_CHANNELS],
+            frame_benergy: [0.0; N_CHANNELS],
             frame_count: 0,
             noise_floor: [f64::NAN; N_CHANNELS],
+            band_floor: [f64::NAN; N_CHANNELS],
             active: None,
             pending: None,
             train_index: 0,
@@ -589,6 +595,7 @@ impl Analyzer {
         self.active = None;
         self.pending = None;
         self.noise_floor = [f64::NAN; N_CHANNELS];
+        self.band_floor = [f64::NAN; N_CHANNELS];
     }
 
     fn ingest_nan(&mut self, count: u64, out: &mut Vec<WheelRecord>) {
@@ -723,6 +730,7 @@ impl Analyzer {
             self.rings.dbenv[c][slot] = full_block(a.benv);
             self.rings.dflags[c][slot] = u8::from(a.nan) | (u8::from(a.sat) << 1);
             self.frame_energy[c] += if ok { a.env } else { 0.0 };
+            self.frame_benergy[c] += if ok { a.benv } else { 0.0 };
             self.acc[c] = Acc {
                 prev: a.prev,
                 ..Default::default()
@@ -733,34 +741,49 @@ impl Analyzer {
             self.frame_count = 0;
             self.close_frame(kd, out);
             self.frame_energy = [0.0; N_CHANNELS];
+            self.frame_benergy = [0.0; N_CHANNELS];
         }
     }
 
     fn close_frame(&mut self, kd: u64, out: &mut Vec<WheelRecord>) {
-        let mut n_active = 0;
+        // Two activity measures, each over its own floor: the first-difference energy (up to
+        // the Nyquist frequency) and the burst-band energy (300-800 Hz). At low speed on a
+        // noisy sensor the rolling noise of a wheel stands 5-15x over the white sensor noise in
+        // the first difference but 100-500x in the burst band (20-37 km/h, 1-2 m/s^2 RMS
+        // noise: the twin's data sets), so either measure opens the passage.
+        let mut n_active = [0usize; 2];
         let mut n_live = 0;
+        let factor = self.plan.opts.activity_factor;
         for c in 0..N_CHANNELS {
             let e = self.frame_energy[c];
             if e <= 0.0 || !e.is_finite() {
                 continue;
             }
             n_live += 1;
-            let fl = &mut self.noise_floor[c];
-            if !fl.is_finite() {
-                *fl = e;
-            }
-            if e > *fl * self.plan.opts.activity_factor {
-                n_active += 1;
-            }
-            // Slow-rising minimum tracker: follows drops at once, rises ~x2.7 in 10 s.
-            if e < *fl {
-                *fl = e;
-            } else {
-                *fl *= 1.001;
+            let eb = self.frame_benergy[c];
+            for (m, (e, fl)) in [(e, &mut self.noise_floor[c]), (eb, &mut self.band_floor[c])]
+                .into_iter()
+                .enumerate()
+            {
+                if e <= 0.0 || !e.is_finite() {
+                    continue;
+                }
+                if !fl.is_finite() {
+                    *fl = e;
+                }
+                if e > *fl * factor {
+                    n_active[m] += 1;
+                }
+                // Slow-rising minimum tracker: follows drops at once, rises ~x2.7 in 10 s.
+                if e < *fl {
+                    *fl = e;
+                } else {
+                    *fl *= 1.001;
+                }
             }
         }
         let need = self.plan.opts.min_active_channels.min(n_live.max(1));
-        let is_active = n_active >= need && n_live > 0;
+        let is_active = n_active.iter().any(|n| *n >= need) && n_live > 0;
         let fd = self.plan.fs_dec_hz;
         let tail_blocks = ((self.plan.opts.tail_s * fd) as u64).max(1);
         let pre_blocks = (self.plan.opts.pre_s * fd) as u64;

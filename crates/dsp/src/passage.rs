@@ -658,7 +658,7 @@ pub(crate) fn analyse(
                 .iter()
                 .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / vv * fsq)
                 .collect();
-            stack_kth(&zq, &mqs, &sh, pol, kth, &mut st_pre);
+            stack_kth(&zq, &mqs, &sh, pol, kth, false, &mut st_pre);
             let mut pre = Vec::with_capacity(st_pre.len() + 1);
             let mut acc = 0.0;
             pre.push(acc);
@@ -745,7 +745,16 @@ pub(crate) fn analyse(
             // A segment takes its own speed only when that lines the sensors up far better than
             // the train's speed does (a braking train); impact ring-down in a segment of a
             // constant-speed train makes smaller, spurious optima.
-            if pass == 1 && vb.0 > 3.0 * j_est && (vb.1 / v_est - 1.0).abs() > 0.06 {
+            // Within a factor of two of the train's speed: no train halves or doubles its speed
+            // over one segment (about four signature transits); a segment ahead of the train
+            // or between its bogies holds only noise, whose best line-up at any speed is far
+            // above a stack near zero.
+            let ratio = vb.1 / v_est;
+            if pass == 1
+                && vb.0 > 3.0 * j_est
+                && (ratio - 1.0).abs() > 0.06
+                && (0.5..=2.0).contains(&ratio)
+            {
                 // Refine at the full rate with this segment's own filter.
                 let j = bank_for(vb.1);
                 if full[j].is_none() {
@@ -781,14 +790,14 @@ pub(crate) fn analyse(
                     .iter()
                     .map(|c| dirf * (plan.sensor_x_m[*c] - x_ref) / v_seg * fsd)
                     .collect();
-                stack_kth(&zq, &mqs, &sh, 1.0, kth, &mut st);
+                stack_kth(&zq, &mqs, &sh, 1.0, kth, true, &mut st);
                 // No two axles are closer than 1.1 m (the shortest bogie wheelbases are about
                 // 1.4 m).
                 let sep = ((1.1 / v_seg) * fsd).round().max(1.0) as usize;
                 let n = st.len();
                 for k in core0.max(s0 + 1)..core1.min(s1 - 1) {
                     let kl = k - s0;
-                    if st[kl] <= 4.0 * noise {
+                    if st[kl] <= AXLE_PEAK_SNR * noise {
                         continue;
                     }
                     let lo = kl.saturating_sub(sep);
@@ -827,7 +836,9 @@ pub(crate) fn analyse(
             merged.push(c);
         }
         // A wheel over the sensors also makes them ring (rolling noise): a peak without
-        // high-frequency activity above five times the floor on half the channels is drift.
+        // activity above five times the floor on half the channels is drift. Activity in the
+        // first difference or in the burst band (at low speed on a noisy sensor the rolling
+        // noise stands out only there; see the passage activity in `analyzer.rs`).
         merged.retain(|&(k, v_k, _, _)| {
             let act = working
                 .iter()
@@ -836,7 +847,8 @@ pub(crate) fn analyse(
                     let kc = kc.clamp(0.0, (nd - 1) as f64) as usize;
                     let lo = kc.saturating_sub(2);
                     let hi = (kc + 3).min(nd);
-                    env[c][lo..hi].iter().copied().fold(0.0, f64::max) > 5.0 * floor_env[c]
+                    let top = |e: &[f64]| e[lo..hi].iter().copied().fold(0.0, f64::max);
+                    top(&env[c]) > 5.0 * floor_env[c] || top(&benv[c]) > 5.0 * floor_ch[c]
                 })
                 .count();
             2 * act >= working.len()
@@ -1081,11 +1093,9 @@ pub(crate) fn analyse(
             (v_const, 0.0, mt)
         }
     } else if !good.is_empty() {
-        (
-            good.iter().map(|r| r.v).sum::<f64>() / good.len() as f64,
-            0.0,
-            0.0,
-        )
+        // One or two clean axles (a lone bogie): no acceleration to fit; the constant speed of
+        // all their signatures (one axle's own slope over 1.2 m of sensors scatters by a few %).
+        (v_const, 0.0, 0.0)
     } else {
         (v_est, 0.0, 0.0)
     };
@@ -1748,6 +1758,8 @@ const ONSET_RES_MAX: f64 = 25.0;
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local
 /// background (the impact statistic before the burst band).
 const BLANK_RATIO: f64 = 6.0;
+/// An axle candidate's stack peak over the largest channel's quasi-static noise deviation.
+const AXLE_PEAK_SNR: f64 = 2.5;
 
 /// Tolerance on one wheel turn of travel between two strikes of one flat, as a share of the
 /// circumference: the wheel's radius against the site's nominal (wear), plus the speed
@@ -1931,7 +1943,7 @@ fn stack_energy(
     kth: usize,
     out: &mut Vec<f64>,
 ) -> f64 {
-    stack_kth(zs, masks, shifts, pol, kth, out);
+    stack_kth(zs, masks, shifts, pol, kth, false, out);
     out.iter().map(|s| s.max(0.0).powi(2)).sum()
 }
 
@@ -1997,10 +2009,27 @@ fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usiz
     (ep, en)
 }
 
+/// How far the stack trusts the mean over the smallest channel value: see [`stack_value`].
+const STACK_KTH_GAIN: f64 = 3.0;
+
+/// One instant of the axle stack from the median `med` of the channel values and their `kth`
+/// smallest `kv`: `min(med, 3 kv)`. The median carries most of the signal-to-noise ratio of
+/// averaging (deviation 0.5 of one channel's for six, against 1.3 deviations of bias for the
+/// second smallest: a quasi-static signature at 20 km/h is only 2-3 times the low-passed
+/// noise of one sensor with 1-2 m/s^2 of white noise) and ignores the impact ring-down that
+/// leaks into two or three channels at once (10-20 times a signature, which a mean would
+/// carry); the bound by the `kth` smallest keeps the rule that only a feature seen by every
+/// sensor (all but one with five or six) counts.
+#[inline]
+fn stack_value(med: f64, kv: f64) -> f64 {
+    med.min(STACK_KTH_GAIN * kv)
+}
+
 /// Stack of channels in the train's frame: `out[k]` is the `kth` smallest (0: the smallest;
-/// `kth` applies with five or more usable channels, else the smallest) of
+/// `kth` applies with five or more usable channels, else the smallest) of the values
 /// `pol * z_i(k + shift_i)` over the channels whose mask is clear there, linearly
-/// interpolated; `f64::NEG_INFINITY` where a shifted index falls outside a channel or fewer
+/// interpolated, or with `robust` their [`stack_value`] (the axle peaks; the speed scans keep
+/// the `kth` smallest); `f64::NEG_INFINITY` where a shifted index falls outside a channel or fewer
 /// than three channels are usable. Allocation-free after the first call with a given length.
 fn stack_kth(
     zs: &[&[f64]],
@@ -2008,6 +2037,7 @@ fn stack_kth(
     shifts: &[f64],
     pol: f64,
     kth: usize,
+    robust: bool,
     out: &mut Vec<f64>,
 ) {
     let n = zs.first().map_or(0, |z| z.len());
@@ -2036,11 +2066,16 @@ fn stack_kth(
             continue;
         }
         let v = &vals[..mv];
-        let kk = if mv >= 5 { kth } else { 0 };
-        *o = if kk == 0 {
-            v.iter().copied().fold(f64::INFINITY, f64::min)
+        let kk = if mv >= 5 { kth } else { 0 }.min(1);
+        let (lo2, _) = two_extremes(v);
+        *o = if robust {
+            let mut srt = [0.0f64; N_CHANNELS];
+            srt[..mv].copy_from_slice(v);
+            srt[..mv].sort_unstable_by(f64::total_cmp);
+            let med = 0.5 * (srt[(mv - 1) / 2] + srt[mv / 2]);
+            stack_value(med, lo2[kk])
         } else {
-            two_extremes(v).0[1]
+            lo2[kk]
         };
     }
 }
@@ -2072,6 +2107,37 @@ fn two_extremes(v: &[f64]) -> ([f64; 2], [f64; 2]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The axle stack's robust value: on six noisy copies of a signature it is the median (not
+    /// the second smallest, 1.3 deviations low); ring-down on the three channels of one rail at
+    /// once is bounded by the second smallest channel (about zero), not carried by the median.
+    #[test]
+    fn robust_stack_keeps_averaging_and_rejects_one_rail_ring_down() {
+        let zs_of = |v: [f64; 6]| -> Vec<Vec<f64>> { v.iter().map(|x| vec![*x; 4]).collect() };
+        let run = |v: [f64; 6], robust: bool| -> f64 {
+            let z = zs_of(v);
+            let zs: Vec<&[f64]> = z.iter().map(|x| x.as_slice()).collect();
+            let mk = vec![vec![false; 4]; 6];
+            let ms: Vec<&[bool]> = mk.iter().map(|x| x.as_slice()).collect();
+            let mut out = Vec::new();
+            stack_kth(&zs, &ms, &[0.0; 6], 1.0, 1, robust, &mut out);
+            out[1]
+        };
+        // A signature of 1 with noise deviations of 0.5.
+        let sig = [1.6, 0.4, 1.2, 0.7, 1.5, 0.9];
+        assert!((run(sig, true) - 1.05).abs() < 1e-12);
+        assert!((run(sig, false) - 0.7).abs() < 1e-12);
+        // Ring-down of 8-12 on the left rail, nothing on the right.
+        let ring = [12.0, 10.0, 8.0, 0.02, -0.03, 0.01];
+        assert!(
+            (run(ring, true) - 0.03).abs() < 1e-12,
+            "{}",
+            run(ring, true)
+        );
+        // Noise alone with a negative second smallest stays negative.
+        let noise = [0.3, -0.4, 0.2, -0.1, 0.5, 0.1];
+        assert!(run(noise, true) < 0.0);
+    }
 
     /// The one-pass two-polarity stack equals the reference stack for each polarity, with
     /// masked samples, fractional shifts and five or six channels (exact up to summation

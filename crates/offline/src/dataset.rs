@@ -8,7 +8,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use flatd_dsp::{Analyzer, CorrectionTable};
+use flatd_dsp::{Analyzer, CorrectionTable, PassageAnalysis};
 use flatd_model::{Dataset, DatasetHeader, DatasetRow, DATASET_SCHEMA_VERSION};
 use flatd_twin::{RoughnessSpec, TwinModel, TwinOptions, WheelResult, WheelRun};
 use flatd_types::{FlatShape, FlatSpec, SampleBlock, Side, Site, N_CHANNELS, TWIN_VERSION};
@@ -164,7 +164,54 @@ struct Ctx<'a> {
     has_corrections: bool,
 }
 
+/// One simulated bogie: its draws, the twin's results and the six recorded channels.
+struct Bogie {
+    v: f64,
+    /// Time of the leading axle's start of run (diagnostic prints).
+    #[cfg_attr(not(test), allow(dead_code))]
+    lead_s: f64,
+    results: Vec<(Draw, WheelResult)>,
+    channels: [Vec<f32>; N_CHANNELS],
+}
+
 fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
+    let bogie = simulate_bogie(ctx, item)?;
+    let (records, _last) = run_analyzer(ctx.analyzer, &bogie.channels, ctx.site.fs_hz);
+    #[cfg(test)]
+    if DEBUG.with(|d| d.get()) {
+        debug_print(ctx.opts, &bogie, &records, _last.as_ref());
+    }
+    label_bogie(ctx, item, &bogie, records)
+}
+
+/// The operational DSP, fresh for every bogie (so rows do not depend on scheduling), on the
+/// recorded channels in 10 ms blocks.
+fn run_analyzer(
+    analyzer: &Analyzer,
+    channels: &[Vec<f32>; N_CHANNELS],
+    fs: f64,
+) -> (Vec<flatd_types::WheelRecord>, Option<PassageAnalysis>) {
+    let mut analyzer = analyzer.clone();
+    let n_rec = channels[0].len();
+    let block_len = (fs * 0.01).round().max(1.0) as usize;
+    let mut records = Vec::new();
+    let mut k = 0;
+    while k < n_rec {
+        let e = (k + block_len).min(n_rec);
+        let block = SampleBlock {
+            t0_ns: (k as f64 * 1e9 / fs).round() as i64,
+            fs_hz: fs,
+            channels: std::array::from_fn(|c| channels[c][k..e].to_vec()),
+            events: Vec::new(),
+        };
+        records.extend(analyzer.push(&block));
+        k = e;
+    }
+    records.extend(analyzer.finish());
+    (records, analyzer.last_passage().cloned())
+}
+
+fn simulate_bogie(ctx: &Ctx<'_>, item: u64) -> Result<Bogie, DatasetError> {
     let (site, opts) = (ctx.site, ctx.opts);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     rng.set_stream(item);
@@ -277,98 +324,113 @@ fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
         }
     }
 
-    // The operational DSP, fresh for every bogie (so rows do not depend on scheduling).
-    let mut analyzer = ctx.analyzer.clone();
-    let block_len = (fs * 0.01).round().max(1.0) as usize;
-    let mut records = Vec::new();
-    let mut k = 0;
-    while k < n_rec {
-        let e = (k + block_len).min(n_rec);
-        let block = SampleBlock {
-            t0_ns: (k as f64 * 1e9 / fs).round() as i64,
-            fs_hz: fs,
-            channels: std::array::from_fn(|c| channels[c][k..e].to_vec()),
-            events: Vec::new(),
-        };
-        records.extend(analyzer.push(&block));
-        k = e;
-    }
-    records.extend(analyzer.finish());
+    Ok(Bogie {
+        v,
+        lead_s,
+        results,
+        channels,
+    })
+}
 
-    #[cfg(test)]
-    if DEBUG.with(|d| d.get()) {
-        eprintln!("n_rec {n_rec} lead_s {lead_s} v {v}");
-        if let Ok(path) = std::env::var("FLATD_DEBUG_DUMP") {
-            // Raw little-endian f32, channel after channel, for offline plotting.
-            let mut bytes = Vec::with_capacity(n_rec * 24);
-            for c in &channels {
-                for x in c {
-                    bytes.extend_from_slice(&x.to_le_bytes());
-                }
+/// Diagnostic print of the DSP's view of one bogie (the `print_one_item` test).
+#[cfg(test)]
+fn debug_print(
+    opts: &DatasetOptions,
+    bogie: &Bogie,
+    records: &[flatd_types::WheelRecord],
+    last: Option<&PassageAnalysis>,
+) {
+    let Bogie {
+        v,
+        lead_s,
+        results,
+        channels,
+    } = bogie;
+    let (v, lead_s) = (*v, *lead_s);
+    let n_rec = channels[0].len();
+    eprintln!("n_rec {n_rec} lead_s {lead_s} v {v}");
+    if let Ok(path) = std::env::var("FLATD_DEBUG_DUMP") {
+        // Raw little-endian f32, channel after channel, for offline plotting.
+        let mut bytes = Vec::with_capacity(n_rec * 24);
+        for c in channels.iter() {
+            for x in c {
+                bytes.extend_from_slice(&x.to_le_bytes());
             }
-            let _ = std::fs::write(&path, bytes);
-            let truth: Vec<String> = results
-                .iter()
-                .map(|(d, r)| {
-                    format!(
-                        "{} {:?} {} {:?}",
-                        d.axle,
-                        d.side,
-                        lead_s + d.axle as f64 * opts.bogie_wheelbase_m / v,
-                        r.impacts
-                            .iter()
-                            .map(|i| (i.t_ns, i.position_m))
-                            .collect::<Vec<_>>()
-                    )
-                })
-                .collect();
-            let _ = std::fs::write(format!("{path}.txt"), truth.join("\n"));
         }
-        for (d, r) in &results {
-            eprintln!(
-                "draw axle {} {:?} first_sample {} len {} ratio {} impacts {}",
-                d.axle,
-                d.side,
-                r.first_sample,
-                r.contact_force_n.len(),
-                r.load_ratio,
-                r.impacts.len()
-            );
-        }
-        for r in &records {
-            eprintln!("{}", serde_json::to_string(r).unwrap_or_default());
-        }
-        if let Some(pa) = analyzer.last_passage() {
-            eprintln!(
-                "last passage: {} records, notes {:?}, axles {}",
-                pa.records.len(),
-                pa.notes,
-                pa.axles.len()
-            );
-            for (d, r) in &results {
-                for i in &r.impacts {
-                    eprintln!(
-                        "truth axle {} {:?}: strike t {:.4} s at x {:.3} m, ratio {:.3}",
-                        d.axle,
-                        d.side,
-                        i.t_ns as f64 * 1e-9,
-                        i.position_m,
-                        i.peak_contact_force_n / d.static_load_n
-                    );
-                }
-            }
-            for i in &pa.impacts {
+        let _ = std::fs::write(&path, bytes);
+        let truth: Vec<String> = results
+            .iter()
+            .map(|(d, r)| {
+                format!(
+                    "{} {:?} {} {:?}",
+                    d.axle,
+                    d.side,
+                    lead_s + d.axle as f64 * opts.bogie_wheelbase_m / v,
+                    r.impacts
+                        .iter()
+                        .map(|i| (i.t_ns, i.position_m))
+                        .collect::<Vec<_>>()
+                )
+            })
+            .collect();
+        let _ = std::fs::write(format!("{path}.txt"), truth.join("\n"));
+    }
+    for (d, r) in results.iter() {
+        eprintln!(
+            "draw axle {} {:?} first_sample {} len {} ratio {} impacts {}",
+            d.axle,
+            d.side,
+            r.first_sample,
+            r.contact_force_n.len(),
+            r.load_ratio,
+            r.impacts.len()
+        );
+    }
+    for r in records {
+        eprintln!("{}", serde_json::to_string(r).unwrap_or_default());
+    }
+    if let Some(pa) = last {
+        eprintln!(
+            "last passage: {} records, notes {:?}, axles {}",
+            pa.records.len(),
+            pa.notes,
+            pa.axles.len()
+        );
+        for (d, r) in results.iter() {
+            for i in &r.impacts {
                 eprintln!(
-                    "dsp {:?} axle {:?}: t {:.4} s at x {:.3} m, burst ratio {:.1}",
-                    i.side,
-                    i.axle_index,
+                    "truth axle {} {:?}: strike t {:.4} s at x {:.3} m, ratio {:.3}",
+                    d.axle,
+                    d.side,
                     i.t_ns as f64 * 1e-9,
                     i.position_m,
-                    i.energy_ratio
+                    i.peak_contact_force_n / d.static_load_n
                 );
             }
         }
+        for i in &pa.impacts {
+            eprintln!(
+                "dsp {:?} axle {:?}: t {:.4} s at x {:.3} m, burst ratio {:.1}",
+                i.side,
+                i.axle_index,
+                i.t_ns as f64 * 1e-9,
+                i.position_m,
+                i.energy_ratio
+            );
+        }
     }
+}
+
+/// Rows of one simulated bogie from the DSP's records.
+fn label_bogie(
+    ctx: &Ctx<'_>,
+    item: u64,
+    bogie: &Bogie,
+    records: Vec<flatd_types::WheelRecord>,
+) -> ItemOut {
+    let site = ctx.site;
+    let radius = site.vehicle.wheel_radius_m;
+    let (v, results) = (bogie.v, &bogie.results);
     let mut rows = Vec::new();
     let mut skips = Vec::new();
     let n_axles = records.iter().map(|r| r.axle_index + 1).max().unwrap_or(0);
@@ -657,6 +719,49 @@ mod tests {
         let b = generate_dataset(&site, None, &one, &|_, _| {}).expect("generation");
         assert_eq!(a, b, "rows must not depend on the thread count");
     }
+
+    /// Healthy bogies at low speed on noisy sensors, where the quasi-static signature (growing
+    /// as v^2) is 2-3 times one sensor's low-passed noise: before the burst-band activity and
+    /// the median axle stack (2026-12-14) neither passage opened (item 93: 27 km/h, 1.0 m/s^2
+    /// RMS of noise) or no axle was found (item 42: 50 km/h, 1.3 m/s^2). Both axles, no false
+    /// impact. The speed is checked only against gross errors (5 %): on these two it is off by
+    /// -2.8 % and +2.6 %, above the 1 % (open, see docs/dataset.md).
+    #[test]
+    fn slow_noisy_healthy_bogies_find_both_axles() {
+        let site = site();
+        let opts = DatasetOptions {
+            seed: 1,
+            healthy_fraction: 1.0,
+            ..DatasetOptions::default()
+        };
+        let twin = TwinModel::new(&site, &opts.twin).expect("twin");
+        let analyzer = Analyzer::new(&site, None).expect("analyzer");
+        let ctx = Ctx {
+            site: &site,
+            twin: &twin,
+            analyzer: &analyzer,
+            opts: &opts,
+            speed: [
+                opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
+                opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
+            ],
+            has_corrections: false,
+        };
+        for item in [93u64, 42] {
+            let bogie = simulate_bogie(&ctx, item).expect("simulation");
+            let (records, _) = run_analyzer(&analyzer, &bogie.channels, site.fs_hz);
+            assert_eq!(records.len(), 4, "item {item}: {} records", records.len());
+            for r in &records {
+                let e = r.speed_mps / bogie.v - 1.0;
+                assert!(
+                    e.abs() < 0.05,
+                    "item {item}: speed error {:.2} %",
+                    100.0 * e
+                );
+                assert!(!r.impact_detected, "item {item}: false impact");
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -755,6 +860,176 @@ mod debug {
         DEBUG.with(|d| d.set(true));
         let out = simulate_item(&ctx, item).unwrap();
         eprintln!("{:?}", out.1);
+    }
+
+    /// Axle and impact yield of a range of bogies of a data set with the default options
+    /// (healthy fraction 0, the README's), the simulated channels cached on disk so that a DSP
+    /// change is re-measured in seconds: `FLATD_YIELD_SEED` (1), `FLATD_YIELD_ITEMS` ("0..100"),
+    /// `FLATD_YIELD_CACHE` (/tmp/flatd-items), `FLATD_YIELD_NOTES=1` prints the passage notes of
+    /// the bogies whose axles were not found.
+    #[test]
+    #[ignore = "diagnostic: DSP yield on cached twin bogies"]
+    fn axle_yield() {
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let site = Site::from_file(&p).unwrap();
+        let env_s = |k: &str| std::env::var(k).ok();
+        let seed: u64 = env_s("FLATD_YIELD_SEED")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1);
+        let (i0, i1): (u64, u64) = env_s("FLATD_YIELD_ITEMS")
+            .and_then(|v| {
+                let (a, b) = v.split_once("..")?;
+                Some((a.parse().ok()?, b.parse().ok()?))
+            })
+            .unwrap_or((0, 100));
+        let dir = std::path::PathBuf::from(
+            env_s("FLATD_YIELD_CACHE").unwrap_or_else(|| "/tmp/flatd-items".into()),
+        );
+        let notes = env_s("FLATD_YIELD_NOTES");
+        let notes_all = notes.as_deref() == Some("2");
+        let notes = notes.is_some();
+        std::fs::create_dir_all(&dir).unwrap();
+        let healthy: f64 = env_s("FLATD_YIELD_HEALTHY")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0);
+        let opts = DatasetOptions {
+            seed,
+            healthy_fraction: healthy,
+            ..DatasetOptions::default()
+        };
+        let twin = TwinModel::new(&site, &opts.twin).unwrap();
+        let analyzer = Analyzer::new(&site, None).unwrap();
+        let ctx = Ctx {
+            site: &site,
+            twin: &twin,
+            analyzer: &analyzer,
+            opts: &opts,
+            speed: [
+                opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
+                opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
+            ],
+            has_corrections: false,
+        };
+        // Per wheel: axle, side is left, flat, ratio, strike times (ns).
+        type Wheel = (usize, bool, bool, f64, Vec<i64>);
+        // Speed, wheels, channels.
+        type Cached = (f64, Vec<Wheel>, [Vec<f32>; N_CHANNELS]);
+        // Item, printed line, axles found, flat wheels, flats detected.
+        type Line = (u64, String, bool, usize, usize);
+        let load = |item: u64| -> Cached {
+            let base = if healthy > 0.0 {
+                dir.join(format!("s{seed}-h{healthy}-{item}"))
+            } else {
+                dir.join(format!("s{seed}-{item}"))
+            };
+            let meta = base.with_extension("json");
+            let bin = base.with_extension("f32");
+            if let (Ok(m), Ok(b)) = (std::fs::read_to_string(&meta), std::fs::read(&bin)) {
+                let (v, wheels): (f64, Vec<Wheel>) = serde_json::from_str(&m).unwrap();
+                let n = b.len() / 4 / N_CHANNELS;
+                let ch = std::array::from_fn(|c| {
+                    (0..n)
+                        .map(|k| {
+                            let o = 4 * (c * n + k);
+                            f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]])
+                        })
+                        .collect()
+                });
+                return (v, wheels, ch);
+            }
+            let bg = simulate_bogie(&ctx, item).unwrap();
+            let wheels: Vec<_> = bg
+                .results
+                .iter()
+                .map(|(d, r)| {
+                    (
+                        d.axle,
+                        d.side == Side::Left,
+                        d.flat.is_some(),
+                        r.load_ratio,
+                        r.impacts.iter().map(|i| i.t_ns).collect::<Vec<_>>(),
+                    )
+                })
+                .collect();
+            std::fs::write(&meta, serde_json::to_string(&(bg.v, &wheels)).unwrap()).unwrap();
+            let mut bytes = Vec::new();
+            for c in &bg.channels {
+                for x in c {
+                    bytes.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+            std::fs::write(&bin, bytes).unwrap();
+            (bg.v, wheels, bg.channels)
+        };
+        let items: Vec<u64> = (i0..i1).collect();
+        let next = AtomicUsize::new(0);
+        let out: Mutex<Vec<Line>> = Mutex::new(Vec::new());
+        let work = || loop {
+            let i = next.fetch_add(1, Ordering::SeqCst);
+            let Some(&item) = items.get(i) else { break };
+            let (v, wheels, ch) = load(item);
+            let (records, last) = run_analyzer(&analyzer, &ch, site.fs_hz);
+            let n_axles = records.iter().map(|r| r.axle_index + 1).max().unwrap_or(0);
+            let ok = n_axles == 2 && records.len() == 4;
+            let (mut n_flat, mut n_det) = (0, 0);
+            let mut line = format!("item {item:4} v {:6.1} km/h", v * 3.6);
+            let mut n_false = 0;
+            for (axle, left, flat, ratio, strikes) in &wheels {
+                if !flat {
+                    let side = if *left { Side::Left } else { Side::Right };
+                    n_false += usize::from(records.iter().any(|r| {
+                        r.axle_index as usize == *axle && r.side == side && r.impact_detected
+                    }));
+                    continue;
+                }
+                n_flat += 1;
+                let side = if *left { Side::Left } else { Side::Right };
+                let rec = records
+                    .iter()
+                    .find(|r| r.axle_index as usize == *axle && r.side == side);
+                let det = rec.is_some_and(|r| r.impact_detected);
+                n_det += usize::from(det);
+                line += &format!(
+                    " | a{axle}{} ratio {ratio:5.2} strikes {} {}",
+                    if *left { 'L' } else { 'R' },
+                    strikes.len(),
+                    if det { "hit" } else { "MISS" }
+                );
+            }
+            let sp: Vec<String> = records
+                .iter()
+                .filter(|r| r.side == Side::Left)
+                .map(|r| format!("{:+.2}%", 100.0 * (r.speed_mps / v - 1.0)))
+                .collect();
+            line += &format!(
+                " | axles {n_axles} records {} false impacts {n_false} speed err {sp:?}",
+                records.len()
+            );
+            if let Some(pa) = last.as_ref().filter(|_| notes_all || (!ok && notes)) {
+                line += &format!("\n    notes {:?}", pa.notes);
+            }
+            out.lock().unwrap().push((item, line, ok, n_flat, n_det));
+        };
+        std::thread::scope(|sc| {
+            sc.spawn(work);
+            work();
+        });
+        let mut out = out.into_inner().unwrap();
+        out.sort_by_key(|o| o.0);
+        let (mut n_ok, mut nf, mut nd) = (0, 0, 0);
+        for (_, line, ok, f, d) in &out {
+            eprintln!("{}{line}", if *ok { "  " } else { "X " });
+            n_ok += usize::from(*ok);
+            if *ok {
+                nf += f;
+                nd += d;
+            }
+        }
+        eprintln!(
+            "yield: axles found on {n_ok} of {} bogies; flats detected {nd} of {nf} on those",
+            out.len()
+        );
     }
 }
 

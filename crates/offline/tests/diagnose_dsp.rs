@@ -6,13 +6,14 @@
 //! a real site. The null and mount cases share one mechanical recording and one [`SimCache`]
 //! (their DSP estimates agree wherever the mount on channel 2 does not change a flat fit).
 //! Default tests: conditions against the truth, null, mount resonance (sensor side), pad
-//! damping (the seed's case) and its product-level gain: about 7 min in release on 2 shared
-//! cores (each diagnosis makes its own 340-470 wheel runs: the DSP conditions differ from the
-//! truth path's, so nothing is shared with `tests/diagnose.rs`). Ignored: the sweep of the
-//! other catalogue effects through this path (it fails for the stiffness effects; see there).
+//! damping (the seed's case) and its product-level gain: about 9 min in release on 2 shared
+//! cores (each diagnosis makes its own 330-570 wheel runs: the DSP conditions differ from the
+//! truth path's, so nothing is shared with `tests/diagnose.rs`). Ignored (8.5 min): the sweep
+//! of the other catalogue effects through this path (low-pass, pad and ballast stiffness,
+//! voided sleeper; all pass since the per-candidate calibration, see there).
 
 mod common;
-use common::{assert_mount_ch2_3khz, assert_pad_damping_015, test_site};
+use common::{assert_mount_ch2_3khz, assert_pad_damping_015, param, test_site};
 
 use std::sync::OnceLock;
 
@@ -91,6 +92,15 @@ fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
         c.timing_rms_error_s, c.flats_true, c.flats_found, c.flats_spurious, c.notes
     );
     print_flat_wheels(&c.wheels);
+    if let Some(f) = d.load_factor_extended {
+        // The extended twin's loads (per-candidate calibration) against the truth: the
+        // conditions' bias carried through the factor.
+        eprintln!(
+            "  extended twin's load factor {f:.4}: load bias {:+.3} -> {:+.3}",
+            c.load_bias_rel.unwrap_or(f64::NAN),
+            (1.0 + c.load_bias_rel.unwrap_or(f64::NAN)) * f - 1.0
+        );
+    }
     if let Some(l) = &d.twin_load_ratio {
         eprintln!(
             "  twin load ratio of {} flats: rel error {:.3} -> {:.3}, bias {:+.3} -> {:+.3}",
@@ -218,9 +228,13 @@ fn dsp_conditions_against_truth() {
 }
 
 /// The catalogue's other effects through the DSP path, with the truth path's sizes and
-/// tolerances (`tests/diagnose.rs`; bay spacing needs 20 passages there and is left out).
+/// tolerances (`tests/diagnose.rs`, argued there: pad scale 15 %, ballast scale 25 %, voided
+/// sleeper exact and its factor within 0.15, low-pass order exact and cut-off 5 %), gain at
+/// least 0.5 on the held-out passages. Bay spacing needs 20 passages there and is left out.
+/// The stiffness cases need the quasi-static shape features and the per-candidate
+/// calibration of loads and flats (`docs/discrepancy.md`).
 #[test]
-#[ignore = "heavy (four diagnoses through the DSP, 228 s on 2 cores) and failing (measured 14 Dec, session 5): low_pass named (4018 Hz, gain 1.00); pad_stiffness 0.5 gives none; ballast_stiffness 2.0 gives mount_resonance (gain 0.09); voided_sleeper named with ballast factor 0.396 for 0.1, gain 0.34. The DSP's static loads are the measured quasi-static peaks over the nominal twin's, so the re-simulated quasi-static peaks match the measured ones by construction: a track stiffness change is read as a load (ballast: load bias -11 %) and shows only in the signature's shape and the spectra. Run it to measure"]
+#[ignore = "heavy: four diagnoses through the DSP, 509 s on 2 shared cores (measured 14 Dec with the quasi-static shape features and the per-candidate load and flat calibration: low_pass order 4 at 4018 Hz gain 1.00; pad_stiffness x0.534 gain 0.78; ballast_stiffness x2.096 gain 0.99; voided_sleeper 2 at x0.027 gain 0.77, all passing). Over the ~4 min CI budget for added tests, so run on demand: cargo test --release -p flatd-offline --test diagnose_dsp dsp_catalogue_sweep -- --ignored --nocapture"]
 fn dsp_catalogue_sweep() {
     let cases = [
         Effect::PadStiffness { scale: 0.5 },
@@ -237,7 +251,24 @@ fn dsp_catalogue_sweep() {
     let mut failed = Vec::new();
     for e in cases {
         let d = run_dsp(Some(e));
-        let ok = d.cause == e.id() && d.gain >= 0.5;
+        // The truth path's tolerances (`tests/diagnose.rs`, argued there).
+        let fitted = match e {
+            Effect::PadStiffness { scale } => (param(&d, "scale") / scale - 1.0).abs() < 0.15,
+            Effect::BallastStiffness { scale } => (param(&d, "scale") / scale - 1.0).abs() < 0.25,
+            Effect::VoidedSleeper {
+                sleeper,
+                ballast_factor,
+            } => {
+                param(&d, "sleeper") == sleeper as f64
+                    && (param(&d, "ballast_factor") - ballast_factor).abs() < 0.15
+            }
+            Effect::LowPass { order, cutoff_hz } => {
+                param(&d, "order") == f64::from(order)
+                    && (param(&d, "cutoff_hz") / cutoff_hz - 1.0).abs() < 0.05
+            }
+            _ => false,
+        };
+        let ok = d.cause == e.id() && fitted && d.gain >= 0.5;
         eprintln!(
             "SWEEP {} -> {} {} gain {:.2} ok {ok}",
             e.id(),

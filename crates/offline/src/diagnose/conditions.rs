@@ -378,44 +378,28 @@ pub fn estimate_conditions(
         for (i, p) in passages.iter_mut().enumerate() {
             let (a, n) = spans[i];
             let res = &results[a..a + n];
-            let lo = res.iter().map(|r| r.first_sample).min().unwrap_or(0);
-            let hi = res
-                .iter()
-                .map(|r| r.first_sample + r.accel_mps2.first().map_or(0, |v| v.len()) as i64)
-                .max()
-                .unwrap_or(0);
-            // Quiet noise ahead so the analyzer learns its floor and keeps its 1 s pre-roll
-            // (flatd-dsp panics on a passage window shorter than 1 s: clamp in passage.rs),
-            // and after.
-            let start = lo - (1.2 * fs) as i64;
-            let len = (hi - start) as usize + (0.5 * fs) as usize;
-            let mut ch = superpose_from(res, start, len);
-            let mut rng = ChaCha8Rng::seed_from_u64(seed_of(i) ^ 1);
-            for x in ch.iter_mut() {
-                add_noise(x, opts.noise_rms_mps2, &mut rng);
-            }
-            let t_start = t0 + (start as f64 * 1e9 / fs).round() as i64;
-            let sim = analyse(site, fs, t_start, &ch)?;
-            let Some(sp) = sim.iter().find(|s| !s.axles.is_empty()) else {
+            let Some(sp_axles) =
+                sim_quasi_static(site, res, fs, t0, opts.noise_rms_mps2, seed_of(i) ^ 1)?
+            else {
                 notes.push(format!(
                     "passage {}: the nominal twin's passage found no axle: nominal loads",
                     p.train_index
                 ));
                 continue;
             };
-            if sp.axles.len() != qs[i].len() {
+            if sp_axles.len() != qs[i].len() {
                 notes.push(format!(
                     "passage {}: {} axles measured, {} in the twin's passage: nominal loads",
                     p.train_index,
                     qs[i].len(),
-                    sp.axles.len()
+                    sp_axles.len()
                 ));
                 continue;
             }
             for (w, wt) in p.wheels.iter_mut().enumerate() {
                 let ax = wt.axle_index as usize;
                 let r = wt.side.index();
-                let (Some(qm), Some(qa)) = (qs[i].get(ax), sp.axles.get(ax)) else {
+                let (Some(qm), Some(qa)) = (qs[i].get(ax), sp_axles.get(ax)) else {
                     continue;
                 };
                 let (m, s) = (qm[r], qa.quasi_static_mps2[r]);
@@ -736,11 +720,80 @@ pub fn estimate_conditions(
     Ok((passages, report))
 }
 
+/// The operational DSP's axle tracks of one simulated passage (`res`: its wheel runs on the
+/// recording's grid of `fs` Hz, sample 0 at `t0_ns`): the runs superposed with 1.2 s of quiet
+/// ahead so the analyzer learns its floor and keeps its 1 s pre-roll, and 0.5 s after, white
+/// noise of `noise_rms` seeded by `seed`. None when the analyzer finds no axle. Used for the nominal
+/// load calibration here and the per-candidate one in the diagnosis.
+pub(crate) fn sim_quasi_static(
+    site: &Site,
+    res: &[WheelResult],
+    fs: f64,
+    t0_ns: i64,
+    noise_rms: f64,
+    seed: u64,
+) -> Result<Option<Vec<flatd_dsp::AxleTrack>>, DiagnoseError> {
+    let lo = res.iter().map(|r| r.first_sample).min().unwrap_or(0);
+    let hi = res
+        .iter()
+        .map(|r| r.first_sample + r.accel_mps2.first().map_or(0, |v| v.len()) as i64)
+        .max()
+        .unwrap_or(0);
+    let start = lo - (1.2 * fs) as i64;
+    let len = (hi - start) as usize + (0.5 * fs) as usize;
+    let mut ch = superpose_from(res, start, len);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for x in ch.iter_mut() {
+        add_noise(x, noise_rms, &mut rng);
+    }
+    let t_start = t0_ns + (start as f64 * 1e9 / fs).round() as i64;
+    let sim = analyse(site, fs, t_start, &ch)?;
+    Ok(sim
+        .into_iter()
+        .find(|s| !s.axles.is_empty())
+        .map(|s| s.axles))
+}
+
 fn shape_name(s: &FlatShape) -> String {
     match s {
         FlatShape::New => "new".to_string(),
         FlatShape::Rounded => "rounded".to_string(),
         FlatShape::Intermediate { wear } => format!("intermediate {wear:.2}"),
+    }
+}
+
+/// The strike of one flat wheel's run (`r`, on the recording's grid of `fs` Hz from `t0_ns`)
+/// nearest to `near_m` (None: the one whose response is the largest), with the peak and RMS of
+/// the wheel's own response on its rail's sensors around it ([`impact_features`]'s window):
+/// `(position, [peak, rms])`.
+pub(crate) fn wheel_impact(
+    r: &WheelResult,
+    fs: f64,
+    t0_ns: i64,
+    near_m: Option<f64>,
+) -> Option<(f64, [f64; 2])> {
+    let sig = |c: usize, k: i64| -> Option<f64> { wheel_sample(r, c, k) };
+    let feats = |t_ns: i64| {
+        let k = ((t_ns - t0_ns) as f64 * 1e-9 * fs).round() as i64;
+        impact_features(&sig, &r.sensor_channels, k, fs)
+            .filter(|f| f[0] > 0.0 && f[1] > 0.0)
+            .map(|f| [f[0], f[1]])
+    };
+    match near_m {
+        Some(x) => r
+            .impacts
+            .iter()
+            .min_by(|a, b| {
+                (a.position_m - x)
+                    .abs()
+                    .total_cmp(&(b.position_m - x).abs())
+            })
+            .and_then(|i| feats(i.t_ns).map(|f| (i.position_m, f))),
+        None => r
+            .impacts
+            .iter()
+            .filter_map(|i| feats(i.t_ns).map(|f| (i.position_m, f)))
+            .max_by(|a, b| a.1[0].total_cmp(&b.1[0])),
     }
 }
 

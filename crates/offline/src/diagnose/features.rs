@@ -12,6 +12,15 @@ pub const NFFT: usize = 1024;
 /// Edges of the quasi-static bands, Hz (below the Welch bands).
 pub const LOW_EDGES_HZ: [f64; 4] = [3.0, 12.0, 25.0, 50.0];
 
+/// Distances from the axle, m, at which the amplitude-normalised quasi-static signature is
+/// sampled ([`qs_shape`]): around the largest sensitivity of the Winkler shape
+/// e^{-b x}(cos b x - sin b x) to its wavenumber b (b x = 0.35..1.0 for b = 1.2 1/m).
+pub const SHAPE_DISTANCES_M: [f64; 3] = [0.3, 0.55, 0.85];
+
+/// Spatial cut-off of the shape's low-pass, m of wavelength (the cut-off frequency is
+/// speed / this: the same spatial filter at every speed, as the DSP's quasi-static bank).
+pub const SHAPE_WAVELENGTH_M: f64 = 1.0;
+
 /// Band plan and window for one sample rate, built once.
 #[derive(Debug, Clone)]
 pub struct FeaturePlan {
@@ -60,8 +69,14 @@ impl FeaturePlan {
     }
 
     /// Number of features per channel: bands, the pinned–pinned centroid (index
-    /// `bins.len()`), then the quasi-static bands.
+    /// `bins.len()`), then the quasi-static bands, then the quasi-static shape values
+    /// ([`SHAPE_DISTANCES_M`]).
     pub fn n_per_channel(&self) -> usize {
+        self.bins.len() + LOW_EDGES_HZ.len() + SHAPE_DISTANCES_M.len()
+    }
+
+    /// Index (within a channel's features) of the first quasi-static shape value.
+    pub fn shape_index(&self) -> usize {
         self.bins.len() + LOW_EDGES_HZ.len()
     }
 
@@ -152,6 +167,12 @@ impl FeaturePlan {
             let p = psd.get(NFFT / 2 + 1 + j).copied().unwrap_or(0.0);
             out[self.bins.len() + 1 + j] = 10.0 * p.max(1e-30).log10();
         }
+        // Quasi-static shape (appended to the raw vector by the caller, % of the peak): a
+        // ratio at a few Hz, unchanged by the catalogue's kHz filters.
+        let s0 = NFFT / 2 + LOW_EDGES_HZ.len();
+        for j in 0..SHAPE_DISTANCES_M.len() {
+            out[self.shape_index() + j] = psd.get(s0 + j).copied().unwrap_or(0.0);
+        }
     }
 
     /// Expected PSD bin value of white noise of `rms` under [`FeaturePlan::psd`]'s scaling
@@ -166,6 +187,86 @@ impl FeaturePlan {
             .map(|k| sos.power_gain(self.bin_hz(k), self.fs_hz))
             .collect()
     }
+}
+
+/// Zero-phase low-pass in f64 (the cascade forward, then backward), with `pad` samples of
+/// even (mirror) reflection at both ends so that the start-up transients stay outside the
+/// signal. (Not odd reflection: the end samples carry the broadband rail vibration, tens of
+/// m/s^2, and an odd reflection about them would put that as a step into the low band.)
+fn filtfilt(sos: &super::effects::Sos, x: &[f32], pad: usize) -> Vec<f64> {
+    let n = x.len();
+    if n < 2 {
+        return x.iter().map(|&v| f64::from(v)).collect();
+    }
+    let pad = pad.min(n - 1);
+    let mut y: Vec<f64> = Vec::with_capacity(n + 2 * pad);
+    y.extend((1..=pad).rev().map(|k| f64::from(x[k])));
+    y.extend(x.iter().map(|&v| f64::from(v)));
+    y.extend((1..=pad).map(|k| f64::from(x[n - 1 - k])));
+    let run = |y: &mut Vec<f64>| {
+        for s in &sos.sections {
+            let (mut z1, mut z2) = (0.0f64, 0.0f64);
+            for v in y.iter_mut() {
+                let xin = *v;
+                let o = s[0] * xin + z1;
+                z1 = s[1] * xin - s[3] * o + z2;
+                z2 = s[2] * xin - s[4] * o;
+                *v = o;
+            }
+        }
+    };
+    run(&mut y);
+    y.reverse();
+    run(&mut y);
+    y.reverse();
+    y[pad..pad + n].to_vec()
+}
+
+/// The amplitude-normalised quasi-static signature of one channel: the window `x` low-passed
+/// (zero phase, 4th-order Butterworth at `speed / SHAPE_WAVELENGTH_M`), and for each axle
+/// passing the sensor at `t_pass_s` (seconds from the window's first sample) the mean of the
+/// values at `+-d / speed` over the value at the passage, for every `d` of
+/// [`SHAPE_DISTANCES_M`]; mean over the axles, in % of the peak. A load scales the signature
+/// and leaves this unchanged; the track's characteristic length (4 EI / k)^(1/4) sets it.
+/// Axles whose samples would fall outside the window are left out; with none, 0.
+pub fn qs_shape(x: &[f32], fs_hz: f64, speed_mps: f64, t_pass_s: &[f64]) -> Vec<f64> {
+    let nd = SHAPE_DISTANCES_M.len();
+    if !(speed_mps.is_finite() && speed_mps > 0.0) || x.len() < 16 {
+        return vec![0.0; nd];
+    }
+    let fc = speed_mps / SHAPE_WAVELENGTH_M;
+    let sos = super::effects::Sos::butterworth_lp(4, fc, fs_hz);
+    let y = filtfilt(&sos, x, (3.0 * fs_hz / fc) as usize);
+    let at = |t: f64| -> Option<f64> {
+        let u = t * fs_hz;
+        let k = u.floor();
+        if k < 0.0 || k + 1.0 >= y.len() as f64 {
+            return None;
+        }
+        let (k, w) = (k as usize, u - k);
+        Some(y[k] * (1.0 - w) + y[k + 1] * w)
+    };
+    let mut acc = vec![0.0; nd];
+    let mut n = 0usize;
+    let d_max = SHAPE_DISTANCES_M[nd - 1] / speed_mps;
+    for &t in t_pass_s {
+        let (Some(y0), Some(_), Some(_)) = (at(t), at(t - d_max), at(t + d_max)) else {
+            continue;
+        };
+        if y0.abs() < 1e-9 {
+            continue;
+        }
+        for (j, &d) in SHAPE_DISTANCES_M.iter().enumerate() {
+            let dt = d / speed_mps;
+            let (a, b) = (at(t - dt).unwrap_or(0.0), at(t + dt).unwrap_or(0.0));
+            acc[j] += 100.0 * 0.5 * (a + b) / y0;
+        }
+        n += 1;
+    }
+    if n == 0 {
+        return vec![0.0; nd];
+    }
+    acc.iter().map(|a| a / n as f64).collect()
 }
 
 /// Scatter of the paired differences, per feature: the variance across passages pooled over
@@ -269,6 +370,42 @@ impl Fft {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The quasi-static shape of a synthetic Winkler signature (acceleration shape
+    /// -e^{-u}(cos u - sin u), u = beta |x|, at 20 m/s) under 30 m/s^2 of 1.5 kHz rail vibration
+    /// and 0.3 m/s^2 of white noise: amplitude-normalised (a load x1.5 moves it by < 0.5
+    /// point), it follows the wavenumber (beta x1.144, ballast x2 in series with the pads:
+    /// the value at 0.3 m drops by more than 3 points), and it is near the analytic shape
+    /// low-passed (the value at 0.3 m within 35-65 %: the filter at 1 m wavelength rounds the
+    /// cusp at the load, analytic 0.62 before it). Fails with an odd reflection at the window
+    /// ends (the end samples' vibration leaks into the low band as a step).
+    #[test]
+    fn qs_shape_is_amplitude_free_and_follows_the_wavenumber() {
+        use rand::{Rng, SeedableRng};
+        let (fs, v) = (25_600.0, 20.0);
+        let n = (3.0 / v * fs) as usize;
+        let t0 = n as f64 / 2.0 / fs;
+        let sig = |amp: f64, beta: f64, seed: u64| -> Vec<f32> {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            (0..n)
+                .map(|k| {
+                    let t = k as f64 / fs;
+                    let u = beta * v * (t - t0).abs();
+                    let qs = -amp * (-u).exp() * (u.cos() - u.sin());
+                    let hf = 30.0 * (2.0 * PI * 1500.0 * t).sin();
+                    (qs + hf + 0.3 * rng.random_range(-1.7..1.7)) as f32
+                })
+                .collect()
+        };
+        let a = qs_shape(&sig(1.0, 1.215, 1), fs, v, &[t0]);
+        let b = qs_shape(&sig(1.5, 1.215, 1), fs, v, &[t0]);
+        let c = qs_shape(&sig(1.0, 1.215 * 1.144, 1), fs, v, &[t0]);
+        for j in 0..SHAPE_DISTANCES_M.len() {
+            assert!((a[j] - b[j]).abs() < 0.5, "{a:?} vs {b:?}");
+        }
+        assert!(a[0] - c[0] > 3.0, "{a:?} vs {c:?}");
+        assert!((35.0..65.0).contains(&a[0]), "{a:?}");
+    }
 
     /// The FFT agrees with a naive DFT of seeded random input to 1e-9 (f64 rounding over
     /// log2(N) = 6 stages is about 1e-14 relative).

@@ -1,8 +1,10 @@
 //! Model discrepancy (`flatd diagnose`): re-simulate the measured passages with the site's
-//! nominal twin, compare on roughness-robust quantities (band spectra, pinned–pinned centroid per
-//! channel), fit every candidate cause of the catalogue on half of the passages, score it on the
-//! other half with a penalty per parameter, and name the cause only when it is significant
-//! against the passages' own scatter. See `docs/discrepancy.md`.
+//! nominal twin, compare on roughness-robust quantities (band spectra, pinned–pinned centroid,
+//! quasi-static bands and the amplitude-normalised quasi-static shape per channel; on the DSP
+//! path with each candidate twin's loads and flats re-calibrated to it), fit every candidate
+//! cause of the catalogue on half of the passages, score it on the other half with a penalty
+//! per parameter, and name the cause only when it is significant against the passages' own
+//! scatter. See `docs/discrepancy.md`.
 
 pub mod conditions;
 pub mod effects;
@@ -95,13 +97,46 @@ fn default_track_finalists() -> usize {
     2
 }
 
-/// One re-simulated passage: PSD per channel and the twin's load ratio per wheel of the truth
-/// (NaN for a wheel that was not simulated).
+/// One re-simulated passage: PSD per channel (with the quasi-static bands and shape
+/// appended), the twin's load ratio per wheel of the truth (NaN for a wheel that was not
+/// simulated) and, on the DSP path, the operational DSP's quasi-static peak per axle and rail
+/// of the simulated passage (for the per-candidate load calibration).
 #[derive(Debug, Clone, PartialEq)]
 struct PassageSim {
     psd: Vec<Vec<f64>>,
     load_ratios: Vec<f64>,
+    qs: Option<Vec<[f64; 2]>>,
+    /// Per wheel of the truth with a flat: the strike the sensors see best (position, peak
+    /// and RMS of the wheel's own rail response around it), for the per-candidate flat
+    /// calibration.
+    impacts: Vec<Option<Strike>>,
 }
+
+/// A flat wheel's strike: position (m) and the peak and RMS of its rail response around it.
+type Strike = (f64, [f64; 2]);
+
+/// The per-candidate load calibration of the DSP path. The conditions' static loads are the
+/// measured quasi-static peaks over the nominal twin's (`conditions.rs`), so they hold for the
+/// nominal twin only: a candidate twin with another track stiffness gives the same wheel
+/// another quasi-static peak. For a candidate, each wheel's load is re-calibrated by the
+/// ratio of the DSP's quasi-static peak on the nominal twin's simulation of the passage to
+/// that on the candidate twin's (both at the conditions' loads, same roughness and noise:
+/// common random numbers), i.e. measured peak / candidate peak at the nominal load, the
+/// response being linear in the load. The candidate's features at the re-calibrated loads are
+/// its features at the conditions' loads plus ln(ratio) times their derivative in ln(load),
+/// taken once per passage from the nominal twin (one extra simulation of every passage at
+/// loads x e^0.1): first order in a ratio of at most ~15 %, and the quasi-static shape
+/// features, being amplitude-normalised, hardly depend on it.
+#[derive(Debug, Clone)]
+struct Recal {
+    /// d feature / d ln(load), `[passage][feature]` (nominal twin).
+    jac: Vec<Vec<f64>>,
+    /// The DSP's quasi-static peaks on the nominal twin's simulation, per passage.
+    qs_nom: Vec<Option<Vec<[f64; 2]>>>,
+}
+
+/// Step in ln(load) of the derivative of [`Recal::jac`].
+const RECAL_DLN: f64 = 0.1;
 
 /// Simulated PSDs of single passages, shared between diagnoses (and within one): keyed by
 /// everything a re-simulation depends on (the candidate site's physics, the passage, its
@@ -234,9 +269,11 @@ impl ExtendedModel {
 pub struct Deviation {
     /// Channel.
     pub channel: usize,
-    /// `band <lo>-<hi> Hz` or `pinned-pinned centroid`.
+    /// `band <lo>-<hi> Hz`, `pinned-pinned centroid`, `quasi-static band <lo>-<hi> Hz` or
+    /// `quasi-static shape at +-<d> m`.
     pub feature: String,
-    /// Mean measured minus nominal simulated (dB, or 1/10 octave for the centroid).
+    /// Mean measured minus nominal simulated (dB, 1/10 octave for the centroid, % of the
+    /// peak for the shape).
     pub difference: f64,
     /// The same in units of its standard error (held-out passages).
     pub z_before: f64,
@@ -252,7 +289,7 @@ pub struct FeatureSeries {
     pub channel: usize,
     /// Feature name as in [`Deviation::feature`].
     pub feature: String,
-    /// Unit of the values (`dB` or `1/10 octave`).
+    /// Unit of the values (`dB`, `1/10 octave` or `% of peak`).
     pub unit: String,
     /// Index of each held-out passage in the diagnosis' passages.
     pub passage: Vec<usize>,
@@ -355,6 +392,12 @@ pub struct Diagnosis {
     /// ([`product_gain`]; CLI `--product`).
     #[serde(default)]
     pub product_gain: Option<ProductGain>,
+    /// DSP path, track cause named: the extended twin's static loads over the conditions'
+    /// (the nominal twin's), geometric mean over the held-out wheels, from the per-candidate
+    /// load calibration (e.g. above 1 for a stiffer track, whose smaller quasi-static peaks
+    /// the nominal calibration reads as lighter wheels). None otherwise.
+    #[serde(default)]
+    pub load_factor_extended: Option<f64>,
 }
 
 /// Bays that hold a sensor.
@@ -379,6 +422,8 @@ type Psds = Vec<Vec<Vec<f64>>>;
 struct Ctx<'a> {
     opts: &'a DiagnoseOptions,
     cache: &'a SimCache,
+    /// The nominal site (the DSP's configuration, the sensors).
+    site: &'a Site,
     plan: FeaturePlan,
     passages: Vec<PassageTruth>,
     windows: Vec<Window>,
@@ -386,9 +431,104 @@ struct Ctx<'a> {
     fit: Vec<usize>,
     ho: Vec<usize>,
     runs: usize,
+    /// Run the operational DSP on every simulated passage (DSP path: the load calibration).
+    dsp_qs: bool,
+    /// Per-candidate load calibration (DSP path), once the nominal simulations are done.
+    recal: Option<Recal>,
+    /// Candidates' mean ln(load factor) of the last [`Ctx::track_feats`] call.
+    last_ln_load: f64,
+    /// DSP path: the nominal twin's strikes per passage and wheel (set after the nominal
+    /// simulation). A candidate twin's flat wheels are re-run with a flat length re-calibrated
+    /// so that their strikes match the nominal twin's, i.e. the measured impacts the
+    /// conditions' flats were fitted to (see [`Ctx::simulate`]).
+    flat_ref: Option<Vec<Vec<Option<Strike>>>>,
+    /// Physics hash of the nominal site.
+    nominal_hash: String,
 }
 
 impl Ctx<'_> {
+    /// The raw comparison vectors of passage `i` from its window's channels: the PSD with the
+    /// quasi-static bands ([`FeaturePlan::psd`]) and the quasi-static shape
+    /// ([`features::qs_shape`]) appended, per channel. The shape uses the passage's conditions
+    /// (speed, direction, axle timing) to place each axle over each sensor, the same for the
+    /// measured and the simulated windows, and leaves out the wheels with a flat on the
+    /// sensor's rail (their impacts leak into the low band) unless every wheel has one.
+    fn raw_channels(&self, i: usize, chans: &[&[f32]]) -> Vec<Vec<f64>> {
+        let p = &self.passages[i];
+        let w = self.windows[i];
+        let fs = self.plan.fs_hz;
+        let t_w0 = self.t0_ns as f64 * 1e-9 + w.start as f64 / fs;
+        chans
+            .iter()
+            .enumerate()
+            .map(|(c, x)| {
+                let mut v = self.plan.psd(x);
+                let sensor = self.site.sensors.iter().find(|s| s.channel == c);
+                let times = |skip_flats: bool| -> Vec<f64> {
+                    let Some(s) = sensor else {
+                        return Vec::new();
+                    };
+                    p.axle_offsets_m
+                        .iter()
+                        .enumerate()
+                        .filter(|(a, _)| {
+                            !skip_flats
+                                || !p.wheels.iter().any(|wt| {
+                                    wt.axle_index as usize == *a
+                                        && wt.side == s.rail
+                                        && wt.flat.is_some()
+                                })
+                        })
+                        .map(|(_, off)| {
+                            let t_origin = p.t_axle0_at_origin_ns as f64 * 1e-9 + off / p.speed_mps;
+                            t_origin + f64::from(p.direction) * s.position_m / p.speed_mps - t_w0
+                        })
+                        .collect()
+                };
+                let mut t = times(true);
+                if t.is_empty() {
+                    t = times(false);
+                }
+                v.extend(features::qs_shape(x, fs, p.speed_mps, &t));
+                v
+            })
+            .collect()
+    }
+
+    /// Features of track candidate `site` on passages `idx` (simulated, from the cache where
+    /// it holds them), with the loads re-calibrated against this twin on the DSP path
+    /// ([`Recal`]).
+    fn track_feats(&mut self, site: &Site, idx: &[usize]) -> Result<Vec<Vec<f64>>, DiagnoseError> {
+        let sims = self.sim_full(site, idx)?;
+        let psds: Psds = sims.iter().map(|p| p.psd.clone()).collect();
+        let mut f = self.feats(&psds, &vec![None; N_CHANNELS]);
+        let Some(rc) = &self.recal else {
+            return Ok(f);
+        };
+        let np = self.plan.n_per_channel();
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (j, &i) in idx.iter().enumerate() {
+            let lr = load_ln_ratio(rc.qs_nom[i].as_deref(), sims[j].qs.as_deref());
+            for (r, l) in lr.iter().enumerate() {
+                if let Some(l) = l {
+                    sum += l;
+                    n += 1;
+                    for c in 0..N_CHANNELS {
+                        if passages::channel_side(self.site, c).map(|s| s.index()) != Some(r) {
+                            continue;
+                        }
+                        let r = c * np..(c + 1) * np;
+                        for (v, d) in f[j][r.clone()].iter_mut().zip(&rc.jac[i][r]) {
+                            *v += l * d;
+                        }
+                    }
+                }
+            }
+        }
+        self.last_ln_load = if n > 0 { sum / n as f64 } else { 0.0 };
+        Ok(f)
+    }
+
     /// Simulates passages `idx` on `site` and returns their PSDs (from the cache where it
     /// holds them).
     fn sim_psds(&mut self, site: &Site, idx: &[usize]) -> Result<Psds, DiagnoseError> {
@@ -420,6 +560,7 @@ impl Ctx<'_> {
             "twin": self.opts.twin,
             "noise": self.opts.noise_rms_mps2,
             "t0": self.t0_ns,
+            "dsp_qs": self.dsp_qs,
         })
         .to_string();
         let keys: Vec<String> = idx
@@ -520,8 +661,121 @@ impl Ctx<'_> {
             spans.push((all_runs.len(), r.len()));
             all_runs.extend(r);
         }
-        let results = passages::run_all(&model, &all_runs, self.opts.threads)?;
+        let mut results = passages::run_all(&model, &all_runs, self.opts.threads)?;
         self.runs += all_runs.len();
+        // The run index of every wheel of the truth (wheel_runs skips wheels whose axle has
+        // no offset).
+        let run_of: Vec<Vec<Option<usize>>> = idx
+            .iter()
+            .zip(&spans)
+            .map(|(&i, &(a, n))| {
+                let p = &self.passages[i];
+                let mut k = a;
+                p.wheels
+                    .iter()
+                    .map(|w| {
+                        if p.axle_offsets_m.get(w.axle_index as usize).is_some() && k < a + n {
+                            k += 1;
+                            Some(k - 1)
+                        } else {
+                            None
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        // Per-candidate flat calibration (DSP path): the conditions' flat lengths were fitted
+        // on the nominal twin; on another track the same flat strikes differently (softer pads
+        // ring more), so each flat wheel is re-run with its length scaled until its strike's
+        // mean ln ratio of peak and RMS to the nominal twin's is below 0.03: a step assuming
+        // the features go as the length (as the conditions' search), then one secant step.
+        // Only the flat wheels are re-run (a few per passage).
+        if let Some(fref) = self
+            .flat_ref
+            .as_ref()
+            .filter(|_| site.physics_hash() != self.nominal_hash)
+        {
+            let fs = self.plan.fs_hz;
+            // (run index, lengths tried with their misfits)
+            let mut todo: Vec<(usize, Vec<(f64, f64)>)> = Vec::new();
+            for (j, &i) in idx.iter().enumerate() {
+                for (w, wt) in self.passages[i].wheels.iter().enumerate() {
+                    let (Some(f), Some(k), Some(Some((x, r)))) =
+                        (wt.flat, run_of[j][w], fref[i].get(w))
+                    else {
+                        continue;
+                    };
+                    let Some((_, c)) =
+                        conditions::wheel_impact(&results[k], fs, self.t0_ns, Some(*x))
+                    else {
+                        continue;
+                    };
+                    let m = 0.5 * ((c[0] / r[0]).ln() + (c[1] / r[1]).ln());
+                    if m.is_finite() && m.abs() > 0.03 {
+                        todo.push((k, vec![(f.length_m, m)]));
+                    }
+                }
+            }
+            for _step in 0..2 {
+                let mut jobs = Vec::new();
+                for (t, (k, tried)) in todo.iter().enumerate() {
+                    let &(l1, m1) = tried.last().unwrap_or(&(0.0, 0.0));
+                    if m1.abs() <= 0.03 || !(l1.is_finite() && l1 > 0.0) {
+                        continue;
+                    }
+                    let slope = if tried.len() >= 2 {
+                        let (l0, m0) = tried[tried.len() - 2];
+                        ((m1 - m0) / (l1.ln() - l0.ln())).clamp(0.3, 3.0)
+                    } else {
+                        1.0
+                    };
+                    let s = if slope.is_finite() { slope } else { 1.0 };
+                    let l0 = tried[0].0;
+                    let l = (l1 * (-m1 / s).exp())
+                        .clamp(l0 / 2.5, l0 * 2.5)
+                        .clamp(0.005, 0.15);
+                    let mut run = all_runs[*k].clone();
+                    if let Some(f) = run.flat.as_mut() {
+                        let q = l / f.length_m;
+                        f.length_m = l;
+                        f.depth_m = f.depth_m.map(|d| d * q * q);
+                    }
+                    jobs.push((t, run));
+                }
+                if jobs.is_empty() {
+                    break;
+                }
+                let runs: Vec<flatd_twin::WheelRun> = jobs.iter().map(|j| j.1.clone()).collect();
+                let res = passages::run_all(&model, &runs, self.opts.threads)?;
+                self.runs += runs.len();
+                for ((t, run), r) in jobs.into_iter().zip(res) {
+                    let (k, tried) = &mut todo[t];
+                    let (j, w) = run_of
+                        .iter()
+                        .enumerate()
+                        .find_map(|(j, v)| v.iter().position(|x| *x == Some(*k)).map(|w| (j, w)))
+                        .unwrap_or((0, 0));
+                    let reference = fref[idx[j]].get(w).copied().flatten();
+                    let m = reference
+                        .and_then(|(x, rf)| {
+                            conditions::wheel_impact(&r, fs, self.t0_ns, Some(x))
+                                .map(|(_, c)| 0.5 * ((c[0] / rf[0]).ln() + (c[1] / rf[1]).ln()))
+                        })
+                        .filter(|m| m.is_finite());
+                    let Some(m) = m else { continue };
+                    let l = run.flat.map_or(0.0, |f| f.length_m);
+                    let best = tried
+                        .iter()
+                        .map(|x| x.1.abs())
+                        .fold(f64::INFINITY, f64::min);
+                    tried.push((l, m));
+                    if m.abs() < best {
+                        results[*k] = r;
+                        all_runs[*k] = run;
+                    }
+                }
+            }
+        }
         let mut out = Vec::with_capacity(idx.len());
         for (j, &i) in idx.iter().enumerate() {
             let (a, n) = spans[j];
@@ -530,27 +784,46 @@ impl Ctx<'_> {
             let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(
                 self.opts.seed.wrapping_add(1 + i as u64),
             );
-            let mut psd = Vec::with_capacity(N_CHANNELS);
             for x in ch.iter_mut() {
                 passages::add_noise(x, self.opts.noise_rms_mps2, &mut rng);
-                psd.push(self.plan.psd(x));
             }
-            // wheel_runs skips wheels whose axle has no offset: map the runs back.
+            let refs: Vec<&[f32]> = ch.iter().map(|x| x.as_slice()).collect();
+            let psd = self.raw_channels(i, &refs);
+            // The DSP's quasi-static peaks of this simulated passage (seeded noise per
+            // passage: the same for every candidate).
+            let qs = if self.dsp_qs {
+                conditions::sim_quasi_static(
+                    self.site,
+                    &results[a..a + n],
+                    self.plan.fs_hz,
+                    self.t0_ns,
+                    self.opts.noise_rms_mps2,
+                    self.opts.seed ^ 0x0005_AFE5 ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                )?
+                .map(|axles| axles.iter().map(|a| a.quasi_static_mps2).collect())
+            } else {
+                None
+            };
             let p = &self.passages[i];
-            let mut k = a;
-            let load_ratios = p
-                .wheels
+            let load_ratios = run_of[j]
                 .iter()
-                .map(|w| {
-                    if p.axle_offsets_m.get(w.axle_index as usize).is_some() && k < a + n {
-                        k += 1;
-                        results[k - 1].load_ratio
-                    } else {
-                        f64::NAN
-                    }
+                .map(|k| k.map_or(f64::NAN, |k| results[k].load_ratio))
+                .collect();
+            let impacts = run_of[j]
+                .iter()
+                .zip(&p.wheels)
+                .map(|(k, w)| {
+                    let k = (*k)?;
+                    w.flat?;
+                    conditions::wheel_impact(&results[k], self.plan.fs_hz, self.t0_ns, None)
                 })
                 .collect();
-            out.push(PassageSim { psd, load_ratios });
+            out.push(PassageSim {
+                psd,
+                load_ratios,
+                qs,
+                impacts,
+            });
         }
         Ok(out)
     }
@@ -587,6 +860,30 @@ impl Ctx<'_> {
             })
             .collect()
     }
+}
+
+/// Mean ln(nominal / candidate) of the DSP's quasi-static peaks over the axles, per rail (None
+/// when a rail has no valid pair or the axle counts differ).
+fn load_ln_ratio(nom: Option<&[[f64; 2]]>, cand: Option<&[[f64; 2]]>) -> [Option<f64>; 2] {
+    let (Some(a), Some(b)) = (nom, cand) else {
+        return [None, None];
+    };
+    if a.len() != b.len() {
+        return [None, None];
+    }
+    let mut out = [None, None];
+    for (r, o) in out.iter_mut().enumerate() {
+        let v: Vec<f64> = a
+            .iter()
+            .zip(b)
+            .filter(|(x, y)| x[r] > 0.0 && y[r] > 0.0)
+            .map(|(x, y)| (x[r] / y[r]).ln())
+            .collect();
+        if !v.is_empty() {
+            *o = Some(v.iter().sum::<f64>() / v.len() as f64);
+        }
+    }
+    out
 }
 
 /// What a re-simulation of a passage uses of its truth (not the measured outcome: load ratios
@@ -712,6 +1009,7 @@ pub fn diagnose_cached(
     let mut ctx = Ctx {
         opts,
         cache,
+        site,
         plan,
         passages: passages_ok,
         windows,
@@ -719,16 +1017,21 @@ pub fn diagnose_cached(
         fit,
         ho,
         runs: 0,
+        dsp_qs: source == ConditionsSource::Dsp,
+        recal: None,
+        last_ln_load: 0.0,
+        flat_ref: None,
+        nominal_hash: site.physics_hash(),
     };
-    let meas_psd: Psds = ctx
-        .windows
-        .iter()
-        .map(|w| {
-            measured
+    let meas_psd: Psds = (0..ctx.passages.len())
+        .map(|i| {
+            let w = ctx.windows[i];
+            let refs: Vec<&[f32]> = measured
                 .channels
                 .iter()
-                .map(|c| ctx.plan.psd(&c[w.start..w.start + w.len]))
-                .collect()
+                .map(|c| &c[w.start..w.start + w.len])
+                .collect();
+            ctx.raw_channels(i, &refs)
         })
         .collect();
     let no_gain: Vec<Option<(Vec<f64>, f64)>> = vec![None; N_CHANNELS];
@@ -739,9 +1042,32 @@ pub fn diagnose_cached(
 
     // Nominal.
     let all: Vec<usize> = (0..ctx.passages.len()).collect();
-    let nom_psd = ctx.sim_psds(site, &all)?;
-    progress(0.15);
+    let nom_sims = ctx.sim_full(site, &all)?;
+    let nom_psd: Psds = nom_sims.iter().map(|p| p.psd.clone()).collect();
     let nom_f = ctx.feats(&nom_psd, &no_gain);
+    if ctx.dsp_qs {
+        ctx.flat_ref = Some(nom_sims.iter().map(|p| p.impacts.clone()).collect());
+        // The derivative of every feature in ln(load), nominal twin, for the per-candidate
+        // load calibration (see `Recal`).
+        let saved = ctx.passages.clone();
+        for p in ctx.passages.iter_mut() {
+            for w in p.wheels.iter_mut() {
+                w.static_load_n *= RECAL_DLN.exp();
+            }
+        }
+        let hi = ctx.sim_psds(site, &all);
+        ctx.passages = saved;
+        let hi_f = ctx.feats(&hi?, &no_gain);
+        ctx.recal = Some(Recal {
+            jac: hi_f
+                .iter()
+                .zip(&nom_f)
+                .map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y) / RECAL_DLN).collect())
+                .collect(),
+            qs_nom: nom_sims.iter().map(|p| p.qs.clone()).collect(),
+        });
+    }
+    progress(0.15);
     let nf_fit = pick(&nom_f, &fit_i);
     let nf_ho = pick(&nom_f, &ho_i);
     let diffs = |m: &[Vec<f64>], s: &[Vec<f64>]| -> Vec<Vec<f64>> {
@@ -859,8 +1185,7 @@ pub fn diagnose_cached(
                 pts.push((ui, nf_fit.clone()));
                 continue;
             }
-            let p = ctx.sim_psds(&e.apply_site(site), &fit_i)?;
-            pts.push((ui, ctx.feats(&p, &no_gain)));
+            pts.push((ui, ctx.track_feats(&e.apply_site(site), &fit_i)?));
         }
         let (u1, d1) = scan(&pts, range[0], range[1]);
         stage1.push((ci, pts, u1, d1));
@@ -894,8 +1219,7 @@ pub fn diagnose_cached(
     for (k, (ci, mut pts, u1, _)) in stage1.into_iter().enumerate() {
         let (make, _, range, _, _) = &track_cands[ci];
         let e1 = make(u1);
-        let p1 = ctx.sim_psds(&e1.apply_site(site), &fit_i)?;
-        pts.push((u1, ctx.feats(&p1, &no_gain)));
+        pts.push((u1, ctx.track_feats(&e1.apply_site(site), &fit_i)?));
         // Refine on the three points nearest to u1.
         pts.sort_by(|a, b| (a.0 - u1).abs().total_cmp(&(b.0 - u1).abs()));
         pts.truncate(3);
@@ -920,8 +1244,7 @@ pub fn diagnose_cached(
             u2,
         );
         let (dfit, _) = features::discrepancy(&mf_fit, &f_fit2, &var_fit);
-        let pho = ctx.sim_psds(&e2.apply_site(site), &ho_i)?;
-        let fho = ctx.feats(&pho, &no_gain);
+        let fho = ctx.track_feats(&e2.apply_site(site), &ho_i)?;
         let (dho, _) = features::discrepancy(&mf_ho, &fho, &var_ho);
         cands.push(CandidateScore {
             cause: e2.id().into(),
@@ -1047,14 +1370,14 @@ pub fn diagnose_cached(
     let extended = ExtendedModel::new(site, effect);
 
     // Held-out features of the extended model (for the report).
+    ctx.last_ln_load = 0.0;
     let ext_f_ho = match effect {
-        Some(e) if e.is_track_effect() => {
-            let p = ctx.sim_psds(&e.apply_site(site), &ho_i)?;
-            ctx.feats(&p, &no_gain)
-        }
+        Some(e) if e.is_track_effect() => ctx.track_feats(&e.apply_site(site), &ho_i)?,
         Some(e) => ctx.feats(&nom_psd_ho, &ctx.gains(&e)),
         None => nf_ho.clone(),
     };
+    let load_factor_extended = (ctx.recal.is_some() && effect.is_some_and(|e| e.is_track_effect()))
+        .then(|| ctx.last_ln_load.exp());
     let (d1_ho, z1) = features::discrepancy(&mf_ho, &ext_f_ho, &var_ho);
     let nom_lr = ctx.sim_load_ratios(site, &ho_i)?;
     let ext_lr = match effect {
@@ -1095,10 +1418,15 @@ pub fn diagnose_cached(
             )
         } else if j == n_bands {
             "pinned-pinned centroid".to_string()
-        } else {
+        } else if j < ctx.plan.shape_index() {
             let q = j - n_bands - 1;
             let e = features::LOW_EDGES_HZ;
             format!("quasi-static band {:.0}-{:.0} Hz", e[q], e[q + 1])
+        } else {
+            format!(
+                "quasi-static shape at +-{:.2} m",
+                features::SHAPE_DISTANCES_M[j - ctx.plan.shape_index()]
+            )
         }
     };
     let mut order: Vec<usize> = (0..nf).collect();
@@ -1121,6 +1449,8 @@ pub fn diagnose_cached(
         feature: band_name(k % np),
         unit: if k % np == n_bands {
             "1/10 octave".into()
+        } else if k % np >= ctx.plan.shape_index() {
+            "% of peak".into()
         } else {
             "dB".into()
         },
@@ -1185,5 +1515,6 @@ pub fn diagnose_cached(
         twin_load_ratio,
         conditions: Some(conditions),
         product_gain: None,
+        load_factor_extended,
     })
 }

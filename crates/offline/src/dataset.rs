@@ -174,6 +174,27 @@ struct Bogie {
     channels: [Vec<f32>; N_CHANNELS],
 }
 
+#[cfg(test)]
+impl<'a> Ctx<'a> {
+    /// The generator's context without a correction table, over the options' speeds (the
+    /// diagnostic and yield tests).
+    fn uncorrected(
+        site: &'a Site,
+        twin: &'a TwinModel,
+        analyzer: &'a Analyzer,
+        opts: &'a DatasetOptions,
+    ) -> Self {
+        Self {
+            site,
+            twin,
+            analyzer,
+            opts,
+            speed: speed_window(site, opts),
+            has_corrections: false,
+        }
+    }
+}
+
 fn simulate_item(ctx: &Ctx<'_>, item: u64) -> ItemOut {
     let bogie = simulate_bogie(ctx, item)?;
     let (records, _last) = run_analyzer(ctx.analyzer, &bogie.channels, ctx.site.fs_hz);
@@ -510,6 +531,14 @@ fn label_bogie(
     Ok((rows, skips))
 }
 
+/// The speed range drawn from: the options' range within the site's.
+fn speed_window(site: &Site, opts: &DatasetOptions) -> [f64; 2] {
+    [
+        opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
+        opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
+    ]
+}
+
 /// Generates `opts.n` labelled rows for `site` (four wheels per simulated bogie; wheels that
 /// give no usable row are skipped and counted in `header.n_skipped`). `progress(done, total)`
 /// is called from the calling thread with rows done so far. Reproducible from `opts.seed`
@@ -520,10 +549,7 @@ pub fn generate_dataset(
     opts: &DatasetOptions,
     progress: &dyn Fn(usize, usize),
 ) -> Result<Dataset, DatasetError> {
-    let speed = [
-        opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
-        opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
-    ];
+    let speed = speed_window(site, opts);
     if !(speed[0].is_finite() && speed[1] >= speed[0] && speed[0] > 0.0) {
         return Err(DatasetError::Option {
             name: "speed_range_mps",
@@ -736,17 +762,7 @@ mod tests {
         };
         let twin = TwinModel::new(&site, &opts.twin).expect("twin");
         let analyzer = Analyzer::new(&site, None).expect("analyzer");
-        let ctx = Ctx {
-            site: &site,
-            twin: &twin,
-            analyzer: &analyzer,
-            opts: &opts,
-            speed: [
-                opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
-                opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
-            ],
-            has_corrections: false,
-        };
+        let ctx = Ctx::uncorrected(&site, &twin, &analyzer, &opts);
         for item in [93u64, 42] {
             let bogie = simulate_bogie(&ctx, item).expect("simulation");
             let (records, _) = run_analyzer(&analyzer, &bogie.channels, site.fs_hz);
@@ -848,10 +864,7 @@ mod debug {
             speed: if v > 0.0 {
                 [v, v]
             } else if replay_seed.is_some() {
-                [
-                    opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
-                    opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
-                ]
+                speed_window(&site, &opts)
             } else {
                 [20.0 / 3.6, 33.0]
             },
@@ -900,17 +913,7 @@ mod debug {
         };
         let twin = TwinModel::new(&site, &opts.twin).unwrap();
         let analyzer = Analyzer::new(&site, None).unwrap();
-        let ctx = Ctx {
-            site: &site,
-            twin: &twin,
-            analyzer: &analyzer,
-            opts: &opts,
-            speed: [
-                opts.speed_range_mps[0].max(site.vehicle.speed_range_mps[0]),
-                opts.speed_range_mps[1].min(site.vehicle.speed_range_mps[1]),
-            ],
-            has_corrections: false,
-        };
+        let ctx = Ctx::uncorrected(&site, &twin, &analyzer, &opts);
         // Per wheel: axle, side is left, flat, ratio, strike times (ns).
         type Wheel = (usize, bool, bool, f64, Vec<i64>);
         // Speed, wheels, channels.

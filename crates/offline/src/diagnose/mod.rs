@@ -696,8 +696,11 @@ impl Ctx<'_> {
             .filter(|_| site.physics_hash() != self.nominal_hash)
         {
             let fs = self.plan.fs_hz;
-            // (run index, lengths tried with their misfits)
-            let mut todo: Vec<(usize, Vec<(f64, f64)>)> = Vec::new();
+            // Mean ln ratio of a strike's peak and RMS to the reference's.
+            let misfit = |c: [f64; 2], r: [f64; 2]| 0.5 * ((c[0] / r[0]).ln() + (c[1] / r[1]).ln());
+            // Run index, passage slot in `idx`, wheel, lengths tried with their misfits.
+            type Todo = (usize, usize, usize, Vec<(f64, f64)>);
+            let mut todo: Vec<Todo> = Vec::new();
             for (j, &i) in idx.iter().enumerate() {
                 for (w, wt) in self.passages[i].wheels.iter().enumerate() {
                     let (Some(f), Some(k), Some(Some((x, r)))) =
@@ -710,15 +713,15 @@ impl Ctx<'_> {
                     else {
                         continue;
                     };
-                    let m = 0.5 * ((c[0] / r[0]).ln() + (c[1] / r[1]).ln());
+                    let m = misfit(c, *r);
                     if m.is_finite() && m.abs() > 0.03 {
-                        todo.push((k, vec![(f.length_m, m)]));
+                        todo.push((k, j, w, vec![(f.length_m, m)]));
                     }
                 }
             }
             for _step in 0..2 {
                 let mut jobs = Vec::new();
-                for (t, (k, tried)) in todo.iter().enumerate() {
+                for (t, (k, _, _, tried)) in todo.iter().enumerate() {
                     let &(l1, m1) = tried.last().unwrap_or(&(0.0, 0.0));
                     if m1.abs() <= 0.03 || !(l1.is_finite() && l1 > 0.0) {
                         continue;
@@ -749,17 +752,12 @@ impl Ctx<'_> {
                 let res = passages::run_all(&model, &runs, self.opts.threads)?;
                 self.runs += runs.len();
                 for ((t, run), r) in jobs.into_iter().zip(res) {
-                    let (k, tried) = &mut todo[t];
-                    let (j, w) = run_of
-                        .iter()
-                        .enumerate()
-                        .find_map(|(j, v)| v.iter().position(|x| *x == Some(*k)).map(|w| (j, w)))
-                        .unwrap_or((0, 0));
-                    let reference = fref[idx[j]].get(w).copied().flatten();
+                    let (k, j, w, tried) = &mut todo[t];
+                    let reference = fref[idx[*j]].get(*w).copied().flatten();
                     let m = reference
                         .and_then(|(x, rf)| {
                             conditions::wheel_impact(&r, fs, self.t0_ns, Some(x))
-                                .map(|(_, c)| 0.5 * ((c[0] / rf[0]).ln() + (c[1] / rf[1]).ln()))
+                                .map(|(_, c)| misfit(c, rf))
                         })
                         .filter(|m| m.is_finite());
                     let Some(m) = m else { continue };

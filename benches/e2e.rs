@@ -6,12 +6,15 @@
 //!
 //! Besides criterion's figure for the whole passage, it prints the distribution of the
 //! per-record and per-alert latencies (median / p99 / max) over all runs, and the stream-time
-//! wait between the last axle passing the site origin (from the recording's ground truth) and
-//! the block that closes its passage (the DSP's quiet window).
+//! wait of each wheel: from its axle passing the last sensor to the end of the block that
+//! released its record (the DSP's bogie release, as `flatd run` configures it; without a
+//! detected impact this is the 0.6 s analysis tail, with one it also waits for the next axle).
 //!
-//! The passage is the daemon test's twin recording (`target/test-data/daemon.mcap`, made by
+//! The recording is the daemon test's twin recording (`target/test-data/daemon.mcap`, made by
 //! `cargo test --release --test daemon` or `flatd simulate --scenario tests/scenarios/daemon.toml
 //! --out target/test-data/daemon.mcap`); the bench simulates it if it is missing.
+//! `FLATD_E2E_SCENARIO=slow-train` takes `tests/scenarios/slow-train.toml` instead (three cars
+//! at 20 km/h, recorded to `target/test-data/slow-train.mcap`).
 
 // criterion_group! generates an undocumented public function.
 #![allow(missing_docs)]
@@ -26,7 +29,7 @@ use flatd_bus::{
     journal_then_publish, AlertPolicy, BusItem, BusPublisher, BusSubscriber, Journal,
     SubscribeOptions,
 };
-use flatd_dsp::{Analyzer, CorrectionTable};
+use flatd_dsp::{Analyzer, AnalyzerOptions, CorrectionTable};
 use flatd_model::GpModel;
 use flatd_types::{PassageTruth, SampleBlock, Site, WheelRecord};
 
@@ -35,10 +38,12 @@ fn root() -> PathBuf {
 }
 
 fn blocks() -> (Site, Vec<SampleBlock>, Vec<PassageTruth>) {
-    let rec = root().join("target/test-data/daemon.mcap");
+    let name = std::env::var("FLATD_E2E_SCENARIO").unwrap_or_else(|_| "daemon".into());
+    let rec = root().join(format!("target/test-data/{name}.mcap"));
     if !rec.exists() {
         let sc =
-            flatd_twin::Scenario::from_file(root().join("tests/scenarios/daemon.toml")).unwrap();
+            flatd_twin::Scenario::from_file(root().join(format!("tests/scenarios/{name}.toml")))
+                .unwrap();
         let site = sc.load_site().unwrap();
         let sim = flatd_twin::simulate(&site, &sc, &|_| {}).unwrap();
         std::fs::create_dir_all(rec.parent().unwrap()).unwrap();
@@ -107,9 +112,11 @@ struct RunFigures {
     record_s: Vec<f64>,
     /// Closing block -> each alert received, s.
     alert_s: Vec<f64>,
-    /// Per passage closed by the quiet window: (last axle at origin -> end of closing block) in
-    /// stream time, s.
+    /// Per wheel without an impact: its axle past the last sensor -> end of the block that
+    /// released its record, stream time, s.
     stream_wait_s: Vec<f64>,
+    /// The same for wheels with an impact.
+    stream_wait_impact_s: Vec<f64>,
 }
 
 struct Rig {
@@ -132,7 +139,24 @@ impl Rig {
         self.run += 1;
         let jdir = self.journal_root.join(format!("j{}", self.run));
         let mut journal = Journal::open(&jdir).unwrap();
-        let mut an = Analyzer::new(&self.site, self.corr.clone()).unwrap();
+        // As `flatd run` configures it (crates/cli/pipeline.rs).
+        let opts = AnalyzerOptions {
+            release_bogies: true,
+            ..AnalyzerOptions::default()
+        };
+        let mut an = Analyzer::with_options(&self.site, self.corr.clone(), opts).unwrap();
+        let x_far = self
+            .site
+            .sensors
+            .iter()
+            .map(|s| s.position_m)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let x_near = self
+            .site
+            .sensors
+            .iter()
+            .map(|s| s.position_m)
+            .fold(f64::INFINITY, f64::min);
         let mut figs = RunFigures::default();
         let n = self.blocks.len();
         for i in 0..=n {
@@ -148,14 +172,23 @@ impl Rig {
             figs.analysis_s.push(t.elapsed().as_secs_f64());
             self.deliver(t, recs.clone(), &mut journal, &mut figs);
             if i < n {
-                // Closed by the quiet window: how long after its last axle, in stream time.
-                let train = recs[0].train_index;
-                if let Some(tr) = self.truth.iter().find(|p| p.train_index == train) {
-                    let last_off = tr.axle_offsets_m.last().copied().unwrap_or(0.0);
-                    let t_last_ns =
-                        tr.t_axle0_at_origin_ns + (last_off / tr.speed_mps * 1e9).round() as i64;
-                    figs.stream_wait_s
-                        .push((block_end_ns(&self.blocks[i]) - t_last_ns) as f64 * 1e-9);
+                // Each wheel: from its axle passing the last sensor (the DSP's trajectory) to
+                // the end of the block that released it, in stream time.
+                let end = block_end_ns(&self.blocks[i]);
+                for r in recs.iter().filter(|r| r.speed_mps > 0.0) {
+                    let dir = self
+                        .truth
+                        .iter()
+                        .find(|p| p.train_index == r.train_index)
+                        .map_or(1, |p| p.direction);
+                    let x = if dir >= 0 { x_far } else { -x_near };
+                    let t_far = r.passage_time_ns + (x / r.speed_mps * 1e9).round() as i64;
+                    let w = (end - t_far) as f64 * 1e-9;
+                    if r.impact_detected {
+                        figs.stream_wait_impact_s.push(w);
+                    } else {
+                        figs.stream_wait_s.push(w);
+                    }
                 }
             }
         }
@@ -303,6 +336,7 @@ fn bench(c: &mut Criterion) {
         all.record_s.extend(f.record_s);
         all.alert_s.extend(f.alert_s);
         all.stream_wait_s.extend(f.stream_wait_s);
+        all.stream_wait_impact_s.extend(f.stream_wait_impact_s);
     }
     let ms =
         |(a, b, c): (f64, f64, f64)| format!("{:.1} / {:.1} / {:.1} ms", a * 1e3, b * 1e3, c * 1e3);
@@ -326,11 +360,16 @@ fn bench(c: &mut Criterion) {
         ms(quantiles(&mut all.alert_s)),
         all.alert_s.len()
     );
-    let (w_med, _, w_max) = quantiles(&mut all.stream_wait_s);
-    eprintln!(
-        "  stream time, last axle at the origin -> end of the closing block: median {w_med:.3} s, max {w_max:.3} s ({} passages closed by quiet)",
-        all.stream_wait_s.len()
-    );
+    for (what, v) in [
+        ("without an impact", &mut all.stream_wait_s),
+        ("with an impact   ", &mut all.stream_wait_impact_s),
+    ] {
+        let (w_med, w_99, w_max) = quantiles(v);
+        eprintln!(
+            "  stream time, wheel past the last sensor -> its record released, {what}: median {w_med:.3} s, p99 {w_99:.3} s, max {w_max:.3} s ({} wheels)",
+            v.len()
+        );
+    }
 
     let mut g = c.benchmark_group("e2e");
     g.sample_size(10);

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use flatd_bus::{identify, tags_for_train, AlertPolicy, Identified, WheelKey, TAG_WINDOW_NS};
-use flatd_dsp::{Analyzer, CorrectionTable};
+use flatd_dsp::{Analyzer, AnalyzerOptions, CorrectionTable};
 use flatd_model::GpModel;
 use flatd_types::{
     Alert, AlertLevel, FlagCode, QualityFlag, SampleBlock, Site, VehicleTag, WheelRecord,
@@ -54,6 +54,8 @@ pub struct Pipeline {
     /// Vehicle tags not yet used; `None` until the first tag arrives (no tag input: records
     /// carry no vehicle id and no flag).
     tags: Option<Vec<VehicleTag>>,
+    /// Released records of a train still passing, held for its vehicle identity (with tags).
+    held: Vec<WheelRecord>,
     notes: Vec<IdentityNote>,
 }
 
@@ -64,13 +66,21 @@ impl Pipeline {
         corrections: Option<CorrectionTable>,
         model: Option<GpModel>,
     ) -> anyhow::Result<Self> {
-        let analyzer = Analyzer::new(site, corrections).context("planning the DSP")?;
+        // Bogie release: at low speed a train's leading bogies are reported while the rest is
+        // still passing (alert latency), not when the whole train is over.
+        let opts = AnalyzerOptions {
+            release_bogies: true,
+            ..AnalyzerOptions::default()
+        };
+        let analyzer =
+            Analyzer::with_options(site, corrections, opts).context("planning the DSP")?;
         Ok(Self {
             site: site.clone(),
             analyzer,
             model,
             policy: AlertPolicy::new(site.alert_levels.clone()),
             tags: None,
+            held: Vec::new(),
             notes: Vec::new(),
         })
     }
@@ -107,7 +117,20 @@ impl Pipeline {
         self.complete(recs)
     }
 
-    fn complete(&mut self, mut recs: Vec<WheelRecord>) -> Vec<WheelOutput> {
+    fn complete(&mut self, recs: Vec<WheelRecord>) -> Vec<WheelOutput> {
+        let mut recs = recs;
+        if self.tags.is_some() {
+            // Vehicle identity needs the whole train (its tag count against its vehicles): the
+            // records of a train still passing wait for its end.
+            self.held.extend(recs);
+            let open = self.analyzer.open_train();
+            let split = self
+                .held
+                .iter()
+                .position(|r| Some(r.train_index) == open)
+                .unwrap_or(self.held.len());
+            recs = self.held.drain(..split).collect();
+        }
         let mut keys = vec![None; recs.len()];
         if let Some(tags) = self.tags.as_mut() {
             // One passage at a time: records of a train are contiguous.

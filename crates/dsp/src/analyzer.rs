@@ -64,6 +64,26 @@ pub struct AnalyzerOptions {
     /// Offset from the acceleration peak of the nearest sensor to the contact-force peak, s
     /// (calibrated on the twin; positive: the force peak comes after).
     pub impact_time_offset_s: f64,
+    /// Release a train's records bogie by bogie, while the rest of the train is still
+    /// passing: every `release_check_s` of an open passage (sooner when a seen bogie is due)
+    /// the train so far is analysed, and each bogie whose axles are both over (past the last
+    /// sensor by half a wheel turn and `release_margin_m`, and `release_min_s` ago) is
+    /// emitted, once; the close then emits the bogies not yet released,
+    /// from the whole-train analysis. Axle and bogie indices continue along the train, and
+    /// vehicles are grouped over the whole train from the gaps between its bogies (the batch
+    /// grouping's rule). Off: the whole train is one analysis, emitted at its close (the
+    /// offline tools, which read [`Analyzer::last_passage`] as the whole train). See
+    /// `docs/wheel-report.md`.
+    pub release_bogies: bool,
+    /// Longest stream time between two release checks of an open passage, s.
+    pub release_check_s: f64,
+    /// A released axle is past the last sensor by half a wheel turn plus this, m.
+    pub release_margin_m: f64,
+    /// ... and at least this long, s.
+    pub release_min_s: f64,
+    /// A release check's window holds at least this much of the train, s (more axles for
+    /// the speed), when the train is that long.
+    pub release_window_s: f64,
 }
 
 impl Default for AnalyzerOptions {
@@ -86,6 +106,11 @@ impl Default for AnalyzerOptions {
             crawl_speed_mps: 2.0,
             max_gap_fill_s: 2.0,
             impact_time_offset_s: 0.0,
+            release_bogies: false,
+            release_check_s: 0.5,
+            release_margin_m: 1.2,
+            release_min_s: 0.3,
+            release_window_s: 6.0,
         }
     }
 }
@@ -208,6 +233,24 @@ pub struct Analyzer {
     last: Option<PassageAnalysis>,
     last_window: Option<(u64, u64, bool, u32)>,
     pending_gap: bool,
+    /// The train in progress has emitted records: what they used of the indices.
+    open: Option<Released>,
+    /// Decimated block of the next release check of the open passage.
+    next_check: u64,
+}
+
+/// What the records a train has emitted so far (its released bogies) used: indices, the last
+/// released axle, and the gaps between its bogies for the train-wide vehicle grouping.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Released {
+    axles: u32,
+    bogies: u32,
+    /// Time the last released axle passed the site origin, ns.
+    last_axle_ns: i64,
+    /// Last bogie's last axle: time at the site origin (ns) and speed (m/s).
+    last_bogie_end: Option<(i64, f64)>,
+    /// Gaps from each bogie's last axle to the next bogie's first, m.
+    gaps_m: Vec<f64>,
 }
 
 const FRAME_BLOCKS: usize = 8;
@@ -460,7 +503,15 @@ impl Analyzer {
             last: None,
             last_window: None,
             pending_gap: false,
+            open: None,
+            next_check: 0,
         })
+    }
+
+    /// The train whose leading bogies were released ([`AnalyzerOptions::release_bogies`])
+    /// and which has not ended yet: its index. More of its records will follow.
+    pub fn open_train(&self) -> Option<u32> {
+        self.open.as_ref().map(|_| self.train_index)
     }
 
     /// The analysis of the last completed passage (axle tracks, impacts), for diagnostics.
@@ -594,6 +645,7 @@ impl Analyzer {
         });
         self.active = None;
         self.pending = None;
+        self.close_train();
         self.noise_floor = [f64::NAN; N_CHANNELS];
         self.band_floor = [f64::NAN; N_CHANNELS];
     }
@@ -800,6 +852,7 @@ impl Analyzer {
                         .map(|t| start.max(t.i_base / self.plan.d as u64))
                         .unwrap_or(start);
                     self.active = Some((start, kd));
+                    self.next_check = kd + self.check_blocks();
                 }
             }
             Some((start, last)) => {
@@ -810,10 +863,23 @@ impl Analyzer {
                     self.pending = None;
                 }
                 let quiet = kd - last;
+                if self.plan.opts.release_bogies
+                    && self.pending.is_none()
+                    && quiet < tail_blocks
+                    && kd >= self.next_check
+                    && kd + 1 - start < max_blocks
+                {
+                    self.release_check(self.release_start(start), kd + 1, out);
+                }
                 if quiet >= tail_blocks && self.pending.is_none() {
                     let d1 = last + 1 + tail_blocks;
-                    if let Some(pa) = self.run_analysis(start, d1, false) {
+                    let d0 = self.release_start(start);
+                    if let Some(pa) = self.run_analysis(d0, d1, false) {
                         let need_blocks = self.quiet_needed_s(&pa) * fd;
+                        if self.plan.opts.release_bogies {
+                            // The train's last bogies so far: over, and no other wheel near.
+                            self.release_bogies(&pa, d0, d1, true, out);
+                        }
                         self.pending = Some(Pending {
                             d0: start,
                             d1,
@@ -841,11 +907,245 @@ impl Analyzer {
         }
     }
 
+    /// Start of the analysis window of an open passage `start..`: with bogies released, a
+    /// window that starts `pre_s` before the last released axle passed the site origin (so
+    /// that bogie is seen whole again and set aside, and the cost of a check does not grow
+    /// with the train), else `start`.
+    fn release_start(&self, start: u64) -> u64 {
+        let (Some(r), Some(tb)) = (&self.open, self.time) else {
+            return start;
+        };
+        if r.axles == 0 {
+            return start;
+        }
+        let i = tb.i_base as f64 + (r.last_axle_ns - tb.t_base_ns) as f64 * 1e-9 * tb.fs_hz;
+        let fd = self.plan.fs_dec_hz;
+        let pre_blocks = (self.plan.opts.pre_s * fd) as u64;
+        let now = self.rings.n / self.plan.d as u64;
+        let min_blocks = (self.plan.opts.release_window_s * fd) as u64;
+        ((i.max(0.0) as u64) / self.plan.d as u64)
+            .saturating_sub(pre_blocks)
+            .min(now.saturating_sub(min_blocks))
+            .max(start)
+    }
+
+    fn check_blocks(&self) -> u64 {
+        ((self.plan.opts.release_check_s * self.plan.fs_dec_hz) as u64).max(1)
+    }
+
+    /// Bogie release ([`AnalyzerOptions::release_bogies`]): analyses the open passage
+    /// `d0..d1` and emits the bogies that are over (see [`AnalyzerOptions::release_bogies`])
+    /// and not yet released, in order, stopping at the first that is not; schedules the next
+    /// check for when the next seen bogie is due, or `release_check_s` on.
+    fn release_check(&mut self, d0: u64, d1: u64, out: &mut Vec<WheelRecord>) {
+        if let Some(pa) = self.run_analysis(d0, d1, false) {
+            self.release_bogies(&pa, d0, d1, false, out);
+        }
+    }
+
+    /// Emits the bogies of `pa` (the open passage `d0..d1`) that are over and not yet released
+    /// (see [`Self::release_check`]). `quiet`: the site has been quiet for `tail_s` (the
+    /// window ends a tail after the last activity), so every bogie in it is over, and no wheel
+    /// is near enough for its strikes to be mistaken for one of them.
+    fn release_bogies(
+        &mut self,
+        pa: &PassageAnalysis,
+        d0: u64,
+        d1: u64,
+        quiet: bool,
+        out: &mut Vec<WheelRecord>,
+    ) {
+        let Some(tb) = self.time else { return };
+        let d = self.plan.d as u64;
+        let t_end = tb.t_ns((d1 * d) as f64);
+        // An axle is over once it is past the last sensor by half a wheel turn (its strikes
+        // there still count) plus `release_margin_m` (its quasi-static signature and a burst's
+        // ring-down), and `release_min_s` later at least (the zero-phase filters' end effects).
+        let o = &self.plan.opts;
+        let margin_m = self.plan.half_turn_m + o.release_margin_m;
+        let (min_s, crawl) = (o.release_min_s, o.crawl_speed_mps);
+        let x = &self.plan.sensor_x_m;
+        let (x_lo, x_hi) = x
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v), hi.max(v))
+            });
+        // When axle `a` has been past the last sensor for `tail_s`.
+        let over_ns = |a: &passage::AxleTrack| -> i64 {
+            let x_far = if a.direction > 0 { x_hi } else { x_lo };
+            let dt = a.dt_at_s(x_far);
+            if dt.is_finite() {
+                let wait_s = (margin_m / a.speed_mps.abs().max(crawl)).max(min_s);
+                a.t_origin_ns + ((dt + wait_s) * 1e9) as i64
+            } else {
+                i64::MAX
+            }
+        };
+        let new = self.new_axles(pa);
+        let mut pairs = Vec::new();
+        let mut due = None;
+        let mut i = 0;
+        while i < new.len() {
+            let a = &pa.axles[new[i]];
+            let Some(b) = new.get(i + 1).map(|&k| &pa.axles[k]) else {
+                if quiet {
+                    break; // an unpaired last axle: left for the close
+                }
+                // A bogie's leading axle: its partner follows within 3.5 m.
+                let v = a.speed_mps.abs().max(self.plan.opts.crawl_speed_mps);
+                due = Some(over_ns(a).saturating_add((3.5 / v * 1e9) as i64));
+                break;
+            };
+            if (b.offset_m - a.offset_m).abs() >= 3.5 {
+                break; // not a bogie: left to the whole-train analysis at the close
+            }
+            let t_over = if quiet { t_end } else { over_ns(b) };
+            if t_over > t_end {
+                due = Some(t_over);
+                break;
+            }
+            // A burst given to this bogie may be a strike of a wheel not yet found (a flat
+            // strikes up to a turn before the sensors, when the axle's own signature is still
+            // to come): a bogie with an impact waits until the axle after it is found, so that
+            // attribution had every candidate (or for the close).
+            let struck = pa.records.iter().any(|r| {
+                r.impact_detected && (r.axle_index == a.axle_index || r.axle_index == b.axle_index)
+            });
+            if struck && !quiet && i + 2 >= new.len() {
+                due = Some(t_end.saturating_add((self.plan.opts.release_check_s * 0.5e9) as i64));
+                break;
+            }
+            pairs.push((new[i], new[i + 1]));
+            i += 2;
+        }
+        let fd = self.plan.fs_dec_hz;
+        let now = d1 - 1;
+        self.next_check = match due {
+            Some(t) if t > t_end => {
+                let wait = ((t - t_end) as f64 * 1e-9 * fd).ceil() as u64 + 1;
+                now + wait.min(self.check_blocks())
+            }
+            _ => now + self.check_blocks(),
+        };
+        if !pairs.is_empty() {
+            let sel: Vec<usize> = pairs.iter().flat_map(|&(a, b)| [a, b]).collect();
+            self.last_window = Some((d0, d1, false, self.train_index));
+            self.emit_axles(pa, &sel, false, out);
+        }
+    }
+
+    /// Indices into `pa.axles` of the axles after the last released one, in axle order.
+    fn new_axles(&self, pa: &PassageAnalysis) -> Vec<usize> {
+        let mut idx: Vec<usize> = (0..pa.axles.len()).collect();
+        idx.sort_by_key(|&k| pa.axles[k].axle_index);
+        if let Some(r) = self.open.as_ref().filter(|r| r.axles > 0) {
+            // Half a metre after the last released axle (bogie axles are 1.8 m or more apart).
+            idx.retain(|&k| {
+                let a = &pa.axles[k];
+                let tol = 0.5 / a.speed_mps.abs().max(self.plan.opts.crawl_speed_mps) * 1e9;
+                a.t_origin_ns as f64 > r.last_axle_ns as f64 + tol
+            });
+        }
+        idx
+    }
+
+    /// Emits the records of axles `sel` of `pa` (indices into `pa.axles`, in axle order) as
+    /// the next part of the train in progress: axle indices continue the released ones,
+    /// bogies are consecutive pairs under 3.5 m apart (an unpaired axle has none), vehicles
+    /// follow the train-wide rule ([`Released::vehicle_of`]; `last`: nothing of the train
+    /// follows). A whole-train analysis that does not find the released axles again flags
+    /// what it emits.
+    fn emit_axles(
+        &mut self,
+        pa: &PassageAnalysis,
+        sel: &[usize],
+        last: bool,
+        out: &mut Vec<WheelRecord>,
+    ) {
+        let seen_before = pa.axles.len() - self.new_axles(pa).len();
+        let mut done = self.open.take().unwrap_or_default();
+        // Only a window from the train's start sees every released axle again.
+        let whole = self
+            .last_window
+            .is_some_and(|w| self.active.is_some_and(|a| a.0 == w.0));
+        let mismatch = whole && done.axles > 0 && seen_before as u32 != done.axles;
+        // (local axle index) -> (axle, bogie) in the train
+        let mut map: Vec<(u32, u32, Option<u32>)> = Vec::new();
+        let mut bogie_axles: Vec<Vec<usize>> = Vec::new();
+        let mut i = 0;
+        while i < sel.len() {
+            let a = &pa.axles[sel[i]];
+            let paired = sel
+                .get(i + 1)
+                .is_some_and(|&k| (pa.axles[k].offset_m - a.offset_m).abs() < 3.5);
+            if paired {
+                let b = done.bogies + bogie_axles.len() as u32;
+                map.push((a.axle_index, done.axles + i as u32, Some(b)));
+                map.push((
+                    pa.axles[sel[i + 1]].axle_index,
+                    done.axles + i as u32 + 1,
+                    Some(b),
+                ));
+                bogie_axles.push(vec![sel[i], sel[i + 1]]);
+                i += 2;
+            } else {
+                map.push((a.axle_index, done.axles + i as u32, None));
+                i += 1;
+            }
+        }
+        for axles in &bogie_axles {
+            done.add_bogie(axles.iter().map(|&k| &pa.axles[k]));
+        }
+        for r in &pa.records {
+            let Some(&(_, axle, bogie)) = map.iter().find(|m| m.0 == r.axle_index) else {
+                continue;
+            };
+            let mut r = r.clone();
+            r.axle_index = axle;
+            r.bogie_index = bogie;
+            r.vehicle_index = bogie.and_then(|b| done.vehicle_of(b, last));
+            if mismatch {
+                r.flags.push(flatd_types::QualityFlag {
+                    code: flatd_types::FlagCode::Other,
+                    channel: None,
+                    detail: format!(
+                        "bogie release: the whole-train analysis found {seen_before} axles where {} were released; indices continue from the released ones",
+                        done.axles
+                    ),
+                });
+            }
+            out.push(r);
+        }
+        if let Some(&k) = sel.last() {
+            done.last_axle_ns = done.last_axle_ns.max(pa.axles[k].t_origin_ns);
+        }
+        done.axles += sel.len() as u32;
+        self.open = Some(done);
+    }
+
     /// How long the site must stay quiet after `pa`'s last activity before the train is
     /// surely over, s: `gap_quiet_factor` times the longest gap between its consecutive axles
     /// at its lowest speed, within [`tail_s`, `quiet_s`]; `quiet_s` when fewer than two
     /// bogies (so no bogie-to-bogie gap) or no speed were found.
     fn quiet_needed_s(&self, pa: &PassageAnalysis) -> f64 {
+        let o = &self.plan.opts;
+        if let Some(r) = self.open.as_ref().filter(|r| r.axles > 0) {
+            // Part of the train was released: its gaps count too (the window may hold only
+            // the last bogies).
+            let gap_m = r.gaps_m.iter().copied().fold(0.0f64, f64::max);
+            let v = r.last_bogie_end.map_or(0.0, |(_, v)| v.abs());
+            let own = self.quiet_needed_s_of(pa);
+            if v > o.crawl_speed_mps && gap_m > 0.0 {
+                let s = (o.gap_quiet_factor * gap_m / v).clamp(o.tail_s.min(o.quiet_s), o.quiet_s);
+                // A window that cannot tell (one bogie in it) takes the released gaps alone.
+                return if own >= o.quiet_s { s } else { s.max(own) };
+            }
+            return own;
+        }
+        self.quiet_needed_s_of(pa)
+    }
+
+    fn quiet_needed_s_of(&self, pa: &PassageAnalysis) -> f64 {
         let o = &self.plan.opts;
         let mut offs: Vec<f64> = pa.axles.iter().map(|a| a.offset_m).collect();
         offs.sort_by(f64::total_cmp);
@@ -877,6 +1177,7 @@ impl Analyzer {
                 self.analyse(start, end, false, out);
             }
         }
+        self.close_train();
     }
 
     /// The batch analysis of decimated blocks `d0..d1` (nothing emitted).
@@ -894,13 +1195,17 @@ impl Analyzer {
         ))
     }
 
+    /// Analyses `d0..d1` and emits it as the end of the train in progress.
     fn analyse(&mut self, d0: u64, d1: u64, forced: bool, out: &mut Vec<WheelRecord>) {
         if let Some(pa) = self.run_analysis(d0, d1, forced) {
             self.emit(pa, d0, d1, forced, out);
         }
+        self.close_train();
     }
 
-    /// Emits a passage's records (a new train index when it has any) and keeps its analysis.
+    /// Emits the end of the train in progress from its whole-train analysis (all of it when no
+    /// bogie was released: the batch records as analysed), ends the train and keeps the
+    /// analysis.
     fn emit(
         &mut self,
         pa: PassageAnalysis,
@@ -910,10 +1215,63 @@ impl Analyzer {
         out: &mut Vec<WheelRecord>,
     ) {
         self.last_window = Some((d0, d1, forced, self.train_index));
-        if !pa.records.is_empty() {
-            self.train_index += 1;
+        if self.open.is_some() {
+            let sel = self.new_axles(&pa);
+            self.emit_axles(&pa, &sel, true, out);
+        } else if !pa.records.is_empty() {
             out.extend(pa.records.iter().cloned());
+            self.open = Some(Released::default());
         }
+        self.close_train();
         self.last = Some(pa);
+    }
+
+    /// The train in progress is over: the next records start a new train.
+    fn close_train(&mut self) {
+        if self.open.take().is_some() {
+            self.train_index += 1;
+        }
+    }
+}
+
+impl Released {
+    /// Adds a bogie (its axles) to the train: counts it and records the gap before it, from
+    /// the axles' times at the origin and speeds.
+    fn add_bogie<'a>(&mut self, axles: impl Iterator<Item = &'a passage::AxleTrack>) {
+        let (mut t_first, mut t_last, mut v) = (i64::MAX, i64::MIN, 0.0);
+        for a in axles {
+            t_first = t_first.min(a.t_origin_ns);
+            t_last = t_last.max(a.t_origin_ns);
+            v = a.speed_mps;
+        }
+        if t_first > t_last {
+            return;
+        }
+        if let Some((t_prev, v_prev)) = self.last_bogie_end {
+            let v = 0.5 * (v + v_prev);
+            self.gaps_m.push((t_first - t_prev) as f64 * 1e-9 * v.abs());
+        }
+        self.last_bogie_end = Some((t_last, v));
+        self.bogies += 1;
+    }
+
+    /// Vehicle of train-wide bogie `b`: bogies pair into vehicles in order (`b / 2`) while the
+    /// gaps alternate as in a train of two-bogie vehicles (each vehicle's inner gap longer than
+    /// the gaps to its neighbours: the batch grouping's rule, checked on the gaps known so
+    /// far). `None` once the pattern breaks, and, when `last`, for a train with an odd number
+    /// of bogies (as the batch grouping).
+    fn vehicle_of(&self, b: u32, last: bool) -> Option<u32> {
+        if last && (self.bogies < 2 || self.bogies % 2 != 0) {
+            return None;
+        }
+        let g = &self.gaps_m;
+        let ok = (0..g.len()).all(|j| {
+            if j % 2 == 0 {
+                j + 1 >= g.len() || g[j] > g[j + 1]
+            } else {
+                g[j] < g[j - 1]
+            }
+        });
+        ok.then_some(b / 2)
     }
 }

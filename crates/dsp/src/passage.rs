@@ -47,7 +47,7 @@ impl AxleTrack {
     }
 
     /// Seconds after the origin time at which the axle is at `x_m`.
-    fn dt_at_s(&self, x_m: f64) -> f64 {
+    pub(crate) fn dt_at_s(&self, x_m: f64) -> f64 {
         let s = f64::from(self.direction) * x_m;
         let mut dt = s / self.speed_mps;
         for _ in 0..4 {

@@ -273,3 +273,183 @@ fn all_wheels_speed_and_impacts(name: &str, n_trains: usize, check_speed: bool) 
     }
     assert!(failures.is_empty(), "{name}: {failures:?}");
 }
+
+/// Issue 7 (alert latency at low speed): bogie release. Three metro cars at 20 km/h
+/// (`tests/scenarios/slow-train.toml`): the site falls quiet for longer than the analysis tail
+/// between the bogies of each car. With [`AnalyzerOptions::release_bogies`] the records of each
+/// bogie come out at the first pause after it, while the rest of the train is still passing;
+/// they must be the whole-train (batch) analysis's wheels: same axles, sides, bogies,
+/// vehicles and impacts, speed within 1 % of the truth where the batch is, in one train.
+#[test]
+fn twin_slow_train_bogie_release_matches_the_whole_train() {
+    use flatd_dsp::AnalyzerOptions;
+    let p = format!(
+        "{}/../../tests/scenarios/slow-train.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let sc = Scenario::from_file(&p).expect("scenario");
+    let site = sc.load_site().expect("site");
+    let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+    let tr = &rec.truth[0];
+    let run = |release: bool| {
+        let opts = AnalyzerOptions {
+            release_bogies: release,
+            ..AnalyzerOptions::default()
+        };
+        let mut an = Analyzer::with_options(&site, None, opts).expect("plan");
+        // (record, stream time at which it came out, ns)
+        let mut out: Vec<(WheelRecord, i64)> = Vec::new();
+        let n = rec.channels[0].len();
+        let mut i = 0;
+        while i < n {
+            let j = (i + 256).min(n);
+            let t0 = rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64;
+            let mut b = flatd_types::SampleBlock::empty(t0, rec.fs_hz);
+            for c in 0..6 {
+                b.channels[c] = rec.channels[c][i..j].to_vec();
+            }
+            let t_end = rec.t0_ns + (j as f64 * 1e9 / rec.fs_hz).round() as i64;
+            out.extend(an.push(&b).into_iter().map(|r| (r, t_end)));
+            i = j;
+        }
+        let t_end = rec.t0_ns + (n as f64 * 1e9 / rec.fs_hz).round() as i64;
+        out.extend(an.finish().into_iter().map(|r| (r, t_end)));
+        assert_eq!(an.open_train(), None, "the train is closed at the end");
+        out
+    };
+    let batch = run(false);
+    let released = run(true);
+    let n_true = 2 * tr.axle_offsets_m.len();
+    // The last axle passes the site origin at:
+    let t_last = tr.t_axle0_at_origin_ns
+        + (tr.axle_offsets_m.iter().fold(0.0f64, |a, b| a.max(*b)) / tr.speed_mps * 1e9) as i64;
+    let mut by_time: Vec<(u32, f64, f64)> = Vec::new(); // (axle, emitted - passage s, speed err %)
+    for (r, t) in released
+        .iter()
+        .filter(|(r, _)| r.side == flatd_types::Side::Left)
+    {
+        by_time.push((
+            r.axle_index,
+            (t - r.passage_time_ns) as f64 * 1e-9,
+            100.0 * (r.speed_mps / tr.speed_mps - 1.0),
+        ));
+    }
+    println!("released (axle, out after its passage s, speed error %): {by_time:.3?}");
+    for (name, v) in [("batch", &batch), ("released", &released)] {
+        for (r, t) in v.iter().filter(|(r, _)| r.impact_detected) {
+            println!(
+                "{name} impact: axle {} {:?} at {:?} m, t {:?}, out at {:.3} s, flags {:?}",
+                r.axle_index,
+                r.side,
+                r.impact_position_m,
+                r.impact_time_ns.map(|t| t as f64 * 1e-9),
+                *t as f64 * 1e-9,
+                r.flags
+            );
+        }
+    }
+    let key = |r: &WheelRecord| (r.train_index, r.axle_index, r.side);
+    let mut b: Vec<&WheelRecord> = batch.iter().map(|(r, _)| r).collect();
+    let mut e: Vec<&WheelRecord> = released.iter().map(|(r, _)| r).collect();
+    b.sort_by_key(|r| key(r));
+    e.sort_by_key(|r| key(r));
+    assert_eq!(b.len(), n_true, "batch: every wheel");
+    assert_eq!(e.len(), n_true, "released: every wheel");
+    let mut pos_err = Vec::new(); // (batch, released) position error at the origin, m
+    for (x, y) in b.iter().zip(&e) {
+        assert_eq!(key(x), key(y));
+        assert_eq!(x.bogie_index, y.bogie_index, "axle {} bogie", x.axle_index);
+        assert_eq!(
+            x.vehicle_index, y.vehicle_index,
+            "axle {} vehicle",
+            x.axle_index
+        );
+        assert_eq!(
+            x.impact_detected, y.impact_detected,
+            "axle {} {:?} impact",
+            x.axle_index, x.side
+        );
+        // Position at the origin (time at x = 0 times the speed).
+        let t_true = tr.t_axle0_at_origin_ns as f64 * 1e-9
+            + tr.axle_offsets_m[x.axle_index as usize] / tr.speed_mps;
+        pos_err.push((
+            (x.passage_time_ns as f64 * 1e-9 - t_true) * tr.speed_mps,
+            (y.passage_time_ns as f64 * 1e-9 - t_true) * tr.speed_mps,
+        ));
+    }
+    // Speed: each released bogie has its speed from the train so far, the batch one speed
+    // for the train. Over the train the released speeds may not be worse.
+    let rms = |v: &[&WheelRecord]| {
+        (v.iter()
+            .map(|r| (r.speed_mps / tr.speed_mps - 1.0).powi(2))
+            .sum::<f64>()
+            / v.len() as f64)
+            .sqrt()
+    };
+    let (rb, re) = (rms(&b), rms(&e));
+    println!(
+        "speed RMS error: batch {:.3} %, released {:.3} %",
+        rb * 100.0,
+        re * 100.0
+    );
+    assert!(re <= rb, "released speeds worse than the batch's");
+    let n = pos_err.len() as f64;
+    let pb = (pos_err.iter().map(|p| p.0 * p.0).sum::<f64>() / n).sqrt();
+    let pr = (pos_err.iter().map(|p| p.1 * p.1).sum::<f64>() / n).sqrt();
+    println!("position error at the origin, RMS: batch {pb:.4} m, released {pr:.4} m; per wheel {pos_err:.3?}");
+    let impacts: Vec<_> = e
+        .iter()
+        .filter(|r| r.impact_detected)
+        .map(|r| key(r))
+        .collect();
+    assert_eq!(
+        impacts,
+        vec![(0, 4, flatd_types::Side::Left)],
+        "the flat wheel only"
+    );
+    assert!(
+        e.iter().all(|r| r.vehicle_index.is_some()),
+        "every wheel in a vehicle"
+    );
+    // Released early: every bogie but the last came out before the last axle passed the
+    // origin. A wheel comes out under 1 s of stream after it passed the last sensor (the
+    // release waits until it is half a turn and 1.2 m past it, for the bogie's trailing axle
+    // too). A bogie with an impact waits until the next axle is found (once it has passed the
+    // sensors), so that no later wheel's strike can be given to it: under 1 s after that. So
+    // may the bogie before it (a strike of the flat wheel can look like its own while the
+    // flat wheel is not found yet: axle 3 here).
+    let n_axles = tr.axle_offsets_m.len() as u32;
+    for (r, t) in &released {
+        if r.axle_index + 2 < n_axles {
+            assert!(
+                *t < t_last,
+                "axle {} held until the train ended",
+                r.axle_index
+            );
+        }
+    }
+    let x_far = site
+        .sensors
+        .iter()
+        .map(|s| s.position_m)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let off = &tr.axle_offsets_m;
+    let struck_bogie = |b: u32| e.iter().any(|r| r.impact_detected && r.axle_index / 2 == b);
+    for (axle, after_s, _) in &by_time {
+        let bogie = axle / 2;
+        let after_far = after_s - x_far / tr.speed_mps;
+        let next = (2 * bogie + 2) as usize;
+        let allowed = if (struck_bogie(bogie) || struck_bogie(bogie + 1)) && next < off.len() {
+            1.0 + (off[next] - off[*axle as usize]) / tr.speed_mps
+        } else {
+            1.0
+        };
+        println!(
+            "axle {axle}: out {after_far:.3} s after it passed the last sensor (allowed {allowed:.3} s)"
+        );
+        assert!(
+            after_far < allowed,
+            "axle {axle}: out {after_far:.2} s after it passed the last sensor"
+        );
+    }
+}

@@ -3,32 +3,43 @@
 //! the measured channels; the truth topic is read only to score the estimates). Same test site
 //! and passages as `tests/diagnose.rs` (`GEN_SEED` 11, 8 passages), but with 4.2 s between the
 //! passages so that the analyzer's default 4 s quiet time separates them, as between trains on
-//! a real site. The null and mount cases share one mechanical recording and one [`SimCache`]
-//! (their DSP estimates agree wherever the mount on channel 2 does not change a flat fit).
-//! Default tests: conditions against the truth, null, mount resonance (sensor side), pad
-//! damping (the seed's case) and its product-level gain: about 9 min in release on 2 shared
-//! cores (each diagnosis makes its own 330-570 wheel runs: the DSP conditions differ from the
-//! truth path's, so nothing is shared with `tests/diagnose.rs`). Ignored (8.5 min): the sweep
-//! of the other catalogue effects through this path (low-pass, pad and ballast stiffness,
-//! voided sleeper; all pass since the per-candidate calibration, see there).
+//! a real site. The cases without a track effect (null, mount, low-pass) are finished from one
+//! mechanical recording; all cases share one [`SimCache`] (hits only where the DSP conditions
+//! agree: rarely, since each recording's speeds, loads and flats are estimated from its own
+//! channels), and each case is generated and diagnosed once per binary ([`case`]): the
+//! seed's case serves its fit and its product gain, the null case its verdict and the
+//! conditions against the truth.
+//! Default tests: every catalogue effect but bay spacing (null, mount resonance, low-pass,
+//! pad stiffness, ballast stiffness, voided sleeper, pad damping with its product-level
+//! gain) and the conditions against the truth; each diagnosis makes its own 330-580 wheel
+//! runs, about 130-150 CPU-s (nothing is shared with `tests/diagnose.rs`). Ignored, with
+//! their measured figures: bay spacing (20 passages: not resolved through the DSP path) and
+//! the randomised case (its default seed draws a voided sleeper whose DSP speeds are 7-10 %
+//! low; see `docs/discrepancy.md`).
 
 mod common;
-use common::{assert_mount_ch2_3khz, assert_pad_damping_015, param, test_site};
+use common::{assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted, test_site};
 
-use std::sync::OnceLock;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use flatd_offline::diagnose::{
-    diagnose_cached, finish, generate, generate_mechanical, ConditionsSource, DiagnoseOptions,
-    Diagnosis, Effect, GenOptions, Mechanical, SimCache, WheelConditions,
+    diagnose_cached, finish, generate, generate_mechanical, random_effect, ConditionsSource,
+    DiagnoseOptions, Diagnosis, Effect, GenOptions, Measured, Mechanical, SimCache,
+    WheelConditions,
 };
 use flatd_types::Site;
 
 const GEN_SEED: u64 = 11;
 
 fn gen_opts() -> GenOptions {
+    gen_opts_n(GEN_SEED, 8)
+}
+
+fn gen_opts_n(seed: u64, n_passages: usize) -> GenOptions {
     GenOptions {
-        seed: GEN_SEED,
-        n_passages: 8,
+        seed,
+        n_passages,
         gap_s: 4.2,
         ..GenOptions::default()
     }
@@ -42,6 +53,36 @@ fn nominal_mechanical(site: &Site) -> &'static Mechanical {
 fn cache() -> &'static SimCache {
     static CACHE: OnceLock<SimCache> = OnceLock::new();
     CACHE.get_or_init(SimCache::new)
+}
+
+/// A generated recording and its diagnosis through the DSP path.
+struct Case {
+    measured: Measured,
+    diagnosis: Diagnosis,
+}
+
+/// The case of `hidden` on the default passages, computed once per test binary: tests that
+/// check the same diagnosis (the seed's case and its product gain; the null case and the
+/// conditions against the truth) share it instead of generating and diagnosing twice. A test
+/// asking for a case another test is computing waits for it.
+fn case(hidden: Option<Effect>) -> Arc<Case> {
+    type Slot = Arc<OnceLock<Arc<Case>>>;
+    static CASES: OnceLock<Mutex<HashMap<String, Slot>>> = OnceLock::new();
+    let slot = CASES
+        .get_or_init(Default::default)
+        .lock()
+        .expect("case table")
+        .entry(format!("{hidden:?}"))
+        .or_default()
+        .clone();
+    slot.get_or_init(|| {
+        let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8);
+        Arc::new(Case {
+            measured,
+            diagnosis,
+        })
+    })
+    .clone()
 }
 
 /// Prints each wheel with a fitted or a true flat: the DSP's impact position and fit beside the
@@ -65,14 +106,19 @@ fn print_flat_wheels(wheels: &[WheelConditions]) {
     }
 }
 
-fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
+/// Generates `n_passages` passages from `seed` with `hidden` (the recordings of the default
+/// passages without a track effect are finished from one shared mechanical recording) and
+/// diagnoses them through the DSP path.
+fn run_dsp_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> (Measured, Diagnosis) {
     let site = test_site();
-    let gen = gen_opts();
+    let gen = gen_opts_n(seed, n_passages);
     let t = std::time::Instant::now();
-    let m = if hidden.is_some_and(|e| e.is_track_effect()) {
-        generate(&site, hidden.as_ref(), &gen).expect("generate")
-    } else {
+    let shared =
+        seed == GEN_SEED && n_passages == 8 && !hidden.is_some_and(|e| e.is_track_effect());
+    let m = if shared {
         finish(nominal_mechanical(&site), hidden.as_ref(), &gen).expect("finish")
+    } else {
+        generate(&site, hidden.as_ref(), &gen).expect("generate")
     };
     let tg = t.elapsed();
     let opts = DiagnoseOptions {
@@ -115,14 +161,14 @@ fn run_dsp(hidden: Option<Effect>) -> Diagnosis {
     }
     // The conditions are the DSP's, scored against the truth the recording carries.
     assert_eq!(c.source, ConditionsSource::Dsp);
-    assert_eq!(c.n_matched, 8, "every passage found by the DSP");
-    d
+    assert_eq!(c.n_matched, n_passages, "every passage found by the DSP");
+    (m, d)
 }
 
 /// No hidden effect: with the DSP's conditions the nominal twin still explains the data.
 #[test]
 fn dsp_null_case_names_none() {
-    let d = run_dsp(None);
+    let d = &case(None).diagnosis;
     assert_eq!(d.cause, "none");
 }
 
@@ -130,20 +176,131 @@ fn dsp_null_case_names_none() {
 /// twin. Tolerance on the loss factor 30 % as on the truth path (see `tests/diagnose.rs`).
 #[test]
 fn dsp_pad_damping_is_named_and_fitted() {
-    let d = run_dsp(Some(Effect::PadDamping { loss_factor: 0.15 }));
-    assert_pad_damping_015(&d);
+    assert_pad_damping_015(&case(Some(Effect::PadDamping { loss_factor: 0.15 })).diagnosis);
 }
 
 /// A sensor-side effect through the DSP path: a mount resonance at 3 kHz (zeta 0.05) on
 /// channel 2; tolerances as on the truth path.
 #[test]
 fn dsp_mount_resonance_is_named_and_fitted() {
-    let d = run_dsp(Some(Effect::MountResonance {
+    let d = &case(Some(Effect::MountResonance {
         channel: 2,
         f_n_hz: 3000.0,
         damping_ratio: 0.05,
-    }));
-    assert_mount_ch2_3khz(&d);
+    }))
+    .diagnosis;
+    assert_mount_ch2_3khz(d);
+}
+
+/// Asserts that the DSP-path diagnosis of `e` hidden in the default passages names it and
+/// fits it within the truth path's tolerance with a held-out gain of at least 0.5.
+fn assert_dsp_case(e: Effect) {
+    let d = &case(Some(e)).diagnosis;
+    if let Err(m) = check_named_and_fitted(d, &e) {
+        panic!("DSP path: {m}");
+    }
+}
+
+/// The logger low-pass (Butterworth order 4 at 4 kHz) through the DSP path: order exact,
+/// cut-off within 5 % (as on the truth path). Sensor side: finished from the nominal
+/// mechanical recording (its DSP conditions still differ from the null case's: the filter
+/// delays every axle by about 0.1 ms, so no simulation is shared).
+#[test]
+fn dsp_low_pass_is_named_and_fitted() {
+    assert_dsp_case(Effect::LowPass {
+        order: 4,
+        cutoff_hz: 4000.0,
+    });
+}
+
+/// Pads at half stiffness through the DSP path: scale within 15 % (as on the truth path).
+/// Needs the quasi-static shape features and the per-candidate load and flat calibration
+/// (`docs/discrepancy.md`): the nominal calibration reads a softer track as heavier wheels.
+#[test]
+fn dsp_pad_stiffness_is_named_and_fitted() {
+    assert_dsp_case(Effect::PadStiffness { scale: 0.5 });
+}
+
+/// Ballast twice as stiff through the DSP path: scale within 25 % (as on the truth path).
+#[test]
+fn dsp_ballast_stiffness_is_named_and_fitted() {
+    assert_dsp_case(Effect::BallastStiffness { scale: 2.0 });
+}
+
+/// Zone sleeper 2 keeps a tenth of its ballast, through the DSP path: sleeper exact, factor
+/// within 0.15 (as on the truth path).
+#[test]
+fn dsp_voided_sleeper_is_named_and_fitted() {
+    assert_dsp_case(Effect::VoidedSleeper {
+        sleeper: 2,
+        ballast_factor: 0.1,
+    });
+}
+
+/// Effect, size and location drawn from a seed (`FLATD_DIAG_SEED`, default 2026, as the truth
+/// path's `randomised_case`), hidden in the default passages and diagnosed through the DSP
+/// path: the cause named and a held-out gain of at least 0.5. Bay spacing is redrawn, as on
+/// the truth path (8 passages do not resolve it; see `dsp_bay_spacing_is_named_and_fitted`).
+/// Ignored because it fails for its default seed: 2026 draws zone sleeper 4 (beyond the last
+/// sensors) at ballast factor 0.128; the diagnosis names `voided_sleeper`, sleeper 4, factor
+/// 0.261, but the held-out gain is 0.34 (excess 2.26 -> 1.48), with the DSP's speeds 7-10 %
+/// low on that site (speed RMS error 2.09 m/s, loads +20 %, one 32 mm flat fitted 113 mm):
+/// the voided sleeper pulls the last sensors' quasi-static peaks 0.09-0.15 m towards it
+/// (`docs/discrepancy.md`, "DSP speed on a voided sleeper"). The truth path names and fits
+/// the same draw (sleeper 4, 0.141, gain 1.00).
+#[test]
+#[ignore = "fails for the default seed 2026 (voided sleeper 4 at 0.128: named, sleeper 4 at 0.261, held-out gain 0.34 < 0.5) because the DSP's speeds are 7-10 % low on that site; 185 s on 2 loaded cores (576 wheel runs). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
+fn dsp_randomised_case() {
+    let seed: u64 = std::env::var("FLATD_DIAG_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2026);
+    let site = test_site();
+    let mut k = 0u64;
+    let hidden = loop {
+        let e = random_effect(&site, seed.wrapping_add(k), 0.0);
+        k += 1;
+        match e {
+            Some(Effect::BaySpacing { .. }) => continue,
+            other => break other,
+        }
+    };
+    eprintln!("randomised DSP case, seed {seed}: hidden {hidden:?}");
+    let d = &case(hidden).diagnosis;
+    match hidden {
+        None => assert_eq!(d.cause, "none"),
+        Some(e) => {
+            assert_eq!(d.cause, e.id(), "{}", d.parameters);
+            assert!(d.gain >= 0.5, "gain {}", d.gain);
+        }
+    }
+}
+
+/// Bay 2 at 0.64 m instead of 0.60 m through the DSP path, on the truth path's 20 passages
+/// (seed 16): bay exact, spacing within 0.01 m, gain at least 0.5. Ignored: it fails, and it
+/// is heavy. Measured 2026-12-16: named none; the bay-spacing candidate is bay 2 but at
+/// 0.6566 m, best on the fitting half (D 1.37) and worse than the nominal twin on the held-out
+/// half (D 1.80 against 1.44). The DSP conditions' errors (speed RMS 0.53 m/s, loads 7.9 %,
+/// 16 of 20 flats found, several with the wrong length) put their own passage-dependent
+/// differences into the bands, and the excess the nominal twin leaves is 0.44 against 1.11 on
+/// the truth path: the spacing signature (the pinned-pinned shift at two of six sensors) sinks
+/// into that scatter. With 8 passages it named pad_stiffness x0.88 (gain 0.36).
+#[test]
+#[ignore = "fails through the DSP path (named none; bay candidate bay 2 at 0.6566 m, held-out D 1.80 vs nominal 1.44) and heavy: 20 passages, 1436 wheel runs, 361 s on 2 loaded cores. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+fn dsp_bay_spacing_is_named_and_fitted() {
+    let e = Effect::BaySpacing {
+        bay: 2,
+        spacing_m: 0.64,
+    };
+    let t = std::time::Instant::now();
+    let (_, d) = run_dsp_n(Some(e), 16, 20);
+    eprintln!(
+        "20 passages through the DSP path: generate + diagnose {:?}",
+        t.elapsed()
+    );
+    if let Err(m) = check_named_and_fitted(&d, &e) {
+        panic!("DSP path: {m}");
+    }
 }
 
 /// The seed's case at product level (issue 8): correction tables and GPs re-derived with the
@@ -152,13 +309,13 @@ fn dsp_mount_resonance_is_named_and_fitted() {
 /// all 7 flats are measured: with the shipped GP and only the table re-derived the error goes
 /// 0.372 -> 0.504 (the shipped GP was trained on viscous-pad features); with the GP re-trained
 /// on each twin (150 rows) 0.402 -> 0.105. The check is that the re-derived chain brings the
-/// estimates closer to their truth. About 140 s in release on 2 cores.
+/// estimates closer to their truth. The diagnosis is `dsp_pad_damping_is_named_and_fitted`'s
+/// (shared); the product chain about 140 s in release on 2 cores.
 #[test]
 fn dsp_pad_damping_product_gain() {
     let site = test_site();
-    let hidden = Effect::PadDamping { loss_factor: 0.15 };
-    let m = generate(&site, Some(&hidden), &gen_opts()).expect("generate");
-    let d = run_dsp(Some(hidden));
+    let c = case(Some(Effect::PadDamping { loss_factor: 0.15 }));
+    let (m, d) = (&c.measured, &c.diagnosis);
     assert_eq!(d.cause, "pad_damping");
     let model = flatd_model::GpModel::load(std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -168,13 +325,13 @@ fn dsp_pad_damping_product_gain() {
     let t = std::time::Instant::now();
     let mut opts = flatd_offline::diagnose::ProductOptions::for_diagnosis(
         &site,
-        &d,
+        d,
         DiagnoseOptions::default().twin,
         2,
     );
     // The GP re-trained per twin too (150 rows each: the shipped one has 415).
     opts.retrain_rows = 150;
-    let g = flatd_offline::diagnose::product_gain(&site, &m, &d, &model, &opts, &|_| {})
+    let g = flatd_offline::diagnose::product_gain(&site, m, d, &model, &opts, &|_| {})
         .expect("product gain");
     eprintln!(
         "product gain ({:?}): {}",
@@ -195,29 +352,28 @@ fn dsp_pad_damping_product_gain() {
 }
 
 /// The DSP's operating conditions on the nominal site against the truth the recording carries
-/// (no diagnosis: conditions only, about 10 s). Speed RMS error under 2 % (the analyzer's own
-/// speed error is under 1 %; 2 % is where it flags a speed off the correction grid); static
-/// load RMS error under 10 % (the quasi-static peaks scatter by several %: the correction
-/// grid's loads are widened by 15 % each way for it, so an error under 10 % RMS keeps almost
-/// every wheel on the grid; measured 2.9 % and, with the DSP of 2026-12-13 23:30, 6.3 %); at
-/// least 5 of the 7 flats found (6 are strong,
-/// one rounded 27 mm flat raises its window's RMS only 1.7 times over the background), none
-/// on a healthy wheel.
+/// (the null case's conditions report, shared with `dsp_null_case_names_none`). Speed RMS
+/// error under 2 % (the analyzer's own speed error is under 1 %; 2 % is where it flags a
+/// speed off the correction grid); static load RMS error under 10 % (the quasi-static peaks
+/// scatter by several %: the correction grid's loads are widened by 15 % each way for it, so
+/// an error under 10 % RMS keeps almost every wheel on the grid; measured 2.9 % and, with the
+/// DSP of 2026-12-13 23:30, 6.3 %); at least 5 of the 7 flats found (6 are strong, one rounded
+/// 27 mm flat raises its window's RMS only 1.7 times over the background), none on a healthy
+/// wheel.
 #[test]
 fn dsp_conditions_against_truth() {
-    let site = test_site();
-    let m = finish(nominal_mechanical(&site), None, &gen_opts()).expect("finish");
-    let (p, r) =
-        flatd_offline::diagnose::estimate_conditions(&site, &m, &DiagnoseOptions::default())
-            .expect("conditions");
+    let c = case(None);
+    let r = c.diagnosis.conditions.as_ref().expect("conditions report");
     eprintln!(
         "passages {} speed RMS {:?} m/s load RMS {:?} (bias {:?}) timing RMS {:?} s flats {}/{} spurious {} runs {} notes {:?}",
-        p.len(), r.speed_rms_error_mps, r.load_rms_rel_error, r.load_bias_rel,
+        r.n_passages, r.speed_rms_error_mps, r.load_rms_rel_error, r.load_bias_rel,
         r.timing_rms_error_s, r.flats_found, r.flats_true, r.flats_spurious, r.wheel_runs, r.notes
     );
     print_flat_wheels(&r.wheels);
+    assert_eq!(r.source, ConditionsSource::Dsp);
     assert_eq!(r.n_matched, 8);
-    let v_mean = p.iter().map(|q| q.speed_mps).sum::<f64>() / p.len() as f64;
+    let truth = c.measured.truth.as_ref().expect("truth");
+    let v_mean = truth.iter().map(|q| q.speed_mps).sum::<f64>() / truth.len() as f64;
     assert!(
         r.speed_rms_error_mps.expect("speed") < 0.02 * v_mean,
         "{r:?}"
@@ -225,63 +381,4 @@ fn dsp_conditions_against_truth() {
     assert!(r.load_rms_rel_error.expect("load") < 0.10, "{r:?}");
     assert_eq!(r.flats_true, 7);
     assert!(r.flats_found >= 5 && r.flats_spurious == 0, "{r:?}");
-}
-
-/// The catalogue's other effects through the DSP path, with the truth path's sizes and
-/// tolerances (`tests/diagnose.rs`, argued there: pad scale 15 %, ballast scale 25 %, voided
-/// sleeper exact and its factor within 0.15, low-pass order exact and cut-off 5 %), gain at
-/// least 0.5 on the held-out passages. Bay spacing needs 20 passages there and is left out.
-/// The stiffness cases need the quasi-static shape features and the per-candidate
-/// calibration of loads and flats (`docs/discrepancy.md`).
-#[test]
-#[ignore = "heavy: four diagnoses through the DSP, 509 s on 2 shared cores (measured 14 Dec with the quasi-static shape features and the per-candidate load and flat calibration: low_pass order 4 at 4018 Hz gain 1.00; pad_stiffness x0.534 gain 0.78; ballast_stiffness x2.096 gain 0.99; voided_sleeper 2 at x0.027 gain 0.77, all passing). Over the ~4 min CI budget for added tests, so run on demand: cargo test --release -p flatd-offline --test diagnose_dsp dsp_catalogue_sweep -- --ignored --nocapture"]
-fn dsp_catalogue_sweep() {
-    let cases = [
-        Effect::PadStiffness { scale: 0.5 },
-        Effect::LowPass {
-            order: 4,
-            cutoff_hz: 4000.0,
-        },
-        Effect::BallastStiffness { scale: 2.0 },
-        Effect::VoidedSleeper {
-            sleeper: 2,
-            ballast_factor: 0.1,
-        },
-    ];
-    let mut failed = Vec::new();
-    for e in cases {
-        let d = run_dsp(Some(e));
-        // The truth path's tolerances (`tests/diagnose.rs`, argued there).
-        let fitted = match e {
-            Effect::PadStiffness { scale } => (param(&d, "scale") / scale - 1.0).abs() < 0.15,
-            Effect::BallastStiffness { scale } => (param(&d, "scale") / scale - 1.0).abs() < 0.25,
-            Effect::VoidedSleeper {
-                sleeper,
-                ballast_factor,
-            } => {
-                param(&d, "sleeper") == sleeper as f64
-                    && (param(&d, "ballast_factor") - ballast_factor).abs() < 0.15
-            }
-            Effect::LowPass { order, cutoff_hz } => {
-                param(&d, "order") == f64::from(order)
-                    && (param(&d, "cutoff_hz") / cutoff_hz - 1.0).abs() < 0.05
-            }
-            _ => false,
-        };
-        let ok = d.cause == e.id() && fitted && d.gain >= 0.5;
-        eprintln!(
-            "SWEEP {} -> {} {} gain {:.2} ok {ok}",
-            e.id(),
-            d.cause,
-            d.parameters,
-            d.gain
-        );
-        if !ok {
-            failed.push(e.id());
-        }
-    }
-    assert!(
-        failed.is_empty(),
-        "not named through the DSP path: {failed:?}"
-    );
 }

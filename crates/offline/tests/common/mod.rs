@@ -1,7 +1,7 @@
 //! Helpers shared by the diagnosis test binaries.
 #![allow(dead_code)]
 
-use flatd_offline::diagnose::Diagnosis;
+use flatd_offline::diagnose::{Diagnosis, Effect};
 use flatd_types::Site;
 
 /// The example site shortened to six bays with the sensors at mid-span of bays 1, 2, 3 (keeps
@@ -55,4 +55,65 @@ pub fn assert_mount_ch2_3khz(d: &Diagnosis) {
         d.parameters
     );
     assert!(d.gain >= 0.5, "gain {}", d.gain);
+}
+
+/// The tolerance check of every catalogue effect, shared by the truth and the DSP path (the
+/// tolerances are argued from the physics in `tests/diagnose.rs`): named `e.id()`, parameters
+/// within their tolerance, held-out gain at least 0.5. Err says what failed.
+pub fn check_named_and_fitted(d: &Diagnosis, e: &Effect) -> Result<(), String> {
+    if d.cause != e.id() {
+        return Err(format!(
+            "named {} ({}), hidden {e:?}",
+            d.cause, d.parameters
+        ));
+    }
+    let rel = |k: &str, truth: f64| (param(d, k) / truth - 1.0).abs();
+    let ok = match *e {
+        // The rail-on-pad resonance moves as sqrt(k_p): 15 % in k_p is 7 % in frequency.
+        Effect::PadStiffness { scale } => rel("scale", scale) < 0.15,
+        // Sleeper-on-ballast resonance as sqrt(k_b) and the quasi-static bands, diluted by
+        // the pad in series: 25 %.
+        Effect::BallastStiffness { scale } => rel("scale", scale) < 0.25,
+        // Bay exact; spacing within 0.01 m (the pinned-pinned centroid moves 2 % per cm).
+        Effect::BaySpacing { bay, spacing_m } => {
+            param(d, "bay") == bay as f64 && (param(d, "spacing_m") - spacing_m).abs() < 0.01
+        }
+        // Channel exact; f_n 3 %; zeta 35 %.
+        Effect::MountResonance {
+            channel,
+            f_n_hz,
+            damping_ratio,
+        } => {
+            param(d, "channel") == channel as f64
+                && rel("f_n_hz", f_n_hz) < 0.03
+                && rel("damping_ratio", damping_ratio) < 0.35
+        }
+        // Peak heights go as 1/eta: 30 %.
+        Effect::PadDamping { loss_factor } => rel("loss_factor", loss_factor) < 0.3,
+        // Sleeper exact; below ~0.2 the sleeper hangs on its pads: factor within 0.15.
+        Effect::VoidedSleeper {
+            sleeper,
+            ballast_factor,
+        } => {
+            param(d, "sleeper") == sleeper as f64
+                && (param(d, "ballast_factor") - ballast_factor).abs() < 0.15
+        }
+        // Order exact; cut-off 5 %.
+        Effect::LowPass { order, cutoff_hz } => {
+            param(d, "order") == f64::from(order) && rel("cutoff_hz", cutoff_hz) < 0.05
+        }
+    };
+    if !ok {
+        return Err(format!(
+            "{}: {} outside the tolerance for {e:?}",
+            d.cause, d.parameters
+        ));
+    }
+    if d.gain < 0.5 {
+        return Err(format!(
+            "{} {}: held-out gain {:.3} < 0.5",
+            d.cause, d.parameters, d.gain
+        ));
+    }
+    Ok(())
 }

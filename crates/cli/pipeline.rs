@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use flatd_bus::{identify, tags_for_train, AlertPolicy, Identified, WheelKey, TAG_WINDOW_NS};
+use flatd_bus::{
+    identify, identify_wheel, tags_for_train, AlertPolicy, Identified, WheelKey, TAG_WINDOW_NS,
+};
 use flatd_dsp::{Analyzer, AnalyzerOptions, CorrectionTable};
 use flatd_model::GpModel;
 use flatd_types::{
@@ -54,9 +56,22 @@ pub struct Pipeline {
     /// Vehicle tags not yet used; `None` until the first tag arrives (no tag input: records
     /// carry no vehicle id and no flag).
     tags: Option<Vec<VehicleTag>>,
-    /// Released records of a train still passing, held for its vehicle identity (with tags).
+    /// Released records waiting for their vehicle's tag, or for their train's end (with tags).
     held: Vec<WheelRecord>,
+    /// The train still passing whose wheels went out vehicle by vehicle (with tags).
+    open_identity: Option<OpenIdentity>,
     notes: Vec<IdentityNote>,
+}
+
+/// A train whose wheels are identified vehicle by vehicle while it passes (bogie release with
+/// tags): tag k names DSP vehicle k as soon as both are in; the whole-train rule (tag count
+/// against vehicle count) is checked when the train is over.
+struct OpenIdentity {
+    train: u32,
+    /// Earliest axle passage of the train, ns.
+    first_ns: i64,
+    /// Its wheels published so far, with the ids they got.
+    published: Vec<WheelRecord>,
 }
 
 impl Pipeline {
@@ -81,6 +96,7 @@ impl Pipeline {
             policy: AlertPolicy::new(site.alert_levels.clone()),
             tags: None,
             held: Vec::new(),
+            open_identity: None,
             notes: Vec::new(),
         })
     }
@@ -118,48 +134,96 @@ impl Pipeline {
     }
 
     fn complete(&mut self, recs: Vec<WheelRecord>) -> Vec<WheelOutput> {
-        let mut recs = recs;
-        if self.tags.is_some() {
-            // Vehicle identity needs the whole train (its tag count against its vehicles): the
-            // records of a train still passing wait for its end.
-            self.held.extend(recs);
-            let open = self.analyzer.open_train();
-            let split = self
-                .held
-                .iter()
-                .position(|r| Some(r.train_index) == open)
-                .unwrap_or(self.held.len());
-            recs = self.held.drain(..split).collect();
-        }
-        let mut keys = vec![None; recs.len()];
-        if let Some(tags) = self.tags.as_mut() {
-            // One passage at a time: records of a train are contiguous.
-            let mut start = 0;
-            while start < recs.len() {
-                let train = recs[start].train_index;
-                let end = start
-                    + recs[start..]
-                        .iter()
-                        .take_while(|r| r.train_index == train)
-                        .count();
-                let group = &mut recs[start..end];
-                let first = group.iter().map(|r| r.passage_time_ns).min().unwrap_or(0);
-                let last = group.iter().map(|r| r.passage_time_ns).max().unwrap_or(0);
-                let mine = tags_for_train(tags, first, last);
-                let (outcome, k) = identify(group, &mine);
-                keys[start..end].clone_from_slice(&k);
-                self.notes.push(IdentityNote {
-                    train_index: train,
-                    outcome,
-                });
-                // Tags up to this train's window are used or stale: memory stays bounded.
-                let hi = last.saturating_add(TAG_WINDOW_NS);
-                tags.retain(|t| t.time_ns > hi);
-                start = end;
+        let Some(tags) = self.tags.as_mut() else {
+            let keyed = recs.into_iter().map(|r| (r, None)).collect();
+            return self.outputs(keyed);
+        };
+        self.held.extend(recs);
+        let open = self.analyzer.open_train();
+        let mut keyed: Vec<(WheelRecord, Option<WheelKey>)> = Vec::new();
+        // Trains that are over: the whole-train rule. Records of a train are contiguous.
+        let split = self
+            .held
+            .iter()
+            .position(|r| Some(r.train_index) == open)
+            .unwrap_or(self.held.len());
+        let mut closed: Vec<WheelRecord> = self.held.drain(..split).collect();
+        // A train published vehicle by vehicle that is over with nothing left to publish still
+        // gets its whole-train check.
+        if let Some(o) = self.open_identity.take() {
+            if Some(o.train) != open && !closed.iter().any(|r| r.train_index == o.train) {
+                identify_closed(tags, &mut self.notes, o.train, o.published, Vec::new());
+            } else {
+                self.open_identity = Some(o);
             }
         }
-        recs.into_iter()
-            .zip(keys)
+        while !closed.is_empty() {
+            let train = closed[0].train_index;
+            let n = closed.iter().take_while(|r| r.train_index == train).count();
+            let rest = closed.split_off(n);
+            let published = match self.open_identity.take() {
+                Some(o) if o.train == train => o.published,
+                other => {
+                    self.open_identity = other;
+                    Vec::new()
+                }
+            };
+            keyed.extend(identify_closed(
+                tags,
+                &mut self.notes,
+                train,
+                published,
+                closed,
+            ));
+            closed = rest;
+        }
+        // The train still passing: a wheel goes out once its vehicle's tag is in.
+        if let Some(train) = open.filter(|_| !self.held.is_empty()) {
+            let st = match self.open_identity.take() {
+                Some(o) if o.train == train => o,
+                _ => OpenIdentity {
+                    train,
+                    first_ns: i64::MAX,
+                    published: Vec::new(),
+                },
+            };
+            let mut st = st;
+            for r in &self.held {
+                st.first_ns = st.first_ns.min(r.passage_time_ns);
+            }
+            let mine = tags_for_train(tags, st.first_ns, i64::MAX / 4);
+            let held = std::mem::take(&mut self.held);
+            let first_axle = |v: u32, held: &[WheelRecord], st: &OpenIdentity| {
+                st.published
+                    .iter()
+                    .chain(held)
+                    .filter(|r| r.vehicle_index == Some(v))
+                    .map(|r| r.axle_index)
+                    .min()
+            };
+            let mut keep = Vec::new();
+            for mut r in held.iter().cloned() {
+                let tag = r.vehicle_index.and_then(|v| mine.get(v as usize));
+                let first = r.vehicle_index.and_then(|v| first_axle(v, &held, &st));
+                match (tag, first) {
+                    (Some(tag), Some(first)) => {
+                        // The train-wide grouping makes vehicles of two 2-axle bogies.
+                        let key = identify_wheel(&mut r, tag, first, first + 3);
+                        st.published.push(r.clone());
+                        keyed.push((r, Some(key)));
+                    }
+                    _ => keep.push(r),
+                }
+            }
+            self.held = keep;
+            self.open_identity = Some(st);
+        }
+        self.outputs(keyed)
+    }
+
+    fn outputs(&self, keyed: Vec<(WheelRecord, Option<WheelKey>)>) -> Vec<WheelOutput> {
+        keyed
+            .into_iter()
             .map(|(mut record, key)| {
                 if let Some(model) = &self.model {
                     estimate(model, &self.site, &mut record);
@@ -169,6 +233,51 @@ impl Pipeline {
             })
             .collect()
     }
+}
+
+/// The whole-train rule for a train that is over: `published` are its wheels already out
+/// vehicle by vehicle (with the ids tag order gave them), `held` the rest. Returns the held
+/// wheels with their ids and keys; notes the outcome, a mismatch when any published id was
+/// not the whole train's (those cannot be taken back: the note says how many).
+fn identify_closed(
+    tags: &mut Vec<VehicleTag>,
+    notes: &mut Vec<IdentityNote>,
+    train: u32,
+    published: Vec<WheelRecord>,
+    held: Vec<WheelRecord>,
+) -> Vec<(WheelRecord, Option<WheelKey>)> {
+    let n_pub = published.len();
+    let mut all = published;
+    all.extend(held);
+    let first = all.iter().map(|r| r.passage_time_ns).min().unwrap_or(0);
+    let last = all.iter().map(|r| r.passage_time_ns).max().unwrap_or(0);
+    let mine = tags_for_train(tags, first, last);
+    let before: Vec<Option<String>> = all[..n_pub].iter().map(|r| r.vehicle_id.clone()).collect();
+    let (mut outcome, keys) = identify(&mut all, &mine);
+    let differ = before
+        .iter()
+        .zip(&all[..n_pub])
+        .filter(|(b, r)| **b != r.vehicle_id)
+        .count();
+    if n_pub > 0 && (differ > 0 || matches!(outcome, Identified::Mismatch(_))) {
+        let why = match &outcome {
+            Identified::Mismatch(m) => m.clone(),
+            Identified::Matched { .. } => {
+                format!("{differ} published ids differ from the whole train's")
+            }
+        };
+        outcome = Identified::Mismatch(format!(
+            "{why}; {n_pub} wheels of this train were published vehicle by vehicle before it was over, with the ids tag order gave them"
+        ));
+    }
+    notes.push(IdentityNote {
+        train_index: train,
+        outcome,
+    });
+    // Tags up to this train's window are used or stale: memory stays bounded.
+    let hi = last.saturating_add(TAG_WINDOW_NS);
+    tags.retain(|t| t.time_ns > hi);
+    all.into_iter().zip(keys).skip(n_pub).collect()
 }
 
 /// Fills the record's estimate from the model ([`GpModel::estimate_wheel`]: withheld by a
@@ -252,4 +361,80 @@ pub fn load_artifacts(
             .push("no correction table: the model's corrected-feature inputs are missing".into());
     }
     Ok((table, gp, prov))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flatd_types::Side;
+
+    /// Bogie release with a tag reader (issue 7): three metro cars at 20 km/h
+    /// (`tests/scenarios/slow-train.toml`, tags as a reader at the site origin gives them).
+    /// Each wheel goes out with its vehicle's id once that vehicle's tag is in, while the rest
+    /// of the train still passes; the whole-train rule then agrees (one note, matched).
+    #[test]
+    fn tagged_slow_train_is_identified_vehicle_by_vehicle_while_it_passes() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenarios/slow-train.toml");
+        let sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
+        let site = sc.load_site().expect("site");
+        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
+        let tr = &rec.truth[0];
+        let mut p = Pipeline::new(&site, None, None).expect("pipeline");
+        let mut tags = rec.vehicle_tags.clone();
+        tags.sort_by_key(|t| t.time_ns);
+        let mut got: Vec<(WheelOutput, i64)> = Vec::new();
+        let n = rec.channels[0].len();
+        let mut i = 0;
+        while i < n {
+            let j = (i + 256).min(n);
+            let t0 = rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64;
+            let t1 = rec.t0_ns + (j as f64 * 1e9 / rec.fs_hz).round() as i64;
+            // Tags arrive when they are read.
+            let due: Vec<VehicleTag> = tags.iter().filter(|t| t.time_ns < t1).cloned().collect();
+            tags.retain(|t| t.time_ns >= t1);
+            p.push_tags(due);
+            let mut b = SampleBlock::empty(t0, rec.fs_hz);
+            for c in 0..6 {
+                b.channels[c] = rec.channels[c][i..j].to_vec();
+            }
+            got.extend(p.push(&b).into_iter().map(|o| (o, t1)));
+            i = j;
+        }
+        got.extend(p.finish().into_iter().map(|o| (o, i64::MAX)));
+        assert_eq!(got.len(), 2 * tr.axle_offsets_m.len(), "every wheel");
+        let t_last = tr.t_axle0_at_origin_ns
+            + (tr.axle_offsets_m.last().unwrap() / tr.speed_mps * 1e9) as i64;
+        let mut ids = rec.vehicle_tags.clone();
+        ids.sort_by_key(|t| t.time_ns);
+        for (o, t) in &got {
+            let r = &o.record;
+            let car = (r.axle_index / 4) as usize;
+            assert_eq!(
+                r.vehicle_id.as_deref(),
+                Some(ids[car].vehicle_id.as_str()),
+                "axle {} {:?}",
+                r.axle_index,
+                r.side
+            );
+            let key = o.key.as_ref().expect("key");
+            assert_eq!(key.axle_index, r.axle_index % 4);
+            assert_eq!(key.side, r.side);
+            if car == 0 {
+                assert!(
+                    *t < t_last,
+                    "axle {} held until the train ended",
+                    r.axle_index
+                );
+            }
+        }
+        let notes = p.take_identity_notes();
+        assert_eq!(
+            notes,
+            vec![IdentityNote {
+                train_index: 0,
+                outcome: Identified::Matched { vehicles: 3 }
+            }]
+        );
+        assert!(got.iter().any(|(o, _)| o.record.side == Side::Left));
+    }
 }

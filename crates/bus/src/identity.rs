@@ -116,29 +116,7 @@ pub fn identify(
     for (r, key) in records.iter_mut().zip(keys.iter_mut()) {
         let Some(v) = r.vehicle_index else { continue };
         let (first, last) = vehicles[&v];
-        let tag = &tags[v as usize];
-        let reversed = tag.orientation == Some(Orientation::Reversed);
-        let against_x = tag.direction == Some(-1);
-        let within = r.axle_index - first;
-        let axle = if reversed {
-            last - r.axle_index
-        } else {
-            within
-        };
-        let side = if reversed != against_x {
-            match r.side {
-                Side::Left => Side::Right,
-                Side::Right => Side::Left,
-            }
-        } else {
-            r.side
-        };
-        r.vehicle_id = Some(tag.vehicle_id.clone());
-        *key = Some(WheelKey {
-            vehicle_id: tag.vehicle_id.clone(),
-            axle_index: axle,
-            side,
-        });
+        *key = Some(identify_wheel(r, &tags[v as usize], first, last));
     }
     (
         Identified::Matched {
@@ -146,6 +124,33 @@ pub fn identify(
         },
         keys,
     )
+}
+
+/// Gives `r` the id of its vehicle's `tag` and returns its key; `first..=last` are the axle
+/// indices of the vehicle in the train. The rules of [`identify`] for one wheel; a caller that
+/// matches a train vehicle by vehicle (bogie release) uses it with the vehicle's tag.
+pub fn identify_wheel(r: &mut WheelRecord, tag: &VehicleTag, first: u32, last: u32) -> WheelKey {
+    let reversed = tag.orientation == Some(Orientation::Reversed);
+    let against_x = tag.direction == Some(-1);
+    let axle = if reversed {
+        last.saturating_sub(r.axle_index)
+    } else {
+        r.axle_index.saturating_sub(first)
+    };
+    let side = if reversed != against_x {
+        match r.side {
+            Side::Left => Side::Right,
+            Side::Right => Side::Left,
+        }
+    } else {
+        r.side
+    };
+    r.vehicle_id = Some(tag.vehicle_id.clone());
+    WheelKey {
+        vehicle_id: tag.vehicle_id.clone(),
+        axle_index: axle,
+        side,
+    }
 }
 
 #[cfg(test)]

@@ -23,7 +23,7 @@ pub use bus::{
     follow, service_names, BusItem, BusOptions, BusPublisher, BusSubscriber, ServiceNames,
     SubscribeOptions,
 };
-pub use identity::{identify, tags_for_train, Identified, TAG_WINDOW_NS};
+pub use identity::{identify, identify_wheel, tags_for_train, Identified, TAG_WINDOW_NS};
 pub use journal::{read_journal_after, Appended, Journal, JournalOptions, TornTail};
 pub use payload::{AlertPayload, HealthPayload, WheelRecordPayload, FORMAT_VERSION};
 

@@ -145,18 +145,13 @@ impl Rig {
             ..AnalyzerOptions::default()
         };
         let mut an = Analyzer::with_options(&self.site, self.corr.clone(), opts).unwrap();
-        let x_far = self
+        let (x_near, x_far) = self
             .site
             .sensors
             .iter()
-            .map(|s| s.position_m)
-            .fold(f64::NEG_INFINITY, f64::max);
-        let x_near = self
-            .site
-            .sensors
-            .iter()
-            .map(|s| s.position_m)
-            .fold(f64::INFINITY, f64::min);
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                (lo.min(s.position_m), hi.max(s.position_m))
+            });
         let mut figs = RunFigures::default();
         let n = self.blocks.len();
         for i in 0..=n {

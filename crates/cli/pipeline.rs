@@ -179,7 +179,7 @@ impl Pipeline {
         }
         // The train still passing: a wheel goes out once its vehicle's tag is in.
         if let Some(train) = open.filter(|_| !self.held.is_empty()) {
-            let st = match self.open_identity.take() {
+            let mut st = match self.open_identity.take() {
                 Some(o) if o.train == train => o,
                 _ => OpenIdentity {
                     train,
@@ -187,7 +187,6 @@ impl Pipeline {
                     published: Vec::new(),
                 },
             };
-            let mut st = st;
             for r in &self.held {
                 st.first_ns = st.first_ns.min(r.passage_time_ns);
             }

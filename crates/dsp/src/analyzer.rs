@@ -1053,8 +1053,9 @@ impl Analyzer {
     /// the next part of the train in progress: axle indices continue the released ones,
     /// bogies are consecutive pairs under 3.5 m apart (an unpaired axle has none), vehicles
     /// follow the train-wide rule ([`Released::vehicle_of`]; `last`: nothing of the train
-    /// follows). A whole-train analysis that does not find the released axles again flags
-    /// what it emits.
+    /// follows). A window from the train's start (the forced split of a passage longer than
+    /// `max_passage_s`) that does not find the released axles again flags what it emits;
+    /// release checks and the close start later (`release_start`) and cannot tell.
     fn emit_axles(
         &mut self,
         pa: &PassageAnalysis,

@@ -1004,16 +1004,26 @@ impl Analyzer {
                 due = Some(t_over);
                 break;
             }
-            // A burst given to this bogie may be a strike of a wheel not yet found (a flat
-            // strikes up to a turn before the sensors, when the axle's own signature is still
-            // to come): a bogie with an impact waits until the axle after it is found, so that
-            // attribution had every candidate (or for the close).
-            let struck = pa.records.iter().any(|r| {
-                r.impact_detected && (r.axle_index == a.axle_index || r.axle_index == b.axle_index)
-            });
-            if struck && !quiet && i + 2 >= new.len() {
-                due = Some(t_end.saturating_add((self.plan.opts.release_check_s * 0.5e9) as i64));
-                break;
+            // A burst given to this bogie may be a strike of a wheel not yet found: a bogie
+            // with an impact waits until its strikes are settled (`strike_settled_ns`), or
+            // until the axle after it is found, so that attribution had every candidate (or
+            // for the close).
+            if !quiet && i + 2 >= new.len() {
+                let unsettled = pa
+                    .impacts
+                    .iter()
+                    .filter(|im| {
+                        im.axle_index
+                            .is_some_and(|k| k == a.axle_index || k == b.axle_index)
+                    })
+                    .map(|im| self.strike_settled_ns(pa, im))
+                    .max()
+                    .filter(|t| *t > t_end);
+                if let Some(t) = unsettled {
+                    let retry = t_end.saturating_add((o.release_check_s * 0.5e9) as i64);
+                    due = Some(if t == i64::MAX { retry } else { t });
+                    break;
+                }
             }
             pairs.push((new[i], new[i + 1]));
             i += 2;
@@ -1032,6 +1042,61 @@ impl Analyzer {
             self.last_window = Some((d0, d1, false, self.train_index));
             self.emit_axles(pa, &sel, false, out);
         }
+    }
+
+    /// When strike `im` of the open passage `pa` (attributed to a wheel of it) is settled:
+    /// no wheel not yet found can take it at the close, so its bogie may be released before
+    /// the axle after it is found. `i64::MAX`: not before that axle is found.
+    ///
+    /// Attribution can move a strike to an unseen wheel in two ways, each with a physical
+    /// bound (`docs/wheel-report.md`, "Bogie release"):
+    /// 1. the unseen wheel was a candidate itself: within half a turn plus 0.3 m of the
+    ///    rail's sensors' centre at the strike. It is over, and so found, once it has gone
+    ///    from there past the last sensor by the release margin;
+    /// 2. the once-per-turn rule: the unseen wheel strikes one turn later, nearer the sensors
+    ///    and so with a stronger burst. Once that turn is in (within 15 % of a turn, the
+    ///    rule's 11 % plus the speed's error) and measured (the burst background's 0.15 s),
+    ///    no stronger burst in it means no such wheel; one means waiting for the axle.
+    ///
+    /// Strikes two or more turns from a stronger one are left out: the wheel's strike in
+    /// between, nearer still, would be the stronger.
+    fn strike_settled_ns(&self, pa: &PassageAnalysis, im: &passage::ImpactInfo) -> i64 {
+        let Some(ax) = im.axle_index.and_then(|k| pa.axles.get(k as usize)) else {
+            return i64::MAX;
+        };
+        let o = &self.plan.opts;
+        let v = ax.speed_mps.abs().max(o.crawl_speed_mps);
+        let x = &self.plan.sensor_x_m;
+        let rail = self.plan.rail_channels[im.side.index()];
+        let xc = rail.iter().map(|&c| x[c]).sum::<f64>() / rail.len() as f64;
+        let x_far = rail
+            .iter()
+            .map(|&c| f64::from(ax.direction) * (x[c] - xc))
+            .fold(0.0f64, f64::max);
+        let half = self.plan.half_turn_m;
+        let over_s = ((half + o.release_margin_m) / v).max(o.release_min_s);
+        let candidates_over_s = (x_far + half + 0.3) / v + over_s;
+        const TOL: f64 = passage::TURN_TOL + 0.04;
+        let turn = 2.0 * half;
+        let next_turn_s = (1.0 + TOL) * turn / v + 0.15;
+        // (turns of travel from `im` to `n`)
+        let turns = |n: &passage::ImpactInfo| (n.t_ns - im.t_ns) as f64 * 1e-9 * v / turn;
+        // A strike with a partner of its own wheel one turn away stays with it (the rule's
+        // tolerance, less 2 % of a turn for the speed here against the track's).
+        let own = pa.impacts.iter().any(|n| {
+            n.side == im.side
+                && n.axle_index == im.axle_index
+                && (turns(n).abs() - 1.0).abs() <= passage::TURN_TOL - 0.02
+        });
+        let stronger_next = pa
+            .impacts
+            .iter()
+            .any(|n| n.side == im.side && n.energy > im.energy && (turns(n) - 1.0).abs() <= TOL);
+        if stronger_next && !own {
+            return i64::MAX;
+        }
+        im.t_ns
+            .saturating_add((candidates_over_s.max(next_turn_s) * 1e9) as i64)
     }
 
     /// Indices into `pa.axles` of the axles after the last released one, in axle order.

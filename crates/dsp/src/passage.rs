@@ -84,6 +84,10 @@ pub struct ImpactInfo {
     pub position_m: f64,
     /// Burst energy over its local background.
     pub energy_ratio: f64,
+    /// Excess burst energy summed over the rail's sensors (the strike nearer the sensors is
+    /// the stronger: the once-per-turn rule compares these).
+    #[serde(default)]
+    pub energy: f64,
 }
 
 /// Everything found in one passage.
@@ -1425,6 +1429,7 @@ pub(crate) fn analyse(
                 best_axle = Some((ai, score));
             }
         }
+        let e_burst: f64 = lx.iter().map(|p| p.1).sum();
         let Some((ai, _)) = best_axle else {
             pa.impacts.push(ImpactInfo {
                 t_ns: t_pk_ns,
@@ -1432,6 +1437,7 @@ pub(crate) fn analyse(
                 axle_index: None,
                 position_m: f64::NAN,
                 energy_ratio: *ratio,
+                energy: e_burst,
             });
             continue;
         };
@@ -1443,7 +1449,6 @@ pub(crate) fn analyse(
                 + plan.opts.impact_time_offset_s;
         }
         let x_imp = a.position_m(to_ns(t_imp));
-        let e_burst: f64 = lx.iter().map(|p| p.1).sum();
         attributed.push((
             pa.impacts.len(),
             ai,
@@ -1459,6 +1464,7 @@ pub(crate) fn analyse(
             axle_index: Some(ai as u32),
             position_m: x_imp,
             energy_ratio: *ratio,
+            energy: e_burst,
         });
     }
     // A flat strikes once per turn. A strike of a wheel beyond the candidate range lands on a
@@ -1766,7 +1772,7 @@ const AXLE_PEAK_SNR: f64 = 2.5;
 /// estimate's error. Under heavy flats the speed comes out high (7-9 % on seed-1 bogies at
 /// 12-16 m/s, 14 % on one seed-11 bogie, which this still misses), so 6 % missed those strikes;
 /// the bogie wheelbase (2.5 m, 13 % short of a 2.89 m turn) must stay outside.
-const TURN_TOL: f64 = 0.11;
+pub(crate) const TURN_TOL: f64 = 0.11;
 
 /// Misfit of a burst's arrival times at a rail's sensors to a strike at `x_m` travelling at
 /// the bending group velocity, in (0.1 ms)^2 summed over the sensors (means removed); `None`

@@ -414,10 +414,14 @@ fn twin_slow_train_bogie_release_matches_the_whole_train() {
     // Released early: every bogie but the last came out before the last axle passed the
     // origin. A wheel comes out under 1 s of stream after it passed the last sensor (the
     // release waits until it is half a turn and 1.2 m past it, for the bogie's trailing axle
-    // too). A bogie with an impact waits until the next axle is found (once it has passed the
-    // sensors), so that no later wheel's strike can be given to it: under 1 s after that. So
-    // may the bogie before it (a strike of the flat wheel can look like its own while the
-    // flat wheel is not found yet: axle 3 here).
+    // too). A bogie with an impact of its own (strikes one turn apart) waits until no wheel
+    // not yet found could take its strikes: until a wheel that was a candidate at its last
+    // strike (half a turn plus 0.3 m around the sensors' centre, at most that far past it) is
+    // over, (2 h + 0.6 m) / v + max((h + 1.2 m) / v, 0.3 s) after the flat wheel passed the
+    // last sensor (h half a turn; 1.11 s here, 2.43 s when it waited for the next axle). The
+    // bogie before it may wait until the flat wheel is found (a strike of the flat wheel
+    // looks like its own while the flat wheel is not found yet: axle 3 here), under 1 s
+    // after the next axle passed the sensors.
     let n_axles = tr.axle_offsets_m.len() as u32;
     for (r, t) in &released {
         if r.axle_index + 2 < n_axles {
@@ -435,12 +439,24 @@ fn twin_slow_train_bogie_release_matches_the_whole_train() {
         .fold(f64::NEG_INFINITY, f64::max);
     let off = &tr.axle_offsets_m;
     let struck_bogie = |b: u32| e.iter().any(|r| r.impact_detected && r.axle_index / 2 == b);
+    let h = std::f64::consts::PI * site.vehicle.wheel_radius_m;
+    let v = tr.speed_mps;
+    let struck_wait = (2.0 * h + 0.6) / v + ((h + 1.2) / v).max(0.3) + 0.05;
     for (axle, after_s, _) in &by_time {
         let bogie = axle / 2;
-        let after_far = after_s - x_far / tr.speed_mps;
+        let after_far = after_s - x_far / v;
         let next = (2 * bogie + 2) as usize;
-        let allowed = if (struck_bogie(bogie) || struck_bogie(bogie + 1)) && next < off.len() {
-            1.0 + (off[next] - off[*axle as usize]) / tr.speed_mps
+        let allowed = if struck_bogie(bogie) {
+            // from the struck wheel (the bogie's first struck axle) passing the last sensor
+            let first = e
+                .iter()
+                .filter(|r| r.impact_detected && r.axle_index / 2 == bogie)
+                .map(|r| r.axle_index)
+                .min()
+                .unwrap_or(*axle);
+            struck_wait - (off[*axle as usize] - off[first as usize]) / v
+        } else if struck_bogie(bogie + 1) && next < off.len() {
+            1.0 + (off[next] - off[*axle as usize]) / v
         } else {
             1.0
         };

@@ -45,6 +45,15 @@ pub struct AnalyzerOptions {
     /// alone exceeds 6 times its mean now and then; strikes inside the zone stand at 20 or more
     /// on the twin.
     pub impact_ratio: f64,
+    /// A strike whose burst ratio is under this counts as a wheel's impact only with
+    /// once-per-turn evidence: the rail statistic reaching `impact_partner_ratio` where the
+    /// wheel was one turn before or after it (or neither place in the analysis window). A
+    /// flat strikes every turn; a healthy wheel's roughness peak strikes once. On the twin's
+    /// data-set bogies (seed 1) the healthy wheels' false impacts stood at 13.7-25.5 with
+    /// partners of 1.7-4.2, the flats' weak strikes (12.5-35.5) at 5.9-30.9.
+    pub impact_confirm_ratio: f64,
+    /// See `impact_confirm_ratio`.
+    pub impact_partner_ratio: f64,
     /// Band of the impact-burst envelope, Hz (causal Butterworth band-pass of order 2). Below
     /// the first pinned-pinned frequency a flat strike stands 20-250 times over the rolling
     /// noise on both the nominal and a constant-loss (weakly damped at high frequency) pad;
@@ -99,6 +108,8 @@ impl Default for AnalyzerOptions {
             activity_factor: 20.0,
             min_active_channels: 2,
             impact_ratio: 12.0,
+            impact_confirm_ratio: 40.0,
+            impact_partner_ratio: 5.0,
             burst_band_hz: [300.0, 800.0],
             impact_pre_s: 0.002,
             impact_post_s: 0.025,
@@ -309,6 +320,7 @@ impl Analyzer {
         pos("max_passage_s", opts.max_passage_s)?;
         pos("activity_factor", opts.activity_factor)?;
         pos("impact_ratio", opts.impact_ratio)?;
+        pos("impact_partner_ratio", opts.impact_partner_ratio)?;
         pos("impact_post_s", opts.impact_post_s)?;
         pos("pp_band_rel", opts.pp_band_rel)?;
         if opts.pp_band_rel >= 0.5 {

@@ -88,6 +88,11 @@ pub struct ImpactInfo {
     /// the stronger: the once-per-turn rule compares these).
     #[serde(default)]
     pub energy: f64,
+    /// Largest rail burst statistic one wheel turn before or after the strike, on the
+    /// attributed wheel's trajectory (within the once-per-turn tolerance); NaN when neither
+    /// window is in the analysis window or the strike is not attributed.
+    #[serde(default)]
+    pub partner_ratio: f64,
 }
 
 /// Everything found in one passage.
@@ -1183,6 +1188,7 @@ pub(crate) fn analyse(
 
     // ---- impacts -----------------------------------------------------------------------------
     let mut found: Vec<(usize, usize, f64, f64)> = Vec::new(); // (rail, k, excess, ratio)
+    let mut st_rails: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
     for r in 0..2 {
         let chs: Vec<usize> = plan.rail_channels[r]
             .iter()
@@ -1219,6 +1225,7 @@ pub(crate) fn analyse(
                 .sum();
             found.push((r, k, excess, st[k]));
         }
+        st_rails[r] = st;
     }
     // Cross-talk: a burst much weaker than a simultaneous one on the other rail is dropped.
     // Through the sleepers it arrives within a sample (1.25 ms) and at least 15 dB down (an
@@ -1438,6 +1445,7 @@ pub(crate) fn analyse(
                 position_m: f64::NAN,
                 energy_ratio: *ratio,
                 energy: e_burst,
+                partner_ratio: f64::NAN,
             });
             continue;
         };
@@ -1465,6 +1473,7 @@ pub(crate) fn analyse(
             position_m: x_imp,
             energy_ratio: *ratio,
             energy: e_burst,
+            partner_ratio: f64::NAN,
         });
     }
     // A flat strikes once per turn. A strike of a wheel beyond the candidate range lands on a
@@ -1528,7 +1537,46 @@ pub(crate) fn analyse(
             im.position_m = x_b;
         }
     }
+    // Once-per-turn evidence: the rail statistic where the attributed wheel was one turn
+    // before and after the strike.
+    {
+        let turn = 2.0 * plan.half_turn_m;
+        let t0_ns = to_ns(0.0);
+        let k_of = |t_ns: i64| (t_ns - t0_ns) as f64 * 1e-9 * fsd;
+        for &(ii, ..) in &attributed {
+            let im = &pa.impacts[ii];
+            let (Some(ai), r) = (im.axle_index, if im.side == side_of(0) { 0 } else { 1 }) else {
+                continue;
+            };
+            let st = &st_rails[r];
+            let a = &axles[ai as usize];
+            let mut best = f64::NAN;
+            for n in [-1.0, 1.0] {
+                let xa = im.position_m + n * turn * (1.0 - TURN_TOL);
+                let xb = im.position_m + n * turn * (1.0 + TURN_TOL);
+                let (ka, kb) = (k_of(a.time_at_ns(xa)), k_of(a.time_at_ns(xb)));
+                let (k0, k1) = (
+                    ka.min(kb).floor().max(0.0),
+                    ka.max(kb).ceil().min(nd as f64),
+                );
+                if k1 <= k0 || st.is_empty() {
+                    continue;
+                }
+                let m = st[k0 as usize..k1 as usize]
+                    .iter()
+                    .fold(0.0f64, |m, v| m.max(*v));
+                best = if best.is_nan() { m } else { best.max(m) };
+            }
+            pa.impacts[ii].partner_ratio = best;
+        }
+    }
     for &(ii, ai, r, t_imp, ratio, ..) in &attributed {
+        // A weak strike without once-per-turn evidence is not the wheel's impact (a healthy
+        // wheel's roughness peak): it stays in `pa.impacts`, attributed.
+        let partner = pa.impacts[ii].partner_ratio;
+        if ratio < plan.opts.impact_confirm_ratio && partner < plan.opts.impact_partner_ratio {
+            continue;
+        }
         let x_imp = pa.impacts[ii].position_m;
         let xc = xc_rail(r);
         let slot = &mut chosen[ai][r];

@@ -778,6 +778,46 @@ mod tests {
             }
         }
     }
+
+    /// Once-per-turn evidence (`AnalyzerOptions::impact_confirm_ratio`): data-set bogies at
+    /// 105-114 km/h (seed 1, healthy) whose roughness gave one wheel a single burst over the
+    /// threshold (ratios 15.3 and 25.5, no burst a turn away) report no impact; weak strikes of
+    /// small flats (seed 1, one flat axle: load ratio 1.15 and 1.40, burst ratios 16.9 and 12.5)
+    /// are kept, because the flat struck a turn before or after too.
+    #[test]
+    fn single_roughness_bursts_are_not_impacts_and_weak_flats_are() {
+        let site = site();
+        let analyzer = Analyzer::new(&site, None).expect("analyzer");
+        for (healthy, items) in [(1.0, [1u64, 21]), (0.0, [75, 69])] {
+            let opts = DatasetOptions {
+                seed: 1,
+                healthy_fraction: healthy,
+                ..DatasetOptions::default()
+            };
+            let twin = TwinModel::new(&site, &opts.twin).expect("twin");
+            let ctx = Ctx::uncorrected(&site, &twin, &analyzer, &opts);
+            for item in items {
+                let bogie = simulate_bogie(&ctx, item).expect("simulation");
+                let (records, _) = run_analyzer(&analyzer, &bogie.channels, site.fs_hz);
+                assert_eq!(records.len(), 4, "item {item}: {} records", records.len());
+                for (d, _) in &bogie.results {
+                    let r = records
+                        .iter()
+                        .find(|r| r.axle_index as usize == d.axle && r.side == d.side)
+                        .expect("record");
+                    assert_eq!(
+                        r.impact_detected,
+                        d.flat.is_some(),
+                        "item {item} axle {} {:?}: impact {} on a {} wheel",
+                        d.axle,
+                        d.side,
+                        r.impact_detected,
+                        if d.flat.is_some() { "flat" } else { "healthy" }
+                    );
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -978,12 +1018,32 @@ mod debug {
             let (mut n_flat, mut n_det) = (0, 0);
             let mut line = format!("item {item:4} v {:6.1} km/h", v * 3.6);
             let mut n_false = 0;
+            // The strongest strike given to a wheel: (burst ratio, once-per-turn partner).
+            let ev = |axle: usize, side: Side| -> String {
+                last.as_ref()
+                    .and_then(|pa| {
+                        pa.impacts
+                            .iter()
+                            .filter(|i| i.axle_index == Some(axle as u32) && i.side == side)
+                            .max_by(|a, b| a.energy_ratio.total_cmp(&b.energy_ratio))
+                    })
+                    .map(|i| format!(" [r {:.1} p {:.1}]", i.energy_ratio, i.partner_ratio))
+                    .unwrap_or_default()
+            };
             for (axle, left, flat, ratio, strikes) in &wheels {
                 if !flat {
                     let side = if *left { Side::Left } else { Side::Right };
-                    n_false += usize::from(records.iter().any(|r| {
+                    let hit = records.iter().any(|r| {
                         r.axle_index as usize == *axle && r.side == side && r.impact_detected
-                    }));
+                    });
+                    if hit {
+                        line += &format!(
+                            " | FALSE a{axle}{} ratio {ratio:5.2}{}",
+                            if *left { 'L' } else { 'R' },
+                            ev(*axle, side)
+                        );
+                    }
+                    n_false += usize::from(hit);
                     continue;
                 }
                 n_flat += 1;
@@ -994,10 +1054,11 @@ mod debug {
                 let det = rec.is_some_and(|r| r.impact_detected);
                 n_det += usize::from(det);
                 line += &format!(
-                    " | a{axle}{} ratio {ratio:5.2} strikes {} {}",
+                    " | a{axle}{} ratio {ratio:5.2} strikes {} {}{}",
                     if *left { 'L' } else { 'R' },
                     strikes.len(),
-                    if det { "hit" } else { "MISS" }
+                    if det { "hit" } else { "MISS" },
+                    ev(*axle, side)
                 );
             }
             let sp: Vec<String> = records

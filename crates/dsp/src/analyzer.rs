@@ -160,6 +160,17 @@ pub(crate) struct Plan {
     pub half_turn_m: f64,
 }
 
+impl Plan {
+    /// Centre of rail `r`'s sensors (0 left, 1 right), m.
+    pub(crate) fn rail_centre_m(&self, r: usize) -> f64 {
+        self.rail_channels[r]
+            .iter()
+            .map(|c| self.sensor_x_m[*c])
+            .sum::<f64>()
+            / 3.0
+    }
+}
+
 /// Where a quality event sits in the ring's sample index.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct StoredEvent {
@@ -1080,7 +1091,7 @@ impl Analyzer {
         let v = ax.speed_mps.abs().max(o.crawl_speed_mps);
         let x = &self.plan.sensor_x_m;
         let rail = self.plan.rail_channels[im.side.index()];
-        let xc = rail.iter().map(|&c| x[c]).sum::<f64>() / rail.len() as f64;
+        let xc = self.plan.rail_centre_m(im.side.index());
         let x_far = rail
             .iter()
             .map(|&c| f64::from(ax.direction) * (x[c] - xc))

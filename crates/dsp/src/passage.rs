@@ -1241,13 +1241,7 @@ pub(crate) fn analyse(
             })
         })
         .collect();
-    let xc_rail = |r: usize| {
-        plan.rail_channels[r]
-            .iter()
-            .map(|c| plan.sensor_x_m[*c])
-            .sum::<f64>()
-            / 3.0
-    };
+    let xc_rail = |r: usize| plan.rail_centre_m(r);
     // Chosen impact per wheel: (axle, rail) -> (t_rel of impact, position, ratio).
     let mut chosen: Vec<[Option<(f64, f64, f64)>; 2]> = vec![[None, None]; axles.len()];
     // (index in pa.impacts, axle, rail, t_rel of impact, ratio, onsets, burst energy)
@@ -1543,13 +1537,10 @@ pub(crate) fn analyse(
         let turn = 2.0 * plan.half_turn_m;
         let t0_ns = to_ns(0.0);
         let k_of = |t_ns: i64| (t_ns - t0_ns) as f64 * 1e-9 * fsd;
-        for &(ii, ..) in &attributed {
+        for &(ii, ai, r, ..) in &attributed {
             let im = &pa.impacts[ii];
-            let (Some(ai), r) = (im.axle_index, if im.side == side_of(0) { 0 } else { 1 }) else {
-                continue;
-            };
             let st = &st_rails[r];
-            let a = &axles[ai as usize];
+            let a = &axles[ai];
             let mut best = f64::NAN;
             for n in [-1.0, 1.0] {
                 let xa = im.position_m + n * turn * (1.0 - TURN_TOL);

@@ -354,6 +354,53 @@ pub(crate) fn analyse(
             }
         }
     }
+    // Rail burst statistic: the strongest sensor's burst ratio (an impact is loudest at one).
+    let st_rails: [Vec<f64>; 2] = std::array::from_fn(|r| {
+        let chs: Vec<usize> = plan.rail_channels[r]
+            .iter()
+            .copied()
+            .filter(|c| !dead[*c])
+            .collect();
+        if chs.is_empty() {
+            return Vec::new();
+        }
+        (0..nd)
+            .map(|k| chs.iter().map(|c| stat[*c][k]).fold(0.0, f64::max))
+            .collect()
+    });
+    // The flats' own speedometer: the wheel-turn period of the strong strikes (see
+    // `strike_period_s`), as the speed of a wheel of the site's nominal radius. Worn wheels
+    // are smaller (a 920 mm wheel wears to about 840 mm, -9 %), so the train's speed lies in
+    // 0.88-1.04 of it (with 2 % for the strike timing); the stack's speed must lie there too.
+    let turn_window: Option<(f64, f64)> = {
+        let peaks: [Vec<(f64, f64)>; 2] = std::array::from_fn(|r| {
+            if st_rails[r].is_empty() {
+                return Vec::new();
+            }
+            rail_peaks(&st_rails[r], plan.opts.impact_ratio, wn, &gap_all)
+                .into_iter()
+                .map(|k| (k as f64 / fsd, st_rails[r][k]))
+                .collect()
+        });
+        let turn = 2.0 * plan.half_turn_m;
+        let [vlo, vhi] = plan.speed_range_mps;
+        let strong = plan.opts.impact_confirm_ratio;
+        strike_period_s(
+            &peaks,
+            strong,
+            turn / (1.25 * vhi),
+            turn / (0.8 * vlo),
+            1.0 / fsd,
+        )
+        .map(|(t, n)| {
+            let vt = turn / t;
+            pa.notes.push(format!(
+                "strike period {:.1} ms from {n} triples: {vt:.2} m/s for the nominal wheel",
+                t * 1e3
+            ));
+            (0.88 * vt, 1.04 * vt)
+        })
+    };
     // ---- quasi-static band (widest band first, on the sensor pairs used for the speed) -----
     let centre = |mean: &[Vec<f64>]| -> Vec<Vec<f64>> {
         let mut centred = vec![Vec::new(); N_CHANNELS];
@@ -540,6 +587,44 @@ pub(crate) fn analyse(
             }
         }
     }
+    // A stack speed outside the strikes' window is the ring-down's (heavy flats, whose
+    // ring-down reaches all sensors at once, pull the stack's optimum by 10-80 %): the best
+    // speed inside the window instead.
+    if let (Some((lo, hi)), Some(b)) = (turn_window, best) {
+        if !(lo..=hi).contains(&b.2) {
+            let mut inside = None;
+            for (i, &v) in grid.iter().enumerate() {
+                if !(lo..=hi).contains(&v) {
+                    continue;
+                }
+                for var in 0..n_var {
+                    let t = match jtab[2 * i + var] {
+                        Some(t) => t,
+                        None => {
+                            let t = eval(i, var, &mut scan_series);
+                            jtab[2 * i + var] = Some(t);
+                            t
+                        }
+                    };
+                    for (di, dir) in [1i8, -1].into_iter().enumerate() {
+                        for (pi, pol) in [1.0f64, -1.0].into_iter().enumerate() {
+                            let jv = t[di][pi];
+                            if inside.is_none_or(|b: (f64, i8, f64, f64, usize)| jv > b.0) {
+                                inside = Some((jv, dir, v, pol, var));
+                            }
+                        }
+                    }
+                }
+            }
+            if let Some(ib) = inside {
+                pa.notes.push(format!(
+                    "stack speed {:.2} m/s outside the strikes' {lo:.2}-{hi:.2} m/s: {:.2} m/s",
+                    b.2, ib.2
+                ));
+                best = Some(ib);
+            }
+        }
+    }
     let Some((_, dir, v0, pol, variant)) = best.filter(|b| b.0 > 0.0) else {
         pa.notes
             .push("no speed makes the quasi-static signatures line up across the sensors".into());
@@ -580,9 +665,13 @@ pub(crate) fn analyse(
     };
     let j_at =
         |v: f64, st: &mut Vec<f64>| -> f64 { stack_energy(&zs, &ms0, &shifts_at(v), 1.0, kth, st) };
-    let steps: Vec<f64> = (-12..=12)
+    // Within the strikes' window when there is one (and the coarse speed is in it).
+    let mut steps: Vec<f64> = (-12..=12)
         .map(|i| v0 * (1.0 + 0.0025 * f64::from(i)))
         .collect();
+    if let Some((lo, hi)) = turn_window.filter(|(lo, hi)| (*lo..=*hi).contains(&v0)) {
+        steps.retain(|v| (lo..=hi).contains(v));
+    }
     let js: Vec<f64> = steps.iter().map(|v| j_at(*v, &mut st)).collect();
     let (ib, _) = js.iter().enumerate().fold(
         (0, f64::MIN),
@@ -1058,7 +1147,10 @@ pub(crate) fn analyse(
                     }
                 }
             }
-            v_fit.filter(|v| (v / v_est - 1.0).abs() < 0.35)
+            v_fit.filter(|v| {
+                (v / v_est - 1.0).abs() < 0.35
+                    && turn_window.is_none_or(|(lo, hi)| (lo..=hi).contains(v))
+            })
         };
         match pooled_v {
             Some(vp) if pass < 3 && !varying && (vp / v_est - 1.0).abs() > 0.02 => {
@@ -1188,7 +1280,6 @@ pub(crate) fn analyse(
 
     // ---- impacts -----------------------------------------------------------------------------
     let mut found: Vec<(usize, usize, f64, f64)> = Vec::new(); // (rail, k, excess, ratio)
-    let mut st_rails: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
     for r in 0..2 {
         let chs: Vec<usize> = plan.rail_channels[r]
             .iter()
@@ -1198,34 +1289,14 @@ pub(crate) fn analyse(
         if chs.is_empty() {
             continue;
         }
-        // Rail statistic: the strongest sensor's burst ratio (an impact is loudest at one).
-        let st: Vec<f64> = (0..nd)
-            .map(|k| chs.iter().map(|c| stat[*c][k]).fold(0.0, f64::max))
-            .collect();
-        for k in 1..nd - 1 {
-            if st[k] <= plan.opts.impact_ratio {
-                continue;
-            }
-            let lo = k.saturating_sub(wn);
-            let hi = (k + wn + 1).min(nd);
-            if st[lo..hi]
-                .iter()
-                .enumerate()
-                .any(|(j, v)| *v > st[k] || (*v == st[k] && lo + j < k))
-            {
-                continue;
-            }
-            // A burst at the edge of a gap is an artefact of the fill.
-            if gap_all[lo..hi].iter().any(|b| *b) {
-                continue;
-            }
+        let st = &st_rails[r];
+        for k in rail_peaks(st, plan.opts.impact_ratio, wn, &gap_all) {
             let excess: f64 = chs
                 .iter()
                 .map(|c| (benv[*c][k] - bg_ch[*c][k]).max(0.0))
                 .sum();
             found.push((r, k, excess, st[k]));
         }
-        st_rails[r] = st;
     }
     // Cross-talk: a burst much weaker than a simultaneous one on the other rail is dropped.
     // Through the sleepers it arrives within a sample (1.25 ms) and at least 15 dB down (an
@@ -1813,6 +1884,77 @@ const AXLE_PEAK_SNR: f64 = 2.5;
 /// the bogie wheelbase (2.5 m, 13 % short of a 2.89 m turn) must stay outside.
 pub(crate) const TURN_TOL: f64 = 0.11;
 
+/// Blocks where a rail's burst statistic `st` is over `thr` and the largest within `wn` blocks
+/// either side (the first of equal values), away from gaps on all channels (a burst at the
+/// edge of a gap is an artefact of the fill).
+fn rail_peaks(st: &[f64], thr: f64, wn: usize, gap_all: &[bool]) -> Vec<usize> {
+    let nd = st.len();
+    (1..nd.saturating_sub(1))
+        .filter(|&k| {
+            let lo = k.saturating_sub(wn);
+            let hi = (k + wn + 1).min(nd);
+            st[k] > thr
+                && !st[lo..hi]
+                    .iter()
+                    .enumerate()
+                    .any(|(j, v)| *v > st[k] || (*v == st[k] && lo + j < k))
+                && !gap_all[lo..hi].iter().any(|b| *b)
+        })
+        .collect()
+}
+
+/// A flat is its own speedometer: it strikes once per wheel turn. From the strikes of each
+/// rail (`peaks[r]`: block time s, burst ratio), the wheel-turn period that three strikes in
+/// a row share within 3 % (plus one block), each period in `[t_lo, t_hi]`, one of the three
+/// at least `strong` (a flat's strikes away from the sensors are weak, down to the detection
+/// threshold at high speed; roughness makes single weak bursts, not equally spaced ones
+/// with a strong one among them). Returns the median
+/// period of the triples one turn apart and their count; `None` when none is found or when a
+/// triple's period is not within 6 % of a multiple of the shortest (the wheels of one train
+/// turn at one period within their radii's spread; a chance coincidence of two wheels'
+/// strikes does not).
+fn strike_period_s(
+    peaks: &[Vec<(f64, f64)>; 2],
+    strong: f64,
+    t_lo: f64,
+    t_hi: f64,
+    dt_block: f64,
+) -> Option<(f64, usize)> {
+    let mut periods = Vec::new();
+    for p in peaks {
+        for i in 0..p.len() {
+            for j in i + 1..p.len() {
+                let a = p[j].0 - p[i].0;
+                if a < t_lo || a > t_hi {
+                    continue;
+                }
+                for l in j + 1..p.len() {
+                    let b = p[l].0 - p[j].0;
+                    let has_strong = p[i].1.max(p[j].1).max(p[l].1) >= strong;
+                    if has_strong && (b - a).abs() <= 0.03 * a + dt_block {
+                        periods.push(0.5 * (a + b));
+                    }
+                }
+            }
+        }
+    }
+    if periods.is_empty() {
+        return None;
+    }
+    // The shortest is the turn; triples of every second strike give twice it.
+    let lo = periods.iter().copied().fold(f64::MAX, f64::min);
+    let fits = |p: f64| {
+        let m = (p / lo).round().max(1.0);
+        (p / (m * lo) - 1.0).abs() <= 0.06
+    };
+    if !periods.iter().all(|p| fits(*p)) {
+        return None;
+    }
+    let mut turn: Vec<f64> = periods.into_iter().filter(|p| *p <= 1.06 * lo).collect();
+    let n = turn.len();
+    Some((median(&mut turn), n))
+}
+
 /// Misfit of a burst's arrival times at a rail's sensors to a strike at `x_m` travelling at
 /// the bending group velocity, in (0.1 ms)^2 summed over the sensors (means removed); `None`
 /// with fewer than three usable onsets.
@@ -2152,6 +2294,37 @@ fn two_extremes(v: &[f64]) -> ([f64; 2], [f64; 2]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The strike period: one wheel's strikes every 0.155 s (a strong one among weak ones) give
+    /// the turn, five strikes too (their every-second triples are twice the turn); weak strikes
+    /// alone, strikes out of the period range, or two wheels' strikes at unrelated spacings
+    /// give none.
+    #[test]
+    fn strike_period_needs_a_strong_strike_in_equally_spaced_triples() {
+        let (lo, hi, blk) = (0.06, 0.8, 0.00125);
+        let wheel = |t0: f64, n: usize, strong: usize| -> Vec<(f64, f64)> {
+            (0..n)
+                .map(|k| {
+                    (
+                        t0 + 0.155 * k as f64,
+                        if k == strong { 500.0 } else { 15.0 },
+                    )
+                })
+                .collect()
+        };
+        let (t, n) = strike_period_s(&[wheel(1.0, 3, 1), vec![]], 40.0, lo, hi, blk).unwrap();
+        assert!((t - 0.155).abs() < 1e-9 && n == 1, "{t} {n}");
+        let (t, n) =
+            strike_period_s(&[wheel(1.0, 5, 2), wheel(1.03, 3, 0)], 40.0, lo, hi, blk).unwrap();
+        assert!((t - 0.155).abs() < 1e-9 && n == 4, "{t} {n}");
+        assert!(strike_period_s(&[wheel(1.0, 3, 9), vec![]], 40.0, lo, hi, blk).is_none());
+        assert!(strike_period_s(&[wheel(1.0, 3, 1), vec![]], 40.0, 0.2, hi, blk).is_none());
+        // Two triples whose periods differ by 20 %: no common turn.
+        let other: Vec<(f64, f64)> = (0..3)
+            .map(|k| (1.0 + 0.186 * f64::from(k), 500.0))
+            .collect();
+        assert!(strike_period_s(&[wheel(1.0, 3, 1), other], 40.0, lo, hi, blk).is_none());
+    }
 
     /// The axle stack's robust value: on six noisy copies of a signature it is the median (not
     /// the second smallest, 1.3 deviations low); ring-down on the three channels of one rail at

@@ -818,6 +818,53 @@ mod tests {
             }
         }
     }
+
+    /// Heavy flats ring on all sensors at once and pulled the stack's speed by +18 %, -26 % and
+    /// +82 % on these seed-1 bogies (67, 65 and 68 km/h, load ratios 2.7-5.5). With the wrong
+    /// speed the trajectories are wrong: the flats' strikes went to the healthy axle (two false
+    /// impacts each, and on item 48 the flat axle was not found at all). The flats' own strike
+    /// period keeps the speed within the worn-wheel window of the nominal wheel's.
+    #[test]
+    fn heavy_flats_do_not_pull_the_speed() {
+        let site = site();
+        let analyzer = Analyzer::new(&site, None).expect("analyzer");
+        let opts = DatasetOptions {
+            seed: 1,
+            healthy_fraction: 0.0,
+            ..DatasetOptions::default()
+        };
+        let twin = TwinModel::new(&site, &opts.twin).expect("twin");
+        let ctx = Ctx::uncorrected(&site, &twin, &analyzer, &opts);
+        for item in [83u64, 96, 48] {
+            let bogie = simulate_bogie(&ctx, item).expect("simulation");
+            let (records, _) = run_analyzer(&analyzer, &bogie.channels, site.fs_hz);
+            assert_eq!(records.len(), 4, "item {item}: {} records", records.len());
+            for r in &records {
+                let e = r.speed_mps / bogie.v - 1.0;
+                // The window: 0.88-1.04 of the nominal wheel's strike speed.
+                assert!(
+                    (-0.12..=0.04).contains(&e),
+                    "item {item}: speed error {:.2} %",
+                    100.0 * e
+                );
+            }
+            for (d, _) in &bogie.results {
+                let r = records
+                    .iter()
+                    .find(|r| r.axle_index as usize == d.axle && r.side == d.side)
+                    .expect("record");
+                assert_eq!(
+                    r.impact_detected,
+                    d.flat.is_some(),
+                    "item {item} axle {} {:?}: impact {} on a {} wheel",
+                    d.axle,
+                    d.side,
+                    r.impact_detected,
+                    if d.flat.is_some() { "flat" } else { "healthy" }
+                );
+            }
+        }
+    }
 }
 
 #[cfg(test)]

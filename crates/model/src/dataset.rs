@@ -56,8 +56,12 @@ pub struct DatasetRow {
     pub flat: Option<FlatSpec>,
     /// Flat depth actually simulated, m (chord depth for new flats); 0 for healthy wheels.
     pub flat_depth_m: f64,
-    /// Axle speed, m/s.
+    /// Axle speed, m/s (the simulated, true speed).
     pub speed_mps: f64,
+    /// The DSP's speed of the axle, m/s (the model's `speed_mps` input, as in operation;
+    /// absent in older files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_est_mps: Option<f64>,
     /// Static wheel load, N.
     pub static_load_n: f64,
     /// Static wheel load the DSP estimated from the wheel's quasi-static signature, N (the
@@ -97,7 +101,8 @@ impl InputSource for DatasetRow {
             InputName::Pp1Raw => f.rms_pp1_mps2,
             InputName::Pp2Raw => f.rms_pp2_mps2,
             InputName::Severity => self.severity,
-            InputName::SpeedMps => self.speed_mps,
+            // What operation sees, like the load: the DSP's speed when the row carries it.
+            InputName::SpeedMps => self.speed_est_mps.unwrap_or(self.speed_mps),
             // What operation sees: the DSP's estimate from the quasi-static signature, the
             // true load only for rows made without one.
             InputName::StaticLoadN => self.static_load_est_n.unwrap_or(self.static_load_n),

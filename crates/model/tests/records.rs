@@ -25,6 +25,7 @@ fn row(i: u64) -> DatasetRow {
         }),
         flat_depth_m: 1e-4,
         speed_mps: 5.6 + 0.37 * i as f64,
+        speed_est_mps: None,
         static_load_n: 60e3 + 500.0 * i as f64,
         static_load_est_n: None,
         impact_detected: i % 3 != 0,

@@ -517,6 +517,7 @@ fn label_bogie(
             flat: d.flat,
             flat_depth_m: d.flat.map_or(0.0, |f| f.depth_or_chord_m(radius)),
             speed_mps: v,
+            speed_est_mps: Some(rec.speed_mps),
             static_load_n: d.static_load_n,
             static_load_est_n: rec.static_load_est_n,
             impact_detected: rec.impact_detected,

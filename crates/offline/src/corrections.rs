@@ -591,7 +591,7 @@ mod tests {
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
     /// variation must be at least 3x smaller than the raw peak's.
     #[test]
-    #[ignore = "heavy (twin on the 20-passage series, about 2 min on 2 cores) and failing (measured 14 Dec, session 6): the flat is measured on 20 of 20 passages, but the CV ratio is 1.53 (raw peak 0.672, severity 0.440), not 3, and the load-ratio RMSE 0.317 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
+    #[ignore = "heavy (twin on the 20-passage series, about 2 min on 2 cores) and failing (measured 16 Dec, session 9): the flat is measured on 20 of 20 passages, but the CV ratio is 1.54 (raw peak 0.672, severity 0.437), not 3, and the load-ratio RMSE 0.310 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),

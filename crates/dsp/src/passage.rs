@@ -590,6 +590,8 @@ pub(crate) fn analyse(
     // A stack speed outside the strikes' window is the ring-down's (heavy flats, whose
     // ring-down reaches all sensors at once, pull the stack's optimum by 10-80 %): the best
     // speed inside the window instead.
+    // (stack speed, window) when the window overrode the stack: every record says so.
+    let mut speed_bounded: Option<(f64, f64, f64)> = None;
     if let (Some((lo, hi)), Some(b)) = (turn_window, best) {
         if !(lo..=hi).contains(&b.2) {
             let mut inside = None;
@@ -622,6 +624,7 @@ pub(crate) fn analyse(
                     b.2, ib.2
                 ));
                 best = Some(ib);
+                speed_bounded = Some((b.2, lo, hi));
             }
         }
     }
@@ -1713,6 +1716,20 @@ pub(crate) fn analyse(
                         } else {
                             ""
                         }
+                    ),
+                ));
+            }
+            // Only when the stack alone would have ended far from this speed (its coarse 3 %
+            // grid and the peak-time passes move it by up to about 6 %: at 20 km/h the stack's
+            // 5.89 m/s just over a window's 5.77 ends at 5.60 either way).
+            if let Some((v_stack, lo, hi)) =
+                speed_bounded.filter(|b| (b.0 / speed - 1.0).abs() > 0.10)
+            {
+                flags.push(flag(
+                    FlagCode::AxleTrackingPoor,
+                    None,
+                    format!(
+                        "speed bounded by the flats' strike period: the quasi-static stack gave {v_stack:.2} m/s, outside the strikes' {lo:.2}-{hi:.2} m/s (the speed is known to about -12/+4 %, the wheel radius unknown)"
                     ),
                 ));
             }

@@ -848,6 +848,15 @@ mod tests {
                     "item {item}: speed error {:.2} %",
                     100.0 * e
                 );
+                // The record says that its speed was bounded, not measured to 1 %.
+                assert!(
+                    r.flags
+                        .iter()
+                        .any(|f| f.code == flatd_types::FlagCode::AxleTrackingPoor
+                            && f.detail.contains("strike period")),
+                    "item {item}: flags {:?}",
+                    r.flags
+                );
             }
             for (d, _) in &bogie.results {
                 let r = records

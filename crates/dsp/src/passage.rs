@@ -354,13 +354,17 @@ pub(crate) fn analyse(
             }
         }
     }
-    // Rail burst statistic: the strongest sensor's burst ratio (an impact is loudest at one).
-    let st_rails: [Vec<f64>; 2] = std::array::from_fn(|r| {
-        let chs: Vec<usize> = plan.rail_channels[r]
+    // The working channels of each rail.
+    let rail_chs: [Vec<usize>; 2] = std::array::from_fn(|r| {
+        plan.rail_channels[r]
             .iter()
             .copied()
             .filter(|c| !dead[*c])
-            .collect();
+            .collect()
+    });
+    // Rail burst statistic: the strongest sensor's burst ratio (an impact is loudest at one).
+    let st_rails: [Vec<f64>; 2] = std::array::from_fn(|r| {
+        let chs = &rail_chs[r];
         if chs.is_empty() {
             return Vec::new();
         }
@@ -1284,11 +1288,7 @@ pub(crate) fn analyse(
     // ---- impacts -----------------------------------------------------------------------------
     let mut found: Vec<(usize, usize, f64, f64)> = Vec::new(); // (rail, k, excess, ratio)
     for r in 0..2 {
-        let chs: Vec<usize> = plan.rail_channels[r]
-            .iter()
-            .copied()
-            .filter(|c| !dead[*c])
-            .collect();
+        let chs = &rail_chs[r];
         if chs.is_empty() {
             continue;
         }
@@ -1326,14 +1326,10 @@ pub(crate) fn analyse(
             continue;
         }
         let (r, k) = (*r, *k);
-        let chs: Vec<usize> = plan.rail_channels[r]
-            .iter()
-            .copied()
-            .filter(|c| !dead[*c])
-            .collect();
+        let chs = rail_chs[r].as_slice();
         // Excess burst energy per sensor.
         let mut lx = Vec::new();
-        for &c in &chs {
+        for &c in chs {
             let s: f64 = benv[c][k.saturating_sub(2)..(k + 7).min(nd)].iter().sum();
             let ki = k as isize;
             let mut bsum = 0.0;
@@ -1381,7 +1377,7 @@ pub(crate) fn analyse(
             let a0 = best_i.saturating_sub((0.004 * fs) as u64).max(i_w0 + 1);
             let a1 = (best_i + (0.002 * fs) as u64).min(i_w1);
             let mut o = Vec::new();
-            for &c in &chs {
+            for &c in chs {
                 let mut mx = 0.0f32;
                 for i in a0..a1 {
                     let dv = (rings.raw_at(c, i) - rings.raw_at(c, i - 1)).abs();

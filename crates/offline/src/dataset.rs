@@ -801,22 +801,31 @@ mod tests {
                 let bogie = simulate_bogie(&ctx, item).expect("simulation");
                 let (records, _) = run_analyzer(&analyzer, &bogie.channels, site.fs_hz);
                 assert_eq!(records.len(), 4, "item {item}: {} records", records.len());
-                for (d, _) in &bogie.results {
-                    let r = records
-                        .iter()
-                        .find(|r| r.axle_index as usize == d.axle && r.side == d.side)
-                        .expect("record");
-                    assert_eq!(
-                        r.impact_detected,
-                        d.flat.is_some(),
-                        "item {item} axle {} {:?}: impact {} on a {} wheel",
-                        d.axle,
-                        d.side,
-                        r.impact_detected,
-                        if d.flat.is_some() { "flat" } else { "healthy" }
-                    );
-                }
+                assert_impact_on_flat_wheels_only(item, &bogie, &records);
             }
+        }
+    }
+
+    /// Every wheel of a simulated bogie has an impact in its record exactly when it is flat.
+    fn assert_impact_on_flat_wheels_only(
+        item: u64,
+        bogie: &Bogie,
+        records: &[flatd_types::WheelRecord],
+    ) {
+        for (d, _) in &bogie.results {
+            let r = records
+                .iter()
+                .find(|r| r.axle_index as usize == d.axle && r.side == d.side)
+                .expect("record");
+            assert_eq!(
+                r.impact_detected,
+                d.flat.is_some(),
+                "item {item} axle {} {:?}: impact {} on a {} wheel",
+                d.axle,
+                d.side,
+                r.impact_detected,
+                if d.flat.is_some() { "flat" } else { "healthy" }
+            );
         }
     }
 
@@ -858,21 +867,7 @@ mod tests {
                     r.flags
                 );
             }
-            for (d, _) in &bogie.results {
-                let r = records
-                    .iter()
-                    .find(|r| r.axle_index as usize == d.axle && r.side == d.side)
-                    .expect("record");
-                assert_eq!(
-                    r.impact_detected,
-                    d.flat.is_some(),
-                    "item {item} axle {} {:?}: impact {} on a {} wheel",
-                    d.axle,
-                    d.side,
-                    r.impact_detected,
-                    if d.flat.is_some() { "flat" } else { "healthy" }
-                );
-            }
+            assert_impact_on_flat_wheels_only(item, &bogie, &records);
         }
     }
 }

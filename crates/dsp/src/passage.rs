@@ -378,9 +378,6 @@ pub(crate) fn analyse(
     // 0.88-1.04 of it (with 2 % for the strike timing); the stack's speed must lie there too.
     let turn_window: Option<(f64, f64)> = {
         let peaks: [Vec<(f64, f64)>; 2] = std::array::from_fn(|r| {
-            if st_rails[r].is_empty() {
-                return Vec::new();
-            }
             rail_peaks(&st_rails[r], plan.opts.impact_ratio, wn, &gap_all)
                 .into_iter()
                 .map(|k| (k as f64 / fsd, st_rails[r][k]))
@@ -490,7 +487,6 @@ pub(crate) fn analyse(
     let mut scan_series: Vec<Option<ScanSeries>> = vec![None; 2 * plan.lp_bank.len()];
     let v_lo = (plan.opts.crawl_speed_mps * 0.5).max(0.5);
     let v_hi = 70.0f64;
-    let mut best: Option<(f64, i8, f64, f64, usize)> = None; // (J, dir, v, pol, variant)
     let mut st = Vec::new();
     // The scan's speed grid (3 % steps), shared by the train's scan and the segments' scans.
     let mut grid = Vec::new();
@@ -577,52 +573,47 @@ pub(crate) fn analyse(
             }
         }
     }
-    // The best in the order of a full scan (speed, variant, direction, polarity).
-    for (i, &v) in grid.iter().enumerate() {
-        for var in 0..n_var {
-            let Some(t) = jtab[2 * i + var] else { continue };
-            for (di, dir) in [1i8, -1].into_iter().enumerate() {
-                for (pi, pol) in [1.0f64, -1.0].into_iter().enumerate() {
-                    let jv = t[di][pi];
-                    if best.is_none_or(|b| jv > b.0) {
-                        best = Some((jv, dir, v, pol, var));
+    // The best in the order of a full scan (speed, variant, direction, polarity) among the
+    // evaluated grid speeds in `range`: (J, dir, v, pol, variant).
+    type Best = (f64, i8, f64, f64, usize);
+    let best_in = |jtab: &[Option<[[f64; 2]; 2]>], range: (f64, f64)| -> Option<Best> {
+        let mut best: Option<Best> = None;
+        for (i, &v) in grid.iter().enumerate() {
+            if !(range.0..=range.1).contains(&v) {
+                continue;
+            }
+            for var in 0..n_var {
+                let Some(t) = jtab[2 * i + var] else { continue };
+                for (di, dir) in [1i8, -1].into_iter().enumerate() {
+                    for (pi, pol) in [1.0f64, -1.0].into_iter().enumerate() {
+                        let jv = t[di][pi];
+                        if best.is_none_or(|b| jv > b.0) {
+                            best = Some((jv, dir, v, pol, var));
+                        }
                     }
                 }
             }
         }
-    }
+        best
+    };
+    let mut best = best_in(&jtab, (f64::MIN, f64::MAX));
     // A stack speed outside the strikes' window is the ring-down's (heavy flats, whose
     // ring-down reaches all sensors at once, pull the stack's optimum by 10-80 %): the best
-    // speed inside the window instead.
-    // (stack speed, window) when the window overrode the stack: every record says so.
+    // speed inside the window instead, every grid speed there evaluated. `speed_bounded`
+    // keeps (stack speed, window) for the records' flag.
     let mut speed_bounded: Option<(f64, f64, f64)> = None;
     if let (Some((lo, hi)), Some(b)) = (turn_window, best) {
         if !(lo..=hi).contains(&b.2) {
-            let mut inside = None;
-            for (i, &v) in grid.iter().enumerate() {
-                if !(lo..=hi).contains(&v) {
-                    continue;
-                }
-                for var in 0..n_var {
-                    let t = match jtab[2 * i + var] {
-                        Some(t) => t,
-                        None => {
-                            let t = eval(i, var, &mut scan_series);
-                            jtab[2 * i + var] = Some(t);
-                            t
-                        }
-                    };
-                    for (di, dir) in [1i8, -1].into_iter().enumerate() {
-                        for (pi, pol) in [1.0f64, -1.0].into_iter().enumerate() {
-                            let jv = t[di][pi];
-                            if inside.is_none_or(|b: (f64, i8, f64, f64, usize)| jv > b.0) {
-                                inside = Some((jv, dir, v, pol, var));
-                            }
+            for i in 0..grid.len() {
+                if (lo..=hi).contains(&grid[i]) {
+                    for var in 0..n_var {
+                        if jtab[2 * i + var].is_none() {
+                            jtab[2 * i + var] = Some(eval(i, var, &mut scan_series));
                         }
                     }
                 }
             }
-            if let Some(ib) = inside {
+            if let Some(ib) = best_in(&jtab, (lo, hi)) {
                 pa.notes.push(format!(
                     "stack speed {:.2} m/s outside the strikes' {lo:.2}-{hi:.2} m/s: {:.2} m/s",
                     b.2, ib.2

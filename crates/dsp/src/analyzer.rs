@@ -706,52 +706,59 @@ impl Analyzer {
             let phase = (self.rings.n % d as u64) as usize;
             let take = (m - j).min(d - phase);
             let pos = (self.rings.n % cap) as usize;
-            for c in 0..N_CHANNELS {
-                let src = &block.channels[c][j..j + take];
-                self.rings.raw[c][pos..pos + take].copy_from_slice(src);
-                let acc = &mut self.acc[c];
-                let sat = self.plan.sat_level_mps2[c];
-                // Accumulated sample by sample into the block's state: the result does not
-                // depend on where the stream was cut into blocks.
-                let (mut cnt, mut env, mut prev) = (acc.cnt, acc.env, acc.prev);
-                let (mut nan, mut sflag) = (false, false);
-                for &x in src {
-                    let dx = x - prev;
-                    let fin = x.is_finite();
-                    cnt += u32::from(fin);
-                    if dx.is_finite() {
-                        env += f64::from(dx * dx);
-                    }
-                    sflag |= x.abs() >= sat;
-                    nan |= !fin;
-                    prev = x;
-                }
-                acc.cnt = cnt;
-                acc.env = env;
-                acc.prev = prev;
-                acc.nan |= nan;
-                acc.sat |= sflag;
+            let src: [&[f32]; N_CHANNELS] =
+                std::array::from_fn(|c| &block.channels[c][j..j + take]);
+            for (ring, x) in self.rings.raw.iter_mut().zip(&src) {
+                ring[pos..pos + take].copy_from_slice(x);
             }
-            // Burst band: the six channels side by side, sample by sample (a missing sample
-            // restarts that channel's filter).
-            for i in j..j + take {
-                let fin: [bool; N_CHANNELS] =
-                    std::array::from_fn(|c| block.channels[c][i].is_finite());
-                let mut f: [f64; N_CHANNELS] = std::array::from_fn(|c| {
-                    if fin[c] {
-                        f64::from(block.channels[c][i])
-                    } else {
-                        0.0
+            // The block's state, accumulated sample by sample (the result does not depend on
+            // where the stream was cut into blocks): count, first-difference energy and flags,
+            // and the burst band (the six channels' filters side by side; a missing sample
+            // restarts that channel's filter) and its energy. The six channels advance
+            // together, each through its own chain of additions in sample order (as one
+            // channel at a time would), so their chains overlap; the state stays in locals
+            // and the per-sample work has no bounds checks or out-of-line calls.
+            let sat = self.plan.sat_level_mps2;
+            let mut cnt: [u32; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].cnt);
+            let mut env: [f64; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].env);
+            let mut benv: [f64; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].benv);
+            let mut prev: [f32; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].prev);
+            let mut nan = [false; N_CHANNELS];
+            let mut sflag = [false; N_CHANNELS];
+            for i in 0..take {
+                let mut fin = [false; N_CHANNELS];
+                let mut f = [0.0f64; N_CHANNELS];
+                for c in 0..N_CHANNELS {
+                    let x = src[c][i];
+                    let dx = x - prev[c];
+                    fin[c] = x.is_finite();
+                    cnt[c] += u32::from(fin[c]);
+                    if dx.is_finite() {
+                        env[c] += f64::from(dx * dx);
                     }
-                });
+                    sflag[c] |= x.abs() >= sat[c];
+                    nan[c] |= !fin[c];
+                    prev[c] = x;
+                    if fin[c] {
+                        f[c] = f64::from(x);
+                    }
+                }
                 self.burst.step(&mut f);
                 for c in 0..N_CHANNELS {
                     if fin[c] {
-                        self.acc[c].benv += f[c] * f[c];
+                        benv[c] += f[c] * f[c];
                     } else {
                         self.burst.reset(c);
                     }
                 }
+            }
+            for (c, a) in self.acc.iter_mut().enumerate() {
+                a.cnt = cnt[c];
+                a.env = env[c];
+                a.benv = benv[c];
+                a.prev = prev[c];
+                a.nan |= nan[c];
+                a.sat |= sflag[c];
             }
             self.rings.n += take as u64;
             j += take;
@@ -768,30 +775,36 @@ impl Analyzer {
         let cap = self.rings.cap as u64;
         let klen = self.plan.dec_kernel.len() as u64;
         let i_first = self.rings.n.saturating_sub(klen);
-        for c in 0..N_CHANNELS {
-            let a = self.acc[c];
-            let ok = a.cnt as usize * 2 >= d;
-            let mut m = 0.0f64;
-            if self.rings.n >= klen {
-                let p0 = (i_first % cap) as usize;
-                let ring = &self.rings.raw[c];
-                if p0 + klen as usize <= ring.len() {
-                    for (h, x) in self
-                        .plan
-                        .dec_kernel
-                        .iter()
-                        .zip(&ring[p0..p0 + klen as usize])
-                    {
-                        m += h * f64::from(*x);
-                    }
-                } else {
-                    for (j, h) in self.plan.dec_kernel.iter().enumerate() {
-                        m += h * f64::from(ring[((i_first + j as u64) % cap) as usize]);
+        // The anti-alias kernel over the last `klen` samples, the six channels side by side:
+        // each channel's sum is its own chain of additions in kernel order (as one channel at
+        // a time), and the six independent chains overlap instead of waiting on one another.
+        let mut means = [0.0f64; N_CHANNELS];
+        if self.rings.n >= klen {
+            let p0 = (i_first % cap) as usize;
+            let kernel = &self.plan.dec_kernel;
+            if p0 + klen as usize <= self.rings.cap {
+                let win: [&[f32]; N_CHANNELS] =
+                    std::array::from_fn(|c| &self.rings.raw[c][p0..p0 + klen as usize]);
+                for (j, h) in kernel.iter().enumerate() {
+                    for c in 0..N_CHANNELS {
+                        means[c] += h * f64::from(win[c][j]);
                     }
                 }
             } else {
-                m = f64::NAN;
+                for (j, h) in kernel.iter().enumerate() {
+                    let p = ((i_first + j as u64) % cap) as usize;
+                    for c in 0..N_CHANNELS {
+                        means[c] += h * f64::from(self.rings.raw[c][p]);
+                    }
+                }
             }
+        } else {
+            means = [f64::NAN; N_CHANNELS];
+        }
+        for c in 0..N_CHANNELS {
+            let a = self.acc[c];
+            let ok = a.cnt as usize * 2 >= d;
+            let m = means[c];
             self.rings.dmean[c][slot] = if m.is_finite() { m as f32 } else { f32::NAN };
             // Envelopes scaled to a full block when a few samples were missing.
             let full_block = |e: f64| {

@@ -280,33 +280,54 @@ impl Sos {
     /// bound by the latency of its multiply-adds, not by their count).
     fn run_frames(&self, x: &mut [f64], m: usize, reverse: bool) {
         const MAXC: usize = 8;
-        const MAX: usize = 12;
         assert!(
             (1..=MAXC).contains(&m),
             "run_frames: {m} channels (1..={MAXC})"
         );
+        match m {
+            1 => self.run_frames_n::<1>(x, reverse),
+            2 => self.run_frames_n::<2>(x, reverse),
+            3 => self.run_frames_n::<3>(x, reverse),
+            4 => self.run_frames_n::<4>(x, reverse),
+            5 => self.run_frames_n::<5>(x, reverse),
+            6 => self.run_frames_n::<6>(x, reverse),
+            7 => self.run_frames_n::<7>(x, reverse),
+            _ => self.run_frames_n::<8>(x, reverse),
+        }
+    }
+
+    /// [`Sos::run_frames`] for `M` channels known at compile time: each frame goes through
+    /// the cascade section by section with the channels side by side (as
+    /// [`SosStreamMulti::step`]), so the compiler can keep the state in registers and put
+    /// channels in SIMD lanes. Per channel the operations and their order are unchanged.
+    fn run_frames_n<const M: usize>(&self, x: &mut [f64], reverse: bool) {
+        const MAX: usize = 12;
         let ns = self.sections.len().min(MAX);
         let mut co = [[0.0f64; 5]; MAX];
         for (c, s) in co.iter_mut().zip(&self.sections) {
             *c = [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]];
         }
-        let mut z = [[[0.0f64; MAXC]; 2]; MAX];
+        let co = &co[..ns];
+        let mut z = [[[0.0f64; M]; 2]; MAX];
+        let z = &mut z[..ns];
         let mut step = |f: &mut [f64]| {
-            for (ch, v) in f.iter_mut().enumerate() {
-                let mut xv = *v;
-                for (c, zz) in co[..ns].iter().zip(z[..ns].iter_mut()) {
+            let mut v = [0.0f64; M];
+            v.copy_from_slice(f);
+            for (c, zz) in co.iter().zip(z.iter_mut()) {
+                for ch in 0..M {
+                    let xv = v[ch];
                     let y = c[0] * xv + zz[0][ch];
                     zz[0][ch] = c[1] * xv - c[3] * y + zz[1][ch];
                     zz[1][ch] = c[2] * xv - c[4] * y;
-                    xv = y;
+                    v[ch] = y;
                 }
-                *v = xv;
             }
+            f.copy_from_slice(&v);
         };
         if reverse {
-            x.chunks_exact_mut(m).rev().for_each(&mut step);
+            x.chunks_exact_mut(M).rev().for_each(&mut step);
         } else {
-            x.chunks_exact_mut(m).for_each(&mut step);
+            x.chunks_exact_mut(M).for_each(&mut step);
         }
     }
 

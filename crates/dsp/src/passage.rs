@@ -463,21 +463,25 @@ pub(crate) fn analyse(
         for &c in &working {
             // m[i] = some source sample k has |i - k| <= dil: one pass each way (a fill of
             // 2 dil + 1 per source sample costs 400 times more on long blanks at low cut-offs).
-            let src = |k: usize| (with_blank && blank[c][k]) || bad[c][k];
-            let mut m = vec![false; nd];
-            let mut last: Option<usize> = None;
-            for (k, mk) in m.iter_mut().enumerate() {
-                if src(k) {
-                    last = Some(k);
-                }
-                *mk = last.is_some_and(|l| k - l <= dil);
+            // The source flags first, then each pass keeps the distance to the nearest source
+            // sample seen so far (`usize::MAX`: none yet) instead of its index.
+            let mut m: Vec<bool> = if with_blank {
+                blank[c].iter().zip(&bad[c]).map(|(a, b)| *a || *b).collect()
+            } else {
+                bad[c].clone()
+            };
+            let mut since = usize::MAX;
+            for mk in m.iter_mut() {
+                since = if *mk { 0 } else { since.saturating_add(1) };
+                *mk = since <= dil;
             }
-            let mut next: Option<usize> = None;
+            // (The forward pass's output is a superset of the sources: a source has distance
+            // 0. Its sources are taken again from `bad` and `blank`.)
+            let mut until = usize::MAX;
             for (k, mk) in m.iter_mut().enumerate().rev() {
-                if src(k) {
-                    next = Some(k);
-                }
-                *mk |= next.is_some_and(|l| l - k <= dil);
+                let src = (with_blank && blank[c][k]) || bad[c][k];
+                until = if src { 0 } else { until.saturating_add(1) };
+                *mk |= until <= dil;
             }
             ms[c] = m;
         }
@@ -2278,19 +2282,28 @@ fn stack_kth(
 fn two_extremes(v: &[f64]) -> ([f64; 2], [f64; 2]) {
     let (mut a0, mut a1) = (f64::INFINITY, f64::INFINITY);
     let (mut b0, mut b1) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+    // Written as selects rather than nested branches: the channel values come in no
+    // particular order, so branches on them are mispredicted often (the stack's hottest
+    // loop), while the selects keep the exact comparisons and updates of the branches.
     for &x in v {
-        if x < a0 {
-            a1 = a0;
-            a0 = x;
-        } else if x < a1 {
-            a1 = x;
-        }
-        if x > b0 {
-            b1 = b0;
-            b0 = x;
-        } else if x > b1 {
-            b1 = x;
-        }
+        let (lt0, lt1) = (x < a0, x < a1);
+        a1 = if lt0 {
+            a0
+        } else if lt1 {
+            x
+        } else {
+            a1
+        };
+        a0 = if lt0 { x } else { a0 };
+        let (gt0, gt1) = (x > b0, x > b1);
+        b1 = if gt0 {
+            b0
+        } else if gt1 {
+            x
+        } else {
+            b1
+        };
+        b0 = if gt0 { x } else { b0 };
     }
     ([a0, a1], [b0, b1])
 }

@@ -466,7 +466,11 @@ pub(crate) fn analyse(
             // The source flags first, then each pass keeps the distance to the nearest source
             // sample seen so far (`usize::MAX`: none yet) instead of its index.
             let mut m: Vec<bool> = if with_blank {
-                blank[c].iter().zip(&bad[c]).map(|(a, b)| *a || *b).collect()
+                blank[c]
+                    .iter()
+                    .zip(&bad[c])
+                    .map(|(a, b)| *a || *b)
+                    .collect()
             } else {
                 bad[c].clone()
             };
@@ -880,7 +884,6 @@ pub(crate) fn analyse(
                 }
             }
             seg_speeds.push((v_seg * 100.0).round() / 100.0);
-            let n_cand_before = cand.len();
             let j = if v_seg == v_est { j0 } else { bank_for(vb.1) };
             if let Some(ys) = full[j].as_ref() {
                 let noise = if j == j0 { noise0 } else { noise_of(ys) };
@@ -910,11 +913,6 @@ pub(crate) fn analyse(
                         cand.push((k, v_seg, j, st[kl]));
                     }
                 }
-            }
-            // Only a segment whose own speed finds axles makes the train's speed vary (one
-            // between bogies holds no signature, and its spurious optimum means nothing).
-            if v_seg != v_est && cand.len() > n_cand_before {
-                varying = true;
             }
             if s1 == nd {
                 break;
@@ -961,6 +959,10 @@ pub(crate) fn analyse(
         // one's axle load and may be missed: a known limit).
         merged.retain(|c| c.3 / (c.1 * c.1) >= 0.4 * typ);
         let cand = merged;
+        // Only a segment whose own speed finds axles makes the train's speed vary (one
+        // between bogies holds no signature, and its spurious optimum means nothing): an axle
+        // peak found at a segment's own speed that survives the checks above.
+        varying |= cand.iter().any(|c| c.1 != v_est);
         pa.notes.push(format!(
         "v_est {v_est:.3} m/s (coarse {v0:.2}), direction {dir}, polarity {pol}, low-pass {fc:.1} Hz, bursts {}; qs noise {:?}; segment speeds {seg_speeds:?}; {} axle peaks in the stack",
         if use_blank { "bridged" } else { "left in" },
@@ -1883,7 +1885,13 @@ const ONSET_RES_MAX: f64 = 25.0;
 /// background (the impact statistic before the burst band).
 const BLANK_RATIO: f64 = 6.0;
 /// An axle candidate's stack peak over the largest channel's quasi-static noise deviation.
-const AXLE_PEAK_SNR: f64 = 2.5;
+/// The axle stack `min(median, 3 x second smallest)` of noise alone sits well below zero and
+/// rarely rises above it (on a seed-1 healthy bogie at 26 km/h its largest excursion off the
+/// axles was 0.8 deviations, its median -2.2), while a lone bogie's signatures at 25-37 km/h
+/// stand only 1.8-2.4 deviations high in it. At 2.5, 3 of 100 healthy data-set bogies per
+/// seed lost an axle there; at 1.5 none did, and no spurious axle appeared (the amplitude,
+/// activity and trajectory checks that follow the candidates hold).
+const AXLE_PEAK_SNR: f64 = 1.5;
 
 /// Tolerance on one wheel turn of travel between two strikes of one flat, as a share of the
 /// circumference: the wheel's radius against the site's nominal (wear), plus the speed

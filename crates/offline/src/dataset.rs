@@ -870,6 +870,33 @@ mod tests {
             assert_impact_on_flat_wheels_only(item, &bogie, &records);
         }
     }
+
+    /// Lone healthy bogies at 26-37 km/h whose quasi-static signatures stood only 1.8-2.4 times
+    /// the noisiest channel's low-passed noise deviation in the stack (seed-1 items 8, 15, 20
+    /// of the healthy set): one or both axles were lost under the old candidate threshold of
+    /// 2.5 deviations. The stack is the median of the channels bounded by three times the
+    /// second smallest, so noise alone seldom reaches one deviation; both axles are found now.
+    #[test]
+    fn weak_low_speed_bogies_keep_both_axles() {
+        let site = site();
+        let analyzer = Analyzer::new(&site, None).expect("analyzer");
+        let opts = DatasetOptions {
+            seed: 1,
+            healthy_fraction: 1.0,
+            ..DatasetOptions::default()
+        };
+        let twin = TwinModel::new(&site, &opts.twin).expect("twin");
+        let ctx = Ctx::uncorrected(&site, &twin, &analyzer, &opts);
+        for item in [8u64, 15, 20] {
+            let bogie = simulate_bogie(&ctx, item).expect("simulation");
+            let (records, _) = run_analyzer(&analyzer, &bogie.channels, site.fs_hz);
+            assert_eq!(records.len(), 4, "item {item}: {} records", records.len());
+            let axles: std::collections::BTreeSet<u32> =
+                records.iter().map(|r| r.axle_index).collect();
+            assert_eq!(axles.len(), 2, "item {item}: axles {axles:?}");
+            assert_impact_on_flat_wheels_only(item, &bogie, &records);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -993,6 +1020,7 @@ mod debug {
         );
         let notes = env_s("FLATD_YIELD_NOTES");
         let notes_all = notes.as_deref() == Some("2");
+        let impacts_all = notes.as_deref() == Some("3");
         let notes = notes.is_some();
         std::fs::create_dir_all(&dir).unwrap();
         let healthy: f64 = env_s("FLATD_YIELD_HEALTHY")
@@ -1124,6 +1152,29 @@ mod debug {
             );
             if let Some(pa) = last.as_ref().filter(|_| notes_all || (!ok && notes)) {
                 line += &format!("\n    notes {:?}", pa.notes);
+            }
+            if let Some(pa) = last.as_ref().filter(|_| impacts_all) {
+                for (axle, left, flat, _, strikes) in &wheels {
+                    line += &format!(
+                        "\n    truth a{axle}{} flat {flat} strikes {:?}",
+                        if *left { 'L' } else { 'R' },
+                        strikes.iter().map(|t| *t as f64 * 1e-9).collect::<Vec<_>>()
+                    );
+                }
+                for a in &pa.axles {
+                    line += &format!("\n    axle {a:?}");
+                }
+                for i in &pa.impacts {
+                    line += &format!(
+                        "\n    impact t {:.4} {:?} axle {:?} pos {:.2} r {:.1} p {:.1}",
+                        i.t_ns as f64 * 1e-9,
+                        i.side,
+                        i.axle_index,
+                        i.position_m,
+                        i.energy_ratio,
+                        i.partner_ratio
+                    );
+                }
             }
             out.lock().unwrap().push((item, line, ok, n_flat, n_det));
         };

@@ -11,11 +11,12 @@
 //! conditions against the truth.
 //! Default tests: every catalogue effect but bay spacing (null, mount resonance, low-pass,
 //! pad stiffness, ballast stiffness, voided sleeper, pad damping with its product-level
-//! gain) and the conditions against the truth; each diagnosis makes its own 330-580 wheel
-//! runs, about 130-150 CPU-s (nothing is shared with `tests/diagnose.rs`). Ignored, with
+//! gain) and the conditions against the truth; each diagnosis makes its own 330-660 wheel
+//! runs, about 130-170 CPU-s (nothing is shared with `tests/diagnose.rs`). Ignored, with
 //! their measured figures: bay spacing (20 passages: not resolved through the DSP path) and
-//! the randomised case (its default seed draws a voided sleeper whose DSP speeds are 7-10 %
-//! low; see `docs/discrepancy.md`).
+//! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
+//! passes since the per-candidate speed calibration, but it is heavy; see
+//! `docs/discrepancy.md`).
 
 mod common;
 use common::{assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted, test_site};
@@ -76,7 +77,7 @@ fn case(hidden: Option<Effect>) -> Arc<Case> {
         .or_default()
         .clone();
     slot.get_or_init(|| {
-        let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8);
+        let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8, false);
         Arc::new(Case {
             measured,
             diagnosis,
@@ -109,7 +110,12 @@ fn print_flat_wheels(wheels: &[WheelConditions]) {
 /// Generates `n_passages` passages from `seed` with `hidden` (the recordings of the default
 /// passages without a track effect are finished from one shared mechanical recording) and
 /// diagnoses them through the DSP path.
-fn run_dsp_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> (Measured, Diagnosis) {
+fn run_dsp_n(
+    hidden: Option<Effect>,
+    seed: u64,
+    n_passages: usize,
+    speed_calibration: bool,
+) -> (Measured, Diagnosis) {
     let site = test_site();
     let gen = gen_opts_n(seed, n_passages);
     let t = std::time::Instant::now();
@@ -123,6 +129,7 @@ fn run_dsp_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> (Measured,
     let tg = t.elapsed();
     let opts = DiagnoseOptions {
         conditions: Some(ConditionsSource::Dsp),
+        speed_calibration,
         ..DiagnoseOptions::default()
     };
     let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
@@ -138,6 +145,21 @@ fn run_dsp_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> (Measured,
         c.timing_rms_error_s, c.flats_true, c.flats_found, c.flats_spurious, c.notes
     );
     print_flat_wheels(&c.wheels);
+    // Per passage: the DSP's speed beside the truth.
+    let mut seen = Vec::new();
+    for w in &c.wheels {
+        if !seen.contains(&w.passage) {
+            seen.push(w.passage);
+            if let Some(t) = w.true_speed_mps {
+                eprintln!(
+                    "    passage {}: DSP speed {:.2} m/s, true {t:.2} (ln ratio {:+.3})",
+                    w.passage,
+                    w.speed_mps,
+                    (w.speed_mps / t).ln()
+                );
+            }
+        }
+    }
     if let Some(f) = d.load_factor_extended {
         // The extended twin's loads (per-candidate calibration) against the truth: the
         // conditions' bias carried through the factor.
@@ -239,17 +261,22 @@ fn dsp_voided_sleeper_is_named_and_fitted() {
 
 /// Effect, size and location drawn from a seed (`FLATD_DIAG_SEED`, default 2026, as the truth
 /// path's `randomised_case`), hidden in the default passages and diagnosed through the DSP
-/// path: the cause named and a held-out gain of at least 0.5. Bay spacing is redrawn, as on
-/// the truth path (8 passages do not resolve it; see `dsp_bay_spacing_is_named_and_fitted`).
-/// Ignored because it fails for its default seed: 2026 draws zone sleeper 4 (beyond the last
-/// sensors) at ballast factor 0.128; the diagnosis names `voided_sleeper`, sleeper 4, factor
-/// 0.261, but the held-out gain is 0.34 (excess 2.26 -> 1.48), with the DSP's speeds 7-10 %
-/// low on that site (speed RMS error 2.09 m/s, loads +20 %, one 32 mm flat fitted 113 mm):
-/// the voided sleeper pulls the last sensors' quasi-static peaks 0.09-0.15 m towards it
-/// (`docs/discrepancy.md`, "DSP speed on a voided sleeper"). The truth path names and fits
-/// the same draw (sleeper 4, 0.141, gain 1.00).
+/// path: named and fitted within the truth path's tolerance, held-out gain at least 0.5
+/// ([`check_named_and_fitted`]). Bay spacing is redrawn, as on the truth path (8 passages do
+/// not resolve it; see `dsp_bay_spacing_is_named_and_fitted`). 2026 draws zone sleeper 4
+/// (beyond the last sensors) at ballast factor 0.128, on which the DSP's speeds are 7-12 % low
+/// (the voided sleeper pulls the last sensors' quasi-static peaks towards it; see
+/// `docs/discrepancy.md`, "DSP speed on a voided sleeper"). Before the per-candidate speed
+/// calibration (2026-12-18; opt-in, `DiagnoseOptions::speed_calibration`, turned on here and
+/// off in the default tests, where it breaks the sleeper-2 case) it failed: sleeper 4 at
+/// 0.261, held-out gain 0.34; with it
+/// (measured 2026-12-18): sleeper 4 at 0.171, gain 0.75 (excess 2.26 -> 0.57), the extended
+/// twin's loads +20 % -> -0.7 % against the truth. Still ignored for its cost (659 wheel runs,
+/// 206 CPU-s on 2 loaded cores). Other draws: `FLATD_DIAG_SEED=19` (voided sleeper 2 at
+/// 0.256) named sleeper 2 at 0.513 with gain 0.70, outside the factor's 0.15 (before the
+/// speed calibration 0.378, gain 0.75; measured with a timing calibration since dropped).
 #[test]
-#[ignore = "fails for the default seed 2026 (voided sleeper 4 at 0.128: named, sleeper 4 at 0.261, held-out gain 0.34 < 0.5) because the DSP's speeds are 7-10 % low on that site; 185 s on 2 loaded cores (576 wheel runs). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
+#[ignore = "heavy: passes for the default seed 2026 (voided sleeper 4 at 0.128: named, sleeper 4 at 0.171, held-out gain 0.75) but costs 659 wheel runs, 208 s wall / 206 CPU-s on 2 loaded cores; FLATD_DIAG_SEED=19 fails the factor tolerance (sleeper 2 at 0.513 for 0.256). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
 fn dsp_randomised_case() {
     let seed: u64 = std::env::var("FLATD_DIAG_SEED")
         .ok()
@@ -266,12 +293,15 @@ fn dsp_randomised_case() {
         }
     };
     eprintln!("randomised DSP case, seed {seed}: hidden {hidden:?}");
-    let d = &case(hidden).diagnosis;
+    // With the (opt-in) per-candidate speed calibration.
+    let (_, d) = run_dsp_n(hidden, GEN_SEED, 8, true);
+    let d = &d;
     match hidden {
         None => assert_eq!(d.cause, "none"),
         Some(e) => {
-            assert_eq!(d.cause, e.id(), "{}", d.parameters);
-            assert!(d.gain >= 0.5, "gain {}", d.gain);
+            if let Err(m) = check_named_and_fitted(d, &e) {
+                panic!("DSP path, seed {seed}: {m}");
+            }
         }
     }
 }
@@ -293,7 +323,7 @@ fn dsp_bay_spacing_is_named_and_fitted() {
         spacing_m: 0.64,
     };
     let t = std::time::Instant::now();
-    let (_, d) = run_dsp_n(Some(e), 16, 20);
+    let (_, d) = run_dsp_n(Some(e), 16, 20, false);
     eprintln!(
         "20 passages through the DSP path: generate + diagnose {:?}",
         t.elapsed()

@@ -1,10 +1,10 @@
 //! Model discrepancy (`flatd diagnose`): re-simulate the measured passages with the site's
 //! nominal twin, compare on roughness-robust quantities (band spectra, pinned–pinned centroid,
 //! quasi-static bands and the amplitude-normalised quasi-static shape per channel; on the DSP
-//! path with each candidate twin's loads and flats re-calibrated to it), fit every candidate
-//! cause of the catalogue on half of the passages, score it on the other half with a penalty
-//! per parameter, and name the cause only when it is significant against the passages' own
-//! scatter. See `docs/discrepancy.md`.
+//! path with each candidate twin's loads, flats, speed and timing re-calibrated to it), fit
+//! every candidate cause of the catalogue on half of the passages, score it on the other half
+//! with a penalty per parameter, and name the cause only when it is significant against the
+//! passages' own scatter. See `docs/discrepancy.md`.
 
 pub mod conditions;
 pub mod effects;
@@ -91,6 +91,12 @@ pub struct DiagnoseOptions {
     /// topic when the recording has one and the operational DSP otherwise.
     #[serde(default)]
     pub conditions: Option<ConditionsSource>,
+    /// DSP path: calibrate each track candidate's speed against the DSP's speed on its own
+    /// simulation (the DSP's speed is biased on a voided sleeper; `docs/discrepancy.md`,
+    /// per-candidate calibration). Off by default: it fixes the sleeper-4 draw but biases the
+    /// sleeper-2 fits (open).
+    #[serde(default)]
+    pub speed_calibration: bool,
 }
 
 fn default_track_finalists() -> usize {
@@ -99,13 +105,17 @@ fn default_track_finalists() -> usize {
 
 /// One re-simulated passage: PSD per channel (with the quasi-static bands and shape
 /// appended), the twin's load ratio per wheel of the truth (NaN for a wheel that was not
-/// simulated) and, on the DSP path, the operational DSP's quasi-static peak per axle and rail
-/// of the simulated passage (for the per-candidate load calibration).
+/// simulated) and, on the DSP path, what the operational DSP reports of the simulated passage
+/// (for the per-candidate load and speed calibration).
 #[derive(Debug, Clone, PartialEq)]
 struct PassageSim {
     psd: Vec<Vec<f64>>,
     load_ratios: Vec<f64>,
-    qs: Option<Vec<[f64; 2]>>,
+    dsp: Option<DspView>,
+    /// DSP path, candidate twin: the correction in ln(speed) that its features still need
+    /// (applied to second order in [`Ctx::track_feats`] through [`Recal::jac_v`]; see
+    /// [`SpeedRef`]). 0 for the nominal twin.
+    ln_speed: f64,
     /// Per wheel of the truth with a flat: the strike the sensors see best (position, peak
     /// and RMS of the wheel's own rail response around it), for the per-candidate flat
     /// calibration.
@@ -114,6 +124,59 @@ struct PassageSim {
 
 /// A flat wheel's strike: position (m) and the peak and RMS of its rail response around it.
 type Strike = (f64, [f64; 2]);
+
+/// What the operational DSP reports of one simulated passage: per axle its quasi-static peak
+/// per rail and its speed.
+#[derive(Debug, Clone, PartialEq)]
+struct DspView {
+    qs: Vec<[f64; 2]>,
+    speed_mps: Vec<f64>,
+}
+
+impl DspView {
+    fn new(axles: &[flatd_dsp::AxleTrack]) -> Self {
+        Self {
+            qs: axles.iter().map(|a| a.quasi_static_mps2).collect(),
+            speed_mps: axles.iter().map(|a| a.speed_mps).collect(),
+        }
+    }
+
+    /// ln of the mean axle speed (the conditions' speed is that mean).
+    fn ln_speed(&self) -> f64 {
+        (self.speed_mps.iter().sum::<f64>() / self.speed_mps.len().max(1) as f64).ln()
+    }
+}
+
+/// The per-candidate speed calibration of the DSP path, per passage: the DSP's view of the
+/// nominal twin's simulation of the passage at the conditions, and how its speed moves when
+/// the simulated speed moves (from the nominal simulations at speed x e^(+-[`RECAL_DLN_V`]) of
+/// [`Recal::jac_v`]). The conditions' speed is the DSP's estimate on the measured passage; a
+/// candidate twin on which the DSP estimates differently (a voided sleeper pulls the
+/// neighbouring sensors' quasi-static peaks towards it, which the DSP's speed fit reads as a
+/// faster or slower train) must be simulated at the speed at which the DSP's estimate on it
+/// equals the measured one, i.e. (the DSP's bias being the same at the neighbouring speeds)
+/// the conditions' speed minus the candidate's bias over the nominal's: ln v = ln v_c -
+/// (ln V_cand - ln V_nom) / (d ln V / d ln v). The nominal twin is its own calibration (its
+/// own small bias stays in the conditions, as for the loads). Opt-in
+/// ([`DiagnoseOptions::speed_calibration`]).
+#[derive(Debug, Clone)]
+struct SpeedRef {
+    nominal: DspView,
+    /// d ln V_dsp / d ln v (about 1).
+    dv: f64,
+}
+
+impl SpeedRef {
+    /// The candidate's correction d ln v; None when the DSP found another number of axles.
+    fn correction(&self, cand: &DspView) -> Option<f64> {
+        let n = self.nominal.speed_mps.len();
+        if cand.speed_mps.len() != n || n == 0 {
+            return None;
+        }
+        let dlv = ((self.nominal.ln_speed() - cand.ln_speed()) / self.dv).clamp(-0.25, 0.25);
+        dlv.is_finite().then_some(dlv)
+    }
+}
 
 /// The per-candidate load calibration of the DSP path. The conditions' static loads are the
 /// measured quasi-static peaks over the nominal twin's (`conditions.rs`), so they hold for the
@@ -127,16 +190,31 @@ type Strike = (f64, [f64; 2]);
 /// taken once per passage from the nominal twin (one extra simulation of every passage at
 /// loads x e^0.1): first order in a ratio of at most ~15 %, and the quasi-static shape
 /// features, being amplitude-normalised, hardly depend on it.
+/// The speed is calibrated the same way (see [`SpeedRef`]), to second order through `jac_v`
+/// (two more nominal simulations of every passage, at speed x e^(+-0.1)), and the loads then
+/// follow the speed (the DSP's quasi-static peak goes about as v^2: `qs_dv`).
 #[derive(Debug, Clone)]
 struct Recal {
     /// d feature / d ln(load), `[passage][feature]` (nominal twin).
     jac: Vec<Vec<f64>>,
     /// The DSP's quasi-static peaks on the nominal twin's simulation, per passage.
     qs_nom: Vec<Option<Vec<[f64; 2]>>>,
+    /// The features' change with ln(speed) at the axles' times at the sensors' mean position
+    /// kept and the flats re-calibrated to the same strikes, to second order (central
+    /// differences): `[passage][feature]` = [d f / d ln v, (d^2 f / d ln v^2) / 2] (nominal
+    /// twin).
+    jac_v: Vec<Vec<[f64; 2]>>,
+    /// The same for ln(DSP quasi-static peak) per passage and rail (nominal twin; the first
+    /// about 2).
+    qs_dv: Vec<[Option<[f64; 2]>; 2]>,
 }
 
 /// Step in ln(load) of the derivative of [`Recal::jac`].
 const RECAL_DLN: f64 = 0.1;
+
+/// Step in ln(speed) of the central differences of [`Recal::jac_v`] (the candidates'
+/// corrections reach about +-0.15: a voided sleeper on either side of a sensor bay).
+const RECAL_DLN_V: f64 = 0.1;
 
 /// Simulated PSDs of single passages, shared between diagnoses (and within one): keyed by
 /// everything a re-simulation depends on (the candidate site's physics, the passage, its
@@ -196,6 +274,7 @@ impl Default for DiagnoseOptions {
             significance: 20.0,
             track_finalists: default_track_finalists(),
             conditions: None,
+            speed_calibration: false,
         }
     }
 }
@@ -442,6 +521,15 @@ struct Ctx<'a> {
     /// so that their strikes match the nominal twin's, i.e. the measured impacts the
     /// conditions' flats were fitted to (see [`Ctx::simulate`]).
     flat_ref: Option<Vec<Vec<Option<Strike>>>>,
+    /// Re-calibrate the flats of the nominal twin's simulation too (the nominal simulation at
+    /// another speed of [`Recal::jac_v`]).
+    flat_cal_nominal: bool,
+    /// DSP path: per passage, the DSP's view of the nominal twin's simulation and its
+    /// sensitivity to the speed (set after the nominal simulations); a candidate twin's
+    /// speed and timing are calibrated against it ([`SpeedRef`]).
+    speed_ref: Option<Vec<Option<SpeedRef>>>,
+    /// The sensors' mean position along the zone, m.
+    x_mid: f64,
     /// Physics hash of the nominal site.
     nominal_hash: String,
 }
@@ -508,8 +596,22 @@ impl Ctx<'_> {
         let np = self.plan.n_per_channel();
         let (mut sum, mut n) = (0.0, 0usize);
         for (j, &i) in idx.iter().enumerate() {
-            let lr = load_ln_ratio(rc.qs_nom[i].as_deref(), sims[j].qs.as_deref());
+            // Speed: second order in ln v on every feature (the timing is in the simulation).
+            let dlv = sims[j].ln_speed;
+            if dlv != 0.0 {
+                for (v, d) in f[j].iter_mut().zip(&rc.jac_v[i]) {
+                    *v += dlv * d[0] + dlv * dlv * d[1];
+                }
+            }
+            let lr = load_ln_ratio(
+                rc.qs_nom[i].as_deref(),
+                sims[j].dsp.as_ref().map(|d| d.qs.as_slice()),
+            );
             for (r, l) in lr.iter().enumerate() {
+                // The candidate's quasi-static peak at the calibrated speed: its peak at the
+                // conditions' speed times e^(d ln QS / d ln v * d ln v).
+                let [a, b] = rc.qs_dv.get(i).and_then(|q| q[r]).unwrap_or([2.0, 0.0]);
+                let l = l.map(|l| l - dlv * a - dlv * dlv * b);
                 if let Some(l) = l {
                     sum += l;
                     n += 1;
@@ -561,6 +663,7 @@ impl Ctx<'_> {
             "noise": self.opts.noise_rms_mps2,
             "t0": self.t0_ns,
             "dsp_qs": self.dsp_qs,
+            "flat_cal_nominal": self.flat_cal_nominal,
         })
         .to_string();
         let keys: Vec<String> = idx
@@ -690,10 +793,11 @@ impl Ctx<'_> {
         // mean ln ratio of peak and RMS to the nominal twin's is below 0.03: a step assuming
         // the features go as the length (as the conditions' search), then one secant step.
         // Only the flat wheels are re-run (a few per passage).
+        let is_nominal = site.physics_hash() == self.nominal_hash;
         if let Some(fref) = self
             .flat_ref
             .as_ref()
-            .filter(|_| site.physics_hash() != self.nominal_hash)
+            .filter(|_| !is_nominal || self.flat_cal_nominal)
         {
             let fs = self.plan.fs_hz;
             // Mean ln ratio of a strike's peak and RMS to the reference's.
@@ -778,6 +882,30 @@ impl Ctx<'_> {
         for (j, &i) in idx.iter().enumerate() {
             let (a, n) = spans[j];
             let w = self.windows[i];
+            // What the DSP reports of this simulated passage (seeded noise per passage: the
+            // same for every candidate).
+            let dsp = if self.dsp_qs {
+                conditions::sim_quasi_static(
+                    self.site,
+                    &results[a..a + n],
+                    self.plan.fs_hz,
+                    self.t0_ns,
+                    self.opts.noise_rms_mps2,
+                    self.opts.seed ^ 0x0005_AFE5 ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                )?
+                .map(|axles| DspView::new(&axles))
+            } else {
+                None
+            };
+            // Per-candidate speed calibration (DSP path, see `SpeedRef`), applied to second
+            // order in `track_feats`.
+            let ln_speed = match (&self.speed_ref, &dsp) {
+                (Some(sr), Some(d)) if !is_nominal => {
+                    sr[i].as_ref().and_then(|sr| sr.correction(d))
+                }
+                _ => None,
+            }
+            .unwrap_or(0.0);
             let mut ch = passages::superpose(&results[a..a + n], w.start, w.len);
             let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(
                 self.opts.seed.wrapping_add(1 + i as u64),
@@ -787,21 +915,6 @@ impl Ctx<'_> {
             }
             let refs: Vec<&[f32]> = ch.iter().map(|x| x.as_slice()).collect();
             let psd = self.raw_channels(i, &refs);
-            // The DSP's quasi-static peaks of this simulated passage (seeded noise per
-            // passage: the same for every candidate).
-            let qs = if self.dsp_qs {
-                conditions::sim_quasi_static(
-                    self.site,
-                    &results[a..a + n],
-                    self.plan.fs_hz,
-                    self.t0_ns,
-                    self.opts.noise_rms_mps2,
-                    self.opts.seed ^ 0x0005_AFE5 ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
-                )?
-                .map(|axles| axles.iter().map(|a| a.quasi_static_mps2).collect())
-            } else {
-                None
-            };
             let p = &self.passages[i];
             let load_ratios = run_of[j]
                 .iter()
@@ -819,7 +932,8 @@ impl Ctx<'_> {
             out.push(PassageSim {
                 psd,
                 load_ratios,
-                qs,
+                dsp,
+                ln_speed,
                 impacts,
             });
         }
@@ -1019,6 +1133,10 @@ pub fn diagnose_cached(
         recal: None,
         last_ln_load: 0.0,
         flat_ref: None,
+        flat_cal_nominal: false,
+        speed_ref: None,
+        x_mid: site.sensors.iter().map(|s| s.position_m).sum::<f64>()
+            / site.sensors.len().max(1) as f64,
         nominal_hash: site.physics_hash(),
     };
     let meas_psd: Psds = (0..ctx.passages.len())
@@ -1054,15 +1172,103 @@ pub fn diagnose_cached(
             }
         }
         let hi = ctx.sim_psds(site, &all);
-        ctx.passages = saved;
+        ctx.passages = saved.clone();
         let hi_f = ctx.feats(&hi?, &no_gain);
+        // Opt-in (`DiagnoseOptions::speed_calibration`, see `docs/discrepancy.md`).
+        let (jac_v, qs_dv) = if opts.speed_calibration {
+            // The derivatives in ln(speed) for the per-candidate speed calibration (see
+            // `SpeedRef`): every passage at speed x e^(+-RECAL_DLN_V) with each axle's time at the
+            // sensors' mean position kept (the axles' time differences kept, so the offsets
+            // scale with the speed), its flats re-calibrated to the same strikes as at the
+            // conditions' speed (the measured strikes are what the flats reproduce). Both signs:
+            // the candidates need both (a void on either side of a sensor bay), up to about 0.15.
+            let mut speed_sims: Vec<Vec<PassageSim>> = Vec::new();
+            for sgn in [1.0, -1.0] {
+                let q = (sgn * RECAL_DLN_V).exp();
+                for p in ctx.passages.iter_mut() {
+                    let v = p.speed_mps;
+                    let dt = f64::from(p.direction) * ctx.x_mid * (1.0 / v - 1.0 / (v * q));
+                    p.t_axle0_at_origin_ns += (dt * 1e9).round() as i64;
+                    p.speed_mps = v * q;
+                    for o in p.axle_offsets_m.iter_mut() {
+                        *o *= q;
+                    }
+                }
+                ctx.flat_cal_nominal = true;
+                let r = ctx.sim_full(site, &all);
+                ctx.flat_cal_nominal = false;
+                ctx.passages = saved.clone();
+                speed_sims.push(r?);
+            }
+            let (up, dn) = (&speed_sims[0], &speed_sims[1]);
+            let feats_of = |v: &[PassageSim]| -> Vec<Vec<f64>> {
+                let psd: Psds = v.iter().map(|p| p.psd.clone()).collect();
+                ctx.feats(&psd, &no_gain)
+            };
+            let (up_f, dn_f) = (feats_of(up), feats_of(dn));
+            let h = RECAL_DLN_V;
+            let mut qs_dv = Vec::new();
+            let mut speed_ref = Vec::new();
+            for ((n, u), d) in nom_sims.iter().zip(up).zip(dn) {
+                let (nd, ud, dd) = (n.dsp.as_ref(), u.dsp.as_ref(), d.dsp.as_ref());
+                // ln QS(d ln v) / QS(0) = a d ln v + b d ln v^2 per rail: mean ln(fast or slow /
+                // nominal) over the axles.
+                fn qs(x: Option<&DspView>) -> Option<&[[f64; 2]]> {
+                    x.map(|d| d.qs.as_slice())
+                }
+                let lu = load_ln_ratio(qs(ud), qs(nd));
+                let ld = load_ln_ratio(qs(dd), qs(nd));
+                qs_dv.push([0, 1].map(|r| match (lu[r], ld[r]) {
+                    (Some(a), Some(b)) => Some([(a - b) / (2.0 * h), (a + b) / (2.0 * h * h)]),
+                    _ => None,
+                }));
+                speed_ref.push(match (nd, ud, dd) {
+                    (Some(nd), Some(ud), Some(dd))
+                        if nd.speed_mps.len() == ud.speed_mps.len()
+                            && nd.speed_mps.len() == dd.speed_mps.len() =>
+                    {
+                        let dv = (ud.ln_speed() - dd.ln_speed()) / (2.0 * h);
+                        Some(SpeedRef {
+                            nominal: nd.clone(),
+                            dv: if dv.is_finite() {
+                                dv.clamp(0.5, 1.5)
+                            } else {
+                                1.0
+                            },
+                        })
+                    }
+                    _ => None,
+                });
+            }
+            ctx.speed_ref = Some(speed_ref);
+            let jac_v: Vec<Vec<[f64; 2]>> = up_f
+                .iter()
+                .zip(&dn_f)
+                .zip(&nom_f)
+                .map(|((u, d), n)| {
+                    u.iter()
+                        .zip(d)
+                        .zip(n)
+                        .map(|((u, d), n)| [(u - d) / (2.0 * h), (u - 2.0 * n + d) / (2.0 * h * h)])
+                        .collect()
+                })
+                .collect();
+            (jac_v, qs_dv)
+        } else {
+            (Vec::new(), Vec::new())
+        };
         ctx.recal = Some(Recal {
             jac: hi_f
                 .iter()
                 .zip(&nom_f)
                 .map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y) / RECAL_DLN).collect())
                 .collect(),
-            qs_nom: nom_sims.iter().map(|p| p.qs.clone()).collect(),
+            qs_nom: nom_sims
+                .iter()
+                .map(|p| p.dsp.as_ref().map(|d| d.qs.clone()))
+                .collect(),
+            jac_v,
+            qs_dv,
         });
     }
     progress(0.15);

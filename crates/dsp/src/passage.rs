@@ -1889,8 +1889,9 @@ const BLANK_RATIO: f64 = 6.0;
 /// rarely rises above it (on a seed-1 healthy bogie at 26 km/h its largest excursion off the
 /// axles was 0.8 deviations, its median -2.2), while a lone bogie's signatures at 25-37 km/h
 /// stand only 1.8-2.4 deviations high in it. At 2.5, 3 of 100 healthy data-set bogies per
-/// seed lost an axle there; at 1.5 none did, and no spurious axle appeared (the amplitude,
-/// activity and trajectory checks that follow the candidates hold).
+/// seed lost an axle there; at 1.5, 0 on seed 1 and 1 on seed 2 (27.5 km/h), and no spurious
+/// axle appeared on 400 bogies (the amplitude, activity and trajectory checks that follow the
+/// candidates hold).
 const AXLE_PEAK_SNR: f64 = 1.5;
 
 /// Tolerance on one wheel turn of travel between two strikes of one flat, as a share of the

@@ -7,6 +7,9 @@
 2. `python3 benches/gp_peer.py DIR` rebuilds the same kernel in scikit-learn with flatd's
    hyperparameters (optimizer=None), checks that mean and standard deviation agree to 1e-6
    relative, then lets scikit-learn fit its own hyperparameters and reports both RMSEs and times.
+   Both fits use flatd's output transform from flatd.json: with `log_offset` the GP models
+   z = ln(y - offset) and the prediction is transformed back as flatd does (mean = the median
+   offset + exp(m), std = the log-normal's exp(m + s^2/2) sqrt(exp(s^2) - 1)).
 
 Needs: pip install numpy scipy scikit-learn
 Exit status 1 if the fixed-hyperparameter predictions disagree beyond 1e-6 relative.
@@ -33,6 +36,26 @@ def base_kernel(name, length_scales, bounds="fixed"):
     raise SystemExit(f"unknown kernel {name}")
 
 
+def transform(fl):
+    """(forward, back) of flatd's output transform; back maps (m, s) of z to (mean, std)."""
+    t = fl.get("output_transform", {"kind": "identity"})
+    if t["kind"] == "identity":
+        return (lambda y: y), (lambda m, s: (m, s))
+    if t["kind"] == "log_offset":
+        off = t["offset"]
+
+        def fwd(y):
+            if np.any(y <= off):
+                raise SystemExit(f"a label is not above the log offset {off}")
+            return np.log(y - off)
+
+        def back(m, s):
+            return off + np.exp(m), np.exp(m + 0.5 * s * s) * np.sqrt(np.expm1(s * s))
+
+        return fwd, back
+    raise SystemExit(f"unknown output transform {t}")
+
+
 def main():
     if len(sys.argv) != 2:
         raise SystemExit(__doc__)
@@ -40,6 +63,8 @@ def main():
     x, y = load_csv(f"{d}/train.csv")
     xt, yt = load_csv(f"{d}/test.csv")
     fl = json.load(open(f"{d}/flatd.json"))
+    fwd, back = transform(fl)
+    z = fwd(y)
 
     # 1. Same hyperparameters. scikit-learn's normalize_y standardises y with the population
     # std, as flatd does; flatd standardises x, so its length scales are given in raw units.
@@ -49,8 +74,8 @@ def main():
         + WhiteKernel(fl["noise_variance"], noise_level_bounds="fixed")
     )
     gp = GaussianProcessRegressor(kernel=kernel, optimizer=None, normalize_y=True, alpha=0.0)
-    gp.fit(x, y)
-    mean, std = gp.predict(xt, return_std=True)
+    gp.fit(x, z)
+    mean, std = back(*gp.predict(xt, return_std=True))
     fm, fs = np.array(fl["mean"]), np.array(fl["std"])
     rel_mean = float(np.max(np.abs(mean - fm) / np.abs(mean)))
     rel_std = float(np.max(np.abs(std - fs) / np.abs(std)))
@@ -64,10 +89,10 @@ def main():
     )
     gp2 = GaussianProcessRegressor(kernel=k2, normalize_y=True, alpha=0.0, n_restarts_optimizer=5, random_state=0)
     t0 = time.perf_counter()
-    gp2.fit(x, y)
+    gp2.fit(x, z)
     train_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    m2 = np.array([gp2.predict(xt[i : i + 1], return_std=True)[0][0] for i in range(len(xt))])
+    m2 = np.array([back(*gp2.predict(xt[i : i + 1], return_std=True))[0][0] for i in range(len(xt))])
     pred_s = (time.perf_counter() - t1) / len(xt)
     rmse2 = float(np.sqrt(np.mean((m2 - yt) ** 2)))
 
@@ -76,6 +101,7 @@ def main():
         "n_test": int(len(yt)),
         "inputs": nd,
         "kernel": fl["kernel"],
+        "output_transform": fl.get("output_transform", {"kind": "identity"}),
         "same_hyperparameters": {"max_rel_diff_mean": rel_mean, "max_rel_diff_std": rel_std, "agree_1e-6": ok},
         "flatd": {
             "rmse": fl["rmse"],

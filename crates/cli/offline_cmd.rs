@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use flatd_dsp::CorrectionTable;
-use flatd_model::{Dataset, GpModel, TrainOptions};
+use flatd_model::{Dataset, GpModel, OutputTransform, TrainOptions};
 use flatd_offline::dataset::{generate_dataset, DatasetOptions};
 use flatd_types::Site;
 
@@ -113,6 +113,22 @@ pub struct TrainArgs {
     /// `InputName::DEFAULT`, see docs/model.md).
     #[arg(long, value_delimiter = ',')]
     pub inputs: Vec<String>,
+    /// Transform of the load ratio r the GP models: `log` (z = ln(r - offset); point estimate
+    /// the median, interval from the log-normal's quantiles) or `identity` (r itself).
+    #[arg(long, value_enum, default_value_t = TransformArg::Log)]
+    pub output_transform: TransformArg,
+    /// Offset of the log transform (every training label must exceed it).
+    #[arg(long, default_value_t = OutputTransform::DEFAULT_OFFSET)]
+    pub output_offset: f64,
+}
+
+/// `flatd train --output-transform`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TransformArg {
+    /// The GP models the load ratio itself.
+    Identity,
+    /// The GP models ln(load ratio - offset).
+    Log,
 }
 
 /// Which dataset rows a model is trained or evaluated on.
@@ -154,6 +170,19 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     if let Some(s) = a.seed {
         opts.seed = s;
     }
+    opts.output_transform = match a.output_transform {
+        TransformArg::Identity => OutputTransform::Identity,
+        TransformArg::Log => {
+            anyhow::ensure!(
+                a.output_offset.is_finite(),
+                "--output-offset {} is not finite",
+                a.output_offset
+            );
+            OutputTransform::LogOffset {
+                offset: a.output_offset,
+            }
+        }
+    };
     if !a.inputs.is_empty() {
         opts.inputs = a
             .inputs
@@ -223,8 +252,8 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::to_string(&v)?);
             } else {
                 println!(
-                    "n {} rmse {:.4} mae {:.4} max {:.4} coverage_95 {:.3} mean std {:.4} out of domain {}",
-                    r.n, r.rmse, r.mae, r.max_abs_error, r.coverage_95, r.mean_std, r.n_out_of_domain
+                    "n {} rmse {:.4} mae {:.4} max {:.4} coverage_95 {:.3} (+-1.96 std {:.3}) mean std {:.4} out of domain {}",
+                    r.n, r.rmse, r.mae, r.max_abs_error, r.coverage_95, r.coverage_95_symmetric, r.mean_std, r.n_out_of_domain
                 );
             }
         }

@@ -2,8 +2,11 @@
 //! predictions to a directory, for `benches/gp_peer.py` (scikit-learn) to compare against.
 //!
 //! Usage: `cargo run --release -p flatd-model --example peer_export -- OUT_DIR
-//!         [--train DATASET.jsonl --test DATASET.jsonl] [--kernel matern52|squared_exponential]`
-//! Without data sets it uses a seeded synthetic problem shaped like the load-ratio task.
+//!         [--train DATASET.jsonl --test DATASET.jsonl] [--kernel matern52|squared_exponential]
+//!         [--output-transform log|identity] [--output-offset 0.95]`
+//! Without data sets it uses a seeded synthetic problem shaped like the load-ratio task. The
+//! output transform defaults to `flatd train`'s (log, offset 0.95) and is written to
+//! `flatd.json`, so the peer fits the same transformed label.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -66,9 +69,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let out = PathBuf::from(
         args.next()
-            .ok_or("usage: peer_export OUT_DIR [--train F --test F] [--kernel K]")?,
+            .ok_or("usage: peer_export OUT_DIR [--train F --test F] [--kernel K] [--output-transform T] [--output-offset O]")?,
     );
     let (mut train_p, mut test_p, mut kernel) = (None, None, KernelKind::Matern52);
+    let (mut log, mut offset) = (true, OutputTransform::DEFAULT_OFFSET);
     while let Some(a) = args.next() {
         match a.as_str() {
             "--train" => train_p = args.next().map(PathBuf::from),
@@ -79,6 +83,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     Some("matern52") => KernelKind::Matern52,
                     other => return Err(format!("unknown kernel {other:?}").into()),
                 }
+            }
+            "--output-transform" => {
+                log = match args.next().as_deref() {
+                    Some("log") => true,
+                    Some("identity") => false,
+                    other => return Err(format!("unknown output transform {other:?}").into()),
+                }
+            }
+            "--output-offset" => {
+                offset = args
+                    .next()
+                    .ok_or("--output-offset needs a value")?
+                    .parse()?
             }
             other => return Err(format!("unknown argument {other}").into()),
         }
@@ -104,6 +121,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let opts = TrainOptions {
         kernel,
+        output_transform: if log {
+            OutputTransform::LogOffset { offset }
+        } else {
+            OutputTransform::Identity
+        },
         ..TrainOptions::default()
     };
     let t0 = Instant::now();
@@ -146,6 +168,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "noise_variance": f.hyperparameters.noise_variance,
         "output_mean": f.output_mean,
         "output_std": f.output_std,
+        "output_transform": f.output_transform,
         "n_train": y.len(),
         "n_test": yt.len(),
         "train_time_s": train_s,

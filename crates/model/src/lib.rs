@@ -15,8 +15,8 @@ pub use eval::{eval, EvalReport};
 pub use inputs::{InputName, InputSource, RecordInputs};
 pub use kernel::KernelKind;
 pub use model::{
-    Approximation, Domain, GpModel, Hyperparameters, ModelFile, PredictScratch, Prediction,
-    Provenance, TrainingSummary, MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PredictScratch,
+    Prediction, Provenance, TrainingSummary, MODEL_KIND, MODEL_SCHEMA_VERSION,
 };
 pub use train::{train, train_xy, Objective, TrainOptions, TrainReport};
 

@@ -93,6 +93,66 @@ pub struct TrainingSummary {
     pub iterations: usize,
 }
 
+/// How the GP's output relates to the load ratio r. The GP models (and standardises) the
+/// transformed label; prediction transforms back.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+pub enum OutputTransform {
+    /// The GP models r itself: Gaussian predictive distribution, `mean` +- 1.96 `std`.
+    #[default]
+    Identity,
+    /// The GP models z = ln(r - offset): log-normal predictive distribution of r - offset.
+    /// `mean` is its median offset + exp(m), `std` its standard deviation, the 95 % bounds
+    /// offset + exp(m -+ 1.96 s) (m, s: the GP's mean and std of z).
+    LogOffset {
+        /// Offset below every training label (0.95 for r >= 1).
+        offset: f64,
+    },
+}
+
+impl OutputTransform {
+    /// The default offset of [`OutputTransform::LogOffset`].
+    pub const DEFAULT_OFFSET: f64 = 0.95;
+
+    /// True for [`OutputTransform::Identity`] (which is not written to model files).
+    pub fn is_identity(&self) -> bool {
+        matches!(self, OutputTransform::Identity)
+    }
+
+    /// The GP's label for load ratio `r`; `None` when `r` is not above the offset.
+    pub fn forward(&self, r: f64) -> Option<f64> {
+        match *self {
+            OutputTransform::Identity => Some(r),
+            OutputTransform::LogOffset { offset } => (r > offset).then(|| (r - offset).ln()),
+        }
+    }
+
+    /// The prediction of r from the GP's mean `m` and standard deviation `s` of its label.
+    #[inline]
+    pub fn back(&self, m: f64, s: f64, out_of_domain: bool) -> Prediction {
+        match *self {
+            OutputTransform::Identity => Prediction {
+                mean: m,
+                std: s,
+                lower_95: m - 1.96 * s,
+                upper_95: m + 1.96 * s,
+                out_of_domain,
+            },
+            OutputTransform::LogOffset { offset } => {
+                let s2 = s * s;
+                Prediction {
+                    mean: offset + m.exp(),
+                    // Standard deviation of the log-normal: exp(m + s^2/2) sqrt(exp(s^2) - 1).
+                    std: (m + 0.5 * s2).exp() * s2.exp_m1().sqrt(),
+                    lower_95: offset + (m - 1.96 * s).exp(),
+                    upper_95: offset + (m + 1.96 * s).exp(),
+                    out_of_domain,
+                }
+            }
+        }
+    }
+}
+
 /// The model file, exactly as serialised.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -109,10 +169,14 @@ pub struct ModelFile {
     pub input_mean: Vec<f64>,
     /// Per-input standard deviation used to standardise the inputs.
     pub input_std: Vec<f64>,
-    /// Output mean.
+    /// Output mean (of the transformed label).
     pub output_mean: f64,
-    /// Output standard deviation.
+    /// Output standard deviation (of the transformed label).
     pub output_std: f64,
+    /// Transform of the label before standardisation, e.g. `{"kind":"log_offset",
+    /// "offset":0.95}`. Absent (files before it, and identity models) = identity.
+    #[serde(default, skip_serializing_if = "OutputTransform::is_identity")]
+    pub output_transform: OutputTransform,
     /// Covariance family.
     pub kernel: KernelKind,
     /// Hyperparameters.
@@ -139,10 +203,15 @@ pub struct ModelFile {
 /// One prediction of the load ratio.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Prediction {
-    /// Predictive mean of F_max / F_static.
+    /// Point estimate of F_max / F_static: the predictive mean (identity transform) or the
+    /// predictive median (log transform).
     pub mean: f64,
-    /// Predictive standard deviation (latent plus noise).
+    /// Predictive standard deviation (latent plus noise) of F_max / F_static.
     pub std: f64,
+    /// Lower bound of the central 95 % predictive interval.
+    pub lower_95: f64,
+    /// Upper bound of the central 95 % predictive interval.
+    pub upper_95: f64,
     /// The input lay outside the training domain (or was malformed).
     pub out_of_domain: bool,
 }
@@ -151,6 +220,8 @@ impl Prediction {
     const INVALID: Prediction = Prediction {
         mean: f64::NAN,
         std: f64::NAN,
+        lower_95: f64::NAN,
+        upper_95: f64::NAN,
         out_of_domain: true,
     };
 }
@@ -352,6 +423,15 @@ impl GpModel {
             ));
         }
         check_positive(p, "output_std", file.output_std)?;
+        if let OutputTransform::LogOffset { offset } = file.output_transform {
+            if !offset.is_finite() {
+                return Err(invalid(
+                    p,
+                    "output_transform.offset",
+                    format!("value {offset} is not finite"),
+                ));
+            }
+        }
         check_positive(
             p,
             "hyperparameters.signal_variance",
@@ -582,11 +662,11 @@ impl GpModel {
         }
         let var = (sf2 - vv).max(0.0) + f.hyperparameters.noise_variance;
         let ood = box_out || min_r2.sqrt() > f.domain.nn_distance_threshold;
-        Prediction {
-            mean: f.output_mean + f.output_std * mean,
-            std: f.output_std * var.sqrt(),
-            out_of_domain: ood,
-        }
+        f.output_transform.back(
+            f.output_mean + f.output_std * mean,
+            f.output_std * var.sqrt(),
+            ood,
+        )
     }
 
     /// Predicts one input vector (in [`GpModel::inputs`] order). Uses a per-thread scratch
@@ -614,6 +694,8 @@ impl GpModel {
         }
         let b = xs.len() / d;
         let mut out = vec![Prediction::INVALID; b];
+        // The GP's mean of the (transformed) label per row; transformed back at the end.
+        let mut label_mean = vec![f64::NAN; b];
         let sf2 = f.hyperparameters.signal_variance;
         let mut kst = Mat::<f64>::zeros(n, b);
         let mut valid = vec![false; b];
@@ -633,7 +715,7 @@ impl GpModel {
                 mean += ki * f.alpha[i];
                 kst[(i, j)] = ki;
             }
-            out[j].mean = f.output_mean + f.output_std * mean;
+            label_mean[j] = f.output_mean + f.output_std * mean;
             out[j].out_of_domain = box_out || min_r2.sqrt() > f.domain.nn_distance_threshold;
         }
         let lmat = self.dense_l();
@@ -648,7 +730,11 @@ impl GpModel {
             }
             let vv: f64 = (0..n).map(|i| kst[(i, j)] * kst[(i, j)]).sum();
             let var = (sf2 - vv).max(0.0) + f.hyperparameters.noise_variance;
-            out[j].std = f.output_std * var.sqrt();
+            out[j] = f.output_transform.back(
+                label_mean[j],
+                f.output_std * var.sqrt(),
+                out[j].out_of_domain,
+            );
         }
         out
     }

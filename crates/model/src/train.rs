@@ -10,8 +10,8 @@ use crate::dataset::Dataset;
 use crate::inputs::{InputName, InputSource};
 use crate::kernel::KernelKind;
 use crate::model::{
-    Approximation, Domain, GpModel, Hyperparameters, ModelFile, Provenance, TrainingSummary,
-    MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, Provenance,
+    TrainingSummary, MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
 };
 use crate::ModelError;
 
@@ -33,6 +33,9 @@ pub struct TrainOptions {
     pub max_basis: usize,
     /// Threads for the restarts (2 on this machine).
     pub threads: usize,
+    /// Transform of the labels before their standardisation (identity by default here;
+    /// `flatd train` chooses its own default). Every label must exceed a log offset.
+    pub output_transform: OutputTransform,
 }
 
 impl Default for TrainOptions {
@@ -45,6 +48,7 @@ impl Default for TrainOptions {
             max_iter: 200,
             max_basis: 700,
             threads: 2,
+            output_transform: OutputTransform::Identity,
         }
     }
 }
@@ -354,6 +358,21 @@ pub fn train_xy(
     if let Some(i) = y.iter().position(|v| !v.is_finite()) {
         return Err(terr(format!("row {i} label is not finite")));
     }
+    let tf = opts.output_transform;
+    if let OutputTransform::LogOffset { offset } = tf {
+        if !offset.is_finite() {
+            return Err(terr(format!("output offset {offset} is not finite")));
+        }
+        if let Some(i) = y.iter().position(|&v| v <= offset) {
+            return Err(terr(format!(
+                "row {i} label {} is not above the log transform's offset {offset}",
+                y[i]
+            )));
+        }
+    }
+    // The transform applies before the output standardisation.
+    let y: Vec<f64> = y.iter().filter_map(|&v| tf.forward(v)).collect();
+    let y = &y[..];
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     // Seeded subset of data when above the basis budget (partial Fisher-Yates).
     let mut idx: Vec<usize> = (0..n_all).collect();
@@ -526,6 +545,7 @@ pub fn train_xy(
         input_std: std,
         output_mean: ymean,
         output_std: ystd,
+        output_transform: tf,
         kernel: opts.kernel,
         hyperparameters: Hyperparameters {
             length_scales,
@@ -576,7 +596,17 @@ pub fn train(
     let d = opts.inputs.len();
     let mut x = Vec::with_capacity(dataset.rows.len() * d);
     let mut y = Vec::with_capacity(dataset.rows.len());
-    for row in &dataset.rows {
+    for (i, row) in dataset.rows.iter().enumerate() {
+        if let OutputTransform::LogOffset { offset } = opts.output_transform {
+            // Named by the row's own `index` (the CLI trains on a filtered set).
+            if row.load_ratio <= offset {
+                return Err(ModelError::Training(format!(
+                    "dataset row with index {} (row {i} of the rows trained on): load_ratio {} \
+                     is not above the log transform's offset {offset}",
+                    row.index, row.load_ratio
+                )));
+            }
+        }
         for name in &opts.inputs {
             x.push(row.input(*name).unwrap_or(f64::NAN));
         }

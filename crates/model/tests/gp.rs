@@ -39,6 +39,7 @@ fn opts3(kernel: KernelKind) -> TrainOptions {
         max_iter: 150,
         max_basis: 700,
         threads: 2,
+        output_transform: OutputTransform::Identity,
     }
 }
 
@@ -358,5 +359,236 @@ fn load_rejects_bad_files() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("missing.json"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn log_opts() -> TrainOptions {
+    TrainOptions {
+        output_transform: OutputTransform::LogOffset { offset: 0.95 },
+        ..opts3(KernelKind::SquaredExponential)
+    }
+}
+
+fn log_model() -> GpModel {
+    let (x, y) = synth(60, 0.03, 51);
+    train_xy(&x, &y, &log_opts(), Provenance::default())
+        .unwrap()
+        .0
+}
+
+/// The GP's mean and std of its (transformed, unstandardised) label at `xq`, by a dense
+/// reference from the file alone: m = output_mean + output_std k^T alpha,
+/// s = output_std sqrt(sf2 - k^T (L L^T)^-1 k + sn2).
+fn label_mean_std_by_hand(f: &ModelFile, xq: &[f64]) -> (f64, f64) {
+    let d = f.inputs.len();
+    let n = f.n_basis;
+    let hp = &f.hyperparameters;
+    let z: Vec<f64> = (0..d)
+        .map(|c| (xq[c] - f.input_mean[c]) / f.input_std[c])
+        .collect();
+    let ks: Vec<f64> = (0..n)
+        .map(|i| {
+            let b = &f.basis_inputs[i * d..(i + 1) * d];
+            let r2: f64 = (0..d)
+                .map(|c| ((z[c] - b[c]) / hp.length_scales[c]).powi(2))
+                .sum();
+            hp.signal_variance * f.kernel.corr(r2)
+        })
+        .collect();
+    let l = Mat::from_fn(n, n, |i, j| {
+        if j <= i {
+            f.cholesky_lower_packed[i * (i + 1) / 2 + j]
+        } else {
+            0.0
+        }
+    });
+    let kinv = (&l * l.transpose()).llt(Side::Lower).unwrap().inverse();
+    let mean: f64 = ks.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
+    let mut q = 0.0;
+    for a in 0..n {
+        for b in 0..n {
+            q += ks[a] * kinv[(a, b)] * ks[b];
+        }
+    }
+    let var = (hp.signal_variance - q).max(0.0) + hp.noise_variance;
+    (
+        f.output_mean + f.output_std * mean,
+        f.output_std * var.sqrt(),
+    )
+}
+
+#[test]
+fn old_format_model_without_transform_loads_and_predicts_as_before() {
+    let model = small_model();
+    assert_eq!(model.file().output_transform, OutputTransform::Identity);
+    let text = serde_json::to_string(model.file()).unwrap();
+    // Identity models are written exactly as before the field existed.
+    assert!(!text.contains("output_transform"), "identity written out");
+    let dir = std::env::temp_dir().join(format!("flatd-model-old-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let old = dir.join("old.json");
+    std::fs::write(&old, &text).unwrap();
+    let explicit = dir.join("explicit.json");
+    std::fs::write(
+        &explicit,
+        text.replacen(
+            "\"kernel\":",
+            "\"output_transform\":{\"kind\":\"identity\"},\"kernel\":",
+            1,
+        ),
+    )
+    .unwrap();
+    let a = GpModel::load(&old).unwrap();
+    let b = GpModel::load(&explicit).unwrap();
+    assert_eq!(a.file(), b.file());
+    let (xt, _) = synth(20, 0.0, 53);
+    let batch = a.predict_batch(&xt);
+    for (j, q) in xt.chunks_exact(3).enumerate() {
+        let (p, r) = (a.predict(q), b.predict(q));
+        assert_eq!(p, r);
+        // The untransformed GP: mean and std of the label itself, symmetric bounds.
+        let (m, s) = label_mean_std_by_hand(a.file(), q);
+        assert!((p.mean - m).abs() < 1e-10 * m.abs(), "{} vs {m}", p.mean);
+        assert!((p.std - s).abs() < 1e-7 * s, "{} vs {s}", p.std);
+        assert_eq!(p.lower_95, p.mean - 1.96 * p.std);
+        assert_eq!(p.upper_95, p.mean + 1.96 * p.std);
+        assert_eq!(batch[j].mean.to_bits(), p.mean.to_bits());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn log_model_round_trip_is_bit_exact() {
+    let model = log_model();
+    let dir = std::env::temp_dir().join(format!("flatd-model-logrt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.json");
+    model.save(&path).unwrap();
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(
+        text.contains("\"output_transform\":{\"kind\":\"log_offset\",\"offset\":0.95}"),
+        "transform not written"
+    );
+    let back = GpModel::load(&path).unwrap();
+    assert_eq!(model.file(), back.file());
+    assert_eq!(
+        back.file().output_transform,
+        OutputTransform::LogOffset { offset: 0.95 }
+    );
+    let (xt, _) = synth(20, 0.0, 54);
+    for q in xt.chunks_exact(3) {
+        let (p, r) = (model.predict(q), back.predict(q));
+        let bits = |p: &Prediction| [p.mean, p.std, p.lower_95, p.upper_95].map(|v| v.to_bits());
+        assert_eq!(bits(&p), bits(&r));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn log_model_predicts_the_log_normal_of_its_label() {
+    let model = log_model();
+    let f = model.file();
+    // The GP was fitted to ln(y - 0.95): its output mean is that of the logs.
+    let (_, y) = synth(60, 0.03, 51);
+    let zmean = y.iter().map(|v| (v - 0.95).ln()).sum::<f64>() / y.len() as f64;
+    assert!((f.output_mean - zmean).abs() < 1e-12, "{}", f.output_mean);
+    let (xt, _) = synth(30, 0.0, 55);
+    let batch = model.predict_batch(&xt);
+    let mut scratch = PredictScratch::new(&model);
+    for (j, q) in xt.chunks_exact(3).enumerate() {
+        let (m, s) = label_mean_std_by_hand(f, q);
+        let want_mean = 0.95 + m.exp();
+        let want_std = (m + s * s / 2.0).exp() * ((s * s).exp() - 1.0).sqrt();
+        let (want_lo, want_hi) = (0.95 + (m - 1.96 * s).exp(), 0.95 + (m + 1.96 * s).exp());
+        let p = model.predict(q);
+        assert_eq!(p, model.predict_with(q, &mut scratch));
+        // Mean: error in m ~1e-12 becomes 1e-12 relative in exp(m). Std: s to 1e-7 relative
+        // (as in the dense-reference test), the log-normal std to a few 1e-7.
+        assert!(
+            (p.mean - want_mean).abs() < 1e-10 * want_mean,
+            "{} vs {want_mean}",
+            p.mean
+        );
+        assert!(
+            (p.std - want_std).abs() < 1e-6 * want_std,
+            "{} vs {want_std}",
+            p.std
+        );
+        assert!(
+            (p.lower_95 - want_lo).abs() < 1e-6 * want_lo,
+            "{} vs {want_lo}",
+            p.lower_95
+        );
+        assert!(
+            (p.upper_95 - want_hi).abs() < 1e-6 * want_hi,
+            "{} vs {want_hi}",
+            p.upper_95
+        );
+        assert!(p.lower_95 < p.mean && p.mean < p.upper_95);
+        // Not the identity's figures.
+        assert!(
+            (p.mean - m).abs() > 0.1,
+            "mean {} equals the label mean",
+            p.mean
+        );
+        let b = &batch[j];
+        assert!((b.mean - p.mean).abs() < 1e-12 * p.mean);
+        assert!((b.std - p.std).abs() < 1e-9 * p.std);
+        assert!((b.upper_95 - p.upper_95).abs() < 1e-9 * p.upper_95);
+    }
+}
+
+#[test]
+fn training_a_label_at_or_below_the_offset_names_the_row() {
+    let (x, mut y) = synth(60, 0.03, 51);
+    y[17] = 0.95;
+    let e = train_xy(&x, &y, &log_opts(), Provenance::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("row 17") && e.contains("0.95"), "{e}");
+    // The same labels train with the identity transform.
+    assert!(train_xy(
+        &x,
+        &y,
+        &opts3(KernelKind::SquaredExponential),
+        Provenance::default()
+    )
+    .is_ok());
+}
+
+#[test]
+fn load_rejects_a_bad_output_offset() {
+    let good = log_model().file().clone();
+    for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+        let mut f = good.clone();
+        f.output_transform = OutputTransform::LogOffset { offset: bad };
+        expect_invalid(f, "output_transform.offset");
+    }
+    // On disk: a missing or non-numeric offset, an unknown kind or key are named.
+    let dir = std::env::temp_dir().join(format!("flatd-model-badtf-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = serde_json::to_string(&good).unwrap();
+    let tf = "{\"kind\":\"log_offset\",\"offset\":0.95}";
+    assert!(text.contains(tf));
+    let cases = [
+        ("nooff.json", "{\"kind\":\"log_offset\"}", "offset"),
+        (
+            "null.json",
+            "{\"kind\":\"log_offset\",\"offset\":null}",
+            "offset",
+        ),
+        ("kind.json", "{\"kind\":\"sqrt\",\"offset\":0.95}", "sqrt"),
+        (
+            "extra.json",
+            "{\"kind\":\"log_offset\",\"offset\":0.95,\"scale\":2}",
+            "scale",
+        ),
+    ];
+    for (name, body, needle) in cases {
+        let p = dir.join(name);
+        std::fs::write(&p, text.replacen(tf, body, 1)).unwrap();
+        let e = GpModel::load(&p).unwrap_err().to_string();
+        assert!(e.contains(name) && e.contains(needle), "{name}: {e}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -137,3 +137,21 @@ fn estimate_uses_corrected_features_speed_and_load() {
         "{rep:?}"
     );
 }
+
+#[test]
+fn log_training_names_the_dataset_row_below_the_offset() {
+    let mut ds = dataset(30);
+    ds.rows[12].load_ratio = 0.9;
+    let opts = TrainOptions {
+        restarts: 1,
+        output_transform: OutputTransform::LogOffset { offset: 0.95 },
+        ..TrainOptions::default()
+    };
+    // Trained on a filtered set, as the CLI does: the row is named by its own index.
+    ds.rows.retain(|r| r.index != 3);
+    let e = train(&ds, &opts, "test").unwrap_err().to_string();
+    assert!(
+        e.contains("index 12") && e.contains("row 11") && e.contains("0.9"),
+        "{e}"
+    );
+}

@@ -994,6 +994,58 @@ mod debug {
         eprintln!("{:?}", out.1);
     }
 
+    /// Per-strike truth of the `axle_yield` bogies, for `scripts/band_information.py`: writes
+    /// `FLATD_YIELD_CACHE/s{seed}-{item}.strikes.json` (per wheel: static load, flat as (shape,
+    /// length, depth), and every strike as (t_ns, position_m, peak_contact_force_n)) for items
+    /// 0..100 of `FLATD_YIELD_SEED` with the harness' options (healthy fraction 0). The bogies
+    /// are re-simulated (about 5 min per 100 on one core).
+    #[test]
+    #[ignore = "diagnostic: per-strike truth of the yield bogies"]
+    fn strike_truth_dump() {
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let site = Site::from_file(&p).unwrap();
+        let seed: u64 = std::env::var("FLATD_YIELD_SEED")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1);
+        let opts = DatasetOptions {
+            seed,
+            healthy_fraction: 0.0,
+            ..DatasetOptions::default()
+        };
+        let twin = TwinModel::new(&site, &opts.twin).unwrap();
+        let analyzer = Analyzer::new(&site, None).unwrap();
+        let ctx = Ctx::uncorrected(&site, &twin, &analyzer, &opts);
+        let dir = std::path::PathBuf::from(
+            std::env::var("FLATD_YIELD_CACHE").unwrap_or_else(|_| "/tmp/flatd-items".into()),
+        );
+        std::fs::create_dir_all(&dir).unwrap();
+        for item in 0..100u64 {
+            let bg = simulate_bogie(&ctx, item).unwrap();
+            let w: Vec<_> = bg
+                .results
+                .iter()
+                .map(|(d, r)| {
+                    (
+                        d.static_load_n,
+                        d.flat
+                            .map(|f| (format!("{:?}", f.shape), f.length_m, f.depth_m)),
+                        r.impacts
+                            .iter()
+                            .map(|i| (i.t_ns, i.position_m, i.peak_contact_force_n))
+                            .collect::<Vec<_>>(),
+                    )
+                })
+                .collect();
+            std::fs::write(
+                dir.join(format!("s{seed}-{item}.strikes.json")),
+                serde_json::to_string(&w).unwrap(),
+            )
+            .unwrap();
+        }
+    }
+
     /// Axle and impact yield of a range of bogies of a data set with the default options
     /// (healthy fraction 0, the README's), the simulated channels cached on disk so that a DSP
     /// change is re-measured in seconds: `FLATD_YIELD_SEED` (1), `FLATD_YIELD_ITEMS` ("0..100"),

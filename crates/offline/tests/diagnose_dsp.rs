@@ -338,7 +338,8 @@ fn dsp_bay_spacing_is_named_and_fitted() {
 /// flats' load-ratio estimates scored against their truth. With the burst-band DSP (14 Dec)
 /// all 7 flats are measured: with the shipped GP and only the table re-derived the error goes
 /// 0.372 -> 0.504 (the shipped GP was trained on viscous-pad features); with the GP re-trained
-/// on each twin (150 rows) 0.402 -> 0.105. The check is that the re-derived chain brings the
+/// on each twin (150 rows) 0.402 -> 0.105. With the log-output GP (18 Dec; the re-training takes
+/// the shipped model's transform): 0.490 -> 0.650 and 0.230 -> 0.065. The check is that the re-derived chain brings the
 /// estimates closer to their truth. The diagnosis is `dsp_pad_damping_is_named_and_fitted`'s
 /// (shared); the product chain about 140 s in release on 2 cores.
 #[test]

@@ -257,8 +257,10 @@ pub fn product_gain(
                 };
                 let ds = crate::dataset::generate_dataset(s, Some(t), &dopts, &|_, _| {})
                     .map_err(|e| DiagnoseError::Input(format!("re-training data set: {e}")))?;
+                // The shipped model's recipe: its inputs and its output transform.
                 let topts = flatd_model::TrainOptions {
                     inputs: model.inputs().to_vec(),
+                    output_transform: model.file().output_transform,
                     threads: opts.corrections.threads,
                     ..flatd_model::TrainOptions::default()
                 };

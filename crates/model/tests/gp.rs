@@ -504,26 +504,10 @@ fn log_model_predicts_the_log_normal_of_its_label() {
         assert_eq!(p, model.predict_with(q, &mut scratch));
         // Mean: error in m ~1e-12 becomes 1e-12 relative in exp(m). Std: s to 1e-7 relative
         // (as in the dense-reference test), the log-normal std to a few 1e-7.
-        assert!(
-            (p.mean - want_mean).abs() < 1e-10 * want_mean,
-            "{} vs {want_mean}",
-            p.mean
-        );
-        assert!(
-            (p.std - want_std).abs() < 1e-6 * want_std,
-            "{} vs {want_std}",
-            p.std
-        );
-        assert!(
-            (p.lower_95 - want_lo).abs() < 1e-6 * want_lo,
-            "{} vs {want_lo}",
-            p.lower_95
-        );
-        assert!(
-            (p.upper_95 - want_hi).abs() < 1e-6 * want_hi,
-            "{} vs {want_hi}",
-            p.upper_95
-        );
+        assert_rel("mean", p.mean, want_mean, 1e-10);
+        assert_rel("std", p.std, want_std, 1e-6);
+        assert_rel("lower_95", p.lower_95, want_lo, 1e-6);
+        assert_rel("upper_95", p.upper_95, want_hi, 1e-6);
         assert!(p.lower_95 < p.mean && p.mean < p.upper_95);
         // Not the identity's figures.
         assert!(
@@ -536,6 +520,14 @@ fn log_model_predicts_the_log_normal_of_its_label() {
         assert!((b.std - p.std).abs() < 1e-9 * p.std);
         assert!((b.upper_95 - p.upper_95).abs() < 1e-9 * p.upper_95);
     }
+}
+
+/// `got` within `rel` (relative) of `want`.
+fn assert_rel(what: &str, got: f64, want: f64, rel: f64) {
+    assert!(
+        (got - want).abs() < rel * want.abs(),
+        "{what}: {got} vs {want}"
+    );
 }
 
 #[test]

@@ -231,6 +231,202 @@ struct Acc {
     sat: bool,
 }
 
+/// One decimation block's samples `src[c][..take]` into the channels' accumulators and the
+/// burst band's filters, compiled for AVX2 when the CPU has it (no FMA: the same operations,
+/// in wider lanes).
+fn accumulate_dispatch(
+    src: &[&[f32]; N_CHANNELS],
+    take: usize,
+    sat: &[f32; N_CHANNELS],
+    acc: &mut [Acc; N_CHANNELS],
+    burst: &mut SosStreamMulti<N_CHANNELS>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        #[allow(unsafe_code)]
+        unsafe {
+            accumulate_avx2(src, take, sat, acc, burst);
+        }
+        return;
+    }
+    accumulate(src, take, sat, acc, burst);
+}
+
+/// [`accumulate`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_avx2(
+    src: &[&[f32]; N_CHANNELS],
+    take: usize,
+    sat: &[f32; N_CHANNELS],
+    acc: &mut [Acc; N_CHANNELS],
+    burst: &mut SosStreamMulti<N_CHANNELS>,
+) {
+    accumulate(src, take, sat, acc, burst);
+}
+
+/// Lanes of [`accumulate_lanes`]: the six channels and two idle lanes, so that each step is
+/// whole SIMD vectors.
+const LANES: usize = 8;
+
+/// [`accumulate`] for a two-section burst filter, the channels as lanes of fixed-size arrays
+/// and every per-channel condition a select, so that each step of the six channels is a few
+/// vector operations. The same operations per channel as the scalar loop, in its order (a
+/// missing sample adds +0 to an energy, which leaves a sum of squares unchanged; the idle
+/// lanes carry zeros and are not read).
+#[inline(always)]
+fn accumulate_lanes(
+    src: &[&[f32]; N_CHANNELS],
+    take: usize,
+    sat: &[f32; N_CHANNELS],
+    acc: &mut [Acc; N_CHANNELS],
+    burst: &mut SosStreamMulti<N_CHANNELS>,
+    c0: &[f64; 5],
+    c1: &[f64; 5],
+) {
+    let mut cnt = [0u32; LANES];
+    let mut env = [0.0f64; LANES];
+    let mut benv = [0.0f64; LANES];
+    let mut prev = [0.0f32; LANES];
+    let mut satl = [f32::INFINITY; LANES];
+    let mut nan = [false; LANES];
+    let mut sflag = [false; LANES];
+    for c in 0..N_CHANNELS {
+        cnt[c] = acc[c].cnt;
+        env[c] = acc[c].env;
+        benv[c] = acc[c].benv;
+        prev[c] = acc[c].prev;
+        satl[c] = sat[c];
+    }
+    let st6 = burst.state2();
+    let mut st = [[0.0f64; LANES]; 4];
+    for (s, s6) in st.iter_mut().zip(&st6) {
+        s[..N_CHANNELS].copy_from_slice(s6);
+    }
+    let [a1, a2, b1, b2] = &mut st;
+    for i in 0..take {
+        let mut x = [0.0f32; LANES];
+        for c in 0..N_CHANNELS {
+            x[c] = src[c][i];
+        }
+        for l in 0..LANES {
+            let xv = x[l];
+            let dx = xv - prev[l];
+            let fin = xv.is_finite();
+            cnt[l] += u32::from(fin);
+            env[l] += if dx.is_finite() {
+                f64::from(dx * dx)
+            } else {
+                0.0
+            };
+            sflag[l] |= xv.abs() >= satl[l];
+            nan[l] |= !fin;
+            prev[l] = xv;
+            let f = if fin { f64::from(xv) } else { 0.0 };
+            let y = c0[0] * f + a1[l];
+            let na1 = c0[1] * f - c0[3] * y + a2[l];
+            let na2 = c0[2] * f - c0[4] * y;
+            let w = c1[0] * y + b1[l];
+            let nb1 = c1[1] * y - c1[3] * w + b2[l];
+            let nb2 = c1[2] * y - c1[4] * w;
+            benv[l] += if fin { w * w } else { 0.0 };
+            a1[l] = if fin { na1 } else { 0.0 };
+            a2[l] = if fin { na2 } else { 0.0 };
+            b1[l] = if fin { nb1 } else { 0.0 };
+            b2[l] = if fin { nb2 } else { 0.0 };
+        }
+    }
+    let mut st6 = [[0.0f64; N_CHANNELS]; 4];
+    for (s6, s) in st6.iter_mut().zip(&st) {
+        s6.copy_from_slice(&s[..N_CHANNELS]);
+    }
+    burst.set_state2(&st6);
+    for (c, a) in acc.iter_mut().enumerate() {
+        a.cnt = cnt[c];
+        a.env = env[c];
+        a.benv = benv[c];
+        a.prev = prev[c];
+        a.nan |= nan[c];
+        a.sat |= sflag[c];
+    }
+}
+
+/// The block's state, accumulated sample by sample (the result does not depend on where the
+/// stream was cut into blocks): count, first-difference energy and flags, and the burst band
+/// (the six channels' filters side by side; a missing sample restarts that channel's filter)
+/// and its energy. The six channels advance together, each through its own chain of
+/// additions in sample order (as one channel at a time would), so their chains overlap; the
+/// state stays in locals and the per-sample work has no bounds checks or out-of-line calls.
+/// A two-section burst filter (the default band) takes [`accumulate_lanes`].
+#[inline(always)]
+fn accumulate(
+    src: &[&[f32]; N_CHANNELS],
+    take: usize,
+    sat: &[f32; N_CHANNELS],
+    acc: &mut [Acc; N_CHANNELS],
+    burst: &mut SosStreamMulti<N_CHANNELS>,
+) {
+    let src: [&[f32]; N_CHANNELS] = std::array::from_fn(|c| &src[c][..take]);
+    if let Some([c0, c1]) = burst.two_sections() {
+        accumulate_lanes(&src, take, sat, acc, burst, &c0, &c1);
+    } else {
+        accumulate_scalar(&src, take, sat, acc, burst);
+    }
+}
+
+/// [`accumulate`] for any burst cascade, one channel's conditions as branches.
+#[inline(always)]
+fn accumulate_scalar(
+    src: &[&[f32]; N_CHANNELS],
+    take: usize,
+    sat: &[f32; N_CHANNELS],
+    acc: &mut [Acc; N_CHANNELS],
+    burst: &mut SosStreamMulti<N_CHANNELS>,
+) {
+    let mut cnt: [u32; N_CHANNELS] = std::array::from_fn(|c| acc[c].cnt);
+    let mut env: [f64; N_CHANNELS] = std::array::from_fn(|c| acc[c].env);
+    let mut benv: [f64; N_CHANNELS] = std::array::from_fn(|c| acc[c].benv);
+    let mut prev: [f32; N_CHANNELS] = std::array::from_fn(|c| acc[c].prev);
+    let mut nan = [false; N_CHANNELS];
+    let mut sflag = [false; N_CHANNELS];
+    for i in 0..take {
+        let mut fin = [false; N_CHANNELS];
+        let mut f = [0.0f64; N_CHANNELS];
+        for c in 0..N_CHANNELS {
+            let x = src[c][i];
+            let dx = x - prev[c];
+            fin[c] = x.is_finite();
+            cnt[c] += u32::from(fin[c]);
+            if dx.is_finite() {
+                env[c] += f64::from(dx * dx);
+            }
+            sflag[c] |= x.abs() >= sat[c];
+            nan[c] |= !fin[c];
+            prev[c] = x;
+            if fin[c] {
+                f[c] = f64::from(x);
+            }
+        }
+        burst.step(&mut f);
+        for c in 0..N_CHANNELS {
+            if fin[c] {
+                benv[c] += f[c] * f[c];
+            } else {
+                burst.reset(c);
+            }
+        }
+    }
+    for (c, a) in acc.iter_mut().enumerate() {
+        a.cnt = cnt[c];
+        a.env = env[c];
+        a.benv = benv[c];
+        a.prev = prev[c];
+        a.nan |= nan[c];
+        a.sat |= sflag[c];
+    }
+}
+
 /// Streaming analyzer: feed [`SampleBlock`]s, receive [`WheelRecord`]s of completed passages.
 #[derive(Debug, Clone)]
 pub struct Analyzer {
@@ -711,55 +907,8 @@ impl Analyzer {
             for (ring, x) in self.rings.raw.iter_mut().zip(&src) {
                 ring[pos..pos + take].copy_from_slice(x);
             }
-            // The block's state, accumulated sample by sample (the result does not depend on
-            // where the stream was cut into blocks): count, first-difference energy and flags,
-            // and the burst band (the six channels' filters side by side; a missing sample
-            // restarts that channel's filter) and its energy. The six channels advance
-            // together, each through its own chain of additions in sample order (as one
-            // channel at a time would), so their chains overlap; the state stays in locals
-            // and the per-sample work has no bounds checks or out-of-line calls.
             let sat = self.plan.sat_level_mps2;
-            let mut cnt: [u32; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].cnt);
-            let mut env: [f64; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].env);
-            let mut benv: [f64; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].benv);
-            let mut prev: [f32; N_CHANNELS] = std::array::from_fn(|c| self.acc[c].prev);
-            let mut nan = [false; N_CHANNELS];
-            let mut sflag = [false; N_CHANNELS];
-            for i in 0..take {
-                let mut fin = [false; N_CHANNELS];
-                let mut f = [0.0f64; N_CHANNELS];
-                for c in 0..N_CHANNELS {
-                    let x = src[c][i];
-                    let dx = x - prev[c];
-                    fin[c] = x.is_finite();
-                    cnt[c] += u32::from(fin[c]);
-                    if dx.is_finite() {
-                        env[c] += f64::from(dx * dx);
-                    }
-                    sflag[c] |= x.abs() >= sat[c];
-                    nan[c] |= !fin[c];
-                    prev[c] = x;
-                    if fin[c] {
-                        f[c] = f64::from(x);
-                    }
-                }
-                self.burst.step(&mut f);
-                for c in 0..N_CHANNELS {
-                    if fin[c] {
-                        benv[c] += f[c] * f[c];
-                    } else {
-                        self.burst.reset(c);
-                    }
-                }
-            }
-            for (c, a) in self.acc.iter_mut().enumerate() {
-                a.cnt = cnt[c];
-                a.env = env[c];
-                a.benv = benv[c];
-                a.prev = prev[c];
-                a.nan |= nan[c];
-                a.sat |= sflag[c];
-            }
+            accumulate_dispatch(&src, take, &sat, &mut self.acc, &mut self.burst);
             self.rings.n += take as u64;
             j += take;
             if self.rings.n % d as u64 == 0 {
@@ -1375,5 +1524,112 @@ impl Released {
             }
         });
         ok.then_some(b / 2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lane-wise accumulation of the default (two-section) burst filter is bit for bit the
+    /// scalar one, block after block (state carried), with missing samples (a NaN restarts
+    /// that channel's filter), samples at the range limit and a whole dead channel; both as
+    /// dispatched (AVX2 where the CPU has it) and as compiled for the baseline target.
+    #[test]
+    fn lane_accumulation_equals_scalar_bit_for_bit() {
+        let sos = Sos::butterworth(2, Band::BandPass(300.0, 800.0), 25600.0).unwrap();
+        let mut seed = 4242u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let sat = [50.0f32; N_CHANNELS];
+        let mut s_lanes = SosStreamMulti::<N_CHANNELS>::new(&sos);
+        assert!(s_lanes.two_sections().is_some());
+        let mut s_base = s_lanes.clone();
+        let mut s_scalar = s_lanes.clone();
+        let mut a_lanes = [Acc::default(); N_CHANNELS];
+        let mut a_base = a_lanes;
+        let mut a_scalar = a_lanes;
+        let mut seen = (false, false, false);
+        for blk in 0..40 {
+            let take = [32usize, 7, 25, 1][blk % 4];
+            let data: Vec<Vec<f32>> = (0..N_CHANNELS)
+                .map(|c| {
+                    (0..take)
+                        .map(|_| {
+                            let u = rnd();
+                            if c == 5 || u < 0.02 {
+                                f32::NAN
+                            } else if u < 0.04 {
+                                -50.0
+                            } else {
+                                (60.0 * rnd() - 30.0) as f32
+                            }
+                        })
+                        .collect()
+                })
+                .collect();
+            let src: [&[f32]; N_CHANNELS] = std::array::from_fn(|c| data[c].as_slice());
+            accumulate_dispatch(&src, take, &sat, &mut a_lanes, &mut s_lanes);
+            let [c0, c1] = s_base.two_sections().unwrap();
+            accumulate_lanes(&src, take, &sat, &mut a_base, &mut s_base, &c0, &c1);
+            accumulate_scalar(&src, take, &sat, &mut a_scalar, &mut s_scalar);
+            for (what, a, s) in [
+                ("dispatched", &a_lanes, &s_lanes),
+                ("baseline", &a_base, &s_base),
+            ] {
+                for c in 0..N_CHANNELS {
+                    let (x, y) = (a[c], a_scalar[c]);
+                    assert_eq!(
+                        (
+                            x.cnt,
+                            x.env.to_bits(),
+                            x.benv.to_bits(),
+                            x.prev.to_bits(),
+                            x.nan,
+                            x.sat
+                        ),
+                        (
+                            y.cnt,
+                            y.env.to_bits(),
+                            y.benv.to_bits(),
+                            y.prev.to_bits(),
+                            y.nan,
+                            y.sat
+                        ),
+                        "{what}: block {blk} channel {c}"
+                    );
+                }
+                let (st, want) = (s.state2(), s_scalar.state2());
+                for (r, w) in st.iter().zip(&want) {
+                    assert!(
+                        r.iter().zip(w).all(|(p, q)| p.to_bits() == q.to_bits()),
+                        "{what}: block {blk} filter state"
+                    );
+                }
+            }
+            seen.0 |= a_scalar[0].benv > 0.0;
+            seen.1 |= a_scalar[0].sat;
+            seen.2 |= a_scalar[5].nan && a_scalar[5].cnt == 0;
+            if blk % 8 == 7 {
+                // A decimation block closes: the accumulators restart, the filters go on.
+                for a in [&mut a_lanes, &mut a_base, &mut a_scalar] {
+                    for x in a.iter_mut() {
+                        *x = Acc {
+                            prev: x.prev,
+                            ..Default::default()
+                        };
+                    }
+                }
+            }
+        }
+        assert_eq!(
+            seen,
+            (true, true, true),
+            "the data exercise energy, range and NaN"
+        );
     }
 }

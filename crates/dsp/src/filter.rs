@@ -60,6 +60,33 @@ impl<const M: usize> SosStreamMulti<M> {
         }
     }
 
+    /// The coefficients of both sections when the cascade has exactly two (for
+    /// [`sos2_frame_step`] with [`SosStreamMulti::state2`]).
+    #[inline(always)]
+    pub(crate) fn two_sections(&self) -> Option<[[f64; 5]; 2]> {
+        (self.co.len() == 2).then(|| [self.co[0], self.co[1]])
+    }
+
+    /// The state of a two-section cascade as `[a1, a2, b1, b2]` of [`sos2_frame_step`] (zero
+    /// for other cascades).
+    #[inline(always)]
+    pub(crate) fn state2(&self) -> [[f64; M]; 4] {
+        if self.z.len() == 2 {
+            [self.z[0][0], self.z[0][1], self.z[1][0], self.z[1][1]]
+        } else {
+            [[0.0; M]; 4]
+        }
+    }
+
+    /// Stores a two-section state taken with [`SosStreamMulti::state2`].
+    #[inline(always)]
+    pub(crate) fn set_state2(&mut self, st: &[[f64; M]; 4]) {
+        if self.z.len() == 2 {
+            self.z[0] = [st[0], st[1]];
+            self.z[1] = [st[2], st[3]];
+        }
+    }
+
     /// Channel `ch` back to zero state (after a missing sample).
     pub fn reset(&mut self, ch: usize) {
         for zz in &mut self.z {
@@ -274,32 +301,14 @@ impl Sos {
         }
     }
 
-    /// Runs the cascade over interleaved frames of `m` channels (`x[t * m + ch]`), forwards or
+    /// Runs the cascade over interleaved frames of `M` channels (`x[t * M + ch]`), forwards or
     /// backwards, from zero state: the same arithmetic per channel as [`Sos::filter_inplace`],
     /// with the channels' independent recursions side by side (one channel's recursion is
-    /// bound by the latency of its multiply-adds, not by their count).
-    fn run_frames(&self, x: &mut [f64], m: usize, reverse: bool) {
-        const MAXC: usize = 8;
-        assert!(
-            (1..=MAXC).contains(&m),
-            "run_frames: {m} channels (1..={MAXC})"
-        );
-        match m {
-            1 => self.run_frames_n::<1>(x, reverse),
-            2 => self.run_frames_n::<2>(x, reverse),
-            3 => self.run_frames_n::<3>(x, reverse),
-            4 => self.run_frames_n::<4>(x, reverse),
-            5 => self.run_frames_n::<5>(x, reverse),
-            6 => self.run_frames_n::<6>(x, reverse),
-            7 => self.run_frames_n::<7>(x, reverse),
-            _ => self.run_frames_n::<8>(x, reverse),
-        }
-    }
-
-    /// [`Sos::run_frames`] for `M` channels known at compile time: each frame goes through
+    /// bound by the latency of its multiply-adds, not by their count). Each frame goes through
     /// the cascade section by section with the channels side by side (as
     /// [`SosStreamMulti::step`]), so the compiler can keep the state in registers and put
     /// channels in SIMD lanes. Per channel the operations and their order are unchanged.
+    #[inline(always)]
     fn run_frames_n<const M: usize>(&self, x: &mut [f64], reverse: bool) {
         const MAX: usize = 12;
         let ns = self.sections.len().min(MAX);
@@ -307,32 +316,134 @@ impl Sos {
         for (c, s) in co.iter_mut().zip(&self.sections) {
             *c = [s.b[0], s.b[1], s.b[2], s.a[0], s.a[1]];
         }
+        if ns == 2 {
+            // The low-passes of the axle stage (order 4): both sections fused, their state in
+            // locals the compiler keeps in registers, as in `Sos::run`.
+            let mut st = [[0.0f64; M]; 4];
+            if reverse {
+                for f in x.chunks_exact_mut(M).rev() {
+                    sos2_frame_step::<M>(&co[0], &co[1], &mut st, f);
+                }
+            } else {
+                for f in x.chunks_exact_mut(M) {
+                    sos2_frame_step::<M>(&co[0], &co[1], &mut st, f);
+                }
+            }
+            return;
+        }
         let co = &co[..ns];
         let mut z = [[[0.0f64; M]; 2]; MAX];
         let z = &mut z[..ns];
-        let mut step = |f: &mut [f64]| {
-            let mut v = [0.0f64; M];
-            v.copy_from_slice(f);
-            for (c, zz) in co.iter().zip(z.iter_mut()) {
-                for ch in 0..M {
-                    let xv = v[ch];
-                    let y = c[0] * xv + zz[0][ch];
-                    zz[0][ch] = c[1] * xv - c[3] * y + zz[1][ch];
-                    zz[1][ch] = c[2] * xv - c[4] * y;
-                    v[ch] = y;
-                }
-            }
-            f.copy_from_slice(&v);
-        };
+        // Plain loops and an always-inlined step (no closure): the whole pass compiles inside
+        // its caller, with the caller's target features.
         if reverse {
-            x.chunks_exact_mut(M).rev().for_each(&mut step);
+            for f in x.chunks_exact_mut(M).rev() {
+                sos_frame_step::<M>(co, z, f);
+            }
         } else {
-            x.chunks_exact_mut(M).for_each(&mut step);
+            for f in x.chunks_exact_mut(M) {
+                sos_frame_step::<M>(co, z, f);
+            }
         }
     }
 
+    /// The body of [`Sos::filtfilt_many`] for `M` channels known at compile time, on an
+    /// interleaved padded copy in `scratch`: the same operations per sample as
+    /// [`Sos::filtfilt`], in its order, with the passes over the frames fused where one only
+    /// shifts what the next reads.
+    #[inline(always)]
+    fn filtfilt_frames<const M: usize>(
+        &self,
+        inputs: &[&[f64]],
+        outs: &mut [&mut [f64]],
+        scratch: &mut Vec<f64>,
+    ) {
+        let n = inputs[0].len();
+        let pad = self.padlen().min(n - 1);
+        let len = n + 2 * pad;
+        scratch.clear();
+        scratch.resize(len * M, 0.0);
+        let g0 = self.gain_at(0.0, 1.0);
+        let ins: [&[f64]; M] = std::array::from_fn(|ch| inputs[ch]);
+        // The odd-reflection padded copy, less its first sample (the forward pass's start).
+        let mut lead = [0.0f64; M];
+        for ch in 0..M {
+            lead[ch] = 2.0 * ins[ch][0] - ins[ch][pad];
+        }
+        let (head, rest) = scratch.split_at_mut(pad * M);
+        let (mid, tail_pad) = rest.split_at_mut(n * M);
+        for (i, f) in head.chunks_exact_mut(M).enumerate() {
+            for ch in 0..M {
+                f[ch] = (2.0 * ins[ch][0] - ins[ch][pad - i]) - lead[ch];
+            }
+        }
+        for (i, f) in mid.chunks_exact_mut(M).enumerate() {
+            for ch in 0..M {
+                f[ch] = ins[ch][i] - lead[ch];
+            }
+        }
+        for (i, f) in tail_pad.chunks_exact_mut(M).enumerate() {
+            for ch in 0..M {
+                f[ch] = (2.0 * ins[ch][n - 1] - ins[ch][n - 2 - i]) - lead[ch];
+            }
+        }
+        self.run_frames_n::<M>(scratch, false);
+        // Back to the signal's level, then less the last sample (the backward pass's start).
+        let mut tail = [0.0f64; M];
+        for ch in 0..M {
+            tail[ch] = scratch[(len - 1) * M + ch] + lead[ch] * g0;
+        }
+        for f in scratch.chunks_exact_mut(M) {
+            for ch in 0..M {
+                f[ch] = (f[ch] + lead[ch] * g0) - tail[ch];
+            }
+        }
+        self.run_frames_n::<M>(scratch, true);
+        let mid = &scratch[pad * M..(pad + n) * M];
+        let mut it = outs.iter_mut();
+        let outs_a: [&mut [f64]; M] =
+            std::array::from_fn(|_| &mut **it.next().expect("one output per input"));
+        for (i, f) in mid.chunks_exact(M).enumerate() {
+            for ch in 0..M {
+                outs_a[ch][i] = f[ch] + tail[ch] * g0;
+            }
+        }
+    }
+
+    /// [`Sos::filtfilt_frames`] for `M` channels, compiled for AVX2 when the CPU has it (no
+    /// FMA: the same operations, in wider lanes).
+    fn filtfilt_frames_dispatch<const M: usize>(
+        &self,
+        inputs: &[&[f64]],
+        outs: &mut [&mut [f64]],
+        scratch: &mut Vec<f64>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.filtfilt_frames_avx2::<M>(inputs, outs, scratch);
+            }
+            return;
+        }
+        self.filtfilt_frames::<M>(inputs, outs, scratch);
+    }
+
+    /// [`Sos::filtfilt_frames`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn filtfilt_frames_avx2<const M: usize>(
+        &self,
+        inputs: &[&[f64]],
+        outs: &mut [&mut [f64]],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.filtfilt_frames::<M>(inputs, outs, scratch);
+    }
+
     /// [`Sos::filtfilt`] of several channels of one length at once, bit for bit the same
-    /// outputs: `outs[i]` is the zero-phase filtering of `inputs[i]`. At most eight channels.
+    /// outputs: `outs[i]` is the zero-phase filtering of `inputs[i]`. At most twelve channels.
     pub fn filtfilt_many(
         &self,
         inputs: &[&[f64]],
@@ -361,46 +472,20 @@ impl Sos {
         if n == 0 {
             return;
         }
-        let pad = self.padlen().min(n - 1);
-        let len = n + 2 * pad;
-        scratch.clear();
-        scratch.resize(len * m, 0.0);
-        let g0 = self.gain_at(0.0, 1.0);
-        let mut lead = [0.0f64; 8];
-        for (ch, input) in inputs.iter().enumerate() {
-            let (x0, xn) = (input[0], input[n - 1]);
-            for i in 0..pad {
-                scratch[i * m + ch] = 2.0 * x0 - input[pad - i];
-                scratch[(pad + n + i) * m + ch] = 2.0 * xn - input[n - 2 - i];
-            }
-            for (i, v) in input.iter().enumerate() {
-                scratch[(pad + i) * m + ch] = *v;
-            }
-            lead[ch] = scratch[ch];
-        }
-        for f in scratch.chunks_exact_mut(m) {
-            for (v, l) in f.iter_mut().zip(&lead) {
-                *v -= l;
-            }
-        }
-        self.run_frames(scratch, m, false);
-        let mut tail = [0.0f64; 8];
-        for f in scratch.chunks_exact_mut(m) {
-            for (v, l) in f.iter_mut().zip(&lead) {
-                *v += l * g0;
-            }
-        }
-        tail[..m].copy_from_slice(&scratch[(len - 1) * m..len * m]);
-        for f in scratch.chunks_exact_mut(m) {
-            for (v, t) in f.iter_mut().zip(&tail) {
-                *v -= t;
-            }
-        }
-        self.run_frames(scratch, m, true);
-        for (ch, o) in outs.iter_mut().enumerate() {
-            for (i, ov) in o.iter_mut().enumerate() {
-                *ov = scratch[(pad + i) * m + ch] + tail[ch] * g0;
-            }
+        match m {
+            1 => self.filtfilt_frames_dispatch::<1>(inputs, outs, scratch),
+            2 => self.filtfilt_frames_dispatch::<2>(inputs, outs, scratch),
+            3 => self.filtfilt_frames_dispatch::<3>(inputs, outs, scratch),
+            4 => self.filtfilt_frames_dispatch::<4>(inputs, outs, scratch),
+            5 => self.filtfilt_frames_dispatch::<5>(inputs, outs, scratch),
+            6 => self.filtfilt_frames_dispatch::<6>(inputs, outs, scratch),
+            7 => self.filtfilt_frames_dispatch::<7>(inputs, outs, scratch),
+            8 => self.filtfilt_frames_dispatch::<8>(inputs, outs, scratch),
+            9 => self.filtfilt_frames_dispatch::<9>(inputs, outs, scratch),
+            10 => self.filtfilt_frames_dispatch::<10>(inputs, outs, scratch),
+            11 => self.filtfilt_frames_dispatch::<11>(inputs, outs, scratch),
+            12 => self.filtfilt_frames_dispatch::<12>(inputs, outs, scratch),
+            _ => panic!("filtfilt_many: {m} channels (at most 12)"),
         }
     }
 
@@ -448,6 +533,46 @@ impl Sos {
             *o = s + tail * g0;
         }
     }
+}
+
+/// One frame of `M` channels through two fused sections `c0`, `c1` (transposed direct form
+/// II; state `[a1, a2, b1, b2]`): the operations of [`sos_frame_step`] for two sections.
+#[inline(always)]
+pub(crate) fn sos2_frame_step<const M: usize>(
+    c0: &[f64; 5],
+    c1: &[f64; 5],
+    st: &mut [[f64; M]; 4],
+    f: &mut [f64],
+) {
+    let [a1, a2, b1, b2] = st;
+    for ch in 0..M {
+        let x = f[ch];
+        let y = c0[0] * x + a1[ch];
+        a1[ch] = c0[1] * x - c0[3] * y + a2[ch];
+        a2[ch] = c0[2] * x - c0[4] * y;
+        let w = c1[0] * y + b1[ch];
+        b1[ch] = c1[1] * y - c1[3] * w + b2[ch];
+        b2[ch] = c1[2] * y - c1[4] * w;
+        f[ch] = w;
+    }
+}
+
+/// One frame of `M` channels through the cascade `co` (transposed direct form II, state `z`),
+/// section by section with the channels side by side.
+#[inline(always)]
+fn sos_frame_step<const M: usize>(co: &[[f64; 5]], z: &mut [[[f64; M]; 2]], f: &mut [f64]) {
+    let mut v = [0.0f64; M];
+    v.copy_from_slice(f);
+    for (c, zz) in co.iter().zip(z.iter_mut()) {
+        for ch in 0..M {
+            let xv = v[ch];
+            let y = c[0] * xv + zz[0][ch];
+            zz[0][ch] = c[1] * xv - c[3] * y + zz[1][ch];
+            zz[1][ch] = c[2] * xv - c[4] * y;
+            v[ch] = y;
+        }
+    }
+    f.copy_from_slice(&v);
 }
 
 #[cfg(test)]
@@ -500,7 +625,9 @@ mod tests {
     }
 
     /// The many-channel filtfilt is bit for bit the single-channel one (same arithmetic per
-    /// channel), for one to six channels, short and long inputs, and orders 2, 4 and 6.
+    /// channel), for one to twelve channels, short and long inputs, and orders 2, 4 and 6 (4:
+    /// the fused two-section path), both as dispatched (AVX2 where the CPU has it) and as
+    /// compiled for the baseline target.
     #[test]
     fn filtfilt_many_equals_filtfilt_bit_for_bit() {
         let mut seed = 99u64;
@@ -513,7 +640,7 @@ mod tests {
         for order in [2, 4, 6] {
             let sos = Sos::butterworth(order, Band::LowPass(7.0), 800.0).unwrap();
             for n in [3usize, 40, 1000] {
-                for m in 1..=6 {
+                for m in 1..=12 {
                     let xs: Vec<Vec<f64>> = (0..m)
                         .map(|_| (0..n).map(|_| rnd() + 3.0).collect())
                         .collect();
@@ -523,12 +650,26 @@ mod tests {
                         outs_v.iter_mut().map(|v| v.as_mut_slice()).collect();
                     let mut scratch = Vec::new();
                     sos.filtfilt_many(&ins, &mut outs, &mut scratch);
-                    for (x, o) in xs.iter().zip(&outs_v) {
+                    let mut base_v = vec![vec![0.0; n]; m];
+                    let mut base: Vec<&mut [f64]> =
+                        base_v.iter_mut().map(|v| v.as_mut_slice()).collect();
+                    match m {
+                        6 => sos.filtfilt_frames::<6>(&ins, &mut base, &mut scratch),
+                        12 => sos.filtfilt_frames::<12>(&ins, &mut base, &mut scratch),
+                        _ => sos.filtfilt_many(&ins, &mut base, &mut scratch),
+                    }
+                    for ((x, o), b0) in xs.iter().zip(&outs_v).zip(&base_v) {
                         let mut want = vec![0.0; n];
                         sos.filtfilt(x, &mut want, &mut scratch);
                         assert!(
                             o.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
                             "order {order} n {n} m {m}"
+                        );
+                        assert!(
+                            b0.iter()
+                                .zip(&want)
+                                .all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "order {order} n {n} m {m}: baseline-target path"
                         );
                     }
                 }

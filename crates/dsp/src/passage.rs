@@ -457,35 +457,36 @@ pub(crate) fn analyse(
     // the filtered, decimated channels.
     // Samples a blanked burst or a gap has touched, widened by half a period of the
     // low-pass, do not vote in the stack.
+    // The source samples as runs `[start, end)` per channel, found once: [bad only, bad or
+    // blanked]. A mask is then m[i] = some source sample k has |i - k| <= dil, each run
+    // widened by `dil` on both sides (the same set as a pass each way over the samples, at
+    // the cost of a fill per mask).
+    let source_runs = |with_blank: bool| -> Vec<Vec<(usize, usize)>> {
+        let mut runs = vec![Vec::new(); N_CHANNELS];
+        for &c in &working {
+            let mut start = None;
+            for k in 0..=nd {
+                let src = k < nd && ((with_blank && blank[c][k]) || bad[c][k]);
+                match (src, start) {
+                    (true, None) => start = Some(k),
+                    (false, Some(s0)) => {
+                        runs[c].push((s0, k));
+                        start = None;
+                    }
+                    _ => {}
+                }
+            }
+        }
+        runs
+    };
+    let runs_by_variant = [source_runs(false), source_runs(true)];
     let mask_full = |fc: f64, with_blank: bool| -> Vec<Vec<bool>> {
         let dil = ((0.5 / fc) * fsd).round() as usize;
         let mut ms = vec![Vec::new(); N_CHANNELS];
         for &c in &working {
-            // m[i] = some source sample k has |i - k| <= dil: one pass each way (a fill of
-            // 2 dil + 1 per source sample costs 400 times more on long blanks at low cut-offs).
-            // The source flags first, then each pass keeps the distance to the nearest source
-            // sample seen so far (`usize::MAX`: none yet) instead of its index.
-            let mut m: Vec<bool> = if with_blank {
-                blank[c]
-                    .iter()
-                    .zip(&bad[c])
-                    .map(|(a, b)| *a || *b)
-                    .collect()
-            } else {
-                bad[c].clone()
-            };
-            let mut since = usize::MAX;
-            for mk in m.iter_mut() {
-                since = if *mk { 0 } else { since.saturating_add(1) };
-                *mk = since <= dil;
-            }
-            // (The forward pass's output is a superset of the sources: a source has distance
-            // 0. Its sources are taken again from `bad` and `blank`.)
-            let mut until = usize::MAX;
-            for (k, mk) in m.iter_mut().enumerate().rev() {
-                let src = (with_blank && blank[c][k]) || bad[c][k];
-                until = if src { 0 } else { until.saturating_add(1) };
-                *mk |= until <= dil;
+            let mut m = vec![false; nd];
+            for &(s0, e0) in &runs_by_variant[usize::from(with_blank)][c] {
+                m[s0.saturating_sub(dil)..e0.saturating_add(dil).min(nd)].fill(true);
             }
             ms[c] = m;
         }
@@ -506,45 +507,59 @@ pub(crate) fn analyse(
     // Stack energy of grid speed `i` on variant `var`: [direction +1, -1][polarity +1, -1],
     // each variant's bank series filtered on first use.
     let n_var = 1 + usize::from(any_blank);
-    let mut eval =
-        |i: usize, var: usize, scan_series: &mut Vec<Option<ScanSeries>>| -> [[f64; 2]; 2] {
-            let v = grid[i];
-            let j = bank_for(v);
-            let slot = 2 * j + var;
-            if scan_series[slot].is_none() {
-                let fc = plan.lp_bank[j].0;
-                let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
+    let mut eval = |i: usize,
+                    var: usize,
+                    scan_series: &mut Vec<Option<ScanSeries>>|
+     -> [[f64; 2]; 2] {
+        let v = grid[i];
+        let j = bank_for(v);
+        let slot = 2 * j + var;
+        if scan_series[slot].is_none() {
+            let fc = plan.lp_bank[j].0;
+            let q = ((fsd / (5.0 * fc)).floor() as usize).clamp(1, 16);
+            // With two variants the coarse scan asks for both of every bank: both are
+            // filtered in one pass (their channels side by side; the same outputs).
+            let fulls: Vec<(usize, Vec<Vec<f64>>)> = if n_var == 2 {
+                let [f0, f1] =
+                    filt_working_pair(&plan.lp_bank[j].1, &variants, &working, &mut scratch);
+                vec![(0, f0), (1, f1)]
+            } else {
+                let f = filt_working(&plan.lp_bank[j].1, &variants[var], &working, &mut scratch);
+                vec![(var, f)]
+            };
+            for (vr, full) in fulls {
                 let mut chans = vec![Vec::new(); N_CHANNELS];
                 let mut e = 0.0;
-                let full = filt_working(&plan.lp_bank[j].1, &variants[var], &working, &mut scratch);
                 for &c in &working {
                     chans[c] = full[c].iter().step_by(q).copied().collect();
                     e += chans[c].iter().map(|x| x * x).sum::<f64>() / chans[c].len().max(1) as f64;
                 }
-                let mf = mask_full(fc, var == 0);
+                let mf = mask_full(fc, vr == 0);
                 let mq: Vec<Vec<bool>> = mf
                     .iter()
                     .map(|m| m.chunks(q).map(|ch| ch.iter().any(|b| *b)).collect())
                     .collect();
-                scan_series[slot] = Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
+                scan_series[2 * j + vr] =
+                    Some((q, chans, (e / working.len() as f64).max(1e-30), mq));
             }
-            let mut out = [[0.0f64; 2]; 2];
-            let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
-                return out;
-            };
-            let fsq = fsd / *q as f64;
-            for (di, dir) in [1i8, -1].into_iter().enumerate() {
-                let shifts: Vec<f64> = working
-                    .iter()
-                    .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
-                    .collect();
-                let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
-                let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
-                let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
-                out[di] = [jp / e, jn / e];
-            }
-            out
+        }
+        let mut out = [[0.0f64; 2]; 2];
+        let Some((q, chans, e, mq)) = scan_series[slot].as_ref() else {
+            return out;
         };
+        let fsq = fsd / *q as f64;
+        for (di, dir) in [1i8, -1].into_iter().enumerate() {
+            let shifts: Vec<f64> = working
+                .iter()
+                .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsq)
+                .collect();
+            let zs: Vec<&[f64]> = working.iter().map(|c| chans[*c].as_slice()).collect();
+            let ms: Vec<&[bool]> = working.iter().map(|c| mq[*c].as_slice()).collect();
+            let (jp, jn) = stack_energy_both(&zs, &ms, &shifts, kth);
+            out[di] = [jp / e, jn / e];
+        }
+        out
+    };
     // Coarse to fine: every third grid speed (9 % steps) first, then the full grid within two
     // steps of each direction's two strongest coarse maxima. The stack's optimum is far wider
     // than 9 %: a 9 % speed error moves the outer sensors' signatures by 8 cm of their 0.4 m.
@@ -2138,6 +2153,31 @@ fn filt_working(
     ys
 }
 
+/// [`filt_working`] of both variants at once (all their working channels side by side in
+/// one [`Sos::filtfilt_many`]; the same outputs as one variant at a time).
+fn filt_working_pair(
+    sos: &Sos,
+    src: &[Vec<Vec<f64>>; 2],
+    working: &[usize],
+    scratch: &mut Vec<f64>,
+) -> [Vec<Vec<f64>>; 2] {
+    let ins: Vec<&[f64]> = src
+        .iter()
+        .flat_map(|v| working.iter().map(|c| v[*c].as_slice()))
+        .collect();
+    let mut outs_v: Vec<Vec<f64>> = ins.iter().map(|x| vec![0.0; x.len()]).collect();
+    let mut outs: Vec<&mut [f64]> = outs_v.iter_mut().map(|v| v.as_mut_slice()).collect();
+    sos.filtfilt_many(&ins, &mut outs, scratch);
+    let mut it = outs_v.into_iter();
+    std::array::from_fn(|_| {
+        let mut ys = vec![Vec::new(); N_CHANNELS];
+        for &c in working {
+            ys[c] = it.next().expect("one output per input");
+        }
+        ys
+    })
+}
+
 /// Energy of the stack's positive part: how strongly the channels line up at these shifts.
 fn stack_energy(
     zs: &[&[f64]],
@@ -2179,6 +2219,34 @@ fn stack_span(shifts: &[f64], n: usize) -> Option<(usize, usize, [(isize, f64); 
 /// [`stack_energy`] for both polarities in one pass (+1, -1): the kth smallest of `-z` is
 /// minus the kth largest of `z`, so one pass over the channel values serves both.
 fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usize) -> (f64, f64) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        #[allow(unsafe_code)]
+        return unsafe { stack_energy_both_avx2(zs, masks, shifts, kth) };
+    }
+    stack_energy_both_impl(zs, masks, shifts, kth)
+}
+
+/// [`stack_energy_both`] compiled for AVX2 (no FMA: the same operations, in wider lanes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn stack_energy_both_avx2(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    shifts: &[f64],
+    kth: usize,
+) -> (f64, f64) {
+    stack_energy_both_impl(zs, masks, shifts, kth)
+}
+
+#[inline(always)]
+fn stack_energy_both_impl(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    shifts: &[f64],
+    kth: usize,
+) -> (f64, f64) {
     let n = zs.first().map_or(0, |z| z.len());
     let m = zs.len().min(N_CHANNELS);
     if m < 3 {
@@ -2187,30 +2255,110 @@ fn stack_energy_both(zs: &[&[f64]], masks: &[&[bool]], shifts: &[f64], kth: usiz
     let Some((lo, hi, base)) = stack_span(shifts, n) else {
         return (0.0, 0.0);
     };
-    let mut vals = [0.0f64; N_CHANNELS];
     let (mut ep, mut en) = (0.0, 0.0);
-    for k in lo..=hi {
-        let mut mv = 0usize;
-        for (i, z) in zs.iter().take(m).enumerate() {
-            let (b, w) = base[i];
-            let j = (k as isize + b) as usize;
-            if masks[i][j] || masks[i][j + 1] {
+    let mut ch = StackChunk::new();
+    let mut k0 = lo;
+    while k0 <= hi {
+        let len = (hi + 1 - k0).min(STACK_CHUNK);
+        ch.fill(zs, masks, &base, m, k0, len, 1.0, true);
+        for t in 0..len {
+            let mv = ch.cnt[t];
+            if mv < 3 {
                 continue;
             }
-            vals[mv] = z[j] * (1.0 - w) + z[j + 1] * w;
-            mv += 1;
+            let kk = if mv >= 5 { kth } else { 0 }.min(1);
+            let p = if kk == 0 { ch.a0[t] } else { ch.a1[t] };
+            let q = -(if kk == 0 { ch.b0[t] } else { ch.b1[t] });
+            ep += p.max(0.0).powi(2);
+            en += q.max(0.0).powi(2);
         }
-        if mv < 3 {
-            continue;
-        }
-        let kk = if mv >= 5 { kth } else { 0 };
-        let (lo2, hi2) = two_extremes(&vals[..mv]);
-        let p = lo2[kk.min(1)];
-        let q = -hi2[kk.min(1)];
-        ep += p.max(0.0).powi(2);
-        en += q.max(0.0).powi(2);
+        k0 += len;
     }
     (ep, en)
+}
+
+/// Instants of the stack handled together: the channel values of a chunk stay in the first
+/// level cache, and each channel's pass over them is a straight loop the compiler vectorises.
+const STACK_CHUNK: usize = 128;
+
+/// The two smallest and (optionally) the two largest usable channel values and the number of
+/// usable channels at each instant of a chunk of the stack: the results of [`two_extremes`]
+/// over the compacted values, built channel by channel with selects (a masked value enters as
+/// +inf / -inf, which changes neither extreme).
+struct StackChunk {
+    a0: [f64; STACK_CHUNK],
+    a1: [f64; STACK_CHUNK],
+    b0: [f64; STACK_CHUNK],
+    b1: [f64; STACK_CHUNK],
+    cnt: [u64; STACK_CHUNK],
+}
+
+impl StackChunk {
+    #[inline(always)]
+    fn new() -> Self {
+        Self {
+            a0: [0.0; STACK_CHUNK],
+            a1: [0.0; STACK_CHUNK],
+            b0: [0.0; STACK_CHUNK],
+            b1: [0.0; STACK_CHUNK],
+            cnt: [0; STACK_CHUNK],
+        }
+    }
+
+    /// Instants `k0..k0 + len` (`len` at most [`STACK_CHUNK`]) of the stack of `pol * z_i(k +
+    /// shift_i)`, each linearly interpolated as in [`stack_kth`]; the largest only with
+    /// `largest`. The indices are those [`stack_span`] allows.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn fill(
+        &mut self,
+        zs: &[&[f64]],
+        masks: &[&[bool]],
+        base: &[(isize, f64); N_CHANNELS],
+        m: usize,
+        k0: usize,
+        len: usize,
+        pol: f64,
+        largest: bool,
+    ) {
+        let (a0, a1, b0, b1, cnt) = (
+            &mut self.a0[..len],
+            &mut self.a1[..len],
+            &mut self.b0[..len],
+            &mut self.b1[..len],
+            &mut self.cnt[..len],
+        );
+        a0.fill(f64::INFINITY);
+        a1.fill(f64::INFINITY);
+        b0.fill(f64::NEG_INFINITY);
+        b1.fill(f64::NEG_INFINITY);
+        cnt.fill(0);
+        for i in 0..m {
+            let (b, w) = base[i];
+            let j0 = (k0 as isize + b) as usize;
+            let z = &zs[i][j0..j0 + len + 1];
+            let mk = &masks[i][j0..j0 + len + 1];
+            let w1 = 1.0 - w;
+            for t in 0..len {
+                let x = pol * (z[t] * w1 + z[t + 1] * w);
+                let ok = !(mk[t] | mk[t + 1]);
+                cnt[t] += u64::from(ok);
+                // The selects of `two_extremes`; the stored ones as `min` / `max` (the same
+                // values: the extremes are never NaN, and a NaN candidate leaves them as they
+                // are either way), which the compiler keeps as whole-vector stores.
+                let xa = if ok { x } else { f64::INFINITY };
+                let up = if xa < a0[t] { a0[t] } else { xa };
+                a1[t] = up.min(a1[t]);
+                a0[t] = xa.min(a0[t]);
+                if largest {
+                    let xb = if ok { x } else { f64::NEG_INFINITY };
+                    let dn = if xb > b0[t] { b0[t] } else { xb };
+                    b1[t] = dn.max(b1[t]);
+                    b0[t] = xb.max(b0[t]);
+                }
+            }
+        }
+    }
 }
 
 /// How far the stack trusts the mean over the smallest channel value: see [`stack_value`].
@@ -2255,6 +2403,19 @@ fn stack_kth(
     let Some((lo, hi, base)) = stack_span(shifts, n) else {
         return;
     };
+    if !robust {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            #[allow(unsafe_code)]
+            unsafe {
+                stack_kth_chunks_avx2(zs, masks, &base, m, lo, hi, pol, kth, out);
+            }
+            return;
+        }
+        stack_kth_chunks(zs, masks, &base, m, lo, hi, pol, kth, out);
+        return;
+    }
     for (k, o) in out.iter_mut().enumerate().take(hi + 1).skip(lo) {
         let mut mv = 0usize;
         for (i, z) in zs.iter().take(m).enumerate() {
@@ -2282,6 +2443,54 @@ fn stack_kth(
             lo2[kk]
         };
     }
+}
+
+/// The `kth` smallest of [`stack_kth`] (not robust) over instants `lo..=hi`, chunk by chunk.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn stack_kth_chunks(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    base: &[(isize, f64); N_CHANNELS],
+    m: usize,
+    lo: usize,
+    hi: usize,
+    pol: f64,
+    kth: usize,
+    out: &mut [f64],
+) {
+    let mut ch = StackChunk::new();
+    let mut k0 = lo;
+    while k0 <= hi {
+        let len = (hi + 1 - k0).min(STACK_CHUNK);
+        ch.fill(zs, masks, base, m, k0, len, pol, false);
+        for (t, o) in out[k0..k0 + len].iter_mut().enumerate() {
+            let mv = ch.cnt[t];
+            if mv >= 3 {
+                let kk = if mv >= 5 { kth } else { 0 }.min(1);
+                *o = if kk == 0 { ch.a0[t] } else { ch.a1[t] };
+            }
+        }
+        k0 += len;
+    }
+}
+
+/// [`stack_kth_chunks`] compiled for AVX2 (no FMA: the same operations, in wider lanes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn stack_kth_chunks_avx2(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    base: &[(isize, f64); N_CHANNELS],
+    m: usize,
+    lo: usize,
+    hi: usize,
+    pol: f64,
+    kth: usize,
+    out: &mut [f64],
+) {
+    stack_kth_chunks(zs, masks, base, m, lo, hi, pol, kth, out);
 }
 
 /// The two smallest and the two largest of `v` (at least two values), ascending and
@@ -2417,6 +2626,107 @@ mod tests {
                     (bn - en).abs() <= 1e-12 * en,
                     "m {m} kth {kth}: {bn} vs {en}"
                 );
+            }
+        }
+    }
+
+    /// The stack as it was written before the chunked kernels: per instant, the usable
+    /// channels' values compacted and [`two_extremes`] over them.
+    fn stack_reference(
+        zs: &[&[f64]],
+        masks: &[&[bool]],
+        shifts: &[f64],
+        pol: f64,
+        kth: usize,
+    ) -> (Vec<f64>, f64, f64) {
+        let n = zs[0].len();
+        let mut out = vec![f64::NEG_INFINITY; n];
+        let (mut ep, mut en) = (0.0, 0.0);
+        let Some((lo, hi, base)) = stack_span(shifts, n) else {
+            return (out, ep, en);
+        };
+        for k in lo..=hi {
+            let mut vals = [0.0f64; N_CHANNELS];
+            let mut mv = 0;
+            for (i, z) in zs.iter().enumerate() {
+                let (b, w) = base[i];
+                let j = (k as isize + b) as usize;
+                if masks[i][j] || masks[i][j + 1] {
+                    continue;
+                }
+                vals[mv] = pol * (z[j] * (1.0 - w) + z[j + 1] * w);
+                mv += 1;
+            }
+            if mv < 3 {
+                continue;
+            }
+            let kk = if mv >= 5 { kth } else { 0 }.min(1);
+            let (lo2, hi2) = two_extremes(&vals[..mv]);
+            out[k] = lo2[kk];
+            ep += lo2[kk].max(0.0).powi(2);
+            en += (-hi2[kk]).max(0.0).powi(2);
+        }
+        (out, ep, en)
+    }
+
+    /// The chunked stack kernels (as dispatched, AVX2 where the CPU has it, and as compiled
+    /// for the baseline target) give bit for bit the reference's values and energies: three
+    /// to six channels, masks in runs and scattered, fractional shifts of both signs, both
+    /// polarities, `kth` 0 and 1, lengths across several chunks, and a few unmasked NaNs
+    /// (which, as in the reference, count as usable and never become an extreme).
+    #[test]
+    fn chunked_stack_equals_reference_bit_for_bit() {
+        let mut seed = 777u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let same = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+        for case in 0..24 {
+            let m = 3 + case % 4;
+            let n = [5usize, 130, 300, 777][case % 4];
+            let z: Vec<Vec<f64>> = (0..m)
+                .map(|_| {
+                    (0..n)
+                        .map(|_| if rnd() < 0.003 { f64::NAN } else { rnd() - 0.5 })
+                        .collect()
+                })
+                .collect();
+            let mut mk: Vec<Vec<bool>> = (0..m)
+                .map(|_| (0..n).map(|_| rnd() < 0.05 * (case % 3) as f64).collect())
+                .collect();
+            if case % 5 == 0 {
+                let s0 = n / 3;
+                mk[0][s0..(s0 + n / 5).min(n)].fill(true);
+            }
+            let zs: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+            let ms: Vec<&[bool]> = mk.iter().map(|v| v.as_slice()).collect();
+            let shifts: Vec<f64> = (0..m).map(|_| 40.0 * rnd() - 20.0).collect();
+            for kth in [0usize, 1] {
+                for pol in [1.0, -1.0] {
+                    let (want, wp, wn) = stack_reference(&zs, &ms, &shifts, pol, kth);
+                    let mut out = Vec::new();
+                    stack_kth(&zs, &ms, &shifts, pol, kth, false, &mut out);
+                    assert!(same(&out, &want), "case {case} kth {kth} pol {pol}");
+                    if let Some((lo, hi, base)) = stack_span(&shifts, n) {
+                        let mut out0 = vec![f64::NEG_INFINITY; n];
+                        stack_kth_chunks(&zs, &ms, &base, m, lo, hi, pol, kth, &mut out0);
+                        assert!(
+                            same(&out0, &want),
+                            "case {case} kth {kth} pol {pol}: baseline"
+                        );
+                    }
+                    if pol > 0.0 {
+                        let got = stack_energy_both(&zs, &ms, &shifts, kth);
+                        let got0 = stack_energy_both_impl(&zs, &ms, &shifts, kth);
+                        for (g, what) in [(got, "dispatched"), (got0, "baseline")] {
+                            assert_eq!(g.0.to_bits(), wp.to_bits(), "case {case} kth {kth} {what}");
+                            assert_eq!(g.1.to_bits(), wn.to_bits(), "case {case} kth {kth} {what}");
+                        }
+                    }
+                }
             }
         }
     }

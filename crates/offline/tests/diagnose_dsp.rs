@@ -9,11 +9,12 @@
 //! channels), and each case is generated and diagnosed once per binary ([`case`]): the
 //! seed's case serves its fit and its product gain, the null case its verdict and the
 //! conditions against the truth.
-//! Default tests: every catalogue effect but bay spacing (null, mount resonance, low-pass,
-//! pad stiffness, ballast stiffness, voided sleeper, pad damping with its product-level
+//! Default tests: every catalogue effect but bay spacing and ballast stiffness (null, mount
+//! resonance, low-pass, pad stiffness, voided sleeper, pad damping with its product-level
 //! gain) and the conditions against the truth; each diagnosis makes its own 330-660 wheel
 //! runs, about 130-170 CPU-s (nothing is shared with `tests/diagnose.rs`). Ignored, with
-//! their measured figures: bay spacing (20 passages: not resolved through the DSP path) and
+//! their measured figures: ballast stiffness (passes; left out for the CI budget, the truth
+//! path tests it), bay spacing (20 passages: not resolved through the DSP path) and
 //! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
 //! passes since the per-candidate speed calibration, but it is heavy; see
 //! `docs/discrepancy.md`).
@@ -244,7 +245,11 @@ fn dsp_pad_stiffness_is_named_and_fitted() {
 }
 
 /// Ballast twice as stiff through the DSP path: scale within 25 % (as on the truth path).
+/// Ignored to keep CI near its 30-minute guideline: the truth path (`tests/diagnose.rs`) names
+/// and fits it by default, and the DSP path's other track effects (pad stiffness, voided
+/// sleeper, pad damping) stay on.
 #[test]
+#[ignore = "CI budget: passes (named ballast_stiffness, scale 2.096 for 2.0, held-out gain 0.99; 564 wheel runs, 305 s wall on 2 loaded cores, session 9); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_ballast -- --ignored --nocapture"]
 fn dsp_ballast_stiffness_is_named_and_fitted() {
     assert_dsp_case(Effect::BallastStiffness { scale: 2.0 });
 }

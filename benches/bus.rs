@@ -36,6 +36,8 @@ fn record(i: u64) -> WheelRecord {
             peak_force_std_n: 9e3,
             static_load_n: 100e3,
             out_of_domain: false,
+            load_ratio_interval_95: Some([2.72, 3.11]),
+            peak_force_interval_95_n: Some([272e3, 311e3]),
         }),
         flags: vec![],
     }

@@ -236,7 +236,7 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
     }
     writeln!(
         out,
-        "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>7} {:>7} {:>8} {:>9}  flags",
+        "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>7} {:>7} {:>13} {:>9}  flags",
         "train",
         "axle",
         "side",
@@ -246,7 +246,7 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
         "peak",
         "severity",
         "ratio",
-        "±2σ",
+        "95% interval",
         "force_kN"
     )?;
     for o in &r.outputs {
@@ -257,7 +257,7 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
         let est = w.estimate.as_ref();
         writeln!(
             out,
-            "{:>5} {:>4} {:>5} {:>7.1} {:>6} {:>8} {:>8} {:>7} {:>7} {:>8} {:>9}  {}{}",
+            "{:>5} {:>4} {:>5} {:>7.1} {:>6} {:>8} {:>8} {:>7} {:>7} {:>13} {:>9}  {}{}",
             w.train_index,
             w.axle_index,
             format!("{:?}", w.side).to_lowercase(),
@@ -272,8 +272,11 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
             w.severity.map(|s| format!("{s:.2}")).unwrap_or("-".into()),
             est.map(|e| format!("{:.3}", e.load_ratio))
                 .unwrap_or("-".into()),
-            est.map(|e| format!("{:.3}", 2.0 * e.load_ratio_std))
-                .unwrap_or("-".into()),
+            est.map(|e| {
+                let [lo, hi] = e.interval_95();
+                format!("{lo:.3}-{hi:.3}")
+            })
+            .unwrap_or("-".into()),
             est.map(|e| format!("{:.1}", e.peak_force_n / 1e3))
                 .unwrap_or("-".into()),
             w.flags

@@ -50,7 +50,8 @@ pub fn write_report(dir: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<
         f,
         "train_index,axle_index,side,speed_mps,impact_detected,impact_time_ns,impact_position_m,\
          peak_mps2,rms_mps2,rms_pp1_mps2,rms_pp2_mps2,peak_corr,rms_corr,rms_pp1_corr,rms_pp2_corr,\
-         severity,load_ratio,load_ratio_std,peak_force_n,out_of_domain,alert_level,true_load_ratio,flags"
+         severity,load_ratio,load_ratio_std,load_ratio_lower_95,load_ratio_upper_95,peak_force_n,\
+         out_of_domain,alert_level,true_load_ratio,flags"
     )?;
     for o in &r.outputs {
         let w = &o.record;
@@ -61,7 +62,7 @@ pub fn write_report(dir: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<
         let truth = truth_for(&r.truth, w).map(|t| t.load_ratio);
         writeln!(
             f,
-            "{},{},{:?},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},\"{}\"",
+            "{},{},{:?},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},\"{}\"",
             w.train_index,
             w.axle_index,
             w.side,
@@ -80,6 +81,8 @@ pub fn write_report(dir: &Path, rec: &Path, r: &ReplayResult) -> anyhow::Result<
             opt(w.severity),
             opt(est.map(|e| e.load_ratio)),
             opt(est.map(|e| e.load_ratio_std)),
+            opt(est.map(|e| e.interval_95()[0])),
+            opt(est.map(|e| e.interval_95()[1])),
             opt(est.map(|e| e.peak_force_n)),
             est.map(|e| e.out_of_domain.to_string()).unwrap_or_default(),
             o.alert
@@ -165,6 +168,7 @@ fn summary(rec: &Path, r: &ReplayResult) -> serde_json::Value {
             "severity": o.record.severity,
             "load_ratio": o.record.estimate.map(|e| e.load_ratio),
             "load_ratio_std": o.record.estimate.map(|e| e.load_ratio_std),
+            "load_ratio_interval_95": o.record.estimate.map(|e| e.interval_95()),
             "peak_force_kn": o.record.estimate.map(|e| e.peak_force_n / 1e3),
             "true_load_ratio": truth_for(&r.truth, &o.record).map(|t| t.load_ratio),
         })).collect::<Vec<_>>(),
@@ -183,7 +187,7 @@ fn summary_md(s: &serde_json::Value) -> String {
         s["alerts"].as_array().map(|a| a.len()).unwrap_or(0),
         s["quality_events"], s["seconds_of_samples"].as_f64().unwrap_or(0.0)
     );
-    m += "| train | axle | side | km/h | x (m) | severity | ratio | ±2σ | peak kN | true ratio |\n";
+    m += "| train | axle | side | km/h | x (m) | severity | ratio | 95 % interval | peak kN | true ratio |\n";
     m += "|---|---|---|---|---|---|---|---|---|---|\n";
     let f = |v: &serde_json::Value, p: usize| {
         v.as_f64().map(|x| format!("{x:.p$}")).unwrap_or("-".into())
@@ -198,9 +202,13 @@ fn summary_md(s: &serde_json::Value) -> String {
             f(&i["impact_position_m"], 2),
             f(&i["severity"], 2),
             f(&i["load_ratio"], 3),
-            i["load_ratio_std"]
-                .as_f64()
-                .map(|x| format!("{:.3}", 2.0 * x))
+            i["load_ratio_interval_95"]
+                .as_array()
+                .and_then(|a| Some(format!(
+                    "{:.3}-{:.3}",
+                    a.first()?.as_f64()?,
+                    a.get(1)?.as_f64()?
+                )))
                 .unwrap_or("-".into()),
             f(&i["peak_force_kn"], 1),
             f(&i["true_load_ratio"], 3)
@@ -213,7 +221,7 @@ fn summary_md(s: &serde_json::Value) -> String {
 }
 
 fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
-    let pts: Vec<(usize, f64, f64, Option<f64>)> = r
+    let pts: Vec<(usize, f64, [f64; 2], Option<f64>)> = r
         .outputs
         .iter()
         .enumerate()
@@ -222,7 +230,7 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
                 (
                     i,
                     e.load_ratio,
-                    e.load_ratio_std,
+                    e.interval_95(),
                     truth_for(&r.truth, &o.record).map(|t| t.load_ratio),
                 )
             })
@@ -233,7 +241,7 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
     let n = r.outputs.len().max(1);
     let ymax = pts
         .iter()
-        .map(|p| p.1 + 2.0 * p.2)
+        .map(|p| p.2[1])
         .chain(
             r.outputs
                 .iter()
@@ -243,7 +251,7 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         * 1.05;
     let mut chart = ChartBuilder::on(&root)
         .caption(
-            "Load ratio F_max / F_static per wheel (mean ± 2σ; x = true ratio)",
+            "Load ratio F_max / F_static per wheel (estimate and 95 % interval; x = true ratio)",
             ("sans-serif", 22),
         )
         .margin(10)
@@ -255,10 +263,10 @@ fn plot_load_ratio(path: &Path, r: &ReplayResult) -> anyhow::Result<()> {
         .x_desc("wheel (record order)")
         .y_desc("load ratio")
         .draw()?;
-    for &(i, m, s, _) in &pts {
+    for &(i, _, [lo, hi], _) in &pts {
         let x = i as f64;
         chart.draw_series(std::iter::once(PathElement::new(
-            vec![(x, m - 2.0 * s), (x, m + 2.0 * s)],
+            vec![(x, lo), (x, hi)],
             BLUE,
         )))?;
     }

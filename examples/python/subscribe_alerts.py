@@ -28,7 +28,7 @@ import time
 
 import iceoryx2 as iox2
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 ID_BYTES = 128
 LEVEL_NAME_BYTES = 32
 VEHICLE_ID_BYTES = 64

@@ -470,6 +470,8 @@ mod tests {
                 peak_force_std_n: 10e3,
                 static_load_n: force_n / ratio,
                 out_of_domain: false,
+                load_ratio_interval_95: Some([ratio - 0.2, ratio + 0.3]),
+                peak_force_interval_95_n: Some([force_n * 0.9, force_n * 1.15]),
             }),
             flags: vec![],
         }

@@ -18,7 +18,7 @@ use crate::BusError;
 const _: () = assert!(N_CHANNELS == 6, "HealthPayload padding assumes 6 channels");
 
 /// Version of the payload layouts below.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Bytes for an alert id (site id + passage time + axle + side).
 pub const ID_BYTES: usize = 128;
@@ -56,6 +56,10 @@ pub mod present {
     pub const OUT_OF_DOMAIN: u32 = 1 << 9;
     /// The record impact flag.
     pub const IMPACT_DETECTED: u32 = 1 << 10;
+    /// `estimate_load_ratio_lower_95` / `_upper_95` are set.
+    pub const RATIO_INTERVAL: u32 = 1 << 11;
+    /// `estimate_peak_force_lower_95_n` / `_upper_95_n` are set.
+    pub const FORCE_INTERVAL: u32 = 1 << 12;
 }
 
 /// An alert as it travels over shared memory (service `<prefix>/<site>/alerts`).
@@ -152,6 +156,14 @@ pub struct WheelRecordPayload {
     pub estimate_peak_force_std_n: f64,
     /// Static load used, N.
     pub estimate_static_load_n: f64,
+    /// Lower bound of the load ratio's central 95 % interval.
+    pub estimate_load_ratio_lower_95: f64,
+    /// Upper bound of the load ratio's central 95 % interval.
+    pub estimate_load_ratio_upper_95: f64,
+    /// Lower bound of the peak force's central 95 % interval, N.
+    pub estimate_peak_force_lower_95_n: f64,
+    /// Upper bound of the peak force's central 95 % interval, N.
+    pub estimate_peak_force_upper_95_n: f64,
     /// Flag codes ([`flag_code_to_u8`]).
     pub flag_codes: [u8; MAX_FLAGS],
     /// Flag channels, 255 = none.
@@ -379,6 +391,16 @@ impl WheelRecordPayload {
             r.estimate.is_some_and(|e| e.out_of_domain),
         );
         set(present::IMPACT_DETECTED, r.impact_detected);
+        set(
+            present::RATIO_INTERVAL,
+            r.estimate
+                .is_some_and(|e| e.load_ratio_interval_95.is_some()),
+        );
+        set(
+            present::FORCE_INTERVAL,
+            r.estimate
+                .is_some_and(|e| e.peak_force_interval_95_n.is_some()),
+        );
         let mut flag_codes = [0u8; MAX_FLAGS];
         let mut flag_channels = [255u8; MAX_FLAGS];
         let n = r.flags.len().min(MAX_FLAGS);
@@ -393,7 +415,11 @@ impl WheelRecordPayload {
             peak_force_std_n: f64::NAN,
             static_load_n: f64::NAN,
             out_of_domain: false,
+            load_ratio_interval_95: None,
+            peak_force_interval_95_n: None,
         });
+        let ri = e.load_ratio_interval_95.unwrap_or([f64::NAN; 2]);
+        let fi = e.peak_force_interval_95_n.unwrap_or([f64::NAN; 2]);
         Ok(Self {
             format_version: FORMAT_VERSION,
             present: p,
@@ -420,6 +446,10 @@ impl WheelRecordPayload {
             estimate_peak_force_n: e.peak_force_n,
             estimate_peak_force_std_n: e.peak_force_std_n,
             estimate_static_load_n: e.static_load_n,
+            estimate_load_ratio_lower_95: ri[0],
+            estimate_load_ratio_upper_95: ri[1],
+            estimate_peak_force_lower_95_n: fi[0],
+            estimate_peak_force_upper_95_n: fi[1],
             flag_codes,
             flag_channels,
             vehicle_id: put_str(
@@ -470,6 +500,14 @@ impl WheelRecordPayload {
                 peak_force_std_n: self.estimate_peak_force_std_n,
                 static_load_n: self.estimate_static_load_n,
                 out_of_domain: has(present::OUT_OF_DOMAIN),
+                load_ratio_interval_95: has(present::RATIO_INTERVAL).then_some([
+                    self.estimate_load_ratio_lower_95,
+                    self.estimate_load_ratio_upper_95,
+                ]),
+                peak_force_interval_95_n: has(present::FORCE_INTERVAL).then_some([
+                    self.estimate_peak_force_lower_95_n,
+                    self.estimate_peak_force_upper_95_n,
+                ]),
             }),
             flags,
         })
@@ -550,6 +588,10 @@ pub(crate) mod tests {
                 peak_force_std_n: rng.random(),
                 static_load_n: rng.random_range(50e3..120e3),
                 out_of_domain: rng.random_bool(0.5),
+                load_ratio_interval_95: opt(rng)
+                    .then(|| [rng.random(), rng.random_range(1.0..9.0)]),
+                peak_force_interval_95_n: opt(rng)
+                    .then(|| [rng.random_range(1e3..9e4), rng.random_range(1e5..9e5)]),
             }),
             flags: (0..rng.random_range(0..5))
                 .map(|_| QualityFlag {
@@ -677,7 +719,7 @@ pub(crate) mod tests {
         );
         assert_eq!(
             std::mem::size_of::<WheelRecordPayload>(),
-            4 * 6 + 3 + 5 + 8 * 4 + 8 * 8 + 8 * 6 + MAX_FLAGS * 2 + VEHICLE_ID_BYTES
+            4 * 6 + 3 + 5 + 8 * 4 + 8 * 8 + 8 * 6 + 8 * 4 + MAX_FLAGS * 2 + VEHICLE_ID_BYTES
         );
         assert_eq!(
             std::mem::size_of::<HealthPayload>(),

@@ -773,11 +773,14 @@ impl GpModel {
         if !p.mean.is_finite() {
             return None;
         }
+        let interval = [p.lower_95, p.upper_95];
         Some(WheelEstimate {
             load_ratio: p.mean,
             load_ratio_std: p.std,
+            load_ratio_interval_95: Some(interval),
             peak_force_n: p.mean * static_load_n,
             peak_force_std_n: p.std * static_load_n,
+            peak_force_interval_95_n: Some(interval.map(|r| r * static_load_n)),
             static_load_n,
             out_of_domain: p.out_of_domain,
         })

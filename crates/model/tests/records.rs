@@ -115,6 +115,22 @@ fn estimate_uses_corrected_features_speed_and_load() {
     assert_eq!(e.peak_force_n, p.mean * load);
     assert_eq!(e.peak_force_std_n, p.std * load);
     assert_eq!(e.static_load_n, load);
+    // The record carries the prediction's own 95 % interval, and the force's is the ratio's
+    // times the load (this model has the library's identity output: mean ± 1.96 std; the log
+    // output's quantiles are checked in tests/gp.rs).
+    assert_eq!(e.load_ratio_interval_95, Some([p.lower_95, p.upper_95]));
+    assert_eq!(
+        e.peak_force_interval_95_n,
+        Some([p.lower_95 * load, p.upper_95 * load])
+    );
+    assert!(
+        p.lower_95 < e.load_ratio && e.load_ratio < p.upper_95,
+        "{p:?}"
+    );
+    assert!(
+        ((p.upper_95 - p.lower_95) - 2.0 * 1.96 * p.std).abs() <= 1e-12 * p.upper_95,
+        "{p:?}"
+    );
     // A training row is fitted to within its noise (labels carry 0.01 wiggle).
     assert!(
         (e.load_ratio - r.load_ratio).abs() < 0.02,

@@ -85,18 +85,40 @@ pub struct QualityFlag {
 /// The load-ratio estimate of the Gaussian process for one wheel.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct WheelEstimate {
-    /// Mean of F_max / F_static.
+    /// Point estimate of F_max / F_static: the predictive median of a log-output model (the
+    /// shipped one), the predictive mean of an identity-output model.
     pub load_ratio: f64,
     /// Standard deviation of F_max / F_static (predictive, includes noise).
     pub load_ratio_std: f64,
+    /// Central 95 % predictive interval of F_max / F_static, `[lower, upper]`: the
+    /// log-normal's 2.5 % and 97.5 % quantiles for a log-output model (so not symmetric about
+    /// `load_ratio`), mean ± 1.96 std for an identity-output one. Absent in records written
+    /// before it was added.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub load_ratio_interval_95: Option<[f64; 2]>,
     /// Estimated peak force, N: ratio times the static load used.
     pub peak_force_n: f64,
     /// Standard deviation of the peak force, N.
     pub peak_force_std_n: f64,
+    /// Central 95 % interval of the peak force, N: `load_ratio_interval_95` times the static
+    /// load.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak_force_interval_95_n: Option<[f64; 2]>,
     /// The static load the force is based on, N.
     pub static_load_n: f64,
     /// Inputs lay outside the training domain: treat the estimate with caution.
     pub out_of_domain: bool,
+}
+
+impl WheelEstimate {
+    /// The load ratio's central 95 % interval: the stored one, or mean ± 1.96 std for a
+    /// record written before intervals were stored.
+    pub fn interval_95(&self) -> [f64; 2] {
+        self.load_ratio_interval_95.unwrap_or([
+            self.load_ratio - 1.96 * self.load_ratio_std,
+            self.load_ratio + 1.96 * self.load_ratio_std,
+        ])
+    }
 }
 
 /// Everything flatd knows about one wheel in one passage.

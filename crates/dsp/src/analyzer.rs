@@ -232,8 +232,10 @@ struct Acc {
 }
 
 /// One decimation block's samples `src[c][..take]` into the channels' accumulators and the
-/// burst band's filters, compiled for AVX2 when the CPU has it (no FMA: the same operations,
-/// in wider lanes).
+/// burst band's filters: [`accumulate`] compiled for AVX2 when the CPU has it (no FMA: the
+/// same operations, in wider lanes), else the scalar loop (on the baseline target, SSE2, the
+/// lanes' selects cost more than the scalar loop's well-predicted branches: 13.5 ms against
+/// 9.9 ms for the bench's 9 s). The results are the same either way.
 fn accumulate_dispatch(
     src: &[&[f32]; N_CHANNELS],
     take: usize,
@@ -250,7 +252,8 @@ fn accumulate_dispatch(
         }
         return;
     }
-    accumulate(src, take, sat, acc, burst);
+    let src: [&[f32]; N_CHANNELS] = std::array::from_fn(|c| &src[c][..take]);
+    accumulate_scalar(&src, take, sat, acc, burst);
 }
 
 /// [`accumulate`] compiled for AVX2.

@@ -62,6 +62,9 @@ fn alert(i: u64) -> Alert {
         peak_force_std_n: 9e3,
         load_ratio: 3.1,
         load_ratio_std: 0.1,
+        load_ratio_interval_95: Some([2.9, 3.35]),
+        peak_force_interval_95_n: Some([337e3, 389e3]),
+        decided_on: flatd_types::AlertBasis::Estimate,
         severity: 5.0,
     }
 }

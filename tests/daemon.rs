@@ -511,3 +511,101 @@ fn live_tags_over_the_socket_identify_vehicles_and_bad_datagrams_are_logged() {
     assert!(!sock.exists(), "tag socket left behind");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `[alerts] decide_on` through `flatd replay`: with one ratio level between a flat wheel's
+/// lower 95 % end and its estimate, `estimate` alerts on it and `lower_95` does not, and for
+/// each basis the alerts are exactly the wheels whose estimate, lower or upper end reaches
+/// the level (from the records' own intervals); every alert says what decided it and
+/// carries the interval.
+#[test]
+fn decide_on_picks_the_estimate_or_an_end_of_its_interval() {
+    if !shipped_model() {
+        eprintln!("SKIPPED decide_on: no shipped model");
+        return;
+    }
+    let recs = replay_records();
+    // ((passage time, axle, side), estimate, interval).
+    type Wheel = (i64, u64, String);
+    let est: Vec<(Wheel, f64, [f64; 2])> = recs
+        .iter()
+        .filter_map(|r| {
+            let e = r.get("estimate")?;
+            let i = e["load_ratio_interval_95"].as_array()?;
+            Some((
+                (
+                    r["passage_time_ns"].as_i64()?,
+                    r["axle_index"].as_u64()?,
+                    r["side"].as_str()?.to_string(),
+                ),
+                e["load_ratio"].as_f64()?,
+                [i[0].as_f64()?, i[1].as_f64()?],
+            ))
+        })
+        .collect();
+    let (_, e_max, [lo, _]) = est
+        .iter()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .cloned()
+        .expect("the recording's flats get estimates");
+    assert!(lo < e_max, "a real interval: [{lo}, ...] below {e_max}");
+    let level = 0.5 * (lo + e_max);
+    for (basis, pick) in [("estimate", 0usize), ("lower_95", 1), ("upper_95", 2)] {
+        let (dir, site, _) = test_site(&format!("basis-{basis}"));
+        let text = std::fs::read_to_string(&site).unwrap();
+        let text = text
+            .replace(
+                "decide_on = \"estimate\"",
+                &format!("decide_on = \"{basis}\""),
+            )
+            .replace("load_ratio = 1.3", &format!("load_ratio = {level}"));
+        std::fs::write(&site, text).unwrap();
+        let report = dir.join("report");
+        let out = Command::new(FLATD)
+            .arg("replay")
+            .arg(recording())
+            .arg("--site")
+            .arg(&site)
+            .arg("--report")
+            .arg(&report)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
+                .unwrap();
+        let alerts = summary["alerts"].as_array().unwrap();
+        let mut want: Vec<Wheel> = est
+            .iter()
+            .filter(|(_, e, [l, u])| [*e, *l, *u][pick] >= level)
+            .map(|(k, _, _)| k.clone())
+            .collect();
+        let mut got: Vec<Wheel> = alerts
+            .iter()
+            .map(|a| {
+                assert_eq!(a["decided_on"], basis, "{a}");
+                assert!(a["load_ratio_interval_95"].is_array(), "{a}");
+                (
+                    a["passage_time_ns"].as_i64().unwrap(),
+                    a["wheel"]["axle_index"].as_u64().unwrap(),
+                    a["wheel"]["side"].as_str().unwrap().to_string(),
+                )
+            })
+            .collect();
+        want.sort();
+        got.sort();
+        assert_eq!(got, want, "{basis}: level {level}");
+        match basis {
+            "estimate" => assert!(!got.is_empty(), "the largest estimate reaches its level"),
+            "lower_95" => assert!(
+                est.iter().filter(|(_, e, _)| *e >= level).count() > got.len(),
+                "the lower end drops the wheel whose interval straddles the level"
+            ),
+            _ => {}
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

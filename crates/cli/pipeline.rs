@@ -10,9 +10,7 @@ use flatd_bus::{
 };
 use flatd_dsp::{Analyzer, AnalyzerOptions, CorrectionTable};
 use flatd_model::GpModel;
-use flatd_types::{
-    Alert, AlertLevel, FlagCode, QualityFlag, SampleBlock, Site, VehicleTag, WheelRecord,
-};
+use flatd_types::{Alert, FlagCode, QualityFlag, SampleBlock, Site, VehicleTag, WheelRecord};
 
 /// One wheel's result: its record (with the estimate when one could be made) and the alert it
 /// raises, if any.
@@ -93,7 +91,7 @@ impl Pipeline {
             site: site.clone(),
             analyzer,
             model,
-            policy: AlertPolicy::new(site.alert_levels.clone()),
+            policy: AlertPolicy::for_site(site),
             tags: None,
             held: Vec::new(),
             open_identity: None,
@@ -101,9 +99,9 @@ impl Pipeline {
         })
     }
 
-    /// Replaces the alert levels (SIGHUP reload).
-    pub fn set_levels(&mut self, levels: Vec<AlertLevel>) {
-        self.policy = AlertPolicy::new(levels);
+    /// Replaces the alert levels and what they are decided on (SIGHUP reload).
+    pub fn set_policy(&mut self, policy: AlertPolicy) {
+        self.policy = policy;
     }
 
     /// Adds vehicle tags as the tag reader delivered them (any order). From the first tag on,

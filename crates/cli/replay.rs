@@ -184,7 +184,7 @@ pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult
             .with_context(|| format!("{}: cannot load the wheel history", h.display()))?,
         None => WheelHistory::new(levels, DEFAULT_CLOSE_AFTER_CLEAN),
     };
-    let policy = AlertPolicy::new(site.alert_levels.clone());
+    let policy = AlertPolicy::for_site(&site);
     for o in &outputs {
         if let Some(k) = &o.key {
             let level = o

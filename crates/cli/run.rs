@@ -22,7 +22,7 @@ use clap::Args;
 use flatd_acquire::recording::VehicleTagReader;
 use flatd_acquire::{LiveCanConfig, LiveCanSource, McapSource, Realtime, SampleSource};
 use flatd_bus::{
-    journal_then_publish, Appended, BusPublisher, Identified, Journal, WheelHistory,
+    journal_then_publish, AlertPolicy, Appended, BusPublisher, Identified, Journal, WheelHistory,
     DEFAULT_CLOSE_AFTER_CLEAN,
 };
 use flatd_types::{AlertLevel, DetectorHealth, SampleBlock, Site, VehicleTag};
@@ -369,7 +369,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     });
     let (block_tx, block_rx) = sync_channel::<SampleBlock>(256);
     let (deliver_tx, deliver_rx) = sync_channel::<Deliver>(1024);
-    let (levels_tx, levels_rx) = sync_channel::<Vec<AlertLevel>>(4);
+    let (levels_tx, levels_rx) = sync_channel::<AlertPolicy>(4);
 
     let acq = {
         let (stop, beats) = (stop.clone(), beats.clone());
@@ -551,14 +551,15 @@ fn take_tag(path: &Path, bytes: &[u8], tx: &SyncSender<VehicleTag>) {
     }
 }
 
-fn reload(config: &Path, tx: &SyncSender<Vec<AlertLevel>>) {
+fn reload(config: &Path, tx: &SyncSender<AlertPolicy>) {
     match Site::from_file(config) {
         Ok(site) => {
             tracing::info!(
                 levels = site.alert_levels.len(),
+                decide_on = site.alert_basis.as_str(),
                 "SIGHUP: thresholds reloaded"
             );
-            let _ = tx.try_send(site.alert_levels);
+            let _ = tx.try_send(AlertPolicy::for_site(&site));
         }
         Err(e) => tracing::error!("SIGHUP: {e}; keeping the current thresholds"),
     }
@@ -636,7 +637,7 @@ fn analysis_thread(
     mut pipeline: Pipeline,
     site: Site,
     rx: Receiver<SampleBlock>,
-    levels: Receiver<Vec<AlertLevel>>,
+    levels: Receiver<AlertPolicy>,
     tags: TagInputs,
     tx: SyncSender<Deliver>,
     beats: Arc<Beats>,
@@ -647,8 +648,9 @@ fn analysis_thread(
     } = tags;
     let mut health = HealthMonitor::new(&site);
     loop {
-        if let Ok(l) = levels.try_recv() {
-            pipeline.set_levels(l.clone());
+        if let Ok(p) = levels.try_recv() {
+            let l = p.levels.clone();
+            pipeline.set_policy(p);
             let _ = tx.send(Deliver::Levels(l));
         }
         match rx.recv_timeout(Duration::from_millis(500)) {

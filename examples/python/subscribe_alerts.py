@@ -12,10 +12,11 @@ Usage:
 Prints one JSON object per alert, with the same fields as `flatd alerts` (and the journal):
 id, seq, level, level_name, wheel {train_index, axle_index, side, vehicle_index?, vehicle_id?},
 passage_time_ns, speed_mps, peak_force_n, peak_force_std_n, load_ratio, load_ratio_std,
-severity. Repeats of an alert (same id, e.g. after a daemon restart) are printed once.
+load_ratio_interval_95 and peak_force_interval_95_n (when the estimate had them), decided_on
+(estimate, lower_95 or upper_95: what the level was decided on), severity. Repeats of an alert (same id, e.g. after a daemon restart) are printed once.
 
 The ctypes structure below mirrors `flatd_bus::payload::AlertPayload` (`#[repr(C)]`, format
-version 1) field for field; the service settings mirror `flatd_bus::BusOptions::default()`.
+version 3) field for field; the service settings mirror `flatd_bus::BusOptions::default()`.
 Both must change together with the Rust side.
 """
 
@@ -28,12 +29,15 @@ import time
 
 import iceoryx2 as iox2
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 ID_BYTES = 128
 LEVEL_NAME_BYTES = 32
 VEHICLE_ID_BYTES = 64
 PRESENT_VEHICLE_INDEX = 1 << 1
 PRESENT_VEHICLE_ID = 1 << 2
+PRESENT_RATIO_INTERVAL = 1 << 11
+PRESENT_FORCE_INTERVAL = 1 << 12
+DECIDED_ON = ["estimate", "lower_95", "upper_95"]
 
 # flatd_bus::BusOptions::default(), alerts service.
 ALERTS_HISTORY = 256
@@ -56,13 +60,18 @@ class AlertPayload(ctypes.Structure):
         ("vehicle_index", ctypes.c_uint32),
         ("level", ctypes.c_uint8),
         ("side", ctypes.c_uint8),
-        ("_pad0", ctypes.c_uint8 * 2),
+        ("decided_on", ctypes.c_uint8),
+        ("_pad0", ctypes.c_uint8 * 1),
         ("speed_mps", ctypes.c_double),
         ("peak_force_n", ctypes.c_double),
         ("peak_force_std_n", ctypes.c_double),
         ("load_ratio", ctypes.c_double),
         ("load_ratio_std", ctypes.c_double),
         ("severity", ctypes.c_double),
+        ("load_ratio_lower_95", ctypes.c_double),
+        ("load_ratio_upper_95", ctypes.c_double),
+        ("peak_force_lower_95_n", ctypes.c_double),
+        ("peak_force_upper_95_n", ctypes.c_double),
         ("id", ctypes.c_uint8 * ID_BYTES),
         ("level_name", ctypes.c_uint8 * LEVEL_NAME_BYTES),
         ("vehicle_id", ctypes.c_uint8 * VEHICLE_ID_BYTES),
@@ -74,7 +83,7 @@ class AlertPayload(ctypes.Structure):
         return "flatd_AlertPayload"
 
 
-assert ctypes.sizeof(AlertPayload) == 312, ctypes.sizeof(AlertPayload)
+assert ctypes.sizeof(AlertPayload) == 344, ctypes.sizeof(AlertPayload)
 
 
 def _text(arr) -> str:
@@ -100,7 +109,9 @@ def to_dict(p: AlertPayload) -> dict:
         wheel["vehicle_index"] = p.vehicle_index
     if p.present & PRESENT_VEHICLE_ID:
         wheel["vehicle_id"] = _text(p.vehicle_id)
-    return {
+    if p.decided_on >= len(DECIDED_ON):
+        raise ValueError(f"alert payload decided_on {p.decided_on} is not 0, 1 or 2")
+    out = {
         "id": _text(p.id),
         "seq": p.seq,
         "level": p.level,
@@ -112,8 +123,15 @@ def to_dict(p: AlertPayload) -> dict:
         "peak_force_std_n": p.peak_force_std_n,
         "load_ratio": p.load_ratio,
         "load_ratio_std": p.load_ratio_std,
-        "severity": _num(p.severity),
     }
+    # Same key order as flatd's JSON (serde: the struct's field order).
+    if p.present & PRESENT_RATIO_INTERVAL:
+        out["load_ratio_interval_95"] = [p.load_ratio_lower_95, p.load_ratio_upper_95]
+    if p.present & PRESENT_FORCE_INTERVAL:
+        out["peak_force_interval_95_n"] = [p.peak_force_lower_95_n, p.peak_force_upper_95_n]
+    out["decided_on"] = DECIDED_ON[p.decided_on]
+    out["severity"] = _num(p.severity)
+    return out
 
 
 def main() -> int:

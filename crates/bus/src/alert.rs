@@ -2,12 +2,16 @@
 //! per-wheel history across passages (counts above each level, first exceedance, auto-close).
 //!
 //! # How the estimate's uncertainty enters
-//! A level is decided on the estimate's **mean** peak force and mean load ratio; the alert
-//! carries both standard deviations so that the person acting on it sees how sure flatd is.
-//! Deciding on the mean keeps the thresholds what the operator configured (the limits in
-//! `peers.md` are stated for measured forces, not for a lower or upper confidence bound). An
-//! operator who wants a margin sets [`AlertPolicy::sigma_k`]: the level is then decided on
-//! `mean - k * std` (k > 0 raises fewer, surer alerts) or `mean + |k| * std` (k < 0 alerts early).
+//! By default a level is decided on the estimate itself (its `load_ratio`: the predictive median
+//! of the shipped log-output model) and its peak force; the alert carries the standard
+//! deviations and the central 95 % intervals so that the person acting on it sees how sure
+//! flatd is. Deciding on the estimate keeps the thresholds what the operator configured (the
+//! limits in `peers.md` are stated for measured forces, not for a confidence bound). An
+//! operator who wants a margin sets `[alerts] decide_on` ([`AlertBasis`]): `lower_95` decides
+//! on the lower end of the interval (a level only when the wheel reaches it with 97.5 %
+//! probability under the model: fewer, surer alerts), `upper_95` on its upper end (earlier
+//! alerts). The interval is the model's own (asymmetric for the log-output model), not
+//! mean ± k·std. The alert records which basis decided it.
 //!
 //! A wheel with no estimate (no model loaded, or inputs that allowed none) raises no alert: an
 //! alert always carries a force estimate. Estimates marked out of domain, and records analysed
@@ -18,7 +22,9 @@ use std::collections::HashMap;
 
 use std::path::Path;
 
-use flatd_types::{Alert, AlertLevel, FlagCode, Side, WheelAddress, WheelEstimate, WheelRecord};
+use flatd_types::{
+    Alert, AlertBasis, AlertLevel, FlagCode, Side, WheelAddress, WheelEstimate, WheelRecord,
+};
 use serde::{Deserialize, Serialize};
 
 /// How alerts are decided from the configured levels.
@@ -26,25 +32,40 @@ use serde::{Deserialize, Serialize};
 pub struct AlertPolicy {
     /// Configured levels, lowest first (`site.alert_levels`).
     pub levels: Vec<AlertLevel>,
-    /// Margin in standard deviations: the level is decided on `mean - sigma_k * std`.
-    /// 0 (the default) decides on the mean.
-    pub sigma_k: f64,
+    /// What the levels are decided on (`[alerts] decide_on`).
+    pub basis: AlertBasis,
 }
 
 impl AlertPolicy {
-    /// Policy deciding on the mean, with the site's configured levels.
+    /// Policy deciding on the estimate, with the given levels.
     pub fn new(levels: Vec<AlertLevel>) -> Self {
         Self {
             levels,
-            sigma_k: 0.0,
+            basis: AlertBasis::Estimate,
         }
     }
 
-    /// The highest level whose force OR ratio threshold the estimate reaches (`>=`), if any.
-    /// Non-finite estimates reach no level.
+    /// The site's policy: its levels and `[alerts] decide_on`.
+    pub fn for_site(site: &flatd_types::Site) -> Self {
+        Self {
+            levels: site.alert_levels.clone(),
+            basis: site.alert_basis,
+        }
+    }
+
+    /// The (peak force N, load ratio) a level is decided on under [`Self::basis`].
+    pub fn decided_values(&self, est: &WheelEstimate) -> (f64, f64) {
+        match self.basis {
+            AlertBasis::Estimate => (est.peak_force_n, est.load_ratio),
+            AlertBasis::Lower95 => (est.force_interval_95_n()[0], est.interval_95()[0]),
+            AlertBasis::Upper95 => (est.force_interval_95_n()[1], est.interval_95()[1]),
+        }
+    }
+
+    /// The highest level whose force OR ratio threshold the estimate reaches (`>=`), if any,
+    /// on [`Self::basis`]. Non-finite estimates reach no level.
     pub fn level_for(&self, est: &WheelEstimate) -> Option<&AlertLevel> {
-        let force_n = est.peak_force_n - self.sigma_k * est.peak_force_std_n;
-        let ratio = est.load_ratio - self.sigma_k * est.load_ratio_std;
+        let (force_n, ratio) = self.decided_values(est);
         self.levels
             .iter()
             .filter(|l| {
@@ -81,6 +102,9 @@ impl AlertPolicy {
             peak_force_std_n: est.peak_force_std_n,
             load_ratio: est.load_ratio,
             load_ratio_std: est.load_ratio_std,
+            load_ratio_interval_95: Some(est.interval_95()),
+            peak_force_interval_95_n: Some(est.force_interval_95_n()),
+            decided_on: self.basis,
             // 0 when the record has none (an estimate without severity should not occur).
             severity: rec.severity.filter(|s| s.is_finite()).unwrap_or(0.0),
         })
@@ -525,12 +549,48 @@ mod tests {
     }
 
     #[test]
-    fn sigma_margin_lowers_level() {
+    fn interval_ends_decide_when_configured() {
+        // rec(): ratio interval [r - 0.2, r + 0.3], force interval [0.9 f, 1.15 f].
         let mut p = AlertPolicy::new(levels());
-        let e = rec(355e3, 1.5, None, 0).estimate.unwrap();
-        assert_eq!(p.level_for(&e).map(|l| l.level), Some(2));
-        p.sigma_k = 1.0; // 355 kN - 10 kN = 345 kN < 350 kN
-        assert_eq!(p.level_for(&e).map(|l| l.level), Some(1));
+        let e = rec(360e3, 2.6, None, 0).estimate.unwrap();
+        let lv = |p: &AlertPolicy| p.level_for(&e).map(|l| l.level);
+        assert_eq!(lv(&p), Some(2), "estimate: 360 kN reaches the alarm");
+        p.basis = AlertBasis::Lower95; // 324 kN, ratio 2.4: only the advisory
+        assert_eq!(lv(&p), Some(1));
+        p.basis = AlertBasis::Upper95; // 414 kN: critical
+        assert_eq!(lv(&p), Some(3));
+        // By ratio alone: 2.75 reaches the advisory; its lower end 2.55 does not.
+        let e2 = rec(100e3, 2.75, None, 0).estimate.unwrap();
+        p.basis = AlertBasis::Estimate;
+        assert_eq!(p.level_for(&e2).map(|l| l.level), Some(1));
+        p.basis = AlertBasis::Lower95;
+        assert_eq!(p.level_for(&e2).map(|l| l.level), None);
+        // The stored interval decides (upper end 414 kN: critical); an estimate without one
+        // falls back to mean + 1.96 std (379.6 kN: the alarm).
+        let mut e3 = e;
+        e3.peak_force_interval_95_n = None;
+        e3.load_ratio_interval_95 = None;
+        p.basis = AlertBasis::Upper95; // 360 + 19.6 kN: alarm, not critical
+        assert_eq!(p.level_for(&e3).map(|l| l.level), Some(2));
+        assert_eq!(p.level_for(&e).map(|l| l.level), Some(3));
+        // The alert says what decided it and carries both intervals.
+        let mut r = rec(360e3, 2.6, None, 0);
+        p.basis = AlertBasis::Lower95;
+        let a = p.evaluate("s", &r).unwrap();
+        assert_eq!((a.level, a.decided_on), (1, AlertBasis::Lower95));
+        assert_eq!(a.load_ratio_interval_95, Some([2.6 - 0.2, 2.6 + 0.3]));
+        assert_eq!(
+            a.peak_force_interval_95_n,
+            Some([360e3 * 0.9, 360e3 * 1.15])
+        );
+        r.estimate.as_mut().unwrap().peak_force_n = f64::NAN;
+        r.estimate.as_mut().unwrap().peak_force_interval_95_n = None;
+        r.estimate.as_mut().unwrap().load_ratio_interval_95 = None;
+        r.estimate.as_mut().unwrap().load_ratio = 1.2;
+        assert!(
+            p.evaluate("s", &r).is_none(),
+            "non-finite force, low ratio: no level"
+        );
     }
 
     #[test]

@@ -43,6 +43,9 @@ pub struct TornTail {
 }
 
 /// The outcome of [`Journal::append`].
+// One value per append, returned and consumed at once: boxing the alert would cost an
+// allocation per alert and buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Appended {
     /// Written and synced; the alert as journaled, with its sequence number.
@@ -532,6 +535,9 @@ mod tests {
             peak_force_std_n: 5e3,
             load_ratio: 2.8,
             load_ratio_std: 0.1,
+            load_ratio_interval_95: (i % 2 == 0).then_some([2.6, 3.1]),
+            peak_force_interval_95_n: (i % 2 == 0).then_some([230e3, 290e3]),
+            decided_on: flatd_types::AlertBasis::Estimate,
             severity: 3.0,
         }
     }

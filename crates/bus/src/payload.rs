@@ -7,8 +7,8 @@
 //! bumps [`FORMAT_VERSION`].
 
 use flatd_types::{
-    Alert, DetectorHealth, FeatureSet, FlagCode, QualityFlag, SensorState, Side, WheelAddress,
-    WheelEstimate, WheelRecord, N_CHANNELS,
+    Alert, AlertBasis, DetectorHealth, FeatureSet, FlagCode, QualityFlag, SensorState, Side,
+    WheelAddress, WheelEstimate, WheelRecord, N_CHANNELS,
 };
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -18,7 +18,7 @@ use crate::BusError;
 const _: () = assert!(N_CHANNELS == 6, "HealthPayload padding assumes 6 channels");
 
 /// Version of the payload layouts below.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 
 /// Bytes for an alert id (site id + passage time + axle + side).
 pub const ID_BYTES: usize = 128;
@@ -56,9 +56,11 @@ pub mod present {
     pub const OUT_OF_DOMAIN: u32 = 1 << 9;
     /// The record impact flag.
     pub const IMPACT_DETECTED: u32 = 1 << 10;
-    /// `estimate_load_ratio_lower_95` / `_upper_95` are set.
+    /// `estimate_load_ratio_lower_95` / `_upper_95` (alerts: `load_ratio_lower_95` /
+    /// `_upper_95`) are set.
     pub const RATIO_INTERVAL: u32 = 1 << 11;
-    /// `estimate_peak_force_lower_95_n` / `_upper_95_n` are set.
+    /// `estimate_peak_force_lower_95_n` / `_upper_95_n` (alerts: `peak_force_lower_95_n` /
+    /// `_upper_95_n`) are set.
     pub const FORCE_INTERVAL: u32 = 1 << 12;
 }
 
@@ -85,8 +87,11 @@ pub struct AlertPayload {
     pub level: u8,
     /// 0 left, 1 right.
     pub side: u8,
+    /// What the level was decided on: 0 the estimate, 1 the lower end of its 95 % interval,
+    /// 2 the upper end (`[alerts] decide_on`).
+    pub decided_on: u8,
     /// Padding, zero.
-    pub _pad0: [u8; 2],
+    pub _pad0: [u8; 1],
     /// Speed, m/s.
     pub speed_mps: f64,
     /// Estimated peak force, N.
@@ -99,6 +104,14 @@ pub struct AlertPayload {
     pub load_ratio_std: f64,
     /// Severity (NaN when none).
     pub severity: f64,
+    /// Lower end of the load ratio's 95 % interval (valid with `present::RATIO_INTERVAL`).
+    pub load_ratio_lower_95: f64,
+    /// Its upper end.
+    pub load_ratio_upper_95: f64,
+    /// Lower end of the peak force's 95 % interval, N (valid with `present::FORCE_INTERVAL`).
+    pub peak_force_lower_95_n: f64,
+    /// Its upper end, N.
+    pub peak_force_upper_95_n: f64,
     /// Alert id, NUL-padded UTF-8.
     pub id: [u8; ID_BYTES],
     /// Level name, NUL-padded UTF-8.
@@ -310,6 +323,14 @@ impl AlertPayload {
         if a.wheel.vehicle_id.is_some() {
             present |= present::VEHICLE_ID;
         }
+        if a.load_ratio_interval_95.is_some() {
+            present |= present::RATIO_INTERVAL;
+        }
+        if a.peak_force_interval_95_n.is_some() {
+            present |= present::FORCE_INTERVAL;
+        }
+        let [rl, ru] = a.load_ratio_interval_95.unwrap_or([f64::NAN; 2]);
+        let [fl, fu] = a.peak_force_interval_95_n.unwrap_or([f64::NAN; 2]);
         Ok(Self {
             format_version: FORMAT_VERSION,
             present,
@@ -320,13 +341,18 @@ impl AlertPayload {
             vehicle_index: a.wheel.vehicle_index.unwrap_or(0),
             level: a.level,
             side: side_to_u8(a.wheel.side),
-            _pad0: [0; 2],
+            decided_on: a.decided_on.code(),
+            _pad0: [0; 1],
             speed_mps: a.speed_mps,
             peak_force_n: a.peak_force_n,
             peak_force_std_n: a.peak_force_std_n,
             load_ratio: a.load_ratio,
             load_ratio_std: a.load_ratio_std,
             severity: a.severity,
+            load_ratio_lower_95: rl,
+            load_ratio_upper_95: ru,
+            peak_force_lower_95_n: fl,
+            peak_force_upper_95_n: fu,
             id: put_str("alert.id", &a.id)?,
             level_name: put_str("alert.level_name", &a.level_name)?,
             vehicle_id: put_str(
@@ -362,6 +388,14 @@ impl AlertPayload {
             peak_force_std_n: self.peak_force_std_n,
             load_ratio: self.load_ratio,
             load_ratio_std: self.load_ratio_std,
+            load_ratio_interval_95: (self.present & present::RATIO_INTERVAL != 0)
+                .then_some([self.load_ratio_lower_95, self.load_ratio_upper_95]),
+            peak_force_interval_95_n: (self.present & present::FORCE_INTERVAL != 0)
+                .then_some([self.peak_force_lower_95_n, self.peak_force_upper_95_n]),
+            decided_on: AlertBasis::from_code(self.decided_on).ok_or(BusError::BadPayload {
+                field: "decided_on",
+                reason: format!("{} is not 0, 1 or 2", self.decided_on),
+            })?,
             severity: self.severity,
         })
     }
@@ -628,6 +662,9 @@ pub(crate) mod tests {
             peak_force_std_n: rng.random(),
             load_ratio: rng.random(),
             load_ratio_std: rng.random(),
+            load_ratio_interval_95: rng.random_bool(0.5).then(|| [rng.random(), rng.random()]),
+            peak_force_interval_95_n: rng.random_bool(0.5).then(|| [rng.random(), rng.random()]),
+            decided_on: AlertBasis::from_code(rng.random_range(0..3)).unwrap(),
             severity: rng.random(),
         }
     }
@@ -696,6 +733,18 @@ pub(crate) mod tests {
         p.side = 7;
         assert!(p.to_alert().is_err());
         p.side = 0;
+        p.decided_on = 3;
+        assert!(
+            matches!(
+                p.to_alert(),
+                Err(BusError::BadPayload {
+                    field: "decided_on",
+                    ..
+                })
+            ),
+            "an unknown basis is an error"
+        );
+        p.decided_on = 1;
         p.id[0] = 0xff;
         assert!(p.to_alert().is_err(), "invalid UTF-8 is an error");
     }
@@ -711,8 +760,10 @@ pub(crate) mod tests {
                 + 4 * 3
                 + 1
                 + 1
-                + 2
+                + 1
+                + 1
                 + 8 * 6
+                + 8 * 4
                 + ID_BYTES
                 + LEVEL_NAME_BYTES
                 + VEHICLE_ID_BYTES

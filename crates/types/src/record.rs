@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::Side;
+use crate::{AlertBasis, Side};
 
 /// The four impact features of the method, in m/s^2.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -119,6 +119,15 @@ impl WheelEstimate {
             self.load_ratio + 1.96 * self.load_ratio_std,
         ])
     }
+
+    /// The peak force's central 95 % interval, N: the stored one, or mean ± 1.96 std for a
+    /// record written before intervals were stored.
+    pub fn force_interval_95_n(&self) -> [f64; 2] {
+        self.peak_force_interval_95_n.unwrap_or([
+            self.peak_force_n - 1.96 * self.peak_force_std_n,
+            self.peak_force_n + 1.96 * self.peak_force_std_n,
+        ])
+    }
 }
 
 /// Everything flatd knows about one wheel in one passage.
@@ -214,6 +223,43 @@ pub struct Alert {
     pub load_ratio: f64,
     /// Its standard deviation.
     pub load_ratio_std: f64,
+    /// Central 95 % interval of the load ratio (the estimate's; absent from alerts written
+    /// before it was carried).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub load_ratio_interval_95: Option<[f64; 2]>,
+    /// Central 95 % interval of the peak force, N.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak_force_interval_95_n: Option<[f64; 2]>,
+    /// What the level was decided on (`[alerts] decide_on`; `estimate` in alerts written
+    /// before it was recorded).
+    #[serde(default)]
+    pub decided_on: AlertBasis,
     /// Severity.
     pub severity: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An alert journaled before the intervals and the basis were carried still loads: no
+    /// intervals, decided on the estimate. A new one writes all three and reads them back.
+    #[test]
+    fn alerts_without_intervals_or_basis_still_load() {
+        let old = r#"{"id":"S/1/a0/L","seq":3,"level":1,"level_name":"advisory","wheel":{"train_index":0,"axle_index":0,"side":"left"},"passage_time_ns":1,"speed_mps":20.0,"peak_force_n":210000.0,"peak_force_std_n":9000.0,"load_ratio":2.8,"load_ratio_std":0.1,"severity":4.0}"#;
+        let a: Alert = serde_json::from_str(old).unwrap();
+        assert_eq!(a.decided_on, AlertBasis::Estimate);
+        assert_eq!(a.load_ratio_interval_95, None);
+        assert_eq!(a.peak_force_interval_95_n, None);
+        let mut b = a.clone();
+        b.load_ratio_interval_95 = Some([2.5, 3.2]);
+        b.peak_force_interval_95_n = Some([188e3, 240e3]);
+        b.decided_on = AlertBasis::Lower95;
+        let text = serde_json::to_string(&b).unwrap();
+        assert!(text.contains(r#""decided_on":"lower_95""#), "{text}");
+        assert_eq!(serde_json::from_str::<Alert>(&text).unwrap(), b);
+        // The old line's fields are written as before (no intervals key when absent).
+        let again = serde_json::to_string(&a).unwrap();
+        assert!(!again.contains("interval"), "{again}");
+    }
 }

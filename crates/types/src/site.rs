@@ -322,14 +322,66 @@ impl Default for SeverityWeights {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AlertsFile {
+    /// What a level is decided on: the estimate (default) or an end of its 95 % interval.
+    #[serde(default)]
+    pub decide_on: AlertBasis,
     /// Levels, lowest first. A wheel takes the highest level whose force or ratio it reaches.
     pub levels: Vec<AlertLevelFile>,
+}
+
+/// What an alert level is decided on (`[alerts] decide_on`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum AlertBasis {
+    /// The point estimate: the predictive median of the shipped log-output model (the mean of
+    /// an identity-output one). The thresholds are what the operator configured.
+    #[default]
+    #[serde(rename = "estimate")]
+    Estimate,
+    /// The lower end of the estimate's central 95 % interval: a level is raised only when the
+    /// wheel reaches it with 97.5 % probability under the model (fewer, surer alerts).
+    #[serde(rename = "lower_95")]
+    Lower95,
+    /// The upper end of the interval: a level is raised as soon as the wheel may reach it with
+    /// 2.5 % probability (earlier alerts, more of them).
+    #[serde(rename = "upper_95")]
+    Upper95,
+}
+
+impl AlertBasis {
+    /// The configuration spelling (`estimate`, `lower_95`, `upper_95`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlertBasis::Estimate => "estimate",
+            AlertBasis::Lower95 => "lower_95",
+            AlertBasis::Upper95 => "upper_95",
+        }
+    }
+
+    /// The bus code (0 estimate, 1 lower_95, 2 upper_95).
+    pub fn code(self) -> u8 {
+        match self {
+            AlertBasis::Estimate => 0,
+            AlertBasis::Lower95 => 1,
+            AlertBasis::Upper95 => 2,
+        }
+    }
+
+    /// From [`AlertBasis::code`]; `None` for an unknown code.
+    pub fn from_code(c: u8) -> Option<Self> {
+        match c {
+            0 => Some(AlertBasis::Estimate),
+            1 => Some(AlertBasis::Lower95),
+            2 => Some(AlertBasis::Upper95),
+            _ => None,
+        }
+    }
 }
 
 impl Default for AlertsFile {
     /// Defaults from the limits operators act on (`shared/reference/peers.md`).
     fn default() -> Self {
         Self {
+            decide_on: AlertBasis::Estimate,
             levels: vec![
                 AlertLevelFile {
                     name: "advisory".into(),
@@ -529,6 +581,8 @@ pub struct Site {
     pub corrections_file: Option<PathBuf>,
     /// Alert levels, lowest first.
     pub alert_levels: Vec<AlertLevel>,
+    /// What the levels are decided on (`[alerts] decide_on`).
+    pub alert_basis: AlertBasis,
     /// Acquisition settings (paths resolved).
     pub acquisition: AcquisitionFile,
     /// Output settings (paths resolved).
@@ -834,6 +888,7 @@ impl Site {
             severity_weights: w,
             corrections_file: file.dsp.corrections.as_ref().map(|p| resolve(path, p)),
             alert_levels,
+            alert_basis: file.alerts.decide_on,
             acquisition,
             output,
             source_text: text.to_string(),
@@ -1044,6 +1099,33 @@ mod tests {
         assert_eq!(a.hash, b.hash);
         assert_ne!(a.text_hash, b.text_hash);
         assert_ne!(a.hash, c.hash);
+    }
+
+    /// `[alerts] decide_on`: the three spellings load, the default is the estimate, the basis
+    /// leaves the physics hash alone, and a misspelt value is rejected naming the key.
+    #[test]
+    fn alert_basis_loads_and_a_bad_one_is_named() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config");
+        let path = std::path::Path::new(dir).join("site-example.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let key = "decide_on = \"estimate\"";
+        assert!(text.contains(key));
+        let with = |v: &str| Site::from_str_at(&text.replace(key, v), &path);
+        let a = Site::from_str_at(&text, &path).unwrap();
+        assert_eq!(a.alert_basis, AlertBasis::Estimate);
+        assert_eq!(with("").unwrap().alert_basis, AlertBasis::Estimate);
+        let lo = with("decide_on = \"lower_95\"").unwrap();
+        assert_eq!(lo.alert_basis, AlertBasis::Lower95);
+        assert_eq!(lo.hash, a.hash);
+        let up = with("decide_on = \"upper_95\"").unwrap();
+        assert_eq!(up.alert_basis, AlertBasis::Upper95);
+        for c in 0..3 {
+            let b = AlertBasis::from_code(c).unwrap();
+            assert_eq!(b.code(), c);
+        }
+        assert_eq!(AlertBasis::from_code(3), None);
+        let e = with("decide_on = \"lower95\"").unwrap_err().to_string();
+        assert!(e.contains("decide_on") && e.contains("lower_95"), "{e}");
     }
 
     /// The second slice's track additions: a constant-loss pad and `[[supports]]` load with

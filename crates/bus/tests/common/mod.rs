@@ -98,6 +98,13 @@ pub fn alert(site: &str, i: u32) -> Alert {
         peak_force_std_n: 9e3,
         load_ratio: 2.8,
         load_ratio_std: 0.12,
+        // Every other alert carries its intervals (as an alert from a model with quantiles).
+        load_ratio_interval_95: (i % 2 == 0).then_some([2.58, 3.07]),
+        peak_force_interval_95_n: (i % 2 == 0).then_some([
+            0.92 * (210e3 + 1e3 * i as f64),
+            1.1 * (210e3 + 1e3 * i as f64),
+        ]),
+        decided_on: flatd_types::AlertBasis::from_code((i % 3) as u8).unwrap(),
         severity: 4.0 + i as f64,
     }
 }

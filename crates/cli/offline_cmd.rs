@@ -2,6 +2,7 @@
 //! DSP), `flatd train` (Gaussian process), `flatd model eval` (accuracy on a held-out set).
 //! `flatd corrections` lives in `corrections_cmd.rs`.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -227,6 +228,12 @@ pub enum ModelCmd {
         /// Rows to evaluate: `impacts` (the default, the model's domain) or `all`.
         #[arg(long, value_enum, default_value_t = RowSet::Impacts)]
         rows: RowSet,
+        /// Also write every evaluated row's prediction as JSON lines to this file: the row's
+        /// `index`, truth (`load_ratio`, `peak_contact_force_n`, `static_load_n`, `speed_mps`),
+        /// what operation sees (`static_load_est_n`, `speed_est_mps`) and the prediction
+        /// (`mean`, `std`, `lower_95`, `upper_95`, `out_of_domain`).
+        #[arg(long)]
+        predictions: Option<PathBuf>,
     },
 }
 
@@ -238,11 +245,41 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             dataset,
             json,
             rows,
+            predictions,
         } => {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
             let mut ds = Dataset::load(&dataset)?;
             let left_out = select_rows(&mut ds, rows);
             let r = flatd_model::eval(&m, &ds)?;
+            if let Some(path) = &predictions {
+                let mut f = std::io::BufWriter::new(
+                    std::fs::File::create(path)
+                        .with_context(|| format!("{}: cannot create", path.display()))?,
+                );
+                for row in &ds.rows {
+                    // eval() above has checked that every row predicts.
+                    let Some(p) = m.predict_source(row) else {
+                        continue;
+                    };
+                    let line = serde_json::json!({
+                        "index": row.index,
+                        "load_ratio": row.load_ratio,
+                        "peak_contact_force_n": row.peak_contact_force_n,
+                        "static_load_n": row.static_load_n,
+                        "speed_mps": row.speed_mps,
+                        "static_load_est_n": row.static_load_est_n,
+                        "speed_est_mps": row.speed_est_mps,
+                        "mean": p.mean,
+                        "std": p.std,
+                        "lower_95": p.lower_95,
+                        "upper_95": p.upper_95,
+                        "out_of_domain": p.out_of_domain,
+                    });
+                    writeln!(f, "{line}")?;
+                }
+                f.flush()
+                    .with_context(|| format!("{}: cannot write", path.display()))?;
+            }
             if json {
                 let mut v = serde_json::to_value(&r)?;
                 if let Some(o) = v.as_object_mut() {

@@ -1,0 +1,97 @@
+//! `flatd model eval --predictions`: the per-row file of a (tiny) twin data set agrees with the
+//! accuracy figures `model eval --json` prints for the same rows, and names every row.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+const FLATD: &str = env!("CARGO_BIN_EXE_flatd");
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn eval_predictions_file_matches_the_printed_accuracy() {
+    let model = root().join("models/load-ratio-gp.json");
+    if !model.exists() {
+        eprintln!("SKIPPED eval predictions: no shipped model");
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("flatd-model-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let ds = dir.join("ds.jsonl");
+    let st = Command::new(FLATD)
+        .args(["dataset", "--site"])
+        .arg(root().join("config/site-example.toml"))
+        .args([
+            "--n",
+            "6",
+            "--seed",
+            "5",
+            "--healthy-fraction",
+            "0",
+            "--out",
+        ])
+        .arg(&ds)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let pred = dir.join("pred.jsonl");
+    let out = Command::new(FLATD)
+        .args(["model", "eval", "--json", "--model"])
+        .arg(&model)
+        .arg("--dataset")
+        .arg(&ds)
+        .arg("--predictions")
+        .arg(&pred)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&pred)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let n = report["n"].as_u64().unwrap() as usize;
+    assert!(n > 0, "some impact rows: {report}");
+    assert_eq!(rows.len(), n, "one line per evaluated row");
+    let mut se = 0.0;
+    let mut inside = 0usize;
+    let mut seen = std::collections::BTreeSet::new();
+    for r in &rows {
+        assert!(seen.insert(r["index"].as_u64().unwrap()), "index once: {r}");
+        let (m, lo, hi, y) = (
+            r["mean"].as_f64().unwrap(),
+            r["lower_95"].as_f64().unwrap(),
+            r["upper_95"].as_f64().unwrap(),
+            r["load_ratio"].as_f64().unwrap(),
+        );
+        assert!(
+            lo <= m && m <= hi && r["std"].as_f64().unwrap() > 0.0,
+            "{r}"
+        );
+        let f = r["peak_contact_force_n"].as_f64().unwrap();
+        let w = r["static_load_n"].as_f64().unwrap();
+        assert!(
+            (f / w - y).abs() < 1e-6 * y,
+            "label is force over load: {r}"
+        );
+        se += (m - y) * (m - y);
+        inside += usize::from((lo..=hi).contains(&y));
+    }
+    let rmse = (se / n as f64).sqrt();
+    let want = report["rmse"].as_f64().unwrap();
+    assert!(
+        (rmse - want).abs() <= 1e-12 * want.max(1.0),
+        "{rmse} vs {want}"
+    );
+    let cov = inside as f64 / n as f64;
+    assert_eq!(cov, report["coverage_95"].as_f64().unwrap());
+    let _ = std::fs::remove_dir_all(&dir);
+}

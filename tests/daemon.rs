@@ -126,11 +126,13 @@ fn journal_ids(journal: &Path) -> Vec<String> {
         .collect()
 }
 
-fn replay_records() -> Vec<serde_json::Value> {
+/// `flatd replay` of the daemon recording with `args`; fails the test, with flatd's stderr,
+/// when it does not succeed.
+fn replay_ok(args: &[&std::ffi::OsStr]) -> std::process::Output {
     let out = Command::new(FLATD)
         .arg("replay")
         .arg(recording())
-        .arg("--json")
+        .args(args)
         .output()
         .unwrap();
     assert!(
@@ -138,6 +140,11 @@ fn replay_records() -> Vec<serde_json::Value> {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    out
+}
+
+fn replay_records() -> Vec<serde_json::Value> {
+    let out = replay_ok(&["--json".as_ref()]);
     String::from_utf8_lossy(&out.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
@@ -560,20 +567,12 @@ fn decide_on_picks_the_estimate_or_an_end_of_its_interval() {
             .replace("load_ratio = 1.3", &format!("load_ratio = {level}"));
         std::fs::write(&site, text).unwrap();
         let report = dir.join("report");
-        let out = Command::new(FLATD)
-            .arg("replay")
-            .arg(recording())
-            .arg("--site")
-            .arg(&site)
-            .arg("--report")
-            .arg(&report)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        replay_ok(&[
+            "--site".as_ref(),
+            site.as_os_str(),
+            "--report".as_ref(),
+            report.as_os_str(),
+        ]);
         let summary: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
                 .unwrap();

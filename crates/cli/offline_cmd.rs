@@ -250,18 +250,11 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
             let mut ds = Dataset::load(&dataset)?;
             let left_out = select_rows(&mut ds, rows);
-            let r = flatd_model::eval(&m, &ds)?;
-            if let Some(path) = &predictions {
-                let mut f = std::io::BufWriter::new(
-                    std::fs::File::create(path)
-                        .with_context(|| format!("{}: cannot create", path.display()))?,
-                );
-                for row in &ds.rows {
-                    // eval() above has checked that every row predicts.
-                    let Some(p) = m.predict_source(row) else {
-                        continue;
-                    };
-                    let line = serde_json::json!({
+            // Every evaluated row's prediction, for `--predictions`.
+            let mut lines = Vec::new();
+            let r = flatd_model::eval_each(&m, &ds, |row, p| {
+                if predictions.is_some() {
+                    lines.push(serde_json::json!({
                         "index": row.index,
                         "load_ratio": row.load_ratio,
                         "peak_contact_force_n": row.peak_contact_force_n,
@@ -274,8 +267,17 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                         "lower_95": p.lower_95,
                         "upper_95": p.upper_95,
                         "out_of_domain": p.out_of_domain,
-                    });
-                    writeln!(f, "{line}")?;
+                    }));
+                }
+            })?;
+            if let Some(path) = &predictions {
+                let mut f = std::io::BufWriter::new(
+                    std::fs::File::create(path)
+                        .with_context(|| format!("{}: cannot create", path.display()))?,
+                );
+                for line in &lines {
+                    writeln!(f, "{line}")
+                        .with_context(|| format!("{}: cannot write", path.display()))?;
                 }
                 f.flush()
                     .with_context(|| format!("{}: cannot write", path.display()))?;

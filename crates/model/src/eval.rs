@@ -2,8 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::Dataset;
-use crate::model::{GpModel, OutputTransform};
+use crate::dataset::{Dataset, DatasetRow};
+use crate::model::{GpModel, OutputTransform, Prediction};
 use crate::ModelError;
 
 /// Accuracy figures of [`eval`].
@@ -30,6 +30,15 @@ pub struct EvalReport {
 
 /// Evaluates `model` on every row of `dataset`.
 pub fn eval(model: &GpModel, dataset: &Dataset) -> Result<EvalReport, ModelError> {
+    eval_each(model, dataset, |_, _| {})
+}
+
+/// [`eval`], handing every row and its prediction to `each` as it goes (for a per-row file).
+pub fn eval_each(
+    model: &GpModel,
+    dataset: &Dataset,
+    mut each: impl FnMut(&DatasetRow, &Prediction),
+) -> Result<EvalReport, ModelError> {
     let mut n = 0usize;
     let (mut se, mut ae, mut maxe, mut cov, mut cov_sym, mut sstd, mut ood) =
         (0.0, 0.0, 0.0f64, 0usize, 0usize, 0.0, 0usize);
@@ -43,6 +52,7 @@ pub fn eval(model: &GpModel, dataset: &Dataset) -> Result<EvalReport, ModelError
                 "dataset row {i}: prediction is not finite"
             )));
         }
+        each(row, &p);
         let e = p.mean - row.load_ratio;
         n += 1;
         se += e * e;

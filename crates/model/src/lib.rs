@@ -11,7 +11,7 @@ pub mod model;
 pub mod train;
 
 pub use dataset::{Dataset, DatasetHeader, DatasetRow, DATASET_SCHEMA_VERSION};
-pub use eval::{eval, EvalReport};
+pub use eval::{eval, eval_each, EvalReport};
 pub use inputs::{InputName, InputSource, RecordInputs};
 pub use kernel::KernelKind;
 pub use model::{

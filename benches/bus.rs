@@ -26,6 +26,7 @@ fn record(i: u64) -> WheelRecord {
         impact_time_ns: Some(i as i64 + 10),
         impact_position_m: Some(1.0),
         features: Some(FeatureSet::from_array([1.0, 2.0, 3.0, 4.0])),
+        sensor_features: Vec::new(),
         corrected_features: Some(FeatureSet::from_array([1.0, 2.0, 3.0, 4.0])),
         severity: Some(3.0),
         static_load_est_n: None,

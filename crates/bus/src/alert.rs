@@ -484,6 +484,7 @@ mod tests {
             impact_time_ns: Some(t_ns + 5),
             impact_position_m: Some(1.2),
             features: None,
+            sensor_features: Vec::new(),
             corrected_features: None,
             severity: Some(12.5),
             static_load_est_n: None,

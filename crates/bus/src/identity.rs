@@ -175,6 +175,7 @@ mod tests {
                     impact_time_ns: None,
                     impact_position_m: None,
                     features: None,
+                    sensor_features: Vec::new(),
                     corrected_features: None,
                     severity: None,
                     static_load_est_n: None,

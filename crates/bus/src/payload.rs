@@ -523,6 +523,7 @@ impl WheelRecordPayload {
             impact_time_ns: has(present::IMPACT_TIME).then_some(self.impact_time_ns),
             impact_position_m: has(present::IMPACT_POSITION).then_some(self.impact_position_m),
             features: has(present::FEATURES).then(|| FeatureSet::from_array(self.features)),
+            sensor_features: Vec::new(),
             corrected_features: has(present::CORRECTED)
                 .then(|| FeatureSet::from_array(self.corrected_features)),
             severity: has(present::SEVERITY).then_some(self.severity),
@@ -612,6 +613,7 @@ pub(crate) mod tests {
             impact_time_ns: opt(rng).then(|| rng.random()),
             impact_position_m: opt(rng).then(|| rng.random()),
             features: opt(rng).then(|| fs(rng)),
+            sensor_features: Vec::new(),
             corrected_features: opt(rng).then(|| fs(rng)),
             severity: opt(rng).then(|| rng.random()),
             static_load_est_n: None,

@@ -42,6 +42,23 @@ pub struct CorrectionTable {
     /// analytic beam-on-foundation value.
     #[serde(default)]
     pub quasi_static_gain: Vec<f64>,
+    /// How each feature falls off with the distance between the impact and a sensor, per speed
+    /// node: what the combined features are estimated with when a sensor is left out. Absent
+    /// in tables derived before it was added (the combined features are then the mean of the
+    /// sensors that are left).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor_attenuation: Option<SensorAttenuation>,
+}
+
+/// A feature at one sensor against the impact's distance from it, relative to its value at
+/// distance 0 (a struck point under the sensor), fitted on the twin runs of the derivation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SensorAttenuation {
+    /// |impact position - sensor position|, m, from 0, strictly increasing.
+    pub distances_m: Vec<f64>,
+    /// `[peak, rms, pp1, pp2]` at speed node `iv` (the table's `speeds_mps`) and distance
+    /// `id`, index `iv * distances_m.len() + id`; 1 at distance 0.
+    pub values: Vec<[f64; 4]>,
 }
 
 /// Which grid axis an input fell off.
@@ -115,6 +132,37 @@ impl CorrectionTable {
                 "factor at node {i} is not finite and positive: {:?}",
                 self.factors[i]
             )));
+        }
+        if let Some(a) = &self.sensor_attenuation {
+            let d = &a.distances_m;
+            if d.len() < 2
+                || d[0] != 0.0
+                || d.iter().any(|x| !x.is_finite())
+                || d.windows(2).any(|w| w[1] <= w[0])
+            {
+                return Err(DspError::Corrections(format!(
+                    "`sensor_attenuation.distances_m` must start at 0 and be finite and strictly increasing, got {d:?}"
+                )));
+            }
+            if a.values.len() != d.len() * self.speeds_mps.len() {
+                return Err(DspError::Corrections(format!(
+                    "`sensor_attenuation.values` holds {} nodes, {} distances x {} speeds need {}",
+                    a.values.len(),
+                    d.len(),
+                    self.speeds_mps.len(),
+                    d.len() * self.speeds_mps.len()
+                )));
+            }
+            if let Some(i) = a
+                .values
+                .iter()
+                .position(|f| f.iter().any(|x| !(x.is_finite() && *x > 0.0)))
+            {
+                return Err(DspError::Corrections(format!(
+                    "sensor attenuation at node {i} is not finite and positive: {:?}",
+                    a.values[i]
+                )));
+            }
         }
         if !self.quasi_static_gain.is_empty()
             && self.quasi_static_gain.len() != self.speeds_mps.len()
@@ -255,6 +303,36 @@ impl CorrectionTable {
         )
     }
 
+    /// The sensor attenuation `[peak, rms, pp1, pp2]` at `distance_m` from a sensor and
+    /// `speed_mps`, interpolated linearly in its logarithm and held at the edges; `None` when
+    /// the table has none.
+    pub fn sensor_attenuation_at(&self, distance_m: f64, speed_mps: f64) -> Option<[f64; 4]> {
+        let a = self.sensor_attenuation.as_ref()?;
+        let nd = a.distances_m.len();
+        let (id, wd, _) = locate(&a.distances_m, distance_m.abs());
+        let (iv, wv) = if self.speeds_mps.len() == 1 {
+            (0, 0.0)
+        } else {
+            let (i, w, _) = locate(&self.speeds_mps, speed_mps);
+            (i, w)
+        };
+        let nv = self.speeds_mps.len();
+        let mut out = [0.0; 4];
+        for (cv, w1) in [(0, 1.0 - wv), (1, wv)] {
+            for (cd, w2) in [(0, 1.0 - wd), (1, wd)] {
+                let w = w1 * w2;
+                if w == 0.0 {
+                    continue;
+                }
+                let v = a.values[(iv + cv).min(nv - 1) * nd + (id + cd).min(nd - 1)];
+                for k in 0..4 {
+                    out[k] += w * v[k].ln();
+                }
+            }
+        }
+        Some(out.map(f64::exp))
+    }
+
     /// Quasi-static gain (acceleration peak / (v^2 P)) at `speed_mps`, if the table holds one.
     pub fn quasi_static_gain_at(&self, speed_mps: f64) -> Option<f64> {
         if self.quasi_static_gain.is_empty() {
@@ -269,7 +347,7 @@ impl CorrectionTable {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn table() -> CorrectionTable {
@@ -299,6 +377,7 @@ mod tests {
             loads_n,
             factors,
             quasi_static_gain: vec![],
+            sensor_attenuation: None,
         }
     }
 
@@ -321,6 +400,59 @@ mod tests {
         for x in c.to_array() {
             assert!((x - 1.0).abs() < 1e-12);
         }
+    }
+
+    /// A table whose attenuation is exp(-a_k d) with a rate that doubles from 10 to 20 m/s:
+    /// log-linear in distance and linear in the rate, so interpolation reproduces it exactly.
+    pub(crate) fn table_with_attenuation() -> CorrectionTable {
+        let mut t = table();
+        let distances_m: Vec<f64> = (0..=20).map(|j| j as f64 * 0.1).collect();
+        let mut values = Vec::new();
+        for v in &t.speeds_mps {
+            for d in &distances_m {
+                values.push([1.0, 1.5, 2.0, 2.5].map(|a: f64| (-a * v / 10.0 * d).exp()));
+            }
+        }
+        t.sensor_attenuation = Some(SensorAttenuation {
+            distances_m,
+            values,
+        });
+        t
+    }
+
+    #[test]
+    fn sensor_attenuation_interpolates_in_log_and_holds_at_the_edges() {
+        let t = table_with_attenuation();
+        t.validate().unwrap();
+        // 15 m/s: rate 1.5 a_k; distance sign does not matter.
+        for d in [0.0, 0.37, -0.37, 1.23] {
+            let a = t.sensor_attenuation_at(d, 15.0).unwrap();
+            for (k, rate) in [1.0f64, 1.5, 2.0, 2.5].iter().enumerate() {
+                let want = (-rate * 1.5 * f64::abs(d)).exp();
+                assert!(
+                    (a[k] / want - 1.0).abs() < 1e-12,
+                    "d {d} k {k}: {} vs {want}",
+                    a[k]
+                );
+            }
+        }
+        // Beyond 2 m and 20 m/s: the edge node.
+        let a = t.sensor_attenuation_at(3.0, 30.0).unwrap();
+        assert!((a[0] / (-2.0f64 * 2.0).exp() - 1.0).abs() < 1e-12);
+        assert!(table().sensor_attenuation_at(0.5, 15.0).is_none());
+        // A malformed attenuation is named.
+        let mut bad = table_with_attenuation();
+        if let Some(a) = bad.sensor_attenuation.as_mut() {
+            a.values.pop();
+        }
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("sensor_attenuation.values"), "{e}");
+        let mut bad = table_with_attenuation();
+        if let Some(a) = bad.sensor_attenuation.as_mut() {
+            a.values[3][2] = f64::NAN;
+        }
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("node 3"), "{e}");
     }
 
     #[test]

@@ -2,11 +2,14 @@
 //! signatures, speed and trajectories, bogie and vehicle grouping, impact bursts and their
 //! attribution to wheels, features per impact, corrections, severity and quality flags.
 
-use flatd_types::{FeatureSet, FlagCode, QualityFlag, QualityKind, Side, WheelRecord, N_CHANNELS};
+use flatd_types::{
+    FeatureSet, FlagCode, QualityFlag, QualityKind, SensorFeatures, Side, WheelRecord, N_CHANNELS,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::analyzer::{Plan, Rings, StoredEvent, TimeBase};
 use crate::filter::Sos;
+use crate::CorrectionTable;
 
 /// One axle's trajectory over the site: x(t) = dir (v (t - t0) + a (t - t0)^2 / 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -1765,8 +1768,9 @@ pub(crate) fn analyse(
             let i_f = i_w0 as i64 + (t_f * fs).round() as i64;
             let (j0, j1) = (i_f - pre - pad, i_f + post + pad);
             let oldest = rings.n as i64 - rings.cap as i64;
-            let mut sums = [0.0; 4];
-            let mut n_used = 0usize;
+            // Features per sensor of the rail, in order along the track (`None`: left out).
+            let mut per_sensor: [Option<[f64; 4]>; 3] = [None; 3];
+            let mut computed = false;
             let mut sat_ch = Vec::new();
             let mut gap_ch = Vec::new();
             if j0 < (i_w0 as i64).max(oldest) || j1 > i_w1 as i64 {
@@ -1812,23 +1816,42 @@ pub(crate) fn analyse(
                         bands[bi] =
                             (wv.iter().map(|v| v * v).sum::<f64>() / wv.len() as f64).sqrt();
                     }
-                    let f = [peak, rms, bands[0], bands[1]];
-                    for k in 0..4 {
-                        sums[k] += f[k];
+                    if let Some(slot) = rail.iter().position(|rc| *rc == c) {
+                        per_sensor[slot] = Some([peak, rms, bands[0], bands[1]]);
                     }
-                    n_used += 1;
                 }
+                computed = true;
             }
+            let combined = combine_sensors(
+                plan.corrections.as_ref(),
+                rail.map(|c| plan.sensor_x_m[c]),
+                &per_sensor,
+                x_f,
+                speed,
+            );
+            let how = match combined {
+                Some((_, true)) => "; the rail's combined features are estimated from the other sensors with the correction table's attenuation over distance",
+                Some((_, false)) if plan.corrections.is_some() => "; the correction table has no sensor attenuation, so the combined features are the other sensors' mean (low when the left-out sensor was the nearest)",
+                _ => "",
+            };
             for c in &sat_ch {
-                flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features")));
+                flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features{how}")));
             }
             for c in &gap_ch {
-                flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features")));
+                flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features{how}")));
             }
-            let features = if n_used > 0 {
-                Some(FeatureSet::from_array(sums.map(|s| s / n_used as f64)))
+            let features = combined.map(|(f, _)| FeatureSet::from_array(f));
+            let sensor_features = if computed {
+                rail.iter()
+                    .zip(per_sensor)
+                    .map(|(c, f)| SensorFeatures {
+                        channel: *c as u8,
+                        distance_m: x_f - plan.sensor_x_m[*c],
+                        features: f.map(FeatureSet::from_array),
+                    })
+                    .collect()
             } else {
-                None
+                Vec::new()
             };
             if features.is_none() && flags.iter().all(|f| f.code != FlagCode::Other) {
                 flags.push(flag(
@@ -1877,6 +1900,7 @@ pub(crate) fn analyse(
                 impact_time_ns,
                 impact_position_m: imp.map(|(_, x, _)| x),
                 features,
+                sensor_features,
                 corrected_features: corrected,
                 severity,
                 static_load_est_n: load_est,
@@ -1887,6 +1911,63 @@ pub(crate) fn analyse(
     }
     pa.axles = axles;
     pa
+}
+
+/// A rail's combined features from its sensors' (`per_sensor`, at `sensor_x_m`; `None` left
+/// out), for an impact at `x_m` and `speed_mps`, and whether the attenuation was used.
+///
+/// With every sensor, their mean (what the correction table's position factor was derived
+/// on). With one or two left out (dead, saturated, gap), that mean is estimated from the
+/// others: each feature falls off with the distance from the impact as the table's
+/// [`crate::SensorAttenuation`] `A(d)`, so the mean over all three is
+/// `sum_used f_s / sum_used A(d_s) * mean_all A(d_s)`. Without attenuation in the table,
+/// the mean of the sensors left (biased low when the nearest one is out). `None` with no
+/// sensor.
+pub(crate) fn combine_sensors(
+    table: Option<&CorrectionTable>,
+    sensor_x_m: [f64; 3],
+    per_sensor: &[Option<[f64; 4]>; 3],
+    x_m: f64,
+    speed_mps: f64,
+) -> Option<([f64; 4], bool)> {
+    let used = per_sensor.iter().flatten().count();
+    if used == 0 {
+        return None;
+    }
+    let mean_of_used = || {
+        let mut m = [0.0; 4];
+        for f in per_sensor.iter().flatten() {
+            for k in 0..4 {
+                m[k] += f[k] / used as f64;
+            }
+        }
+        m
+    };
+    if used == per_sensor.len() {
+        return Some((mean_of_used(), false));
+    }
+    let att: Option<Vec<[f64; 4]>> = table.and_then(|t| {
+        sensor_x_m
+            .iter()
+            .map(|xs| t.sensor_attenuation_at(x_m - xs, speed_mps))
+            .collect()
+    });
+    let Some(att) = att else {
+        return Some((mean_of_used(), false));
+    };
+    let mut out = [0.0; 4];
+    for k in 0..4 {
+        let (mut num, mut den) = (0.0, 0.0);
+        for (f, a) in per_sensor.iter().zip(&att) {
+            if let Some(f) = f {
+                num += f[k];
+                den += a[k];
+            }
+        }
+        let all = att.iter().map(|a| a[k]).sum::<f64>() / att.len() as f64;
+        out[k] = num / den * all;
+    }
+    Some((out, true))
 }
 
 /// Largest onset misfit ([`onset_residual`]) of the wheel a burst is given to, (0.1 ms)^2
@@ -2529,6 +2610,60 @@ fn two_extremes(v: &[f64]) -> ([f64; 2], [f64; 2]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The combined features: the mean with every sensor; with one or two left out, the
+    /// attenuation recovers that mean exactly when the sensors follow it, and without
+    /// attenuation the mean of the sensors left (lower when the nearest is out).
+    #[test]
+    fn a_left_out_sensor_is_replaced_by_the_attenuation_estimate() {
+        let t = crate::corrections::tests::table_with_attenuation();
+        let xs = [1.0, 1.6, 2.2];
+        let (x, v) = (1.1, 15.0);
+        let level = [900.0, 80.0, 40.0, 20.0];
+        let f: Vec<[f64; 4]> = xs
+            .iter()
+            .map(|s| {
+                let a = t.sensor_attenuation_at(x - s, v).unwrap();
+                [0, 1, 2, 3].map(|k| level[k] * a[k])
+            })
+            .collect();
+        let all = [Some(f[0]), Some(f[1]), Some(f[2])];
+        let mean = [0, 1, 2, 3].map(|k| (f[0][k] + f[1][k] + f[2][k]) / 3.0);
+        let (m, used_att) = combine_sensors(Some(&t), xs, &all, x, v).unwrap();
+        assert!(!used_att);
+        for k in 0..4 {
+            assert!(
+                (m[k] / mean[k] - 1.0).abs() < 1e-14,
+                "k {k}: {} vs {}",
+                m[k],
+                mean[k]
+            );
+        }
+        for out in [[None, Some(f[1]), Some(f[2])], [Some(f[0]), None, None]] {
+            let (m, used_att) = combine_sensors(Some(&t), xs, &out, x, v).unwrap();
+            assert!(used_att);
+            for k in 0..4 {
+                assert!(
+                    (m[k] / mean[k] - 1.0).abs() < 1e-12,
+                    "{out:?} k {k}: {} vs {}",
+                    m[k],
+                    mean[k]
+                );
+            }
+        }
+        // No attenuation: the others' mean, which misses the nearest sensor's share.
+        let no_att = crate::corrections::tests::table_with_attenuation();
+        let no_att = CorrectionTable {
+            sensor_attenuation: None,
+            ..no_att
+        };
+        let out = [None, Some(f[1]), Some(f[2])];
+        let (m, used_att) = combine_sensors(Some(&no_att), xs, &out, x, v).unwrap();
+        assert!(!used_att);
+        assert_eq!(m[0], (f[1][0] + f[2][0]) / 2.0);
+        assert!(m[0] < 0.8 * mean[0]);
+        assert!(combine_sensors(Some(&t), xs, &[None; 3], x, v).is_none());
+    }
 
     /// The strike period: one wheel's strikes every 0.155 s (a strong one among weak ones) give
     /// the turn, five strikes too (their every-second triples are twice the turn); weak strikes

@@ -75,6 +75,7 @@ fn unit_table(site: &Site, positions_m: Vec<f64>) -> CorrectionTable {
         loads_n,
         factors: vec![[1.0; 4]; n],
         quasi_static_gain: vec![],
+        sensor_attenuation: None,
     }
 }
 

@@ -100,6 +100,7 @@ fn estimate_uses_corrected_features_speed_and_load() {
         impact_time_ns: Some(0),
         impact_position_m: Some(0.3),
         features: Some(r.features),
+        sensor_features: Vec::new(),
         corrected_features: Some(r.corrected_features),
         severity: Some(r.severity),
         static_load_est_n: None,

@@ -21,7 +21,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use flatd_dsp::{Analyzer, CorrectionTable, Provenance};
+use flatd_dsp::{Analyzer, CorrectionTable, Provenance, SensorAttenuation};
 use flatd_twin::{RoughnessSpec, TwinModel, TwinOptions, WheelRun};
 use flatd_types::{FeatureSet, FlatShape, FlatSpec, SampleBlock, Side, Site, N_CHANNELS};
 use rand::{Rng, SeedableRng};
@@ -119,11 +119,13 @@ struct Job {
 }
 
 /// What the DSP measured on one run.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Sample {
     job: Job,
     position_m: f64,
     features: FeatureSet,
+    /// Per sensor of the rail: distance impact - sensor, m, and its features, when measured.
+    sensors: Vec<(f64, Option<[f64; 4]>)>,
     qs_gain: f64,
 }
 
@@ -224,6 +226,11 @@ fn measure(
         job,
         position_m: x,
         features: f,
+        sensors: r
+            .sensor_features
+            .iter()
+            .map(|s| (s.distance_m, s.features.map(|f| f.to_array())))
+            .collect(),
         qs_gain: qs / (v * v * job.load_n),
     }))
 }
@@ -243,6 +250,101 @@ fn interp(pts: &[(f64, f64)], x0: f64) -> f64 {
         }
     }
     pts[pts.len() - 1].1
+}
+
+/// Node spacing of the sensor attenuation's distance axis, m.
+const ATTENUATION_STEP_M: f64 = 0.1;
+/// Weight of the attenuation's smoothness rows (second differences of ln A per node) against
+/// the observation rows (ln of a feature): a curvature of 1 per node costs as much as a
+/// feature off by a factor e.
+const ATTENUATION_SMOOTH: f64 = 1.0;
+
+/// Least-squares fit of ln A(d) on `nodes` (from 0; ln A(0) = 0) from runs of sensors'
+/// `(|distance|, ln feature)`: ln f_rs = c_r + ln A(d_rs), each run r with its own level c_r,
+/// second differences of ln A damped by [`ATTENUATION_SMOOTH`]. Runs with fewer than two
+/// sensors carry no attenuation and are skipped. Returns ln A per node and the RMS of the
+/// observation residuals, or `None` when the system is singular.
+fn fit_log_attenuation(runs: &[Vec<(f64, f64)>], nodes: &[f64]) -> Option<(Vec<f64>, f64)> {
+    let runs: Vec<&Vec<(f64, f64)>> = runs.iter().filter(|r| r.len() >= 2).collect();
+    let nj = nodes.len() - 1; // a_1..a_J
+    let n = nj + runs.len();
+    if runs.is_empty() || nj == 0 {
+        return None;
+    }
+    let mut m = vec![vec![0.0; n]; n];
+    let mut b = vec![0.0; n];
+    let mut add_row = |row: &[(usize, f64)], y: f64| {
+        for &(i, wi) in row {
+            b[i] += wi * y;
+            for &(j, wj) in row {
+                m[i][j] += wi * wj;
+            }
+        }
+    };
+    // Unknown index of node j (node 0 is fixed at 0).
+    let node = |j: usize| (j >= 1).then(|| j - 1);
+    let weights = |d: f64| -> Vec<(usize, f64)> {
+        let h = nodes[1] - nodes[0];
+        let t = (d / h).clamp(0.0, (nodes.len() - 1) as f64);
+        let j = (t.floor() as usize).min(nodes.len() - 2);
+        let w = t - j as f64;
+        [(j, 1.0 - w), (j + 1, w)]
+            .into_iter()
+            .filter_map(|(j, w)| node(j).map(|i| (i, w)))
+            .collect()
+    };
+    for (r, obs) in runs.iter().enumerate() {
+        for &(d, y) in obs.iter() {
+            let mut row = weights(d);
+            row.push((nj + r, 1.0));
+            add_row(&row, y);
+        }
+    }
+    let sw = ATTENUATION_SMOOTH;
+    for j in 1..nodes.len() - 1 {
+        let row: Vec<(usize, f64)> = [(j - 1, sw), (j, -2.0 * sw), (j + 1, sw)]
+            .into_iter()
+            .filter_map(|(j, w)| node(j).map(|i| (i, w)))
+            .collect();
+        add_row(&row, 0.0);
+    }
+    // Gaussian elimination with partial pivoting.
+    for i in 0..n {
+        m[i][i] += 1e-9;
+    }
+    for col in 0..n {
+        let piv = (col..n).max_by(|a, b| m[*a][col].abs().total_cmp(&m[*b][col].abs()))?;
+        if m[piv][col].abs() < 1e-12 {
+            return None;
+        }
+        m.swap(col, piv);
+        b.swap(col, piv);
+        for row in col + 1..n {
+            let f = m[row][col] / m[col][col];
+            if f != 0.0 {
+                for k in col..n {
+                    m[row][k] -= f * m[col][k];
+                }
+                b[row] -= f * b[col];
+            }
+        }
+    }
+    let mut x = vec![0.0; n];
+    for i in (0..n).rev() {
+        let s: f64 = (i + 1..n).map(|k| m[i][k] * x[k]).sum();
+        x[i] = (b[i] - s) / m[i][i];
+    }
+    let mut ln_a = vec![0.0; nodes.len()];
+    ln_a[1..].copy_from_slice(&x[..nj]);
+    let (mut ss, mut cnt) = (0.0, 0usize);
+    for (r, obs) in runs.iter().enumerate() {
+        for &(d, y) in obs.iter() {
+            let fit: f64 = weights(d).iter().map(|(i, w)| w * x[*i]).sum::<f64>() + x[nj + r];
+            ss += (y - fit).powi(2);
+            cnt += 1;
+        }
+    }
+    Some((ln_a, (ss / cnt.max(1) as f64).sqrt()))
 }
 
 /// Derives the correction table of `site` with the twin. `progress` receives 0..1.
@@ -558,6 +660,57 @@ pub fn derive_corrections(
         "reference node: {:.2} m/s, {:.0} N",
         speeds[iv_ref], p_nom
     ));
+    // Sensor attenuation per kept speed node, from every run at that speed (all flats,
+    // positions and loads: the level c_r of each run absorbs the flat, load and position).
+    let d_max = samples
+        .iter()
+        .flat_map(|s| s.sensors.iter().map(|(d, _)| d.abs()))
+        .fold(0.0f64, f64::max);
+    let n_nodes = ((d_max / ATTENUATION_STEP_M).ceil() as usize + 1).max(2);
+    let distances_m: Vec<f64> = (0..n_nodes)
+        .map(|j| j as f64 * ATTENUATION_STEP_M)
+        .collect();
+    let mut att_values = vec![[1.0; 4]; speeds.len() * n_nodes];
+    let mut att_ok = true;
+    for (iv, &v) in speeds.iter().enumerate() {
+        let at_v: Vec<&Sample> = samples.iter().filter(|s| s.job.speed_mps == v).collect();
+        let mut rms = [0.0; 4];
+        for k in 0..4 {
+            let runs: Vec<Vec<(f64, f64)>> = at_v
+                .iter()
+                .map(|s| {
+                    s.sensors
+                        .iter()
+                        .filter_map(|(d, f)| f.filter(|f| f[k] > 0.0).map(|f| (d.abs(), f[k].ln())))
+                        .collect()
+                })
+                .collect();
+            match fit_log_attenuation(&runs, &distances_m) {
+                Some((ln_a, r)) => {
+                    for (id, a) in ln_a.iter().enumerate() {
+                        att_values[iv * n_nodes + id][k] = a.exp();
+                    }
+                    rms[k] = r;
+                }
+                None => att_ok = false,
+            }
+        }
+        let at = |d: f64| {
+            let id = ((d / ATTENUATION_STEP_M).round() as usize).min(n_nodes - 1);
+            att_values[iv * n_nodes + id]
+        };
+        notes.push(format!(
+            "speed {v:.2} m/s: sensor attenuation [peak, rms, pp1, pp2] at 0.6 m {:.3?}, at 1.2 m {:.3?}; fit residual RMS (ln) {:.3?}",
+            at(0.6), at(1.2), rms
+        ));
+    }
+    let sensor_attenuation = att_ok.then_some(SensorAttenuation {
+        distances_m,
+        values: att_values,
+    });
+    if sensor_attenuation.is_none() {
+        notes.push("sensor attenuation not fitted (too few runs with two sensors measured): a left-out sensor leaves the other sensors' mean".into());
+    }
     let table = CorrectionTable {
         provenance: Provenance {
             site_hash: site.hash.clone(),
@@ -571,6 +724,7 @@ pub fn derive_corrections(
         loads_n: loads,
         factors,
         quasi_static_gain,
+        sensor_attenuation,
     };
     table.validate()?;
     Ok(table)
@@ -582,6 +736,41 @@ mod tests {
     use flatd_twin::{simulate, Scenario};
     use flatd_types::WheelRecord;
 
+    /// The attenuation fit recovers a smooth fall-off (exponential with a gentler near field)
+    /// from runs that each see it at three distances with their own level and 3 % noise.
+    #[test]
+    fn attenuation_fit_recovers_the_fall_off_whatever_each_runs_level() {
+        let truth = |d: f64| -1.4 * d + 0.3 * (1.0 - (-d / 0.4).exp());
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let nodes: Vec<f64> = (0..=24).map(|j| j as f64 * ATTENUATION_STEP_M).collect();
+        let runs: Vec<Vec<(f64, f64)>> = (0..24)
+            .map(|_| {
+                let x: f64 = rng.random::<f64>() * 3.4 - 1.7;
+                let level: f64 = rng.random::<f64>() * 6.0;
+                [-0.6, 0.0, 0.6]
+                    .iter()
+                    .map(|s| {
+                        let d = (x - s).abs();
+                        let noise = (rng.random::<f64>() - 0.5) * 0.06;
+                        (d, level + truth(d) + noise)
+                    })
+                    .collect()
+            })
+            .collect();
+        let (ln_a, rms) = fit_log_attenuation(&runs, &nodes).unwrap();
+        assert!(rms < 0.03, "residual RMS {rms}");
+        for (d, a) in nodes.iter().zip(&ln_a).filter(|(d, _)| **d <= 2.2) {
+            assert!(
+                (a - truth(*d)).abs() < 0.08,
+                "at {d} m: ln A {a} vs {}",
+                truth(*d)
+            );
+        }
+        // One sensor per run says nothing about the fall-off.
+        let lone: Vec<Vec<(f64, f64)>> = runs.iter().map(|r| r[..1].to_vec()).collect();
+        assert!(fit_log_attenuation(&lone, &nodes).is_none());
+    }
+
     fn cv(v: &[f64]) -> f64 {
         let m = v.iter().sum::<f64>() / v.len() as f64;
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt() / m
@@ -591,7 +780,7 @@ mod tests {
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
     /// variation must be at least 3x smaller than the raw peak's.
     #[test]
-    #[ignore = "heavy (twin on the 20-passage series, about 2 min on 2 cores) and failing (measured 16 Dec, session 9): the flat is measured on 20 of 20 passages, but the CV ratio is 1.54 (raw peak 0.672, severity 0.437), not 3, and the load-ratio RMSE 0.310 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
+    #[ignore = "heavy (twin on the 20-passage series, about 2.5 min on 2 cores) and failing (measured 21 Dec, session 14): the flat is measured on 20 of 20 passages, but the CV ratio is 1.55 (raw peak 0.672, severity 0.434), not 3, and the load-ratio RMSE 0.247 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -40,6 +40,20 @@ impl FeatureSet {
     }
 }
 
+/// One sensor's raw impact features for one wheel.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SensorFeatures {
+    /// Channel index of the sensor.
+    pub channel: u8,
+    /// Impact (or, without an impact, feature window) position minus the sensor's position
+    /// along the track, m.
+    pub distance_m: f64,
+    /// The sensor's features; `None` when it was left out (dead, saturated or with missing
+    /// samples in the window: the record's flags say which).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FeatureSet>,
+}
+
 /// What a quality flag says. Flags travel with the record; an estimate is withheld or marked,
 /// never invented.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -160,9 +174,15 @@ pub struct WheelRecord {
     /// Wheel position along the track at the impact, site coordinates, m.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub impact_position_m: Option<f64>,
-    /// Raw impact features (combined over sensors).
+    /// Raw impact features combined over the rail's sensors: their mean, or, when a sensor
+    /// was left out, that mean estimated from the others with the correction table's sensor
+    /// attenuation (see `docs/wheel-report.md`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub features: Option<FeatureSet>,
+    /// Raw features per sensor of the wheel's rail, in order along the track. Empty in
+    /// records that do not carry them (bus payloads, records written before they were added).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sensor_features: Vec<SensorFeatures>,
     /// Features after the position, speed and load corrections.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrected_features: Option<FeatureSet>,

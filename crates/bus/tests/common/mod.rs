@@ -51,6 +51,7 @@ pub fn record(i: u32) -> WheelRecord {
         impact_time_ns: (i % 5 == 0).then_some(t + 1234),
         impact_position_m: (i % 5 == 0).then_some(0.125 * i as f64),
         features: Some(FeatureSet::from_array([1.0 + i as f64, 2.0, 3.0, 4.5])),
+        sensor_features: Vec::new(),
         corrected_features: (i % 2 == 0)
             .then(|| FeatureSet::from_array([0.5, 0.25, 0.125, i as f64])),
         severity: Some(0.1 * i as f64),

@@ -469,3 +469,133 @@ fn twin_slow_train_bogie_release_matches_the_whole_train() {
         );
     }
 }
+
+/// A strike's nearest sensor clipped, as the example site's 500 g sensors clip under a heavy
+/// flat: the rail's combined features, estimated from the other two sensors with the shipped
+/// table's sensor attenuation, stay close to the intact recording's; the old mean of the
+/// other two (a table without attenuation) is low by about the nearest sensor's share.
+#[test]
+fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_ones() {
+    let (mut sc, mut site) = scenario("one-small-flat.toml");
+    // One car (4 axles), a 60 mm rounded flat on axle 1 whose strike lands near the middle
+    // sensor.
+    sc.trains.truncate(1);
+    sc.trains[0].cars.truncate(1);
+    sc.trains[0].flats[0].axle = 1;
+    sc.trains[0].flats[0].length_mm = 60.0;
+    sc.trains[0].flats[0].depth_mm = Some(0.4);
+    sc.trains[0].flats[0].angle_deg = 60.0;
+    let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+    let path = format!(
+        "{}/../../models/corrections.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let table = flatd_dsp::CorrectionTable::from_json(
+        &std::fs::read_to_string(&path).expect("shipped correction table"),
+    )
+    .expect("table");
+    table
+        .check_site(&site)
+        .expect("the shipped table belongs to the example site");
+    assert!(
+        table.sensor_attenuation.is_some(),
+        "{path} has no sensor attenuation"
+    );
+    let run = |site: &flatd_types::Site,
+               t: &flatd_dsp::CorrectionTable,
+               rec: &flatd_twin::SimRecording| {
+        let mut an = Analyzer::new(site, Some(t.clone())).expect("plan");
+        let mut out = Vec::new();
+        let n = rec.channels[0].len();
+        let mut i = 0;
+        while i < n {
+            let j = (i + 1024).min(n);
+            let mut b = flatd_types::SampleBlock::empty(
+                rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64,
+                rec.fs_hz,
+            );
+            for c in 0..6 {
+                b.channels[c] = rec.channels[c][i..j].to_vec();
+            }
+            out.extend(an.push(&b));
+            i = j;
+        }
+        out.extend(an.finish());
+        out.into_iter()
+            .find(|r| r.axle_index == 1 && r.side == flatd_types::Side::Left)
+            .expect("the flat wheel's record")
+    };
+    let intact = run(&site, &table, &rec);
+    assert!(intact.impact_detected, "{intact:?}");
+    let near = intact
+        .sensor_features
+        .iter()
+        .min_by(|a, b| a.distance_m.abs().total_cmp(&b.distance_m.abs()))
+        .expect("sensor features");
+    let c = near.channel as usize;
+    let peak = near.features.expect("intact features").peak_mps2;
+    // The nearest sensor's range set to 60 % of its peak, and its channel clipped there.
+    let range = 0.6 * peak;
+    let s = site
+        .sensors
+        .iter_mut()
+        .find(|s| s.channel == c)
+        .expect("sensor");
+    s.range_mps2 = range;
+    let mut clipped = rec.clone();
+    for v in clipped.channels[c].iter_mut() {
+        *v = v.clamp(-range as f32, range as f32);
+    }
+    let with_att = run(&site, &table, &clipped);
+    let no_att = run(
+        &site,
+        &flatd_dsp::CorrectionTable {
+            sensor_attenuation: None,
+            ..table.clone()
+        },
+        &clipped,
+    );
+    for r in [&with_att, &no_att] {
+        assert!(
+            r.flags
+                .iter()
+                .any(|f| f.code == flatd_types::FlagCode::Saturated && f.channel == Some(c as u8)),
+            "{:?}",
+            r.flags
+        );
+    }
+    let (f0, f1, f2) = (
+        intact.features.expect("f").to_array(),
+        with_att.features.expect("f").to_array(),
+        no_att.features.expect("f").to_array(),
+    );
+    println!("channel {c} at {:.3} m clipped at {range:.0} m/s^2; combined intact {f0:?}, estimated {f1:?}, others' mean {f2:?}", near.distance_m);
+    // Tolerance: the attenuation fit's residual RMS per sensor at the middle speed nodes is at
+    // most 0.04 in ln (the table's notes); an estimate from two sensors may be off by a few
+    // of those: 3 x 0.04.
+    for k in 0..4 {
+        let (e1, e2) = ((f1[k] / f0[k]).ln(), (f2[k] / f0[k]).ln());
+        println!(
+            "feature {k}: estimated / intact {:.3}, others' mean / intact {:.3}",
+            e1.exp(),
+            e2.exp()
+        );
+        assert!(
+            e1.abs() < 0.12,
+            "feature {k}: estimated {} against intact {}",
+            f1[k],
+            f0[k]
+        );
+        assert!(
+            e1.abs() < e2.abs(),
+            "feature {k}: the estimate is no closer than the others' mean"
+        );
+    }
+    // The bias the estimate removes: the nearest sensor carried a large share of the peak.
+    assert!(
+        f2[0] / f0[0] < 0.85,
+        "others' mean peak {} against {}",
+        f2[0],
+        f0[0]
+    );
+}

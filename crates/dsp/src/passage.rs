@@ -1831,9 +1831,13 @@ pub(crate) fn analyse(
             );
             let how = match combined {
                 Some((_, true)) => "; the rail's combined features are estimated from the other sensors with the correction table's attenuation over distance",
-                Some((_, false)) if plan.corrections.is_some() => "; the correction table has no sensor attenuation, so the combined features are the other sensors' mean (low when the left-out sensor was the nearest)",
+                Some((_, false)) if plan.corrections.is_some() => "; the correction table has no sensor attenuation, so the combined features are the other sensors' mean (low when the left-out sensor was the nearest) and the corrected features are withheld",
                 _ => "",
             };
+            // A sensor left out that the attenuation could not stand in for: the combined
+            // features are biased, so nothing is corrected or estimated from them.
+            let uncompensated =
+                matches!(combined, Some((_, false))) && per_sensor.iter().any(|f| f.is_none());
             for c in &sat_ch {
                 flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features{how}")));
             }
@@ -1872,7 +1876,7 @@ pub(crate) fn analyse(
             let mut severity = None;
             if let (Some(f), Some(t)) = (features, &plan.corrections) {
                 let (cf, cflags) = t.apply(&f, x_f, speed, load);
-                let withhold = !cflags.is_empty() || speed_bad || stopped;
+                let withhold = !cflags.is_empty() || speed_bad || stopped || uncompensated;
                 flags.extend(cflags);
                 if !withhold {
                     corrected = Some(cf);

@@ -472,8 +472,9 @@ fn twin_slow_train_bogie_release_matches_the_whole_train() {
 
 /// A strike's nearest sensor clipped, as the example site's 500 g sensors clip under a heavy
 /// flat: the rail's combined features, estimated from the other two sensors with the shipped
-/// table's sensor attenuation, stay close to the intact recording's; the old mean of the
-/// other two (a table without attenuation) is low by about the nearest sensor's share.
+/// table's sensor attenuation, stay close to the intact recording's and are corrected; the old
+/// mean of the other two (a table without attenuation) is low by about the nearest sensor's
+/// share, and is then not corrected.
 #[test]
 fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_ones() {
     let (mut sc, mut site) = scenario("one-small-flat.toml");
@@ -598,4 +599,8 @@ fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_one
         f2[0],
         f0[0]
     );
+    // Corrected (and so estimated and alerted on) only when compensated.
+    assert!(intact.corrected_features.is_some() && intact.severity.is_some());
+    assert!(with_att.corrected_features.is_some() && with_att.severity.is_some());
+    assert!(no_att.corrected_features.is_none() && no_att.severity.is_none());
 }

@@ -6,7 +6,7 @@ use std::cell::RefCell;
 use std::path::Path;
 
 use faer::Mat;
-use flatd_types::{FlagCode, WheelEstimate, WheelRecord};
+use flatd_types::{FlagCode, QualityFlag, WheelEstimate, WheelRecord};
 use serde::{Deserialize, Serialize};
 
 use crate::inputs::{InputName, InputSource, RecordInputs};
@@ -787,8 +787,7 @@ impl GpModel {
     }
 
     /// The estimate the product gives a wheel record (the daemon, `replay` and the diagnosis'
-    /// product check all use this): none when a quality flag in [`WITHHOLD_FLAGS`] withholds
-    /// it, or when no impact was detected (the model maps a flat's impact to its load ratio;
+    /// product check all use this): none when a quality flag withholds it ([`withholds`]), or when no impact was detected (the model maps a flat's impact to its load ratio;
     /// a wheel without one has features of rolling noise or of a neighbour's ring-down, which
     /// say nothing about its own ratio); else [`GpModel::estimate`] at the wheel's own load
     /// from its quasi-static signature, or `nominal_static_load_n` when the DSP had none.
@@ -797,12 +796,7 @@ impl GpModel {
         record: &WheelRecord,
         nominal_static_load_n: f64,
     ) -> Option<WheelEstimate> {
-        if !record.impact_detected
-            || record
-                .flags
-                .iter()
-                .any(|f| WITHHOLD_FLAGS.contains(&f.code))
-        {
+        if !record.impact_detected || record.flags.iter().any(withholds) {
             return None;
         }
         self.estimate(
@@ -812,7 +806,21 @@ impl GpModel {
     }
 }
 
-/// Flags that withhold an estimate: the features are not trustworthy enough to map to a force.
+/// Whether a quality flag withholds the estimate ([`WITHHOLD_FLAGS`]). A dead, saturated or
+/// gapped *sensor* (a flag with a channel) does not: the DSP then estimates the rail's
+/// combined features from its other sensors with the correction table's sensor attenuation,
+/// and withholds the corrected features itself when the table has none
+/// (`docs/wheel-report.md`, Features). Without a channel (samples missing on every channel
+/// while the wheel was on the site) it does.
+pub fn withholds(flag: &QualityFlag) -> bool {
+    match flag.code {
+        FlagCode::ChannelDead | FlagCode::Saturated | FlagCode::Gap => flag.channel.is_none(),
+        code => WITHHOLD_FLAGS.contains(&code),
+    }
+}
+
+/// Flags that withhold an estimate: the features are not trustworthy enough to map to a force
+/// (with a channel, the first three are the DSP's to handle: [`withholds`]).
 pub const WITHHOLD_FLAGS: [FlagCode; 5] = [
     FlagCode::ChannelDead,
     FlagCode::Saturated,

@@ -1,7 +1,7 @@
 //! Data-set file round trip and the per-wheel estimate from a `WheelRecord`.
 
 use flatd_model::*;
-use flatd_types::{FeatureSet, FlatShape, FlatSpec, Side, WheelRecord};
+use flatd_types::{FeatureSet, FlagCode, FlatShape, FlatSpec, QualityFlag, Side, WheelRecord};
 
 fn row(i: u64) -> DatasetRow {
     let s = 1.0 + 0.01 * i as f64;
@@ -140,6 +140,35 @@ fn estimate_uses_corrected_features_speed_and_load() {
         r.load_ratio
     );
     assert!(!e.out_of_domain);
+    // The product's estimate: a sensor left out (a flag with a channel) is the DSP's to
+    // compensate and does not withhold it; a gap on every channel, a stop, an impact off the
+    // correction grid, or no impact do.
+    let flag = |code, channel| QualityFlag {
+        code,
+        channel,
+        detail: String::new(),
+    };
+    for (code, channel, given) in [
+        (FlagCode::Saturated, Some(2), true),
+        (FlagCode::ChannelDead, Some(4), true),
+        (FlagCode::Gap, Some(1), true),
+        (FlagCode::Gap, None, false),
+        (FlagCode::Saturated, None, false),
+        (FlagCode::TrainStopped, None, false),
+        (FlagCode::ImpactOutOfRange, None, false),
+        (FlagCode::SpeedOutOfRange, None, true),
+    ] {
+        let mut flagged = rec.clone();
+        flagged.flags.push(flag(code, channel));
+        assert_eq!(
+            model.estimate_wheel(&flagged, load).is_some(),
+            given,
+            "{code:?} on channel {channel:?}"
+        );
+    }
+    let mut no_impact = rec.clone();
+    no_impact.impact_detected = false;
+    assert!(model.estimate_wheel(&no_impact, load).is_none());
     // Bad load or missing corrected features: no estimate rather than a made-up one.
     assert!(model.estimate(&rec, 0.0).is_none());
     assert!(model.estimate(&rec, f64::NAN).is_none());

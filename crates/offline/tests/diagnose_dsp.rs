@@ -9,12 +9,11 @@
 //! channels), and each case is generated and diagnosed once per binary ([`case`]): the
 //! seed's case serves its fit and its product gain, the null case its verdict and the
 //! conditions against the truth.
-//! Default tests: every catalogue effect but bay spacing and ballast stiffness (null, mount
-//! resonance, low-pass, pad stiffness, voided sleeper, pad damping with its product-level
-//! gain) and the conditions against the truth; each diagnosis makes its own 330-660 wheel
-//! runs, about 130-170 CPU-s (nothing is shared with `tests/diagnose.rs`). Ignored, with
-//! their measured figures: ballast stiffness (passes; left out for the CI budget, the truth
-//! path tests it), bay spacing (20 passages: not resolved through the DSP path) and
+//! Default tests: the null case, mount resonance, voided sleeper, pad damping with its
+//! product-level gain, and the conditions against the truth; each diagnosis makes its own
+//! 330-660 wheel runs, about 130-170 CPU-s (nothing is shared with `tests/diagnose.rs`).
+//! Ignored, with their measured figures: ballast stiffness, pad stiffness and low-pass (pass;
+//! left out for the CI budget, the truth path tests them by default), bay spacing (20 passages: not resolved through the DSP path) and
 //! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
 //! passes since the per-candidate speed calibration, but it is heavy; see
 //! `docs/discrepancy.md`).
@@ -228,7 +227,10 @@ fn assert_dsp_case(e: Effect) {
 /// cut-off within 5 % (as on the truth path). Sensor side: finished from the nominal
 /// mechanical recording (its DSP conditions still differ from the null case's: the filter
 /// delays every axle by about 0.1 ms, so no simulation is shared).
+/// Ignored since 21 Dec to keep CI near its 30-minute guideline: the truth path names and fits
+/// it by default, and the mount resonance stays on as the DSP path's sensor-side case.
 #[test]
+#[ignore = "CI budget: passes (fresh-clone CI of 50a7793, 21 Dec; figures of 16 Dec: named low_pass, order 4 at 4018 Hz for 4000, held-out gain 1.00, 529 wheel runs); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_low_pass -- --ignored --nocapture"]
 fn dsp_low_pass_is_named_and_fitted() {
     assert_dsp_case(Effect::LowPass {
         order: 4,
@@ -239,15 +241,19 @@ fn dsp_low_pass_is_named_and_fitted() {
 /// Pads at half stiffness through the DSP path: scale within 15 % (as on the truth path).
 /// Needs the quasi-static shape features and the per-candidate load and flat calibration
 /// (`docs/discrepancy.md`): the nominal calibration reads a softer track as heavier wheels.
+/// Ignored since 21 Dec to keep CI near its 30-minute guideline: the truth path names and fits
+/// it by default, and the voided sleeper and the pad damping stay on as the DSP path's track
+/// cases.
 #[test]
+#[ignore = "CI budget: passes (fresh-clone CI of 50a7793, 21 Dec; figures of 16 Dec: named pad_stiffness x0.534 for 0.5, held-out gain 0.78, 552 wheel runs, about 93 s wall alone); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_pad_stiffness -- --ignored --nocapture"]
 fn dsp_pad_stiffness_is_named_and_fitted() {
     assert_dsp_case(Effect::PadStiffness { scale: 0.5 });
 }
 
 /// Ballast twice as stiff through the DSP path: scale within 25 % (as on the truth path).
 /// Ignored to keep CI near its 30-minute guideline: the truth path (`tests/diagnose.rs`) names
-/// and fits it by default, and the DSP path's other track effects (pad stiffness, voided
-/// sleeper, pad damping) stay on.
+/// and fits it by default, and the DSP path's other track effects (voided sleeper, pad
+/// damping) stay on.
 #[test]
 #[ignore = "CI budget: passes (named ballast_stiffness, scale 2.096 for 2.0, held-out gain 0.99; 564 wheel runs, 305 s wall on 2 loaded cores, session 9); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_ballast -- --ignored --nocapture"]
 fn dsp_ballast_stiffness_is_named_and_fitted() {

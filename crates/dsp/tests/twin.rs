@@ -19,7 +19,16 @@ fn analyse(
     site: &flatd_types::Site,
     rec: &flatd_twin::SimRecording,
 ) -> (Vec<WheelRecord>, Analyzer) {
-    let mut an = Analyzer::new(site, None).expect("plan");
+    analyse_with(site, None, rec)
+}
+
+/// [`analyse`] with a correction table.
+fn analyse_with(
+    site: &flatd_types::Site,
+    table: Option<flatd_dsp::CorrectionTable>,
+    rec: &flatd_twin::SimRecording,
+) -> (Vec<WheelRecord>, Analyzer) {
+    let mut an = Analyzer::new(site, table).expect("plan");
     let mut out = Vec::new();
     let n = rec.channels[0].len();
     let mut i = 0;
@@ -505,24 +514,9 @@ fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_one
     let run = |site: &flatd_types::Site,
                t: &flatd_dsp::CorrectionTable,
                rec: &flatd_twin::SimRecording| {
-        let mut an = Analyzer::new(site, Some(t.clone())).expect("plan");
-        let mut out = Vec::new();
-        let n = rec.channels[0].len();
-        let mut i = 0;
-        while i < n {
-            let j = (i + 1024).min(n);
-            let mut b = flatd_types::SampleBlock::empty(
-                rec.t0_ns + (i as f64 * 1e9 / rec.fs_hz).round() as i64,
-                rec.fs_hz,
-            );
-            for c in 0..6 {
-                b.channels[c] = rec.channels[c][i..j].to_vec();
-            }
-            out.extend(an.push(&b));
-            i = j;
-        }
-        out.extend(an.finish());
-        out.into_iter()
+        analyse_with(site, Some(t.clone()), rec)
+            .0
+            .into_iter()
             .find(|r| r.axle_index == 1 && r.side == flatd_types::Side::Left)
             .expect("the flat wheel's record")
     };

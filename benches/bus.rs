@@ -37,6 +37,7 @@ fn record(i: u64) -> WheelRecord {
             peak_force_std_n: 9e3,
             static_load_n: 100e3,
             out_of_domain: false,
+            clipped: false,
             load_ratio_interval_95: Some([2.72, 3.11]),
             peak_force_interval_95_n: Some([272e3, 311e3]),
         }),
@@ -66,6 +67,7 @@ fn alert(i: u64) -> Alert {
         load_ratio_interval_95: Some([2.9, 3.35]),
         peak_force_interval_95_n: Some([337e3, 389e3]),
         decided_on: flatd_types::AlertBasis::Estimate,
+        clipped: false,
         severity: 5.0,
     }
 }

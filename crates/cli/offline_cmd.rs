@@ -143,23 +143,59 @@ pub enum RowSet {
     All,
 }
 
-/// Keeps the rows of `set`; returns how many were left out.
-fn select_rows(ds: &mut Dataset, set: RowSet) -> usize {
+/// Keeps the rows of `set`; returns how many were left out, and apart from those the rows
+/// of `set` whose rail clipped on every sensor (`features_clipped`): their features are lower
+/// bounds, so they are neither trained on nor counted in the accuracy figures.
+fn select_rows(ds: &mut Dataset, set: RowSet) -> (usize, Vec<flatd_model::DatasetRow>) {
     let before = ds.rows.len();
     if set == RowSet::Impacts {
         ds.rows
             .retain(|r| r.impact_detected || r.impact_position_m.is_some());
     }
-    before - ds.rows.len()
+    let left_out = before - ds.rows.len();
+    let (clipped, kept) = std::mem::take(&mut ds.rows)
+        .into_iter()
+        .partition(|r| r.features_clipped);
+    ds.rows = kept;
+    (left_out, clipped)
+}
+
+/// How the estimates of rows whose rail clipped on every sensor bound their truth: the
+/// product gives them marked clipped, biased low (`WheelEstimate::clipped`).
+fn clipped_report(m: &GpModel, rows: &[flatd_model::DatasetRow]) -> serde_json::Value {
+    let (mut at_most, mut lower_at_most) = (0usize, 0usize);
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut each = Vec::new();
+    for r in rows {
+        let Some(p) = m.predict_source(r) else {
+            continue;
+        };
+        at_most += usize::from(p.mean <= r.load_ratio);
+        lower_at_most += usize::from(p.lower_95 <= r.load_ratio);
+        lo = lo.min(r.load_ratio);
+        hi = hi.max(r.load_ratio);
+        each.push(serde_json::json!({
+            "index": r.index, "load_ratio": r.load_ratio, "estimate": p.mean,
+            "lower_95": p.lower_95, "upper_95": p.upper_95,
+        }));
+    }
+    serde_json::json!({
+        "n": each.len(),
+        "estimate_at_most_truth": at_most,
+        "lower_95_at_most_truth": lower_at_most,
+        "truth_range": if each.is_empty() { serde_json::Value::Null } else { serde_json::json!([lo, hi]) },
+        "rows": each,
+    })
 }
 
 /// Runs `flatd train`.
 pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let mut ds = Dataset::load(&a.dataset)?;
-    let left_out = select_rows(&mut ds, a.rows);
+    let (left_out, clipped) = select_rows(&mut ds, a.rows);
     eprintln!(
-        "flatd: training on {} rows ({left_out} rows without an impact left out)",
-        ds.rows.len()
+        "flatd: training on {} rows ({left_out} rows without an impact left out, {} whose rail clipped on every sensor left out: their features are lower bounds)",
+        ds.rows.len(),
+        clipped.len()
     );
     let mut opts = TrainOptions::default();
     if let Some(r) = a.restarts {
@@ -249,7 +285,7 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
         } => {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
             let mut ds = Dataset::load(&dataset)?;
-            let left_out = select_rows(&mut ds, rows);
+            let (left_out, clipped) = select_rows(&mut ds, rows);
             // Every evaluated row's prediction, for `--predictions`.
             let mut lines = Vec::new();
             let r = flatd_model::eval_each(&m, &ds, |row, p| {
@@ -287,6 +323,7 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                 if let Some(o) = v.as_object_mut() {
                     o.insert("rows".into(), format!("{rows:?}").to_lowercase().into());
                     o.insert("n_rows_left_out".into(), left_out.into());
+                    o.insert("clipped_rows".into(), clipped_report(&m, &clipped));
                 }
                 println!("{}", serde_json::to_string(&v)?);
             } else {
@@ -294,6 +331,13 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                     "n {} rmse {:.4} mae {:.4} max {:.4} coverage_95 {:.3} (+-1.96 std {:.3}) mean std {:.4} out of domain {}",
                     r.n, r.rmse, r.mae, r.max_abs_error, r.coverage_95, r.coverage_95_symmetric, r.mean_std, r.n_out_of_domain
                 );
+                if !clipped.is_empty() {
+                    let c = clipped_report(&m, &clipped);
+                    println!(
+                        "rows whose rail clipped on every sensor (features are lower bounds; not counted above): n {} estimate <= truth {} lower_95 <= truth {} truth range {}",
+                        c["n"], c["estimate_at_most_truth"], c["lower_95_at_most_truth"], c["truth_range"]
+                    );
+                }
             }
         }
     }

@@ -270,15 +270,30 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
                 .map(|f| format!("{:.1}", f.peak_mps2))
                 .unwrap_or("-".into()),
             w.severity.map(|s| format!("{s:.2}")).unwrap_or("-".into()),
-            est.map(|e| format!("{:.3}", e.load_ratio))
-                .unwrap_or("-".into()),
+            // Every sensor of the rail clipped: marked, biased low, with no upper end.
+            est.map(|e| format!(
+                "{:.3}{}",
+                e.load_ratio,
+                if e.clipped { "(clip)" } else { "" }
+            ))
+            .unwrap_or("-".into()),
             est.map(|e| {
                 let [lo, hi] = e.interval_95();
-                format!("{lo:.3}-{hi:.3}")
+                if e.clipped {
+                    format!("{lo:.3}-")
+                } else {
+                    format!("{lo:.3}-{hi:.3}")
+                }
             })
             .unwrap_or("-".into()),
-            est.map(|e| format!("{:.1}", e.peak_force_n / 1e3))
-                .unwrap_or("-".into()),
+            est.map(|e| {
+                format!(
+                    "{:.1}{}",
+                    e.peak_force_n / 1e3,
+                    if e.clipped { "(clip)" } else { "" }
+                )
+            })
+            .unwrap_or("-".into()),
             w.flags
                 .iter()
                 .map(|f| format!("{:?}", f.code))

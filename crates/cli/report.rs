@@ -134,7 +134,11 @@ fn summary(rec: &Path, r: &ReplayResult) -> serde_json::Value {
         r.outputs.iter().map(|o| o.record.train_index).collect();
     let mut errors = Vec::new();
     for o in &impacts {
-        if let (Some(e), Some(t)) = (o.record.estimate.as_ref(), truth_for(&r.truth, &o.record)) {
+        // Every sensor of the rail clipped: biased low by construction, not scored.
+        if let (Some(e), Some(t)) = (
+            o.record.estimate.as_ref().filter(|e| !e.clipped),
+            truth_for(&r.truth, &o.record),
+        ) {
             errors.push(e.load_ratio - t.load_ratio);
         }
     }
@@ -169,6 +173,7 @@ fn summary(rec: &Path, r: &ReplayResult) -> serde_json::Value {
             "load_ratio": o.record.estimate.map(|e| e.load_ratio),
             "load_ratio_std": o.record.estimate.map(|e| e.load_ratio_std),
             "load_ratio_interval_95": o.record.estimate.map(|e| e.interval_95()),
+            "clipped": o.record.estimate.is_some_and(|e| e.clipped),
             "peak_force_kn": o.record.estimate.map(|e| e.peak_force_n / 1e3),
             "true_load_ratio": truth_for(&r.truth, &o.record).map(|t| t.load_ratio),
         })).collect::<Vec<_>>(),
@@ -193,6 +198,12 @@ fn summary_md(s: &serde_json::Value) -> String {
         v.as_f64().map(|x| format!("{x:.p$}")).unwrap_or("-".into())
     };
     for i in s["impacts"].as_array().into_iter().flatten() {
+        let clipped = if i["clipped"].as_bool() == Some(true) {
+            " (clipped: biased low)"
+        } else {
+            ""
+        };
+        let ratio = format!("{}{clipped}", f(&i["load_ratio"], 3));
         m += &format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             i["train_index"],
@@ -201,7 +212,7 @@ fn summary_md(s: &serde_json::Value) -> String {
             f(&i["speed_kmh"], 1),
             f(&i["impact_position_m"], 2),
             f(&i["severity"], 2),
-            f(&i["load_ratio"], 3),
+            ratio,
             i["load_ratio_interval_95"]
                 .as_array()
                 .and_then(|a| Some(format!(

@@ -13,7 +13,8 @@ Prints one JSON object per alert, with the same fields as `flatd alerts` (and th
 id, seq, level, level_name, wheel {train_index, axle_index, side, vehicle_index?, vehicle_id?},
 passage_time_ns, speed_mps, peak_force_n, peak_force_std_n, load_ratio, load_ratio_std,
 load_ratio_interval_95 and peak_force_interval_95_n (when the estimate had them), decided_on
-(estimate, lower_95 or upper_95: what the level was decided on), severity. Repeats of an alert (same id, e.g. after a daemon restart) are printed once.
+(estimate, lower_95 or upper_95: what the level was decided on), clipped (true only when
+every sensor of the rail clipped, so the figures are from clipped signals and biased low), severity. Repeats of an alert (same id, e.g. after a daemon restart) are printed once.
 
 The ctypes structure below mirrors `flatd_bus::payload::AlertPayload` (`#[repr(C)]`, format
 version 3) field for field; the service settings mirror `flatd_bus::BusOptions::default()`.
@@ -37,6 +38,7 @@ PRESENT_VEHICLE_INDEX = 1 << 1
 PRESENT_VEHICLE_ID = 1 << 2
 PRESENT_RATIO_INTERVAL = 1 << 11
 PRESENT_FORCE_INTERVAL = 1 << 12
+PRESENT_LOWER_BOUND = 1 << 13
 DECIDED_ON = ["estimate", "lower_95", "upper_95"]
 
 # flatd_bus::BusOptions::default(), alerts service.
@@ -130,6 +132,8 @@ def to_dict(p: AlertPayload) -> dict:
     if p.present & PRESENT_FORCE_INTERVAL:
         out["peak_force_interval_95_n"] = [p.peak_force_lower_95_n, p.peak_force_upper_95_n]
     out["decided_on"] = DECIDED_ON[p.decided_on]
+    if p.present & PRESENT_LOWER_BOUND:
+        out["clipped"] = True
     out["severity"] = _num(p.severity)
     return out
 

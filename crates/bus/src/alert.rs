@@ -64,7 +64,14 @@ impl AlertPolicy {
 
     /// The highest level whose force OR ratio threshold the estimate reaches (`>=`), if any,
     /// on [`Self::basis`]. Non-finite estimates reach no level.
+    ///
+    /// A clipped estimate ([`WheelEstimate::clipped`]: every sensor of the rail clipped, so
+    /// the figures are biased low) has no upper end, so under `upper_95` it reaches the highest level; under the
+    /// other bases it is decided on its values like any other.
     pub fn level_for(&self, est: &WheelEstimate) -> Option<&AlertLevel> {
+        if est.clipped && self.basis == AlertBasis::Upper95 {
+            return self.levels.iter().max_by_key(|l| l.level);
+        }
         let (force_n, ratio) = self.decided_values(est);
         self.levels
             .iter()
@@ -105,6 +112,7 @@ impl AlertPolicy {
             load_ratio_interval_95: Some(est.interval_95()),
             peak_force_interval_95_n: Some(est.force_interval_95_n()),
             decided_on: self.basis,
+            clipped: est.clipped,
             // 0 when the record has none (an estimate without severity should not occur).
             severity: rec.severity.filter(|s| s.is_finite()).unwrap_or(0.0),
         })
@@ -495,6 +503,7 @@ mod tests {
                 peak_force_std_n: 10e3,
                 static_load_n: force_n / ratio,
                 out_of_domain: false,
+                clipped: false,
                 load_ratio_interval_95: Some([ratio - 0.2, ratio + 0.3]),
                 peak_force_interval_95_n: Some([force_n * 0.9, force_n * 1.15]),
             }),
@@ -592,6 +601,29 @@ mod tests {
             p.evaluate("s", &r).is_none(),
             "non-finite force, low ratio: no level"
         );
+    }
+
+    #[test]
+    fn a_clipped_estimate_is_decided_on_its_values_and_has_no_upper_end() {
+        // Every sensor of the rail clipped: 210 kN / ratio 1.5 is what the strike was at least.
+        let mut r = rec(210e3, 1.5, None, 0);
+        r.estimate.as_mut().unwrap().clipped = true;
+        let mut p = AlertPolicy::new(levels());
+        let a = p.evaluate("s", &r).expect("the advisory");
+        assert_eq!(a.level, 1, "decided on the bound itself");
+        assert!(a.clipped);
+        p.basis = AlertBasis::Lower95; // 189 kN, ratio 1.3: no level
+        assert!(p.evaluate("s", &r).is_none());
+        // The interval's upper end bounds nothing: an operator who wants no missed alert gets
+        // the highest level.
+        p.basis = AlertBasis::Upper95;
+        let a = p.evaluate("s", &r).expect("the highest level");
+        assert_eq!(a.level, 3);
+        assert!(a.clipped);
+        r.estimate.as_mut().unwrap().clipped = false;
+        let a = p.evaluate("s", &r).expect("241.5 kN: the advisory");
+        assert_eq!(a.level, 1);
+        assert!(!a.clipped);
     }
 
     #[test]

@@ -538,6 +538,7 @@ mod tests {
             load_ratio_interval_95: (i % 2 == 0).then_some([2.6, 3.1]),
             peak_force_interval_95_n: (i % 2 == 0).then_some([230e3, 290e3]),
             decided_on: flatd_types::AlertBasis::Estimate,
+            clipped: i % 4 == 1,
             severity: 3.0,
         }
     }

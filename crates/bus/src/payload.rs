@@ -62,6 +62,11 @@ pub mod present {
     /// `estimate_peak_force_lower_95_n` / `_upper_95_n` (alerts: `peak_force_lower_95_n` /
     /// `_upper_95_n`) are set.
     pub const FORCE_INTERVAL: u32 = 1 << 12;
+    /// The estimate (alerts: the alert's figures) is from clipped signals, biased low: every
+    /// sensor of the rail clipped (`WheelEstimate::clipped`). A bit in the existing mask, so
+    /// the layout and [`super::FORMAT_VERSION`] are unchanged; a reader that ignores it takes
+    /// the figures as an ordinary estimate.
+    pub const CLIPPED: u32 = 1 << 13;
 }
 
 /// An alert as it travels over shared memory (service `<prefix>/<site>/alerts`).
@@ -329,6 +334,9 @@ impl AlertPayload {
         if a.peak_force_interval_95_n.is_some() {
             present |= present::FORCE_INTERVAL;
         }
+        if a.clipped {
+            present |= present::CLIPPED;
+        }
         let [rl, ru] = a.load_ratio_interval_95.unwrap_or([f64::NAN; 2]);
         let [fl, fu] = a.peak_force_interval_95_n.unwrap_or([f64::NAN; 2]);
         Ok(Self {
@@ -396,6 +404,7 @@ impl AlertPayload {
                 field: "decided_on",
                 reason: format!("{} is not 0, 1 or 2", self.decided_on),
             })?,
+            clipped: self.present & present::CLIPPED != 0,
             severity: self.severity,
         })
     }
@@ -435,6 +444,7 @@ impl WheelRecordPayload {
             r.estimate
                 .is_some_and(|e| e.peak_force_interval_95_n.is_some()),
         );
+        set(present::CLIPPED, r.estimate.is_some_and(|e| e.clipped));
         let mut flag_codes = [0u8; MAX_FLAGS];
         let mut flag_channels = [255u8; MAX_FLAGS];
         let n = r.flags.len().min(MAX_FLAGS);
@@ -449,6 +459,7 @@ impl WheelRecordPayload {
             peak_force_std_n: f64::NAN,
             static_load_n: f64::NAN,
             out_of_domain: false,
+            clipped: false,
             load_ratio_interval_95: None,
             peak_force_interval_95_n: None,
         });
@@ -535,6 +546,7 @@ impl WheelRecordPayload {
                 peak_force_std_n: self.estimate_peak_force_std_n,
                 static_load_n: self.estimate_static_load_n,
                 out_of_domain: has(present::OUT_OF_DOMAIN),
+                clipped: has(present::CLIPPED),
                 load_ratio_interval_95: has(present::RATIO_INTERVAL).then_some([
                     self.estimate_load_ratio_lower_95,
                     self.estimate_load_ratio_upper_95,
@@ -624,6 +636,7 @@ pub(crate) mod tests {
                 peak_force_std_n: rng.random(),
                 static_load_n: rng.random_range(50e3..120e3),
                 out_of_domain: rng.random_bool(0.5),
+                clipped: rng.random_bool(0.3),
                 load_ratio_interval_95: opt(rng)
                     .then(|| [rng.random(), rng.random_range(1.0..9.0)]),
                 peak_force_interval_95_n: opt(rng)
@@ -667,6 +680,7 @@ pub(crate) mod tests {
             load_ratio_interval_95: rng.random_bool(0.5).then(|| [rng.random(), rng.random()]),
             peak_force_interval_95_n: rng.random_bool(0.5).then(|| [rng.random(), rng.random()]),
             decided_on: AlertBasis::from_code(rng.random_range(0..3)).unwrap(),
+            clipped: rng.random_bool(0.3),
             severity: rng.random(),
         }
     }

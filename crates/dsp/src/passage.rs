@@ -1770,6 +1770,10 @@ pub(crate) fn analyse(
             let oldest = rings.n as i64 - rings.cap as i64;
             // Features per sensor of the rail, in order along the track (`None`: left out).
             let mut per_sensor: [Option<[f64; 4]>; 3] = [None; 3];
+            // The saturated sensors' features of their clipped signals: lower bounds of the
+            // peak and the RMS (clipping only lowers |a|), used when every sensor of the rail
+            // clipped, so that the heaviest strikes are not left without a reading.
+            let mut clipped: [Option<[f64; 4]>; 3] = [None; 3];
             let mut computed = false;
             let mut sat_ch = Vec::new();
             let mut gap_ch = Vec::new();
@@ -1801,7 +1805,6 @@ pub(crate) fn analyse(
                     }
                     if has_sat {
                         sat_ch.push(c);
-                        continue;
                     }
                     let w0 = pad as usize;
                     let w1 = buf.len() - pad as usize;
@@ -1817,15 +1820,25 @@ pub(crate) fn analyse(
                             (wv.iter().map(|v| v * v).sum::<f64>() / wv.len() as f64).sqrt();
                     }
                     if let Some(slot) = rail.iter().position(|rc| *rc == c) {
-                        per_sensor[slot] = Some([peak, rms, bands[0], bands[1]]);
+                        let f = Some([peak, rms, bands[0], bands[1]]);
+                        if has_sat {
+                            clipped[slot] = f;
+                        } else {
+                            per_sensor[slot] = f;
+                        }
                     }
                 }
                 computed = true;
             }
+            // Every sensor of the rail that has samples clipped, on a detected strike: the
+            // combined features come from the clipped signals and are lower bounds.
+            let rail_clipped = imp.is_some()
+                && per_sensor.iter().all(Option::is_none)
+                && clipped.iter().any(Option::is_some);
             let combined = combine_sensors(
                 plan.corrections.as_ref(),
                 rail.map(|c| plan.sensor_x_m[c]),
-                &per_sensor,
+                if rail_clipped { &clipped } else { &per_sensor },
                 x_f,
                 speed,
             );
@@ -1836,10 +1849,29 @@ pub(crate) fn analyse(
             };
             // A sensor left out that the attenuation could not stand in for: the combined
             // features are biased, so nothing is corrected or estimated from them.
+            let used = if rail_clipped { &clipped } else { &per_sensor };
             let uncompensated =
-                matches!(combined, Some((_, false))) && per_sensor.iter().any(|f| f.is_none());
-            for c in &sat_ch {
-                flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features{how}")));
+                matches!(combined, Some((_, false))) && used.iter().any(|f| f.is_none());
+            if rail_clipped {
+                let chans: Vec<String> = sat_ch.iter().map(|c| c.to_string()).collect();
+                let range: Vec<String> = sat_ch
+                    .iter()
+                    .map(|c| format!("{:.0}", plan.sat_level_mps2[*c]))
+                    .collect();
+                flags.push(flag(
+                    FlagCode::Saturated,
+                    None,
+                    format!(
+                        "every working sensor of the rail (channels {}) at its range limit ({} m/s^2) in the feature window: the features are those of the clipped signals{}: the peak and the RMS are lower bounds, so the estimate is marked clipped and biased low (the strike was probably harder)",
+                        chans.join(", "),
+                        range.join(", "),
+                        if used.iter().any(Option::is_none) { ", estimated over the rail from the clipped sensors with the sensor attenuation" } else { "" }
+                    ),
+                ));
+            } else {
+                for c in &sat_ch {
+                    flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features{how}")));
+                }
             }
             for c in &gap_ch {
                 flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features{how}")));
@@ -1871,6 +1903,33 @@ pub(crate) fn analyse(
                     .then(|| a.quasi_static_mps2[r] / (speed * speed * g))
                     .filter(|l| l.is_finite())
             });
+            // A reading off the load grid (the site's vehicle range widened by 15 %, the
+            // reading's error) is a misreading of the quasi-static signature, which strikes
+            // spoil, far more often than a wheel that heavy or light: on the twin's seed-1 set,
+            // 15 readings of 98-111 kN or under 38 kN for 45-82 kN wheels. It is discarded like
+            // a missing reading, and the site's nominal load used (RMS error 25 % on those 15,
+            // against 47 % at the grid's edge), and flagged.
+            let load_grid = plan
+                .corrections
+                .as_ref()
+                .and_then(|t| Some((*t.loads_n.first()?, *t.loads_n.last()?)));
+            let load_est = match (load_est, load_grid) {
+                (Some(l), Some((lo, hi))) if !(lo..=hi).contains(&l) => {
+                    flags.push(flag(
+                        FlagCode::LoadOutOfRange,
+                        None,
+                        format!(
+                            "static load {:.1} kN read from the quasi-static signature is outside the correction grid {:.1}-{:.1} kN: discarded as a misreading; the corrections and the estimate use the site's nominal load, {:.1} kN",
+                            l * 1e-3,
+                            lo * 1e-3,
+                            hi * 1e-3,
+                            plan.static_load_n * 1e-3
+                        ),
+                    ));
+                    None
+                }
+                (l, _) => l,
+            };
             let load = load_est.unwrap_or(plan.static_load_n);
             let mut corrected = None;
             let mut severity = None;

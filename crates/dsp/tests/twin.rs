@@ -484,42 +484,64 @@ fn twin_slow_train_bogie_release_matches_the_whole_train() {
 /// table's sensor attenuation, stay close to the intact recording's and are corrected; the old
 /// mean of the other two (a table without attenuation) is low by about the nearest sensor's
 /// share, and is then not corrected.
-#[test]
-fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_ones() {
-    let (mut sc, mut site) = scenario("one-small-flat.toml");
-    // One car (4 axles), a 60 mm rounded flat on axle 1 whose strike lands near the middle
-    // sensor.
-    sc.trains.truncate(1);
-    sc.trains[0].cars.truncate(1);
-    sc.trains[0].flats[0].axle = 1;
-    sc.trains[0].flats[0].length_mm = 60.0;
-    sc.trains[0].flats[0].depth_mm = Some(0.4);
-    sc.trains[0].flats[0].angle_deg = 60.0;
-    let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
-    let path = format!(
-        "{}/../../models/corrections.json",
-        env!("CARGO_MANIFEST_DIR")
-    );
-    let table = flatd_dsp::CorrectionTable::from_json(
-        &std::fs::read_to_string(&path).expect("shipped correction table"),
-    )
-    .expect("table");
-    table
-        .check_site(&site)
-        .expect("the shipped table belongs to the example site");
-    assert!(
-        table.sensor_attenuation.is_some(),
-        "{path} has no sensor attenuation"
-    );
-    let run = |site: &flatd_types::Site,
-               t: &flatd_dsp::CorrectionTable,
-               rec: &flatd_twin::SimRecording| {
+/// One twin car (4 axles) with a 60 mm, 0.4 mm rounded flat on axle 1 at 60 km/h, whose
+/// strike lands near the middle sensor of the left rail; the shipped correction table.
+struct FlatCar {
+    site: flatd_types::Site,
+    table: flatd_dsp::CorrectionTable,
+    rec: flatd_twin::SimRecording,
+}
+
+impl FlatCar {
+    fn new() -> Self {
+        let (mut sc, site) = scenario("one-small-flat.toml");
+        sc.trains.truncate(1);
+        sc.trains[0].cars.truncate(1);
+        sc.trains[0].flats[0].axle = 1;
+        sc.trains[0].flats[0].length_mm = 60.0;
+        sc.trains[0].flats[0].depth_mm = Some(0.4);
+        sc.trains[0].flats[0].angle_deg = 60.0;
+        let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
+        let path = format!(
+            "{}/../../models/corrections.json",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let table = flatd_dsp::CorrectionTable::from_json(
+            &std::fs::read_to_string(&path).expect("shipped correction table"),
+        )
+        .expect("table");
+        table
+            .check_site(&site)
+            .expect("the shipped table belongs to the example site");
+        assert!(
+            table.sensor_attenuation.is_some(),
+            "{path} has no sensor attenuation"
+        );
+        Self { site, table, rec }
+    }
+
+    /// The flat wheel's record from `rec` analysed on `site` with `t`.
+    fn run(
+        site: &flatd_types::Site,
+        t: &flatd_dsp::CorrectionTable,
+        rec: &flatd_twin::SimRecording,
+    ) -> WheelRecord {
         analyse_with(site, Some(t.clone()), rec)
             .0
             .into_iter()
             .find(|r| r.axle_index == 1 && r.side == flatd_types::Side::Left)
             .expect("the flat wheel's record")
-    };
+    }
+}
+
+#[test]
+fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_ones() {
+    let FlatCar {
+        mut site,
+        table,
+        rec,
+    } = FlatCar::new();
+    let run = FlatCar::run;
     let intact = run(&site, &table, &rec);
     assert!(intact.impact_detected, "{intact:?}");
     let near = intact
@@ -597,4 +619,148 @@ fn a_clipped_nearest_sensor_leaves_the_combined_features_close_to_the_intact_one
     assert!(intact.corrected_features.is_some() && intact.severity.is_some());
     assert!(with_att.corrected_features.is_some() && with_att.severity.is_some());
     assert!(no_att.corrected_features.is_none() && no_att.severity.is_none());
+}
+
+/// The hardest strikes clip every sensor of the rail: the record then carries the clipped
+/// signals' features as lower bounds (a rail-wide `saturated` flag), corrected, so that the
+/// model gives an estimate marked clipped and the wheel is alerted on, rather than no reading.
+#[test]
+fn a_rail_clipped_on_every_sensor_gives_lower_bound_features_not_none() {
+    let FlatCar {
+        mut site,
+        table,
+        rec,
+    } = FlatCar::new();
+    let intact = FlatCar::run(&site, &table, &rec);
+    assert!(intact.impact_detected, "{intact:?}");
+    assert!(intact
+        .flags
+        .iter()
+        .all(|f| f.code != flatd_types::FlagCode::Saturated));
+    // Every sensor of the rail clipped at 60 % of its own peak.
+    let mut clipped = rec.clone();
+    for sf in &intact.sensor_features {
+        let c = sf.channel as usize;
+        let range = 0.6 * sf.features.expect("intact features").peak_mps2;
+        let s = site
+            .sensors
+            .iter_mut()
+            .find(|s| s.channel == c)
+            .expect("sensor");
+        s.range_mps2 = range;
+        for v in clipped.channels[c].iter_mut() {
+            *v = v.clamp(-range as f32, range as f32);
+        }
+    }
+    assert_eq!(intact.sensor_features.len(), 3);
+    let r = FlatCar::run(&site, &table, &clipped);
+    println!("{:?}", r.flags);
+    assert!(r.impact_detected);
+    let rail_wide = r
+        .flags
+        .iter()
+        .filter(|f| f.code == flatd_types::FlagCode::Saturated)
+        .collect::<Vec<_>>();
+    assert_eq!(rail_wide.len(), 1, "{:?}", r.flags);
+    assert_eq!(rail_wide[0].channel, None);
+    assert!(
+        rail_wide[0].detail.contains("lower bounds") && rail_wide[0].detail.contains("clipped"),
+        "{}",
+        rail_wide[0].detail
+    );
+    let (f0, f1) = (
+        intact.features.expect("intact").to_array(),
+        r.features.expect("lower-bound features").to_array(),
+    );
+    let (c0, c1) = (
+        intact.corrected_features.expect("intact").to_array(),
+        r.corrected_features
+            .expect("corrected lower-bound features")
+            .to_array(),
+    );
+    println!("intact {f0:?} clipped {f1:?}; corrected intact {c0:?} clipped {c1:?}");
+    // Clipping only lowers |a|: the peak is exactly 60 % of the intact (the mean of three
+    // peaks each clipped to 60 % of itself), the RMS below the intact; the corrections divide
+    // both records by the same factors (same impact, speed and load reading).
+    assert!(
+        (f1[0] / f0[0] - 0.6).abs() < 1e-3,
+        "peak {} vs {}",
+        f1[0],
+        f0[0]
+    );
+    assert!(
+        f1[1] < f0[1] && f1[1] > 0.3 * f0[1],
+        "rms {} vs {}",
+        f1[1],
+        f0[1]
+    );
+    for k in 0..2 {
+        assert!(
+            c1[k] < c0[k],
+            "corrected feature {k}: {} vs {}",
+            c1[k],
+            c0[k]
+        );
+    }
+    assert!(r
+        .severity
+        .is_some_and(|s| s < intact.severity.unwrap_or(0.0)));
+    // Per sensor the clipped sensors are left out, as for any one clipped sensor.
+    assert!(r.sensor_features.iter().all(|s| s.features.is_none()));
+}
+
+/// A static-load reading off the correction grid is discarded as a misreading, flagged, and
+/// the site's nominal load used, rather than withholding the corrected features and the
+/// estimate.
+#[test]
+fn a_load_reading_off_the_grid_is_discarded_for_the_nominal_load_and_flagged() {
+    let FlatCar {
+        mut site,
+        table,
+        rec,
+    } = FlatCar::new();
+    let intact = FlatCar::run(&site, &table, &rec);
+    let reading = intact.static_load_est_n.expect("load reading");
+    // The same table with its load nodes scaled so the lowest is 1.2 x the reading, and the
+    // site's nominal load inside it.
+    let k = 1.2 * reading / table.loads_n[0];
+    let shifted = flatd_dsp::CorrectionTable {
+        loads_n: table.loads_n.iter().map(|l| k * l).collect(),
+        ..table.clone()
+    };
+    let lo = shifted.loads_n[0];
+    let nominal = 0.5 * (shifted.loads_n[0] + shifted.loads_n[1]);
+    site.vehicle.static_load_n = nominal;
+    let r = FlatCar::run(&site, &shifted, &rec);
+    let f = r
+        .flags
+        .iter()
+        .find(|f| f.code == flatd_types::FlagCode::LoadOutOfRange)
+        .unwrap_or_else(|| panic!("no load flag: {:?}", r.flags));
+    println!("{}", f.detail);
+    assert!(
+        f.detail.contains(&format!("{:.1} kN", reading * 1e-3))
+            && f.detail.contains(&format!("grid {:.1}-", lo * 1e-3))
+            && f.detail
+                .contains(&format!("nominal load, {:.1} kN", nominal * 1e-3)),
+        "{}",
+        f.detail
+    );
+    assert_eq!(r.static_load_est_n, None);
+    // Corrected at the nominal load.
+    let (fac, flags) = shifted.factor(r.impact_position_m.expect("impact"), r.speed_mps, nominal);
+    assert!(flags.is_empty(), "{flags:?}");
+    let (raw, cor) = (
+        r.features.expect("features").to_array(),
+        r.corrected_features
+            .expect("corrected at the edge")
+            .to_array(),
+    );
+    for k in 0..4 {
+        assert!(
+            (cor[k] - raw[k] / fac[k]).abs() <= 1e-9 * cor[k],
+            "feature {k}"
+        );
+    }
+    assert!(r.severity.is_some());
 }

@@ -74,6 +74,12 @@ pub struct DatasetRow {
     pub impact_detected: bool,
     /// Wheel position at the detected impact, site coordinates, m; `None` without an impact.
     pub impact_position_m: Option<f64>,
+    /// Every sensor of the wheel's rail clipped (the record's rail-wide `saturated` flag): the
+    /// features are those of the clipped signals, lower bounds, so the row is left out of
+    /// training and of the accuracy figures, and `flatd model eval` reports it apart, as a
+    /// clipped estimate (absent, false, in older files and on most rows).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub features_clipped: bool,
     /// Raw features from the operational DSP.
     pub features: FeatureSet,
     /// Features after the corrections (equal to `features` when no table was applied).

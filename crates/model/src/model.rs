@@ -783,6 +783,7 @@ impl GpModel {
             peak_force_interval_95_n: Some(interval.map(|r| r * static_load_n)),
             static_load_n,
             out_of_domain: p.out_of_domain,
+            clipped: false,
         })
     }
 
@@ -799,31 +800,43 @@ impl GpModel {
         if !record.impact_detected || record.flags.iter().any(withholds) {
             return None;
         }
-        self.estimate(
+        let mut e = self.estimate(
             record,
             record.static_load_est_n.unwrap_or(nominal_static_load_n),
-        )
+        )?;
+        e.clipped = record.flags.iter().any(rail_clipped);
+        Some(e)
     }
+}
+
+/// Whether a flag says every sensor of the rail clipped (`saturated` without a channel): the
+/// DSP's features are then those of the clipped signals, lower bounds, and the estimate is
+/// biased low ([`WheelEstimate::clipped`]).
+pub fn rail_clipped(flag: &QualityFlag) -> bool {
+    flag.code == FlagCode::Saturated && flag.channel.is_none()
 }
 
 /// Whether a quality flag withholds the estimate ([`WITHHOLD_FLAGS`]). A dead, saturated or
 /// gapped *sensor* (a flag with a channel) does not: the DSP then estimates the rail's
 /// combined features from its other sensors with the correction table's sensor attenuation,
 /// and withholds the corrected features itself when the table has none
-/// (`docs/wheel-report.md`, Features). Without a channel (samples missing on every channel
-/// while the wheel was on the site) it does.
+/// (`docs/wheel-report.md`, Features). A `gap` or `channel_dead` without a channel (samples
+/// missing on every channel while the wheel was on the site) does. A `saturated` without a
+/// channel (every sensor of the rail clipped) does not: the estimate from the clipped
+/// signals' features is given, marked `clipped` ([`rail_clipped`]), since these are the
+/// hardest strikes and must not go unreported.
 pub fn withholds(flag: &QualityFlag) -> bool {
     match flag.code {
-        FlagCode::ChannelDead | FlagCode::Saturated | FlagCode::Gap => flag.channel.is_none(),
+        FlagCode::Saturated => false,
+        FlagCode::ChannelDead | FlagCode::Gap => flag.channel.is_none(),
         code => WITHHOLD_FLAGS.contains(&code),
     }
 }
 
 /// Flags that withhold an estimate: the features are not trustworthy enough to map to a force
-/// (with a channel, the first three are the DSP's to handle: [`withholds`]).
-pub const WITHHOLD_FLAGS: [FlagCode; 5] = [
+/// (with a channel, the first two are the DSP's to handle: [`withholds`]).
+pub const WITHHOLD_FLAGS: [FlagCode; 4] = [
     FlagCode::ChannelDead,
-    FlagCode::Saturated,
     FlagCode::Gap,
     FlagCode::TrainStopped,
     FlagCode::ImpactOutOfRange,

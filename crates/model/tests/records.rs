@@ -1,7 +1,9 @@
 //! Data-set file round trip and the per-wheel estimate from a `WheelRecord`.
 
 use flatd_model::*;
-use flatd_types::{FeatureSet, FlagCode, FlatShape, FlatSpec, QualityFlag, Side, WheelRecord};
+use flatd_types::{
+    FeatureSet, FlagCode, FlatShape, FlatSpec, QualityFlag, Side, WheelEstimate, WheelRecord,
+};
 
 fn row(i: u64) -> DatasetRow {
     let s = 1.0 + 0.01 * i as f64;
@@ -30,6 +32,7 @@ fn row(i: u64) -> DatasetRow {
         static_load_est_n: None,
         impact_detected: i % 3 != 0,
         impact_position_m: (i % 3 != 0).then_some(0.3),
+        features_clipped: false,
         features: f,
         corrected_features: f,
         severity: 0.5 * f.peak_mps2,
@@ -142,29 +145,42 @@ fn estimate_uses_corrected_features_speed_and_load() {
     assert!(!e.out_of_domain);
     // The product's estimate: a sensor left out (a flag with a channel) is the DSP's to
     // compensate and does not withhold it; a gap on every channel, a stop, an impact off the
-    // correction grid, or no impact do.
+    // correction grid, or no impact do. Every sensor of the rail clipped (saturated without a
+    // channel) gives the estimate as a lower bound, the same figures marked.
     let flag = |code, channel| QualityFlag {
         code,
         channel,
         detail: String::new(),
     };
-    for (code, channel, given) in [
-        (FlagCode::Saturated, Some(2), true),
-        (FlagCode::ChannelDead, Some(4), true),
-        (FlagCode::Gap, Some(1), true),
-        (FlagCode::Gap, None, false),
-        (FlagCode::Saturated, None, false),
-        (FlagCode::TrainStopped, None, false),
-        (FlagCode::ImpactOutOfRange, None, false),
-        (FlagCode::SpeedOutOfRange, None, true),
+    let plain = model.estimate_wheel(&rec, load).expect("estimate");
+    assert!(!plain.clipped);
+    for (code, channel, given, bound) in [
+        (FlagCode::Saturated, Some(2), true, false),
+        (FlagCode::ChannelDead, Some(4), true, false),
+        (FlagCode::Gap, Some(1), true, false),
+        (FlagCode::Gap, None, false, false),
+        (FlagCode::ChannelDead, None, false, false),
+        (FlagCode::Saturated, None, true, true),
+        (FlagCode::TrainStopped, None, false, false),
+        (FlagCode::ImpactOutOfRange, None, false, false),
+        (FlagCode::SpeedOutOfRange, None, true, false),
+        (FlagCode::LoadOutOfRange, None, true, false),
     ] {
         let mut flagged = rec.clone();
         flagged.flags.push(flag(code, channel));
-        assert_eq!(
-            model.estimate_wheel(&flagged, load).is_some(),
-            given,
-            "{code:?} on channel {channel:?}"
-        );
+        let e = model.estimate_wheel(&flagged, load);
+        assert_eq!(e.is_some(), given, "{code:?} on channel {channel:?}");
+        if let Some(e) = e {
+            assert_eq!(e.clipped, bound, "{code:?} on channel {channel:?}");
+            assert_eq!(
+                WheelEstimate {
+                    clipped: false,
+                    ..e
+                },
+                plain,
+                "{code:?} on channel {channel:?}"
+            );
+        }
     }
     let mut no_impact = rec.clone();
     no_impact.impact_detected = false;

@@ -522,6 +522,7 @@ fn label_bogie(
             static_load_est_n: rec.static_load_est_n,
             impact_detected: rec.impact_detected,
             impact_position_m,
+            features_clipped: rec.flags.iter().any(flatd_model::model::rail_clipped),
             features,
             corrected_features: corrected,
             severity,

@@ -122,6 +122,13 @@ pub struct WheelEstimate {
     pub static_load_n: f64,
     /// Inputs lay outside the training domain: treat the estimate with caution.
     pub out_of_domain: bool,
+    /// Every sensor of the rail clipped (a rail-wide `saturated` flag): the features are those
+    /// of the clipped signals, lower bounds of the true ones, so the estimate is biased low and
+    /// the interval's upper end bounds nothing. On the twin's 23 such wheels (seeds 1 and 2,
+    /// true ratios 3.25-5.95) 19 estimates were at or below the truth and every interval's
+    /// lower end was. Absent (false) in records written before it was added.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clipped: bool,
 }
 
 impl WheelEstimate {
@@ -190,7 +197,9 @@ pub struct WheelRecord {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub severity: Option<f64>,
     /// Static wheel load estimated from the wheel's quasi-static signature (needs the
-    /// correction table's quasi-static gain), N; the estimate's force is based on it.
+    /// correction table's quasi-static gain), N; the estimate's force is based on it. A
+    /// reading outside the correction grid's loads is taken at the grid's edge and flagged
+    /// `load_out_of_range` (the detail keeps the reading).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_load_est_n: Option<f64>,
     /// The load-ratio estimate, when a model is loaded and the inputs allow one.
@@ -254,6 +263,11 @@ pub struct Alert {
     /// before it was recorded).
     #[serde(default)]
     pub decided_on: AlertBasis,
+    /// Every sensor of the rail clipped ([`WheelEstimate::clipped`]): the figures are from
+    /// clipped signals and biased low, the strike was probably harder; under
+    /// `decide_on = "upper_95"` such an alert is at the highest level.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clipped: bool,
     /// Severity.
     pub severity: f64,
 }

@@ -63,6 +63,7 @@ pub fn record(i: u32) -> WheelRecord {
             peak_force_std_n: 4e3,
             static_load_n: 80e3,
             out_of_domain: i % 11 == 0,
+            clipped: i % 5 == 0,
             load_ratio_interval_95: (i % 3 != 0).then_some([0.9 + 0.01 * i as f64, 1.2]),
             peak_force_interval_95_n: (i % 3 != 0).then_some([72e3, 96e3 + 1e3 * i as f64]),
         }),
@@ -106,6 +107,7 @@ pub fn alert(site: &str, i: u32) -> Alert {
             1.1 * (210e3 + 1e3 * i as f64),
         ]),
         decided_on: flatd_types::AlertBasis::from_code((i % 3) as u8).unwrap(),
+        clipped: i % 5 == 0,
         severity: 4.0 + i as f64,
     }
 }

@@ -144,10 +144,12 @@ pub struct ProductGain {
     pub notes: Vec<String>,
 }
 
-/// The load-ratio estimate the daemon would give a record.
+/// The load-ratio estimate the daemon would give a record; none for a clipped one (every
+/// sensor of the rail clipped), which estimates nothing to score.
 fn estimate(model: &GpModel, site: &Site, r: &WheelRecord) -> Option<f64> {
     model
         .estimate_wheel(r, site.vehicle.static_load_n)
+        .filter(|e| !e.clipped)
         .map(|e| e.load_ratio)
 }
 

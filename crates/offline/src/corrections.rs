@@ -216,6 +216,12 @@ fn measure(
     let (Some(x), Some(f)) = (r.impact_position_m, r.features) else {
         return Ok(None);
     };
+    // Every sensor of the rail clipped: the features are the range's, not the strike's (the
+    // heavy flats at the top load and speed nodes), so the run is left out as it was before
+    // the DSP kept such features (the table then came out identical to the last digit).
+    if r.flags.iter().any(flatd_model::model::rail_clipped) {
+        return Ok(None);
+    }
     let qs = an
         .last_passage()
         .and_then(|p| p.axles.first())
@@ -771,6 +777,42 @@ mod tests {
         assert!(fit_log_attenuation(&lone, &nodes).is_none());
     }
 
+    /// A run whose strike clips every sensor of the rail is left out of the fit: its features
+    /// are the sensors' range, not the strike's. (Kept, they moved the top load node's
+    /// factors at 24.7 and 34.4 m/s by up to 20 %.)
+    #[test]
+    fn a_run_clipped_on_every_sensor_is_left_out_of_the_fit() {
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let site = Site::from_file(&p).expect("example site loads");
+        let opts = CorrectionOptions::default();
+        let model = TwinModel::new(&site, &opts.twin).expect("twin");
+        let job = Job {
+            flat: 0,
+            speed_mps: 20.0,
+            load_n: site.vehicle.static_load_n,
+            position_m: 1.9,
+        };
+        let s = measure(&site, &model, &opts, job, 1)
+            .expect("run")
+            .expect("an intact run is measured");
+        let peaks: Vec<f64> = s
+            .sensors
+            .iter()
+            .filter_map(|(_, f)| f.map(|f| f[0]))
+            .collect();
+        assert_eq!(peaks.len(), 3, "{:?}", s.sensors);
+        let lowest = peaks.iter().copied().fold(f64::INFINITY, f64::min);
+        // The left rail's sensors' range set to half the lowest peak: every one clips.
+        let mut clipped = site.clone();
+        for sensor in clipped.sensors.iter_mut().filter(|s| s.rail == Side::Left) {
+            sensor.range_mps2 = 0.5 * lowest;
+        }
+        assert!(measure(&clipped, &model, &opts, job, 1)
+            .expect("run")
+            .is_none());
+    }
+
     fn cv(v: &[f64]) -> f64 {
         let m = v.iter().sum::<f64>() / v.len() as f64;
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt() / m
@@ -780,7 +822,7 @@ mod tests {
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
     /// variation must be at least 3x smaller than the raw peak's.
     #[test]
-    #[ignore = "heavy (twin on the 20-passage series, about 2.5 min on 2 cores) and failing (measured 21 Dec, session 14): the flat is measured on 20 of 20 passages, but the CV ratio is 1.55 (raw peak 0.672, severity 0.434), not 3, and the load-ratio RMSE 0.247 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
+    #[ignore = "heavy (twin on the 20-passage series, about 2.5 min on 2 cores) and failing (measured 21 Dec, session 15): the flat is measured on 20 of 20 passages, but the CV ratio is 1.55 (raw peak 0.672, severity 0.434), not 3, and the load-ratio RMSE 0.258 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -146,7 +146,7 @@ fn estimate_uses_corrected_features_speed_and_load() {
     // The product's estimate: a sensor left out (a flag with a channel) is the DSP's to
     // compensate and does not withhold it; a gap on every channel, a stop, an impact off the
     // correction grid, or no impact do. Every sensor of the rail clipped (saturated without a
-    // channel) gives the estimate as a lower bound, the same figures marked.
+    // channel) gives the estimate marked `clipped`, the figures otherwise the same.
     let flag = |code, channel| QualityFlag {
         code,
         channel,

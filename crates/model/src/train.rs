@@ -588,15 +588,23 @@ pub fn train_xy(
 
 /// Extracts inputs and labels from a data set and trains a model; provenance (dataset seed,
 /// size, site, twin version) is filled from the data-set header, `command_line` from the caller.
+/// Rows marked `features_clipped` are left out (and not counted in the provenance size).
 pub fn train(
     dataset: &Dataset,
     opts: &TrainOptions,
     command_line: &str,
 ) -> Result<(GpModel, TrainReport), ModelError> {
     let d = opts.inputs.len();
-    let mut x = Vec::with_capacity(dataset.rows.len() * d);
-    let mut y = Vec::with_capacity(dataset.rows.len());
-    for (i, row) in dataset.rows.iter().enumerate() {
+    // A row whose rail clipped on every sensor has features truncated by the sensors' range,
+    // not set by the flat: a model fitted on it would learn the range. Never trained on.
+    let rows: Vec<&crate::DatasetRow> = dataset
+        .rows
+        .iter()
+        .filter(|r| !r.features_clipped)
+        .collect();
+    let mut x = Vec::with_capacity(rows.len() * d);
+    let mut y = Vec::with_capacity(rows.len());
+    for (i, row) in rows.iter().enumerate() {
         if let OutputTransform::LogOffset { offset } = opts.output_transform {
             // Named by the row's own `index` (the CLI trains on a filtered set).
             if row.load_ratio <= offset {
@@ -618,7 +626,7 @@ pub fn train(
         site_id: h.site_id.clone(),
         site_hash: h.site_hash.clone(),
         dataset_seed: h.seed,
-        dataset_size: dataset.rows.len(),
+        dataset_size: rows.len(),
         command_line: command_line.to_string(),
         written_by: String::new(),
     };

@@ -217,3 +217,27 @@ fn log_training_names_the_dataset_row_below_the_offset() {
         "{e}"
     );
 }
+
+/// A row whose rail clipped on every sensor is never trained on, whoever calls `train` (the
+/// CLI, or the diagnosis' re-training): the model is the one of the other rows.
+#[test]
+fn training_leaves_out_rows_whose_rail_clipped() {
+    let opts = TrainOptions {
+        restarts: 1,
+        ..TrainOptions::default()
+    };
+    let ds = dataset(30);
+    let mut with_clipped = ds.clone();
+    let mut extra = with_clipped.rows[5].clone();
+    extra.index = 999;
+    extra.features_clipped = true;
+    extra.load_ratio = 9.0;
+    with_clipped.rows.push(extra);
+    let (a, _) = train(&ds, &opts, "test").unwrap();
+    let (b, _) = train(&with_clipped, &opts, "test").unwrap();
+    assert_eq!(b.file().provenance.dataset_size, 30);
+    for r in &ds.rows {
+        let (pa, pb) = (a.predict_source(r).unwrap(), b.predict_source(r).unwrap());
+        assert_eq!((pa.mean, pa.std), (pb.mean, pb.std), "row {}", r.index);
+    }
+}

@@ -10,11 +10,22 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use flatd_dsp::CorrectionTable;
 use flatd_model::{Dataset, GpModel, OutputTransform, TrainOptions};
-use flatd_offline::dataset::{generate_dataset, DatasetOptions};
+use flatd_offline::dataset::{generate_dataset, DatasetOptions, LengthDist};
 use flatd_types::Site;
 
 fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+/// `flatd dataset --flat-lengths`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FlatLengths {
+    /// Uniform over 10-100 mm.
+    Uniform,
+    /// Uniform in ln(length) over 10-100 mm.
+    LogUniform,
+    /// Each flat uniform or log-uniform with equal odds.
+    Mixed,
 }
 
 /// Arguments of `flatd dataset`.
@@ -38,6 +49,10 @@ pub struct DatasetArgs {
     /// Share of healthy wheels.
     #[arg(long)]
     pub healthy_fraction: Option<f64>,
+    /// How flat lengths (10-100 mm) are drawn: `uniform`, `log-uniform` (small flats, and so
+    /// small load ratios, as densely as large ones) or `mixed` (either, with equal odds).
+    #[arg(long, value_enum, default_value_t = FlatLengths::Uniform)]
+    pub flat_lengths: FlatLengths,
     /// Threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -64,6 +79,11 @@ pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
     if let Some(h) = a.healthy_fraction {
         opts.healthy_fraction = h;
     }
+    opts.length_dist = match a.flat_lengths {
+        FlatLengths::Uniform => LengthDist::Uniform,
+        FlatLengths::LogUniform => LengthDist::LogUniform,
+        FlatLengths::Mixed => LengthDist::Mixed,
+    };
     let t = std::time::Instant::now();
     let last = std::sync::atomic::AtomicUsize::new(0);
     let progress = |done: usize, total: usize| {

@@ -822,7 +822,7 @@ mod tests {
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
     /// variation must be at least 3x smaller than the raw peak's.
     #[test]
-    #[ignore = "heavy (twin on the 20-passage series, about 2.5 min on 2 cores) and failing (measured 21 Dec, session 15): the flat is measured on 20 of 20 passages, but the CV ratio is 1.55 (raw peak 0.672, severity 0.434), not 3, and the load-ratio RMSE 0.258 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure"]
+    #[ignore = "heavy (twin on the 20-passage series, about 2.5 min on 2 cores) and failing (measured 21 Dec, session 16): the flat is measured on 20 of 20 passages, but the CV ratio is 1.55 (raw peak 0.672, severity 0.434), not 3, and the shipped model's load-ratio RMSE 0.203 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure (FLATD_SERIES_MODELS=a.json,b.json scores other models on the same passages)"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),
@@ -855,13 +855,20 @@ mod tests {
         let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
         // The shipped load-ratio model, when it belongs to this site: issue 6's series figure
         // (estimates within 0.03 of the true ratio) is printed beside the stability bar.
-        let gp = flatd_model::GpModel::load(std::path::Path::new(concat!(
+        // FLATD_SERIES_MODELS (comma-separated model files) prints it for other models too.
+        let shipped_gp = concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../../models/load-ratio-gp.json"
-        )))
-        .ok()
-        .filter(|m| m.file().provenance.site_hash == site.hash);
-        let mut ratio_err = Vec::new();
+        );
+        let gps: Vec<(String, flatd_model::GpModel)> = std::env::var("FLATD_SERIES_MODELS")
+            .unwrap_or_else(|_| shipped_gp.to_string())
+            .split(',')
+            .filter_map(|p| {
+                let m = flatd_model::GpModel::load(std::path::Path::new(p)).ok()?;
+                (m.file().provenance.site_hash == site.hash).then(|| (p.to_string(), m))
+            })
+            .collect();
+        let mut ratio_err: Vec<Vec<f64>> = vec![Vec::new(); gps.len()];
         let mut peaks = Vec::new();
         let mut sev = Vec::new();
         // Each train's time slice is analysed on its own (segmentation is not under test
@@ -924,29 +931,30 @@ mod tests {
             if let (true, Some(f), Some(s)) = (r.impact_detected, r.features, r.severity) {
                 peaks.push(f.peak_mps2);
                 sev.push(s);
-                if let Some(est) = gp.as_ref().and_then(|m| m.estimate(r, flat.static_load_n)) {
-                    // The true ratio of the strike the DSP measured.
-                    let truth = r
-                        .impact_time_ns
-                        .and_then(|t| flat.impacts.iter().min_by_key(|i| (i.t_ns - t).abs()))
-                        .map(|i| i.peak_contact_force_n / flat.static_load_n);
-                    if let Some(tr) = truth {
+                // The true ratio of the strike the DSP measured.
+                let truth = r
+                    .impact_time_ns
+                    .and_then(|t| flat.impacts.iter().min_by_key(|i| (i.t_ns - t).abs()))
+                    .map(|i| i.peak_contact_force_n / flat.static_load_n);
+                for (k, (_, m)) in gps.iter().enumerate() {
+                    if let (Some(est), Some(tr)) = (m.estimate(r, flat.static_load_n), truth) {
                         println!(
-                            "  load ratio {:.3} +- {:.3} (true {tr:.3})",
+                            "  model {k}: load ratio {:.3} +- {:.3} (true {tr:.3})",
                             est.load_ratio, est.load_ratio_std
                         );
-                        ratio_err.push(est.load_ratio - tr);
+                        ratio_err[k].push(est.load_ratio - tr);
                     }
                 }
             }
         }
-        if !ratio_err.is_empty() {
-            let n = ratio_err.len() as f64;
-            let rmse = (ratio_err.iter().map(|e| e * e).sum::<f64>() / n).sqrt();
-            let worst = ratio_err.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+        for ((path, _), errs) in gps.iter().zip(&ratio_err).filter(|(_, e)| !e.is_empty()) {
+            let n = errs.len() as f64;
+            let rmse = (errs.iter().map(|e| e * e).sum::<f64>() / n).sqrt();
+            let worst = errs.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+            let bias = errs.iter().sum::<f64>() / n;
             println!(
-                "load-ratio estimates on {} passages: RMSE {rmse:.3}, worst {worst:.3} (issue 6 bar: within 0.03)",
-                ratio_err.len()
+                "{path}: load-ratio estimates on {} passages: RMSE {rmse:.3}, bias {bias:+.3}, worst {worst:.3} (issue 6 bar: within 0.03)",
+                errs.len()
             );
         }
         let (cv_peak, cv_sev) = (cv(&peaks), cv(&sev));

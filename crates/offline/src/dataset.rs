@@ -30,6 +30,8 @@ pub struct DatasetOptions {
     pub speed_range_mps: [f64; 2],
     /// Flat length range, m.
     pub length_range_m: [f64; 2],
+    /// How flat lengths are drawn over `length_range_m`.
+    pub length_dist: LengthDist,
     /// Depth of rounded flats as a share of the chord depth of the same length.
     pub rounded_depth_share: [f64; 2],
     /// Roughness level offset range, dB (a draw per wheel on the twin's default spectrum).
@@ -54,6 +56,7 @@ impl Default for DatasetOptions {
             healthy_fraction: 0.15,
             speed_range_mps: [20.0 / 3.6, 120.0 / 3.6],
             length_range_m: [0.010, 0.100],
+            length_dist: LengthDist::Uniform,
             rounded_depth_share: [0.2, 1.0],
             roughness_offset_db: [-6.0, 6.0],
             noise_rms_mps2: [0.2, 2.0],
@@ -142,6 +145,40 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.random::<f64>().max(1e-300);
     let u2: f64 = rng.random();
     (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+/// How flat lengths are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LengthDist {
+    /// Uniform over the range: as many 90-100 mm flats as 10-20 mm ones.
+    #[default]
+    Uniform,
+    /// Uniform in ln(length): each factor of length equally likely (over 10-100 mm half the
+    /// flats are under 32 mm), so small flats and small load ratios are sampled as densely as
+    /// large ones.
+    LogUniform,
+    /// Each flat's length uniform or log-uniform with equal odds (a second random number per
+    /// flat): the density of a uniform and a log-uniform set merged.
+    Mixed,
+}
+
+impl LengthDist {
+    /// Draws a length over `r` (uniform and log-uniform take one random number, so the other
+    /// draws of a bogie are the same under either; mixed takes two).
+    fn draw(self, rng: &mut ChaCha8Rng, r: [f64; 2]) -> f64 {
+        match self {
+            LengthDist::Uniform => uniform(rng, r),
+            LengthDist::LogUniform => uniform(rng, [r[0].ln(), r[1].ln()]).exp(),
+            LengthDist::Mixed => {
+                let d = if rng.random::<bool>() {
+                    LengthDist::LogUniform
+                } else {
+                    LengthDist::Uniform
+                };
+                d.draw(rng, r)
+            }
+        }
+    }
 }
 
 fn uniform(rng: &mut ChaCha8Rng, r: [f64; 2]) -> f64 {
@@ -250,7 +287,7 @@ fn simulate_bogie(ctx: &Ctx<'_>, item: u64) -> Result<Bogie, DatasetError> {
             let flat = if axle != flat_axle || rng.random::<f64>() < opts.healthy_fraction {
                 None
             } else {
-                let length_m = uniform(&mut rng, opts.length_range_m);
+                let length_m = opts.length_dist.draw(&mut rng, opts.length_range_m);
                 let chord = FlatSpec::chord_depth_m(length_m, radius);
                 let (shape, depth_m) = match rng.random_range(0..3u32) {
                     0 => (FlatShape::New, None),
@@ -561,6 +598,16 @@ pub fn generate_dataset(
             ),
         });
     }
+    let [l0, l1] = opts.length_range_m;
+    if !(l0 > 0.0 && l1 >= l0 && l1.is_finite()) {
+        return Err(DatasetError::Option {
+            name: "length_range_m",
+            reason: format!(
+                "{:?} is not a range of positive lengths",
+                opts.length_range_m
+            ),
+        });
+    }
     if !(0.0..=1.0).contains(&opts.healthy_fraction) {
         return Err(DatasetError::Option {
             name: "healthy_fraction",
@@ -710,6 +757,43 @@ mod tests {
         let p =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
         Site::from_file(&p).expect("example site loads")
+    }
+
+    /// Log-uniform lengths put half the flats under the range's geometric mean (32 mm over
+    /// 10-100 mm; uniform: 55 mm), stay inside the range, and use one random number per draw
+    /// like the uniform ones, so a bogie's other draws (speed, loads, roughness) are the same
+    /// under either distribution.
+    #[test]
+    fn log_uniform_lengths_favour_small_flats_and_leave_the_other_draws_alone() {
+        let r = [0.010, 0.100];
+        let median = |d: LengthDist| {
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let mut v: Vec<f64> = (0..4001).map(|_| d.draw(&mut rng, r)).collect();
+            assert!(
+                v.iter().all(|l| (r[0]..=r[1]).contains(l)),
+                "{d:?} out of range"
+            );
+            v.sort_by(f64::total_cmp);
+            v[2000]
+        };
+        let (m_log, m_uni) = (median(LengthDist::LogUniform), median(LengthDist::Uniform));
+        assert!(
+            (m_log / 0.001f64.sqrt() - 1.0).abs() < 0.05,
+            "log-uniform median {m_log}"
+        );
+        assert!((m_uni / 0.055 - 1.0).abs() < 0.05, "uniform median {m_uni}");
+        // The mixture's median solves (F_uni(m) + F_log(m)) / 2 = 1/2: 43.0 mm.
+        let m_mix = median(LengthDist::Mixed);
+        assert!((m_mix / 0.0430 - 1.0).abs() < 0.05, "mixed median {m_mix}");
+        let next_after = |d: LengthDist| {
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            d.draw(&mut rng, r);
+            rng.next_u64()
+        };
+        assert_eq!(
+            next_after(LengthDist::LogUniform),
+            next_after(LengthDist::Uniform)
+        );
     }
 
     #[test]

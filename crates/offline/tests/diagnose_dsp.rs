@@ -13,7 +13,8 @@
 //! product-level gain, and the conditions against the truth; each diagnosis makes its own
 //! 330-660 wheel runs, about 130-170 CPU-s (nothing is shared with `tests/diagnose.rs`).
 //! Ignored, with their measured figures: ballast stiffness, pad stiffness and low-pass (pass;
-//! left out for the CI budget, the truth path tests them by default), bay spacing (20 passages: not resolved through the DSP path) and
+//! left out for the CI budget, the truth path tests them by default), bay spacing (40 passages with the speed calibration: named and fitted,
+//! held-out gain 0.45 < 0.5) and
 //! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
 //! passes since the per-candidate speed calibration, but it is heavy; see
 //! `docs/discrepancy.md`).
@@ -317,26 +318,36 @@ fn dsp_randomised_case() {
     }
 }
 
-/// Bay 2 at 0.64 m instead of 0.60 m through the DSP path, on the truth path's 20 passages
-/// (seed 16): bay exact, spacing within 0.01 m, gain at least 0.5. Ignored: it fails, and it
-/// is heavy. Measured 2026-12-16: named none; the bay-spacing candidate is bay 2 but at
-/// 0.6566 m, best on the fitting half (D 1.37) and worse than the nominal twin on the held-out
-/// half (D 1.80 against 1.44). The DSP conditions' errors (speed RMS 0.53 m/s, loads 7.9 %,
-/// 16 of 20 flats found, several with the wrong length) put their own passage-dependent
-/// differences into the bands, and the excess the nominal twin leaves is 0.44 against 1.11 on
-/// the truth path: the spacing signature (the pinned-pinned shift at two of six sensors) sinks
-/// into that scatter. With 8 passages it named pad_stiffness x0.88 (gain 0.36).
+/// Bay 2 at 0.64 m instead of 0.60 m through the DSP path (seed 16, 40 passages, the
+/// per-candidate speed calibration on): bay exact, spacing within 0.01 m, gain at least 0.5.
+/// Ignored: heavy, and it fails on the gain alone. Measured 2026-12-21 (session 16):
+/// - 40 passages, calibration on: named bay_spacing, bay 2 at 0.6408 m; held-out excess
+///   0.62 -> 0.34, gain **0.45** (< 0.5); 3335 wheel runs, 1215 s on 2 loaded cores.
+/// - 40 passages, calibration off: bay 2 at 0.6467 m, gain 0.38; 2903 runs.
+/// - 20 passages, calibration off (2026-12-16): named none (bay 2 at 0.6566 m, held-out D
+///   1.80 against the nominal's 1.44).
+///
+/// The DSP's speeds on this track are 1-2 % low on 39 of 40 passages (median ln ratio
+/// -0.014): the moved sleepers shift the sensors' quasi-static peaks, which the speed fit
+/// reads as a slower train; the calibration takes that bias into each candidate. What stays
+/// is the conditions' own error (36 of 42 flats found, loads 7.5 % RMS), which no track
+/// candidate explains. FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
 #[test]
-#[ignore = "fails through the DSP path (named none; bay candidate bay 2 at 0.6566 m, held-out D 1.80 vs nominal 1.44) and heavy: 20 passages, 1436 wheel runs, 361 s on 2 loaded cores. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+#[ignore = "heavy and failing on the gain only (session 16, 21 Dec: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6408 m for 0.64, but the held-out gain is 0.45 < 0.5; 3335 wheel runs, 20 min on 2 loaded cores). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
 fn dsp_bay_spacing_is_named_and_fitted() {
     let e = Effect::BaySpacing {
         bay: 2,
         spacing_m: 0.64,
     };
+    let n: usize = std::env::var("FLATD_BAY_PASSAGES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(40);
+    let cal = std::env::var("FLATD_BAY_SPEED_CAL").map_or(true, |v| v != "0");
     let t = std::time::Instant::now();
-    let (_, d) = run_dsp_n(Some(e), 16, 20, false);
+    let (_, d) = run_dsp_n(Some(e), 16, n, cal);
     eprintln!(
-        "20 passages through the DSP path: generate + diagnose {:?}",
+        "{n} passages through the DSP path (speed calibration {cal}): generate + diagnose {:?}",
         t.elapsed()
     );
     if let Err(m) = check_named_and_fitted(&d, &e) {
@@ -371,7 +382,7 @@ fn dsp_pad_damping_product_gain() {
         DiagnoseOptions::default().twin,
         2,
     );
-    // The GP re-trained per twin too (150 rows each: the shipped one has 415).
+    // The GP re-trained per twin too (150 rows each: the shipped one has 756).
     opts.retrain_rows = 150;
     let g = flatd_offline::diagnose::product_gain(&site, m, d, &model, &opts, &|_| {})
         .expect("product gain");

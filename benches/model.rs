@@ -1,5 +1,5 @@
 //! Criterion benches of the load-ratio GP: prediction (mean + std) of one wheel and of a batch
-//! at the shipped basis size (700 rows, 5 inputs), and training at that size.
+//! at a 700-row basis with 5 inputs and with the shipped model file, and training at 700 rows.
 #![allow(missing_docs)] // criterion_group! generates an undocumented pub fn.
 
 use std::hint::black_box;
@@ -73,6 +73,29 @@ fn bench_predict(c: &mut Criterion) {
             &batch,
             |b, &batch| b.iter(|| black_box(model.predict_batch(black_box(&xt[..batch * 5])))),
         );
+    }
+    // The shipped model itself (models/load-ratio-gp.json: since session 16 a 756-row basis,
+    // 6 inputs), on inputs spread around its training mean.
+    let shipped =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/load-ratio-gp.json");
+    if let Ok(m) = flatd_model::GpModel::load(&shipped) {
+        let f = m.file();
+        let d = f.input_mean.len();
+        let xs: Vec<f64> = (0..256 * d)
+            .map(|k| {
+                let j = k % d;
+                let u = ((k as f64) * 0.618_033_988_75).fract() - 0.5;
+                f.input_mean[j] + u * f.input_std[j]
+            })
+            .collect();
+        let mut scratch = PredictScratch::new(&m);
+        g.bench_function(format!("one_wheel_shipped_n{}", f.n_basis), |b| {
+            let mut i = 0;
+            b.iter(|| {
+                i = (i + 1) % 256;
+                black_box(m.predict_with(black_box(&xs[i * d..i * d + d]), &mut scratch))
+            })
+        });
     }
     g.finish();
 }

@@ -166,6 +166,22 @@ pub fn run(a: DiagnoseArgs) -> anyhow::Result<ExitCode> {
                 }
             );
         }
+        // Where the held-out mean square z sits after the extension (the three largest
+        // shares by kind of feature): what is left to explain.
+        let mut left: Vec<_> = d.share_by_feature.iter().collect();
+        left.sort_by(|a, b| b.after.total_cmp(&a.after));
+        if !left.is_empty() {
+            let parts: Vec<String> = left
+                .iter()
+                .take(3)
+                .map(|s| format!("{} {:.2} (was {:.2})", s.group, s.after, s.before))
+                .collect();
+            println!(
+                "left to explain: mean square z {:.2}, largest shares: {}",
+                d.mean_square_z_after,
+                parts.join(", ")
+            );
+        }
         if let Some(g) = &d.product_gain {
             let pc = |x: Option<f64>| {
                 x.map(|v| format!("{:.1} %", 100.0 * v))

@@ -852,7 +852,6 @@ mod tests {
         for n in &table.provenance.notes {
             println!("corrections: {n}");
         }
-        let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
         // The shipped load-ratio model, when it belongs to this site: issue 6's series figure
         // (estimates within 0.03 of the true ratio) is printed beside the stability bar.
         // FLATD_SERIES_MODELS (comma-separated model files) prints it for other models too.
@@ -860,14 +859,31 @@ mod tests {
             env!("CARGO_MANIFEST_DIR"),
             "/../../models/load-ratio-gp.json"
         );
-        let gps: Vec<(String, flatd_model::GpModel)> = std::env::var("FLATD_SERIES_MODELS")
-            .unwrap_or_else(|_| shipped_gp.to_string())
+        // A file asked for by name that cannot be used stops the test with the reason; the
+        // shipped model is skipped with a note when it is missing or belongs to another site.
+        let asked = std::env::var("FLATD_SERIES_MODELS").ok();
+        let gps: Vec<(String, flatd_model::GpModel)> = asked
+            .clone()
+            .unwrap_or_else(|| shipped_gp.to_string())
             .split(',')
             .filter_map(|p| {
-                let m = flatd_model::GpModel::load(std::path::Path::new(p)).ok()?;
-                (m.file().provenance.site_hash == site.hash).then(|| (p.to_string(), m))
+                let why = match flatd_model::GpModel::load(std::path::Path::new(p)) {
+                    Ok(m) if m.file().provenance.site_hash == site.hash => {
+                        return Some((p.to_string(), m))
+                    }
+                    Ok(m) => format!(
+                        "trained for site hash {}, this site is {}",
+                        m.file().provenance.site_hash,
+                        site.hash
+                    ),
+                    Err(e) => e.to_string(),
+                };
+                assert!(asked.is_none(), "FLATD_SERIES_MODELS: {p}: {why}");
+                eprintln!("load-ratio figure skipped: {p}: {why}");
+                None
             })
             .collect();
+        let rec = simulate(&site, &sc, &|_| {}).expect("simulate");
         let mut ratio_err: Vec<Vec<f64>> = vec![Vec::new(); gps.len()];
         let mut peaks = Vec::new();
         let mut sev = Vec::new();

@@ -86,6 +86,30 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     ] {
         assert!(j.get(k).is_some(), "JSON lacks {k}");
     }
+    // The shares split the mean square z exactly, by kind of feature and by channel, and the
+    // residual list is ordered by |z_after|.
+    for shares in [&d.share_by_feature, &d.share_by_channel] {
+        let n: usize = shares.iter().map(|s| s.n_features).sum();
+        assert_eq!(n, d.n_features);
+        let (b, a): (f64, f64) = shares
+            .iter()
+            .fold((0.0, 0.0), |(b, a), s| (b + s.before, a + s.after));
+        assert!(
+            (b / d.mean_square_z_before - 1.0).abs() < 1e-9,
+            "{b} vs {}",
+            d.mean_square_z_before
+        );
+        assert!(
+            (a / d.mean_square_z_after - 1.0).abs() < 1e-9,
+            "{a} vs {}",
+            d.mean_square_z_after
+        );
+    }
+    assert_eq!(d.share_by_channel.len(), 6);
+    assert!(d
+        .worst_after
+        .windows(2)
+        .all(|w| w[0].z_after.abs() >= w[1].z_after.abs()));
     // And reads back (unscored candidates' null scores included).
     let back: Diagnosis = serde_json::from_value(j).expect("JSON reads back");
     assert_eq!(back.cause, d.cause);

@@ -117,6 +117,24 @@ fn run_dsp_n(
     n_passages: usize,
     speed_calibration: bool,
 ) -> (Measured, Diagnosis) {
+    run_n_from(
+        hidden,
+        seed,
+        n_passages,
+        speed_calibration,
+        ConditionsSource::Dsp,
+    )
+}
+
+/// [`run_dsp_n`] with the conditions from `source` (the truth: the same recording diagnosed
+/// with perfect conditions, to separate the conditions' share of what is left).
+fn run_n_from(
+    hidden: Option<Effect>,
+    seed: u64,
+    n_passages: usize,
+    speed_calibration: bool,
+    source: ConditionsSource,
+) -> (Measured, Diagnosis) {
     let site = test_site();
     let gen = gen_opts_n(seed, n_passages);
     let t = std::time::Instant::now();
@@ -129,14 +147,17 @@ fn run_dsp_n(
     };
     let tg = t.elapsed();
     let opts = DiagnoseOptions {
-        conditions: Some(ConditionsSource::Dsp),
+        conditions: Some(source),
         speed_calibration,
+        // FLATD_FLAT_LOW_BAND=1: the flats fitted to the strike's low band too (off by
+        // default: see `DiagnoseOptions::flat_fit_low_band`).
+        flat_fit_low_band: std::env::var("FLATD_FLAT_LOW_BAND").is_ok_and(|v| v == "1"),
         ..DiagnoseOptions::default()
     };
     let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
     let c = d.conditions.as_ref().expect("conditions report");
     eprintln!(
-        "DSP conditions, hidden {hidden:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} | runs {} (conditions {}) gen {:?} diag {:?}",
+        "{source:?} conditions, hidden {hidden:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} | runs {} (conditions {}) gen {:?} diag {:?}",
         d.cause, d.parameters, d.discrepancy_before, d.discrepancy_after, d.gain,
         d.mean_square_z_before, d.mean_square_z_after, d.wheel_runs, c.wheel_runs, tg, t.elapsed() - tg
     );
@@ -182,9 +203,24 @@ fn run_dsp_n(
             c.cause, c.parameters, c.score, c.discrepancy_fit, c.discrepancy_held_out
         );
     }
+    // Where the mean square z sits, before and after, and what the extension leaves.
+    for s in d.share_by_feature.iter().chain(&d.share_by_channel) {
+        eprintln!(
+            "     share {:<28} ({:>3} features): {:.3} -> {:.3}",
+            s.group, s.n_features, s.before, s.after
+        );
+    }
+    for w in d.worst_after.iter().take(8) {
+        eprintln!(
+            "     left: channel {} {}: {:+.2} (z {:+.1} -> {:+.1})",
+            w.channel, w.feature, w.difference, w.z_before, w.z_after
+        );
+    }
     // The conditions are the DSP's, scored against the truth the recording carries.
-    assert_eq!(c.source, ConditionsSource::Dsp);
-    assert_eq!(c.n_matched, n_passages, "every passage found by the DSP");
+    assert_eq!(c.source, source);
+    if source == ConditionsSource::Dsp {
+        assert_eq!(c.n_matched, n_passages, "every passage found by the DSP");
+    }
     (m, d)
 }
 
@@ -320,20 +356,27 @@ fn dsp_randomised_case() {
 
 /// Bay 2 at 0.64 m instead of 0.60 m through the DSP path (seed 16, 40 passages, the
 /// per-candidate speed calibration on): bay exact, spacing within 0.01 m, gain at least 0.5.
-/// Ignored: heavy, and it fails on the gain alone. Measured 2026-12-21 (session 16):
-/// - 40 passages, calibration on: named bay_spacing, bay 2 at 0.6408 m; held-out excess
-///   0.62 -> 0.34, gain **0.45** (< 0.5); 3335 wheel runs, 1215 s on 2 loaded cores.
+/// Ignored: heavy, and it fails on the gain alone with the default flat fit. Measured
+/// 2026-12-21:
+/// - peak + RMS flat fit (the default): named bay_spacing, bay 2 at 0.6408 m; held-out excess
+///   0.62 -> 0.34, gain **0.45** (< 0.5), the rest sitting in the 315-735 Hz bands of the
+///   left rail (flats fitted short or not found) and the quasi-static shape; 3335 wheel runs,
+///   995 s alone.
+/// - the same recording with the truth's conditions (FLATD_BAY_CONDITIONS=truth): bay 2 at
+///   0.6417 m, 1.56 -> 0.10, gain 0.94; 2160 runs, 444 s.
+/// - the low-band flat fit (FLATD_FLAT_LOW_BAND=1): bay 2 at 0.6336 m, 0.70 -> 0.11, gain
+///   0.84 (passes), 670 s; but under the same setting `dsp_null_case_names_none` fails (bay 3
+///   at 0.603 m named, held-out score 51 below the nominal's), so it is not the default.
 /// - 40 passages, calibration off: bay 2 at 0.6467 m, gain 0.38; 2903 runs.
 /// - 20 passages, calibration off (2026-12-16): named none (bay 2 at 0.6566 m, held-out D
 ///   1.80 against the nominal's 1.44).
 ///
 /// The DSP's speeds on this track are 1-2 % low on 39 of 40 passages (median ln ratio
 /// -0.014): the moved sleepers shift the sensors' quasi-static peaks, which the speed fit
-/// reads as a slower train; the calibration takes that bias into each candidate. What stays
-/// is the conditions' own error (36 of 42 flats found, loads 7.5 % RMS), which no track
-/// candidate explains. FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
+/// reads as a slower train; the calibration takes that bias into each candidate.
+/// FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
 #[test]
-#[ignore = "heavy and failing on the gain only (session 16, 21 Dec: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6408 m for 0.64, but the held-out gain is 0.45 < 0.5; 3335 wheel runs, 20 min on 2 loaded cores). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+#[ignore = "heavy and failing on the gain only (21 Dec: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6408 m for 0.64, held-out gain 0.45 < 0.5; 3335 wheel runs, 995 s alone; with FLATD_FLAT_LOW_BAND=1 it passes, gain 0.84, but the null case then fails). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
 fn dsp_bay_spacing_is_named_and_fitted() {
     let e = Effect::BaySpacing {
         bay: 2,
@@ -344,8 +387,14 @@ fn dsp_bay_spacing_is_named_and_fitted() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(40);
     let cal = std::env::var("FLATD_BAY_SPEED_CAL").map_or(true, |v| v != "0");
+    // FLATD_BAY_CONDITIONS=truth diagnoses the same recording with the truth's conditions
+    // instead (what is left with perfect conditions).
+    let source = match std::env::var("FLATD_BAY_CONDITIONS").as_deref() {
+        Ok("truth") => ConditionsSource::Truth,
+        _ => ConditionsSource::Dsp,
+    };
     let t = std::time::Instant::now();
-    let (_, d) = run_dsp_n(Some(e), 16, n, cal);
+    let (_, d) = run_n_from(Some(e), 16, n, cal, source);
     eprintln!(
         "{n} passages through the DSP path (speed calibration {cal}): generate + diagnose {:?}",
         t.elapsed()

@@ -199,20 +199,35 @@ fn quant(x: f64, q: f64) -> f64 {
     (x / q).round() * q
 }
 
+/// Band of the strike's low-band RMS ([`impact_features`] index 5), Hz: the rail-on-pad range
+/// where a flat's impulse carries most of its energy relative to its peak (the peak and RMS
+/// are dominated by the kilohertz ringing).
+pub(crate) const STRIKE_LOW_BAND_HZ: [f64; 2] = [250.0, 800.0];
+
 /// Peak and RMS over `[t - 2 ms, t + 25 ms]` (the analyzer's impact window), mean over
 /// `chans`, of `sig(c)` sampled from `first` on the grid; plus the background RMS over
-/// `[t - 45 ms, t - 5 ms]`.
+/// `[t - 45 ms, t - 5 ms]`; the first-difference RMS in both; and the RMS of the signal
+/// band-passed to [`STRIKE_LOW_BAND_HZ`] (second-order band-pass run from the background's
+/// start) in both: `[peak, rms, bg, drms, bg_d, low, bg_low]`.
 fn impact_features(
     sig: &dyn Fn(usize, i64) -> Option<f64>,
     chans: &[usize],
     k_imp: i64,
     fs: f64,
-) -> Option<[f64; 5]> {
+) -> Option<[f64; 7]> {
     let k0 = k_imp - (0.002 * fs).round() as i64;
     let k1 = k_imp + (0.025 * fs).round() as i64;
     let b0 = k_imp - (0.045 * fs).round() as i64;
     let b1 = k_imp - (0.005 * fs).round() as i64;
-    let mut acc = [0.0; 5];
+    // RBJ band-pass (0 dB at the centre) over the low band.
+    let [flo, fhi] = STRIKE_LOW_BAND_HZ;
+    let f0 = (flo * fhi).sqrt();
+    let w0 = 2.0 * std::f64::consts::PI * f0 / fs;
+    let alpha = w0.sin() / (2.0 * f0 / (fhi - flo));
+    let a0 = 1.0 + alpha;
+    let (bb0, bb2) = (alpha / a0, -alpha / a0);
+    let (aa1, aa2) = (-2.0 * w0.cos() / a0, (1.0 - alpha) / a0);
+    let mut acc = [0.0; 7];
     for &c in chans {
         let (mut p, mut s, mut sd, mut nn) = (0.0f64, 0.0, 0.0, 0usize);
         let mut prev = sig(c, k0 - 1)?;
@@ -234,6 +249,22 @@ fn impact_features(
                 nb += 1;
             }
         }
+        // The low band, the filter running through the background into the window.
+        let (mut x1, mut x2, mut y1, mut y2) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let (mut sl, mut nl, mut sbl, mut nbl) = (0.0, 0usize, 0.0, 0usize);
+        for k in b0..k1 {
+            let x = sig(c, k).unwrap_or(0.0);
+            let y = bb0 * x + bb2 * x2 - aa1 * y1 - aa2 * y2;
+            (x2, x1, y2, y1) = (x1, x, y1, y);
+            if k >= k0 {
+                sl += y * y;
+                nl += 1;
+            } else if k >= b0 + (0.01 * fs).round() as i64 && k < b1 {
+                // After 10 ms of settling.
+                sbl += y * y;
+                nbl += 1;
+            }
+        }
         let nn = nn.max(1) as f64;
         let nb = nb.max(1) as f64;
         let f = [
@@ -242,8 +273,10 @@ fn impact_features(
             (sb / nb).sqrt(),
             (sd / nn).sqrt(),
             (sbd / nb).sqrt(),
+            (sl / nl.max(1) as f64).sqrt(),
+            (sbl / nbl.max(1) as f64).sqrt(),
         ];
-        for k in 0..5 {
+        for k in 0..7 {
             acc[k] += f[k];
         }
     }
@@ -278,6 +311,8 @@ struct FlatFit {
     bg: f64,
     drms: f64,
     bg_d: f64,
+    low: f64,
+    bg_low: f64,
     shift_m: f64,
     /// (L, mean ln ratio of peak and RMS, ln ratio of the first-difference RMS).
     tried: Vec<(f64, f64, f64)>,
@@ -442,7 +477,8 @@ pub fn estimate_conditions(
                 .map(|s| s.channel)
                 .collect();
             let k_imp = ((t_imp - t0) as f64 * 1e-9 * fs).round() as i64;
-            let Some([peak, rms, bg, drms, bg_d]) = impact_features(&meas_sig, &chans, k_imp, fs)
+            let Some([peak, rms, bg, drms, bg_d, low, bg_low]) =
+                impact_features(&meas_sig, &chans, k_imp, fs)
             else {
                 continue;
             };
@@ -463,6 +499,8 @@ pub fn estimate_conditions(
                     bg,
                     drms,
                     bg_d,
+                    low,
+                    bg_low,
                     shift_m: 0.0,
                     tried: Vec::new(),
                 });
@@ -566,11 +604,16 @@ pub fn estimate_conditions(
             let k_imp = ((imp.t_ns - t0) as f64 * 1e-9 * fs).round() as i64;
             let sig = |c: usize, k: i64| -> Option<f64> { wheel_sample(res, c, k) };
             match impact_features(&sig, &f.chans, k_imp, fs) {
-                Some([pk, rm, _, dr, _]) if pk > 0.0 && rm > 0.0 && dr > 0.0 => {
+                Some([pk, rm, _, dr, _, lo, _]) if pk > 0.0 && rm > 0.0 && dr > 0.0 => {
                     // Roughness and noise add in power to the single wheel's impact.
                     let rm_tot = (rm * rm + f.bg * f.bg).sqrt();
                     let dr_tot = (dr * dr + f.bg_d * f.bg_d).sqrt();
-                    let m = 0.5 * ((pk / f.peak).ln() + (rm_tot / f.rms).ln());
+                    let lo_tot = (lo * lo + f.bg_low * f.bg_low).sqrt();
+                    let m = if opts.flat_fit_low_band && lo_tot > 0.0 && f.low > 0.0 {
+                        ((pk / f.peak).ln() + (rm_tot / f.rms).ln() + (lo_tot / f.low).ln()) / 3.0
+                    } else {
+                        0.5 * ((pk / f.peak).ln() + (rm_tot / f.rms).ln())
+                    };
                     f.tried.push((l, m, (dr_tot / f.drms).ln()));
                 }
                 _ => f.tried.push((l, f64::NAN, f64::NAN)),

@@ -97,6 +97,13 @@ pub struct DiagnoseOptions {
     /// sleeper-2 fits (open).
     #[serde(default)]
     pub speed_calibration: bool,
+    /// DSP path: fit each flat to the strike's low-band RMS (250-800 Hz) as well as its peak
+    /// and RMS (mean of the three ln ratios), so the fitted flat also reproduces the rail-on-pad
+    /// range of the measured strike. Off by default: it brings the 40-passage bay-spacing case
+    /// from a gain of 0.45 to 0.84, but the null case then names a bay-3 spacing of 0.603 m
+    /// (open; see `docs/discrepancy.md`).
+    #[serde(default)]
+    pub flat_fit_low_band: bool,
 }
 
 fn default_track_finalists() -> usize {
@@ -275,6 +282,7 @@ impl Default for DiagnoseOptions {
             track_finalists: default_track_finalists(),
             conditions: None,
             speed_calibration: false,
+            flat_fit_low_band: false,
         }
     }
 }
@@ -358,6 +366,20 @@ pub struct Deviation {
     pub z_before: f64,
     /// After the extension.
     pub z_after: f64,
+}
+
+/// One group's share of the mean square z (see [`Diagnosis::share_by_feature`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiscrepancyShare {
+    /// `channel <c>`, `bands <lo>-<hi> Hz`, `pinned-pinned centroid`, `quasi-static bands`
+    /// or `quasi-static shape`.
+    pub group: String,
+    /// Number of features in the group.
+    pub n_features: usize,
+    /// Share of the nominal twin's mean square z.
+    pub before: f64,
+    /// Share of the extended twin's.
+    pub after: f64,
 }
 
 /// One compared feature per held-out passage, measured / nominal / extended (for the report's
@@ -471,6 +493,18 @@ pub struct Diagnosis {
     /// ([`product_gain`]; CLI `--product`).
     #[serde(default)]
     pub product_gain: Option<ProductGain>,
+    /// The features the extended model still disagrees on most (largest |z_after|, held out):
+    /// what is left to explain.
+    #[serde(default)]
+    pub worst_after: Vec<Deviation>,
+    /// The mean square z (before and after) split by kind of feature: each group's share,
+    /// `sum z^2 / n_features` over its features, so that the groups add up to
+    /// `mean_square_z_before` and `mean_square_z_after`.
+    #[serde(default)]
+    pub share_by_feature: Vec<DiscrepancyShare>,
+    /// The same split by channel.
+    #[serde(default)]
+    pub share_by_channel: Vec<DiscrepancyShare>,
     /// DSP path, track cause named: the extended twin's static loads over the conditions'
     /// (the nominal twin's), geometric mean over the held-out wheels, from the per-candidate
     /// load calibration (e.g. above 1 for a stiffer track, whose smaller quasi-static peaks
@@ -1637,17 +1671,76 @@ pub fn diagnose_cached(
     order.sort_by(|&a, &b| z0[b].abs().total_cmp(&z0[a].abs()));
     let mean_of =
         |f: &[Vec<f64>], k: usize| f.iter().map(|v| v[k]).sum::<f64>() / f.len().max(1) as f64;
-    let worst = order
-        .iter()
-        .take(12)
-        .map(|&k| Deviation {
-            channel: k / np,
-            feature: band_name(k % np),
-            difference: mean_of(&mf_ho, k) - mean_of(&nf_ho, k),
-            z_before: z0[k],
-            z_after: z1[k],
-        })
-        .collect();
+    // The 12 features of largest |z| (before or after), each with its mean measured minus
+    // simulated difference against `sim`.
+    let deviations = |z: &[f64], sim: &[Vec<f64>]| -> Vec<Deviation> {
+        let mut by: Vec<usize> = (0..nf).collect();
+        by.sort_by(|&a, &b| z[b].abs().total_cmp(&z[a].abs()));
+        by.iter()
+            .take(12)
+            .map(|&k| Deviation {
+                channel: k / np,
+                feature: band_name(k % np),
+                difference: mean_of(&mf_ho, k) - mean_of(sim, k),
+                z_before: z0[k],
+                z_after: z1[k],
+            })
+            .collect()
+    };
+    let worst = deviations(&z0, &nf_ho);
+    let worst_after = deviations(&z1, &ext_f_ho);
+    // Shares of the mean square z by kind of feature (the PSD bands in five ranges around the
+    // pinned-pinned frequency) and by channel.
+    let band_groups = [
+        (0.0, 0.3 * f_pp),
+        (0.3 * f_pp, 0.7 * f_pp),
+        (0.7 * f_pp, 1.45 * f_pp),
+        (1.45 * f_pp, 3.5 * f_pp),
+        (3.5 * f_pp, f64::INFINITY),
+    ];
+    let group_of = |j: usize| -> String {
+        if j < n_bands {
+            let fc = (ctx.plan.edges_hz[j] * ctx.plan.edges_hz[j + 1]).sqrt();
+            let (lo, hi) = band_groups
+                .iter()
+                .copied()
+                .find(|&(lo, hi)| fc >= lo && fc < hi)
+                .unwrap_or(band_groups[4]);
+            let lo = lo.max(ctx.plan.edges_hz[0]);
+            let hi = hi.min(*ctx.plan.edges_hz.last().unwrap_or(&hi));
+            format!("bands {lo:.0}-{hi:.0} Hz")
+        } else if j == n_bands {
+            "pinned-pinned centroid".into()
+        } else if j < ctx.plan.shape_index() {
+            "quasi-static bands".into()
+        } else {
+            "quasi-static shape".into()
+        }
+    };
+    let shares = |key: &dyn Fn(usize) -> String| -> Vec<DiscrepancyShare> {
+        let mut out: Vec<DiscrepancyShare> = Vec::new();
+        for k in 0..nf {
+            let g = key(k);
+            let i = match out.iter().position(|s| s.group == g) {
+                Some(i) => i,
+                None => {
+                    out.push(DiscrepancyShare {
+                        group: g,
+                        n_features: 0,
+                        before: 0.0,
+                        after: 0.0,
+                    });
+                    out.len() - 1
+                }
+            };
+            out[i].n_features += 1;
+            out[i].before += z0[k] * z0[k] / nf as f64;
+            out[i].after += z1[k] * z1[k] / nf as f64;
+        }
+        out
+    };
+    let share_by_feature = shares(&|k| group_of(k % np));
+    let share_by_channel = shares(&|k| format!("channel {}", k / np));
     let worst_series = order.first().map(|&k| FeatureSeries {
         channel: k / np,
         feature: band_name(k % np),
@@ -1715,6 +1808,9 @@ pub fn diagnose_cached(
         worst,
         spectra,
         worst_series,
+        worst_after,
+        share_by_feature,
+        share_by_channel,
         wheel_runs: ctx.runs + conditions.wheel_runs,
         twin_load_ratio,
         conditions: Some(conditions),

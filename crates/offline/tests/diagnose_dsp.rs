@@ -366,7 +366,9 @@ fn dsp_randomised_case() {
 ///   0.6417 m, 1.56 -> 0.10, gain 0.94; 2160 runs, 444 s.
 /// - the low-band flat fit (FLATD_FLAT_LOW_BAND=1): bay 2 at 0.6336 m, 0.70 -> 0.11, gain
 ///   0.84 (passes), 670 s; but under the same setting `dsp_null_case_names_none` fails (bay 3
-///   at 0.603 m named, held-out score 51 below the nominal's), so it is not the default.
+///   at 0.603 m named, held-out score 51 below the nominal's) and so do
+///   `dsp_voided_sleeper_is_named_and_fitted` (sleeper 2 at x0.42 for x0.1, gain 0.47) and
+///   `dsp_randomised_case` (gain 0.495), so it is not the default.
 /// - 40 passages, calibration off: bay 2 at 0.6467 m, gain 0.38; 2903 runs.
 /// - 20 passages, calibration off (2026-12-16): named none (bay 2 at 0.6566 m, held-out D
 ///   1.80 against the nominal's 1.44).
@@ -376,7 +378,7 @@ fn dsp_randomised_case() {
 /// reads as a slower train; the calibration takes that bias into each candidate.
 /// FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
 #[test]
-#[ignore = "heavy and failing on the gain only (21 Dec: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6408 m for 0.64, held-out gain 0.45 < 0.5; 3335 wheel runs, 995 s alone; with FLATD_FLAT_LOW_BAND=1 it passes, gain 0.84, but the null case then fails). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+#[ignore = "heavy and failing on the gain only (21 Dec: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6408 m for 0.64, held-out gain 0.45 < 0.5; 3335 wheel runs, 995 s alone; with FLATD_FLAT_LOW_BAND=1 it passes, gain 0.84, but the null and voided-sleeper cases then fail). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
 fn dsp_bay_spacing_is_named_and_fitted() {
     let e = Effect::BaySpacing {
         bay: 2,

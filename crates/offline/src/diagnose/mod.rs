@@ -100,8 +100,9 @@ pub struct DiagnoseOptions {
     /// DSP path: fit each flat to the strike's low-band RMS (250-800 Hz) as well as its peak
     /// and RMS (mean of the three ln ratios), so the fitted flat also reproduces the rail-on-pad
     /// range of the measured strike. Off by default: it brings the 40-passage bay-spacing case
-    /// from a gain of 0.45 to 0.84, but the null case then names a bay-3 spacing of 0.603 m
-    /// (open; see `docs/discrepancy.md`).
+    /// from a gain of 0.45 to 0.84, but the null case then names a bay-3 spacing of 0.603 m and
+    /// the voided-sleeper cases miss (sleeper 2 fitted x0.42 for x0.1); open, see
+    /// `docs/discrepancy.md`.
     #[serde(default)]
     pub flat_fit_low_band: bool,
 }

@@ -78,7 +78,11 @@ fn bench_predict(c: &mut Criterion) {
     // 6 inputs), on inputs spread around its training mean.
     let shipped =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/load-ratio-gp.json");
-    if let Ok(m) = flatd_model::GpModel::load(&shipped) {
+    let loaded = flatd_model::GpModel::load(&shipped);
+    if let Err(e) = &loaded {
+        eprintln!("one_wheel_shipped skipped: {}: {e}", shipped.display());
+    }
+    if let Ok(m) = loaded {
         let f = m.file();
         let d = f.input_mean.len();
         let xs: Vec<f64> = (0..256 * d)

@@ -398,7 +398,7 @@ fn dsp_bay_spacing_is_named_and_fitted() {
     let t = std::time::Instant::now();
     let (_, d) = run_n_from(Some(e), 16, n, cal, source);
     eprintln!(
-        "{n} passages through the DSP path (speed calibration {cal}): generate + diagnose {:?}",
+        "{n} passages, {source:?} conditions (speed calibration {cal}): generate + diagnose {:?}",
         t.elapsed()
     );
     if let Err(m) = check_named_and_fitted(&d, &e) {

@@ -314,7 +314,8 @@ struct FlatFit {
     low: f64,
     bg_low: f64,
     shift_m: f64,
-    /// (L, mean ln ratio of peak and RMS, ln ratio of the first-difference RMS).
+    /// (L, misfit: mean ln ratio of peak and RMS, and of the low-band RMS with
+    /// [`DiagnoseOptions::flat_fit_low_band`], ln ratio of the first-difference RMS).
     tried: Vec<(f64, f64, f64)>,
 }
 

@@ -18,6 +18,11 @@
 //! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
 //! passes since the per-candidate speed calibration, but it is heavy; see
 //! `docs/discrepancy.md`).
+//! Switches for experiments (all off by default): `FLATD_FLAT_LOW_BAND=1` (the low-band flat
+//! fit), `FLATD_RUN_FADE=1` (wheel runs faded at their ends in the generator and the diagnosis;
+//! with it the voided sleeper fits x0.36 and the bay case names none, see
+//! `DiagnoseOptions::run_fade_m`), `FLATD_SPEED_CAL=1` (the default cases with the speed
+//! calibration), `FLATD_BAY_CONDITIONS=truth` (the bay recording with the truth's conditions).
 
 mod common;
 use common::{assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted, test_site};
@@ -43,7 +48,18 @@ fn gen_opts_n(seed: u64, n_passages: usize) -> GenOptions {
         seed,
         n_passages,
         gap_s: 4.2,
+        run_fade_m: run_fade_m(),
         ..GenOptions::default()
+    }
+}
+
+/// FLATD_RUN_FADE=1: the wheel runs faded at their ends in the generator and the diagnosis
+/// alike (off by default: see `DiagnoseOptions::run_fade_m`).
+fn run_fade_m() -> f64 {
+    if std::env::var("FLATD_RUN_FADE").is_ok_and(|v| v == "1") {
+        flatd_offline::diagnose::passages::RUN_FADE_M
+    } else {
+        0.0
     }
 }
 
@@ -78,7 +94,9 @@ fn case(hidden: Option<Effect>) -> Arc<Case> {
         .or_default()
         .clone();
     slot.get_or_init(|| {
-        let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8, false);
+        // FLATD_SPEED_CAL=1: the default cases with the per-candidate speed calibration.
+        let cal = std::env::var("FLATD_SPEED_CAL").is_ok_and(|v| v == "1");
+        let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8, cal);
         Arc::new(Case {
             measured,
             diagnosis,
@@ -152,6 +170,7 @@ fn run_n_from(
         // FLATD_FLAT_LOW_BAND=1: the flats fitted to the strike's low band too (off by
         // default: see `DiagnoseOptions::flat_fit_low_band`).
         flat_fit_low_band: std::env::var("FLATD_FLAT_LOW_BAND").is_ok_and(|v| v == "1"),
+        run_fade_m: run_fade_m(),
         ..DiagnoseOptions::default()
     };
     let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");

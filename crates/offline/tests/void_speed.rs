@@ -47,7 +47,7 @@ fn dsp_axles(site: &Site, res: &[WheelResult], fs: f64) -> Vec<flatd_dsp::AxleTr
             ..r.clone()
         })
         .collect();
-    let mut ch = superpose(&shifted, 0, len);
+    let mut ch = superpose(&shifted, 0, len, 0.0);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     for x in ch.iter_mut() {
         add_noise(x, 0.3, &mut rng);

@@ -414,8 +414,15 @@ pub fn estimate_conditions(
         for (i, p) in passages.iter_mut().enumerate() {
             let (a, n) = spans[i];
             let res = &results[a..a + n];
-            let Some(sp_axles) =
-                sim_quasi_static(site, res, fs, t0, opts.noise_rms_mps2, seed_of(i) ^ 1)?
+            let Some(sp_axles) = sim_quasi_static(
+                site,
+                res,
+                fs,
+                t0,
+                opts.noise_rms_mps2,
+                seed_of(i) ^ 1,
+                opts.run_fade_m,
+            )?
             else {
                 notes.push(format!(
                     "passage {}: the nominal twin's passage found no axle: nominal loads",
@@ -767,7 +774,7 @@ pub fn estimate_conditions(
 /// The operational DSP's axle tracks of one simulated passage (`res`: its wheel runs on the
 /// recording's grid of `fs` Hz, sample 0 at `t0_ns`): the runs superposed with 1.2 s of quiet
 /// ahead so the analyzer learns its floor and keeps its 1 s pre-roll, and 0.5 s after, white
-/// noise of `noise_rms` seeded by `seed`. None when the analyzer finds no axle. Used for the nominal
+/// noise of `noise_rms` seeded by `seed` (each run faded over `fade_m`, see [`superpose`]). None when the analyzer finds no axle. Used for the nominal
 /// load calibration here and the per-candidate one in the diagnosis.
 pub(crate) fn sim_quasi_static(
     site: &Site,
@@ -776,6 +783,7 @@ pub(crate) fn sim_quasi_static(
     t0_ns: i64,
     noise_rms: f64,
     seed: u64,
+    fade_m: f64,
 ) -> Result<Option<Vec<flatd_dsp::AxleTrack>>, DiagnoseError> {
     let lo = res.iter().map(|r| r.first_sample).min().unwrap_or(0);
     let hi = res
@@ -785,7 +793,7 @@ pub(crate) fn sim_quasi_static(
         .unwrap_or(0);
     let start = lo - (1.2 * fs) as i64;
     let len = (hi - start) as usize + (0.5 * fs) as usize;
-    let mut ch = superpose_from(res, start, len);
+    let mut ch = superpose_from(res, start, len, fade_m);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for x in ch.iter_mut() {
         add_noise(x, noise_rms, &mut rng);
@@ -854,9 +862,14 @@ fn wheel_sample(r: &WheelResult, c: usize, k: i64) -> Option<f64> {
 }
 
 /// [`superpose`] for a start that may lie before sample 0 of the grid.
-fn superpose_from(results: &[WheelResult], start: i64, len: usize) -> [Vec<f32>; N_CHANNELS] {
+fn superpose_from(
+    results: &[WheelResult],
+    start: i64,
+    len: usize,
+    fade_m: f64,
+) -> [Vec<f32>; N_CHANNELS] {
     if start >= 0 {
-        return superpose(results, start as usize, len);
+        return superpose(results, start as usize, len, fade_m);
     }
     let shifted: Vec<WheelResult> = results
         .iter()
@@ -865,5 +878,5 @@ fn superpose_from(results: &[WheelResult], start: i64, len: usize) -> [Vec<f32>;
             ..r.clone()
         })
         .collect();
-    superpose(&shifted, 0, len)
+    superpose(&shifted, 0, len, fade_m)
 }

@@ -35,6 +35,10 @@ pub struct GenOptions {
     pub twin: TwinOptions,
     /// Worker threads.
     pub threads: usize,
+    /// Fade of each wheel run's sensor signals at its ends, m of travel (0: cut off; see
+    /// [`super::passages::superpose`]). Use the diagnosis' `run_fade_m`.
+    #[serde(default)]
+    pub run_fade_m: f64,
 }
 
 impl Default for GenOptions {
@@ -49,6 +53,7 @@ impl Default for GenOptions {
             gap_s: 0.05,
             twin: super::fast_twin_options(),
             threads: 2,
+            run_fade_m: 0.0,
         }
     }
 }
@@ -197,7 +202,7 @@ pub fn generate_mechanical(
     }
     let results = run_all(&model, &runs, opts.threads)?;
     let n = ((t_s + 0.05) * fs).ceil() as usize;
-    let channels = superpose(&results, 0, n);
+    let channels = superpose(&results, 0, n, opts.run_fade_m);
     // Truth per wheel from its run.
     let mut k = 0;
     for t in truths.iter_mut() {

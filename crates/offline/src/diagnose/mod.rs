@@ -105,6 +105,15 @@ pub struct DiagnoseOptions {
     /// `docs/discrepancy.md`.
     #[serde(default)]
     pub flat_fit_low_band: bool,
+    /// Fade of each re-simulated wheel run's sensor signals at its ends, m of travel (0: cut
+    /// off; [`passages::RUN_FADE_M`] when on; see [`passages::superpose`]). A run cut off
+    /// abruptly puts a random transient into the quasi-static shape of the sensor where the
+    /// other axle's run ends (sensor 3 of the test site). Off by default: with it the DSP-path
+    /// null case's shape disagreement at bay 3 goes (share 0.212 -> 0.068), but the voided
+    /// sleeper then fits x0.36 for x0.1; open, see `docs/discrepancy.md`. A generated
+    /// recording must use the same value (`GenOptions::run_fade_m`).
+    #[serde(default)]
+    pub run_fade_m: f64,
 }
 
 fn default_track_finalists() -> usize {
@@ -284,6 +293,7 @@ impl Default for DiagnoseOptions {
             conditions: None,
             speed_calibration: false,
             flat_fit_low_band: false,
+            run_fade_m: 0.0,
         }
     }
 }
@@ -927,6 +937,7 @@ impl Ctx<'_> {
                     self.t0_ns,
                     self.opts.noise_rms_mps2,
                     self.opts.seed ^ 0x0005_AFE5 ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                    self.opts.run_fade_m,
                 )?
                 .map(|axles| DspView::new(&axles))
             } else {
@@ -941,7 +952,8 @@ impl Ctx<'_> {
                 _ => None,
             }
             .unwrap_or(0.0);
-            let mut ch = passages::superpose(&results[a..a + n], w.start, w.len);
+            let mut ch =
+                passages::superpose(&results[a..a + n], w.start, w.len, self.opts.run_fade_m);
             let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(
                 self.opts.seed.wrapping_add(1 + i as u64),
             );

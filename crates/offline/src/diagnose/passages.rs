@@ -110,21 +110,57 @@ pub fn run_all(
     Ok(out)
 }
 
+/// A length of travel over which to fade each wheel run's sensor signals in at its start and
+/// out at its end in [`superpose`], m: one nominal bay (the runs start and end two bays outside
+/// the zone, see [`super::fast_twin_options`]). The value `GenOptions::run_fade_m` and
+/// `DiagnoseOptions::run_fade_m` take when switched on (opt-in, see `docs/discrepancy.md`).
+pub const RUN_FADE_M: f64 = 0.6;
+
 /// Adds wheel results into six channels covering grid samples `start .. start + len`.
-pub fn superpose(results: &[WheelResult], start: usize, len: usize) -> [Vec<f32>; N_CHANNELS] {
+///
+/// With `fade_m > 0`, each run's signals fade in over its first and out over its last `fade_m`
+/// of travel (raised cosine); with 0 they are cut off, as before 2026-12-22. A run starts with
+/// the track at rest under the wheel's static load and ends where the simulation stops, so its
+/// sensor signals jump there: at the sensor a wheel 2-3 m away still carries about a tenth of
+/// its quasi-static peak plus its roughness ringing (10-20 m/s^2 RMS 2 m away at 25 m/s). Cut
+/// off abruptly, the jump passes the quasi-static low-pass of the comparison
+/// ([`super::features::qs_shape`]) as a random transient. With the 2.2 m wheelbase of the
+/// generated bogies, the leading axle's run ends 0.5 m of travel after the trailing axle passes
+/// the last sensor of the test site, so every sensor-3 shape carried such a transient: it held
+/// the largest disagreements of the null cases (channels 2 and 5, z up to 4 on 4 held-out
+/// passages). A fade spreads the cut over a bay.
+pub fn superpose(
+    results: &[WheelResult],
+    start: usize,
+    len: usize,
+    fade_m: f64,
+) -> [Vec<f32>; N_CHANNELS] {
     let mut ch: [Vec<f32>; N_CHANNELS] = Default::default();
     for c in ch.iter_mut() {
         *c = vec![0.0; len];
     }
     for r in results {
+        let n_fade = if fade_m > 0.0 && r.speed_mps.is_finite() && r.speed_mps > 0.0 {
+            (fade_m / r.speed_mps * r.fs_hz).round() as usize
+        } else {
+            0
+        };
         for (sig, &c) in r.accel_mps2.iter().zip(&r.sensor_channels) {
             if c >= N_CHANNELS {
                 continue;
             }
+            let n = sig.len();
+            let nf = n_fade.min(n / 2);
             for (k, &a) in sig.iter().enumerate() {
                 let g = r.first_sample + k as i64 - start as i64;
                 if g >= 0 && (g as usize) < len {
-                    ch[c][g as usize] += a;
+                    let e = k.min(n - 1 - k);
+                    let w = if e < nf {
+                        0.5 - 0.5 * (std::f64::consts::PI * (e as f64 + 0.5) / nf as f64).cos()
+                    } else {
+                        1.0
+                    };
+                    ch[c][g as usize] += (f64::from(a) * w) as f32;
                 }
             }
         }
@@ -151,4 +187,54 @@ pub fn channel_side(site: &Site, ch: usize) -> Option<Side> {
         .iter()
         .find(|s| s.channel == ch)
         .map(|s| s.rail)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(first: i64, n: usize, speed: f64) -> WheelResult {
+        WheelResult {
+            t0_ns: 0,
+            first_sample: first,
+            fs_hz: 25_600.0,
+            contact_force_n: Vec::new(),
+            accel_mps2: vec![vec![2.0; n]],
+            sensor_channels: vec![1],
+            impacts: Vec::new(),
+            peak_contact_force_n: 0.0,
+            load_ratio: 1.0,
+            static_load_n: 65_000.0,
+            mean_contact_force_n: 65_000.0,
+            loss_of_contact: false,
+            speed_mps: speed,
+            direction: 1,
+            t_at_origin_ns: 0,
+        }
+    }
+
+    /// Without a fade the runs add as they are; with one, a run's signal rises as a raised
+    /// cosine over `fade_m / speed` at each end (0.6 m at 20 m/s: 768 samples), is untouched in
+    /// between, and the fade is symmetric.
+    #[test]
+    fn superpose_fades_each_run_at_its_ends() {
+        let r = [result(10, 4000, 20.0)];
+        let cut = superpose(&r, 0, 4100, 0.0);
+        assert!(cut[1][10..4010].iter().all(|&v| v == 2.0));
+        assert!(cut[1][..10]
+            .iter()
+            .chain(&cut[1][4010..])
+            .all(|&v| v == 0.0));
+        assert!(cut[0].iter().all(|&v| v == 0.0));
+        let faded = superpose(&r, 0, 4100, 0.6);
+        let y = &faded[1][10..4010];
+        assert!(y[0] > 0.0 && y[0] < 1e-4, "{}", y[0]);
+        assert!((y[383] - 1.0).abs() < 0.01, "half way: {}", y[383]);
+        assert!(y[767] < 2.0 && y[767] > 1.999);
+        assert!(y[768..4000 - 768].iter().all(|&v| v == 2.0));
+        for k in 0..768 {
+            assert_eq!(y[k], y[3999 - k]);
+        }
+        assert!(y.windows(2).take(767).all(|w| w[1] > w[0]));
+    }
 }

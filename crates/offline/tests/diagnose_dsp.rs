@@ -53,10 +53,15 @@ fn gen_opts_n(seed: u64, n_passages: usize) -> GenOptions {
     }
 }
 
+/// An experiment switch of this binary (module doc): on when the variable is `1`.
+fn switch(name: &str) -> bool {
+    std::env::var(name).is_ok_and(|v| v == "1")
+}
+
 /// FLATD_RUN_FADE=1: the wheel runs faded at their ends in the generator and the diagnosis
 /// alike (off by default: see `DiagnoseOptions::run_fade_m`).
 fn run_fade_m() -> f64 {
-    if std::env::var("FLATD_RUN_FADE").is_ok_and(|v| v == "1") {
+    if switch("FLATD_RUN_FADE") {
         flatd_offline::diagnose::passages::RUN_FADE_M
     } else {
         0.0
@@ -95,7 +100,7 @@ fn case(hidden: Option<Effect>) -> Arc<Case> {
         .clone();
     slot.get_or_init(|| {
         // FLATD_SPEED_CAL=1: the default cases with the per-candidate speed calibration.
-        let cal = std::env::var("FLATD_SPEED_CAL").is_ok_and(|v| v == "1");
+        let cal = switch("FLATD_SPEED_CAL");
         let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8, cal);
         Arc::new(Case {
             measured,
@@ -169,7 +174,7 @@ fn run_n_from(
         speed_calibration,
         // FLATD_FLAT_LOW_BAND=1: the flats fitted to the strike's low band too (off by
         // default: see `DiagnoseOptions::flat_fit_low_band`).
-        flat_fit_low_band: std::env::var("FLATD_FLAT_LOW_BAND").is_ok_and(|v| v == "1"),
+        flat_fit_low_band: switch("FLATD_FLAT_LOW_BAND"),
         run_fade_m: run_fade_m(),
         ..DiagnoseOptions::default()
     };

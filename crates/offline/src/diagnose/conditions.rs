@@ -774,8 +774,9 @@ pub fn estimate_conditions(
 /// The operational DSP's axle tracks of one simulated passage (`res`: its wheel runs on the
 /// recording's grid of `fs` Hz, sample 0 at `t0_ns`): the runs superposed with 1.2 s of quiet
 /// ahead so the analyzer learns its floor and keeps its 1 s pre-roll, and 0.5 s after, white
-/// noise of `noise_rms` seeded by `seed` (each run faded over `fade_m`, see [`superpose`]). None when the analyzer finds no axle. Used for the nominal
-/// load calibration here and the per-candidate one in the diagnosis.
+/// noise of `noise_rms` seeded by `seed` (each run faded over `fade_m`, see [`superpose`]).
+/// None when the analyzer finds no axle. Used for the nominal load calibration here and the
+/// per-candidate one in the diagnosis.
 pub(crate) fn sim_quasi_static(
     site: &Site,
     res: &[WheelResult],

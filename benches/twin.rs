@@ -53,6 +53,20 @@ fn one_wheel(c: &mut Criterion) {
     g.bench_function("one_wheel_10_bays_24mps", |b| {
         b.iter(|| model.run_wheel(&run).expect("run"))
     });
+    // The same run with the Hann-spread moving load (opt-in), side by side.
+    let spread = TwinModel::from_layout(
+        &layout,
+        &TwinOptions {
+            moving_load: flatd_twin::MovingLoad::Spread {
+                half_length_m: 0.01,
+            },
+            ..opts
+        },
+    )
+    .expect("model");
+    g.bench_function("one_wheel_10_bays_24mps_spread_load", |b| {
+        b.iter(|| spread.run_wheel(&run).expect("run"))
+    });
     g.bench_function("model_build_example_site", |b| {
         b.iter(|| TwinModel::new(&site, &opts).expect("model"))
     });

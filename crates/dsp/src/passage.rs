@@ -1464,9 +1464,22 @@ pub(crate) fn analyse(
         // wheels on the same side of the sensors (same arrival order, same decay), so only
         // wheels within half a turn (plus 0.3 m of position uncertainty) are candidates.
         let xc = xc_rail(r);
+        let in_range = |x: f64| (x - xc).abs() <= plan.half_turn_m + 0.3;
+        // The arrival-time gate is relative to the best-fitting wheel in range: far along the
+        // rail a burst arrives dispersed (its first difference rises late at a sensor 1.3 m
+        // away: 0.9 ms behind the bending group velocity on the twin without the moving-load
+        // harmonics, which used to bury those onsets), so every wheel can miss the absolute
+        // limit; the onsets then tell the wheels apart only when one fits four times better.
+        let best_res = axles
+            .iter()
+            .map(|a| a.position_m(t_pk_ns))
+            .filter(|x| in_range(*x))
+            .map(onset_res)
+            .fold(f64::INFINITY, f64::min);
+        let res_max = ONSET_RES_MAX.max(4.0 * best_res);
         for (ai, a) in axles.iter().enumerate() {
             let x = a.position_m(t_pk_ns);
-            if (x - xc).abs() > plan.half_turn_m + 0.3 {
+            if !in_range(x) {
                 continue;
             }
             // Arrival differences more than about 0.29 ms RMS off the pattern of a strike at
@@ -1480,7 +1493,7 @@ pub(crate) fn analyse(
             if (plan.sensor_x_m[cs] - x).abs() > d_near + 0.3 && !sat_b.contains(&c_near) {
                 continue;
             }
-            if onset_res(x) > ONSET_RES_MAX {
+            if onset_res(x) > res_max {
                 continue;
             }
             // The loudest sensor, or the nearest when that one clipped.
@@ -2037,7 +2050,10 @@ pub(crate) fn combine_sensors(
 /// summed over a rail's three sensors. A wrong wheel within half a turn misses by 0.25-1.5 ms
 /// RMS (19-675); the right one fits within 0.03-0.12 ms on the synthetic bench, but on the
 /// twin the middle sensor's onset at 90-120 km/h comes 0.1-0.2 ms late (dispersion: its first
-/// difference peaks later), giving 12-23 for the right wheel. 25 keeps those.
+/// difference peaks later), giving 12-23 for the right wheel. 25 keeps those. Without the
+/// twin's moving-load harmonics (the spread load, 2026-12-23) the far sensors' onsets are
+/// usable too and come later still (a 44 mm rounded flat: 51 for the right wheel), so the
+/// limit applied is the larger of this and four times the best in-range wheel's misfit.
 const ONSET_RES_MAX: f64 = 25.0;
 
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local

@@ -1179,7 +1179,10 @@ mod debug {
         type Line = (u64, String, bool, usize, usize);
         let load = |item: u64| -> Cached {
             let base = if healthy > 0.0 {
-                dir.join(format!("s{seed}-h{healthy}-{item}"))
+                dir.join(format!(
+                    "s{seed}-h{}-{item}",
+                    healthy.to_string().replace('.', "p")
+                ))
             } else {
                 dir.join(format!("s{seed}-{item}"))
             };

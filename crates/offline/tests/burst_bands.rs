@@ -24,6 +24,9 @@ fn burst_contrast_per_band() {
         seed: 11,
         n_passages: 8,
         gap_s: 4.2,
+        run_fade_m: common::run_fade_m(),
+        twin: common::twin_opts(),
+        roughness_min_wavelength_m: common::roughness_min_wavelength_m(),
         ..GenOptions::default()
     };
     let bands: Vec<(&str, Option<Band>, bool, usize)> = vec![

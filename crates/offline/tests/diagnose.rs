@@ -6,10 +6,15 @@
 //! hidden effect, so the diagnoses share their nominal and bracketing re-simulations through
 //! one [`SimCache`]: the first case pays 432 wheel runs, each further one 64 (the finalists'
 //! refinement and held-out simulations). The 8 default cases take about 4 min in release on
-//! 2 shared cores.
+//! 2 shared cores. The switches of `common` (`FLATD_RUN_FADE=0`, `FLATD_SPREAD_LOAD=0`,
+//! `FLATD_SHORT_ROUGHNESS=0`: the diagnosis' simulations as before 2026-12-23) apply to the
+//! generator and the diagnosis alike.
 
 mod common;
-use common::{assert_mount_ch2_3khz, assert_pad_damping_015, param, test_site};
+use common::{
+    assert_mount_ch2_3khz, assert_pad_damping_015, param, roughness_min_wavelength_m, run_fade_m,
+    test_site, twin_opts,
+};
 
 use std::sync::OnceLock;
 
@@ -44,6 +49,9 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     let gen = GenOptions {
         seed,
         n_passages,
+        run_fade_m: run_fade_m(),
+        twin: twin_opts(),
+        roughness_min_wavelength_m: roughness_min_wavelength_m(),
         ..GenOptions::default()
     };
     let shared =
@@ -54,8 +62,14 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
         generate(&site, hidden.as_ref(), &gen).expect("generate")
     };
     let tg = t.elapsed();
-    let d = diagnose_cached(&site, &m, &DiagnoseOptions::default(), cache(), &|_| {})
-        .expect("diagnose");
+    // The experiment switches of `common` (all off by default): the same in the diagnosis.
+    let opts = DiagnoseOptions {
+        run_fade_m: run_fade_m(),
+        twin: twin_opts(),
+        roughness_min_wavelength_m: roughness_min_wavelength_m(),
+        ..DiagnoseOptions::default()
+    };
+    let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
     eprintln!(
         "hidden {:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} gain {:.2} | nominal {:.1} runs {} gen {:?} diag {:?}",
         hidden, d.cause, d.parameters, d.discrepancy_before, d.discrepancy_after, d.gain,
@@ -194,7 +208,7 @@ fn ballast_stiffness_is_named_and_fitted() {
 /// deviation: the pinned-pinned centroid moves 2 % per cm and is resolved to about 1 %).
 /// Also the 20-passage timing case of the issue.
 #[test]
-#[ignore = "heavy (20 passages of its own, no sharing: about 4.5 min in release on 2 shared cores)"]
+#[ignore = "heavy (20 passages of its own, no sharing: about 4.5 min in release on 2 shared cores; passes, 23 Dec: bay 2 at 0.6457 m, gain 0.89)"]
 fn bay_spacing_is_named_and_fitted() {
     let t = std::time::Instant::now();
     let d = run_n(

@@ -18,14 +18,19 @@
 //! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
 //! passes since the per-candidate speed calibration, but it is heavy; see
 //! `docs/discrepancy.md`).
-//! Switches for experiments (all off by default): `FLATD_FLAT_LOW_BAND=1` (the low-band flat
-//! fit), `FLATD_RUN_FADE=1` (wheel runs faded at their ends in the generator and the diagnosis;
-//! with it the voided sleeper fits x0.36 and the bay case names none, see
-//! `DiagnoseOptions::run_fade_m`), `FLATD_SPEED_CAL=1` (the default cases with the speed
-//! calibration), `FLATD_BAY_CONDITIONS=truth` (the bay recording with the truth's conditions).
+//! Switches for experiments: `FLATD_FLAT_LOW_BAND=1` (the low-band flat fit),
+//! `FLATD_SPEED_CAL=1` (the default cases with the speed calibration),
+//! `FLATD_BAY_CONDITIONS=truth` (the bay recording with the truth's conditions); and, in
+//! `common` for `tests/diagnose.rs` too, `FLATD_RUN_FADE=0`, `FLATD_SPREAD_LOAD=0` and
+//! `FLATD_SHORT_ROUGHNESS=0`, which turn off a default of the diagnosis' simulations since
+//! 2026-12-23 (faded wheel runs, the spread moving load, roughness down to 3.15 mm) to compare
+//! with the state before. See `docs/discrepancy.md` for what each does.
 
 mod common;
-use common::{assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted, test_site};
+use common::{
+    assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted,
+    roughness_min_wavelength_m, run_fade_m, switch, test_site, twin_opts,
+};
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -49,22 +54,9 @@ fn gen_opts_n(seed: u64, n_passages: usize) -> GenOptions {
         n_passages,
         gap_s: 4.2,
         run_fade_m: run_fade_m(),
+        twin: twin_opts(),
+        roughness_min_wavelength_m: roughness_min_wavelength_m(),
         ..GenOptions::default()
-    }
-}
-
-/// An experiment switch of this binary (module doc): on when the variable is `1`.
-fn switch(name: &str) -> bool {
-    std::env::var(name).is_ok_and(|v| v == "1")
-}
-
-/// FLATD_RUN_FADE=1: the wheel runs faded at their ends in the generator and the diagnosis
-/// alike (off by default: see `DiagnoseOptions::run_fade_m`).
-fn run_fade_m() -> f64 {
-    if switch("FLATD_RUN_FADE") {
-        flatd_offline::diagnose::passages::RUN_FADE_M
-    } else {
-        0.0
     }
 }
 
@@ -176,6 +168,8 @@ fn run_n_from(
         // default: see `DiagnoseOptions::flat_fit_low_band`).
         flat_fit_low_band: switch("FLATD_FLAT_LOW_BAND"),
         run_fade_m: run_fade_m(),
+        twin: twin_opts(),
+        roughness_min_wavelength_m: roughness_min_wavelength_m(),
         ..DiagnoseOptions::default()
     };
     let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
@@ -291,7 +285,7 @@ fn assert_dsp_case(e: Effect) {
 /// Ignored since 21 Dec to keep CI near its 30-minute guideline: the truth path names and fits
 /// it by default, and the mount resonance stays on as the DSP path's sensor-side case.
 #[test]
-#[ignore = "CI budget: passes (fresh-clone CI of 50a7793, 21 Dec; figures of 16 Dec: named low_pass, order 4 at 4018 Hz for 4000, held-out gain 1.00, 529 wheel runs); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_low_pass -- --ignored --nocapture"]
+#[ignore = "CI budget: passes (23 Dec, the defaults of that day: named low_pass, order 4 at 4044 Hz for 4000, held-out gain 1.00, 564 wheel runs); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_low_pass -- --ignored --nocapture"]
 fn dsp_low_pass_is_named_and_fitted() {
     assert_dsp_case(Effect::LowPass {
         order: 4,
@@ -306,7 +300,7 @@ fn dsp_low_pass_is_named_and_fitted() {
 /// it by default, and the voided sleeper and the pad damping stay on as the DSP path's track
 /// cases.
 #[test]
-#[ignore = "CI budget: passes (fresh-clone CI of 50a7793, 21 Dec; figures of 16 Dec: named pad_stiffness x0.534 for 0.5, held-out gain 0.78, 552 wheel runs, about 93 s wall alone); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_pad_stiffness -- --ignored --nocapture"]
+#[ignore = "CI budget: passes (23 Dec: named pad_stiffness x0.467 for 0.5, held-out gain 1.00, 562 wheel runs); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_pad_stiffness -- --ignored --nocapture"]
 fn dsp_pad_stiffness_is_named_and_fitted() {
     assert_dsp_case(Effect::PadStiffness { scale: 0.5 });
 }
@@ -316,7 +310,7 @@ fn dsp_pad_stiffness_is_named_and_fitted() {
 /// and fits it by default, and the DSP path's other track effects (voided sleeper, pad
 /// damping) stay on.
 #[test]
-#[ignore = "CI budget: passes (named ballast_stiffness, scale 2.096 for 2.0, held-out gain 0.99; 564 wheel runs, 305 s wall on 2 loaded cores, session 9); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_ballast -- --ignored --nocapture"]
+#[ignore = "CI budget: passes (23 Dec: named ballast_stiffness, scale 2.067 for 2.0, held-out gain 1.00; 561 wheel runs); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_ballast -- --ignored --nocapture"]
 fn dsp_ballast_stiffness_is_named_and_fitted() {
     assert_dsp_case(Effect::BallastStiffness { scale: 2.0 });
 }
@@ -347,8 +341,11 @@ fn dsp_voided_sleeper_is_named_and_fitted() {
 /// 206 CPU-s on 2 loaded cores). Other draws: `FLATD_DIAG_SEED=19` (voided sleeper 2 at
 /// 0.256) named sleeper 2 at 0.513 with gain 0.70, outside the factor's 0.15 (before the
 /// speed calibration 0.378, gain 0.75; measured with a timing calibration since dropped).
+/// With the diagnosis' simulations of 2026-12-23 (faded runs, spread load, roughness to 3.15
+/// mm) 2026 fails again: sleeper 4 at 0.375, gain 0.37 (excess 1.33 -> 0.84; DSP speed RMS
+/// error 1.82 m/s, loads +19 %; the extended twin's loads +7.5 %).
 #[test]
-#[ignore = "heavy: passes for the default seed 2026 (voided sleeper 4 at 0.128: named, sleeper 4 at 0.171, held-out gain 0.75) but costs 659 wheel runs, 208 s wall / 206 CPU-s on 2 loaded cores; FLATD_DIAG_SEED=19 fails the factor tolerance (sleeper 2 at 0.513 for 0.256). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
+#[ignore = "heavy and failing (23 Dec, the defaults of that day: seed 2026, voided sleeper 4 at 0.128, is named but fitted 0.375, held-out gain 0.37; the DSP speeds on that site are 7-12 % low, RMS error 1.82 m/s; 659 wheel runs, 230 s; before those defaults it passed at 0.171, gain 0.75, and FLATD_DIAG_SEED=19 failed: see docs/discrepancy.md). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
 fn dsp_randomised_case() {
     let seed: u64 = std::env::var("FLATD_DIAG_SEED")
         .ok()
@@ -380,8 +377,10 @@ fn dsp_randomised_case() {
 
 /// Bay 2 at 0.64 m instead of 0.60 m through the DSP path (seed 16, 40 passages, the
 /// per-candidate speed calibration on): bay exact, spacing within 0.01 m, gain at least 0.5.
-/// Ignored: heavy, and it fails on the gain alone with the default flat fit. Measured
-/// 2026-12-21:
+/// Ignored: heavy. With the diagnosis' simulations of 2026-12-23 (faded runs, the spread
+/// moving load, roughness to 3.15 mm) it passes: bay 2 at 0.6358 m, held-out excess 0.34 ->
+/// 0.00, gain 1.00 (DSP speed RMS error 0.33 m/s, loads 6.8 %, 36 of 42 flats found; 3313
+/// wheel runs). Measured before, 2026-12-21:
 /// - peak + RMS flat fit (the default): named bay_spacing, bay 2 at 0.6408 m; held-out excess
 ///   0.62 -> 0.34, gain **0.45** (< 0.5), the rest sitting in the 315-735 Hz bands of the
 ///   left rail (flats fitted short or not found) and the quasi-static shape; 3335 wheel runs,
@@ -402,7 +401,7 @@ fn dsp_randomised_case() {
 /// reads as a slower train; the calibration takes that bias into each candidate.
 /// FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
 #[test]
-#[ignore = "heavy and failing on the gain only (21 Dec: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6408 m for 0.64, held-out gain 0.45 < 0.5; 3335 wheel runs, 995 s alone; with FLATD_FLAT_LOW_BAND=1 it passes, gain 0.84, but the null and voided-sleeper cases then fail). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+#[ignore = "heavy: passes (23 Dec, the defaults of that day: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6358 m for 0.64, held-out gain 1.00; 3313 wheel runs, 1165 s on 2 cores shared with four other cases; before those defaults it failed on the gain, 0.45). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
 fn dsp_bay_spacing_is_named_and_fitted() {
     let e = Effect::BaySpacing {
         bay: 2,
@@ -451,12 +450,7 @@ fn dsp_pad_damping_product_gain() {
     )))
     .expect("shipped GP loads");
     let t = std::time::Instant::now();
-    let mut opts = flatd_offline::diagnose::ProductOptions::for_diagnosis(
-        &site,
-        d,
-        DiagnoseOptions::default().twin,
-        2,
-    );
+    let mut opts = flatd_offline::diagnose::ProductOptions::for_diagnosis(&site, d, twin_opts(), 2);
     // The GP re-trained per twin too (150 rows each: the shipped one has 756).
     opts.retrain_rows = 150;
     let g = flatd_offline::diagnose::product_gain(&site, m, d, &model, &opts, &|_| {})

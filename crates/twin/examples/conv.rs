@@ -102,6 +102,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             MovingLoad::PatchCorrected {
                 half_length_m: 0.006,
             },
+            MovingLoad::Spread {
+                half_length_m: 0.01,
+            },
         ] {
             let o = TwinOptions {
                 moving_load: ml,

@@ -112,6 +112,51 @@ impl Beam {
         let det = k00 * k11 - k01 * k01;
         k11 / det
     }
+
+    /// Local Green's function, m/N: deflection at `xj` of the element clamped at both nodes
+    /// under a unit load at `xi` (exact Timoshenko solution from three sub-elements; equal to
+    /// [`Beam::local_flexibility`] when the points coincide, symmetric, zero at the nodes).
+    pub fn local_green(&self, l: f64, xi: f64, xj: f64) -> f64 {
+        let (p, q) = (xi.min(xj) * l, xi.max(xj) * l);
+        if p <= 1e-9 * l || q >= l * (1.0 - 1e-9) {
+            return 0.0;
+        }
+        if q - p <= 1e-9 * l {
+            return self.local_flexibility(l, xi);
+        }
+        let (k1, k2, k3) = (
+            self.stiffness(p),
+            self.stiffness(q - p),
+            self.stiffness(l - q),
+        );
+        // Internal DOFs (w_p, theta_p, w_q, theta_q), the element's ends clamped.
+        let mut k = [[0.0; 4]; 4];
+        for r in 0..2 {
+            for c in 0..2 {
+                k[r][c] = k1[2 + r][2 + c] + k2[r][c];
+                k[r][2 + c] = k2[r][2 + c];
+                k[2 + r][c] = k2[2 + r][c];
+                k[2 + r][2 + c] = k2[2 + r][2 + c] + k3[r][c];
+            }
+        }
+        // Unit load at w_p; Gaussian elimination (the matrix is symmetric positive definite).
+        let mut b = [1.0, 0.0, 0.0, 0.0];
+        for i in 0..4 {
+            for r in i + 1..4 {
+                let f = k[r][i] / k[i][i];
+                for c in i..4 {
+                    k[r][c] -= f * k[i][c];
+                }
+                b[r] -= f * b[i];
+            }
+        }
+        let mut u = [0.0; 4];
+        for i in (0..4).rev() {
+            let s: f64 = (i + 1..4).map(|c| k[i][c] * u[c]).sum();
+            u[i] = (b[i] - s) / k[i][i];
+        }
+        u[2]
+    }
 }
 
 /// Four-point Gauss-Legendre rule on [0, 1]: (points, weights); exact for the degree-6 products of
@@ -194,5 +239,29 @@ mod tests {
         let r = l.powi(3) / (192.0 * b.ei_nm2) + l / (4.0 * b.kga_n);
         // Both exact; 1e-9 relative for round-off in the 2x2 solve.
         assert!((g / r - 1.0).abs() < 1e-9, "{g} vs {r}");
+    }
+
+    #[test]
+    fn local_green_is_symmetric_and_matches_the_euler_bernoulli_limit() {
+        let b = uic60();
+        let l = 0.6;
+        // Maxwell reciprocity, and the diagonal is the local flexibility.
+        let (g12, g21) = (b.local_green(l, 0.2, 0.7), b.local_green(l, 0.7, 0.2));
+        assert!((g12 / g21 - 1.0).abs() < 1e-9, "{g12} vs {g21}");
+        let d = b.local_green(l, 0.4, 0.4 + 1e-12);
+        assert!((d / b.local_flexibility(l, 0.4) - 1.0).abs() < 1e-9);
+        assert_eq!(b.local_green(l, 0.0, 0.5), 0.0);
+        // Without shear (very stiff kappa G A) it is the clamped-clamped Euler-Bernoulli
+        // influence function: w(x) = P b^2 x^2 (3 a L - (3 a + b) x) / (6 EI L^3), x <= a.
+        let eb = Beam {
+            kga_n: 1e20,
+            ..uic60()
+        };
+        let (a, x) = (0.7 * l, 0.2 * l);
+        let bb = l - a;
+        let r =
+            bb * bb * x * x * (3.0 * a * l - (3.0 * a + bb) * x) / (6.0 * eb.ei_nm2 * l.powi(3));
+        let g = eb.local_green(l, 0.7, 0.2);
+        assert!((g / r - 1.0).abs() < 1e-6, "{g} vs {r}");
     }
 }

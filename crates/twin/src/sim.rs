@@ -7,6 +7,7 @@ use flatd_types::{FlatSpec, ImpactTruth, Side, Site, TrackParams};
 use serde::{Deserialize, Serialize};
 
 use crate::band::BandLdl;
+use crate::element::GAUSS4;
 use crate::track::{RailPoint, TrackFe};
 use crate::wheel::{FlatProfile, Roughness, RoughnessSpec};
 use crate::TwinError;
@@ -31,6 +32,20 @@ pub enum MovingLoad {
     /// of a 0.46 m wheel on a UIC60 head at 60-100 kN is about 6 mm).
     PatchCorrected {
         /// Half length of the patch, m.
+        half_length_m: f64,
+    },
+    /// Load spread over `x +- half_length_m` as a raised cosine (Hann window), integrated
+    /// exactly against the shape functions of every element it covers, plus the clamped-element
+    /// local deflection under the window seen through the same window (the exact static
+    /// Timoshenko deflection, as `PatchCorrected`). The nodal loads then vary smoothly as the
+    /// wheel crosses a node, which removes the ripple the uniform patch leaves at the harmonics
+    /// of speed / element length: in the rail acceleration of a smooth wheel at 25 m/s, 5.9
+    /// m^2/s^4 in 3-10 kHz with `PatchCorrected`, 120 times the power of 0.3 m/s^2 sensor
+    /// noise there, against 7e-4 with a 10 mm half length (`docs/validation.md`). 10 mm gives
+    /// the window the second moment of the 12 mm uniform patch (b = 1.6 a). Opt-in for now: the
+    /// shipped correction tables and model were derived with `PatchCorrected`.
+    Spread {
+        /// Half length of the window, m (10 mm: the spread of a 6 mm Hertz semi-axis).
         half_length_m: f64,
     },
 }
@@ -243,12 +258,15 @@ pub struct TwinModel {
     run_s_m: (f64, f64),
 }
 
-/// Up to eight (DOF, weight) entries of a contact load vector.
+/// Most DOFs a load vector touches (a spread over up to five elements).
+const LV_CAP: usize = 16;
+
+/// Up to [`LV_CAP`] (DOF, weight) entries of a contact load vector.
 #[derive(Debug, Clone, Copy)]
 struct LoadVec {
     n: usize,
-    dofs: [usize; 8],
-    w: [f64; 8],
+    dofs: [usize; LV_CAP],
+    w: [f64; LV_CAP],
     flex: f64,
 }
 
@@ -306,8 +324,9 @@ impl TwinModel {
                 "allowed 0 to 200",
             ));
         }
-        if let MovingLoad::Patch { half_length_m } | MovingLoad::PatchCorrected { half_length_m } =
-            opts.moving_load
+        if let MovingLoad::Patch { half_length_m }
+        | MovingLoad::PatchCorrected { half_length_m }
+        | MovingLoad::Spread { half_length_m } = opts.moving_load
         {
             if !(half_length_m > 0.0 && half_length_m <= 0.05) {
                 return Err(TwinError::invalid(
@@ -361,6 +380,22 @@ impl TwinModel {
             opts.element_length_m,
             &ballast_factors,
         )?;
+        if let MovingLoad::Spread { half_length_m } = opts.moving_load {
+            // The window must fit the load vector: at most LV_CAP / 2 - 1 elements under it.
+            let shortest = fe.elems.iter().map(|e| e.l_m).fold(f64::INFINITY, f64::min);
+            let most = (LV_CAP / 2 - 1) as f64;
+            if 2.0 * half_length_m / shortest + 2.0 > most {
+                return Err(TwinError::invalid(
+                    "moving_load.half_length_m",
+                    half_length_m,
+                    &format!(
+                        "the spread may cover at most {most} rail elements; the shortest is \
+                         {shortest:.4} m (allowed up to {:.4} m)",
+                        0.5 * (most - 2.0) * shortest
+                    ),
+                ));
+            }
+        }
         let run_half = opts.bays_before_after as f64 * s_nom;
         let run_s_m = (-run_half, zone_m + run_half);
         let mut sensors = Vec::new();
@@ -526,8 +561,8 @@ impl TwinModel {
     fn load_vec(&self, x_m: f64) -> Option<LoadVec> {
         let mut lv = LoadVec {
             n: 0,
-            dofs: [0; 8],
-            w: [0.0; 8],
+            dofs: [0; LV_CAP],
+            w: [0.0; LV_CAP],
             flex: 0.0,
         };
         match self.opts.moving_load {
@@ -563,6 +598,58 @@ impl TwinModel {
                         flex += self.fe.local_flexibility(*p) * share / NP as f64;
                     }
                     lv.flex = flex;
+                }
+            }
+            MovingLoad::Spread { half_length_m: b } => {
+                // The window's integral against each element's shape functions over the exact
+                // part of the element it covers (two 4-point Gauss rules per part): the weights
+                // follow the wheel smoothly, with no quadrature points of their own to pass.
+                let (lo, hi) = (x_m - b, x_m + b);
+                let first = self.fe.locate(lo)?.elem;
+                self.fe.locate(hi)?;
+                let (gp, gw) = GAUSS4;
+                let mut total = 0.0;
+                let mut flex = 0.0;
+                for el in &self.fe.elems[first..] {
+                    let (s0, s1) = (el.x0_m.max(lo), (el.x0_m + el.l_m).min(hi));
+                    if s0 >= hi {
+                        break;
+                    }
+                    if s1 <= s0 {
+                        continue;
+                    }
+                    let half = 0.5 * (s1 - s0);
+                    let mut q = [(0.0, 0.0); 8];
+                    for (m, part) in [s0, s0 + half].into_iter().enumerate() {
+                        for k in 0..4 {
+                            let y = part + half * gp[k];
+                            let density =
+                                (1.0 + (std::f64::consts::PI * (y - x_m) / b).cos()) / (2.0 * b);
+                            let wq = half * gw[k] * density;
+                            total += wq;
+                            let xi = ((y - el.x0_m) / el.l_m).clamp(0.0, 1.0);
+                            q[4 * m + k] = (xi, wq);
+                            let n = self.fe.beam.shape(el.l_m, xi);
+                            for j in 0..4 {
+                                lv.push(el.dofs[j], n[j] * wq);
+                            }
+                        }
+                    }
+                    // The local deflection of this element clamped at its nodes under its part
+                    // of the window, seen through the same window (Blanco et al. 2019 for a
+                    // distributed load): the nodal interpolation plus this term is the exact
+                    // static Timoshenko deflection under the window.
+                    for (i, &(xa, wa)) in q.iter().enumerate() {
+                        flex += wa * wa * self.fe.beam.local_flexibility(el.l_m, xa);
+                        for &(xb, wb) in &q[i + 1..] {
+                            flex += 2.0 * wa * wb * self.fe.beam.local_green(el.l_m, xa, xb);
+                        }
+                    }
+                }
+                lv.flex = flex / (total * total);
+                // Unit total force exactly (the rule integrates the window to about 1e-4).
+                for w in &mut lv.w[..lv.n] {
+                    *w /= total;
                 }
             }
         }

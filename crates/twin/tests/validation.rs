@@ -223,8 +223,8 @@ fn mazilu_case_rounded_flat_at_24_mps() {
     assert!(peaks[1] > peaks[0], "{peaks:?}");
 }
 
-/// Hann-windowed FFT amplitude of the largest line within +-2 bins of f0.
-fn line_amplitude(x: &[f64], fs: f64, f0: f64) -> f64 {
+/// The Hann window of `x`'s length and the FFT of `x` (mean removed) under it.
+fn hann_fft(x: &[f64]) -> (Vec<f64>, Vec<Complex64>) {
     let n = x.len();
     let mean = x.iter().sum::<f64>() / n as f64;
     let w: Vec<f64> = (0..n)
@@ -236,6 +236,13 @@ fn line_amplitude(x: &[f64], fs: f64, f0: f64) -> f64 {
         .map(|(v, w)| Complex64::new((v - mean) * w, 0.0))
         .collect();
     FftPlanner::new().plan_fft_forward(n).process(&mut buf);
+    (w, buf)
+}
+
+/// Hann-windowed FFT amplitude of the largest line within +-2 bins of f0.
+fn line_amplitude(x: &[f64], fs: f64, f0: f64) -> f64 {
+    let n = x.len();
+    let (w, buf) = hann_fft(x);
     let wsum: f64 = w.iter().sum();
     let k0 = (f0 * n as f64 / fs).round() as usize;
     (k0 - 2..=k0 + 2)
@@ -459,4 +466,68 @@ fn reverse_direction_places_strikes_from_the_zone_end() {
     assert!(r.wheel_position_m(1_000_000_000).abs() < 1e-12);
     assert!((r.wheel_position_m(first.t_ns) - first.position_m).abs() < 1e-3);
     assert_eq!(r.sensor_channels, vec![3, 4, 5]);
+}
+
+/// Power of `x` (Hann-windowed periodogram, m^2/s^4) in `lo..hi` Hz.
+fn band_power(x: &[f32], fs: f64, lo: f64, hi: f64) -> f64 {
+    let n = x.len();
+    let (w, buf) = hann_fft(&x.iter().map(|&v| f64::from(v)).collect::<Vec<_>>());
+    let w2: f64 = w.iter().map(|w| w * w).sum();
+    (1..n / 2)
+        .filter(|&k| (lo..hi).contains(&(k as f64 * fs / n as f64)))
+        .map(|k| 2.0 * buf[k].norm_sqr() / (w2 * n as f64))
+        .sum()
+}
+
+/// The short uniform patch (the default moving load) leaves a ripple at harmonics of speed /
+/// element length in the rail acceleration: 3-10 kHz at 25 m/s, independent of roughness and
+/// growing as load^1.3 (it acts as a roughness of the mesh). The Hann-spread load removes it
+/// without changing what the physics sets: the flat's impact, the rail's response to roughness.
+#[test]
+fn spread_load_removes_the_element_passing_harmonics() {
+    let site = site();
+    let v = 25.0;
+    let patch = TwinOptions::default();
+    let spread = TwinOptions {
+        moving_load: MovingLoad::Spread {
+            half_length_m: 0.01,
+        },
+        ..patch
+    };
+    let hi = |o: &TwinOptions, rough: bool| {
+        let model = TwinModel::new(&site, o).unwrap();
+        let mut run = model.default_run(Side::Left, v);
+        if rough {
+            run.roughness = Some(RoughnessSpec {
+                seed: 3,
+                ..RoughnessSpec::default()
+            });
+        }
+        let r = model.run_wheel(&run).unwrap();
+        let x = &r.accel_mps2[0];
+        (
+            band_power(x, r.fs_hz, 3000.0, 10_000.0),
+            band_power(x, r.fs_hz, 200.0, 2000.0),
+        )
+    };
+    let (p_hi, _) = hi(&patch, false);
+    let (s_hi, _) = hi(&spread, false);
+    let (_, p_lo) = hi(&patch, true);
+    let (_, s_lo) = hi(&spread, true);
+    println!("3-10 kHz, smooth wheel: patch {p_hi:.3e}, spread {s_hi:.3e}; 0.2-2 kHz, rough: patch {p_lo:.3e}, spread {s_lo:.3e}");
+    let peak = |o: &TwinOptions| flat_peak(o).0;
+    let (pp, ps) = (peak(&patch), peak(&spread));
+    println!("flat peak force: patch {pp:.0} N, spread {ps:.0} N");
+    // Sensor noise of 0.3 m/s^2 RMS, white to fs / 2 = 12.8 kHz, holds 0.049 m^2/s^4 in 3-10
+    // kHz. The patch's harmonics are far above it (5.9 measured), the spread's far below
+    // (7.0e-4): this is the artefact and its removal, not a nuance.
+    let noise = 0.09 * 7000.0 / 12_800.0;
+    assert!(p_hi > noise, "{p_hi}");
+    assert!(s_hi < 0.1 * noise && s_hi < 1e-3 * p_hi, "{s_hi}");
+    // The rail's response to roughness below 2 kHz stays (measured -0.09 dB: the patch's
+    // artefact adds to it there too).
+    assert!((s_lo / p_lo - 1.0).abs() < 0.05, "{s_lo} vs {p_lo}");
+    // The flat's impact stays within 1 % (measured +0.28 %: the two distribute the force
+    // differently over the rail; both see the exact static deflection under it).
+    assert!((ps / pp - 1.0).abs() < 0.01, "{ps} vs {pp}");
 }

@@ -405,7 +405,13 @@ pub fn estimate_conditions(
         let mut all_runs = Vec::new();
         let mut spans = Vec::new();
         for (i, p) in passages.iter().enumerate() {
-            let r = super::passages::wheel_runs(site, p, t0, seed_of(i));
+            let r = super::passages::wheel_runs(
+                site,
+                p,
+                t0,
+                seed_of(i),
+                opts.roughness_min_wavelength_m,
+            );
             spans.push((all_runs.len(), r.len()));
             all_runs.extend(r);
         }

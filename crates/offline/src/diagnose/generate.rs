@@ -35,10 +35,14 @@ pub struct GenOptions {
     pub twin: TwinOptions,
     /// Worker threads.
     pub threads: usize,
-    /// Fade of each wheel run's sensor signals at its ends, m of travel (0: cut off; see
-    /// [`super::passages::superpose`]). Use the diagnosis' `run_fade_m`.
-    #[serde(default)]
+    /// Fade of each wheel run's sensor signals at its ends, m of travel (0: cut off; default
+    /// [`super::passages::RUN_FADE_M`]; see [`super::passages::superpose`]). Use the
+    /// diagnosis' `run_fade_m`.
+    #[serde(default = "super::passages::default_run_fade_m")]
     pub run_fade_m: f64,
+    /// Shortest roughness wavelength, m (see `DiagnoseOptions::roughness_min_wavelength_m`).
+    #[serde(default = "super::passages::default_roughness_min_wavelength_m")]
+    pub roughness_min_wavelength_m: f64,
 }
 
 impl Default for GenOptions {
@@ -53,7 +57,8 @@ impl Default for GenOptions {
             gap_s: 0.05,
             twin: super::fast_twin_options(),
             threads: 2,
-            run_fade_m: 0.0,
+            run_fade_m: super::passages::RUN_FADE_M,
+            roughness_min_wavelength_m: super::passages::ROUGHNESS_MIN_WAVELENGTH_M,
         }
     }
 }
@@ -196,7 +201,13 @@ pub fn generate_mechanical(
             axle_offsets_m: vec![0.0, opts.wheelbase_m],
             wheels,
         };
-        runs.extend(wheel_runs(&true_site, &truth, 0, rng.random()));
+        runs.extend(wheel_runs(
+            &true_site,
+            &truth,
+            0,
+            rng.random(),
+            opts.roughness_min_wavelength_m,
+        ));
         truths.push(truth);
         t_s = t_axle0 + (opts.wheelbase_m + s1) / v + opts.gap_s;
     }

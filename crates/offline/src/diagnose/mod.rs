@@ -16,7 +16,7 @@ pub mod product;
 use std::collections::HashMap;
 use std::sync::{Arc, Condvar, Mutex};
 
-use flatd_twin::{TwinError, TwinModel, TwinOptions};
+use flatd_twin::{MovingLoad, TwinError, TwinModel, TwinOptions};
 use flatd_types::{PassageTruth, Site, TrackParams, N_CHANNELS};
 use serde::{Deserialize, Serialize};
 
@@ -106,14 +106,20 @@ pub struct DiagnoseOptions {
     #[serde(default)]
     pub flat_fit_low_band: bool,
     /// Fade of each re-simulated wheel run's sensor signals at its ends, m of travel (0: cut
-    /// off; [`passages::RUN_FADE_M`] when on; see [`passages::superpose`]). A run cut off
+    /// off; default [`passages::RUN_FADE_M`]; see [`passages::superpose`]). A run cut off
     /// abruptly puts a random transient into the quasi-static shape of the sensor where the
-    /// other axle's run ends (sensor 3 of the test site). Off by default: with it the DSP-path
-    /// null case's shape disagreement at bay 3 goes (share 0.212 -> 0.068), but the voided
-    /// sleeper then fits x0.36 for x0.1; open, see `docs/discrepancy.md`. A generated
+    /// other axle's run ends (sensor 3 of the test site): the DSP-path null case's shape
+    /// disagreement at bay 3 (share 0.212 -> 0.068 faded). The default since 2026-12-23, with
+    /// the spread moving load and the short roughness (`docs/discrepancy.md`). A generated
     /// recording must use the same value (`GenOptions::run_fade_m`).
-    #[serde(default)]
+    #[serde(default = "passages::default_run_fade_m")]
     pub run_fade_m: f64,
+    /// Shortest roughness wavelength of the re-simulations, m (default
+    /// [`passages::ROUGHNESS_MIN_WAVELENGTH_M`], 3.15 mm; the twin's own 0.01 m leaves a
+    /// wheel's rail nothing to excite above speed / 1 cm). A generated recording must use the
+    /// same value (`GenOptions::roughness_min_wavelength_m`).
+    #[serde(default = "passages::default_roughness_min_wavelength_m")]
+    pub roughness_min_wavelength_m: f64,
 }
 
 fn default_track_finalists() -> usize {
@@ -268,7 +274,12 @@ impl SimCache {
 /// 25.6 kHz sample (validated set: a quarter), two bays of run-in and four of free rail
 /// (validated set: four and six), elements of at most 0.039 m (validated: 0.04) so that a
 /// 0.6 m bay is not a special case whose uniform 0.04 m mesh responds 1.5-2 dB differently
-/// above 2 kHz from a slightly longer or shorter bay. Both sides of a comparison must use the
+/// above 2 kHz from a slightly longer or shorter bay (the element-passing harmonics of the
+/// patch load, most likely: found 2026-12-23, not re-checked with the spread load). The moving
+/// load is the Hann-spread one (`MovingLoad::Spread`, 10 mm; validated set: the 6 mm patch):
+/// the patch's harmonics at k v / element length put 3-10 kHz content into every generated
+/// and simulated passage that grows as load^1.3, so the DSP's 6-8 % load errors made the high
+/// bands disagree (`docs/discrepancy.md`, session 19). Both sides of a comparison must use the
 /// same numerics.
 pub fn fast_twin_options() -> TwinOptions {
     TwinOptions {
@@ -276,6 +287,9 @@ pub fn fast_twin_options() -> TwinOptions {
         element_length_m: 0.039,
         bays_before_after: 2,
         margin_bays: 4,
+        moving_load: MovingLoad::Spread {
+            half_length_m: 0.01,
+        },
         ..Default::default()
     }
 }
@@ -293,7 +307,8 @@ impl Default for DiagnoseOptions {
             conditions: None,
             speed_calibration: false,
             flat_fit_low_band: false,
-            run_fade_m: 0.0,
+            run_fade_m: passages::RUN_FADE_M,
+            roughness_min_wavelength_m: passages::ROUGHNESS_MIN_WAVELENGTH_M,
         }
     }
 }
@@ -805,6 +820,7 @@ impl Ctx<'_> {
                 &self.passages[i],
                 self.t0_ns,
                 self.opts.seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                self.opts.roughness_min_wavelength_m,
             );
             spans.push((all_runs.len(), r.len()));
             all_runs.extend(r);

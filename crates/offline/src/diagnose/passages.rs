@@ -47,8 +47,15 @@ pub fn window(site: &Site, p: &PassageTruth, t0_ns: i64, fs_hz: f64, n: usize) -
 }
 
 /// The wheel runs of one passage on a grid starting at `grid_t0_ns`; each wheel's roughness
-/// drawn from `seed`.
-pub fn wheel_runs(site: &Site, p: &PassageTruth, grid_t0_ns: i64, seed: u64) -> Vec<WheelRun> {
+/// drawn from `seed`, its shortest wavelength `min_wavelength_m` (the diagnosis uses
+/// [`ROUGHNESS_MIN_WAVELENGTH_M`]).
+pub fn wheel_runs(
+    site: &Site,
+    p: &PassageTruth,
+    grid_t0_ns: i64,
+    seed: u64,
+    min_wavelength_m: f64,
+) -> Vec<WheelRun> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     p.wheels
         .iter()
@@ -67,11 +74,30 @@ pub fn wheel_runs(site: &Site, p: &PassageTruth, grid_t0_ns: i64, seed: u64) -> 
                 grid_t0_ns,
                 roughness: Some(RoughnessSpec {
                     seed: rng.random(),
+                    min_wavelength_m,
                     ..RoughnessSpec::default()
                 }),
             })
         })
         .collect()
+}
+
+/// Shortest roughness wavelength of the diagnosis' simulations (generator and re-simulations),
+/// m: the end of the ISO 3095 table. The twin's own default, 0.01 m, leaves a wheel's rail
+/// nothing to excite above speed / 1 cm (1.5-3 kHz on the test site), so that a sensor-side
+/// filter at 3-4 kHz is seen only through the flats' strikes; the contact filter attenuates
+/// the shorter wavelengths (see `docs/discrepancy.md`, session 19).
+pub const ROUGHNESS_MIN_WAVELENGTH_M: f64 = 0.00315;
+
+/// Serde default of `run_fade_m` in the options: [`RUN_FADE_M`].
+pub fn default_run_fade_m() -> f64 {
+    RUN_FADE_M
+}
+
+/// Serde default of `roughness_min_wavelength_m` in the options:
+/// [`ROUGHNESS_MIN_WAVELENGTH_M`].
+pub fn default_roughness_min_wavelength_m() -> f64 {
+    ROUGHNESS_MIN_WAVELENGTH_M
 }
 
 /// Runs wheels on `threads` threads (results in the order of `runs`).
@@ -112,8 +138,8 @@ pub fn run_all(
 
 /// A length of travel over which to fade each wheel run's sensor signals in at its start and
 /// out at its end in [`superpose`], m: one nominal bay (the runs start and end two bays outside
-/// the zone, see [`super::fast_twin_options`]). The value `GenOptions::run_fade_m` and
-/// `DiagnoseOptions::run_fade_m` take when switched on (opt-in, see `docs/discrepancy.md`).
+/// the zone, see [`super::fast_twin_options`]). The default of `GenOptions::run_fade_m` and
+/// `DiagnoseOptions::run_fade_m` since 2026-12-23 (see `docs/discrepancy.md`).
 pub const RUN_FADE_M: f64 = 0.6;
 
 /// Adds wheel results into six channels covering grid samples `start .. start + len`.

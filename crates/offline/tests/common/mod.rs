@@ -117,3 +117,48 @@ pub fn check_named_and_fitted(d: &Diagnosis, e: &Effect) -> Result<(), String> {
     }
     Ok(())
 }
+
+/// An experiment switch of the diagnosis tests (module docs): on when the variable is `1`.
+pub fn switch(name: &str) -> bool {
+    std::env::var(name).is_ok_and(|v| v == "1")
+}
+
+/// A switch of the diagnosis tests that turns a default of the diagnosis' simulations off:
+/// off when the variable is `0` (the state before 2026-12-23, to compare).
+pub fn switched_off(name: &str) -> bool {
+    std::env::var(name).is_ok_and(|v| v == "0")
+}
+
+/// The wheel runs faded at their ends in the generator and the diagnosis alike (the default);
+/// FLATD_RUN_FADE=0: cut off.
+pub fn run_fade_m() -> f64 {
+    if switched_off("FLATD_RUN_FADE") {
+        0.0
+    } else {
+        flatd_offline::diagnose::passages::RUN_FADE_M
+    }
+}
+
+/// Roughness down to 3.15 mm wavelength in the generator and the diagnosis alike (the
+/// default); FLATD_SHORT_ROUGHNESS=0: the twin's 1 cm.
+pub fn roughness_min_wavelength_m() -> f64 {
+    if switched_off("FLATD_SHORT_ROUGHNESS") {
+        flatd_twin::RoughnessSpec::default().min_wavelength_m
+    } else {
+        flatd_offline::diagnose::passages::ROUGHNESS_MIN_WAVELENGTH_M
+    }
+}
+
+/// The diagnosis' twin numerics (the Hann-spread moving load); FLATD_SPREAD_LOAD=0: the twin's
+/// default 6 mm patch load, with its element-passing harmonics at 3-10 kHz.
+pub fn twin_opts() -> flatd_twin::TwinOptions {
+    let o = flatd_offline::diagnose::fast_twin_options();
+    if switched_off("FLATD_SPREAD_LOAD") {
+        flatd_twin::TwinOptions {
+            moving_load: flatd_twin::TwinOptions::default().moving_load,
+            ..o
+        }
+    } else {
+        o
+    }
+}

@@ -343,7 +343,9 @@ fn dsp_voided_sleeper_is_named_and_fitted() {
 /// speed calibration 0.378, gain 0.75; measured with a timing calibration since dropped).
 /// With the diagnosis' simulations of 2026-12-23 (faded runs, spread load, roughness to 3.15
 /// mm) 2026 fails again: sleeper 4 at 0.375, gain 0.37 (excess 1.33 -> 0.84; DSP speed RMS
-/// error 1.82 m/s, loads +19 %; the extended twin's loads +7.5 %).
+/// error 1.82 m/s, loads +19 %; the extended twin's loads +7.5 %), while 19 passes (sleeper
+/// 2 at 0.291 for 0.256, gain 0.72), and so do 7 (ballast x0.4579 for x0.458, gain 0.99) and 3
+/// (low-pass order 2 at 3695 Hz for 3630 Hz, gain 1.00), about 110 s each alone.
 #[test]
 #[ignore = "heavy and failing (23 Dec, the defaults of that day: seed 2026, voided sleeper 4 at 0.128, is named but fitted 0.375, held-out gain 0.37; the DSP speeds on that site are 7-12 % low, RMS error 1.82 m/s; 659 wheel runs, 230 s; before those defaults it passed at 0.171, gain 0.75, and FLATD_DIAG_SEED=19 failed: see docs/discrepancy.md). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
 fn dsp_randomised_case() {

@@ -20,15 +20,12 @@ fn quant(v: &mut [f64], q: f64) -> f64 {
 #[ignore = "diagnostic print, not a check"]
 fn burst_contrast_per_band() {
     let site = common::test_site();
-    let gen = GenOptions {
+    let gen = common::gen_world(GenOptions {
         seed: 11,
         n_passages: 8,
         gap_s: 4.2,
-        run_fade_m: common::run_fade_m(),
-        twin: common::twin_opts(),
-        roughness_min_wavelength_m: common::roughness_min_wavelength_m(),
         ..GenOptions::default()
-    };
+    });
     let bands: Vec<(&str, Option<Band>, bool, usize)> = vec![
         ("diff", None, true, 4),
         ("raw", None, false, 4),

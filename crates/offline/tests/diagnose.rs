@@ -12,8 +12,7 @@
 
 mod common;
 use common::{
-    assert_mount_ch2_3khz, assert_pad_damping_015, param, roughness_min_wavelength_m, run_fade_m,
-    test_site, twin_opts,
+    assert_mount_ch2_3khz, assert_pad_damping_015, diagnose_world, gen_world, param, test_site,
 };
 
 use std::sync::OnceLock;
@@ -46,14 +45,11 @@ fn run(hidden: Option<Effect>) -> Diagnosis {
 fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
     let site = test_site();
     let t = std::time::Instant::now();
-    let gen = GenOptions {
+    let gen = gen_world(GenOptions {
         seed,
         n_passages,
-        run_fade_m: run_fade_m(),
-        twin: twin_opts(),
-        roughness_min_wavelength_m: roughness_min_wavelength_m(),
         ..GenOptions::default()
-    };
+    });
     let shared =
         seed == GEN_SEED && n_passages == 8 && !hidden.is_some_and(|e| e.is_track_effect());
     let m = if shared {
@@ -62,13 +58,8 @@ fn run_n(hidden: Option<Effect>, seed: u64, n_passages: usize) -> Diagnosis {
         generate(&site, hidden.as_ref(), &gen).expect("generate")
     };
     let tg = t.elapsed();
-    // The experiment switches of `common` (all off by default): the same in the diagnosis.
-    let opts = DiagnoseOptions {
-        run_fade_m: run_fade_m(),
-        twin: twin_opts(),
-        roughness_min_wavelength_m: roughness_min_wavelength_m(),
-        ..DiagnoseOptions::default()
-    };
+    // The switches of `common` (the defaults unless one is `0`): the same as the generator's.
+    let opts = diagnose_world(DiagnoseOptions::default());
     let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
     eprintln!(
         "hidden {:?}\n  -> cause {} {} excess {:.2} -> {:.2} gain {:.2} | msz {:.2} -> {:.2} gain {:.2} | nominal {:.1} runs {} gen {:?} diag {:?}",

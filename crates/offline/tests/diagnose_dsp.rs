@@ -28,8 +28,8 @@
 
 mod common;
 use common::{
-    assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted,
-    roughness_min_wavelength_m, run_fade_m, switch, test_site, twin_opts,
+    assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted, diagnose_world,
+    gen_world, switch, test_site, twin_opts,
 };
 
 use std::collections::HashMap;
@@ -49,15 +49,12 @@ fn gen_opts() -> GenOptions {
 }
 
 fn gen_opts_n(seed: u64, n_passages: usize) -> GenOptions {
-    GenOptions {
+    gen_world(GenOptions {
         seed,
         n_passages,
         gap_s: 4.2,
-        run_fade_m: run_fade_m(),
-        twin: twin_opts(),
-        roughness_min_wavelength_m: roughness_min_wavelength_m(),
         ..GenOptions::default()
-    }
+    })
 }
 
 fn nominal_mechanical(site: &Site) -> &'static Mechanical {
@@ -167,10 +164,7 @@ fn run_n_from(
         // FLATD_FLAT_LOW_BAND=1: the flats fitted to the strike's low band too (off by
         // default: see `DiagnoseOptions::flat_fit_low_band`).
         flat_fit_low_band: switch("FLATD_FLAT_LOW_BAND"),
-        run_fade_m: run_fade_m(),
-        twin: twin_opts(),
-        roughness_min_wavelength_m: roughness_min_wavelength_m(),
-        ..DiagnoseOptions::default()
+        ..diagnose_world(DiagnoseOptions::default())
     };
     let d = diagnose_cached(&site, &m, &opts, cache(), &|_| {}).expect("diagnose");
     let c = d.conditions.as_ref().expect("conditions report");

@@ -258,7 +258,7 @@ pub struct TwinModel {
     run_s_m: (f64, f64),
 }
 
-/// Most DOFs a load vector touches (a spread over up to five elements).
+/// Most DOFs a load vector touches: eight nodes, i.e. a spread over up to seven elements.
 const LV_CAP: usize = 16;
 
 /// Up to [`LV_CAP`] (DOF, weight) entries of a contact load vector.

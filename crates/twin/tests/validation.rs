@@ -494,8 +494,11 @@ fn spread_load_removes_the_element_passing_harmonics() {
         },
         ..patch
     };
-    let hi = |o: &TwinOptions, rough: bool| {
-        let model = TwinModel::new(&site, o).unwrap();
+    let (m_patch, m_spread) = (
+        TwinModel::new(&site, &patch).unwrap(),
+        TwinModel::new(&site, &spread).unwrap(),
+    );
+    let hi = |model: &TwinModel, rough: bool| {
         let mut run = model.default_run(Side::Left, v);
         if rough {
             run.roughness = Some(RoughnessSpec {
@@ -510,10 +513,10 @@ fn spread_load_removes_the_element_passing_harmonics() {
             band_power(x, r.fs_hz, 200.0, 2000.0),
         )
     };
-    let (p_hi, _) = hi(&patch, false);
-    let (s_hi, _) = hi(&spread, false);
-    let (_, p_lo) = hi(&patch, true);
-    let (_, s_lo) = hi(&spread, true);
+    let (p_hi, _) = hi(&m_patch, false);
+    let (s_hi, _) = hi(&m_spread, false);
+    let (_, p_lo) = hi(&m_patch, true);
+    let (_, s_lo) = hi(&m_spread, true);
     println!("3-10 kHz, smooth wheel: patch {p_hi:.3e}, spread {s_hi:.3e}; 0.2-2 kHz, rough: patch {p_lo:.3e}, spread {s_lo:.3e}");
     let peak = |o: &TwinOptions| flat_peak(o).0;
     let (pp, ps) = (peak(&patch), peak(&spread));

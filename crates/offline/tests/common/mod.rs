@@ -1,7 +1,7 @@
 //! Helpers shared by the diagnosis test binaries.
 #![allow(dead_code)]
 
-use flatd_offline::diagnose::{Diagnosis, Effect};
+use flatd_offline::diagnose::{DiagnoseOptions, Diagnosis, Effect, GenOptions};
 use flatd_types::Site;
 
 /// The example site shortened to six bays with the sensors at mid-span of bays 1, 2, 3 (keeps
@@ -146,6 +146,27 @@ pub fn roughness_min_wavelength_m() -> f64 {
         flatd_twin::RoughnessSpec::default().min_wavelength_m
     } else {
         flatd_offline::diagnose::passages::ROUGHNESS_MIN_WAVELENGTH_M
+    }
+}
+
+/// `o` with the generator's simulations as the switches below set them (the defaults unless a
+/// variable is `0`); pass the diagnosis' options through [`diagnose_world`] alike.
+pub fn gen_world(o: GenOptions) -> GenOptions {
+    GenOptions {
+        run_fade_m: run_fade_m(),
+        twin: twin_opts(),
+        roughness_min_wavelength_m: roughness_min_wavelength_m(),
+        ..o
+    }
+}
+
+/// `o` with the diagnosis' simulations as the switches below set them, as [`gen_world`].
+pub fn diagnose_world(o: DiagnoseOptions) -> DiagnoseOptions {
+    DiagnoseOptions {
+        run_fade_m: run_fade_m(),
+        twin: twin_opts(),
+        roughness_min_wavelength_m: roughness_min_wavelength_m(),
+        ..o
     }
 }
 

@@ -25,6 +25,18 @@ pub enum ConditionsArg {
     Truth,
 }
 
+/// How the DSP path calibrates each track candidate's speed (`DiagnoseOptions::speed_calibration`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SpeedCalibrationArg {
+    /// None: every candidate simulated at the DSP's speeds.
+    Off,
+    /// The candidates' features corrected to second order with the nominal twin's speed
+    /// derivatives.
+    SecondOrder,
+    /// Large corrections (over 2 %) by re-simulating the candidate at its corrected speed.
+    Exact,
+}
+
 /// Arguments of `flatd diagnose`.
 #[derive(Args, Debug)]
 pub struct DiagnoseArgs {
@@ -44,6 +56,10 @@ pub struct DiagnoseArgs {
     /// recording carries it, else the DSP.
     #[arg(long, value_enum)]
     pub conditions: Option<ConditionsArg>,
+    /// DSP path: the per-candidate speed calibration (the DSP's speed is biased on a voided
+    /// sleeper; `docs/discrepancy.md`).
+    #[arg(long, value_enum, default_value = "exact")]
+    pub speed_calibration: SpeedCalibrationArg,
     /// Also measure the product-level gain: correction tables re-derived with the nominal and
     /// the extended twin (coarse grid), the DSP and the load-ratio model run with each on the
     /// recording, the flats' estimates scored against the truth topic (needs it). Minutes.
@@ -103,6 +119,8 @@ pub fn run(a: DiagnoseArgs) -> anyhow::Result<ExitCode> {
             ConditionsArg::Dsp => ConditionsSource::Dsp,
             ConditionsArg::Truth => ConditionsSource::Truth,
         }),
+        speed_calibration: a.speed_calibration != SpeedCalibrationArg::Off,
+        speed_calibration_exact: a.speed_calibration == SpeedCalibrationArg::Exact,
         ..DiagnoseOptions::default()
     };
     let last = std::sync::atomic::AtomicU32::new(0);

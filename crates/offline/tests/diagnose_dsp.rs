@@ -11,25 +11,26 @@
 //! conditions against the truth.
 //! Default tests: the null case, mount resonance, voided sleeper, pad damping with its
 //! product-level gain, and the conditions against the truth; each diagnosis makes its own
-//! 330-660 wheel runs, about 130-170 CPU-s (nothing is shared with `tests/diagnose.rs`).
+//! 660-850 wheel runs with the speed calibration (the default since 2026-12-23; nothing is
+//! shared with `tests/diagnose.rs`).
 //! Ignored, with their measured figures: ballast stiffness, pad stiffness and low-pass (pass;
-//! left out for the CI budget, the truth path tests them by default), bay spacing (40 passages with the speed calibration: named and fitted,
-//! held-out gain 0.45 < 0.5) and
-//! the randomised case (its default seed, a voided sleeper whose DSP speeds are 7-12 % low,
-//! passes since the per-candidate speed calibration, but it is heavy; see
-//! `docs/discrepancy.md`).
+//! left out for the CI budget, the truth path tests them by default), bay spacing (40
+//! passages: passes) and the randomised case (passes on its default seed and the others
+//! measured; heavy); see `docs/discrepancy.md`.
 //! Switches for experiments: `FLATD_FLAT_LOW_BAND=1` (the low-band flat fit),
-//! `FLATD_SPEED_CAL=1` (the default cases with the speed calibration),
-//! `FLATD_BAY_CONDITIONS=truth` (the bay recording with the truth's conditions); and, in
-//! `common` for `tests/diagnose.rs` too, `FLATD_RUN_FADE=0`, `FLATD_SPREAD_LOAD=0` and
-//! `FLATD_SHORT_ROUGHNESS=0`, which turn off a default of the diagnosis' simulations since
-//! 2026-12-23 (faded wheel runs, the spread moving load, roughness down to 3.15 mm) to compare
-//! with the state before. See `docs/discrepancy.md` for what each does.
+//! `FLATD_SPEED_CAL=0` (no per-candidate speed calibration), `FLATD_SPEED_EXACT=0` (the speed
+//! corrections to second order only), `FLATD_BAY_CONDITIONS=truth` (the bay recording with the
+//! truth's conditions); and, in `common` for `tests/diagnose.rs` too, `FLATD_RUN_FADE=0`,
+//! `FLATD_SPREAD_LOAD=0`, `FLATD_SHORT_ROUGHNESS=0` and `FLATD_FILTER_PER_COMPONENT=0`, which
+//! turn off a default of the diagnosis' simulations since 2026-12-23 (faded wheel runs, the
+//! spread moving load, roughness down to 3.15 mm, the roughness' contact filter per
+//! component) to compare with the state before, and `FLATD_ROUGHNESS_MIN_WL=<m>`. See
+//! `docs/discrepancy.md` for what each does.
 
 mod common;
 use common::{
     assert_mount_ch2_3khz, assert_pad_damping_015, check_named_and_fitted, diagnose_world,
-    gen_world, switch, test_site, twin_opts,
+    gen_world, switch, switched_off, test_site, twin_opts,
 };
 
 use std::collections::HashMap;
@@ -88,8 +89,8 @@ fn case(hidden: Option<Effect>) -> Arc<Case> {
         .or_default()
         .clone();
     slot.get_or_init(|| {
-        // FLATD_SPEED_CAL=1: the default cases with the per-candidate speed calibration.
-        let cal = switch("FLATD_SPEED_CAL");
+        // FLATD_SPEED_CAL=0: the default cases without the per-candidate speed calibration.
+        let cal = !switched_off("FLATD_SPEED_CAL");
         let (measured, diagnosis) = run_dsp_n(hidden, GEN_SEED, 8, cal);
         Arc::new(Case {
             measured,
@@ -161,6 +162,9 @@ fn run_n_from(
     let opts = DiagnoseOptions {
         conditions: Some(source),
         speed_calibration,
+        // FLATD_SPEED_EXACT=0: the large speed corrections to second order instead of by
+        // re-simulation.
+        speed_calibration_exact: speed_calibration && !switched_off("FLATD_SPEED_EXACT"),
         // FLATD_FLAT_LOW_BAND=1: the flats fitted to the strike's low band too (off by
         // default: see `DiagnoseOptions::flat_fit_low_band`).
         flat_fit_low_band: switch("FLATD_FLAT_LOW_BAND"),
@@ -324,24 +328,19 @@ fn dsp_voided_sleeper_is_named_and_fitted() {
 /// path: named and fitted within the truth path's tolerance, held-out gain at least 0.5
 /// ([`check_named_and_fitted`]). Bay spacing is redrawn, as on the truth path (8 passages do
 /// not resolve it; see `dsp_bay_spacing_is_named_and_fitted`). 2026 draws zone sleeper 4
-/// (beyond the last sensors) at ballast factor 0.128, on which the DSP's speeds are 7-12 % low
+/// (beyond the last sensors) at ballast factor 0.128, on which the DSP's speeds are 6-10 % low
 /// (the voided sleeper pulls the last sensors' quasi-static peaks towards it; see
-/// `docs/discrepancy.md`, "DSP speed on a voided sleeper"). Before the per-candidate speed
-/// calibration (2026-12-18; opt-in, `DiagnoseOptions::speed_calibration`, turned on here and
-/// off in the default tests, where it breaks the sleeper-2 case) it failed: sleeper 4 at
-/// 0.261, held-out gain 0.34; with it
-/// (measured 2026-12-18): sleeper 4 at 0.171, gain 0.75 (excess 2.26 -> 0.57), the extended
-/// twin's loads +20 % -> -0.7 % against the truth. Still ignored for its cost (659 wheel runs,
-/// 206 CPU-s on 2 loaded cores). Other draws: `FLATD_DIAG_SEED=19` (voided sleeper 2 at
-/// 0.256) named sleeper 2 at 0.513 with gain 0.70, outside the factor's 0.15 (before the
-/// speed calibration 0.378, gain 0.75; measured with a timing calibration since dropped).
-/// With the diagnosis' simulations of 2026-12-23 (faded runs, spread load, roughness to 3.15
-/// mm) 2026 fails again: sleeper 4 at 0.375, gain 0.37 (excess 1.33 -> 0.84; DSP speed RMS
-/// error 1.82 m/s, loads +19 %; the extended twin's loads +7.5 %), while 19 passes (sleeper
-/// 2 at 0.291 for 0.256, gain 0.72), and so do 7 (ballast x0.4579 for x0.458, gain 0.99) and 3
-/// (low-pass order 2 at 3695 Hz for 3630 Hz, gain 1.00), about 110 s each alone.
+/// `docs/discrepancy.md`, "DSP speed on a voided sleeper"). Measured 2026-12-23 with the
+/// defaults of that day (the roughness' contact filter per component, the speed calibration
+/// exact): sleeper 4 at 0.255, held-out gain 1.00 (excess 1.05 -> 0.00), 854 wheel runs; the
+/// speed corrections to second order only (`FLATD_SPEED_EXACT=0`): 0.321, gain 0.96 (fails
+/// on the factor); the session-19 defaults: 0.375, gain 0.37. Other draws with the defaults:
+/// 19 (voided sleeper 2 at 0.256) 0.324, gain 0.93; 7 (ballast x0.458) x0.436, gain 0.98; 3
+/// (low-pass order 2 at 3630 Hz) order 2 at 3576 Hz, gain 0.99; 1 (voided sleeper 1 at 0.179)
+/// 0.204, gain 0.62; 5 (ballast x2.286) x2.405, gain 0.98; 818-876 wheel runs, 137-163 s each
+/// alone. History in `docs/discrepancy.md`.
 #[test]
-#[ignore = "heavy and failing (23 Dec, the defaults of that day: seed 2026, voided sleeper 4 at 0.128, is named but fitted 0.375, held-out gain 0.37; the DSP speeds on that site are 7-12 % low, RMS error 1.82 m/s; 659 wheel runs, 230 s; before those defaults it passed at 0.171, gain 0.75, and FLATD_DIAG_SEED=19 failed: see docs/discrepancy.md). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
+#[ignore = "heavy: passes (23 Dec, the defaults of that day: seed 2026, voided sleeper 4 at 0.128, named and fitted at 0.255, held-out gain 1.00; 854 wheel runs, 292 s on 2 shared cores; seeds 19, 7, 3, 1 and 5 pass too). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
 fn dsp_randomised_case() {
     let seed: u64 = std::env::var("FLATD_DIAG_SEED")
         .ok()
@@ -358,7 +357,7 @@ fn dsp_randomised_case() {
         }
     };
     eprintln!("randomised DSP case, seed {seed}: hidden {hidden:?}");
-    // With the (opt-in) per-candidate speed calibration.
+    // With the per-candidate speed calibration (whatever FLATD_SPEED_CAL says).
     let (_, d) = run_dsp_n(hidden, GEN_SEED, 8, true);
     let d = &d;
     match hidden {
@@ -373,10 +372,12 @@ fn dsp_randomised_case() {
 
 /// Bay 2 at 0.64 m instead of 0.60 m through the DSP path (seed 16, 40 passages, the
 /// per-candidate speed calibration on): bay exact, spacing within 0.01 m, gain at least 0.5.
-/// Ignored: heavy. With the diagnosis' simulations of 2026-12-23 (faded runs, the spread
-/// moving load, roughness to 3.15 mm) it passes: bay 2 at 0.6358 m, held-out excess 0.34 ->
-/// 0.00, gain 1.00 (DSP speed RMS error 0.33 m/s, loads 6.8 %, 36 of 42 flats found; 3313
-/// wheel runs). Measured before, 2026-12-21:
+/// Ignored: heavy. With the defaults of 2026-12-23 (session 20: the roughness' contact
+/// filter per component, the speed calibration exact) it passes: bay 2 at 0.6404 m, held-out
+/// excess 0.55 -> 0.18, gain 0.66 (DSP speed RMS error 0.33 m/s, loads 6.1 %, 36 of 42 flats
+/// found; 4028 wheel runs, 1366 s on 2 cores shared with another diagnosis). With session
+/// 19's (faded runs, the spread moving load, roughness to 3.15 mm): bay 2 at 0.6358 m,
+/// 0.34 -> 0.00, gain 1.00, 3313 runs. Measured before, 2026-12-21:
 /// - peak + RMS flat fit (the default): named bay_spacing, bay 2 at 0.6408 m; held-out excess
 ///   0.62 -> 0.34, gain **0.45** (< 0.5), the rest sitting in the 315-735 Hz bands of the
 ///   left rail (flats fitted short or not found) and the quasi-static shape; 3335 wheel runs,
@@ -397,7 +398,7 @@ fn dsp_randomised_case() {
 /// reads as a slower train; the calibration takes that bias into each candidate.
 /// FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
 #[test]
-#[ignore = "heavy: passes (23 Dec, the defaults of that day: 40 passages with the speed calibration name bay_spacing, bay 2 at 0.6358 m for 0.64, held-out gain 1.00; 3313 wheel runs, 1165 s on 2 cores shared with four other cases; before those defaults it failed on the gain, 0.45). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+#[ignore = "heavy: passes (23 Dec, session 20's defaults: 40 passages name bay_spacing, bay 2 at 0.6404 m for 0.64, held-out gain 0.66; 4028 wheel runs, 1366 s on 2 shared cores; before session 19's defaults it failed on the gain, 0.45). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
 fn dsp_bay_spacing_is_named_and_fitted() {
     let e = Effect::BaySpacing {
         bay: 2,

@@ -205,6 +205,14 @@ pub struct RoughnessSpec {
     /// simplification of Remington's contact filter). Default 0.006 m; 0 disables it.
     #[serde(default = "default_patch")]
     pub contact_filter_half_length_m: f64,
+    /// Evaluate the contact filter at each component's own wavenumber instead of at its
+    /// one-third-octave band's centre (the default, `false`, with which the shipped models were
+    /// made). At the band centre the filter's zeros (wavelength 2a / n: 12, 6, 4 mm for a =
+    /// 6 mm) empty whole bands, which leaves gaps a sixth of an octave wide in the spectrum
+    /// that move with the speed; per component the filter is the same function of wavenumber
+    /// but its zeros fall on single wavenumbers, so band levels vary smoothly with the speed.
+    #[serde(default)]
+    pub contact_filter_per_component: bool,
 }
 
 fn default_patch() -> f64 {
@@ -227,6 +235,7 @@ impl Default for RoughnessSpec {
             min_wavelength_m: default_min_wl(),
             max_wavelength_m: default_max_wl(),
             contact_filter_half_length_m: default_patch(),
+            contact_filter_per_component: false,
         }
     }
 }
@@ -275,15 +284,27 @@ impl Roughness {
             if wl < spec.min_wavelength_m * 0.999 || wl > spec.max_wavelength_m * 1.001 {
                 continue;
             }
-            let ka = 2.0 * std::f64::consts::PI / wl * spec.contact_filter_half_length_m;
-            let filter = if ka > 0.0 { (ka.sin() / ka).abs() } else { 1.0 };
-            let rms = 1e-6 * 10f64.powf((level_db + spec.offset_db) / 20.0) * filter;
+            let filter = |wl: f64| {
+                let ka = 2.0 * std::f64::consts::PI / wl * spec.contact_filter_half_length_m;
+                if ka > 0.0 {
+                    (ka.sin() / ka).abs()
+                } else {
+                    1.0
+                }
+            };
+            let rms = 1e-6 * 10f64.powf((level_db + spec.offset_db) / 20.0);
             let amp = rms * (2.0 / Self::PER_BAND as f64).sqrt();
+            let amp_centre = amp * filter(wl);
             for _ in 0..Self::PER_BAND {
                 let u: f64 = rng.random_range(-1.0..1.0);
                 let wl_i = wl * band.powf(u);
                 let phase: f64 = rng.random_range(0.0..2.0 * std::f64::consts::PI);
-                comps.push((amp, 2.0 * std::f64::consts::PI / wl_i, phase));
+                let a = if spec.contact_filter_per_component {
+                    amp * filter(wl_i)
+                } else {
+                    amp_centre
+                };
+                comps.push((a, 2.0 * std::f64::consts::PI / wl_i, phase));
             }
         }
         Ok(Self { comps })
@@ -356,6 +377,57 @@ mod tests {
             p.drop_at(0.0)
         );
         assert!(p.max_drop_m() <= 0.35e-3 * 1.001);
+    }
+
+    #[test]
+    fn per_component_contact_filter_has_no_empty_band() {
+        // Reference: the filter |sin(ka)/(ka)| itself. With a = 6 mm its third zero is at 4 mm,
+        // the centre of a table band: evaluated at the band centre it empties that band
+        // (amplitude ~1e-16 of the unfiltered), per component it keeps the band's components
+        // at their own attenuation, whose RMS over the band's sixth-octave spread is 3-15 %
+        // (the neighbouring 5 mm band's centre value is 12.6 %).
+        let base = RoughnessSpec {
+            seed: 5,
+            min_wavelength_m: 0.00315,
+            ..Default::default()
+        };
+        let centre = Roughness::new(&base).unwrap();
+        let per = Roughness::new(&RoughnessSpec {
+            contact_filter_per_component: true,
+            ..base.clone()
+        })
+        .unwrap();
+        let raw = Roughness::new(&RoughnessSpec {
+            contact_filter_half_length_m: 0.0,
+            ..base.clone()
+        })
+        .unwrap();
+        assert_eq!(centre.comps.len(), per.comps.len());
+        let band_rms = |r: &Roughness, wl: f64| -> f64 {
+            let k0 = 2.0 * std::f64::consts::PI / wl;
+            let b = 2f64.powf(1.0 / 6.0) * 1.0001;
+            (r.comps
+                .iter()
+                .filter(|c| c.1 >= k0 / b && c.1 <= k0 * b)
+                .map(|c| 0.5 * c.0 * c.0)
+                .sum::<f64>())
+            .sqrt()
+        };
+        for ((c, p), w) in centre.comps.iter().zip(&per.comps).zip(&raw.comps) {
+            // The same wavenumbers and phases (common random numbers); only amplitudes differ,
+            // each at most the unfiltered one.
+            assert_eq!((c.1, c.2), (p.1, p.2));
+            assert_eq!((c.1, c.2), (w.1, w.2));
+            assert!(p.0 <= w.0 * (1.0 + 1e-12));
+        }
+        let r4 = band_rms(&raw, 0.004);
+        assert!(band_rms(&centre, 0.004) < 1e-6 * r4);
+        let p4 = band_rms(&per, 0.004) / r4;
+        assert!((0.03..0.15).contains(&p4), "{p4}");
+        // Where the filter varies slowly over a band (5 cm: ka 0.67-0.85, |sinc| 0.93-0.88) the
+        // two agree.
+        let p50 = band_rms(&per, 0.05) / band_rms(&centre, 0.05);
+        assert!((p50 - 1.0).abs() < 0.02, "{p50}");
     }
 
     #[test]

@@ -411,6 +411,7 @@ pub fn estimate_conditions(
                 t0,
                 seed_of(i),
                 opts.roughness_min_wavelength_m,
+                opts.roughness_filter_per_component,
             );
             spans.push((all_runs.len(), r.len()));
             all_runs.extend(r);

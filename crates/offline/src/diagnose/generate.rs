@@ -43,6 +43,10 @@ pub struct GenOptions {
     /// Shortest roughness wavelength, m (see `DiagnoseOptions::roughness_min_wavelength_m`).
     #[serde(default = "super::passages::default_roughness_min_wavelength_m")]
     pub roughness_min_wavelength_m: f64,
+    /// The roughness' contact filter per component (see
+    /// `DiagnoseOptions::roughness_filter_per_component`).
+    #[serde(default = "super::passages::default_true")]
+    pub roughness_filter_per_component: bool,
 }
 
 impl Default for GenOptions {
@@ -59,6 +63,7 @@ impl Default for GenOptions {
             threads: 2,
             run_fade_m: super::passages::RUN_FADE_M,
             roughness_min_wavelength_m: super::passages::ROUGHNESS_MIN_WAVELENGTH_M,
+            roughness_filter_per_component: true,
         }
     }
 }
@@ -207,6 +212,7 @@ pub fn generate_mechanical(
             0,
             rng.random(),
             opts.roughness_min_wavelength_m,
+            opts.roughness_filter_per_component,
         ));
         truths.push(truth);
         t_s = t_axle0 + (opts.wheelbase_m + s1) / v + opts.gap_s;

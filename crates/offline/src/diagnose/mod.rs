@@ -93,10 +93,20 @@ pub struct DiagnoseOptions {
     pub conditions: Option<ConditionsSource>,
     /// DSP path: calibrate each track candidate's speed against the DSP's speed on its own
     /// simulation (the DSP's speed is biased on a voided sleeper; `docs/discrepancy.md`,
-    /// per-candidate calibration). Off by default: it fixes the sleeper-4 draw but biases the
-    /// sleeper-2 fits (open).
-    #[serde(default)]
+    /// per-candidate calibration). On by default since 2026-12-23 (with
+    /// `speed_calibration_exact`); about +80 wheel runs a diagnosis for the derivatives.
+    #[serde(default = "passages::default_true")]
     pub speed_calibration: bool,
+    /// With `speed_calibration`: re-simulate each candidate passage whose speed correction
+    /// exceeds [`EXACT_DLN_V`] at its corrected speed (axle timing at the sensors' mean kept,
+    /// the quasi-static shape read at the conditions) instead of correcting its features to
+    /// second order with the nominal twin's speed derivatives, which leave out how the
+    /// candidate's own features move with the speed. Costs a second simulation of those
+    /// passages (the voided sleepers, mostly: about +200 wheel runs on the test site). On by
+    /// default; off, the second-order correction fits the sleeper-4 draw of the randomised
+    /// test at x0.321 for x0.128 (`docs/discrepancy.md`).
+    #[serde(default = "passages::default_true")]
+    pub speed_calibration_exact: bool,
     /// DSP path: fit each flat to the strike's low-band RMS (250-800 Hz) as well as its peak
     /// and RMS (mean of the three ln ratios), so the fitted flat also reproduces the rail-on-pad
     /// range of the measured strike. Off by default: it brings the 40-passage bay-spacing case
@@ -120,6 +130,14 @@ pub struct DiagnoseOptions {
     /// same value (`GenOptions::roughness_min_wavelength_m`).
     #[serde(default = "passages::default_roughness_min_wavelength_m")]
     pub roughness_min_wavelength_m: f64,
+    /// The roughness' contact filter at each component's own wavenumber (default `true`; see
+    /// `flatd_twin::RoughnessSpec::contact_filter_per_component`): at the band centres its zeros
+    /// empty the 4 mm band, a gap in the rail's spectrum near speed / 4 mm that moves with the
+    /// speed, so a DSP speed error of a few percent moved whole 1/6-octave bands
+    /// (`docs/discrepancy.md`, session 20). A generated recording must use the same value
+    /// (`GenOptions::roughness_filter_per_component`).
+    #[serde(default = "passages::default_true")]
+    pub roughness_filter_per_component: bool,
 }
 
 fn default_track_finalists() -> usize {
@@ -180,8 +198,9 @@ impl DspView {
 /// equals the measured one, i.e. (the DSP's bias being the same at the neighbouring speeds)
 /// the conditions' speed minus the candidate's bias over the nominal's: ln v = ln v_c -
 /// (ln V_cand - ln V_nom) / (d ln V / d ln v). The nominal twin is its own calibration (its
-/// own small bias stays in the conditions, as for the loads). Opt-in
-/// ([`DiagnoseOptions::speed_calibration`]).
+/// own small bias stays in the conditions, as for the loads). On by default
+/// ([`DiagnoseOptions::speed_calibration`]; large corrections by re-simulation,
+/// [`DiagnoseOptions::speed_calibration_exact`]).
 #[derive(Debug, Clone)]
 struct SpeedRef {
     nominal: DspView,
@@ -198,6 +217,22 @@ impl SpeedRef {
         }
         let dlv = ((self.nominal.ln_speed() - cand.ln_speed()) / self.dv).clamp(-0.25, 0.25);
         dlv.is_finite().then_some(dlv)
+    }
+}
+
+/// A speed correction above which `DiagnoseOptions::speed_calibration_exact` re-simulates.
+pub const EXACT_DLN_V: f64 = 0.02;
+
+/// Passage `p` at speed x `q` with each axle's time at the sensors' mean position `x_mid`
+/// kept (the pivot of the DSP's speed fit): the axles' time differences kept, so the offsets
+/// scale with the speed.
+fn at_speed(p: &mut PassageTruth, q: f64, x_mid: f64) {
+    let v = p.speed_mps;
+    let dt = f64::from(p.direction) * x_mid * (1.0 / v - 1.0 / (v * q));
+    p.t_axle0_at_origin_ns += (dt * 1e9).round() as i64;
+    p.speed_mps = v * q;
+    for o in p.axle_offsets_m.iter_mut() {
+        *o *= q;
     }
 }
 
@@ -305,10 +340,12 @@ impl Default for DiagnoseOptions {
             significance: 20.0,
             track_finalists: default_track_finalists(),
             conditions: None,
-            speed_calibration: false,
+            speed_calibration: true,
+            speed_calibration_exact: true,
             flat_fit_low_band: false,
             run_fade_m: passages::RUN_FADE_M,
             roughness_min_wavelength_m: passages::ROUGHNESS_MIN_WAVELENGTH_M,
+            roughness_filter_per_component: true,
         }
     }
 }
@@ -565,6 +602,13 @@ struct Ctx<'a> {
     site: &'a Site,
     plan: FeaturePlan,
     passages: Vec<PassageTruth>,
+    /// The conditions at which the quasi-static shape is evaluated while `passages` differ
+    /// from them (the speed calibration's simulations at speed x e^(+-0.1)); None: `passages`.
+    /// The measured passages' shape is evaluated at the conditions (their speed and axle
+    /// timing), whatever the true speed; a simulation at another speed must be read the same
+    /// way, or the derivative describes the shape at the true distances while the measured
+    /// features sample it at distances scaled by the DSP's speed error.
+    shape_at: Option<Vec<PassageTruth>>,
     windows: Vec<Window>,
     t0_ns: i64,
     fit: Vec<usize>,
@@ -602,7 +646,7 @@ impl Ctx<'_> {
     /// measured and the simulated windows, and leaves out the wheels with a flat on the
     /// sensor's rail (their impacts leak into the low band) unless every wheel has one.
     fn raw_channels(&self, i: usize, chans: &[&[f32]]) -> Vec<Vec<f64>> {
-        let p = &self.passages[i];
+        let p = self.shape_at.as_ref().map_or(&self.passages[i], |s| &s[i]);
         let w = self.windows[i];
         let fs = self.plan.fs_hz;
         let t_w0 = self.t0_ns as f64 * 1e-9 + w.start as f64 / fs;
@@ -650,6 +694,38 @@ impl Ctx<'_> {
         let sims = self.sim_full(site, idx)?;
         let psds: Psds = sims.iter().map(|p| p.psd.clone()).collect();
         let mut f = self.feats(&psds, &vec![None; N_CHANNELS]);
+        if self.recal.is_none() {
+            return Ok(f);
+        }
+        // Exact speed calibration (`DiagnoseOptions::speed_calibration_exact`): the passages
+        // with a large correction re-simulated at their corrected speed, read at the
+        // conditions.
+        let mut exact = vec![false; idx.len()];
+        if self.opts.speed_calibration_exact {
+            let big: Vec<(usize, usize, f64)> = idx
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| sims[*j].ln_speed.abs() > EXACT_DLN_V)
+                .map(|(j, &i)| (j, i, sims[j].ln_speed))
+                .collect();
+            if !big.is_empty() {
+                let saved = self.passages.clone();
+                for &(_, i, dlv) in &big {
+                    at_speed(&mut self.passages[i], dlv.exp(), self.x_mid);
+                }
+                self.shape_at = Some(saved.clone());
+                let sel: Vec<usize> = big.iter().map(|b| b.1).collect();
+                let r = self.sim_full(site, &sel);
+                self.shape_at = None;
+                self.passages = saved;
+                let psd: Psds = r?.into_iter().map(|p| p.psd).collect();
+                let fe = self.feats(&psd, &vec![None; N_CHANNELS]);
+                for (&(j, _, _), fe) in big.iter().zip(fe) {
+                    f[j] = fe;
+                    exact[j] = true;
+                }
+            }
+        }
         let Some(rc) = &self.recal else {
             return Ok(f);
         };
@@ -658,7 +734,7 @@ impl Ctx<'_> {
         for (j, &i) in idx.iter().enumerate() {
             // Speed: second order in ln v on every feature (the timing is in the simulation).
             let dlv = sims[j].ln_speed;
-            if dlv != 0.0 {
+            if dlv != 0.0 && !exact[j] {
                 for (v, d) in f[j].iter_mut().zip(&rc.jac_v[i]) {
                     *v += dlv * d[0] + dlv * dlv * d[1];
                 }
@@ -721,19 +797,28 @@ impl Ctx<'_> {
             "seed": self.opts.seed,
             "twin": self.opts.twin,
             "noise": self.opts.noise_rms_mps2,
+            "fade": self.opts.run_fade_m,
+            "roughness_min_wl": self.opts.roughness_min_wavelength_m,
+            "roughness_per_component": self.opts.roughness_filter_per_component,
             "t0": self.t0_ns,
             "dsp_qs": self.dsp_qs,
             "flat_cal_nominal": self.flat_cal_nominal,
         })
         .to_string();
+        let shape_at = |i: usize| {
+            self.shape_at.as_ref().map_or(String::new(), |s| {
+                format!("|shape at {}", sim_inputs(&s[i]))
+            })
+        };
         let keys: Vec<String> = idx
             .iter()
             .map(|&i| {
                 format!(
-                    "{common}|{i}|{}|{}|{}",
+                    "{common}|{i}|{}|{}|{}{}",
                     self.windows[i].start,
                     self.windows[i].len,
-                    sim_inputs(&self.passages[i])
+                    sim_inputs(&self.passages[i]),
+                    shape_at(i)
                 )
             })
             .collect();
@@ -821,6 +906,7 @@ impl Ctx<'_> {
                 self.t0_ns,
                 self.opts.seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
                 self.opts.roughness_min_wavelength_m,
+                self.opts.roughness_filter_per_component,
             );
             spans.push((all_runs.len(), r.len()));
             all_runs.extend(r);
@@ -1198,6 +1284,7 @@ pub fn diagnose_cached(
         flat_ref: None,
         flat_cal_nominal: false,
         speed_ref: None,
+        shape_at: None,
         x_mid: site.sensors.iter().map(|s| s.position_m).sum::<f64>()
             / site.sensors.len().max(1) as f64,
         nominal_hash: site.physics_hash(),
@@ -1237,7 +1324,7 @@ pub fn diagnose_cached(
         let hi = ctx.sim_psds(site, &all);
         ctx.passages = saved.clone();
         let hi_f = ctx.feats(&hi?, &no_gain);
-        // Opt-in (`DiagnoseOptions::speed_calibration`, see `docs/discrepancy.md`).
+        // `DiagnoseOptions::speed_calibration` (default on; see `docs/discrepancy.md`).
         let (jac_v, qs_dv) = if opts.speed_calibration {
             // The derivatives in ln(speed) for the per-candidate speed calibration (see
             // `SpeedRef`): every passage at speed x e^(+-RECAL_DLN_V) with each axle's time at the
@@ -1249,17 +1336,13 @@ pub fn diagnose_cached(
             for sgn in [1.0, -1.0] {
                 let q = (sgn * RECAL_DLN_V).exp();
                 for p in ctx.passages.iter_mut() {
-                    let v = p.speed_mps;
-                    let dt = f64::from(p.direction) * ctx.x_mid * (1.0 / v - 1.0 / (v * q));
-                    p.t_axle0_at_origin_ns += (dt * 1e9).round() as i64;
-                    p.speed_mps = v * q;
-                    for o in p.axle_offsets_m.iter_mut() {
-                        *o *= q;
-                    }
+                    at_speed(p, q, ctx.x_mid);
                 }
                 ctx.flat_cal_nominal = true;
+                ctx.shape_at = Some(saved.clone());
                 let r = ctx.sim_full(site, &all);
                 ctx.flat_cal_nominal = false;
+                ctx.shape_at = None;
                 ctx.passages = saved.clone();
                 speed_sims.push(r?);
             }

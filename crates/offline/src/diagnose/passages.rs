@@ -48,13 +48,15 @@ pub fn window(site: &Site, p: &PassageTruth, t0_ns: i64, fs_hz: f64, n: usize) -
 
 /// The wheel runs of one passage on a grid starting at `grid_t0_ns`; each wheel's roughness
 /// drawn from `seed`, its shortest wavelength `min_wavelength_m` (the diagnosis uses
-/// [`ROUGHNESS_MIN_WAVELENGTH_M`]).
+/// [`ROUGHNESS_MIN_WAVELENGTH_M`]), its contact filter per component when
+/// `filter_per_component` (the diagnosis' default).
 pub fn wheel_runs(
     site: &Site,
     p: &PassageTruth,
     grid_t0_ns: i64,
     seed: u64,
     min_wavelength_m: f64,
+    filter_per_component: bool,
 ) -> Vec<WheelRun> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     p.wheels
@@ -75,6 +77,7 @@ pub fn wheel_runs(
                 roughness: Some(RoughnessSpec {
                     seed: rng.random(),
                     min_wavelength_m,
+                    contact_filter_per_component: filter_per_component,
                     ..RoughnessSpec::default()
                 }),
             })
@@ -92,6 +95,11 @@ pub const ROUGHNESS_MIN_WAVELENGTH_M: f64 = 0.00315;
 /// Serde default of `run_fade_m` in the options: [`RUN_FADE_M`].
 pub fn default_run_fade_m() -> f64 {
     RUN_FADE_M
+}
+
+/// Serde default of the options' switches that default to on.
+pub fn default_true() -> bool {
+    true
 }
 
 /// Serde default of `roughness_min_wavelength_m` in the options:

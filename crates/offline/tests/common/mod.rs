@@ -142,6 +142,13 @@ pub fn run_fade_m() -> f64 {
 /// Roughness down to 3.15 mm wavelength in the generator and the diagnosis alike (the
 /// default); FLATD_SHORT_ROUGHNESS=0: the twin's 1 cm.
 pub fn roughness_min_wavelength_m() -> f64 {
+    // FLATD_ROUGHNESS_MIN_WL=<m>: another shortest wavelength (experiments).
+    if let Some(m) = std::env::var("FLATD_ROUGHNESS_MIN_WL")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+    {
+        return m;
+    }
     if switched_off("FLATD_SHORT_ROUGHNESS") {
         flatd_twin::RoughnessSpec::default().min_wavelength_m
     } else {
@@ -156,6 +163,7 @@ pub fn gen_world(o: GenOptions) -> GenOptions {
         run_fade_m: run_fade_m(),
         twin: twin_opts(),
         roughness_min_wavelength_m: roughness_min_wavelength_m(),
+        roughness_filter_per_component: !switched_off("FLATD_FILTER_PER_COMPONENT"),
         ..o
     }
 }
@@ -166,6 +174,7 @@ pub fn diagnose_world(o: DiagnoseOptions) -> DiagnoseOptions {
         run_fade_m: run_fade_m(),
         twin: twin_opts(),
         roughness_min_wavelength_m: roughness_min_wavelength_m(),
+        roughness_filter_per_component: !switched_off("FLATD_FILTER_PER_COMPONENT"),
         ..o
     }
 }

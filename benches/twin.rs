@@ -1,5 +1,6 @@
 //! Criterion benches of the twin: one wheel over 10 bays at 24 m/s at the validated time step,
-//! and a whole healthy 4-car metro train recording (32 wheel runs on 2 threads).
+//! four wheels one by one against side by side (`TwinModel::run_wheels`), and a whole healthy
+//! 4-car metro train recording (32 wheel runs on 2 threads).
 
 // criterion_group! generates an undocumented public function.
 #![allow(missing_docs)]
@@ -66,6 +67,28 @@ fn one_wheel(c: &mut Criterion) {
     .expect("model");
     g.bench_function("one_wheel_10_bays_24mps_spread_load", |b| {
         b.iter(|| spread.run_wheel(&run).expect("run"))
+    });
+    // Four wheels of one bogie (both rails, two axles 2.2 m apart, the same speed), one by one
+    // and side by side in the lanes of `run_wheels` (the same results bit for bit).
+    let mut four = Vec::new();
+    for axle in 0..2 {
+        for side in [Side::Left, Side::Right] {
+            let mut r = spread.default_run(side, 24.0);
+            r.flat = run.flat;
+            r.t_at_origin_ns += (axle as f64 * 2.2 / 24.0 * 1e9) as i64;
+            four.push(r);
+        }
+    }
+    let refs: Vec<&flatd_twin::WheelRun> = four.iter().collect();
+    g.bench_function("four_wheels_spread_load_one_by_one", |b| {
+        b.iter(|| {
+            four.iter()
+                .map(|r| spread.run_wheel(r).expect("run"))
+                .collect::<Vec<_>>()
+        })
+    });
+    g.bench_function("four_wheels_spread_load_side_by_side", |b| {
+        b.iter(|| spread.run_wheels(&refs))
     });
     g.bench_function("model_build_example_site", |b| {
         b.iter(|| TwinModel::new(&site, &opts).expect("model"))

@@ -156,10 +156,9 @@ fn measure(
         }),
         ..model.default_run(Side::Left, job.speed_mps)
     };
-    let res = model.run_wheel(&run)?;
     // The axle's other wheel, healthy, on the right rail: the analyzer finds axles from the
     // signatures on both rails, as on a real axle.
-    let partner = model.run_wheel(&WheelRun {
+    let partner_run = WheelRun {
         flat: None,
         static_load_n: job.load_n,
         t_at_origin_ns: lead_ns,
@@ -169,7 +168,13 @@ fn measure(
             ..RoughnessSpec::default()
         }),
         ..model.default_run(Side::Right, job.speed_mps)
-    })?;
+    };
+    // Both side by side (the same results as one by one).
+    let mut both = model.run_wheels(&[&run, &partner_run]).into_iter();
+    let (Some(res), Some(partner)) = (both.next(), both.next()) else {
+        return Err(flatd_twin::TwinError::Numerical("wheel runs not done".into()).into());
+    };
+    let (res, partner) = (res?, partner?);
     // Six channels: both wheels of the axle; 4.5 s of tail so the passage closes on the
     // analyzer's default quiet time.
     let n = (res.first_sample.max(0) as usize)

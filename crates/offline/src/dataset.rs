@@ -336,19 +336,25 @@ fn simulate_bogie(ctx: &Ctx<'_>, item: u64) -> Result<Bogie, DatasetError> {
     let fs = site.fs_hz;
     let (s0, _) = ctx.twin.run_extent_m();
     let lead_s = 1.5 + (-s0).max(0.0) / v;
+    let runs: Vec<WheelRun> = draws
+        .iter()
+        .map(|d| {
+            let t_origin_s = lead_s + d.axle as f64 * opts.bogie_wheelbase_m / v;
+            WheelRun {
+                static_load_n: d.static_load_n,
+                flat: d.flat,
+                t_at_origin_ns: (t_origin_s * 1e9).round() as i64,
+                grid_t0_ns: 0,
+                roughness: Some(d.roughness.clone()),
+                ..ctx.twin.default_run(d.side, v)
+            }
+        })
+        .collect();
+    // The bogie's four wheels side by side (the same results as one by one).
+    let refs: Vec<&WheelRun> = runs.iter().collect();
     let mut results: Vec<(Draw, WheelResult)> = Vec::with_capacity(4);
-    for d in draws {
-        let t_origin_s = lead_s + d.axle as f64 * opts.bogie_wheelbase_m / v;
-        let run = WheelRun {
-            static_load_n: d.static_load_n,
-            flat: d.flat,
-            t_at_origin_ns: (t_origin_s * 1e9).round() as i64,
-            grid_t0_ns: 0,
-            roughness: Some(d.roughness.clone()),
-            ..ctx.twin.default_run(d.side, v)
-        };
-        let r = ctx.twin.run_wheel(&run)?;
-        results.push((d, r));
+    for (d, r) in draws.into_iter().zip(ctx.twin.run_wheels(&refs)) {
+        results.push((d, r?));
     }
     let k_end = results
         .iter()

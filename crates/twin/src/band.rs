@@ -1,5 +1,12 @@
 //! Symmetric banded matrices and a banded LDL^T factorisation written for the track's narrow band
 //! (half-bandwidth about 6): generic over real and complex-symmetric scalars.
+//!
+//! The band is stored in full, but every kernel works on the matrix' *envelope* (row `i` from
+//! its first non-zero column, [`SymBand::envelope`]): the track's rows between the sleepers
+//! couple only their neighbouring rail node (about 3 entries left of the diagonal against a
+//! half-bandwidth of 8 where a pad meets its sleeper), and LDL^T creates no fill outside the
+//! envelope. The terms skipped are exact zeros, so the results are the full band's bit for bit
+//! (up to the sign of a zero; tested below).
 
 use rustfft::num_complex::Complex64;
 use std::ops::{Add, Div, Mul, Sub};
@@ -100,12 +107,35 @@ impl<T: Scalar> SymBand<T> {
         }
     }
 
-    /// `y = A x` (no allocation).
+    /// First column of each row's envelope: the smallest `j` with `A[i][j] != 0` (`i` for a
+    /// row with nothing left of the diagonal).
+    pub fn envelope(&self) -> Vec<usize> {
+        let w = self.bw + 1;
+        (0..self.n)
+            .map(|i| {
+                let j0 = i.saturating_sub(self.bw);
+                let row = &self.data[i * w + self.bw - (i - j0)..i * w + self.bw];
+                row.iter()
+                    .position(|v| *v != T::zero())
+                    .map_or(i, |p| j0 + p)
+            })
+            .collect()
+    }
+
+    /// `y = A x` (no allocation), over the whole band.
     pub fn matvec(&self, x: &[T], y: &mut [T]) {
+        let first: Vec<usize> = (0..self.n).map(|i| i.saturating_sub(self.bw)).collect();
+        self.matvec_env(&first, x, y);
+    }
+
+    /// `y = A x` (no allocation) over the envelope `first` ([`SymBand::envelope`] of this
+    /// matrix, or any superset of it): equal to [`SymBand::matvec`].
+    pub fn matvec_env(&self, first: &[usize], x: &[T], y: &mut [T]) {
         let (n, bw) = (self.n, self.bw);
         let w = bw + 1;
+        debug_assert_eq!(first.len(), n);
         for i in 0..n {
-            let j0 = i.saturating_sub(bw);
+            let j0 = first[i].max(i.saturating_sub(bw));
             let row = &self.data[i * w + bw - (i - j0)..i * w + bw + 1];
             let xi = x[i];
             let (lower, diag) = row.split_at(i - j0);
@@ -113,6 +143,40 @@ impl<T: Scalar> SymBand<T> {
             for ((a, xj), yj) in lower.iter().zip(&x[j0..i]).zip(y[j0..i].iter_mut()) {
                 acc = acc + *a * *xj;
                 *yj = *yj + *a * xi;
+            }
+            y[i] = acc;
+        }
+    }
+}
+
+impl SymBand<f64> {
+    /// [`SymBand::matvec_env`] on `L` vectors at once, lane `l` of every entry being vector
+    /// `l` (no allocation). The lanes are independent: each is the scalar kernel's result bit
+    /// for bit, the same operations in the same order; side by side they share the kernel's
+    /// dependency chains, which bound its speed on one vector.
+    pub fn matvec_env_lanes<const L: usize>(
+        &self,
+        first: &[usize],
+        x: &[[f64; L]],
+        y: &mut [[f64; L]],
+    ) {
+        let (n, bw) = (self.n, self.bw);
+        let w = bw + 1;
+        debug_assert_eq!(first.len(), n);
+        for i in 0..n {
+            let j0 = first[i].max(i.saturating_sub(bw));
+            let row = &self.data[i * w + bw - (i - j0)..i * w + bw + 1];
+            let xi = x[i];
+            let (lower, diag) = row.split_at(i - j0);
+            let mut acc = [0.0; L];
+            for l in 0..L {
+                acc[l] = diag[0] * xi[l];
+            }
+            for ((a, xj), yj) in lower.iter().zip(&x[j0..i]).zip(y[j0..i].iter_mut()) {
+                for l in 0..L {
+                    acc[l] += *a * xj[l];
+                    yj[l] += *a * xi[l];
+                }
             }
             y[i] = acc;
         }
@@ -134,6 +198,8 @@ pub struct BandLdl<T> {
     bw: usize,
     /// L in the same layout as [`SymBand`] (diagonal slot holds D).
     data: Vec<T>,
+    /// First column of each row of L: the envelope of A, which L keeps.
+    first: Vec<usize>,
 }
 
 impl<T: Scalar> BandLdl<T> {
@@ -143,10 +209,11 @@ impl<T: Scalar> BandLdl<T> {
         let (n, bw) = (a.n, a.bw);
         let w = bw + 1;
         let mut l = a.data.clone();
+        let first = a.envelope();
         let scale = a.data.iter().fold(0.0f64, |m, x| m.max(x.magnitude()));
         for j in 0..n {
             // d_j = a_jj - sum_k L_jk^2 d_k
-            let k0 = j.saturating_sub(bw);
+            let k0 = first[j];
             let mut d = l[j * w + bw];
             for k in k0..j {
                 let ljk = l[j * w + bw - (j - k)];
@@ -158,8 +225,11 @@ impl<T: Scalar> BandLdl<T> {
             l[j * w + bw] = d;
             let i1 = (j + bw).min(n - 1);
             for i in j + 1..=i1 {
-                // L_ij = (a_ij - sum_k L_ik L_jk d_k) / d_j
-                let k0 = i.saturating_sub(bw);
+                // L_ij = (a_ij - sum_k L_ik L_jk d_k) / d_j; zero left of row i's envelope.
+                if first[i] > j {
+                    continue;
+                }
+                let k0 = first[i].max(first[j]);
                 let mut s = l[i * w + bw - (i - j)];
                 for k in k0..j {
                     s = s - l[i * w + bw - (i - k)] * l[j * w + bw - (j - k)] * l[k * w + bw];
@@ -167,7 +237,12 @@ impl<T: Scalar> BandLdl<T> {
                 l[i * w + bw - (i - j)] = s / d;
             }
         }
-        Ok(Self { n, bw, data: l })
+        Ok(Self {
+            n,
+            bw,
+            data: l,
+            first,
+        })
     }
 
     /// Order.
@@ -181,7 +256,7 @@ impl<T: Scalar> BandLdl<T> {
         let w = bw + 1;
         // L y = b
         for i in 0..n {
-            let k0 = i.saturating_sub(bw);
+            let k0 = self.first[i];
             let row = &self.data[i * w + bw - (i - k0)..i * w + bw];
             let mut s = x[i];
             for (l, xk) in row.iter().zip(&x[k0..i]) {
@@ -196,10 +271,47 @@ impl<T: Scalar> BandLdl<T> {
         // L^T x = z
         for i in (0..n).rev() {
             let xi = x[i];
-            let k0 = i.saturating_sub(bw);
+            let k0 = self.first[i];
             let row = &self.data[i * w + bw - (i - k0)..i * w + bw];
             for (l, xk) in row.iter().zip(x[k0..i].iter_mut()) {
                 *xk = *xk - *l * xi;
+            }
+        }
+    }
+}
+
+impl BandLdl<f64> {
+    /// [`BandLdl::solve_in_place`] on `L` right-hand sides at once, lane `l` of every entry
+    /// being system `l` (no allocation); each lane is the scalar solve's result bit for bit.
+    pub fn solve_lanes<const L: usize>(&self, x: &mut [[f64; L]]) {
+        let (n, bw) = (self.n, self.bw);
+        let w = bw + 1;
+        for i in 0..n {
+            let k0 = self.first[i];
+            let row = &self.data[i * w + bw - (i - k0)..i * w + bw];
+            let (head, tail) = x.split_at_mut(i);
+            let mut s = tail[0];
+            for (lk, xk) in row.iter().zip(&head[k0..]) {
+                for l in 0..L {
+                    s[l] -= *lk * xk[l];
+                }
+            }
+            tail[0] = s;
+        }
+        for i in 0..n {
+            let d = self.data[i * w + bw];
+            for v in x[i].iter_mut() {
+                *v /= d;
+            }
+        }
+        for i in (0..n).rev() {
+            let xi = x[i];
+            let k0 = self.first[i];
+            let row = &self.data[i * w + bw - (i - k0)..i * w + bw];
+            for (lk, xk) in row.iter().zip(x[k0..i].iter_mut()) {
+                for l in 0..L {
+                    xk[l] -= *lk * xi[l];
+                }
             }
         }
     }
@@ -273,6 +385,79 @@ mod tests {
         a.matvec(&x, &mut y);
         for (p, q) in y.iter().zip(&b) {
             assert!((p - q).abs() < 1e-10);
+        }
+    }
+
+    /// A matrix whose rows start at random columns inside the band (as the track's do, where a
+    /// pad meets its sleeper): the envelope factorisation solves it as the dense oracle does, the
+    /// envelope product equals the full band's, and the lane kernels give each lane the scalar
+    /// kernel's result bit for bit.
+    #[test]
+    fn envelope_and_lane_kernels_match_the_scalar_ones() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (n, bw) = (60, 8);
+        let mut a = SymBand::<f64>::zeros(n, bw);
+        let mut dense = vec![vec![0.0; n]; n];
+        for i in 0..n {
+            let reach = if rng.random::<f64>() < 0.3 {
+                bw
+            } else {
+                rng.random_range(0..=3usize)
+            };
+            for j in i.saturating_sub(reach)..i {
+                let v: f64 = rng.random_range(-1.0..1.0);
+                a.add(i, j, v);
+                dense[i][j] += v;
+                dense[j][i] += v;
+            }
+        }
+        for i in 0..n {
+            let v = 2.0 * bw as f64 + 1.0;
+            a.add(i, i, v);
+            dense[i][i] += v;
+        }
+        let first = a.envelope();
+        assert!(first
+            .iter()
+            .enumerate()
+            .any(|(i, &f)| f + bw > i && i >= bw));
+        let f = BandLdl::new(&a).unwrap();
+        const L: usize = 3;
+        let bs: Vec<Vec<f64>> = (0..L)
+            .map(|_| (0..n).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let mut lanes = vec![[0.0; L]; n];
+        for (l, b) in bs.iter().enumerate() {
+            for (i, v) in b.iter().enumerate() {
+                lanes[i][l] = *v;
+            }
+        }
+        let mut prod = vec![[0.0; L]; n];
+        a.matvec_env_lanes(&first, &lanes, &mut prod);
+        f.solve_lanes(&mut lanes);
+        for (l, b) in bs.iter().enumerate() {
+            let mut x = b.clone();
+            f.solve_in_place(&mut x);
+            let xr = dense_solve(&dense, b);
+            for i in 0..n {
+                assert!((x[i] - xr[i]).abs() < 1e-10, "{} vs {}", x[i], xr[i]);
+                assert_eq!(
+                    x[i].to_bits(),
+                    lanes[i][l].to_bits(),
+                    "solve lane {l} row {i}"
+                );
+            }
+            let (mut full, mut env) = (vec![0.0; n], vec![0.0; n]);
+            a.matvec(b, &mut full);
+            a.matvec_env(&first, b, &mut env);
+            for i in 0..n {
+                assert_eq!(full[i], env[i], "row {i}");
+                assert_eq!(
+                    full[i].to_bits(),
+                    prod[i][l].to_bits(),
+                    "product lane {l} row {i}"
+                );
+            }
         }
     }
 }

@@ -113,6 +113,45 @@ impl Beam {
         k11 / det
     }
 
+    /// A point `xi` of an element of length `l` with the stiffnesses of its two sub-elements,
+    /// for [`Beam::local_green_at`] and [`Beam::local_flexibility_at`] over many pairs.
+    pub fn local_point(&self, l: f64, xi: f64) -> LocalPoint {
+        LocalPoint {
+            xi,
+            left: self.stiffness(xi * l),
+            right: self.stiffness(l - xi * l),
+        }
+    }
+
+    /// [`Beam::local_flexibility`] at a [`Beam::local_point`] (the same value bit for bit).
+    pub fn local_flexibility_at(&self, l: f64, pt: &LocalPoint) -> f64 {
+        let a = pt.xi * l;
+        let b = l - a;
+        if a <= 1e-9 * l || b <= 1e-9 * l {
+            return 0.0;
+        }
+        let (ka, kb) = (&pt.left, &pt.right);
+        let k00 = ka[2][2] + kb[0][0];
+        let k01 = ka[2][3] + kb[0][1];
+        let k11 = ka[3][3] + kb[1][1];
+        let det = k00 * k11 - k01 * k01;
+        k11 / det
+    }
+
+    /// [`Beam::local_green`] between two [`Beam::local_point`]s (the same value bit for bit;
+    /// only the middle sub-element's stiffness is computed per pair).
+    pub fn local_green_at(&self, l: f64, a: &LocalPoint, b: &LocalPoint) -> f64 {
+        let (lo, hi) = if a.xi <= b.xi { (a, b) } else { (b, a) };
+        let (p, q) = (lo.xi * l, hi.xi * l);
+        if p <= 1e-9 * l || q >= l * (1.0 - 1e-9) {
+            return 0.0;
+        }
+        if q - p <= 1e-9 * l {
+            return self.local_flexibility_at(l, a);
+        }
+        self.green_solve(&lo.left, &self.stiffness(q - p), &hi.right)
+    }
+
     /// Local Green's function, m/N: deflection at `xj` of the element clamped at both nodes
     /// under a unit load at `xi` (exact Timoshenko solution from three sub-elements; equal to
     /// [`Beam::local_flexibility`] when the points coincide, symmetric, zero at the nodes).
@@ -124,11 +163,16 @@ impl Beam {
         if q - p <= 1e-9 * l {
             return self.local_flexibility(l, xi);
         }
-        let (k1, k2, k3) = (
-            self.stiffness(p),
-            self.stiffness(q - p),
-            self.stiffness(l - q),
-        );
+        self.green_solve(
+            &self.stiffness(p),
+            &self.stiffness(q - p),
+            &self.stiffness(l - q),
+        )
+    }
+
+    /// The clamped element of three sub-elements (stiffnesses `k1`, `k2`, `k3` in order):
+    /// deflection at the second inner node under a unit load at the first.
+    fn green_solve(&self, k1: &[[f64; 4]; 4], k2: &[[f64; 4]; 4], k3: &[[f64; 4]; 4]) -> f64 {
         // Internal DOFs (w_p, theta_p, w_q, theta_q), the element's ends clamped.
         let mut k = [[0.0; 4]; 4];
         for r in 0..2 {
@@ -177,6 +221,16 @@ pub const GAUSS4: ([f64; 4], [f64; 4]) = {
     ];
     (p, w)
 };
+
+/// A point inside an element and the stiffnesses of the sub-elements left and right of it
+/// ([`Beam::local_point`]).
+#[derive(Debug, Clone, Copy)]
+pub struct LocalPoint {
+    /// Position as a fraction of the element length.
+    pub xi: f64,
+    left: [[f64; 4]; 4],
+    right: [[f64; 4]; 4],
+}
 
 #[cfg(test)]
 mod tests {

@@ -352,35 +352,33 @@ pub fn simulate(
     let vehicle_tags = vehicle_tags(scenario, &truths)?;
     let results: Vec<Mutex<Option<Result<WheelResult, TwinError>>>> =
         jobs.iter().map(|_| Mutex::new(None)).collect();
+    let threads = scenario.options.threads.clamp(1, 16);
+    // Wheels side by side (`TwinModel::run_wheels`), each result `run_wheel`'s bit for bit.
+    let runs: Vec<WheelRun> = jobs.iter().map(|j| j.run.clone()).collect();
+    let groups = TwinModel::lane_groups(&runs, threads);
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let n_jobs = jobs.len();
-    let work = || loop {
-        let i = next.fetch_add(1, Ordering::SeqCst);
-        if i >= n_jobs {
-            break;
-        }
-        let r = model.run_wheel(&jobs[i].run);
-        if let Ok(mut slot) = results[i].lock() {
-            *slot = Some(r);
-        }
-        done.fetch_add(1, Ordering::SeqCst);
-    };
-    let threads = scenario.options.threads.clamp(1, 16);
-    std::thread::scope(|sc| {
-        for _ in 1..threads {
-            sc.spawn(work);
-        }
-        loop {
-            let i = next.fetch_add(1, Ordering::SeqCst);
-            if i >= n_jobs {
-                break;
-            }
-            let r = model.run_wheel(&jobs[i].run);
+    // One group; false when none is left.
+    let step = || {
+        let g = next.fetch_add(1, Ordering::SeqCst);
+        let Some(group) = groups.get(g) else {
+            return false;
+        };
+        let refs: Vec<&WheelRun> = group.iter().map(|&i| &runs[i]).collect();
+        for (&i, r) in group.iter().zip(model.run_wheels(&refs)) {
             if let Ok(mut slot) = results[i].lock() {
                 *slot = Some(r);
             }
-            done.fetch_add(1, Ordering::SeqCst);
+        }
+        done.fetch_add(group.len(), Ordering::SeqCst);
+        true
+    };
+    std::thread::scope(|sc| {
+        for _ in 1..threads {
+            sc.spawn(|| while step() {});
+        }
+        while step() {
             progress(done.load(Ordering::SeqCst) as f64 / n_jobs.max(1) as f64);
         }
     });

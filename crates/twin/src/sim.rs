@@ -242,6 +242,8 @@ pub struct TwinModel {
     dt_s: f64,
     keff: BandLdl<f64>,
     kstat: BandLdl<f64>,
+    /// Envelope of the mass matrix (see `band`).
+    m_env: Vec<usize>,
     sensors: Vec<(SensorSpec, [usize; 4], [f64; 4])>,
     aa_taps: Vec<f64>,
     /// Columns of the inverse effective matrix for the rail DOFs the wheel can load:
@@ -473,6 +475,7 @@ impl TwinModel {
                 c_rows.push((i, row));
             }
         }
+        let m_env = fe.m.envelope();
         let aa_taps = if opts.anti_alias && steps_per_sample > 1 {
             design_lowpass(steps_per_sample)
         } else {
@@ -486,6 +489,7 @@ impl TwinModel {
             dt_s,
             keff,
             kstat,
+            m_env,
             sensors,
             aa_taps,
             kinv,
@@ -639,10 +643,12 @@ impl TwinModel {
                     // of the window, seen through the same window (Blanco et al. 2019 for a
                     // distributed load): the nodal interpolation plus this term is the exact
                     // static Timoshenko deflection under the window.
-                    for (i, &(xa, wa)) in q.iter().enumerate() {
-                        flex += wa * wa * self.fe.beam.local_flexibility(el.l_m, xa);
-                        for &(xb, wb) in &q[i + 1..] {
-                            flex += 2.0 * wa * wb * self.fe.beam.local_green(el.l_m, xa, xb);
+                    let beam = &self.fe.beam;
+                    let pts = q.map(|(xi, _)| beam.local_point(el.l_m, xi));
+                    for (i, &(_, wa)) in q.iter().enumerate() {
+                        flex += wa * wa * beam.local_flexibility_at(el.l_m, &pts[i]);
+                        for (k, &(_, wb)) in q.iter().enumerate().skip(i + 1) {
+                            flex += 2.0 * wa * wb * beam.local_green_at(el.l_m, &pts[i], &pts[k]);
                         }
                     }
                 }
@@ -732,6 +738,166 @@ impl TwinModel {
     /// Simulates one wheel over its run (from `bays_before_after` bays before the zone to as many
     /// after), starting from static equilibrium.
     pub fn run_wheel(&self, run: &WheelRun) -> Result<WheelResult, TwinError> {
+        let [r] = self.run_lanes::<1>([Some(run)]);
+        r.unwrap_or_else(|| Err(TwinError::Numerical("wheel run not done".into())))
+    }
+
+    /// Simulates the wheels of `runs`, [`LANES`] at a time side by side on this thread (results
+    /// in the order of `runs`). Each result is [`TwinModel::run_wheel`]'s bit for bit: the track
+    /// is linear and the same for every wheel, so the wheels share its factorisation and step
+    /// through it together, each in a lane of its own; only the contact is solved per wheel.
+    /// The band kernels are bound by their dependency chains on one wheel, so side by side they
+    /// cost little more than one (`benches/twin.rs`). Runs of similar length (speed) should go
+    /// together, [`TwinModel::lane_groups`]: a lane whose run has ended idles to the longest.
+    pub fn run_wheels(&self, runs: &[&WheelRun]) -> Vec<Result<WheelResult, TwinError>> {
+        let mut out = Vec::with_capacity(runs.len());
+        for chunk in runs.chunks(LANES) {
+            let mut lanes: [Option<&WheelRun>; LANES] = [None; LANES];
+            for (l, r) in chunk.iter().enumerate() {
+                lanes[l] = Some(*r);
+            }
+            let res = self.run_lanes::<LANES>(lanes);
+            for r in res.into_iter().take(chunk.len()) {
+                out.push(
+                    r.unwrap_or_else(|| Err(TwinError::Numerical("wheel run not done".into()))),
+                );
+            }
+        }
+        out
+    }
+
+    /// Indices into `runs` in groups for [`TwinModel::run_wheels`] on `threads` threads: the
+    /// slowest (longest) runs first and runs of similar speed together, at most [`LANES`] a
+    /// group and few enough that every thread gets a group.
+    pub fn lane_groups(runs: &[WheelRun], threads: usize) -> Vec<Vec<usize>> {
+        let mut idx: Vec<usize> = (0..runs.len()).collect();
+        idx.sort_by(|&a, &b| runs[a].speed_mps.total_cmp(&runs[b].speed_mps));
+        let size = LANES.min(runs.len().div_ceil(threads.max(1))).max(1);
+        idx.chunks(size).map(<[usize]>::to_vec).collect()
+    }
+
+    /// Up to `L` wheels side by side (see [`TwinModel::run_wheels`]); `None` for an empty lane.
+    fn run_lanes<const L: usize>(
+        &self,
+        runs: [Option<&WheelRun>; L],
+    ) -> [Option<Result<WheelResult, TwinError>>; L] {
+        let n = self.fe.n_dof;
+        let dt = self.dt_s;
+        let (a0, a1, a2) = (4.0 / (dt * dt), 2.0 / dt, 4.0 / dt);
+        let mut u = vec![[0.0; L]; n];
+        let mut vel = vec![[0.0; L]; n];
+        let mut acc = vec![[0.0; L]; n];
+        let mut rhs = vec![[0.0; L]; n];
+        let mut tmp = vec![[0.0; L]; n];
+        let mut cv = vec![[0.0; L]; n];
+        let mut out: [Option<Result<WheelResult, TwinError>>; L] = std::array::from_fn(|_| None);
+        let mut lanes: [Option<Lane>; L] = std::array::from_fn(|_| None);
+        for l in 0..L {
+            if let Some(run) = runs[l] {
+                match self.lane_start(run) {
+                    Ok((lane, u0)) => {
+                        for (ui, &v) in u.iter_mut().zip(&u0) {
+                            ui[l] = v;
+                        }
+                        lanes[l] = Some(lane);
+                    }
+                    Err(e) => out[l] = Some(Err(e)),
+                }
+            }
+        }
+        let n_steps = lanes.iter().flatten().map(|s| s.n_steps).max().unwrap_or(0);
+        let mut zp = [0.0; L];
+        let mut force = [0.0; L];
+        for j in 1..=n_steps {
+            for i in 0..n {
+                for l in 0..L {
+                    tmp[i][l] = a0 * u[i][l] + a2 * vel[i][l] + acc[i][l];
+                    cv[i][l] = a1 * u[i][l] + vel[i][l];
+                }
+            }
+            self.fe.m.matvec_env_lanes(&self.m_env, &tmp, &mut rhs);
+            for (i, row) in &self.c_rows {
+                let mut c_acc = [0.0; L];
+                for &(j, cij) in row {
+                    for l in 0..L {
+                        c_acc[l] += cij * cv[j][l];
+                    }
+                }
+                for l in 0..L {
+                    rhs[*i][l] += c_acc[l];
+                }
+            }
+            for l in 0..L {
+                let Some(lane) = lanes[l].as_mut() else {
+                    continue;
+                };
+                if j > lane.n_steps {
+                    continue;
+                }
+                match self.lane_contact(lane, j, &rhs, l) {
+                    Ok((z, f, lv)) => {
+                        zp[l] = z;
+                        force[l] = f;
+                        for k in 0..lv.n {
+                            rhs[lv.dofs[k]][l] += f * lv.w[k];
+                        }
+                    }
+                    Err(e) => {
+                        out[l] = Some(Err(e));
+                        lanes[l] = None;
+                        zero_lane(&mut [&mut u, &mut vel, &mut acc, &mut rhs], l);
+                    }
+                }
+            }
+            self.keff.solve_lanes(&mut rhs);
+            for i in 0..n {
+                for l in 0..L {
+                    let un = rhs[i][l];
+                    let an = a0 * (un - u[i][l]) - a2 * vel[i][l] - acc[i][l];
+                    vel[i][l] += 0.5 * dt * (acc[i][l] + an);
+                    acc[i][l] = an;
+                    u[i][l] = un;
+                }
+            }
+            for l in 0..L {
+                let Some(lane) = lanes[l].as_mut() else {
+                    continue;
+                };
+                if j > lane.n_steps {
+                    continue;
+                }
+                let (f, run) = (force[l], lane.run);
+                let awn = (run.static_load_n - f) / run.unsprung_mass_kg;
+                lane.zw = zp[l] + 0.25 * dt * dt * awn;
+                lane.vw += 0.5 * dt * (lane.aw + awn);
+                lane.aw = awn;
+                lane.fine_f[j] = f;
+                for (si, s) in lane.sensors.iter().enumerate() {
+                    lane.fine_acc[si][j] = (0..4).map(|k| s.2[k] * acc[s.1[k]][l]).sum();
+                }
+                if !f.is_finite() || !lane.zw.is_finite() {
+                    out[l] = Some(Err(TwinError::Numerical(format!(
+                        "non-finite state at t = {:.6} s",
+                        lane.t_start + j as f64 * dt
+                    ))));
+                    lanes[l] = None;
+                    zero_lane(&mut [&mut u, &mut vel, &mut acc], l);
+                } else if j == lane.n_steps {
+                    // Done: its lane idles at rest (no denormals from a free decay).
+                    zero_lane(&mut [&mut u, &mut vel, &mut acc], l);
+                }
+            }
+        }
+        for l in 0..L {
+            if let Some(lane) = lanes[l].take() {
+                out[l] = Some(Ok(self.lane_finish(lane)));
+            }
+        }
+        out
+    }
+
+    /// A wheel's run set up: its lane and the track's static displacement under its load.
+    fn lane_start<'a>(&'a self, run: &'a WheelRun) -> Result<(Lane<'a>, Vec<f64>), TwinError> {
         self.check_run(run)?;
         let flat = match &run.flat {
             Some(f) => Some((FlatProfile::new(f, run.wheel_radius_m)?, *f)),
@@ -752,7 +918,6 @@ impl TwinModel {
         } else {
             t_origin - zone / v
         };
-        let x_of_s = |s: f64| if run.direction > 0 { s } else { zone - s };
         let (s_a, s_b) = self.run_s_m;
         let k0 = ((t_entry + s_a / v) / period).ceil() as i64;
         let k1 = ((t_entry + s_b / v) / period).floor() as i64;
@@ -764,34 +929,38 @@ impl TwinModel {
             ));
         }
         let n_out = (k1 - k0 + 1) as usize;
-        let r_steps = self.steps_per_sample;
-        let n_steps = (n_out - 1) * r_steps;
-        let dt = self.dt_s;
+        let n_steps = (n_out - 1) * self.steps_per_sample;
         let t_start = k0 as f64 * period;
-        let s_at = |j: usize| (t_start + j as f64 * dt - t_entry) * v;
-
-        let w_load = run.static_load_n;
-        let m_w = run.unsprung_mass_kg;
-        let ch = run.hertz_constant_n_per_m1p5;
-        let radius = run.wheel_radius_m;
-        let angle0 = run.flat.as_ref().map(|f| f.angle_rad).unwrap_or(0.0);
-        let drop_at = |s: f64| match &flat {
-            Some((p, _)) => p.drop_at(angle0 - s / radius),
-            None => 0.0,
+        let sensors: Vec<&(SensorSpec, [usize; 4], [f64; 4])> = self
+            .sensors
+            .iter()
+            .filter(|s| s.0.side == run.side)
+            .collect();
+        let mut lane = Lane {
+            run,
+            flat,
+            rough,
+            zone,
+            t_entry,
+            t_start,
+            dt: self.dt_s,
+            k0,
+            n_out,
+            n_steps,
+            fine_acc: vec![vec![0.0; n_steps + 1]; sensors.len()],
+            fine_f: vec![0.0; n_steps + 1],
+            sensors,
+            zw: 0.0,
+            vw: 0.0,
+            aw: 0.0,
+            delta_prev: 0.0,
+            lost: false,
         };
-        let rough_at = |x: f64| rough.as_ref().map(|r| r.at(x)).unwrap_or(0.0);
-
+        let w_load = run.static_load_n;
         let n = self.fe.n_dof;
-        let (a0, a1, a2) = (4.0 / (dt * dt), 2.0 / dt, 4.0 / dt);
-        let mut u = vec![0.0; n];
-        let mut vel = vec![0.0; n];
-        let mut acc = vec![0.0; n];
-        let mut rhs = vec![0.0; n];
-        let mut tmp = vec![0.0; n];
         let mut y = vec![0.0; n]; // static influence line at the start
-
-        // Static equilibrium at the start.
-        let x0 = x_of_s(s_at(0));
+                                  // Static equilibrium at the start.
+        let x0 = lane.x_of_s(lane.s_at(0));
         let lv0 = self
             .load_vec(x0)
             .ok_or_else(|| TwinError::Numerical(format!("start position {x0} m off the rail")))?;
@@ -799,99 +968,84 @@ impl TwinModel {
             y[lv0.dofs[k]] = lv0.w[k];
         }
         self.kstat.solve_in_place(&mut y);
-        for i in 0..n {
-            u[i] = w_load * y[i];
-        }
-        let delta_s = (w_load / ch).powf(2.0 / 3.0);
-        let mut zw = delta_s + drop_at(s_at(0)) - rough_at(x0) + lv0.dot(&u) + lv0.flex * w_load;
-        let mut vw = 0.0;
-        let mut aw = 0.0;
-        let mut delta_prev = delta_s;
+        let u: Vec<f64> = y.iter().map(|yi| w_load * yi).collect();
+        let delta_s = (w_load / run.hertz_constant_n_per_m1p5).powf(2.0 / 3.0);
+        lane.zw = delta_s + lane.drop_at(lane.s_at(0)) - lane.rough_at(x0)
+            + lv0.dot(&u)
+            + lv0.flex * w_load;
+        lane.delta_prev = delta_s;
+        lane.fine_f[0] = w_load;
+        Ok((lane, u))
+    }
 
-        let my_sensors: Vec<&(SensorSpec, [usize; 4], [f64; 4])> = self
-            .sensors
-            .iter()
-            .filter(|s| s.0.side == run.side)
-            .collect();
-        let mut fine_acc: Vec<Vec<f64>> = vec![vec![0.0; n_steps + 1]; my_sensors.len()];
-        let mut fine_f = vec![0.0; n_steps + 1];
-        fine_f[0] = w_load;
-        let mut lost = false;
-        let bdt2m = dt * dt / (4.0 * m_w);
-
-        for j in 1..=n_steps {
-            let s = s_at(j);
-            let x = x_of_s(s);
-            for i in 0..n {
-                tmp[i] = a0 * u[i] + a2 * vel[i] + acc[i];
-            }
-            self.fe.m.matvec(&tmp, &mut rhs);
-            for (i, row) in &self.c_rows {
-                let mut acc = 0.0;
-                for &(j, cij) in row {
-                    acc += cij * (a1 * u[j] + vel[j]);
-                }
-                rhs[*i] += acc;
-            }
-            let lv = self.load_vec(x).ok_or_else(|| {
-                TwinError::Numerical(format!("wheel at {x} m left the rail model"))
-            })?;
-            // Contact-point predictor displacement and compliance from the inverse columns.
-            let mut w_pred = 0.0;
-            let mut g = lv.flex;
-            for k in 0..lv.n {
-                let (col, lo) = self.kinv_col(lv.dofs[k])?;
-                w_pred += lv.w[k] * dot(col, &rhs[lo..lo + col.len()]);
-                for l in 0..lv.n {
-                    let dl = lv.dofs[l];
-                    if dl >= lo && dl < lo + col.len() {
-                        g += lv.w[k] * lv.w[l] * col[dl - lo];
-                    }
+    /// Step `j`'s contact of the wheel in lane `l`, from the effective load `rhs` without it:
+    /// (predicted wheel displacement, contact force, load vector).
+    fn lane_contact<const L: usize>(
+        &self,
+        lane: &mut Lane,
+        j: usize,
+        rhs: &[[f64; L]],
+        l: usize,
+    ) -> Result<(f64, f64, LoadVec), TwinError> {
+        let dt = self.dt_s;
+        let run = lane.run;
+        let (w_load, ch) = (run.static_load_n, run.hertz_constant_n_per_m1p5);
+        let bdt2m = dt * dt / (4.0 * run.unsprung_mass_kg);
+        let s = lane.s_at(j);
+        let x = lane.x_of_s(s);
+        let lv = self
+            .load_vec(x)
+            .ok_or_else(|| TwinError::Numerical(format!("wheel at {x} m left the rail model")))?;
+        // Contact-point predictor displacement and compliance from the inverse columns.
+        let mut w_pred = 0.0;
+        let mut g = lv.flex;
+        for k in 0..lv.n {
+            let (col, lo) = self.kinv_col(lv.dofs[k])?;
+            let dot: f64 = col
+                .iter()
+                .zip(&rhs[lo..lo + col.len()])
+                .map(|(c, r)| c * r[l])
+                .sum();
+            w_pred += lv.w[k] * dot;
+            for m in 0..lv.n {
+                let dm = lv.dofs[m];
+                if dm >= lo && dm < lo + col.len() {
+                    g += lv.w[k] * lv.w[m] * col[dm - lo];
                 }
             }
-            let zp = zw + dt * vw + 0.25 * dt * dt * aw;
-            let d0 = zp + bdt2m * w_load - drop_at(s) + rough_at(x) - w_pred;
-            let c = bdt2m + g;
-            let f = if d0 <= 0.0 {
-                0.0
-            } else {
-                let delta = hertz_newton(d0, c * ch, delta_prev.min(d0));
-                delta_prev = delta.max(1e-12);
-                ch * delta.powf(1.5)
-            };
-            if f == 0.0 {
-                lost = true;
-            }
-            for k in 0..lv.n {
-                rhs[lv.dofs[k]] += f * lv.w[k];
-            }
-            self.keff.solve_in_place(&mut rhs);
-            for i in 0..n {
-                let un = rhs[i];
-                let an = a0 * (un - u[i]) - a2 * vel[i] - acc[i];
-                vel[i] += 0.5 * dt * (acc[i] + an);
-                acc[i] = an;
-                u[i] = un;
-            }
-            let awn = (w_load - f) / m_w;
-            zw = zp + 0.25 * dt * dt * awn;
-            vw += 0.5 * dt * (aw + awn);
-            aw = awn;
-            fine_f[j] = f;
-            for (si, s) in my_sensors.iter().enumerate() {
-                fine_acc[si][j] = (0..4).map(|k| s.2[k] * acc[s.1[k]]).sum();
-            }
-            if !f.is_finite() || !zw.is_finite() {
-                return Err(TwinError::Numerical(format!(
-                    "non-finite state at t = {:.6} s",
-                    t_start + j as f64 * dt
-                )));
-            }
         }
+        let zp = lane.zw + dt * lane.vw + 0.25 * dt * dt * lane.aw;
+        let d0 = zp + bdt2m * w_load - lane.drop_at(s) + lane.rough_at(x) - w_pred;
+        let c = bdt2m + g;
+        let f = if d0 <= 0.0 {
+            0.0
+        } else {
+            let delta = hertz_newton(d0, c * ch, lane.delta_prev.min(d0));
+            lane.delta_prev = delta.max(1e-12);
+            ch * delta.powf(1.5)
+        };
+        if f == 0.0 {
+            lane.lost = true;
+        }
+        Ok((zp, f, lv))
+    }
 
+    /// A finished lane's signals decimated to the site rate, and its truth.
+    fn lane_finish(&self, lane: Lane) -> WheelResult {
+        let run = lane.run;
+        let fs = self.layout.fs_hz;
+        let (n_out, n_steps, r_steps) = (lane.n_out, lane.n_steps, self.steps_per_sample);
+        let (v, dt, zone) = (run.speed_mps, self.dt_s, self.zone_m);
+        let (t_start, t_entry) = (lane.t_start, lane.t_entry);
+        let (s_a, s_b) = self.run_s_m;
+        let radius = run.wheel_radius_m;
+        let angle0 = run.flat.as_ref().map(|f| f.angle_rad).unwrap_or(0.0);
+        let w_load = run.static_load_n;
+        let fine_f = &lane.fine_f;
         // Decimate.
         let half = self.aa_taps.len() / 2;
-        let accel_mps2: Vec<Vec<f32>> = fine_acc
+        let accel_mps2: Vec<Vec<f32>> = lane
+            .fine_acc
             .iter()
             .map(|fine| {
                 (0..n_out)
@@ -915,7 +1069,7 @@ impl TwinModel {
         let mut zone_sum = 0.0;
         let mut zone_n = 0usize;
         for (j, &f) in fine_f.iter().enumerate() {
-            let x = x_of_s(s_at(j));
+            let x = lane.x_of_s(lane.s_at(j));
             if (0.0..=zone).contains(&x) {
                 zone_max = zone_max.max(f);
                 zone_sum += f;
@@ -924,7 +1078,7 @@ impl TwinModel {
         }
         let mut impacts = Vec::new();
         let mut zone_impact_max: Option<f64> = None;
-        if let Some((_, spec)) = &flat {
+        if let Some((_, spec)) = &lane.flat {
             let circ = 2.0 * std::f64::consts::PI * radius;
             let s_first = radius * angle0.rem_euclid(2.0 * std::f64::consts::PI);
             let mut kk = ((s_a - s_first) / circ).floor() as i64;
@@ -945,7 +1099,7 @@ impl TwinModel {
                 let (jm, fm) = (ja..=jb)
                     .map(|j| (j, fine_f[j]))
                     .fold((ja, f64::MIN), |a, b| if b.1 > a.1 { b } else { a });
-                let pos = x_of_s(s_at(jm));
+                let pos = lane.x_of_s(lane.s_at(jm));
                 impacts.push(ImpactTruth {
                     t_ns: t_abs_ns(jm),
                     position_m: pos,
@@ -957,13 +1111,13 @@ impl TwinModel {
             }
         }
         let peak = zone_impact_max.unwrap_or(zone_max);
-        Ok(WheelResult {
-            t0_ns: run.grid_t0_ns + (k0 as f64 * 1e9 / fs).round() as i64,
-            first_sample: k0,
+        WheelResult {
+            t0_ns: run.grid_t0_ns + (lane.k0 as f64 * 1e9 / fs).round() as i64,
+            first_sample: lane.k0,
             fs_hz: fs,
             contact_force_n,
             accel_mps2,
-            sensor_channels: my_sensors.iter().map(|s| s.0.channel).collect(),
+            sensor_channels: lane.sensors.iter().map(|s| s.0.channel).collect(),
             impacts,
             peak_contact_force_n: peak,
             load_ratio: peak / w_load,
@@ -973,17 +1127,81 @@ impl TwinModel {
             } else {
                 f64::NAN
             },
-            loss_of_contact: lost,
+            loss_of_contact: lane.lost,
             speed_mps: v,
             direction: run.direction,
             t_at_origin_ns: run.t_at_origin_ns,
-        })
+        }
     }
 }
 
-#[inline]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+/// Wheels simulated side by side by [`TwinModel::run_wheels`].
+pub const LANES: usize = 4;
+
+/// One wheel's run inside `TwinModel::run_lanes`: its constants, the wheel's state and its
+/// fine-step output.
+struct Lane<'a> {
+    run: &'a WheelRun,
+    flat: Option<(FlatProfile, FlatSpec)>,
+    rough: Option<Roughness>,
+    /// Zone length, m.
+    zone: f64,
+    /// Time the wheel enters the zone, s from the grid origin.
+    t_entry: f64,
+    /// Time of step 0, s from the grid origin.
+    t_start: f64,
+    /// Time step, s.
+    dt: f64,
+    /// Grid index of the first output sample.
+    k0: i64,
+    n_out: usize,
+    n_steps: usize,
+    sensors: Vec<&'a (SensorSpec, [usize; 4], [f64; 4])>,
+    fine_acc: Vec<Vec<f64>>,
+    fine_f: Vec<f64>,
+    /// Wheel displacement, velocity, acceleration.
+    zw: f64,
+    vw: f64,
+    aw: f64,
+    /// Last Hertz compression, the Newton start.
+    delta_prev: f64,
+    lost: bool,
+}
+
+impl Lane<'_> {
+    /// Distance from zone entry at step `j`, m.
+    fn s_at(&self, j: usize) -> f64 {
+        (self.t_start + j as f64 * self.dt - self.t_entry) * self.run.speed_mps
+    }
+    /// Site coordinate of distance `s` from zone entry, m.
+    fn x_of_s(&self, s: f64) -> f64 {
+        if self.run.direction > 0 {
+            s
+        } else {
+            self.zone - s
+        }
+    }
+    /// The flat's drop of the wheel centre at distance `s`, m.
+    fn drop_at(&self, s: f64) -> f64 {
+        let angle0 = self.run.flat.as_ref().map(|f| f.angle_rad).unwrap_or(0.0);
+        match &self.flat {
+            Some((p, _)) => p.drop_at(angle0 - s / self.run.wheel_radius_m),
+            None => 0.0,
+        }
+    }
+    /// Roughness at site coordinate `x`, m.
+    fn rough_at(&self, x: f64) -> f64 {
+        self.rough.as_ref().map(|r| r.at(x)).unwrap_or(0.0)
+    }
+}
+
+/// Zeroes lane `l` of every vector.
+fn zero_lane<const L: usize>(vs: &mut [&mut Vec<[f64; L]>], l: usize) {
+    for v in vs.iter_mut() {
+        for e in v.iter_mut() {
+            e[l] = 0.0;
+        }
+    }
 }
 
 /// Solves `delta + k delta^1.5 = d0` for delta in [0, d0] (convex, increasing: Newton from the
@@ -1037,6 +1255,84 @@ fn design_lowpass(r: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Wheels side by side give each wheel's own run bit for bit, whatever shares its batch:
+    /// flats of two shapes, roughness, both rails and directions, different speeds (lanes that
+    /// end early), a run that fails its check (its lane's error is `run_wheel`'s, the others
+    /// unaffected) and a second, partial batch.
+    #[test]
+    fn wheels_side_by_side_equal_each_wheel_alone() {
+        let site = Site::from_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/site-example.toml"
+        ))
+        .expect("example site");
+        let opts = TwinOptions {
+            dt_s: 1.0 / (2.0 * 25_600.0),
+            element_length_m: 0.039,
+            bays_before_after: 2,
+            margin_bays: 4,
+            moving_load: MovingLoad::Spread {
+                half_length_m: 0.01,
+            },
+            ..Default::default()
+        };
+        let model = TwinModel::new(&site, &opts).expect("model");
+        let flat = |shape, angle_rad| FlatSpec {
+            shape,
+            length_m: 0.05,
+            depth_m: None,
+            angle_rad,
+        };
+        let rough = |seed| RoughnessSpec {
+            seed,
+            min_wavelength_m: 0.00315,
+            contact_filter_per_component: true,
+            ..RoughnessSpec::default()
+        };
+        let mut runs = Vec::new();
+        let mut r = model.default_run(Side::Left, 25.0);
+        r.flat = Some(flat(flatd_types::FlatShape::Rounded, 1.0));
+        r.roughness = Some(rough(1));
+        runs.push(r);
+        let mut r = model.default_run(Side::Right, 22.0);
+        r.direction = -1;
+        r.roughness = Some(rough(2));
+        runs.push(r);
+        let mut r = model.default_run(Side::Left, 250.0);
+        r.roughness = Some(rough(3));
+        runs.push(r);
+        let mut r = model.default_run(Side::Right, 31.0);
+        r.flat = Some(flat(flatd_types::FlatShape::New, 2.5));
+        r.static_load_n *= 1.3;
+        runs.push(r);
+        let mut r = model.default_run(Side::Left, 28.0);
+        r.roughness = Some(rough(5));
+        runs.push(r);
+        let refs: Vec<&WheelRun> = runs.iter().collect();
+        let side_by_side = model.run_wheels(&refs);
+        assert_eq!(side_by_side.len(), runs.len());
+        for (i, (run, got)) in runs.iter().zip(&side_by_side).enumerate() {
+            match (model.run_wheel(run), got) {
+                (Ok(a), Ok(b)) => assert!(a == *b, "run {i}: results differ"),
+                (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string(), "run {i}"),
+                (a, b) => panic!(
+                    "run {i}: alone {:?}, side by side {:?}",
+                    a.is_ok(),
+                    b.is_ok()
+                ),
+            }
+        }
+        assert!(
+            side_by_side[2].is_err(),
+            "250 m/s is outside the allowed speeds"
+        );
+        // Groups: slowest first, at most LANES, every thread a group.
+        let g = TwinModel::lane_groups(&runs, 2);
+        assert_eq!(g, vec![vec![1, 0, 4], vec![3, 2]]);
+        let g = TwinModel::lane_groups(&runs, 1);
+        assert_eq!(g.iter().map(Vec::len).collect::<Vec<_>>(), vec![LANES, 1]);
+    }
 
     #[test]
     fn hertz_newton_solves_the_contact_equation() {

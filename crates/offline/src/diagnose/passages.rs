@@ -108,7 +108,8 @@ pub fn default_roughness_min_wavelength_m() -> f64 {
     ROUGHNESS_MIN_WAVELENGTH_M
 }
 
-/// Runs wheels on `threads` threads (results in the order of `runs`).
+/// Runs wheels on `threads` threads, each taking [`TwinModel::lane_groups`] of wheels side by
+/// side (results in the order of `runs`, each `run_wheel`'s bit for bit).
 pub fn run_all(
     model: &TwinModel,
     runs: &[WheelRun],
@@ -116,15 +117,18 @@ pub fn run_all(
 ) -> Result<Vec<WheelResult>, TwinError> {
     let slots: Vec<Mutex<Option<Result<WheelResult, TwinError>>>> =
         runs.iter().map(|_| Mutex::new(None)).collect();
+    let groups = TwinModel::lane_groups(runs, threads);
     let next = AtomicUsize::new(0);
     let work = || loop {
-        let i = next.fetch_add(1, Ordering::SeqCst);
-        if i >= runs.len() {
+        let g = next.fetch_add(1, Ordering::SeqCst);
+        let Some(group) = groups.get(g) else {
             break;
-        }
-        let r = model.run_wheel(&runs[i]);
-        if let Ok(mut s) = slots[i].lock() {
-            *s = Some(r);
+        };
+        let refs: Vec<&WheelRun> = group.iter().map(|&i| &runs[i]).collect();
+        for (&i, r) in group.iter().zip(model.run_wheels(&refs)) {
+            if let Ok(mut s) = slots[i].lock() {
+                *s = Some(r);
+            }
         }
     };
     std::thread::scope(|sc| {

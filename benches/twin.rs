@@ -68,17 +68,17 @@ fn one_wheel(c: &mut Criterion) {
     g.bench_function("one_wheel_10_bays_24mps_spread_load", |b| {
         b.iter(|| spread.run_wheel(&run).expect("run"))
     });
-    // Four wheels of one bogie (both rails, two axles 2.2 m apart, the same speed), one by one
-    // and side by side in the lanes of `run_wheels` (the same results bit for bit).
-    let mut four = Vec::new();
-    for axle in 0..2 {
-        for side in [Side::Left, Side::Right] {
-            let mut r = spread.default_run(side, 24.0);
+    // Four wheels of two bogies on the instrumented rail (axles 2.2 m apart, the same speed),
+    // one by one and side by side in the lanes of `run_wheels` (the same results bit for bit).
+    let four: Vec<flatd_twin::WheelRun> = [0.0, 2.2, 15.0, 17.2]
+        .iter()
+        .map(|offset_m| {
+            let mut r = spread.default_run(Side::Left, 24.0);
             r.flat = run.flat;
-            r.t_at_origin_ns += (axle as f64 * 2.2 / 24.0 * 1e9) as i64;
-            four.push(r);
-        }
-    }
+            r.t_at_origin_ns += (offset_m / 24.0 * 1e9) as i64;
+            r
+        })
+        .collect();
     let refs: Vec<&flatd_twin::WheelRun> = four.iter().collect();
     g.bench_function("four_wheels_spread_load_one_by_one", |b| {
         b.iter(|| {

@@ -9,14 +9,13 @@
 //! channels), and each case is generated and diagnosed once per binary ([`case`]): the
 //! seed's case serves its fit and its product gain, the null case its verdict and the
 //! conditions against the truth.
-//! Default tests: the null case, voided sleeper, pad damping with its product-level gain, and
-//! the conditions against the truth; each diagnosis makes its own 680-850 wheel runs with the
-//! speed calibration (the default since 2026-12-23; nothing is shared with
-//! `tests/diagnose.rs`).
+//! Default tests: the null case, voided sleeper, pad damping with its product-level gain, the
+//! conditions against the truth, and the randomised case on its default seed; each diagnosis
+//! makes its own 680-850 wheel runs with the speed calibration (the default since 2026-12-23;
+//! nothing is shared with `tests/diagnose.rs`).
 //! Ignored, with their measured figures: mount resonance, ballast stiffness, pad stiffness and
-//! low-pass (pass; left out for the CI budget, the truth path tests them by default), bay spacing (40
-//! passages: passes) and the randomised case (passes on its default seed and the others
-//! measured; heavy); see `docs/discrepancy.md`.
+//! low-pass (pass; left out for the CI budget, the truth path tests them by default) and bay
+//! spacing (40 passages: passes; heavy); see `docs/discrepancy.md`.
 //! Switches for experiments: `FLATD_FLAT_LOW_BAND=1` (the low-band flat fit),
 //! `FLATD_SPEED_CAL=0` (no per-candidate speed calibration), `FLATD_SPEED_EXACT=0` (the speed
 //! corrections to second order only), `FLATD_BAY_CONDITIONS=truth` (the bay recording with the
@@ -260,7 +259,7 @@ fn dsp_pad_damping_is_named_and_fitted() {
 /// diagnosis dearer: the fresh-clone CI took 2082 s with this case on): the truth path names
 /// and fits it by default, as for the low-pass.
 #[test]
-#[ignore = "CI budget: passes (23 Dec, session 20's defaults: named mount_resonance, channel 2, 3021 Hz, zeta 0.0462, held-out gain 0.98; 660 wheel runs); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_mount_resonance -- --ignored --nocapture"]
+#[ignore = "CI budget: passes (23 Dec, session 20's defaults: named mount_resonance, channel 2, 3021 Hz, zeta 0.0462, held-out gain 0.98; 660 wheel runs; session 21: the same, 94 s alone); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_mount_resonance -- --ignored --nocapture"]
 fn dsp_mount_resonance_is_named_and_fitted() {
     let d = &case(Some(Effect::MountResonance {
         channel: 2,
@@ -342,9 +341,9 @@ fn dsp_voided_sleeper_is_named_and_fitted() {
 /// 19 (voided sleeper 2 at 0.256) 0.324, gain 0.93; 7 (ballast x0.458) x0.436, gain 0.98; 3
 /// (low-pass order 2 at 3630 Hz) order 2 at 3576 Hz, gain 0.99; 1 (voided sleeper 1 at 0.179)
 /// 0.204, gain 0.62; 5 (ballast x2.286) x2.405, gain 0.98; 818-876 wheel runs, 137-163 s each
-/// alone. History in `docs/discrepancy.md`.
+/// alone. A default test since the twin's wheels run side by side (session 21: the same
+/// result, 105 s of diagnosis alone on 2 cores). History in `docs/discrepancy.md`.
 #[test]
-#[ignore = "heavy: passes (23 Dec, the defaults of that day: seed 2026, voided sleeper 4 at 0.128, named and fitted at 0.255, held-out gain 1.00; 854 wheel runs, 292 s on 2 shared cores; seeds 19, 7, 3, 1 and 5 pass too). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_randomised_case -- --ignored --nocapture"]
 fn dsp_randomised_case() {
     let seed: u64 = std::env::var("FLATD_DIAG_SEED")
         .ok()
@@ -402,7 +401,7 @@ fn dsp_randomised_case() {
 /// reads as a slower train; the calibration takes that bias into each candidate.
 /// FLATD_BAY_PASSAGES and FLATD_BAY_SPEED_CAL=0 reproduce the others.
 #[test]
-#[ignore = "heavy: passes (23 Dec, session 20's defaults: 40 passages name bay_spacing, bay 2 at 0.6404 m for 0.64, held-out gain 0.66; 4028 wheel runs, 1366 s on 2 shared cores; before session 19's defaults it failed on the gain, 0.45). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
+#[ignore = "heavy: passes (23 Dec, session 20's defaults: 40 passages name bay_spacing, bay 2 at 0.6404 m for 0.64, held-out gain 0.66; 4028 wheel runs, 1366 s on 2 shared cores, 357 s alone with the wheels side by side (session 21, the same result); before session 19's defaults it failed on the gain, 0.45). Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_bay_spacing -- --ignored --nocapture"]
 fn dsp_bay_spacing_is_named_and_fitted() {
     let e = Effect::BaySpacing {
         bay: 2,

@@ -160,6 +160,38 @@ impl SymBand<f64> {
         x: &[[f64; L]],
         y: &mut [[f64; L]],
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.matvec_env_lanes_avx2(first, x, y);
+            }
+            return;
+        }
+        self.matvec_env_lanes_body(first, x, y);
+    }
+
+    /// [`SymBand::matvec_env_lanes`] compiled for AVX2 (no FMA: the same operations in wider
+    /// registers, so the same bits).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn matvec_env_lanes_avx2<const L: usize>(
+        &self,
+        first: &[usize],
+        x: &[[f64; L]],
+        y: &mut [[f64; L]],
+    ) {
+        self.matvec_env_lanes_body(first, x, y);
+    }
+
+    #[inline(always)]
+    fn matvec_env_lanes_body<const L: usize>(
+        &self,
+        first: &[usize],
+        x: &[[f64; L]],
+        y: &mut [[f64; L]],
+    ) {
         let (n, bw) = (self.n, self.bw);
         let w = bw + 1;
         debug_assert_eq!(first.len(), n);
@@ -284,6 +316,27 @@ impl BandLdl<f64> {
     /// [`BandLdl::solve_in_place`] on `L` right-hand sides at once, lane `l` of every entry
     /// being system `l` (no allocation); each lane is the scalar solve's result bit for bit.
     pub fn solve_lanes<const L: usize>(&self, x: &mut [[f64; L]]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.solve_lanes_avx2(x);
+            }
+            return;
+        }
+        self.solve_lanes_body(x);
+    }
+
+    /// [`BandLdl::solve_lanes`] compiled for AVX2 (no FMA: the same bits).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn solve_lanes_avx2<const L: usize>(&self, x: &mut [[f64; L]]) {
+        self.solve_lanes_body(x);
+    }
+
+    #[inline(always)]
+    fn solve_lanes_body<const L: usize>(&self, x: &mut [[f64; L]]) {
         let (n, bw) = (self.n, self.bw);
         let w = bw + 1;
         for i in 0..n {
@@ -352,14 +405,23 @@ mod tests {
         x
     }
 
-    #[test]
-    fn band_ldl_matches_dense_solve_on_random_spd() {
-        let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let (n, bw) = (40, 5);
+    /// A random diagonally dominant (so positive definite) band matrix and its dense copy;
+    /// `ragged`: most rows reach only 0-3 columns left of the diagonal, some the whole band.
+    fn random_spd(
+        rng: &mut ChaCha8Rng,
+        n: usize,
+        bw: usize,
+        ragged: bool,
+    ) -> (SymBand<f64>, Vec<Vec<f64>>) {
         let mut a = SymBand::<f64>::zeros(n, bw);
         let mut dense = vec![vec![0.0; n]; n];
         for i in 0..n {
-            for j in i.saturating_sub(bw)..i {
+            let reach = if !ragged || rng.random::<f64>() < 0.3 {
+                bw
+            } else {
+                rng.random_range(0..=3usize)
+            };
+            for j in i.saturating_sub(reach)..i {
                 let v: f64 = rng.random_range(-1.0..1.0);
                 a.add(i, j, v);
                 dense[i][j] += v;
@@ -367,11 +429,18 @@ mod tests {
             }
         }
         for i in 0..n {
-            // Diagonal dominance makes it SPD.
             let v = 2.0 * bw as f64 + 1.0;
             a.add(i, i, v);
             dense[i][i] += v;
         }
+        (a, dense)
+    }
+
+    #[test]
+    fn band_ldl_matches_dense_solve_on_random_spd() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (n, bw) = (40, 5);
+        let (a, dense) = random_spd(&mut rng, n, bw, false);
         let b: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let f = BandLdl::new(&a).unwrap();
         let mut x = b.clone();
@@ -396,26 +465,7 @@ mod tests {
     fn envelope_and_lane_kernels_match_the_scalar_ones() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (n, bw) = (60, 8);
-        let mut a = SymBand::<f64>::zeros(n, bw);
-        let mut dense = vec![vec![0.0; n]; n];
-        for i in 0..n {
-            let reach = if rng.random::<f64>() < 0.3 {
-                bw
-            } else {
-                rng.random_range(0..=3usize)
-            };
-            for j in i.saturating_sub(reach)..i {
-                let v: f64 = rng.random_range(-1.0..1.0);
-                a.add(i, j, v);
-                dense[i][j] += v;
-                dense[j][i] += v;
-            }
-        }
-        for i in 0..n {
-            let v = 2.0 * bw as f64 + 1.0;
-            a.add(i, i, v);
-            dense[i][i] += v;
-        }
+        let (a, dense) = random_spd(&mut rng, n, bw, true);
         let first = a.envelope();
         assert!(first
             .iter()

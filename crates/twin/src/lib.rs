@@ -5,8 +5,10 @@
 //! reads a file.
 //!
 //! The two rails are modelled as independent (no cross-coupling through sleepers), and the
-//! wheels on one rail are simulated one at a time on the same linear track and superposed
-//! (wheel-wheel coupling through the rail is neglected). See `docs/validation.md`.
+//! wheels on one rail are simulated each on its own copy of the same linear track and
+//! superposed (wheel-wheel coupling through the rail is neglected); up to four such runs step
+//! side by side through one factorisation (`TwinModel::run_wheels`), each giving the result it
+//! gives alone bit for bit. See `docs/validation.md`.
 
 // Matrix kernels index several arrays with one index; iterator chains would hide the algebra.
 #![allow(clippy::needless_range_loop)]

@@ -783,7 +783,6 @@ impl TwinModel {
     ) -> [Option<Result<WheelResult, TwinError>>; L] {
         let n = self.fe.n_dof;
         let dt = self.dt_s;
-        let (a0, a1, a2) = (4.0 / (dt * dt), 2.0 / dt, 4.0 / dt);
         let mut u = vec![[0.0; L]; n];
         let mut vel = vec![[0.0; L]; n];
         let mut acc = vec![[0.0; L]; n];
@@ -809,24 +808,7 @@ impl TwinModel {
         let mut zp = [0.0; L];
         let mut force = [0.0; L];
         for j in 1..=n_steps {
-            for i in 0..n {
-                for l in 0..L {
-                    tmp[i][l] = a0 * u[i][l] + a2 * vel[i][l] + acc[i][l];
-                    cv[i][l] = a1 * u[i][l] + vel[i][l];
-                }
-            }
-            self.fe.m.matvec_env_lanes(&self.m_env, &tmp, &mut rhs);
-            for (i, row) in &self.c_rows {
-                let mut c_acc = [0.0; L];
-                for &(j, cij) in row {
-                    for l in 0..L {
-                        c_acc[l] += cij * cv[j][l];
-                    }
-                }
-                for l in 0..L {
-                    rhs[*i][l] += c_acc[l];
-                }
-            }
+            self.lanes_rhs_any([&u, &vel, &acc], &mut tmp, &mut cv, &mut rhs);
             for l in 0..L {
                 let Some(lane) = lanes[l].as_mut() else {
                     continue;
@@ -850,15 +832,7 @@ impl TwinModel {
                 }
             }
             self.keff.solve_lanes(&mut rhs);
-            for i in 0..n {
-                for l in 0..L {
-                    let un = rhs[i][l];
-                    let an = a0 * (un - u[i][l]) - a2 * vel[i][l] - acc[i][l];
-                    vel[i][l] += 0.5 * dt * (acc[i][l] + an);
-                    acc[i][l] = an;
-                    u[i][l] = un;
-                }
-            }
+            self.lanes_update_any(&rhs, &mut u, &mut vel, &mut acc);
             for l in 0..L {
                 let Some(lane) = lanes[l].as_mut() else {
                     continue;
@@ -894,6 +868,129 @@ impl TwinModel {
             }
         }
         out
+    }
+
+    /// The Newmark step's effective load without the contact, `rhs = M (a0 u + a2 v + a) +
+    /// C (a1 u + v)`, on the lanes of `state = [u, v, a]` (`tmp`, `cv`: scratch).
+    #[inline(always)]
+    fn lanes_rhs<const L: usize>(
+        &self,
+        state: [&[[f64; L]]; 3],
+        tmp: &mut [[f64; L]],
+        cv: &mut [[f64; L]],
+        rhs: &mut [[f64; L]],
+    ) {
+        let [u, vel, acc] = state;
+        let dt = self.dt_s;
+        let (a0, a1, a2) = (4.0 / (dt * dt), 2.0 / dt, 4.0 / dt);
+        for i in 0..u.len() {
+            for l in 0..L {
+                tmp[i][l] = a0 * u[i][l] + a2 * vel[i][l] + acc[i][l];
+                cv[i][l] = a1 * u[i][l] + vel[i][l];
+            }
+        }
+        self.fe.m.matvec_env_lanes(&self.m_env, tmp, rhs);
+        for (i, row) in &self.c_rows {
+            let mut c_acc = [0.0; L];
+            for &(j, cij) in row {
+                for l in 0..L {
+                    c_acc[l] += cij * cv[j][l];
+                }
+            }
+            for l in 0..L {
+                rhs[*i][l] += c_acc[l];
+            }
+        }
+    }
+
+    /// The Newmark update of the lanes' velocities and accelerations from their new
+    /// displacements `un`.
+    #[inline(always)]
+    fn lanes_update<const L: usize>(
+        &self,
+        un: &[[f64; L]],
+        u: &mut [[f64; L]],
+        vel: &mut [[f64; L]],
+        acc: &mut [[f64; L]],
+    ) {
+        let dt = self.dt_s;
+        let (a0, a2) = (4.0 / (dt * dt), 4.0 / dt);
+        for i in 0..u.len() {
+            for l in 0..L {
+                let un = un[i][l];
+                let an = a0 * (un - u[i][l]) - a2 * vel[i][l] - acc[i][l];
+                vel[i][l] += 0.5 * dt * (acc[i][l] + an);
+                acc[i][l] = an;
+                u[i][l] = un;
+            }
+        }
+    }
+
+    /// [`TwinModel::lanes_rhs`], compiled for AVX2 when the CPU has it (the same operations
+    /// in wider registers, so the same bits; `ARCHITECTURE.md`, "Wider lanes, same numbers").
+    fn lanes_rhs_any<const L: usize>(
+        &self,
+        state: [&[[f64; L]]; 3],
+        tmp: &mut [[f64; L]],
+        cv: &mut [[f64; L]],
+        rhs: &mut [[f64; L]],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.lanes_rhs_avx2(state, tmp, cv, rhs);
+            }
+            return;
+        }
+        self.lanes_rhs(state, tmp, cv, rhs);
+    }
+
+    /// [`TwinModel::lanes_update`], compiled for AVX2 when the CPU has it (the same bits).
+    fn lanes_update_any<const L: usize>(
+        &self,
+        un: &[[f64; L]],
+        u: &mut [[f64; L]],
+        vel: &mut [[f64; L]],
+        acc: &mut [[f64; L]],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.lanes_update_avx2(un, u, vel, acc);
+            }
+            return;
+        }
+        self.lanes_update(un, u, vel, acc);
+    }
+
+    /// [`TwinModel::lanes_rhs`] compiled for AVX2 (no FMA: the same bits).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn lanes_rhs_avx2<const L: usize>(
+        &self,
+        state: [&[[f64; L]]; 3],
+        tmp: &mut [[f64; L]],
+        cv: &mut [[f64; L]],
+        rhs: &mut [[f64; L]],
+    ) {
+        self.lanes_rhs(state, tmp, cv, rhs);
+    }
+
+    /// [`TwinModel::lanes_update`] compiled for AVX2 (no FMA: the same bits).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn lanes_update_avx2<const L: usize>(
+        &self,
+        un: &[[f64; L]],
+        u: &mut [[f64; L]],
+        vel: &mut [[f64; L]],
+        acc: &mut [[f64; L]],
+    ) {
+        self.lanes_update(un, u, vel, acc);
     }
 
     /// A wheel's run set up: its lane and the track's static displacement under its load.

@@ -199,7 +199,7 @@ fn ballast_stiffness_is_named_and_fitted() {
 /// deviation: the pinned-pinned centroid moves 2 % per cm and is resolved to about 1 %).
 /// Also the 20-passage timing case of the issue.
 #[test]
-#[ignore = "heavy (20 passages of its own, no sharing: about 4.5 min in release on 2 shared cores; passes, 23 Dec: bay 2 at 0.6457 m, gain 0.89)"]
+#[ignore = "heavy (20 passages of its own, no sharing: 2 min in release alone on 2 cores; passes: 23 Dec, session 20's defaults, bay 2 at 0.6494 m, gain 0.65, 1080 wheel runs, 117 s of diagnosis; before them 0.6457 m, gain 0.89)"]
 fn bay_spacing_is_named_and_fitted() {
     let t = std::time::Instant::now();
     let d = run_n(

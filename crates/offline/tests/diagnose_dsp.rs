@@ -9,13 +9,13 @@
 //! channels), and each case is generated and diagnosed once per binary ([`case`]): the
 //! seed's case serves its fit and its product gain, the null case its verdict and the
 //! conditions against the truth.
-//! Default tests: the null case, voided sleeper, pad damping with its product-level gain, the
-//! conditions against the truth, and the randomised case on its default seed; each diagnosis
-//! makes its own 680-850 wheel runs with the speed calibration (the default since 2026-12-23;
-//! nothing is shared with `tests/diagnose.rs`).
-//! Ignored, with their measured figures: mount resonance, ballast stiffness, pad stiffness and
-//! low-pass (pass; left out for the CI budget, the truth path tests them by default) and bay
-//! spacing (40 passages: passes; heavy); see `docs/discrepancy.md`.
+//! Default tests: the null case, mount resonance, voided sleeper, pad damping with its
+//! product-level gain, the conditions against the truth, and the randomised case on its default
+//! seed; each diagnosis makes its own 680-850 wheel runs with the speed calibration (the default
+//! since 2026-12-23; nothing is shared with `tests/diagnose.rs`).
+//! Ignored, with their measured figures: ballast stiffness, pad stiffness and low-pass (pass;
+//! left out for the CI budget, the truth path tests them by default) and bay spacing (40
+//! passages: passes; heavy); see `docs/discrepancy.md`.
 //! Switches for experiments: `FLATD_FLAT_LOW_BAND=1` (the low-band flat fit),
 //! `FLATD_SPEED_CAL=0` (no per-candidate speed calibration), `FLATD_SPEED_EXACT=0` (the speed
 //! corrections to second order only), `FLATD_BAY_CONDITIONS=truth` (the bay recording with the
@@ -254,12 +254,11 @@ fn dsp_pad_damping_is_named_and_fitted() {
 }
 
 /// A sensor-side effect through the DSP path: a mount resonance at 3 kHz (zeta 0.05) on
-/// channel 2; tolerances as on the truth path. Ignored since 2026-12-23 to keep CI near its
-/// 30-minute guideline (the speed calibration, on by default since then, made every DSP-path
-/// diagnosis dearer: the fresh-clone CI took 2082 s with this case on): the truth path names
-/// and fits it by default, as for the low-pass.
+/// channel 2; tolerances as on the truth path. Measured with session 20's defaults: channel 2,
+/// 3021 Hz, zeta 0.0462, held-out gain 0.98. Ignored on 2026-12-23 for the CI budget (the
+/// fresh-clone CI took 2082 s with it), a default test again since the twin's wheels run side
+/// by side (session 21: the same result, 94 s alone; the fresh-clone CI without it 1414 s).
 #[test]
-#[ignore = "CI budget: passes (23 Dec, session 20's defaults: named mount_resonance, channel 2, 3021 Hz, zeta 0.0462, held-out gain 0.98; 660 wheel runs; session 21: the same, 94 s alone); the truth path tests it by default. Run: cargo test --release -p flatd-offline --test diagnose_dsp dsp_mount_resonance -- --ignored --nocapture"]
 fn dsp_mount_resonance_is_named_and_fitted() {
     let d = &case(Some(Effect::MountResonance {
         channel: 2,

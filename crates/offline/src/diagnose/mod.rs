@@ -694,14 +694,11 @@ impl Ctx<'_> {
         let sims = self.sim_full(site, idx)?;
         let psds: Psds = sims.iter().map(|p| p.psd.clone()).collect();
         let mut f = self.feats(&psds, &vec![None; N_CHANNELS]);
-        if self.recal.is_none() {
-            return Ok(f);
-        }
-        // Exact speed calibration (`DiagnoseOptions::speed_calibration_exact`): the passages
-        // with a large correction re-simulated at their corrected speed, read at the
-        // conditions.
+        // Exact speed calibration (`DiagnoseOptions::speed_calibration_exact`; with the
+        // calibration on): the passages with a large correction re-simulated at their
+        // corrected speed, read at the conditions.
         let mut exact = vec![false; idx.len()];
-        if self.opts.speed_calibration_exact {
+        if self.recal.is_some() && self.opts.speed_calibration_exact {
             let big: Vec<(usize, usize, f64)> = idx
                 .iter()
                 .enumerate()
@@ -709,15 +706,8 @@ impl Ctx<'_> {
                 .map(|(j, &i)| (j, i, sims[j].ln_speed))
                 .collect();
             if !big.is_empty() {
-                let saved = self.passages.clone();
-                for &(_, i, dlv) in &big {
-                    at_speed(&mut self.passages[i], dlv.exp(), self.x_mid);
-                }
-                self.shape_at = Some(saved.clone());
-                let sel: Vec<usize> = big.iter().map(|b| b.1).collect();
-                let r = self.sim_full(site, &sel);
-                self.shape_at = None;
-                self.passages = saved;
+                let moves: Vec<(usize, f64)> = big.iter().map(|&(_, i, d)| (i, d.exp())).collect();
+                let r = self.sim_at_speeds(site, &moves, false);
                 let psd: Psds = r?.into_iter().map(|p| p.psd).collect();
                 let fe = self.feats(&psd, &vec![None; N_CHANNELS]);
                 for (&(j, _, _), fe) in big.iter().zip(fe) {
@@ -765,6 +755,30 @@ impl Ctx<'_> {
         }
         self.last_ln_load = if n > 0 { sum / n as f64 } else { 0.0 };
         Ok(f)
+    }
+
+    /// Passages `moves[k].0` simulated on `site` at their speed times `moves[k].1`
+    /// ([`at_speed`]: each axle's time at the sensors' mean position kept) and read at the
+    /// conditions ([`Ctx::shape_at`]), their flats re-calibrated to the nominal twin's strikes
+    /// when `flat_cal_nominal`; the passages are restored after.
+    fn sim_at_speeds(
+        &mut self,
+        site: &Site,
+        moves: &[(usize, f64)],
+        flat_cal_nominal: bool,
+    ) -> Result<Vec<PassageSim>, DiagnoseError> {
+        let saved = self.passages.clone();
+        for &(i, q) in moves {
+            at_speed(&mut self.passages[i], q, self.x_mid);
+        }
+        self.shape_at = Some(saved.clone());
+        self.flat_cal_nominal = flat_cal_nominal;
+        let sel: Vec<usize> = moves.iter().map(|m| m.0).collect();
+        let r = self.sim_full(site, &sel);
+        self.flat_cal_nominal = false;
+        self.shape_at = None;
+        self.passages = saved;
+        r
     }
 
     /// Simulates passages `idx` on `site` and returns their PSDs (from the cache where it
@@ -1322,7 +1336,7 @@ pub fn diagnose_cached(
             }
         }
         let hi = ctx.sim_psds(site, &all);
-        ctx.passages = saved.clone();
+        ctx.passages = saved;
         let hi_f = ctx.feats(&hi?, &no_gain);
         // `DiagnoseOptions::speed_calibration` (default on; see `docs/discrepancy.md`).
         let (jac_v, qs_dv) = if opts.speed_calibration {
@@ -1335,16 +1349,8 @@ pub fn diagnose_cached(
             let mut speed_sims: Vec<Vec<PassageSim>> = Vec::new();
             for sgn in [1.0, -1.0] {
                 let q = (sgn * RECAL_DLN_V).exp();
-                for p in ctx.passages.iter_mut() {
-                    at_speed(p, q, ctx.x_mid);
-                }
-                ctx.flat_cal_nominal = true;
-                ctx.shape_at = Some(saved.clone());
-                let r = ctx.sim_full(site, &all);
-                ctx.flat_cal_nominal = false;
-                ctx.shape_at = None;
-                ctx.passages = saved.clone();
-                speed_sims.push(r?);
+                let moves: Vec<(usize, f64)> = all.iter().map(|&i| (i, q)).collect();
+                speed_sims.push(ctx.sim_at_speeds(site, &moves, true)?);
             }
             let (up, dn) = (&speed_sims[0], &speed_sims[1]);
             let feats_of = |v: &[PassageSim]| -> Vec<Vec<f64>> {

@@ -124,18 +124,22 @@ impl<T: Scalar> SymBand<T> {
 
     /// `y = A x` (no allocation), over the whole band.
     pub fn matvec(&self, x: &[T], y: &mut [T]) {
-        let first: Vec<usize> = (0..self.n).map(|i| i.saturating_sub(self.bw)).collect();
-        self.matvec_env(&first, x, y);
+        self.matvec_from(|_| 0, x, y);
     }
 
     /// `y = A x` (no allocation) over the envelope `first` ([`SymBand::envelope`] of this
     /// matrix, or any superset of it): equal to [`SymBand::matvec`].
     pub fn matvec_env(&self, first: &[usize], x: &[T], y: &mut [T]) {
+        debug_assert_eq!(first.len(), self.n);
+        self.matvec_from(|i| first[i], x, y);
+    }
+
+    /// `y = A x` with row `i` from column `start(i)` (clamped to the band).
+    fn matvec_from(&self, start: impl Fn(usize) -> usize, x: &[T], y: &mut [T]) {
         let (n, bw) = (self.n, self.bw);
         let w = bw + 1;
-        debug_assert_eq!(first.len(), n);
         for i in 0..n {
-            let j0 = first[i].max(i.saturating_sub(bw));
+            let j0 = start(i).max(i.saturating_sub(bw));
             let row = &self.data[i * w + bw - (i - j0)..i * w + bw + 1];
             let xi = x[i];
             let (lower, diag) = row.split_at(i - j0);

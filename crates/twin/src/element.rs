@@ -99,18 +99,7 @@ impl Beam {
     /// interpolation it reproduces the exact static deflection under a load anywhere in the
     /// element, which removes the element-passing artefact of moving loads (Blanco et al. 2019).
     pub fn local_flexibility(&self, l: f64, xi: f64) -> f64 {
-        let a = xi * l;
-        let b = l - a;
-        if a <= 1e-9 * l || b <= 1e-9 * l {
-            return 0.0;
-        }
-        let ka = self.stiffness(a);
-        let kb = self.stiffness(b);
-        let k00 = ka[2][2] + kb[0][0];
-        let k01 = ka[2][3] + kb[0][1];
-        let k11 = ka[3][3] + kb[1][1];
-        let det = k00 * k11 - k01 * k01;
-        k11 / det
+        self.local_flexibility_at(l, &self.local_point(l, xi))
     }
 
     /// A point `xi` of an element of length `l` with the stiffnesses of its two sub-elements,
@@ -156,18 +145,7 @@ impl Beam {
     /// under a unit load at `xi` (exact Timoshenko solution from three sub-elements; equal to
     /// [`Beam::local_flexibility`] when the points coincide, symmetric, zero at the nodes).
     pub fn local_green(&self, l: f64, xi: f64, xj: f64) -> f64 {
-        let (p, q) = (xi.min(xj) * l, xi.max(xj) * l);
-        if p <= 1e-9 * l || q >= l * (1.0 - 1e-9) {
-            return 0.0;
-        }
-        if q - p <= 1e-9 * l {
-            return self.local_flexibility(l, xi);
-        }
-        self.green_solve(
-            &self.stiffness(p),
-            &self.stiffness(q - p),
-            &self.stiffness(l - q),
-        )
+        self.local_green_at(l, &self.local_point(l, xi), &self.local_point(l, xj))
     }
 
     /// The clamped element of three sub-elements (stiffnesses `k1`, `k2`, `k3` in order):

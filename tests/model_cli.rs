@@ -20,7 +20,8 @@ fn eval_predictions_file_matches_the_printed_accuracy() {
     let dir = std::env::temp_dir().join(format!("flatd-model-cli-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let ds = dir.join("ds.jsonl");
+    // In a directory that does not exist yet: `flatd dataset` makes it.
+    let ds = dir.join("new").join("ds.jsonl");
     let st = Command::new(FLATD)
         .args(["dataset", "--site"])
         .arg(root().join("config/site-example.toml"))
@@ -93,5 +94,32 @@ fn eval_predictions_file_matches_the_printed_accuracy() {
     );
     let cov = inside as f64 / n as f64;
     assert_eq!(cov, report["coverage_95"].as_f64().unwrap());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// An output that cannot be written stops `flatd dataset` before it simulates anything (no
+/// progress line), with an error naming the path, rather than after the run.
+#[test]
+fn dataset_output_that_cannot_be_written_fails_before_simulating() {
+    let dir = std::env::temp_dir().join(format!("flatd-dataset-out-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    // A regular file where the output's directory should be.
+    let blocker = dir.join("not-a-dir");
+    std::fs::write(&blocker, b"x").unwrap();
+    let out = Command::new(FLATD)
+        .args(["dataset", "--site"])
+        .arg(root().join("config/site-example.toml"))
+        .args(["--n", "50", "--seed", "5", "--out"])
+        .arg(blocker.join("ds.jsonl"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("not-a-dir"), "{err}");
+    assert!(
+        !err.contains("flatd: dataset:"),
+        "simulated before failing: {err}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

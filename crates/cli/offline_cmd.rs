@@ -58,6 +58,31 @@ pub struct DatasetArgs {
     pub threads: usize,
 }
 
+/// Makes `out`'s directory when missing and checks that a file can be created there (a probe
+/// beside it, removed again; an existing `out` is left as it is until the new one is written).
+fn ensure_writable(out: &std::path::Path) -> anyhow::Result<()> {
+    let dir = match out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("{}: cannot make the output directory", dir.display()))?;
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let probe = dir.join(format!(".{name}.flatd-probe"));
+    std::fs::File::create(&probe).with_context(|| {
+        format!(
+            "{}: cannot write in {} (checked before simulating)",
+            out.display(),
+            dir.display()
+        )
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
 /// Runs `flatd dataset`.
 pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
     let site = Site::from_file(&a.site)?;
@@ -84,6 +109,9 @@ pub fn dataset(a: DatasetArgs) -> anyhow::Result<ExitCode> {
         FlatLengths::LogUniform => LengthDist::LogUniform,
         FlatLengths::Mixed => LengthDist::Mixed,
     };
+    // The output's place is checked before the simulation, not after it: a missing directory
+    // is made, and an unwritable one stops here instead of losing the run.
+    ensure_writable(&a.out)?;
     let t = std::time::Instant::now();
     let last = std::sync::atomic::AtomicUsize::new(0);
     let progress = |done: usize, total: usize| {

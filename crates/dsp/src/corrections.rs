@@ -48,6 +48,45 @@ pub struct CorrectionTable {
     /// sensors that are left).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sensor_attenuation: Option<SensorAttenuation>,
+    /// How the speed correction depends on the strike's level (a shallow flat's features grow
+    /// faster with the speed than a deep one's), applied after the factors. Absent in tables
+    /// derived before it was added: the speed correction is then one factor per speed for
+    /// every flat.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_level: Option<SpeedLevelMap>,
+}
+
+/// The level-dependent part of the speed correction, per speed node and feature:
+///
+/// `ln corrected = ln y + offset + slope (clamp(ln y, low, high) - centre)`,
+///
+/// with `y = raw / factor` (the position, speed and load factors of the table), interpolated
+/// linearly between speed nodes and held at the grid's edges. Fitted on a family of flats:
+/// each flat's `ln y` at the reference speed minus that at speed node `iv`, against its
+/// `ln y` at `iv`. Between the family's weakest and strongest level (`low..high`) the map
+/// follows the family; outside it the ratio is the edge's, not extrapolated. At the reference
+/// node offset and slope are 0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SpeedLevelMap {
+    /// `[peak, rms, pp1, pp2]` per speed node (the table's `speeds_mps`), in ln.
+    pub offset: Vec<[f64; 4]>,
+    /// Slope of the ln ratio against the ln level; above -1 (the map is increasing).
+    pub slope: Vec<[f64; 4]>,
+    /// Family's mean ln level at the node.
+    pub centre: Vec<[f64; 4]>,
+    /// Family's weakest ln level at the node.
+    pub low: Vec<[f64; 4]>,
+    /// Family's strongest ln level at the node.
+    pub high: Vec<[f64; 4]>,
+}
+
+impl SpeedLevelMap {
+    /// Ln of the map's ratio (corrected / y) at speed node `iv` for ln level `ln_y`.
+    fn ln_ratio(&self, iv: usize, k: usize, ln_y: f64) -> f64 {
+        let (lo, hi) = (self.low[iv][k], self.high[iv][k]);
+        let u = ln_y.max(lo).min(hi);
+        self.offset[iv][k] + self.slope[iv][k] * (u - self.centre[iv][k])
+    }
 }
 
 /// A feature at one sensor against the impact's distance from it, relative to its value at
@@ -162,6 +201,40 @@ impl CorrectionTable {
                     "sensor attenuation at node {i} is not finite and positive: {:?}",
                     a.values[i]
                 )));
+            }
+        }
+        if let Some(m) = &self.speed_level {
+            let nv = self.speeds_mps.len();
+            for (name, v) in [
+                ("offset", &m.offset),
+                ("slope", &m.slope),
+                ("centre", &m.centre),
+                ("low", &m.low),
+                ("high", &m.high),
+            ] {
+                if v.len() != nv {
+                    return Err(DspError::Corrections(format!(
+                        "`speed_level.{name}` has {} nodes for {nv} speeds",
+                        v.len()
+                    )));
+                }
+                if let Some(i) = v.iter().position(|f| f.iter().any(|x| !x.is_finite())) {
+                    return Err(DspError::Corrections(format!(
+                        "`speed_level.{name}` at speed node {i} is not finite: {:?}",
+                        v[i]
+                    )));
+                }
+            }
+            for iv in 0..nv {
+                for k in 0..4 {
+                    // Finite, checked above.
+                    if m.slope[iv][k] <= -1.0 || m.low[iv][k] > m.high[iv][k] {
+                        return Err(DspError::Corrections(format!(
+                            "`speed_level` at speed node {iv}, feature {k}: slope {} must be above -1 and low {} not above high {}",
+                            m.slope[iv][k], m.low[iv][k], m.high[iv][k]
+                        )));
+                    }
+                }
             }
         }
         if !self.quasi_static_gain.is_empty()
@@ -297,10 +370,30 @@ impl CorrectionTable {
     ) -> (FeatureSet, Vec<QualityFlag>) {
         let (f, flags) = self.factor(position_m, speed_mps, load_n);
         let r = raw.to_array();
-        (
-            FeatureSet::from_array([r[0] / f[0], r[1] / f[1], r[2] / f[2], r[3] / f[3]]),
-            flags,
-        )
+        let mut c = [r[0] / f[0], r[1] / f[1], r[2] / f[2], r[3] / f[3]];
+        if let Some(m) = &self.speed_level {
+            let (iv, wv) = if self.speeds_mps.len() == 1 {
+                (0, 0.0)
+            } else {
+                let (i, w, _) = locate(&self.speeds_mps, speed_mps);
+                (i, w)
+            };
+            let nv = self.speeds_mps.len();
+            for (k, ck) in c.iter_mut().enumerate() {
+                if !(*ck > 0.0 && ck.is_finite()) {
+                    continue;
+                }
+                let ln_y = ck.ln();
+                let mut ln_r = 0.0;
+                for (cv, w) in [(0, 1.0 - wv), (1, wv)] {
+                    if w != 0.0 {
+                        ln_r += w * m.ln_ratio((iv + cv).min(nv - 1), k, ln_y);
+                    }
+                }
+                *ck *= ln_r.exp();
+            }
+        }
+        (FeatureSet::from_array(c), flags)
     }
 
     /// The sensor attenuation `[peak, rms, pp1, pp2]` at `distance_m` from a sensor and
@@ -378,6 +471,7 @@ pub(crate) mod tests {
             factors,
             quasi_static_gain: vec![],
             sensor_attenuation: None,
+            speed_level: None,
         }
     }
 
@@ -453,6 +547,65 @@ pub(crate) mod tests {
         }
         let e = bad.validate().unwrap_err().to_string();
         assert!(e.contains("node 3"), "{e}");
+    }
+
+    /// A family whose features scale as v^2 for a weak flat and as v for a strong one (the
+    /// ratio to the reference speed's level is a power of the level): the map, fitted exactly
+    /// by such a family, takes each back to its reference level; beyond the family it keeps
+    /// the edge's ratio; at the reference node it changes nothing.
+    #[test]
+    fn speed_level_map_follows_the_family_and_holds_its_edges() {
+        let mut t = table();
+        // Nodes 10 and 20 m/s; reference 20. A family level L at 10 m/s maps to L * r(L) at
+        // 20 m/s with ln r = 0.5 - 0.25 (ln L - 2) (weak flats rise more with the speed).
+        t.speed_level = Some(SpeedLevelMap {
+            offset: vec![[0.5; 4], [0.0; 4]],
+            slope: vec![[-0.25; 4], [0.0; 4]],
+            centre: vec![[2.0; 4], [0.0; 4]],
+            low: vec![[0.0; 4], [0.0; 4]],
+            high: vec![[4.0; 4], [0.0; 4]],
+        });
+        t.validate().unwrap();
+        let f = t.factor(2.0, 10.0, 50e3).0;
+        for ln_y in [0.0f64, 1.0, 2.0, 3.5, 4.0, 5.0, -1.0] {
+            let y = ln_y.exp();
+            let raw = FeatureSet::from_array([y * f[0], y * f[1], y * f[2], y * f[3]]);
+            let c = t.apply(&raw, 2.0, 10.0, 50e3).0.to_array();
+            let u = ln_y.clamp(0.0, 4.0);
+            let want = ln_y + 0.5 - 0.25 * (u - 2.0);
+            assert!(
+                (c[0].ln() - want).abs() < 1e-12,
+                "ln y {ln_y}: {} vs {want}",
+                c[0].ln()
+            );
+            // At the reference node the map is the identity.
+            let f2 = t.factor(2.0, 20.0, 50e3).0;
+            let raw2 = FeatureSet::from_array([y * f2[0], y * f2[1], y * f2[2], y * f2[3]]);
+            let c2 = t.apply(&raw2, 2.0, 20.0, 50e3).0.to_array();
+            assert!((c2[1] / y - 1.0).abs() < 1e-12);
+        }
+        // Halfway between the nodes the ln ratio is halfway.
+        let f = t.factor(2.0, 15.0, 50e3).0;
+        let raw = FeatureSet::from_array([f[0], f[1], f[2], f[3]]);
+        let c = t.apply(&raw, 2.0, 15.0, 50e3).0.to_array();
+        assert!(
+            (c[2].ln() - 0.5 * (0.5 + 0.5)).abs() < 1e-12,
+            "{}",
+            c[2].ln()
+        );
+        // A decreasing map or a short vector is refused, by name.
+        let mut bad = t.clone();
+        bad.speed_level.as_mut().unwrap().slope[0][3] = -1.2;
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("slope"), "{e}");
+        let mut bad = t.clone();
+        bad.speed_level.as_mut().unwrap().high.pop();
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("speed_level.high"), "{e}");
+        // JSON round trip keeps it; a table without it reads as before.
+        let back = CorrectionTable::from_json(&t.to_json()).unwrap();
+        assert!(back.speed_level.is_some());
+        assert!(!table().to_json().contains("speed_level"));
     }
 
     #[test]

@@ -17,7 +17,7 @@ pub mod synth;
 pub mod track;
 
 pub use analyzer::{Analyzer, AnalyzerOptions};
-pub use corrections::{CorrectionTable, Provenance, SensorAttenuation};
+pub use corrections::{CorrectionTable, Provenance, SensorAttenuation, SpeedLevelMap};
 pub use passage::{AxleTrack, PassageAnalysis};
 
 /// Errors of the DSP set-up. Analysis itself never fails: a bad passage is data with flags.

@@ -76,6 +76,7 @@ fn unit_table(site: &Site, positions_m: Vec<f64>) -> CorrectionTable {
         factors: vec![[1.0; 4]; n],
         quasi_static_gain: vec![],
         sensor_attenuation: None,
+        speed_level: None,
     }
 }
 

@@ -748,19 +748,22 @@ fn a_load_reading_off_the_grid_is_discarded_for_the_nominal_load_and_flagged() {
     );
     assert_eq!(r.static_load_est_n, None);
     // Corrected at the nominal load.
-    let (fac, flags) = shifted.factor(r.impact_position_m.expect("impact"), r.speed_mps, nominal);
+    let raw = r.features.expect("features");
+    let (want, flags) = shifted.apply(
+        &raw,
+        r.impact_position_m.expect("impact"),
+        r.speed_mps,
+        nominal,
+    );
     assert!(flags.is_empty(), "{flags:?}");
-    let (raw, cor) = (
-        r.features.expect("features").to_array(),
+    let (want, cor) = (
+        want.to_array(),
         r.corrected_features
             .expect("corrected at the edge")
             .to_array(),
     );
     for k in 0..4 {
-        assert!(
-            (cor[k] - raw[k] / fac[k]).abs() <= 1e-9 * cor[k],
-            "feature {k}"
-        );
+        assert!((cor[k] - want[k]).abs() <= 1e-9 * cor[k], "feature {k}");
     }
     assert!(r.severity.is_some());
 }

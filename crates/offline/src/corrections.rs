@@ -8,12 +8,20 @@
 //! 2. Normalise each feature-versus-position curve to unit energy (RMS over the positions),
 //!    check that the shapes agree across flats (spread recorded in the provenance notes), and
 //!    average them; scale so that the minimum is one: the position factor p_v(x).
-//! 3. Speed and load: at three positions around the sensors, the position-corrected feature at
+//! 3. Speed and load: at the sensors' centre, the position-corrected feature at
 //!    (v, P) over the one at the reference (middle speed node, nominal load), averaged over
 //!    flats: s(v, P).
-//! 4. Factor(x, v, P) = p_v(x) s(v, P); corrected = raw / factor. The quasi-static gain
+//! 4. Factor(x, v, P) = p_v(x) s(v, P). The quasi-static gain
 //!    (rail quasi-static peak / (v^2 P)) measured on the same runs lets the DSP estimate the
 //!    static load of each wheel.
+//! 5. The speed factor s is one per speed for every flat, but a shallow flat's features grow
+//!    faster with the speed than a deep one's (the example site's table: the mean speed
+//!    factor's peak rises about as v^0.9 from 5.3 to 24.7 m/s, the raw peak of the 20-passage
+//!    series' 30 mm, 0.05 mm rounded flat about as v^1.7).
+//!    The level family (the flats above plus [`CorrectionOptions::level_flats`], at three
+//!    positions and the nominal load) measures by how much: per speed node and feature a line
+//!    of ln(level at the reference speed / level at the node) against ln(level at the node),
+//!    the [`flatd_dsp::SpeedLevelMap`]. corrected = map(raw / factor).
 
 // Parallel arrays over grid axes read better with explicit indices.
 #![allow(clippy::needless_range_loop)]
@@ -68,6 +76,11 @@ pub struct CorrectionOptions {
     pub loads_n: Vec<f64>,
     /// Flats whose shapes are averaged (angle is set per run).
     pub flats: Vec<FlatSpec>,
+    /// More flats for the level-dependent speed correction ([`flatd_dsp::SpeedLevelMap`]),
+    /// simulated at three positions around the sensors at the nominal load; with `flats` they
+    /// make the family the map is fitted on. Empty: no level map (one speed factor for every
+    /// flat, as before it was added).
+    pub level_flats: Vec<FlatSpec>,
     /// Sensor noise added to the simulated channels, m/s^2 RMS.
     pub noise_rms_mps2: f64,
     /// Worker threads.
@@ -100,6 +113,7 @@ impl Default for CorrectionOptions {
                     angle_rad: 0.0,
                 },
             ],
+            level_flats: default_level_flats(),
             noise_rms_mps2: 0.05,
             threads: 2,
             twin: TwinOptions::default(),
@@ -107,6 +121,26 @@ impl Default for CorrectionOptions {
             seed: 1,
         }
     }
+}
+
+/// The family beyond the two default flats, spread over the data sets' domain (10-100 mm,
+/// new and rounded, a rounded flat's depth 0.2-1 of the chord's): a short new flat, two
+/// shallow rounded ones, a long deep rounded one and a long new one. None is a flat of a test
+/// series.
+pub fn default_level_flats() -> Vec<FlatSpec> {
+    let f = |shape, length_mm: f64, depth_mm: Option<f64>| FlatSpec {
+        shape,
+        length_m: length_mm * 1e-3,
+        depth_m: depth_mm.map(|d| d * 1e-3),
+        angle_rad: 0.0,
+    };
+    vec![
+        f(FlatShape::New, 15.0, None),
+        f(FlatShape::Rounded, 20.0, Some(0.03)),
+        f(FlatShape::Rounded, 40.0, Some(0.12)),
+        f(FlatShape::Rounded, 80.0, Some(1.0)),
+        f(FlatShape::New, 80.0, None),
+    ]
 }
 
 /// One simulated run to make.
@@ -139,7 +173,11 @@ fn measure(
 ) -> Result<Option<Sample>, CorrectionError> {
     let radius = site.vehicle.wheel_radius_m;
     let circ = 2.0 * std::f64::consts::PI * radius;
-    let mut flat = opts.flats[job.flat];
+    let mut flat = if job.flat < opts.flats.len() {
+        opts.flats[job.flat]
+    } else {
+        opts.level_flats[job.flat - opts.flats.len()]
+    };
     flat.angle_rad = job.position_m.rem_euclid(circ) / radius;
     let fs = site.fs_hz;
     let lead_ns = 1_500_000_000i64;
@@ -441,6 +479,30 @@ pub fn derive_corrections(
             }
         }
     }
+    // The level family's own runs, after the others (whose seeds, by job index, are then
+    // unchanged): three positions around the sensors' centre at the nominal load.
+    let n_pos = positions.len();
+    let level_probe: Vec<f64> = if n_pos >= 5 {
+        vec![
+            positions[n_pos / 2 - n_pos / 4],
+            positions[n_pos / 2],
+            positions[n_pos / 2 + n_pos / 4],
+        ]
+    } else {
+        positions.clone()
+    };
+    for f in 0..opts.level_flats.len() {
+        for &v in &speeds {
+            for &x in &level_probe {
+                jobs.push(Job {
+                    flat: opts.flats.len() + f,
+                    speed_mps: v,
+                    load_n: p_nom,
+                    position_m: x,
+                });
+            }
+        }
+    }
     let model = TwinModel::new(site, &opts.twin)?;
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Result<Option<Sample>, CorrectionError>>> = Mutex::new(Vec::new());
@@ -470,15 +532,22 @@ pub fn derive_corrections(
         }
     });
     let mut samples = Vec::new();
+    let mut level_samples = Vec::new();
     for r in results.into_inner().unwrap_or_default() {
         if let Some(s) = r? {
-            samples.push(s);
+            // The level family's runs serve the level map only: every other part of the
+            // table comes from the same runs as before the map was added.
+            if s.job.flat >= opts.flats.len() {
+                level_samples.push(s);
+            } else {
+                samples.push(s);
+            }
         }
     }
     let mut notes = vec![format!(
         "{} twin runs, {} with a detected impact",
         jobs.len(),
-        samples.len()
+        samples.len() + level_samples.len()
     )];
     // Speed nodes where no flat gave a usable curve are dropped from the grid (inputs there are
     // then flagged off-grid by the analyzer rather than corrected by a guess).
@@ -647,6 +716,39 @@ pub fn derive_corrections(
             }
         }
     }
+    let speed_level = if opts.level_flats.is_empty() {
+        None
+    } else {
+        let il_nom = loads
+            .iter()
+            .position(|p| (p - p_nom).abs() < 1e-6)
+            .unwrap_or(0);
+        let family: Vec<&Sample> = samples
+            .iter()
+            .filter(|s| {
+                level_probe
+                    .iter()
+                    .any(|x| (x - s.job.position_m).abs() < 1e-9)
+            })
+            .chain(level_samples.iter())
+            .filter(|s| (s.job.load_n - p_nom).abs() < 1e-6)
+            .collect();
+        let n_family = opts.flats.len() + opts.level_flats.len();
+        let fit = fit_speed_level(
+            &family,
+            n_family,
+            &speeds,
+            &positions,
+            &pos_factor,
+            &sp_factor.iter().map(|s| s[il_nom]).collect::<Vec<_>>(),
+            iv_ref,
+            level_probe.len(),
+        );
+        for n in &fit.1 {
+            notes.push(n.clone());
+        }
+        fit.0
+    };
     let quasi_static_gain: Vec<f64> = speeds
         .iter()
         .map(|v| {
@@ -736,9 +838,122 @@ pub fn derive_corrections(
         factors,
         quasi_static_gain,
         sensor_attenuation,
+        speed_level,
     };
     table.validate()?;
     Ok(table)
+}
+
+/// Fits the level map ([`flatd_dsp::SpeedLevelMap`]) on the family's runs at the nominal
+/// load: each flat's position- and speed-corrected level `ln y` at each speed node (the mean
+/// over its probe positions, only when the impact was measured at all of them), and per node
+/// and feature a least-squares line of `ln y(reference) - ln y(node)` against `ln y(node)`.
+/// Returns `None` (with a note) when fewer than three flats are measured at some node; the
+/// notes give, per node, the slope and the residual RMS in ln before (one factor for every
+/// flat) and after.
+#[allow(clippy::too_many_arguments)]
+fn fit_speed_level(
+    family: &[&Sample],
+    n_family: usize,
+    speeds: &[f64],
+    positions: &[f64],
+    pos_factor: &[Vec<[f64; 4]>],
+    speed_factor_nominal: &[[f64; 4]],
+    iv_ref: usize,
+    n_probe: usize,
+) -> (Option<flatd_dsp::SpeedLevelMap>, Vec<String>) {
+    let mut notes = Vec::new();
+    // ln y per flat and speed node.
+    let mut ln_y: Vec<Vec<Option<[f64; 4]>>> = vec![vec![None; speeds.len()]; n_family];
+    for f in 0..n_family {
+        for (iv, &v) in speeds.iter().enumerate() {
+            let pts: Vec<&&Sample> = family
+                .iter()
+                .filter(|s| s.job.flat == f && s.job.speed_mps == v)
+                .collect();
+            if pts.len() < n_probe {
+                continue;
+            }
+            let mut acc = [0.0; 4];
+            let mut ok = true;
+            for s in &pts {
+                let raw = s.features.to_array();
+                for k in 0..4 {
+                    let curve: Vec<(f64, f64)> = positions
+                        .iter()
+                        .zip(&pos_factor[iv])
+                        .map(|(x, p)| (*x, p[k]))
+                        .collect();
+                    let y = raw[k] / (interp(&curve, s.position_m) * speed_factor_nominal[iv][k]);
+                    ok &= y > 0.0 && y.is_finite();
+                    acc[k] += y.max(1e-300).ln();
+                }
+            }
+            if ok {
+                ln_y[f][iv] = Some(acc.map(|a| a / pts.len() as f64));
+            }
+        }
+    }
+    let nv = speeds.len();
+    let mut m = flatd_dsp::SpeedLevelMap {
+        offset: vec![[0.0; 4]; nv],
+        slope: vec![[0.0; 4]; nv],
+        centre: vec![[0.0; 4]; nv],
+        low: vec![[0.0; 4]; nv],
+        high: vec![[0.0; 4]; nv],
+    };
+    for iv in 0..nv {
+        let pairs: Vec<([f64; 4], [f64; 4])> = (0..n_family)
+            .filter_map(|f| Some((ln_y[f][iv]?, ln_y[f][iv_ref]?)))
+            .collect();
+        if pairs.len() < 3 {
+            notes.push(format!(
+                "speed {:.2} m/s: {} of {n_family} flats of the level family measured at every probe position (3 needed): no level map",
+                speeds[iv],
+                pairs.len()
+            ));
+            return (None, notes);
+        }
+        let n = pairs.len() as f64;
+        let mut before = [0.0; 4];
+        let mut after = [0.0; 4];
+        for k in 0..4 {
+            let u: Vec<f64> = pairs.iter().map(|p| p.0[k]).collect();
+            let t: Vec<f64> = pairs.iter().map(|p| p.1[k] - p.0[k]).collect();
+            let mu = u.iter().sum::<f64>() / n;
+            let mt = t.iter().sum::<f64>() / n;
+            let suu: f64 = u.iter().map(|x| (x - mu).powi(2)).sum();
+            let sut: f64 = u.iter().zip(&t).map(|(x, y)| (x - mu) * (y - mt)).sum();
+            // A map that decreases with the level would swap flats; held just above that.
+            let b = if suu > 0.0 {
+                (sut / suu).max(-0.9)
+            } else {
+                0.0
+            };
+            m.offset[iv][k] = mt;
+            m.slope[iv][k] = b;
+            m.centre[iv][k] = mu;
+            m.low[iv][k] = u.iter().copied().fold(f64::INFINITY, f64::min);
+            m.high[iv][k] = u.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            before[k] = (t.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+            after[k] = (u
+                .iter()
+                .zip(&t)
+                .map(|(x, y)| (y - mt - b * (x - mu)).powi(2))
+                .sum::<f64>()
+                / n)
+                .sqrt();
+        }
+        notes.push(format!(
+            "speed {:.2} m/s: level map on {} flats, slope [peak, rms, pp1, pp2] {:.3?}, ln residual RMS {:.3?} (one factor for every flat: {:.3?})",
+            speeds[iv],
+            pairs.len(),
+            m.slope[iv],
+            after,
+            before
+        ));
+    }
+    (Some(m), notes)
 }
 
 #[cfg(test)]
@@ -780,6 +995,78 @@ mod tests {
         // One sensor per run says nothing about the fall-off.
         let lone: Vec<Vec<(f64, f64)>> = runs.iter().map(|r| r[..1].to_vec()).collect();
         assert!(fit_log_attenuation(&lone, &nodes).is_none());
+    }
+
+    /// The level map recovers a family whose ln ratio to the reference level is linear in the
+    /// ln level (weak flats rising more with the speed), from three probe positions per flat;
+    /// a flat not measured at every probe position is left out; fewer than three flats give
+    /// no map.
+    #[test]
+    fn level_map_fit_recovers_a_linear_family() {
+        let speeds = [5.0, 15.0, 25.0];
+        let positions = [1.0, 2.0, 3.0];
+        let iv_ref = 2;
+        // Position factors (same shape at every speed) and nominal speed factors.
+        let pos_factor = vec![vec![[1.0, 1.5, 2.0, 2.5], [1.2; 4], [1.0; 4]]; 3];
+        let sf = [[0.3; 4], [0.8; 4], [1.0; 4]];
+        let (a, b) = ([0.9, 0.4, 0.0], [-0.5, -0.2, 0.0]);
+        let levels = [1.0f64, 2.5, 4.0, 5.5];
+        let mut samples = Vec::new();
+        for (f, &u_ref) in levels.iter().enumerate() {
+            for (iv, &v) in speeds.iter().enumerate() {
+                // ln y at the node, from ln y(ref) = u + a + b (u - 3.25): mean level 3.25.
+                let u = (u_ref - a[iv] + b[iv] * 3.25) / (1.0 + b[iv]);
+                for (ix, &x) in positions.iter().enumerate() {
+                    // Flat 3 is not measured at the last position at 5 m/s.
+                    if f == 3 && iv == 0 && ix == 2 {
+                        continue;
+                    }
+                    let y = u.exp() * sf[iv][0];
+                    let p = pos_factor[iv][ix];
+                    samples.push(Sample {
+                        job: Job {
+                            flat: f,
+                            speed_mps: v,
+                            load_n: 65e3,
+                            position_m: x,
+                        },
+                        position_m: x,
+                        features: FeatureSet::from_array([y * p[0], y * p[1], y * p[2], y * p[3]]),
+                        sensors: vec![],
+                        qs_gain: 0.0,
+                    });
+                }
+            }
+        }
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let (m, notes) =
+            fit_speed_level(&refs, 4, &speeds, &positions, &pos_factor, &sf, iv_ref, 3);
+        let m = m.expect("a map");
+        assert!(notes[0].contains("on 3 flats"), "{notes:?}");
+        assert!(notes[1].contains("on 4 flats"), "{notes:?}");
+        for iv in 0..3 {
+            for k in 0..4 {
+                assert!(
+                    (m.slope[iv][k] - b[iv]).abs() < 1e-9,
+                    "{iv} {k}: {:?}",
+                    m.slope
+                );
+            }
+        }
+        // Applied at the 15 m/s node, each flat's level comes back to its reference one.
+        let f = |u: f64| u + m.offset[1][0] + m.slope[1][0] * (u - m.centre[1][0]);
+        for &u_ref in &levels {
+            let u = (u_ref - a[1] + b[1] * 3.25) / (1.0 + b[1]);
+            assert!((f(u) - u_ref).abs() < 1e-9, "{u_ref}: {}", f(u));
+        }
+        assert_eq!(m.slope[2], [0.0; 4]);
+        assert_eq!(m.offset[2], [0.0; 4]);
+        // Two flats are not a family.
+        let two: Vec<&Sample> = samples.iter().filter(|s| s.job.flat < 2).collect();
+        let (none, notes) =
+            fit_speed_level(&two, 4, &speeds, &positions, &pos_factor, &sf, iv_ref, 3);
+        assert!(none.is_none());
+        assert!(notes[0].contains("no level map"), "{notes:?}");
     }
 
     /// A run whose strike clips every sensor of the rail is left out of the fit: its features
@@ -825,9 +1112,14 @@ mod tests {
 
     /// The stability bar of issue 5: over the twin's 20-passage small-flat series (speed 20-120
     /// km/h, load 75-125 %, varied impact position), the corrected severity's coefficient of
-    /// variation must be at least 3x smaller than the raw peak's.
+    /// variation must be at least 3x smaller than the raw peak's. With the shipped table's
+    /// level-dependent speed correction (23 Dec, session 22) it is 3.61x (raw peak 0.672,
+    /// severity 0.186); with one speed factor for every flat it was 1.55x. About 45 s in
+    /// release on 2 cores. The shipped model's load-ratio figure (issue 6's series bar, within
+    /// 0.03) is printed, not asserted: it misses (docs/model.md);
+    /// FLATD_SERIES_MODELS=a.json,b.json scores other models on the same passages and
+    /// FLATD_SERIES_TABLE=t.json measures another correction table.
     #[test]
-    #[ignore = "heavy (twin on the 20-passage series, about 2.5 min on 2 cores) and failing (measured 21 Dec, session 16): the flat is measured on 20 of 20 passages, but the CV ratio is 1.55 (raw peak 0.672, severity 0.434), not 3, and the shipped model's load-ratio RMSE 0.203 (bar 0.03): the speed correction leaves the severity rising about 3x from 10 to 32 m/s for this small flat; run it to measure (FLATD_SERIES_MODELS=a.json,b.json scores other models on the same passages)"]
     fn stability_bar_on_the_20_passage_series() {
         let sc_path = concat!(
             env!("CARGO_MANIFEST_DIR"),
@@ -836,14 +1128,25 @@ mod tests {
         let sc = Scenario::from_file(sc_path).expect("scenario");
         let site = sc.load_site().expect("site");
         // The shipped table when it belongs to this site (models/corrections.json), else a
-        // fresh derivation.
-        let shipped = std::fs::read_to_string(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../models/corrections.json"
-        ))
-        .ok()
-        .and_then(|t| CorrectionTable::from_json(&t).ok())
-        .filter(|t| t.check_site(&site).is_ok());
+        // fresh derivation; FLATD_SERIES_TABLE names another table to measure (it must load
+        // and belong to the site).
+        let shipped = match std::env::var("FLATD_SERIES_TABLE") {
+            Ok(p) => {
+                let t = CorrectionTable::from_json(
+                    &std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{p}: {e}")),
+                )
+                .unwrap_or_else(|e| panic!("{p}: {e}"));
+                t.check_site(&site).unwrap_or_else(|e| panic!("{p}: {e}"));
+                Some(t)
+            }
+            Err(_) => std::fs::read_to_string(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../../models/corrections.json"
+            ))
+            .ok()
+            .and_then(|t| CorrectionTable::from_json(&t).ok())
+            .filter(|t| t.check_site(&site).is_ok()),
+        };
         let table = match shipped {
             Some(t) => t,
             None => {

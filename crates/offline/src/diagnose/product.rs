@@ -52,6 +52,9 @@ impl ProductOptions {
                     .map(|i| centre - half + 2.0 * half * i as f64 / 4.0)
                     .collect(),
                 speeds_mps: (0..3).map(|i| vlo + (vhi - vlo) * i as f64 / 2.0).collect(),
+                // The comparison is between twins, on one method: the level family's runs
+                // would double the chain's time for a correction both twins share.
+                level_flats: vec![],
                 ..CorrectionOptions::default()
             },
             retrain_rows: 0,

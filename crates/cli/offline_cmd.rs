@@ -407,17 +407,61 @@ pub struct CorrectionsArgs {
     /// Threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// A flat of the level family the speed correction's level map is fitted on, as
+    /// `new:LENGTH_MM` or `rounded:LENGTH_MM:DEPTH_MM`; repeat for each. Given, they replace
+    /// the default five (with the table's two flats they make the family, which must reach
+    /// the weakest strikes to be corrected: docs/wheel-report.md, Corrections).
+    #[arg(long = "level-flat", value_parser = parse_level_flat, conflicts_with = "no_level_map")]
+    pub level_flats: Vec<flatd_types::FlatSpec>,
+    /// No level map: one speed factor for every flat (the tables before 23 Dec 2026).
+    #[arg(long)]
+    pub no_level_map: bool,
+}
+
+/// `new:LENGTH_MM` or `rounded:LENGTH_MM:DEPTH_MM` (`--level-flat`).
+fn parse_level_flat(s: &str) -> Result<flatd_types::FlatSpec, String> {
+    let parts: Vec<&str> = s.split(':').collect();
+    let num = |what: &str, t: &str| -> Result<f64, String> {
+        t.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite() && *x > 0.0)
+            .ok_or_else(|| format!("`{s}`: {what} `{t}` is not a positive number of mm"))
+    };
+    let (shape, depth_m) = match (parts.first().map(|p| p.trim()), parts.len()) {
+        (Some("new"), 2) => (flatd_types::FlatShape::New, None),
+        (Some("rounded"), 3) => (
+            flatd_types::FlatShape::Rounded,
+            Some(num("depth", parts[2])? * 1e-3),
+        ),
+        _ => {
+            return Err(format!(
+                "`{s}`: expected new:LENGTH_MM or rounded:LENGTH_MM:DEPTH_MM"
+            ))
+        }
+    };
+    Ok(flatd_types::FlatSpec {
+        shape,
+        length_m: num("length", parts[1])? * 1e-3,
+        depth_m,
+        angle_rad: 0.0,
+    })
 }
 
 /// Runs `flatd corrections`.
 pub fn corrections(a: CorrectionsArgs) -> anyhow::Result<ExitCode> {
     let site = Site::from_file(&a.site)?;
-    let opts = flatd_offline::corrections::CorrectionOptions {
+    let mut opts = flatd_offline::corrections::CorrectionOptions {
         seed: a.seed,
         threads: a.threads,
         command_line: command_line(),
         ..Default::default()
     };
+    if a.no_level_map {
+        opts.level_flats.clear();
+    } else if !a.level_flats.is_empty() {
+        opts.level_flats = a.level_flats.clone();
+    }
     let t = std::time::Instant::now();
     let last = std::sync::atomic::AtomicU32::new(0);
     let progress = |f: f64| {
@@ -442,4 +486,29 @@ pub fn corrections(a: CorrectionsArgs) -> anyhow::Result<ExitCode> {
         t.elapsed().as_secs_f64()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_level_flat;
+    use flatd_types::FlatShape;
+
+    #[test]
+    fn level_flat_arguments_parse_or_say_what_is_wrong() {
+        let f = parse_level_flat("rounded:20:0.03").unwrap();
+        assert_eq!(f.shape, FlatShape::Rounded);
+        assert!((f.length_m - 0.02).abs() < 1e-15 && (f.depth_m.unwrap() - 3e-5).abs() < 1e-15);
+        let f = parse_level_flat("new:15").unwrap();
+        assert_eq!((f.shape, f.depth_m), (FlatShape::New, None));
+        for (bad, says) in [
+            ("rounded:20", "expected new:LENGTH_MM"),
+            ("new:15:0.1", "expected new:LENGTH_MM"),
+            ("worn:15", "expected new:LENGTH_MM"),
+            ("new:-3", "length `-3`"),
+            ("rounded:20:x", "depth `x`"),
+        ] {
+            let e = parse_level_flat(bad).unwrap_err();
+            assert!(e.contains(says) && e.contains(bad), "{bad}: {e}");
+        }
+    }
 }

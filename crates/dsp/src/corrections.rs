@@ -359,8 +359,19 @@ impl CorrectionTable {
         (out, flags)
     }
 
-    /// Corrected features (raw / factor) and the flags of any axis the input lay off. When a
-    /// flag is returned the correction was taken at the grid edge: callers withhold the result.
+    /// Lower speed node and weight of the next for linear interpolation in speed, held at the
+    /// grid's edges.
+    fn speed_node(&self, speed_mps: f64) -> (usize, f64) {
+        if self.speeds_mps.len() == 1 {
+            return (0, 0.0);
+        }
+        let (i, w, _) = locate(&self.speeds_mps, speed_mps);
+        (i, w)
+    }
+
+    /// Corrected features (raw / factor, then the level map when the table has one) and the
+    /// flags of any axis the input lay off. When a flag is returned the correction was taken
+    /// at the grid edge: callers withhold the result.
     pub fn apply(
         &self,
         raw: &FeatureSet,
@@ -372,12 +383,7 @@ impl CorrectionTable {
         let r = raw.to_array();
         let mut c = [r[0] / f[0], r[1] / f[1], r[2] / f[2], r[3] / f[3]];
         if let Some(m) = &self.speed_level {
-            let (iv, wv) = if self.speeds_mps.len() == 1 {
-                (0, 0.0)
-            } else {
-                let (i, w, _) = locate(&self.speeds_mps, speed_mps);
-                (i, w)
-            };
+            let (iv, wv) = self.speed_node(speed_mps);
             let nv = self.speeds_mps.len();
             for (k, ck) in c.iter_mut().enumerate() {
                 if !(*ck > 0.0 && ck.is_finite()) {
@@ -403,12 +409,7 @@ impl CorrectionTable {
         let a = self.sensor_attenuation.as_ref()?;
         let nd = a.distances_m.len();
         let (id, wd, _) = locate(&a.distances_m, distance_m.abs());
-        let (iv, wv) = if self.speeds_mps.len() == 1 {
-            (0, 0.0)
-        } else {
-            let (i, w, _) = locate(&self.speeds_mps, speed_mps);
-            (i, w)
-        };
+        let (iv, wv) = self.speed_node(speed_mps);
         let nv = self.speeds_mps.len();
         let mut out = [0.0; 4];
         for (cv, w1) in [(0, 1.0 - wv), (1, wv)] {

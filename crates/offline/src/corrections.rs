@@ -1117,15 +1117,20 @@ mod tests {
     /// severity 0.186); with one speed factor for every flat it was 1.55x. About 45 s in
     /// release on 2 cores. The shipped model's load-ratio figure (issue 6's series bar, within
     /// 0.03) is printed, not asserted: it misses (docs/model.md);
-    /// FLATD_SERIES_MODELS=a.json,b.json scores other models on the same passages and
-    /// FLATD_SERIES_TABLE=t.json measures another correction table.
+    /// FLATD_SERIES_MODELS=a.json,b.json scores other models on the same passages,
+    /// FLATD_SERIES_TABLE=t.json measures another correction table and
+    /// FLATD_SERIES_SCENARIO=s.toml another series.
     #[test]
     fn stability_bar_on_the_20_passage_series() {
-        let sc_path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../config/scenarios/series-20-small-flat.toml"
-        );
-        let sc = Scenario::from_file(sc_path).expect("scenario");
+        // FLATD_SERIES_SCENARIO measures another series (one flat wheel per train).
+        let sc_path = std::env::var("FLATD_SERIES_SCENARIO").unwrap_or_else(|_| {
+            concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../../config/scenarios/series-20-small-flat.toml"
+            )
+            .to_string()
+        });
+        let sc = Scenario::from_file(&sc_path).expect("scenario");
         let site = sc.load_site().expect("site");
         // The shipped table when it belongs to this site (models/corrections.json), else a
         // fresh derivation; FLATD_SERIES_TABLE names another table to measure (it must load

@@ -59,7 +59,8 @@ pub struct DatasetArgs {
 }
 
 /// Makes `out`'s directory when missing and checks that a file can be created there (a probe
-/// beside it, removed again; an existing `out` is left as it is until the new one is written).
+/// beside it, removed again; an existing `out` is left as it is until the new one is written):
+/// what `flatd dataset` and `flatd corrections` do before their simulations.
 fn ensure_writable(out: &std::path::Path) -> anyhow::Result<()> {
     let dir = match out.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
@@ -462,6 +463,8 @@ pub fn corrections(a: CorrectionsArgs) -> anyhow::Result<ExitCode> {
     } else if !a.level_flats.is_empty() {
         opts.level_flats = a.level_flats.clone();
     }
+    // As for `flatd dataset`: the output's place is made and checked before the derivation.
+    ensure_writable(&a.out)?;
     let t = std::time::Instant::now();
     let last = std::sync::atomic::AtomicU32::new(0);
     let progress = |f: f64| {
@@ -475,9 +478,6 @@ pub fn corrections(a: CorrectionsArgs) -> anyhow::Result<ExitCode> {
         }
     };
     let table = flatd_offline::corrections::derive_corrections(&site, &opts, &progress)?;
-    if let Some(d) = a.out.parent() {
-        std::fs::create_dir_all(d).ok();
-    }
     std::fs::write(&a.out, table.to_json())
         .with_context(|| format!("{}: cannot write", a.out.display()))?;
     eprintln!(

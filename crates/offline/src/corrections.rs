@@ -734,7 +734,7 @@ pub fn derive_corrections(
             .filter(|s| (s.job.load_n - p_nom).abs() < 1e-6)
             .collect();
         let n_family = opts.flats.len() + opts.level_flats.len();
-        let fit = fit_speed_level(
+        let (map, fit_notes) = fit_speed_level(
             &family,
             n_family,
             &speeds,
@@ -744,10 +744,8 @@ pub fn derive_corrections(
             iv_ref,
             level_probe.len(),
         );
-        for n in &fit.1 {
-            notes.push(n.clone());
-        }
-        fit.0
+        notes.extend(fit_notes);
+        map
     };
     let quasi_static_gain: Vec<f64> = speeds
         .iter()

@@ -120,6 +120,44 @@ fn bench(c: &mut Criterion) {
         b.iter(|| Sos::butterworth(2, Band::BandPass(900.0, 1200.0), 25600.0))
     });
     g.finish();
+
+    // The strike-force deconvolution of one impact (three sensors, the twin's FE transfer of
+    // the site), and its planning (the FE track factorised at every band frequency).
+    let mut g = c.benchmark_group("dsp_strike");
+    g.sample_size(10);
+    let so = flatd_dsp::StrikeOptions::default();
+    g.bench_function("plan_twin_transfer", |b| {
+        b.iter(|| flatd_offline::strike::TwinStrikeTransfer::new(&site, &so).expect("transfer"))
+    });
+    let tr = std::sync::Arc::new(
+        flatd_offline::strike::TwinStrikeTransfer::new(&site, &so).expect("transfer"),
+    );
+    let est = flatd_dsp::StrikeEstimator::new(tr, so, site.fs_hz).expect("plan");
+    let n = est.window_samples();
+    let i0 = 51200usize;
+    let wins: Vec<Vec<f64>> = (0..3)
+        .map(|c| {
+            rec.channels[c][i0..i0 + n]
+                .iter()
+                .map(|v| f64::from(*v))
+                .collect()
+        })
+        .collect();
+    let xs = [2.1, 2.7, 3.3];
+    g.bench_function("strike_force_one_impact_3_sensors", |b| {
+        b.iter(|| {
+            let w: Vec<flatd_dsp::SensorWindow> = xs
+                .iter()
+                .zip(&wins)
+                .map(|(x, a)| flatd_dsp::SensorWindow {
+                    x_m: *x,
+                    accel_mps2: a,
+                })
+                .collect();
+            est.estimate(2.45, &w).expect("estimate")
+        })
+    });
+    g.finish();
 }
 
 criterion_group!(benches, bench);

@@ -145,6 +145,8 @@ impl Rig {
             ..AnalyzerOptions::default()
         };
         let mut an = Analyzer::with_options(&self.site, self.corr.clone(), opts).unwrap();
+        // The strike-force deconvolution, planned before the clock starts, as at start-up.
+        flatd_offline::strike::attach(&mut an, &self.site).unwrap();
         let (x_near, x_far) = self
             .site
             .sensors

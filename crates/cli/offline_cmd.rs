@@ -237,6 +237,16 @@ fn clipped_report(m: &GpModel, rows: &[flatd_model::DatasetRow]) -> serde_json::
     })
 }
 
+/// Removes the rows that lack one of `inputs` (a strike force that could not be
+/// deconvolved); returns how many.
+fn drop_rows_lacking(ds: &mut Dataset, inputs: &[flatd_model::InputName]) -> usize {
+    use flatd_model::InputSource;
+    let before = ds.rows.len();
+    ds.rows
+        .retain(|r| inputs.iter().all(|i| r.input(*i).is_some()));
+    before - ds.rows.len()
+}
+
 /// Runs `flatd train`.
 pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let mut ds = Dataset::load(&a.dataset)?;
@@ -283,6 +293,13 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 })
             })
             .collect::<anyhow::Result<_>>()?;
+    }
+    let lacking = drop_rows_lacking(&mut ds, &opts.inputs);
+    if lacking > 0 {
+        eprintln!(
+            "flatd: {lacking} rows lack one of the inputs (a strike whose force could not be deconvolved: its window off the buffered passage): left out, {} rows trained on",
+            ds.rows.len()
+        );
     }
     let t = std::time::Instant::now();
     let (model, report) = flatd_model::train(&ds, &opts, &command_line())?;
@@ -335,6 +352,9 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
             let mut ds = Dataset::load(&dataset)?;
             let (left_out, clipped) = select_rows(&mut ds, rows);
+            // A row lacking an input gets no estimate in operation either (the record says
+            // why); it is counted, not scored.
+            let lacking = drop_rows_lacking(&mut ds, m.inputs());
             // Every evaluated row's prediction, for `--predictions`.
             let mut lines = Vec::new();
             let r = flatd_model::eval_each(&m, &ds, |row, p| {
@@ -372,6 +392,7 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                 if let Some(o) = v.as_object_mut() {
                     o.insert("rows".into(), format!("{rows:?}").to_lowercase().into());
                     o.insert("n_rows_left_out".into(), left_out.into());
+                    o.insert("n_rows_lacking_inputs".into(), lacking.into());
                     o.insert("clipped_rows".into(), clipped_report(&m, &clipped));
                 }
                 println!("{}", serde_json::to_string(&v)?);
@@ -380,6 +401,9 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                     "n {} rmse {:.4} mae {:.4} max {:.4} coverage_95 {:.3} (+-1.96 std {:.3}) mean std {:.4} out of domain {}",
                     r.n, r.rmse, r.mae, r.max_abs_error, r.coverage_95, r.coverage_95_symmetric, r.mean_std, r.n_out_of_domain
                 );
+                if lacking > 0 {
+                    println!("rows lacking an input of the model (no estimate; not counted above): {lacking}");
+                }
                 if !clipped.is_empty() {
                     let c = clipped_report(&m, &clipped);
                     println!(

@@ -85,8 +85,16 @@ impl Pipeline {
             release_bogies: true,
             ..AnalyzerOptions::default()
         };
-        let analyzer =
+        let mut analyzer =
             Analyzer::with_options(site, corrections, opts).context("planning the DSP")?;
+        // The strike-force deconvolution with the site's FE track (the model's
+        // `ln_strike_force` input): built and factorised once, here.
+        flatd_offline::strike::attach(&mut analyzer, site).with_context(|| {
+            format!(
+                "site `{}`: planning the strike-force deconvolution",
+                site.id
+            )
+        })?;
         Ok(Self {
             site: site.clone(),
             analyzer,

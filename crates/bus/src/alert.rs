@@ -496,6 +496,7 @@ mod tests {
             corrected_features: None,
             severity: Some(12.5),
             static_load_est_n: None,
+            strike_force_n: None,
             estimate: Some(WheelEstimate {
                 load_ratio: ratio,
                 load_ratio_std: 0.1,

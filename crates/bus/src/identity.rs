@@ -179,6 +179,7 @@ mod tests {
                     corrected_features: None,
                     severity: None,
                     static_load_est_n: None,
+                    strike_force_n: None,
                     estimate: None,
                     flags: vec![],
                 });

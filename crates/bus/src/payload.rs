@@ -539,6 +539,7 @@ impl WheelRecordPayload {
                 .then(|| FeatureSet::from_array(self.corrected_features)),
             severity: has(present::SEVERITY).then_some(self.severity),
             static_load_est_n: None,
+            strike_force_n: None,
             estimate: has(present::ESTIMATE).then_some(WheelEstimate {
                 load_ratio: self.estimate_load_ratio,
                 load_ratio_std: self.estimate_load_ratio_std,
@@ -629,6 +630,7 @@ pub(crate) mod tests {
             corrected_features: opt(rng).then(|| fs(rng)),
             severity: opt(rng).then(|| rng.random()),
             static_load_est_n: None,
+            strike_force_n: None,
             estimate: opt(rng).then(|| WheelEstimate {
                 load_ratio: rng.random_range(1.0..5.0),
                 load_ratio_std: rng.random(),

@@ -158,6 +158,9 @@ pub(crate) struct Plan {
     pub bay_m: f64,
     /// Half the wheel's circumference, m.
     pub half_turn_m: f64,
+    /// The strike-force deconvolution, when a transfer was set
+    /// ([`Analyzer::set_strike_transfer`]).
+    pub strike: Option<crate::strike::StrikeEstimator>,
 }
 
 impl Plan {
@@ -688,6 +691,7 @@ impl Analyzer {
             zone_m: site.zone_length_m(),
             half_turn_m: std::f64::consts::PI * site.vehicle.wheel_radius_m,
             bay_m: site.bays_m.iter().sum::<f64>() / site.bays_m.len().max(1) as f64,
+            strike: None,
             opts,
         };
         let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0)
@@ -756,6 +760,26 @@ impl Analyzer {
             ti,
             forced,
         ))
+    }
+
+    /// Sets the site's transfer accelerance, so that each detected strike's contact force is
+    /// deconvolved from the rail's sensors (`WheelRecord::strike_force_n`) with `opts`. A
+    /// transfer on another frequency grid than `opts` needs at the site's rate, or bad
+    /// options, are refused, naming what is wrong.
+    pub fn set_strike_transfer(
+        &mut self,
+        transfer: std::sync::Arc<dyn crate::strike::StrikeTransfer>,
+        opts: crate::strike::StrikeOptions,
+    ) -> Result<(), DspError> {
+        let est = crate::strike::StrikeEstimator::new(transfer, opts, self.plan.fs_hz)
+            .map_err(DspError::Strike)?;
+        self.plan.strike = Some(est);
+        Ok(())
+    }
+
+    /// Whether a strike transfer is set.
+    pub fn has_strike_transfer(&self) -> bool {
+        self.plan.strike.is_some()
     }
 
     /// Pinned–pinned band centres per channel, Hz: `[pp1, pp2]`.

@@ -13,12 +13,14 @@ pub mod analyzer;
 pub mod corrections;
 pub mod filter;
 pub mod passage;
+pub mod strike;
 pub mod synth;
 pub mod track;
 
 pub use analyzer::{Analyzer, AnalyzerOptions};
 pub use corrections::{CorrectionTable, Provenance, SensorAttenuation, SpeedLevelMap};
 pub use passage::{AxleTrack, PassageAnalysis};
+pub use strike::{SensorWindow, StrikeEstimator, StrikeOptions, StrikeTransfer};
 
 /// Errors of the DSP set-up. Analysis itself never fails: a bad passage is data with flags.
 #[derive(Debug, thiserror::Error)]
@@ -44,6 +46,10 @@ pub enum DspError {
     /// The correction table is malformed or does not belong to this site.
     #[error("correction table: {0}")]
     Corrections(String),
+    /// The strike-force deconvolution cannot be planned (its options, or a transfer on
+    /// another frequency grid).
+    #[error("strike force: {0}")]
+    Strike(String),
     /// An option is out of range.
     #[error("analyzer option `{name}` = {value}: {reason}")]
     Option {

@@ -1909,6 +1909,69 @@ pub(crate) fn analyse(
                     "no usable sensor on this rail: features withheld".into(),
                 ));
             }
+            // The strike's contact force, deconvolved from the rail's working sensors (the
+            // clipped ones left out, unless every one clipped: then their clipped signals,
+            // under the `saturated` flag above, as for the features).
+            let strike_force_n = match (&plan.strike, imp) {
+                (Some(est), Some((_, x_imp, _))) => {
+                    let n_w = est.window_samples() as i64;
+                    let s0 = i_f - est.pre_samples() as i64;
+                    let s1 = s0 + n_w;
+                    let use_ch: Vec<usize> = chs
+                        .iter()
+                        .copied()
+                        .filter(|c| !gap_ch.contains(c) && (rail_clipped || !sat_ch.contains(c)))
+                        .collect();
+                    let outcome = if s0 < (i_w0 as i64).max(oldest) || s1 > i_w1 as i64 {
+                        Err(format!(
+                            "its {:.0} ms window lies outside the buffered passage",
+                            n_w as f64 / fs * 1e3
+                        ))
+                    } else {
+                        let bufs: Vec<Vec<f64>> = use_ch
+                            .iter()
+                            .map(|&c| {
+                                (s0..s1)
+                                    .map(|i| {
+                                        let v = rings.raw_at(c, i as u64);
+                                        if v.is_finite() {
+                                            f64::from(v)
+                                        } else {
+                                            0.0
+                                        }
+                                    })
+                                    .collect()
+                            })
+                            .collect();
+                        // A gap can begin after the feature window: such a sensor is left out.
+                        let wins: Vec<crate::strike::SensorWindow<'_>> = use_ch
+                            .iter()
+                            .zip(&bufs)
+                            .filter(|(&c, b)| {
+                                (s0..s1).all(|i| rings.raw_at(c, i as u64).is_finite())
+                                    && !b.is_empty()
+                            })
+                            .map(|(&c, b)| crate::strike::SensorWindow {
+                                x_m: plan.sensor_x_m[c],
+                                accel_mps2: b,
+                            })
+                            .collect();
+                        est.estimate(x_imp, &wins)
+                    };
+                    match outcome {
+                        Ok(f) => Some(f),
+                        Err(why) => {
+                            flags.push(flag(
+                                FlagCode::Other,
+                                None,
+                                format!("strike force at {x_imp:.3} m not deconvolved: {why}; the load-ratio estimate needs it and is withheld"),
+                            ));
+                            None
+                        }
+                    }
+                }
+                _ => None,
+            };
             // Static load for the corrections.
             let load_est = plan.corrections.as_ref().and_then(|t| {
                 let g = t.quasi_static_gain_at(speed)?;
@@ -1980,6 +2043,7 @@ pub(crate) fn analyse(
                 corrected_features: corrected,
                 severity,
                 static_load_est_n: load_est,
+                strike_force_n,
                 estimate: None,
                 flags,
             });

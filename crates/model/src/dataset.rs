@@ -68,6 +68,10 @@ pub struct DatasetRow {
     /// model's `static_load_n` input; absent in older files and without a correction table).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_load_est_n: Option<f64>,
+    /// The strike's dynamic contact force the DSP deconvolved from the rail's sensors, N (the
+    /// model's `ln_strike_force` input; absent in older files and on rows without an impact).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strike_force_n: Option<f64>,
     /// The DSP reported an impact for this wheel (on a healthy wheel: a false impact, which
     /// operation would also pass to the model).
     #[serde(default)]
@@ -112,6 +116,11 @@ impl InputSource for DatasetRow {
             // What operation sees: the DSP's estimate from the quasi-static signature, the
             // true load only for rows made without one.
             InputName::StaticLoadN => self.static_load_est_n.unwrap_or(self.static_load_n),
+            InputName::StrikeForceN => crate::inputs::strike_floor(self.strike_force_n?),
+            InputName::StrikeRatio => {
+                crate::inputs::strike_floor(self.strike_force_n?)
+                    / self.static_load_est_n.unwrap_or(self.static_load_n)
+            }
             _ => return None,
         })
     }

@@ -45,11 +45,22 @@ pub enum InputName {
     LnPp1Raw,
     /// Natural log of the raw pinned-pinned 2 RMS (m/s^2).
     LnPp2Raw,
+    /// The strike's dynamic contact force deconvolved from the rail's sensors
+    /// (`WheelRecord::strike_force_n`), N, floored at 100 N (a deconvolved peak can be
+    /// near zero or negative on a weak strike in noise).
+    StrikeForceN,
+    /// Natural log of [`InputName::StrikeForceN`] (N).
+    LnStrikeForce,
+    /// [`InputName::StrikeForceN`] over the static load: the deconvolution's own estimate of
+    /// the load ratio minus one.
+    StrikeRatio,
+    /// Natural log of [`InputName::StrikeRatio`].
+    LnStrikeRatio,
 }
 
 impl InputName {
     /// Every input the crate knows, in a fixed order.
-    pub const ALL: [InputName; 19] = [
+    pub const ALL: [InputName; 23] = [
         InputName::PeakCorr,
         InputName::RmsCorr,
         InputName::Pp1Corr,
@@ -69,6 +80,10 @@ impl InputName {
         InputName::LnRmsRaw,
         InputName::LnPp1Raw,
         InputName::LnPp2Raw,
+        InputName::StrikeForceN,
+        InputName::LnStrikeForce,
+        InputName::StrikeRatio,
+        InputName::LnStrikeRatio,
     ];
 
     /// The default input set of `flatd train`: the logs of the four corrected features, the
@@ -81,13 +96,20 @@ impl InputName {
     /// (`WheelRecord::static_load_est_n`, 6 % median error on the twin), the site's nominal
     /// load without one. (5-fold CV RMSE on the 800-row seed-1 set: 0.508 without the load,
     /// 0.484 with it; raw instead of corrected logs 0.514.)
-    pub const DEFAULT: [InputName; 6] = [
+    ///
+    /// Since 24 Dec also the log of the strike force the DSP deconvolved from the rail's
+    /// sensors (`WheelRecord::strike_force_n`): on the 141 held-out impacts of the seed-2 set
+    /// it takes the RMSE from 0.371 to 0.236 (below ratio 2 from 0.247 to 0.056; see
+    /// docs/model.md). The first five stay the features and the speed (the synthetic peer rows
+    /// carry those).
+    pub const DEFAULT: [InputName; 7] = [
         InputName::LnPeakCorr,
         InputName::LnRmsCorr,
         InputName::LnPp1Corr,
         InputName::LnPp2Corr,
         InputName::SpeedMps,
         InputName::StaticLoadN,
+        InputName::LnStrikeForce,
     ];
 
     /// For a log input, the linear input it is the log of.
@@ -101,6 +123,8 @@ impl InputName {
             InputName::LnRmsRaw => Some(InputName::RmsRaw),
             InputName::LnPp1Raw => Some(InputName::Pp1Raw),
             InputName::LnPp2Raw => Some(InputName::Pp2Raw),
+            InputName::LnStrikeForce => Some(InputName::StrikeForceN),
+            InputName::LnStrikeRatio => Some(InputName::StrikeRatio),
             _ => None,
         }
     }
@@ -127,6 +151,10 @@ impl InputName {
             InputName::LnRmsRaw => "ln_rms_raw",
             InputName::LnPp1Raw => "ln_pp1_raw",
             InputName::LnPp2Raw => "ln_pp2_raw",
+            InputName::StrikeForceN => "strike_force_n",
+            InputName::LnStrikeForce => "ln_strike_force",
+            InputName::StrikeRatio => "strike_ratio",
+            InputName::LnStrikeRatio => "ln_strike_ratio",
         }
     }
 
@@ -134,6 +162,14 @@ impl InputName {
     pub fn parse(s: &str) -> Option<InputName> {
         InputName::ALL.into_iter().find(|n| n.as_str() == s)
     }
+}
+
+/// The floor of the strike-force inputs, N.
+pub const STRIKE_FORCE_FLOOR_N: f64 = 100.0;
+
+/// A deconvolved strike force floored at [`STRIKE_FORCE_FLOOR_N`].
+pub fn strike_floor(f: f64) -> f64 {
+    f.max(STRIKE_FORCE_FLOOR_N)
 }
 
 /// Something the model inputs can be read from.
@@ -177,6 +213,10 @@ impl InputSource for RecordInputs<'_> {
             InputName::Severity => r.severity,
             InputName::SpeedMps => Some(r.speed_mps),
             InputName::StaticLoadN => Some(self.static_load_n),
+            InputName::StrikeForceN => r.strike_force_n.map(strike_floor),
+            InputName::StrikeRatio => r
+                .strike_force_n
+                .map(|f| strike_floor(f) / self.static_load_n),
             _ => None,
         }
     }

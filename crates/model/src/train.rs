@@ -588,7 +588,9 @@ pub fn train_xy(
 
 /// Extracts inputs and labels from a data set and trains a model; provenance (dataset seed,
 /// size, site, twin version) is filled from the data-set header, `command_line` from the caller.
-/// Rows marked `features_clipped` are left out (and not counted in the provenance size).
+/// Rows marked `features_clipped`, and rows lacking one of `opts.inputs` (a wheel without a
+/// detected strike has no `strike_force_n`), are left out (and not counted in the provenance
+/// size).
 pub fn train(
     dataset: &Dataset,
     opts: &TrainOptions,
@@ -597,10 +599,13 @@ pub fn train(
     let d = opts.inputs.len();
     // A row whose rail clipped on every sensor has features truncated by the sensors' range,
     // not set by the flat: a model fitted on it would learn the range. Never trained on.
+    // A row lacking one of the inputs (a wheel without a detected strike has no strike force)
+    // gets no estimate in operation: never trained on either.
     let rows: Vec<&crate::DatasetRow> = dataset
         .rows
         .iter()
         .filter(|r| !r.features_clipped)
+        .filter(|r| opts.inputs.iter().all(|i| r.input(*i).is_some()))
         .collect();
     let mut x = Vec::with_capacity(rows.len() * d);
     let mut y = Vec::with_capacity(rows.len());

@@ -30,6 +30,7 @@ fn row(i: u64) -> DatasetRow {
         speed_est_mps: None,
         static_load_n: 60e3 + 500.0 * i as f64,
         static_load_est_n: None,
+        strike_force_n: Some(40e3 * s),
         impact_detected: i % 3 != 0,
         impact_position_m: (i % 3 != 0).then_some(0.3),
         features_clipped: false,
@@ -107,9 +108,16 @@ fn estimate_uses_corrected_features_speed_and_load() {
         corrected_features: Some(r.corrected_features),
         severity: Some(r.severity),
         static_load_est_n: None,
+        strike_force_n: r.strike_force_n,
         estimate: None,
         flags: vec![],
     };
+    // A record without the strike force (not deconvolved) gets no estimate.
+    let no_strike = WheelRecord {
+        strike_force_n: None,
+        ..rec.clone()
+    };
+    assert!(model.estimate(&no_strike, r.static_load_n).is_none());
     // The model's inputs include the static load: the row's own, so the two predictions match.
     let load = r.static_load_n;
     let e = model.estimate(&rec, load).expect("estimate");
@@ -218,8 +226,9 @@ fn log_training_names_the_dataset_row_below_the_offset() {
     );
 }
 
-/// A row whose rail clipped on every sensor is never trained on, whoever calls `train` (the
-/// CLI, or the diagnosis' re-training): the model is the one of the other rows.
+/// A row whose rail clipped on every sensor, or that lacks an input, is never trained on,
+/// whoever calls `train` (the CLI, or the diagnosis' re-training): the model is the one of
+/// the other rows.
 #[test]
 fn training_leaves_out_rows_whose_rail_clipped() {
     let opts = TrainOptions {
@@ -233,6 +242,12 @@ fn training_leaves_out_rows_whose_rail_clipped() {
     extra.features_clipped = true;
     extra.load_ratio = 9.0;
     with_clipped.rows.push(extra);
+    // And a row lacking the strike force (no strike deconvolved): left out too.
+    let mut lacking = with_clipped.rows[7].clone();
+    lacking.index = 998;
+    lacking.strike_force_n = None;
+    lacking.load_ratio = 9.0;
+    with_clipped.rows.push(lacking);
     let (a, _) = train(&ds, &opts, "test").unwrap();
     let (b, _) = train(&with_clipped, &opts, "test").unwrap();
     assert_eq!(b.file().provenance.dataset_size, 30);

@@ -563,6 +563,7 @@ fn label_bogie(
             speed_est_mps: Some(rec.speed_mps),
             static_load_n: d.static_load_n,
             static_load_est_n: rec.static_load_est_n,
+            strike_force_n: rec.strike_force_n.filter(|_| rec.impact_detected),
             impact_detected: rec.impact_detected,
             impact_position_m,
             features_clipped: rec.flags.iter().any(flatd_model::model::rail_clipped),
@@ -633,7 +634,12 @@ pub fn generate_dataset(
             ..opts.twin
         },
     )?;
-    let analyzer = Analyzer::new(site, corrections.cloned())?;
+    let mut analyzer = Analyzer::new(site, corrections.cloned())?;
+    let so = flatd_dsp::StrikeOptions::default();
+    analyzer.set_strike_transfer(
+        std::sync::Arc::new(crate::strike::TwinStrikeTransfer::new(site, &so)?),
+        so,
+    )?;
     let ctx = Ctx {
         site,
         twin: &twin,

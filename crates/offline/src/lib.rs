@@ -4,3 +4,4 @@
 pub mod corrections;
 pub mod dataset;
 pub mod diagnose;
+pub mod strike;

@@ -332,8 +332,9 @@ pub fn receptance_with_mesh(
     })
 }
 
-/// Complex point receptance of the FE track at `x_m`, m/N.
-fn point_receptance(fe: &TrackFe, f_hz: f64, x_m: f64) -> Result<Complex64, TwinError> {
+/// The FE track's complex dynamic stiffness `K + i w C - w^2 M` at `f_hz` (complex
+/// symmetric; also the strike-force transfer's, `flatd_offline::strike`).
+pub fn dynamic_stiffness(fe: &TrackFe, f_hz: f64) -> SymBand<Complex64> {
     let w = 2.0 * std::f64::consts::PI * f_hz;
     let mut d = SymBand::<Complex64>::map_from(&fe.k, |v| Complex64::new(v, 0.0));
     d.axpy(
@@ -344,6 +345,12 @@ fn point_receptance(fe: &TrackFe, f_hz: f64, x_m: f64) -> Result<Complex64, Twin
         Complex64::new(0.0, w),
         &SymBand::map_from(&fe.c, |v| Complex64::new(v, 0.0)),
     );
+    d
+}
+
+/// Complex point receptance of the FE track at `x_m`, m/N.
+fn point_receptance(fe: &TrackFe, f_hz: f64, x_m: f64) -> Result<Complex64, TwinError> {
+    let d = dynamic_stiffness(fe, f_hz);
     let ldl = BandLdl::new(&d).map_err(|e| {
         TwinError::Numerical(format!(
             "dynamic stiffness singular at DOF {} at {f_hz} Hz",

@@ -202,6 +202,11 @@ pub struct WheelRecord {
     /// `load_out_of_range` (the detail keeps the reading).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_load_est_n: Option<f64>,
+    /// The strike's dynamic contact force (peak above the static load), N, deconvolved from
+    /// the rail's working sensors with the site's transfer accelerance at the impact position
+    /// (`flatd_dsp::strike`); only with a detected impact and a transfer set on the analyzer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strike_force_n: Option<f64>,
     /// The load-ratio estimate, when a model is loaded and the inputs allow one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimate: Option<WheelEstimate>,

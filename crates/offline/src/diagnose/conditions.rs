@@ -127,16 +127,21 @@ impl ConditionsReport {
     }
 }
 
-/// Feeds `channels` (sample 0 at `t0_ns`) through a fresh analyzer with `table`; returns
-/// every completed passage's analysis and every wheel record.
+/// Feeds `channels` (sample 0 at `t0_ns`) through a fresh analyzer with `table`, and with the
+/// strike-force transfer of `strike_site`'s track when given; returns every completed
+/// passage's analysis and every wheel record.
 fn analyse_full(
     site: &Site,
     fs: f64,
     t0_ns: i64,
     channels: &[Vec<f32>; N_CHANNELS],
     table: Option<CorrectionTable>,
+    strike_site: Option<&Site>,
 ) -> Result<(Vec<PassageAnalysis>, Vec<WheelRecord>), DiagnoseError> {
     let mut an = Analyzer::new(site, table)?;
+    if let Some(ss) = strike_site {
+        crate::strike::attach(&mut an, ss).map_err(|e| DiagnoseError::Input(e.to_string()))?;
+    }
     let n = channels[0].len();
     let mut out: Vec<PassageAnalysis> = Vec::new();
     let mut all: Vec<WheelRecord> = Vec::new();
@@ -174,14 +179,17 @@ fn analyse(
     t0_ns: i64,
     channels: &[Vec<f32>; N_CHANNELS],
 ) -> Result<Vec<PassageAnalysis>, DiagnoseError> {
-    Ok(analyse_full(site, fs, t0_ns, channels, None)?.0)
+    Ok(analyse_full(site, fs, t0_ns, channels, None, None)?.0)
 }
 
-/// Every wheel record the operational DSP gives the measured recording with `table`.
+/// Every wheel record the operational DSP gives the measured recording with `table`, its
+/// strike forces deconvolved with the transfer of `strike_site`'s track (the twin whose
+/// chain is scored: a model that describes the track better also inverts it better).
 pub(crate) fn analyse_records(
     site: &Site,
     measured: &Measured,
     table: Option<CorrectionTable>,
+    strike_site: &Site,
 ) -> Result<Vec<WheelRecord>, DiagnoseError> {
     Ok(analyse_full(
         site,
@@ -189,6 +197,7 @@ pub(crate) fn analyse_records(
         measured.t0_ns,
         &measured.channels,
         table,
+        Some(strike_site),
     )?
     .1)
 }

@@ -286,9 +286,14 @@ pub fn product_gain(
         ));
         gp_re = Some((g_nom, g_ext));
     }
-    let rec_nom = analyse_records(site, measured, Some(t_nom))?;
+    let rec_nom = analyse_records(site, measured, Some(t_nom), site)?;
     progress(0.95);
-    let rec_ext = analyse_records(site, measured, Some(t_ext))?;
+    let rec_ext = analyse_records(
+        site,
+        measured,
+        Some(t_ext),
+        if in_table { &ext_site } else { site },
+    )?;
     let mut flats = Vec::new();
     for r in &rec_nom {
         let Some(tw) = truth_of(truth, r) else {

@@ -1,0 +1,499 @@
+//! The strike's contact force from the rail's accelerations: a multi-sensor deconvolution with
+//! the track's transfer accelerance.
+//!
+//! The rail is linear: the acceleration at sensor `s` is the contact force convolved with the
+//! rail's response at `s` to a unit force where the wheel struck, `A_s(f) = G_s(f; x) F(f)`.
+//! Given `G_s` (from a track model of the site, [`StrikeTransfer`]) and the strike's position
+//! `x` (the DSP's impact position), the force over a band is the regularised least-squares
+//! solution over the rail's working sensors,
+//! `F(f) = sum_s conj(G_s) A_s / (sum_s |G_s|^2 + lambda max |G|^2)`,
+//! and its time course's peak near the impact time is the strike's dynamic force above the
+//! static load (the band leaves out the quasi-static part below `band_hz[0]`). Unlike the
+//! acceleration features it needs no position correction: the transfer carries the distance
+//! to each sensor and the bay's support, and the shape of the flat (how sharp the strike is)
+//! enters through the spectrum rather than through a band energy.
+
+use std::fmt::Debug;
+use std::sync::Arc;
+
+use rustfft::num_complex::Complex64;
+use rustfft::{Fft, FftPlanner};
+
+/// The site's transfer accelerance: rail acceleration at a sensor per unit vertical force on
+/// the rail at a load point, m/s^2/N, at the frequencies of [`StrikeTransfer::frequencies_hz`].
+/// `flatd_offline::strike::TwinStrikeTransfer` computes it from the twin's FE track.
+pub trait StrikeTransfer: Send + Sync + Debug {
+    /// The frequency grid, Hz (must be [`StrikeOptions::frequencies_hz`] of the analysis).
+    fn frequencies_hz(&self) -> &[f64];
+    /// Fills `out[s][j]` with the accelerance from a unit force at `x_load_m` to a sensor at
+    /// `x_sensors_m[s]` at frequency `j`. An error names what was wrong (a point off the
+    /// modelled track).
+    fn accelerance(
+        &self,
+        x_load_m: f64,
+        x_sensors_m: &[f64],
+        out: &mut [Vec<Complex64>],
+    ) -> Result<(), String>;
+}
+
+/// Options of the strike-force deconvolution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StrikeOptions {
+    /// Window length, s (rounded up to a power of two samples).
+    pub window_s: f64,
+    /// Part of the window before the impact time, s.
+    pub pre_s: f64,
+    /// Band kept, Hz: below it the moving static load's quasi-static response, above it
+    /// little strike energy reaches the sensors over the noise.
+    pub band_hz: [f64; 2],
+    /// Tikhonov term relative to the largest `|G|^2` over the band and sensors.
+    pub lambda_rel: f64,
+    /// The force peak is searched this long either side of the impact time, s.
+    pub search_s: f64,
+}
+
+impl Default for StrikeOptions {
+    /// 40 ms window (1024 samples at 25.6 kHz) from 11.7 ms before the impact, band
+    /// 60-4000 Hz, lambda 1e-7, peak within +-2 ms. On 84 twin strikes (40 flat wheels of the
+    /// three shapes, 15-90 mm, 6-33 m/s, 45-85 kN, roughness, 2 m/s^2 noise, clipped sensors
+    /// left out) at their true positions: ln(estimate / true dynamic force) -0.06 +- 0.08;
+    /// lambda 1e-6 gives -0.09 +- 0.12 and 1e-5 -0.17 +- 0.20 (scratch study, 24 Dec).
+    fn default() -> Self {
+        Self {
+            window_s: 0.04,
+            pre_s: 0.0117,
+            band_hz: [60.0, 4000.0],
+            lambda_rel: 1e-7,
+            search_s: 0.002,
+        }
+    }
+}
+
+impl StrikeOptions {
+    /// Window length in samples at `fs_hz` (a power of two).
+    pub fn window_samples(&self, fs_hz: f64) -> usize {
+        ((self.window_s * fs_hz).ceil() as usize)
+            .max(16)
+            .next_power_of_two()
+    }
+
+    /// The FFT bins inside the band at `fs_hz`: (bin index, frequency Hz).
+    pub fn bins(&self, fs_hz: f64) -> Vec<(usize, f64)> {
+        let n = self.window_samples(fs_hz);
+        (1..n / 2)
+            .map(|j| (j, j as f64 * fs_hz / n as f64))
+            .filter(|(_, f)| *f >= self.band_hz[0] && *f <= self.band_hz[1])
+            .collect()
+    }
+
+    /// The frequency grid a [`StrikeTransfer`] for this analysis must use, Hz.
+    pub fn frequencies_hz(&self, fs_hz: f64) -> Vec<f64> {
+        self.bins(fs_hz).into_iter().map(|(_, f)| f).collect()
+    }
+
+    /// Checks the options, naming the first bad one.
+    pub fn validate(&self, fs_hz: f64) -> Result<(), String> {
+        let ok = |v: f64| v.is_finite() && v > 0.0;
+        if !ok(self.window_s) || !ok(self.pre_s) || self.pre_s >= self.window_s {
+            return Err(format!(
+                "strike window {} s with {} s before the impact: both positive, the part before shorter",
+                self.window_s, self.pre_s
+            ));
+        }
+        let [lo, hi] = self.band_hz;
+        if !(ok(lo) && hi > lo && hi < 0.45 * fs_hz) {
+            return Err(format!(
+                "strike band {lo}-{hi} Hz: needs 0 < low < high < 0.45 fs ({} Hz)",
+                0.45 * fs_hz
+            ));
+        }
+        if !ok(self.lambda_rel) || !ok(self.search_s) || self.search_s >= self.pre_s {
+            return Err(format!(
+                "strike lambda_rel {} and search {} s: positive, the search shorter than the part before the impact",
+                self.lambda_rel, self.search_s
+            ));
+        }
+        if self.bins(fs_hz).is_empty() {
+            return Err(format!("strike band {lo}-{hi} Hz holds no FFT bin"));
+        }
+        Ok(())
+    }
+}
+
+/// The deconvolution, planned once per site: FFT plans, window, band bins.
+#[derive(Clone)]
+pub struct StrikeEstimator {
+    transfer: Arc<dyn StrikeTransfer>,
+    opts: StrikeOptions,
+    n: usize,
+    pre: usize,
+    search: usize,
+    bins: Vec<usize>,
+    taper: Vec<f64>,
+    fwd: Arc<dyn Fft<f64>>,
+    inv: Arc<dyn Fft<f64>>,
+}
+
+impl Debug for StrikeEstimator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StrikeEstimator")
+            .field("transfer", &self.transfer)
+            .field("opts", &self.opts)
+            .field("n", &self.n)
+            .finish()
+    }
+}
+
+/// One sensor's window for [`StrikeEstimator::estimate`].
+#[derive(Debug, Clone, Copy)]
+pub struct SensorWindow<'a> {
+    /// Position along the track, m.
+    pub x_m: f64,
+    /// `window_samples` accelerations, m/s^2, the impact at sample `pre_samples`.
+    pub accel_mps2: &'a [f64],
+}
+
+impl StrikeEstimator {
+    /// Plans the deconvolution at `fs_hz`; refuses a transfer on another frequency grid.
+    pub fn new(
+        transfer: Arc<dyn StrikeTransfer>,
+        opts: StrikeOptions,
+        fs_hz: f64,
+    ) -> Result<Self, String> {
+        opts.validate(fs_hz)?;
+        let want = opts.frequencies_hz(fs_hz);
+        let got = transfer.frequencies_hz();
+        if got.len() != want.len()
+            || got
+                .iter()
+                .zip(&want)
+                .any(|(a, b)| (a - b).abs() > 1e-9 * b.abs().max(1.0))
+        {
+            return Err(format!(
+                "strike transfer on {} frequencies ({:.3}-{:.3} Hz) but the analysis at {fs_hz} Hz needs {} ({:.3}-{:.3} Hz)",
+                got.len(),
+                got.first().copied().unwrap_or(f64::NAN),
+                got.last().copied().unwrap_or(f64::NAN),
+                want.len(),
+                want[0],
+                want[want.len() - 1]
+            ));
+        }
+        let n = opts.window_samples(fs_hz);
+        let pre = ((opts.pre_s * fs_hz).round() as usize).min(n - 1);
+        let search = (opts.search_s * fs_hz).round() as usize;
+        let a = 0.1 * n as f64;
+        let taper = (0..n)
+            .map(|i| {
+                let x = i as f64;
+                let e = x.min(n as f64 - x);
+                if e < a {
+                    0.5 * (1.0 - (std::f64::consts::PI * e / a).cos())
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let mut planner = FftPlanner::<f64>::new();
+        Ok(Self {
+            transfer,
+            opts,
+            n,
+            pre,
+            search,
+            bins: opts.bins(fs_hz).into_iter().map(|(j, _)| j).collect(),
+            taper,
+            fwd: planner.plan_fft_forward(n),
+            inv: planner.plan_fft_inverse(n),
+        })
+    }
+
+    /// Window length, samples.
+    pub fn window_samples(&self) -> usize {
+        self.n
+    }
+
+    /// Samples of the window before the impact time.
+    pub fn pre_samples(&self) -> usize {
+        self.pre
+    }
+
+    /// The options.
+    pub fn options(&self) -> &StrikeOptions {
+        &self.opts
+    }
+
+    /// The strike's dynamic contact force (peak above the static load over the band), N, for
+    /// a strike at `x_load_m` seen by `sensors` (each window `window_samples` long with the
+    /// impact time at `pre_samples`). `Err` names what was wrong: no sensor, a window of the
+    /// wrong length, or a load point the transfer does not cover.
+    pub fn estimate(&self, x_load_m: f64, sensors: &[SensorWindow<'_>]) -> Result<f64, String> {
+        if sensors.is_empty() {
+            return Err("no working sensor".into());
+        }
+        if let Some(s) = sensors.iter().find(|s| s.accel_mps2.len() != self.n) {
+            return Err(format!(
+                "sensor at {:.3} m: window of {} samples, expected {}",
+                s.x_m,
+                s.accel_mps2.len(),
+                self.n
+            ));
+        }
+        let nb = self.bins.len();
+        let xs: Vec<f64> = sensors.iter().map(|s| s.x_m).collect();
+        let mut g = vec![vec![Complex64::new(0.0, 0.0); nb]; sensors.len()];
+        self.transfer.accelerance(x_load_m, &xs, &mut g)?;
+        let gmax = g
+            .iter()
+            .flat_map(|v| v.iter().map(|c| c.norm_sqr()))
+            .fold(0.0f64, f64::max);
+        if !(gmax.is_finite() && gmax > 0.0) {
+            return Err(format!("transfer at {x_load_m:.3} m is zero or not finite"));
+        }
+        let lambda = self.opts.lambda_rel * gmax;
+        let mut num = vec![Complex64::new(0.0, 0.0); nb];
+        let mut den = vec![lambda; nb];
+        let mut buf = vec![Complex64::new(0.0, 0.0); self.n];
+        for (s, w) in sensors.iter().enumerate() {
+            for (b, (a, t)) in buf.iter_mut().zip(w.accel_mps2.iter().zip(&self.taper)) {
+                *b = Complex64::new(a * t, 0.0);
+            }
+            self.fwd.process(&mut buf);
+            for (k, &j) in self.bins.iter().enumerate() {
+                num[k] += g[s][k].conj() * buf[j];
+                den[k] += g[s][k].norm_sqr();
+            }
+        }
+        buf.iter_mut().for_each(|c| *c = Complex64::new(0.0, 0.0));
+        for (k, &j) in self.bins.iter().enumerate() {
+            let v = num[k] / den[k];
+            buf[j] = v;
+            buf[self.n - j] = v.conj();
+        }
+        self.inv.process(&mut buf);
+        let lo = self.pre.saturating_sub(self.search);
+        let hi = (self.pre + self.search + 1).min(self.n);
+        let peak = buf[lo..hi]
+            .iter()
+            .map(|c| c.re / self.n as f64)
+            .fold(f64::NEG_INFINITY, f64::max);
+        if peak.is_finite() {
+            Ok(peak)
+        } else {
+            Err("deconvolved force not finite".into())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A track stand-in: a single-degree-of-freedom rail point (mass, stiffness, damping) seen
+    /// by each sensor with a delay and a gain that fall with the distance.
+    #[derive(Debug)]
+    struct Sdof {
+        f: Vec<f64>,
+    }
+
+    impl Sdof {
+        fn g(&self, j: usize, d: f64) -> Complex64 {
+            let w = 2.0 * std::f64::consts::PI * self.f[j];
+            let (m, k, c) = (150.0, 2e8, 4e4);
+            let h = Complex64::new(1.0, 0.0) / Complex64::new(k - m * w * w, c * w);
+            let delay = Complex64::from_polar(1.0, -w * d / 900.0);
+            -w * w * h * (-2.0 * d).exp() * delay
+        }
+    }
+
+    impl StrikeTransfer for Sdof {
+        fn frequencies_hz(&self) -> &[f64] {
+            &self.f
+        }
+        fn accelerance(
+            &self,
+            x: f64,
+            xs: &[f64],
+            out: &mut [Vec<Complex64>],
+        ) -> Result<(), String> {
+            if !(-5.0..=5.0).contains(&x) {
+                return Err(format!("load point {x} m off the model"));
+            }
+            for (s, o) in out.iter_mut().enumerate() {
+                for (j, v) in o.iter_mut().enumerate() {
+                    *v = self.g(j, (x - xs[s]).abs());
+                }
+            }
+            Ok(())
+        }
+    }
+
+    /// Accelerations of the stand-in under a force pulse, by the same transfer on the full
+    /// FFT grid (so the test checks the inversion, the band and the peak search).
+    fn synth(
+        fs: f64,
+        n: usize,
+        pre: usize,
+        x: f64,
+        xs: &[f64],
+        amp: f64,
+        width_s: f64,
+    ) -> (Vec<Vec<f64>>, f64) {
+        let all = Sdof {
+            f: (0..n).map(|j| j as f64 * fs / n as f64).collect(),
+        };
+        let force: Vec<f64> = (0..n)
+            .map(|i| {
+                let t = (i as f64 - pre as f64) / fs;
+                amp * (-(t / width_s).powi(2)).exp()
+            })
+            .collect();
+        let mut fspec: Vec<Complex64> = force.iter().map(|v| Complex64::new(*v, 0.0)).collect();
+        let mut planner = FftPlanner::<f64>::new();
+        planner.plan_fft_forward(n).process(&mut fspec);
+        let inv = planner.plan_fft_inverse(n);
+        let acc = xs
+            .iter()
+            .map(|&xsens| {
+                let mut a: Vec<Complex64> = (0..n)
+                    .map(|j| {
+                        let jj = j.min(n - j);
+                        let g = if jj == 0 {
+                            Complex64::new(0.0, 0.0)
+                        } else {
+                            all.g(jj, (x - xsens).abs())
+                        };
+                        let g = if j > n / 2 { g.conj() } else { g };
+                        g * fspec[j]
+                    })
+                    .collect();
+                inv.process(&mut a);
+                a.iter().map(|c| c.re / n as f64).collect()
+            })
+            .collect();
+        (acc, amp)
+    }
+
+    #[test]
+    fn a_known_force_pulse_is_recovered_from_three_sensors() {
+        let fs = 25_600.0;
+        let opts = StrikeOptions::default();
+        let tr = Arc::new(Sdof {
+            f: opts.frequencies_hz(fs),
+        });
+        let est = StrikeEstimator::new(tr, opts, fs).unwrap();
+        let (n, pre) = (est.window_samples(), est.pre_samples());
+        assert_eq!((n, pre), (1024, 300));
+        let xs = [2.1, 2.7, 3.3];
+        for (x, width) in [(2.5, 0.4e-3), (1.2, 0.8e-3), (3.0, 0.25e-3)] {
+            let (acc, amp) = synth(fs, n, pre, x, &xs, 100e3, width);
+            let wins: Vec<SensorWindow> = xs
+                .iter()
+                .zip(&acc)
+                .map(|(x_m, a)| SensorWindow {
+                    x_m: *x_m,
+                    accel_mps2: a,
+                })
+                .collect();
+            let f = est.estimate(x, &wins).unwrap();
+            // The band (60-4000 Hz) keeps most of a pulse this wide; the rest is the
+            // band's loss, measured on the pulse itself below.
+            let fb = band_limited_peak(fs, n, pre, amp, width, &opts);
+            assert!(
+                (f / fb - 1.0).abs() < 0.02,
+                "x {x} width {width}: {f} against the band-limited pulse's {fb}"
+            );
+            // One sensor alone gives the same force (the model is exact here).
+            let f1 = est.estimate(x, &wins[1..2]).unwrap();
+            assert!(
+                (f1 / fb - 1.0).abs() < 0.02,
+                "one sensor: {f1} against {fb}"
+            );
+            // A wrong position misreads it.
+            let fw = est.estimate(x + 0.4, &wins).unwrap();
+            assert!(
+                (fw / fb - 1.0).abs() > 0.2,
+                "a strike placed 0.4 m off still read {fw} against {fb}"
+            );
+        }
+        let e = est
+            .estimate(
+                9.0,
+                &[SensorWindow {
+                    x_m: 2.1,
+                    accel_mps2: &vec![0.0; n],
+                }],
+            )
+            .unwrap_err();
+        assert!(e.contains("off the model"), "{e}");
+        let e = est
+            .estimate(
+                2.0,
+                &[SensorWindow {
+                    x_m: 2.1,
+                    accel_mps2: &[0.0; 10],
+                }],
+            )
+            .unwrap_err();
+        assert!(e.contains("10 samples, expected 1024"), "{e}");
+        assert!(est
+            .estimate(2.0, &[])
+            .unwrap_err()
+            .contains("no working sensor"));
+    }
+
+    fn band_limited_peak(
+        fs: f64,
+        n: usize,
+        pre: usize,
+        amp: f64,
+        width_s: f64,
+        opts: &StrikeOptions,
+    ) -> f64 {
+        let mut b: Vec<Complex64> = (0..n)
+            .map(|i| {
+                let t = (i as f64 - pre as f64) / fs;
+                Complex64::new(amp * (-(t / width_s).powi(2)).exp(), 0.0)
+            })
+            .collect();
+        let mut planner = FftPlanner::<f64>::new();
+        planner.plan_fft_forward(n).process(&mut b);
+        for j in 0..n {
+            let f = j.min(n - j) as f64 * fs / n as f64;
+            if !(f >= opts.band_hz[0] && f <= opts.band_hz[1]) || j == n / 2 {
+                b[j] = Complex64::new(0.0, 0.0);
+            }
+        }
+        planner.plan_fft_inverse(n).process(&mut b);
+        b[pre - 50..pre + 51]
+            .iter()
+            .map(|c| c.re / n as f64)
+            .fold(f64::MIN, f64::max)
+    }
+
+    #[test]
+    fn a_transfer_on_another_grid_or_bad_options_are_refused() {
+        let fs = 25_600.0;
+        let opts = StrikeOptions::default();
+        // A grid of another band (at 12.8 kHz the window halves and the grid is the same).
+        let other = StrikeOptions {
+            band_hz: [100.0, 4000.0],
+            ..opts
+        };
+        let tr = Arc::new(Sdof {
+            f: other.frequencies_hz(fs),
+        });
+        let e = StrikeEstimator::new(tr, opts, fs).unwrap_err();
+        assert!(e.contains("needs"), "{e}");
+        let bad = StrikeOptions {
+            band_hz: [60.0, 20_000.0],
+            ..opts
+        };
+        assert!(bad.validate(fs).unwrap_err().contains("strike band"));
+        let bad = StrikeOptions {
+            pre_s: 0.05,
+            ..opts
+        };
+        assert!(bad.validate(fs).unwrap_err().contains("strike window"));
+    }
+}

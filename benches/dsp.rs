@@ -78,6 +78,38 @@ fn bench(c: &mut Criterion) {
             BatchSize::LargeInput,
         )
     });
+    // The same with the strike-force deconvolution, as the product runs (the transfer planned
+    // once, outside the timing).
+    let so = flatd_dsp::StrikeOptions::default();
+    let transfer: std::sync::Arc<dyn flatd_dsp::StrikeTransfer> = std::sync::Arc::new(
+        flatd_offline::strike::TwinStrikeTransfer::new(&site, &so).expect("transfer"),
+    );
+    g.bench_function("whole_recording_push_finish_with_strike", |b| {
+        b.iter_batched(
+            || {
+                let mut an = Analyzer::new(&site, None).expect("plan");
+                an.set_strike_transfer(transfer.clone(), so)
+                    .expect("strike");
+                an
+            },
+            |mut an| {
+                let mut k = 0;
+                let mut strikes = 0;
+                for bl in &blocks {
+                    let r = an.push(bl);
+                    strikes += r.iter().filter(|w| w.strike_force_n.is_some()).count();
+                    k += r.len();
+                }
+                let r = an.finish();
+                strikes += r.iter().filter(|w| w.strike_force_n.is_some()).count();
+                k += r.len();
+                assert_eq!(k, 16);
+                assert!(strikes >= 2, "{strikes} strikes deconvolved");
+                an
+            },
+            BatchSize::LargeInput,
+        )
+    });
     // Ingest alone: the same samples with the analysis of the passage taken out (quiet copy).
     let quiet = generate(&site, &[], SynthNoise::default(), 9.0, 2);
     let qblocks = quiet.blocks(1024);

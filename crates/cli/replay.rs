@@ -236,7 +236,7 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
     }
     writeln!(
         out,
-        "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>7} {:>7} {:>13} {:>9}  flags",
+        "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>8} {:>9} {:>7} {:>13} {:>9}  flags",
         "train",
         "axle",
         "side",
@@ -245,6 +245,7 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
         "x_m",
         "peak",
         "severity",
+        "strike_kN",
         "ratio",
         "95% interval",
         "force_kN"
@@ -257,7 +258,7 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
         let est = w.estimate.as_ref();
         writeln!(
             out,
-            "{:>5} {:>4} {:>5} {:>7.1} {:>6} {:>8} {:>8} {:>7} {:>7} {:>13} {:>9}  {}{}",
+            "{:>5} {:>4} {:>5} {:>7.1} {:>6} {:>8} {:>8} {:>8} {:>9} {:>7} {:>13} {:>9}  {}{}",
             w.train_index,
             w.axle_index,
             format!("{:?}", w.side).to_lowercase(),
@@ -270,6 +271,10 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
                 .map(|f| format!("{:.1}", f.peak_mps2))
                 .unwrap_or("-".into()),
             w.severity.map(|s| format!("{s:.2}")).unwrap_or("-".into()),
+            // The deconvolved strike force above the static load.
+            w.strike_force_n
+                .map(|f| format!("{:.1}", f / 1e3))
+                .unwrap_or("-".into()),
             // Every sensor of the rail clipped: marked, biased low, with no upper end.
             est.map(|e| format!(
                 "{:.3}{}",

@@ -39,11 +39,13 @@ fn synthetic(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
 fn xy_of(ds: &Dataset, inputs: &[InputName]) -> (Vec<f64>, Vec<f64>) {
     let mut x = Vec::new();
     let mut y = Vec::new();
-    // The rows `flatd train` fits by default: wheels with a detected impact.
+    // The rows `flatd train` fits by default: wheels with a detected impact, their rail not
+    // clipped on every sensor, every input present.
     for r in ds
         .rows
         .iter()
         .filter(|r| r.impact_detected || r.impact_position_m.is_some())
+        .filter(|r| !r.features_clipped && inputs.iter().all(|n| r.input(*n).is_some()))
     {
         for n in inputs {
             x.push(r.input(*n).unwrap_or(f64::NAN));
@@ -126,6 +128,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         } else {
             OutputTransform::Identity
         },
+        // Every row in the basis (the shipped model's `--max-basis 800` keeps all 756).
+        max_basis: y.len().max(TrainOptions::default().max_basis),
         ..TrainOptions::default()
     };
     let t0 = Instant::now();

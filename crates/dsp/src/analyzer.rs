@@ -777,11 +777,6 @@ impl Analyzer {
         Ok(())
     }
 
-    /// Whether a strike transfer is set.
-    pub fn has_strike_transfer(&self) -> bool {
-        self.plan.strike.is_some()
-    }
-
     /// Pinned–pinned band centres per channel, Hz: `[pp1, pp2]`.
     pub fn pinned_pinned_hz(&self) -> [[f64; 2]; N_CHANNELS] {
         self.plan.pp_hz

@@ -1928,31 +1928,24 @@ pub(crate) fn analyse(
                             n_w as f64 / fs * 1e3
                         ))
                     } else {
-                        let bufs: Vec<Vec<f64>> = use_ch
+                        // A gap can begin after the feature window: a sensor with a missing
+                        // sample in the strike window is left out.
+                        let bufs: Vec<(usize, Vec<f64>)> = use_ch
                             .iter()
-                            .map(|&c| {
-                                (s0..s1)
+                            .filter_map(|&c| {
+                                let w: Option<Vec<f64>> = (s0..s1)
                                     .map(|i| {
                                         let v = rings.raw_at(c, i as u64);
-                                        if v.is_finite() {
-                                            f64::from(v)
-                                        } else {
-                                            0.0
-                                        }
+                                        v.is_finite().then(|| f64::from(v))
                                     })
-                                    .collect()
+                                    .collect();
+                                w.map(|w| (c, w))
                             })
                             .collect();
-                        // A gap can begin after the feature window: such a sensor is left out.
-                        let wins: Vec<crate::strike::SensorWindow<'_>> = use_ch
+                        let wins: Vec<crate::strike::SensorWindow<'_>> = bufs
                             .iter()
-                            .zip(&bufs)
-                            .filter(|(&c, b)| {
-                                (s0..s1).all(|i| rings.raw_at(c, i as u64).is_finite())
-                                    && !b.is_empty()
-                            })
-                            .map(|(&c, b)| crate::strike::SensorWindow {
-                                x_m: plan.sensor_x_m[c],
+                            .map(|(c, b)| crate::strike::SensorWindow {
+                                x_m: plan.sensor_x_m[*c],
                                 accel_mps2: b,
                             })
                             .collect();

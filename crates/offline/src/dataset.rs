@@ -635,11 +635,10 @@ pub fn generate_dataset(
         },
     )?;
     let mut analyzer = Analyzer::new(site, corrections.cloned())?;
-    let so = flatd_dsp::StrikeOptions::default();
-    analyzer.set_strike_transfer(
-        std::sync::Arc::new(crate::strike::TwinStrikeTransfer::new(site, &so)?),
-        so,
-    )?;
+    crate::strike::attach(&mut analyzer, site).map_err(|e| match e {
+        crate::strike::StrikeSetupError::Twin(e) => DatasetError::Twin(e),
+        crate::strike::StrikeSetupError::Dsp(e) => DatasetError::Dsp(e),
+    })?;
     let ctx = Ctx {
         site,
         twin: &twin,

@@ -236,11 +236,12 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
     }
     writeln!(
         out,
-        "{:>5} {:>4} {:>5} {:>7} {:>6} {:>8} {:>8} {:>8} {:>9} {:>7} {:>13} {:>9}  flags",
+        "{:>5} {:>4} {:>5} {:>7} {:>7} {:>6} {:>8} {:>8} {:>8} {:>9} {:>7} {:>13} {:>9}  flags",
         "train",
         "axle",
         "side",
         "km/h",
+        "load_kN",
         "impact",
         "x_m",
         "peak",
@@ -258,11 +259,15 @@ fn print_outputs(r: &ReplayResult, args: &ReplayArgs) -> anyhow::Result<()> {
         let est = w.estimate.as_ref();
         writeln!(
             out,
-            "{:>5} {:>4} {:>5} {:>7.1} {:>6} {:>8} {:>8} {:>8} {:>9} {:>7} {:>13} {:>9}  {}{}",
+            "{:>5} {:>4} {:>5} {:>7.1} {:>7} {:>6} {:>8} {:>8} {:>8} {:>9} {:>7} {:>13} {:>9}  {}{}",
             w.train_index,
             w.axle_index,
             format!("{:?}", w.side).to_lowercase(),
             w.speed_mps * 3.6,
+            // The wheel's static load, weighed from its quasi-static signature.
+            w.static_load_est_n
+                .map(|l| format!("{:.1}", l / 1e3))
+                .unwrap_or("-".into()),
             if w.impact_detected { "yes" } else { "-" },
             w.impact_position_m
                 .map(|x| format!("{x:.2}"))

@@ -161,6 +161,9 @@ pub(crate) struct Plan {
     /// The strike-force deconvolution, when a transfer was set
     /// ([`Analyzer::set_strike_transfer`]).
     pub strike: Option<crate::strike::StrikeEstimator>,
+    /// The track's static influence lines at the sensors, when the strike transfer has a
+    /// static model: static loads are then fitted ([`crate::weigh`]).
+    pub influence: Option<crate::weigh::InfluenceTable>,
 }
 
 impl Plan {
@@ -692,6 +695,7 @@ impl Analyzer {
             half_turn_m: std::f64::consts::PI * site.vehicle.wheel_radius_m,
             bay_m: site.bays_m.iter().sum::<f64>() / site.bays_m.len().max(1) as f64,
             strike: None,
+            influence: None,
             opts,
         };
         let blocks = ((plan.opts.max_passage_s + plan.opts.pre_s + plan.opts.quiet_s + 1.0)
@@ -773,6 +777,24 @@ impl Analyzer {
     ) -> Result<(), DspError> {
         let est = crate::strike::StrikeEstimator::new(transfer, opts, self.plan.fs_hz)
             .map_err(DspError::Strike)?;
+        // A transfer without a static model leaves the loads to the quasi-static peak; one
+        // whose static model does not reach the sensors is refused.
+        self.plan.influence = if est
+            .transfer()
+            .static_receptance(
+                self.plan.sensor_x_m[0],
+                &self.plan.sensor_x_m[..1],
+                &mut [0.0],
+            )
+            .is_ok()
+        {
+            Some(
+                crate::weigh::InfluenceTable::build(est.transfer().as_ref(), &self.plan.sensor_x_m)
+                    .map_err(|e| DspError::Strike(format!("static influence lines: {e}")))?,
+            )
+        } else {
+            None
+        };
         self.plan.strike = Some(est);
         Ok(())
     }

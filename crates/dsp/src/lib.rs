@@ -16,6 +16,7 @@ pub mod passage;
 pub mod strike;
 pub mod synth;
 pub mod track;
+pub(crate) mod weigh;
 
 pub use analyzer::{Analyzer, AnalyzerOptions};
 pub use corrections::{CorrectionTable, Provenance, SensorAttenuation, SpeedLevelMap};

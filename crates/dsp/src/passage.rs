@@ -45,7 +45,7 @@ impl AxleTrack {
         self.position_at_s(dt)
     }
 
-    fn position_at_s(&self, dt_s: f64) -> f64 {
+    pub(crate) fn position_at_s(&self, dt_s: f64) -> f64 {
         f64::from(self.direction) * (self.speed_mps * dt_s + 0.5 * self.accel_mps2 * dt_s * dt_s)
     }
 
@@ -657,14 +657,15 @@ pub(crate) fn analyse(
     // The rest of the axle stage works on the variant that lined up best.
     let use_blank = variant == 0;
     let [bridged, unbridged] = variants;
-    let centred = if use_blank { bridged } else { unbridged };
+    let centred = if use_blank { &bridged } else { &unbridged };
+    let mask_either = |fc: f64, with_blank: bool| mask_full(fc, with_blank);
     let mask_full = |fc: f64| mask_full(fc, use_blank);
     // Refine at the full decimated rate with the filter of the coarse speed. (No running
     // median before it: on the twin's broadband rail vibration, ten times the quasi-static
     // signature below 400 Hz, a median's intermodulation lands in the band and moves the
     // peaks by several ms. The low-pass is linear.)
     let (fc, lp) = &plan.lp_bank[bank_for(v0)];
-    let y0 = filt_working(lp, &centred, &working, &mut scratch);
+    let y0 = filt_working(lp, centred, &working, &mut scratch);
     for &c in &working {
         y[c].copy_from_slice(&y0[c]);
         y[c].iter_mut().for_each(|x| *x *= pol);
@@ -672,7 +673,7 @@ pub(crate) fn analyse(
     }
     // The working channels low-passed by bank filter `j`, polarity applied.
     let filter_bank = |j: usize, scratch: &mut Vec<f64>| -> Vec<Vec<f64>> {
-        let mut ys = filt_working(&plan.lp_bank[j].1, &centred, &working, scratch);
+        let mut ys = filt_working(&plan.lp_bank[j].1, centred, &working, scratch);
         for &c in &working {
             ys[c].iter_mut().for_each(|x| *x *= pol);
         }
@@ -1691,6 +1692,62 @@ pub(crate) fn analyse(
         }
         v
     };
+    // ---- static loads: the track's influence lines fitted to each rail's signatures --------
+    // (`crate::weigh`), on the series as recorded (no bridging: a strike's own force leaves
+    // the quasi-static band clean, its ring-down is far above the low-pass) through the
+    // low-pass of the train's speed, the gaps (widened by half the low-pass' period) left
+    // out, and each run of samples at a sensor's range limit given its own two columns.
+    let fitted_loads: [Vec<Option<f64>>; 2] = match &plan.influence {
+        Some(tab) => {
+            let (fc_w, lp_w) = &plan.lp_bank[bank_for(pa.mean_speed_mps)];
+            let mut yw = filt_working(lp_w, &unbridged, &working, &mut scratch);
+            for &c in &working {
+                yw[c].iter_mut().for_each(|x| *x *= pol);
+            }
+            let mw = mask_either(*fc_w, false);
+            // A run of saturated blocks is one clip (split every 8 blocks, 10 ms at 800 Hz),
+            // at its middle.
+            let clips: Vec<Vec<f64>> = (0..N_CHANNELS)
+                .map(|c| {
+                    let mut ev = Vec::new();
+                    let mut k = 0;
+                    while k < nd {
+                        if satd[c][k] {
+                            let s0 = k;
+                            while k < nd && satd[c][k] && k - s0 < 8 {
+                                k += 1;
+                            }
+                            ev.push(((s0 + k) as f64 * 0.5) * d as f64 / fs);
+                        } else {
+                            k += 1;
+                        }
+                    }
+                    ev
+                })
+                .collect();
+            let tau: Vec<f64> = axles.iter().map(|a| t_rel(a.t_origin_ns)).collect();
+            let mut notes = Vec::new();
+            let fits = std::array::from_fn(|r| {
+                let sig = crate::weigh::RailSignals {
+                    chs: &rail_chs[r],
+                    sensor_x_m: &plan.sensor_x_m,
+                    y: &yw,
+                    mask: &mw,
+                    lowpass: lp_w,
+                    fs_dec_hz: fsd,
+                    t0_s: plan.dec_center / fs,
+                    clips: &clips,
+                };
+                crate::weigh::fit_rail_loads(tab, &sig, &axles, &tau).unwrap_or_else(|e| {
+                    notes.push(format!("rail {r}: static loads not fitted: {e}"));
+                    vec![None; axles.len()]
+                })
+            });
+            pa.notes.extend(notes);
+            fits
+        }
+        None => [Vec::new(), Vec::new()],
+    };
     let mut buf = Vec::new();
     let mut fb = Vec::new();
     for (ai, a) in axles.iter().enumerate() {
@@ -1965,12 +2022,16 @@ pub(crate) fn analyse(
                 }
                 _ => None,
             };
-            // Static load for the corrections.
-            let load_est = plan.corrections.as_ref().and_then(|t| {
-                let g = t.quasi_static_gain_at(speed)?;
-                (a.quasi_static_mps2[r] > 0.0 && g > 0.0)
-                    .then(|| a.quasi_static_mps2[r] / (speed * speed * g))
-                    .filter(|l| l.is_finite())
+            // Static load for the corrections: fitted with the influence lines when the site's
+            // track model is loaded and the axle's signature was seen, else the quasi-static
+            // peak over the correction table's gain.
+            let load_est = fitted_loads[r].get(ai).copied().flatten().or_else(|| {
+                plan.corrections.as_ref().and_then(|t| {
+                    let g = t.quasi_static_gain_at(speed)?;
+                    (a.quasi_static_mps2[r] > 0.0 && g > 0.0)
+                        .then(|| a.quasi_static_mps2[r] / (speed * speed * g))
+                        .filter(|l| l.is_finite())
+                })
             });
             // A reading off the load grid (the site's vehicle range widened by 15 %, the
             // reading's error) is a misreading of the quasi-static signature, which strikes

@@ -34,6 +34,21 @@ pub trait StrikeTransfer: Send + Sync + Debug {
         x_sensors_m: &[f64],
         out: &mut [Vec<Complex64>],
     ) -> Result<(), String>;
+
+    /// Fills `out[s]` with the rail's static deflection at `x_sensors_m[s]` per unit vertical
+    /// force at `x_load_m`, m/N: the influence line the DSP weighs each wheel's static load
+    /// with. `Err` for a load point off the model, or, as here by default, a transfer without
+    /// a static model (the DSP then reads the load from the quasi-static peak and the
+    /// correction table's gain).
+    fn static_receptance(
+        &self,
+        x_load_m: f64,
+        x_sensors_m: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), String> {
+        let _ = (x_load_m, x_sensors_m, out);
+        Err("this transfer has no static model".into())
+    }
 }
 
 /// Options of the strike-force deconvolution.
@@ -216,6 +231,11 @@ impl StrikeEstimator {
     /// Samples of the window before the impact time.
     pub fn pre_samples(&self) -> usize {
         self.pre
+    }
+
+    /// The site's transfer.
+    pub fn transfer(&self) -> &Arc<dyn StrikeTransfer> {
+        &self.transfer
     }
 
     /// The options.

@@ -31,6 +31,9 @@ pub struct TwinStrikeTransfer {
     /// `fields[p][j * n_dof + dof]`: displacement per unit force at `sensor_x_m[p]`, frequency
     /// `j`.
     fields: Vec<Vec<Complex64>>,
+    /// `static_fields[p][dof]`: static displacement per unit force at `sensor_x_m[p]` (the
+    /// stiffness alone), for the influence lines of the DSP's load fit.
+    static_fields: Vec<Vec<f64>>,
     site_id: String,
 }
 
@@ -95,13 +98,58 @@ impl TwinStrikeTransfer {
                 ldl.solve_in_place(u);
             }
         }
+        // Static: the stiffness alone (no mass, no damping at zero frequency).
+        let ldl = BandLdl::new(&dynamic_stiffness(&fe, 0.0)).map_err(|e| {
+            TwinError::Numerical(format!(
+                "site `{}`: static stiffness singular at DOF {}",
+                site.id, e.row
+            ))
+        })?;
+        let static_fields = at
+            .iter()
+            .map(|(dofs, wts)| {
+                let mut u = vec![Complex64::new(0.0, 0.0); n];
+                for q in 0..4 {
+                    u[dofs[q]] += Complex64::new(wts[q], 0.0);
+                }
+                ldl.solve_in_place(&mut u);
+                u.into_iter().map(|z| z.re).collect()
+            })
+            .collect();
         Ok(Self {
             fe,
             freqs_hz,
             sensor_x_m,
             fields,
+            static_fields,
             site_id: site.id.clone(),
         })
+    }
+
+    /// The shape-function weights of a load point, or an error naming the model's extent.
+    fn load_weights(&self, x_load_m: f64) -> Result<([usize; 4], [f64; 4]), String> {
+        let (x0, x1) = self.fe.extent_m();
+        self.fe
+            .locate(x_load_m)
+            .map(|p| self.fe.weights(p))
+            .ok_or_else(|| {
+                format!(
+                    "load point at {x_load_m:.3} m lies off the site's modelled track ({x0:.3} to {x1:.3} m)"
+                )
+            })
+    }
+
+    /// Which stored field belongs to the sensor at `x_m`.
+    fn sensor_index(&self, x_m: f64) -> Result<usize, String> {
+        self.sensor_x_m
+            .iter()
+            .position(|p| *p == x_m)
+            .ok_or_else(|| {
+                format!(
+                    "sensor at {x_m:.3} m is not one of the site's sensor positions {:?}",
+                    self.sensor_x_m
+                )
+            })
     }
 
     /// The accelerance by a banded solve per frequency for a unit force at `x_load_m` (no
@@ -138,30 +186,10 @@ impl StrikeTransfer for TwinStrikeTransfer {
         x_sensors_m: &[f64],
         out: &mut [Vec<Complex64>],
     ) -> Result<(), String> {
-        let (x0, x1) = self.fe.extent_m();
-        let (dofs, wts) = self
-            .fe
-            .locate(x_load_m)
-            .map(|p| self.fe.weights(p))
-            .ok_or_else(|| {
-                format!(
-                    "load point at {x_load_m:.3} m lies off the site's modelled track ({x0:.3} to {x1:.3} m)"
-                )
-            })?;
+        let (dofs, wts) = self.load_weights(x_load_m)?;
         let fields = x_sensors_m
             .iter()
-            .map(|x| {
-                self.sensor_x_m
-                    .iter()
-                    .position(|p| p == x)
-                    .map(|p| &self.fields[p])
-                    .ok_or_else(|| {
-                        format!(
-                            "sensor at {x:.3} m is not one of the site's sensor positions {:?}",
-                            self.sensor_x_m
-                        )
-                    })
-            })
+            .map(|x| self.sensor_index(*x).map(|p| &self.fields[p]))
             .collect::<Result<Vec<_>, _>>()?;
         if out.len() != fields.len() || out.iter().any(|o| o.len() != self.freqs_hz.len()) {
             return Err(format!(
@@ -181,6 +209,23 @@ impl StrikeTransfer for TwinStrikeTransfer {
                 }
                 *v = -w * w * g;
             }
+        }
+        Ok(())
+    }
+
+    fn static_receptance(
+        &self,
+        x_load_m: f64,
+        x_sensors_m: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), String> {
+        let (dofs, wts) = self.load_weights(x_load_m)?;
+        if out.len() != x_sensors_m.len() {
+            return Err(format!("output for {} sensors expected", x_sensors_m.len()));
+        }
+        for (o, x) in out.iter_mut().zip(x_sensors_m) {
+            let u = &self.static_fields[self.sensor_index(*x)?];
+            *o = (0..4).map(|q| u[dofs[q]] * wts[q]).sum();
         }
         Ok(())
     }
@@ -286,6 +331,47 @@ mod tests {
             e.contains("sensor at 2.200 m is not one of the site's sensor positions"),
             "{e}"
         );
+    }
+
+    /// Twin bogies (two axles 2.5 m apart, the site's loads drawn per wheel, 20-120 km/h,
+    /// roughness, 0.2-2 m/s^2 noise) through the operational DSP: the static loads fitted
+    /// with the FE track's influence lines follow the drawn loads, on healthy bogies and on
+    /// bogies whose one axle carries two flats (the data sets' draw). The peak reading over
+    /// the correction table's gain, which the fit replaced, was 9.5 % RMS off (bias +3.8 %)
+    /// on 200 healthy wheels (seed 5) and 11.3 % (+3.1 %) on the 300 wheels of the held-out
+    /// set (seed 2); the fit 6.0 % (-0.6 %) and 6.1 % (-0.7 %) (`docs/model.md`, session 24).
+    #[test]
+    fn fitted_static_loads_follow_the_twin_wheel_loads() {
+        let site = site();
+        for (healthy_fraction, bar) in [(1.0, 0.065), (0.0, 0.075)] {
+            let opts = DatasetOptions {
+                n: 48,
+                seed: 11,
+                healthy_fraction,
+                ..DatasetOptions::default()
+            };
+            let ds = generate_dataset(&site, None, &opts, &|_, _| {}).unwrap();
+            let errs: Vec<f64> = ds
+                .rows
+                .iter()
+                .filter_map(|r| Some((r.static_load_est_n? / r.static_load_n).ln()))
+                .collect();
+            let n = errs.len();
+            assert!(
+                n + 2 >= ds.rows.len(),
+                "only {n} of {} wheels weighed",
+                ds.rows.len()
+            );
+            let bias = errs.iter().sum::<f64>() / n as f64;
+            let rms = (errs.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+            eprintln!(
+                "{n} wheels (healthy fraction {healthy_fraction}): ln(fitted / true static load) mean {bias:.4}, RMS {rms:.4}"
+            );
+            assert!(
+                rms < bar && bias.abs() < 0.025,
+                "healthy fraction {healthy_fraction}: RMS {rms:.4} (bar {bar}), bias {bias:.4}"
+            );
+        }
     }
 
     /// The stored-field (reciprocal) accelerance equals a solve for a unit force at the load

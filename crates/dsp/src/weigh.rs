@@ -1,0 +1,615 @@
+//! Static wheel loads from the quasi-static signatures by a least-squares fit of the track's
+//! influence lines (weigh-in-motion).
+//!
+//! Rolling over the site, a wheel of static load `F` bends the rail: the deflection at a
+//! sensor at `x_s` is `F G(x_s, x(t))`, with `G` the rail's static influence line (deflection
+//! per newton, from a track model of the site) and `x(t)` the axle's trajectory, which the
+//! axle stage has measured. The sensor's acceleration is its second time derivative, and
+//! what the DSP keeps of it is the same signal through the axle stage's low-pass. The
+//! signatures of all the train's wheels on a rail superpose linearly, so the wheels' loads
+//! are the least-squares solution of
+//! `y_s(t) = sum_j F_j lowpass[d^2/dt^2 G(x_s, x_j(t))] + c_s` over the rail's working
+//! sensors, with a constant `c_s` per sensor, leaving out the samples of a gap. Unlike the
+//! peak of one low-passed sample per sensor, the fit uses the whole signature, carries the
+//! filter's effect on it exactly at every speed, and separates neighbouring wheels (the
+//! bogie's 2.5 m wheelbase is within the reach of `G`).
+//!
+//! A flat's strikes need no blanking here: on the twin, a lone flat wheel's low-passed
+//! signals (decimated through the DSP's triple boxcar) follow `F_static lowpass[G'']` within
+//! 1-7 % RMS and its fitted load is within 0.6 % of the static one, 10-30 m/s, flats of 30
+//! and 60 mm, roughness included. What does spoil the band is a sensor clipping at its range:
+//! the cut-off top of a strike is a short pulse of any size, so each run of clipped samples
+//! gets two free columns of its own (the low-pass' response to an impulse and to its
+//! derivative) on that sensor.
+
+use crate::filter::Sos;
+use crate::passage::AxleTrack;
+use crate::strike::StrikeTransfer;
+
+/// Reach of the influence line either side of a sensor, m: beyond it `G` is taken as zero
+/// (on the example site's track under 0.1 % of its peak).
+pub(crate) const REACH_M: f64 = 8.0;
+/// Tabulation step of the influence lines, m.
+const STEP_M: f64 = 0.001;
+/// An axle's load is reported only when the unmasked samples carry at least this share of
+/// its signature's energy on the rail.
+const MIN_VISIBLE: f64 = 0.3;
+
+/// The rail's static influence line at each distinct sensor position, tabulated once per site
+/// from [`StrikeTransfer::static_receptance`].
+#[derive(Debug, Clone)]
+pub(crate) struct InfluenceTable {
+    x0_m: f64,
+    pos_m: Vec<f64>,
+    /// `g[p][i]`: deflection at `pos_m[p]` per newton at `x0_m + i STEP_M`, m/N.
+    g: Vec<Vec<f64>>,
+}
+
+impl InfluenceTable {
+    /// Tabulates `tr`'s static receptance at the distinct positions of `sensor_x_m` over
+    /// `REACH_M` either side; a load point off the model within that reach is zero (the
+    /// model's extent is named in the error if not even the sensors are on it).
+    pub(crate) fn build(tr: &dyn StrikeTransfer, sensor_x_m: &[f64]) -> Result<Self, String> {
+        let mut pos_m: Vec<f64> = Vec::new();
+        for &x in sensor_x_m {
+            if !pos_m.contains(&x) {
+                pos_m.push(x);
+            }
+        }
+        let lo = pos_m.iter().copied().fold(f64::INFINITY, f64::min) - REACH_M;
+        let hi = pos_m.iter().copied().fold(f64::NEG_INFINITY, f64::max) + REACH_M;
+        let n = ((hi - lo) / STEP_M).ceil() as usize + 1;
+        let mut g = vec![vec![0.0; n]; pos_m.len()];
+        let mut out = vec![0.0; pos_m.len()];
+        // The sensors' own points must be on the model.
+        for &x in &pos_m {
+            tr.static_receptance(x, &pos_m, &mut out)?;
+        }
+        for i in 0..n {
+            let x = lo + i as f64 * STEP_M;
+            if tr.static_receptance(x, &pos_m, &mut out).is_ok() {
+                for (p, v) in out.iter().enumerate() {
+                    g[p][i] = *v;
+                }
+            }
+        }
+        if g.iter().flatten().any(|v| !v.is_finite()) {
+            return Err("the static receptance is not finite".into());
+        }
+        Ok(Self { x0_m: lo, pos_m, g })
+    }
+
+    fn index_of(&self, x_m: f64) -> Option<usize> {
+        self.pos_m.iter().position(|p| *p == x_m)
+    }
+
+    /// `G(pos_m[p], x_m)` by linear interpolation, zero beyond the reach.
+    fn at(&self, p: usize, x_m: f64) -> f64 {
+        let g = &self.g[p];
+        let s = (x_m - self.x0_m) / STEP_M;
+        if s.is_nan() || s < 0.0 || s >= (g.len() - 1) as f64 {
+            return 0.0;
+        }
+        let i = s as usize;
+        let w = s - i as f64;
+        g[i] * (1.0 - w) + g[i + 1] * w
+    }
+}
+
+/// One rail's low-passed quasi-static signals for [`fit_rail_loads`].
+pub(crate) struct RailSignals<'a> {
+    /// The rail's working sensors (channels).
+    pub chs: &'a [usize],
+    /// Sensor positions by channel, m.
+    pub sensor_x_m: &'a [f64],
+    /// Per channel: the decimated, low-passed acceleration (with the polarity that makes the
+    /// signatures positive), m/s^2.
+    pub y: &'a [Vec<f64>],
+    /// Per channel: samples left out of the fit (gaps, ring-down), `true` = out.
+    pub mask: &'a [Vec<bool>],
+    /// The low-pass `y` went through (forward-backward).
+    pub lowpass: &'a Sos,
+    /// Decimated rate, Hz.
+    pub fs_dec_hz: f64,
+    /// Time of decimated sample `k`, relative seconds: `t = k / fs_dec_hz + t0_s`.
+    pub t0_s: f64,
+    /// Per channel: times of the runs of samples at the range limit, relative seconds.
+    pub clips: &'a [Vec<f64>],
+}
+
+/// The static loads of `axles` (origin times `tau_s`, relative seconds) on one rail, N, by the
+/// least-squares fit of the module's doc. `None` for an axle whose signature the mask hides
+/// (less than 30 % of its energy left) or whose fitted load is not positive. `Err` when the
+/// table lacks a sensor's position.
+pub(crate) fn fit_rail_loads(
+    tab: &InfluenceTable,
+    sig: &RailSignals<'_>,
+    axles: &[AxleTrack],
+    tau_s: &[f64],
+) -> Result<Vec<Option<f64>>, String> {
+    let na = axles.len();
+    let nc = sig.chs.len();
+    if na == 0 || nc == 0 {
+        return Ok(vec![None; na]);
+    }
+    let fsd = sig.fs_dec_hz;
+    let nd = sig.y[sig.chs[0]].len();
+    // The filter's settling either side of the reach, m of track: a few of its periods at
+    // the axle's speed.
+    let mut templates: Vec<(usize, usize, usize, Vec<f64>)> = Vec::new(); // (sensor i, axle, k0, T)
+    let mut scratch = Vec::new();
+    let fc = sig.lowpass_cutoff_hz_hint();
+    for (ci, &c) in sig.chs.iter().enumerate() {
+        let xs = sig.sensor_x_m[c];
+        let p = tab
+            .index_of(xs)
+            .ok_or_else(|| format!("no influence line for the sensor at {xs:.3} m"))?;
+        for (j, a) in axles.iter().enumerate() {
+            let v = a.speed_mps.max(0.1);
+            let settle_m = 3.0 * v / fc;
+            let r = REACH_M + settle_m;
+            let (ta, tb) = (tau_s[j] + a.dt_at_s(xs - r), tau_s[j] + a.dt_at_s(xs + r));
+            let (ta, tb) = (ta.min(tb), ta.max(tb));
+            let k0 = ((ta - sig.t0_s) * fsd).floor().max(1.0);
+            let k1 = ((tb - sig.t0_s) * fsd).ceil().min((nd as f64) - 2.0);
+            if !k0.is_finite() || !k1.is_finite() || k1 <= k0 + 4.0 {
+                continue;
+            }
+            let (k0, k1) = (k0 as usize, k1 as usize);
+            let u: Vec<f64> = (k0 - 1..=k1 + 1)
+                .map(|k| {
+                    let t = k as f64 / fsd + sig.t0_s;
+                    tab.at(p, a.position_at_s(t - tau_s[j]))
+                })
+                .collect();
+            // The signature as a positive peak: minus the curvature of the deflection in time.
+            let acc: Vec<f64> = (1..u.len() - 1)
+                .map(|i| -(u[i + 1] - 2.0 * u[i] + u[i - 1]) * fsd * fsd)
+                .collect();
+            let mut t = vec![0.0; acc.len()];
+            sig.lowpass.filtfilt(&acc, &mut t, &mut scratch);
+            templates.push((ci, j, k0, t));
+        }
+    }
+    // A sample at the sensor's range limit cuts the top off a strike: what the clip removed,
+    // short next to the low-pass' period, reaches the quasi-static band as the low-pass'
+    // response to an impulse (and its derivative, for where in the clipped run it sat), on
+    // that sensor alone and of any size (a clipped 20 g-ms is hundreds of times the
+    // signature). Two free amplitudes per clipped run and sensor absorb it, so the fit does
+    // not read it as load.
+    let half = ((6.0 / fc) * fsd).ceil() as usize + 2;
+    let mut n_extra = 0usize;
+    for (ci, &c) in sig.chs.iter().enumerate() {
+        for &t_e in &sig.clips[c] {
+            let ke = (t_e - sig.t0_s) * fsd;
+            if !(ke >= 0.0 && ke < nd as f64) {
+                continue;
+            }
+            let kf = ke.floor() as usize;
+            let k0 = kf.saturating_sub(half);
+            let k1 = (kf + half).min(nd - 1);
+            if k1 <= k0 + 4 {
+                continue;
+            }
+            let m = k1 - k0 + 1;
+            let fr = ke - ke.floor();
+            let mut imp = vec![0.0; m + 1];
+            imp[kf - k0] = 1.0 - fr;
+            imp[kf - k0 + 1] = fr;
+            let di: Vec<f64> = (0..m)
+                .map(|q| 0.5 * (imp[q + 1] - if q > 0 { imp[q - 1] } else { 0.0 }))
+                .collect();
+            for raw in [&imp[..m], &di[..]] {
+                let mut t = vec![0.0; m];
+                sig.lowpass.filtfilt(raw, &mut t, &mut scratch);
+                let norm = t.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if norm > 0.0 {
+                    t.iter_mut().for_each(|v| *v /= norm);
+                    templates.push((ci, na + n_extra, k0, t));
+                    n_extra += 1;
+                }
+            }
+        }
+    }
+    // Normal equations: axles 0..na, the clip columns, then one constant per sensor.
+    let na_s = na + n_extra;
+    let n = na_s + nc;
+    let mut ata = vec![0.0f64; n * n];
+    let mut aty = vec![0.0f64; n];
+    let mut e_full = vec![0.0f64; na];
+    let mut e_vis = vec![0.0f64; na];
+    for ci in 0..nc {
+        let c = sig.chs[ci];
+        let (y, m) = (&sig.y[c], &sig.mask[c]);
+        let mine: Vec<&(usize, usize, usize, Vec<f64>)> =
+            templates.iter().filter(|t| t.0 == ci).collect();
+        if mine.is_empty() {
+            continue;
+        }
+        let lo = mine.iter().map(|t| t.2).min().unwrap_or(0);
+        let hi = mine.iter().map(|t| t.2 + t.3.len()).max().unwrap_or(0);
+        let o = na_s + ci;
+        for k in lo..hi {
+            if !m[k] {
+                ata[o * n + o] += 1.0;
+                aty[o] += y[k];
+            }
+        }
+        for (ia, ta) in mine.iter().enumerate() {
+            let ja = ta.1;
+            for (i, &va) in ta.3.iter().enumerate() {
+                let k = ta.2 + i;
+                if ja < na {
+                    e_full[ja] += va * va;
+                }
+                if m[k] {
+                    continue;
+                }
+                if ja < na {
+                    e_vis[ja] += va * va;
+                }
+                aty[ja] += va * y[k];
+                ata[ja * n + o] += va;
+                ata[o * n + ja] += va;
+            }
+            for tb in mine.iter().skip(ia) {
+                let jb = tb.1;
+                let (s, e) = (ta.2.max(tb.2), (ta.2 + ta.3.len()).min(tb.2 + tb.3.len()));
+                let mut acc = 0.0;
+                for k in s..e {
+                    if !m[k] {
+                        acc += ta.3[k - ta.2] * tb.3[k - tb.2];
+                    }
+                }
+                ata[ja * n + jb] += acc;
+                if ja != jb {
+                    ata[jb * n + ja] += acc;
+                }
+            }
+        }
+    }
+    // A small ridge keeps an axle the mask hides (or a sensor without samples) from making
+    // the system singular; its load is not reported.
+    let dmax = (0..na).map(|j| ata[j * n + j]).fold(0.0, f64::max);
+    if dmax <= 0.0 {
+        return Ok(vec![None; na]);
+    }
+    for j in 0..na {
+        ata[j * n + j] += 1e-9 * dmax;
+    }
+    // Clip columns have unit energy; one the mask hides entirely stays at zero by the ridge.
+    for j in na..n {
+        ata[j * n + j] += 1e-9 + 1e-6 * ata[j * n + j];
+    }
+    let Some(f) = cholesky_solve(&mut ata, &aty, n) else {
+        return Ok(vec![None; na]);
+    };
+    Ok((0..na)
+        .map(|j| {
+            let seen = e_full[j] > 0.0 && e_vis[j] >= MIN_VISIBLE * e_full[j];
+            (seen && f[j].is_finite() && f[j] > 0.0).then_some(f[j])
+        })
+        .collect())
+}
+
+impl RailSignals<'_> {
+    /// The low-pass' cut-off, Hz, for the settling margin (from its gain: where it falls to
+    /// 1/2 in the forward-backward pass).
+    fn lowpass_cutoff_hz_hint(&self) -> f64 {
+        let fs = self.fs_dec_hz;
+        let mut f = 0.5;
+        while f < 0.45 * fs && self.lowpass.gain_at(f, fs) > std::f64::consts::FRAC_1_SQRT_2 {
+            f *= 1.05;
+        }
+        f
+    }
+}
+
+/// Solves `a x = b` for symmetric positive definite `a` (`n x n`, row-major, overwritten by
+/// its Cholesky factor); `None` if `a` is not positive definite.
+fn cholesky_solve(a: &mut [f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        if d.is_nan() || d <= 0.0 {
+            return None;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / d;
+        }
+    }
+    let mut x = b.to_vec();
+    for i in 0..n {
+        let mut s = x[i];
+        for k in 0..i {
+            s -= a[i * n + k] * x[k];
+        }
+        x[i] = s / a[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut s = x[i];
+        for k in i + 1..n {
+            s -= a[k * n + i] * x[k];
+        }
+        x[i] = s / a[i * n + i];
+    }
+    Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filter::Band;
+    use rustfft::num_complex::Complex64;
+
+    /// A rail on a Winkler foundation (beta 1.2 /m, modulus 1e8 N/m^2): deflection per newton
+    /// `beta / (2k) e^{-b|x|} (cos bx + sin b|x|)`, and the rail's curvature, analytic.
+    #[derive(Debug)]
+    struct Winkler;
+    const BETA: f64 = 1.2;
+    const K: f64 = 1e8;
+
+    impl Winkler {
+        /// Minus the curvature of the deflection line per newton at distance `xi`, 1/(m N).
+        fn minus_curvature(xi: f64) -> f64 {
+            let u = BETA * xi.abs();
+            BETA.powi(3) / K * (-u).exp() * (u.cos() - u.sin())
+        }
+    }
+
+    impl StrikeTransfer for Winkler {
+        fn frequencies_hz(&self) -> &[f64] {
+            &[]
+        }
+        fn accelerance(&self, _: f64, _: &[f64], _: &mut [Vec<Complex64>]) -> Result<(), String> {
+            Err("static only".into())
+        }
+        fn static_receptance(&self, x: f64, xs: &[f64], out: &mut [f64]) -> Result<(), String> {
+            if !(-20.0..=25.0).contains(&x) {
+                return Err(format!("load point {x} m off the model"));
+            }
+            for (o, s) in out.iter_mut().zip(xs) {
+                let u = BETA * (x - s).abs();
+                *o = BETA / (2.0 * K) * (-u).exp() * (u.cos() + u.sin());
+            }
+            Ok(())
+        }
+    }
+
+    fn axle(t0_s: f64, v: f64) -> AxleTrack {
+        AxleTrack {
+            axle_index: 0,
+            t_origin_ns: (t0_s * 1e9) as i64,
+            speed_mps: v,
+            accel_mps2: 0.0,
+            direction: 1,
+            offset_m: 0.0,
+            n_channels: 3,
+            residual_m: 0.0,
+            quasi_static_mps2: [0.0; 2],
+            bogie_index: None,
+            vehicle_index: None,
+        }
+    }
+
+    /// Two wheels 2.5 m apart (60 and 80 kN) at 20 m/s over three sensors 0.6 m apart: the
+    /// signals are the analytic curvature times v^2 (sampled, low-passed, an offset and noise
+    /// added); the fit, from the tabulated deflection line by second differences in time,
+    /// recovers both loads. Hiding one wheel's signature withholds its load only.
+    #[test]
+    fn two_wheels_are_weighed_from_the_analytic_signatures() {
+        let no_clips = vec![Vec::new(); 6];
+        let fsd = 800.0;
+        let nd = 2400;
+        let sensors = [1.5, 2.1, 2.7];
+        let mut sensor_x = [0.0; 6];
+        sensor_x[..3].copy_from_slice(&sensors);
+        sensor_x[3..].copy_from_slice(&sensors);
+        let tab = InfluenceTable::build(&Winkler, &sensor_x).unwrap();
+        let lp = Sos::butterworth(4, Band::LowPass(20.0), fsd).unwrap();
+        let v = 20.0;
+        let (t_a, t_b) = (1.0, 1.0 + 2.5 / v);
+        let loads = [60e3, 80e3];
+        let axles = [axle(t_a, v), axle(t_b, v)];
+        let tau = [t_a, t_b];
+        let t0 = 0.7e-3;
+        let mut seed = 7u64;
+        let mut noise = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02
+        };
+        let mut y = vec![Vec::new(); 6];
+        let mut scratch = Vec::new();
+        for c in 0..3 {
+            let raw: Vec<f64> = (0..nd)
+                .map(|k| {
+                    let t = k as f64 / fsd + t0;
+                    let s: f64 = (0..2)
+                        .map(|j| {
+                            loads[j]
+                                * v
+                                * v
+                                * Winkler::minus_curvature(v * (t - tau[j]) - sensors[c])
+                        })
+                        .sum();
+                    s + 0.03 + noise()
+                })
+                .collect();
+            let mut out = vec![0.0; nd];
+            lp.filtfilt(&raw, &mut out, &mut scratch);
+            y[c] = out;
+        }
+        let chs = [0usize, 1, 2];
+        let fit = |mask: &[Vec<bool>]| {
+            let sig = RailSignals {
+                chs: &chs,
+                sensor_x_m: &sensor_x,
+                y: &y,
+                mask,
+                lowpass: &lp,
+                fs_dec_hz: fsd,
+                t0_s: t0,
+                clips: &no_clips,
+            };
+            fit_rail_loads(&tab, &sig, &axles, &tau).unwrap()
+        };
+        let clear = vec![vec![false; nd]; 6];
+        let f = fit(&clear);
+        for j in 0..2 {
+            let e = f[j].unwrap() / loads[j] - 1.0;
+            eprintln!("wheel {j}: {:?} N for {} N", f[j], loads[j]);
+            assert!(e.abs() < 0.01, "wheel {j}: {:?} N for {} N", f[j], loads[j]);
+        }
+        // The second wheel's passage over the sensors (1.5-2.7 m, +-1 m) hidden on all three.
+        let mut hide = clear.clone();
+        for m in hide.iter_mut().take(3) {
+            for (k, b) in m.iter_mut().enumerate() {
+                let x = v * (k as f64 / fsd + t0 - t_b);
+                *b = (0.5..3.7).contains(&x);
+            }
+        }
+        let f = fit(&hide);
+        assert_eq!(f[1], None, "a hidden wheel weighed: {:?}", f[1]);
+        let e = f[0].unwrap() / loads[0] - 1.0;
+        assert!(e.abs() < 0.02, "wheel 0 with wheel 1 hidden: {:?} N", f[0]);
+        // Without the second wheel in the model, the first one's load takes its tail.
+        let sig = RailSignals {
+            chs: &chs,
+            sensor_x_m: &sensor_x,
+            y: &y,
+            mask: &clear,
+            lowpass: &lp,
+            fs_dec_hz: fsd,
+            t0_s: t0,
+            clips: &no_clips,
+        };
+        let alone = fit_rail_loads(&tab, &sig, &axles[..1], &tau[..1]).unwrap()[0].unwrap();
+        eprintln!("wheel 0 hidden-neighbour fit {:?}, alone {alone}", f[0]);
+        assert!(
+            (alone / loads[0] - 1.0).abs() > 0.02,
+            "the neighbour's tail does not matter here ({alone} N): the test shows nothing"
+        );
+    }
+
+    /// A clipped strike on one sensor (what the range cut off: a 2 ms pulse of 20 m/s^2,
+    /// low-passed about three times the signature's peak; a real clip is far larger) spoils a
+    /// fit that does not know of it (here a load comes out negative, so none is given);
+    /// given its time, its two columns absorb it and the loads come back.
+    #[test]
+    fn a_clipped_strike_is_absorbed_by_its_own_columns() {
+        let fsd = 800.0;
+        let nd = 2400;
+        let sensors = [1.5, 2.1, 2.7];
+        let mut sensor_x = [0.0; 6];
+        sensor_x[..3].copy_from_slice(&sensors);
+        sensor_x[3..].copy_from_slice(&sensors);
+        let tab = InfluenceTable::build(&Winkler, &sensor_x).unwrap();
+        let lp = Sos::butterworth(4, Band::LowPass(20.0), fsd).unwrap();
+        let v = 20.0;
+        let (t_a, t_b) = (1.0, 1.0 + 2.5 / v);
+        let loads = [60e3, 80e3];
+        let axles = [axle(t_a, v), axle(t_b, v)];
+        let tau = [t_a, t_b];
+        let t0 = 0.7e-3;
+        // The clip on sensor 1 as the wheel at 2.3 m strikes.
+        let t_clip = t_a + 2.3 / v;
+        let mut y = vec![Vec::new(); 6];
+        let mut scratch = Vec::new();
+        for c in 0..3 {
+            let raw: Vec<f64> = (0..nd)
+                .map(|k| {
+                    let t = k as f64 / fsd + t0;
+                    let s: f64 = (0..2)
+                        .map(|j| {
+                            loads[j]
+                                * v
+                                * v
+                                * Winkler::minus_curvature(v * (t - tau[j]) - sensors[c])
+                        })
+                        .sum();
+                    // 20 m/s^2 over 2 ms (0.04 m/s of velocity) lost to the clip, spread over
+                    // the decimated samples it falls in.
+                    let dt = t - t_clip;
+                    let pulse = if c == 1 && (-0.001..0.001).contains(&dt) {
+                        -20.0
+                    } else {
+                        0.0
+                    };
+                    s + pulse
+                })
+                .collect();
+            let mut out = vec![0.0; nd];
+            lp.filtfilt(&raw, &mut out, &mut scratch);
+            y[c] = out;
+        }
+        let chs = [0usize, 1, 2];
+        let clear = vec![vec![false; nd]; 6];
+        let fit = |clips: &[Vec<f64>]| {
+            let sig = RailSignals {
+                chs: &chs,
+                sensor_x_m: &sensor_x,
+                y: &y,
+                mask: &clear,
+                lowpass: &lp,
+                fs_dec_hz: fsd,
+                t0_s: t0,
+                clips,
+            };
+            fit_rail_loads(&tab, &sig, &axles, &tau).unwrap()
+        };
+        let err = |f: &[Option<f64>]| -> f64 {
+            (0..2)
+                .map(|j| (f[j].map_or(f64::INFINITY, |x| x / loads[j] - 1.0)).abs())
+                .fold(0.0, f64::max)
+        };
+        let fb = fit(&vec![Vec::new(); 6]);
+        eprintln!("without the clip's columns: {fb:?}");
+        let blind = err(&fb);
+        let mut clips = vec![Vec::new(); 6];
+        clips[1].push(t_clip);
+        let told = err(&fit(&clips));
+        eprintln!("worst load error: {blind:.4} without the clip's columns, {told:.4} with");
+        assert!(
+            blind > 0.05,
+            "the clip does not matter ({blind:.4}): the test shows nothing"
+        );
+        assert!(
+            told < 0.01,
+            "with the clip's columns the loads are {told:.4} off"
+        );
+    }
+
+    /// A sensor the table was not built for is named.
+    #[test]
+    fn a_sensor_off_the_table_is_named() {
+        let no_clips = vec![Vec::new(); 6];
+        let tab = InfluenceTable::build(&Winkler, &[1.5, 2.1]).unwrap();
+        let lp = Sos::butterworth(4, Band::LowPass(20.0), 800.0).unwrap();
+        let y = vec![vec![0.0; 100]; 6];
+        let mask = vec![vec![false; 100]; 6];
+        let sx = [1.5, 2.1, 2.7, 1.5, 2.1, 2.7];
+        let sig = RailSignals {
+            chs: &[2],
+            sensor_x_m: &sx,
+            y: &y,
+            mask: &mask,
+            lowpass: &lp,
+            fs_dec_hz: 800.0,
+            t0_s: 0.0,
+            clips: &no_clips,
+        };
+        let e = fit_rail_loads(&tab, &sig, &[axle(0.05, 20.0)], &[0.05]).unwrap_err();
+        assert!(e.contains("2.700"), "{e}");
+        assert!(InfluenceTable::build(&Winkler, &[30.0])
+            .unwrap_err()
+            .contains("off the model"));
+    }
+}

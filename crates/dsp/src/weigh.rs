@@ -400,101 +400,131 @@ mod tests {
         }
     }
 
-    /// Two wheels 2.5 m apart (60 and 80 kN) at 20 m/s over three sensors 0.6 m apart: the
-    /// signals are the analytic curvature times v^2 (sampled, low-passed, an offset and noise
-    /// added); the fit, from the tabulated deflection line by second differences in time,
-    /// recovers both loads. Hiding one wheel's signature withholds its load only.
+    /// The tests' scene: two wheels 2.5 m apart (60 and 80 kN) at 20 m/s over three sensors
+    /// 0.6 m apart, sampled at 800 Hz and low-passed at 20 Hz; `extra(c, t)` is added to
+    /// sensor `c`'s acceleration before the low-pass.
+    struct Scene {
+        sensor_x: [f64; 6],
+        tab: InfluenceTable,
+        lp: Sos,
+        axles: [AxleTrack; 2],
+        tau: [f64; 2],
+        loads: [f64; 2],
+        y: Vec<Vec<f64>>,
+    }
+
+    const FSD: f64 = 800.0;
+    const ND: usize = 2400;
+    const T0: f64 = 0.7e-3;
+    const V: f64 = 20.0;
+    const SENSORS: [f64; 3] = [1.5, 2.1, 2.7];
+
+    impl Scene {
+        fn new(extra: impl Fn(usize, f64) -> f64) -> Self {
+            let mut sensor_x = [0.0; 6];
+            sensor_x[..3].copy_from_slice(&SENSORS);
+            sensor_x[3..].copy_from_slice(&SENSORS);
+            let tab = InfluenceTable::build(&Winkler, &sensor_x).unwrap();
+            let lp = Sos::butterworth(4, Band::LowPass(20.0), FSD).unwrap();
+            let (t_a, t_b) = (1.0, 1.0 + 2.5 / V);
+            let loads = [60e3, 80e3];
+            let tau = [t_a, t_b];
+            let mut y = vec![Vec::new(); 6];
+            let mut scratch = Vec::new();
+            for c in 0..3 {
+                let raw: Vec<f64> = (0..ND)
+                    .map(|k| {
+                        let t = k as f64 / FSD + T0;
+                        let s: f64 = (0..2)
+                            .map(|j| {
+                                loads[j]
+                                    * V
+                                    * V
+                                    * Winkler::minus_curvature(V * (t - tau[j]) - SENSORS[c])
+                            })
+                            .sum();
+                        s + extra(c, t)
+                    })
+                    .collect();
+                let mut out = vec![0.0; ND];
+                lp.filtfilt(&raw, &mut out, &mut scratch);
+                y[c] = out;
+            }
+            Self {
+                sensor_x,
+                tab,
+                lp,
+                axles: [axle(t_a, V), axle(t_b, V)],
+                tau,
+                loads,
+                y,
+            }
+        }
+
+        /// The fit of the first `n_axles` wheels with `mask` and `clips`.
+        fn fit(&self, n_axles: usize, mask: &[Vec<bool>], clips: &[Vec<f64>]) -> Vec<Option<f64>> {
+            let sig = RailSignals {
+                chs: &[0, 1, 2],
+                sensor_x_m: &self.sensor_x,
+                y: &self.y,
+                mask,
+                lowpass: &self.lp,
+                fs_dec_hz: FSD,
+                t0_s: T0,
+                clips,
+            };
+            fit_rail_loads(
+                &self.tab,
+                &sig,
+                &self.axles[..n_axles],
+                &self.tau[..n_axles],
+            )
+            .unwrap()
+        }
+    }
+
+    /// The scene's signals are the analytic curvature times v^2 (sampled, low-passed, an
+    /// offset and noise added); the fit, from the tabulated deflection line by second
+    /// differences in time, recovers both loads. Hiding one wheel's signature withholds its
+    /// load only.
     #[test]
     fn two_wheels_are_weighed_from_the_analytic_signatures() {
+        let seed = std::cell::Cell::new(7u64);
+        let sc = Scene::new(|_, _| {
+            let s = seed.get().wrapping_mul(6364136223846793005).wrapping_add(1);
+            seed.set(s);
+            0.03 + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02
+        });
         let no_clips = vec![Vec::new(); 6];
-        let fsd = 800.0;
-        let nd = 2400;
-        let sensors = [1.5, 2.1, 2.7];
-        let mut sensor_x = [0.0; 6];
-        sensor_x[..3].copy_from_slice(&sensors);
-        sensor_x[3..].copy_from_slice(&sensors);
-        let tab = InfluenceTable::build(&Winkler, &sensor_x).unwrap();
-        let lp = Sos::butterworth(4, Band::LowPass(20.0), fsd).unwrap();
-        let v = 20.0;
-        let (t_a, t_b) = (1.0, 1.0 + 2.5 / v);
-        let loads = [60e3, 80e3];
-        let axles = [axle(t_a, v), axle(t_b, v)];
-        let tau = [t_a, t_b];
-        let t0 = 0.7e-3;
-        let mut seed = 7u64;
-        let mut noise = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02
-        };
-        let mut y = vec![Vec::new(); 6];
-        let mut scratch = Vec::new();
-        for c in 0..3 {
-            let raw: Vec<f64> = (0..nd)
-                .map(|k| {
-                    let t = k as f64 / fsd + t0;
-                    let s: f64 = (0..2)
-                        .map(|j| {
-                            loads[j]
-                                * v
-                                * v
-                                * Winkler::minus_curvature(v * (t - tau[j]) - sensors[c])
-                        })
-                        .sum();
-                    s + 0.03 + noise()
-                })
-                .collect();
-            let mut out = vec![0.0; nd];
-            lp.filtfilt(&raw, &mut out, &mut scratch);
-            y[c] = out;
-        }
-        let chs = [0usize, 1, 2];
-        let fit = |mask: &[Vec<bool>]| {
-            let sig = RailSignals {
-                chs: &chs,
-                sensor_x_m: &sensor_x,
-                y: &y,
-                mask,
-                lowpass: &lp,
-                fs_dec_hz: fsd,
-                t0_s: t0,
-                clips: &no_clips,
-            };
-            fit_rail_loads(&tab, &sig, &axles, &tau).unwrap()
-        };
-        let clear = vec![vec![false; nd]; 6];
-        let f = fit(&clear);
+        let clear = vec![vec![false; ND]; 6];
+        let f = sc.fit(2, &clear, &no_clips);
         for j in 0..2 {
-            let e = f[j].unwrap() / loads[j] - 1.0;
-            eprintln!("wheel {j}: {:?} N for {} N", f[j], loads[j]);
-            assert!(e.abs() < 0.01, "wheel {j}: {:?} N for {} N", f[j], loads[j]);
+            let e = f[j].unwrap() / sc.loads[j] - 1.0;
+            eprintln!("wheel {j}: {:?} N for {} N", f[j], sc.loads[j]);
+            assert!(
+                e.abs() < 0.01,
+                "wheel {j}: {:?} N for {} N",
+                f[j],
+                sc.loads[j]
+            );
         }
         // The second wheel's passage over the sensors (1.5-2.7 m, +-1 m) hidden on all three.
         let mut hide = clear.clone();
         for m in hide.iter_mut().take(3) {
             for (k, b) in m.iter_mut().enumerate() {
-                let x = v * (k as f64 / fsd + t0 - t_b);
+                let x = V * (k as f64 / FSD + T0 - sc.tau[1]);
                 *b = (0.5..3.7).contains(&x);
             }
         }
-        let f = fit(&hide);
+        let f = sc.fit(2, &hide, &no_clips);
         assert_eq!(f[1], None, "a hidden wheel weighed: {:?}", f[1]);
-        let e = f[0].unwrap() / loads[0] - 1.0;
+        let e = f[0].unwrap() / sc.loads[0] - 1.0;
         assert!(e.abs() < 0.02, "wheel 0 with wheel 1 hidden: {:?} N", f[0]);
         // Without the second wheel in the model, the first one's load takes its tail.
-        let sig = RailSignals {
-            chs: &chs,
-            sensor_x_m: &sensor_x,
-            y: &y,
-            mask: &clear,
-            lowpass: &lp,
-            fs_dec_hz: fsd,
-            t0_s: t0,
-            clips: &no_clips,
-        };
-        let alone = fit_rail_loads(&tab, &sig, &axles[..1], &tau[..1]).unwrap()[0].unwrap();
+        let alone = sc.fit(1, &clear, &no_clips)[0].unwrap();
         eprintln!("wheel 0 hidden-neighbour fit {:?}, alone {alone}", f[0]);
         assert!(
-            (alone / loads[0] - 1.0).abs() > 0.02,
+            (alone / sc.loads[0] - 1.0).abs() > 0.02,
             "the neighbour's tail does not matter here ({alone} N): the test shows nothing"
         );
     }
@@ -505,77 +535,27 @@ mod tests {
     /// given its time, its two columns absorb it and the loads come back.
     #[test]
     fn a_clipped_strike_is_absorbed_by_its_own_columns() {
-        let fsd = 800.0;
-        let nd = 2400;
-        let sensors = [1.5, 2.1, 2.7];
-        let mut sensor_x = [0.0; 6];
-        sensor_x[..3].copy_from_slice(&sensors);
-        sensor_x[3..].copy_from_slice(&sensors);
-        let tab = InfluenceTable::build(&Winkler, &sensor_x).unwrap();
-        let lp = Sos::butterworth(4, Band::LowPass(20.0), fsd).unwrap();
-        let v = 20.0;
-        let (t_a, t_b) = (1.0, 1.0 + 2.5 / v);
-        let loads = [60e3, 80e3];
-        let axles = [axle(t_a, v), axle(t_b, v)];
-        let tau = [t_a, t_b];
-        let t0 = 0.7e-3;
-        // The clip on sensor 1 as the wheel at 2.3 m strikes.
-        let t_clip = t_a + 2.3 / v;
-        let mut y = vec![Vec::new(); 6];
-        let mut scratch = Vec::new();
-        for c in 0..3 {
-            let raw: Vec<f64> = (0..nd)
-                .map(|k| {
-                    let t = k as f64 / fsd + t0;
-                    let s: f64 = (0..2)
-                        .map(|j| {
-                            loads[j]
-                                * v
-                                * v
-                                * Winkler::minus_curvature(v * (t - tau[j]) - sensors[c])
-                        })
-                        .sum();
-                    // 20 m/s^2 over 2 ms (0.04 m/s of velocity) lost to the clip, spread over
-                    // the decimated samples it falls in.
-                    let dt = t - t_clip;
-                    let pulse = if c == 1 && (-0.001..0.001).contains(&dt) {
-                        -20.0
-                    } else {
-                        0.0
-                    };
-                    s + pulse
-                })
-                .collect();
-            let mut out = vec![0.0; nd];
-            lp.filtfilt(&raw, &mut out, &mut scratch);
-            y[c] = out;
-        }
-        let chs = [0usize, 1, 2];
-        let clear = vec![vec![false; nd]; 6];
-        let fit = |clips: &[Vec<f64>]| {
-            let sig = RailSignals {
-                chs: &chs,
-                sensor_x_m: &sensor_x,
-                y: &y,
-                mask: &clear,
-                lowpass: &lp,
-                fs_dec_hz: fsd,
-                t0_s: t0,
-                clips,
-            };
-            fit_rail_loads(&tab, &sig, &axles, &tau).unwrap()
-        };
+        // The clip on sensor 1 as the first wheel, at 2.3 m, strikes.
+        let t_clip = 1.0 + 2.3 / V;
+        let sc = Scene::new(|c, t| {
+            if c == 1 && (-0.001..0.001).contains(&(t - t_clip)) {
+                -20.0
+            } else {
+                0.0
+            }
+        });
+        let clear = vec![vec![false; ND]; 6];
         let err = |f: &[Option<f64>]| -> f64 {
             (0..2)
-                .map(|j| (f[j].map_or(f64::INFINITY, |x| x / loads[j] - 1.0)).abs())
+                .map(|j| (f[j].map_or(f64::INFINITY, |x| x / sc.loads[j] - 1.0)).abs())
                 .fold(0.0, f64::max)
         };
-        let fb = fit(&vec![Vec::new(); 6]);
+        let fb = sc.fit(2, &clear, &vec![Vec::new(); 6]);
         eprintln!("without the clip's columns: {fb:?}");
         let blind = err(&fb);
         let mut clips = vec![Vec::new(); 6];
         clips[1].push(t_clip);
-        let told = err(&fit(&clips));
+        let told = err(&sc.fit(2, &clear, &clips));
         eprintln!("worst load error: {blind:.4} without the clip's columns, {told:.4} with");
         assert!(
             blind > 0.05,

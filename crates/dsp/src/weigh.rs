@@ -17,7 +17,9 @@
 //! A flat's strikes need no blanking here: on the twin, a lone flat wheel's low-passed
 //! signals (decimated through the DSP's triple boxcar) follow `F_static lowpass[G'']` within
 //! 1-7 % RMS and its fitted load is within 0.6 % of the static one, 10-30 m/s, flats of 30
-//! and 60 mm, roughness included. What does spoil the band is a sensor clipping at its range:
+//! and 60 mm, roughness included (through the whole DSP, a noise-free bogie with one flat axle
+//! weighs its flat wheels within 0.5 % and their partners 4-5 % high: some strikes do leave a
+//! residual). What spoils the band far more is a sensor clipping at its range:
 //! the cut-off top of a strike is a short pulse of any size, so each run of clipped samples
 //! gets two free columns of its own (the low-pass' response to an impulse and to its
 //! derivative) on that sensor.

@@ -68,16 +68,25 @@ pub struct StrikeOptions {
 }
 
 impl Default for StrikeOptions {
-    /// 40 ms window (1024 samples at 25.6 kHz) from 11.7 ms before the impact, band
-    /// 60-4000 Hz, lambda 1e-7, peak within +-2 ms. On 84 twin strikes (40 flat wheels of the
-    /// three shapes, 15-90 mm, 6-33 m/s, 45-85 kN, roughness, 2 m/s^2 noise, clipped sensors
-    /// left out) at their true positions: ln(estimate / true dynamic force) -0.06 +- 0.08;
-    /// lambda 1e-6 gives -0.09 +- 0.12 and 1e-5 -0.17 +- 0.20 (scratch study, 24 Dec).
+    /// 80 ms window (2048 samples at 25.6 kHz) from 30 ms before the impact, band 30-4000 Hz,
+    /// lambda 1e-7, peak within +-2 ms. A scratch study (24 Dec, session 25: a flat wheel of
+    /// the three shapes, 15-95 mm, 6-33 m/s, 45-85 kN, with roughness, a healthy neighbour
+    /// 2.5 m behind on the same rail, 2 m/s^2 noise, no clipping; strikes at their true
+    /// positions) gave ln(estimate / true dynamic force) -0.000 +- 0.024, +0.002 +- 0.020 and
+    /// -0.004 +- 0.016 on three draws of 39, 36 and 31 strikes. The session-24 options
+    /// (40 ms, 60-4000 Hz) gave -0.044 +- 0.067 and -0.025 +- 0.043 on the first and third:
+    /// for long flats at low speed (64-93 mm at 7-10 m/s) a band from 60 Hz cut 12-16 % of
+    /// the peak (the true force band-limited alone: -0.052 +- 0.067 from 60 Hz, -0.006 +-
+    /// 0.011 from 30 Hz). From 40 Hz: -0.008 +- 0.027, from 25 Hz: +0.008 +- 0.020 (second
+    /// draw); from 20 Hz in a 40 ms window -0.009 +- 0.037, from 10 Hz in 160 ms +0.016 +-
+    /// 0.072 (first draw: the neighbour's response enters). Lambda 1e-8 or 1e-6, or 20 / 40
+    /// ms before the impact: within 0.004 of the chosen options. The position matters: the
+    /// load point 2 / 5 cm off moves the estimate by about 3 / 6.5 % RMS (third draw).
     fn default() -> Self {
         Self {
-            window_s: 0.04,
-            pre_s: 0.0117,
-            band_hz: [60.0, 4000.0],
+            window_s: 0.08,
+            pre_s: 0.03,
+            band_hz: [30.0, 4000.0],
             lambda_rel: 1e-7,
             search_s: 0.002,
         }
@@ -403,7 +412,7 @@ mod tests {
         });
         let est = StrikeEstimator::new(tr, opts, fs).unwrap();
         let (n, pre) = (est.window_samples(), est.pre_samples());
-        assert_eq!((n, pre), (1024, 300));
+        assert_eq!((n, pre), (2048, 768));
         let xs = [2.1, 2.7, 3.3];
         for (x, width) in [(2.5, 0.4e-3), (1.2, 0.8e-3), (3.0, 0.25e-3)] {
             let (acc, amp) = synth(fs, n, pre, x, &xs, 100e3, width);
@@ -416,7 +425,7 @@ mod tests {
                 })
                 .collect();
             let f = est.estimate(x, &wins).unwrap();
-            // The band (60-4000 Hz) keeps most of a pulse this wide; the rest is the
+            // The band (30-4000 Hz) keeps most of a pulse this wide; the rest is the
             // band's loss, measured on the pulse itself below.
             let fb = band_limited_peak(fs, n, pre, amp, width, &opts);
             assert!(
@@ -455,7 +464,7 @@ mod tests {
                 }],
             )
             .unwrap_err();
-        assert!(e.contains("10 samples, expected 1024"), "{e}");
+        assert!(e.contains("10 samples, expected 2048"), "{e}");
         assert!(est
             .estimate(2.0, &[])
             .unwrap_err()
@@ -511,7 +520,7 @@ mod tests {
         };
         assert!(bad.validate(fs).unwrap_err().contains("strike band"));
         let bad = StrikeOptions {
-            pre_s: 0.05,
+            pre_s: 0.09,
             ..opts
         };
         assert!(bad.validate(fs).unwrap_err().contains("strike window"));

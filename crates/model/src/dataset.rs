@@ -78,6 +78,11 @@ pub struct DatasetRow {
     pub impact_detected: bool,
     /// Wheel position at the detected impact, site coordinates, m; `None` without an impact.
     pub impact_position_m: Option<f64>,
+    /// Position of the twin's strike the label was taken from (the one matched to the
+    /// detected impact), site coordinates, m: the truth `impact_position_m` estimates. Absent
+    /// on healthy wheels and in older files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub impact_position_true_m: Option<f64>,
     /// Every sensor of the wheel's rail clipped (the record's rail-wide `saturated` flag): the
     /// features are those of the clipped signals, lower bounds, so the row is left out of
     /// training and of the accuracy figures, and `flatd model eval` reports it apart, as a

@@ -33,6 +33,7 @@ fn row(i: u64) -> DatasetRow {
         strike_force_n: Some(40e3 * s),
         impact_detected: i % 3 != 0,
         impact_position_m: (i % 3 != 0).then_some(0.3),
+        impact_position_true_m: None,
         features_clipped: false,
         features: f,
         corrected_features: f,

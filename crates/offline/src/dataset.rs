@@ -522,7 +522,7 @@ fn label_bogie(
                 continue;
             }
         };
-        let (load_ratio, peak_n, impact_position_m) = if d.flat.is_some() {
+        let (load_ratio, peak_n, impact_position_m, impact_position_true_m) = if d.flat.is_some() {
             let Some(t_imp) = rec.impact_time_ns.filter(|_| rec.impact_detected) else {
                 skips.push(Skip::ImpactNotDetected);
                 continue;
@@ -542,12 +542,14 @@ fn label_bogie(
                 truth.peak_contact_force_n / d.static_load_n,
                 truth.peak_contact_force_n,
                 rec.impact_position_m.or(Some(truth.position_m)),
+                Some(truth.position_m),
             )
         } else {
             (
                 r.load_ratio,
                 r.peak_contact_force_n,
                 rec.impact_position_m.filter(|_| rec.impact_detected),
+                None,
             )
         };
         let w = &site.severity_weights;
@@ -566,6 +568,7 @@ fn label_bogie(
             strike_force_n: rec.strike_force_n.filter(|_| rec.impact_detected),
             impact_detected: rec.impact_detected,
             impact_position_m,
+            impact_position_true_m,
             features_clipped: rec.flags.iter().any(flatd_model::model::rail_clipped),
             features,
             corrected_features: corrected,

@@ -51,7 +51,8 @@ impl fmt::Debug for TwinStrikeTransfer {
 impl TwinStrikeTransfer {
     /// Builds the site's FE track (the twin's default mesh), factorises it on the frequency
     /// grid `opts` needs at the site's sample rate and stores the field of a unit force at
-    /// each sensor position (about 0.05 s and 7 MB for the example site).
+    /// each sensor position (for the example site about 0.08 s and 14 MB: 318 frequencies x
+    /// 918 DOFs x 3 sensor positions).
     pub fn new(site: &Site, opts: &StrikeOptions) -> Result<Self, TwinError> {
         opts.validate(site.fs_hz)
             .map_err(|reason| TwinError::InvalidParameter {

@@ -1697,7 +1697,7 @@ pub(crate) fn analyse(
     // the quasi-static band clean, its ring-down is far above the low-pass) through the
     // low-pass of the train's speed, the gaps (widened by half the low-pass' period) left
     // out, and each run of samples at a sensor's range limit given its own two columns.
-    let fitted_loads: [Vec<Option<f64>>; 2] = match &plan.influence {
+    let fitted_full: [Vec<Option<(f64, f64)>>; 2] = match &plan.influence {
         Some(tab) => {
             let (fc_w, lp_w) = &plan.lp_bank[bank_for(pa.mean_speed_mps)];
             let mut yw = filt_working(lp_w, &unbridged, &working, &mut scratch);
@@ -1748,6 +1748,26 @@ pub(crate) fn analyse(
         }
         None => [Vec::new(), Vec::new()],
     };
+    // Each axle's origin-time shift from the fit (the mean over the rails that weighed it),
+    // when it moves the axle by at most `weigh::SHIFT_MAX_M`: the impact positions are read
+    // off the trajectory shifted by it.
+    let axle_shift_s: Vec<f64> = axles
+        .iter()
+        .enumerate()
+        .map(|(j, a)| {
+            let v: Vec<f64> = (0..2)
+                .filter_map(|r| fitted_full[r].get(j).copied().flatten().map(|x| x.1))
+                .filter(|d| d.is_finite() && (d * a.speed_mps).abs() <= crate::weigh::SHIFT_MAX_M)
+                .collect();
+            if v.is_empty() {
+                0.0
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        })
+        .collect();
+    let fitted_loads: [Vec<Option<f64>>; 2] =
+        std::array::from_fn(|r| fitted_full[r].iter().map(|x| x.map(|v| v.0)).collect());
     let mut buf = Vec::new();
     let mut fb = Vec::new();
     for (ai, a) in axles.iter().enumerate() {
@@ -1824,7 +1844,18 @@ pub(crate) fn analyse(
                     format!("samples missing from t = {:.6} s to {:.6} s while the wheel was on the site", g.0 as f64 * 1e-9, g.1 as f64 * 1e-9),
                 ));
             }
-            let imp = chosen[ai][r];
+            let imp = chosen[ai][r].map(|(t, x, q)| {
+                let d = axle_shift_s[ai];
+                (
+                    t,
+                    if d != 0.0 {
+                        a.position_m(to_ns(t - d))
+                    } else {
+                        x
+                    },
+                    q,
+                )
+            });
             let (t_f, x_f) = match imp {
                 Some((t, x, _)) => (t, x),
                 None => (t_rel(t_mid_ns), x_mid),

@@ -23,6 +23,12 @@
 //! the cut-off top of a strike is a short pulse of any size, so each run of clipped samples
 //! gets two free columns of its own (the low-pass' response to an impulse and to its
 //! derivative) on that sensor.
+//!
+//! The axle stage's trajectories are off by 3.6 cm RMS at the impacts on the twin's held-out
+//! bogies (whole axles by up to 14 cm at 30 m/s, where heavy flats' ring-down moves the
+//! quasi-static peaks it times). The fit also gives each axle a shift of its origin time
+//! (one more, linearised, column per axle): with it, the impact positions are 2.1 cm RMS off
+//! (120 held-out rows, seed 2; `docs/model.md`, session 25).
 
 use crate::filter::Sos;
 use crate::passage::AxleTrack;
@@ -120,15 +126,50 @@ pub(crate) struct RailSignals<'a> {
 }
 
 /// The static loads of `axles` (origin times `tau_s`, relative seconds) on one rail, N, by the
-/// least-squares fit of the module's doc. `None` for an axle whose signature the mask hides
-/// (less than 30 % of its energy left) or whose fitted load is not positive. `Err` when the
-/// table lacks a sensor's position.
+/// least-squares fit of the module's doc, each with the shift of its origin time, s, that
+/// lines its template up best with the signals: `(load, shift)`. The shift is linearised: one
+/// more column per axle, its templates' derivative in the origin time (minus their time
+/// derivative), whose coefficient is load x shift. `None` for an axle whose signature the
+/// mask hides (less than 30 % of its energy left) or whose fitted load is not positive.
+/// `Err` when the table lacks a sensor's position.
 pub(crate) fn fit_rail_loads(
     tab: &InfluenceTable,
     sig: &RailSignals<'_>,
     axles: &[AxleTrack],
     tau_s: &[f64],
-) -> Result<Vec<Option<f64>>, String> {
+) -> Result<Vec<Option<(f64, f64)>>, String> {
+    // One Gauss-Newton step more: the templates rebuilt at the shifted origin times (a shift
+    // the linearisation gets within about 1 % leaves a load 1 % low at 3 ms and 20 m/s; the
+    // second fit has it within 0.1 %). A shift that would move an axle by more than
+    // `SHIFT_MAX_M` is not applied.
+    let first = fit_once(tab, sig, axles, tau_s)?;
+    let tau2: Vec<f64> = tau_s
+        .iter()
+        .zip(axles)
+        .zip(&first)
+        .map(|((t, a), r)| match r {
+            Some((_, d)) if (d * a.speed_mps).abs() <= SHIFT_MAX_M => t + d,
+            _ => *t,
+        })
+        .collect();
+    let second = fit_once(tab, sig, axles, &tau2)?;
+    Ok(second
+        .into_iter()
+        .zip(tau2.iter().zip(tau_s))
+        .map(|(r, (t2, t))| r.map(|(f, d)| (f, d + (t2 - t))))
+        .collect())
+}
+
+/// Largest move of an axle by the first fit's shift, m, for the second fit's templates.
+pub(crate) const SHIFT_MAX_M: f64 = 0.3;
+
+/// One linearised fit of [`fit_rail_loads`].
+fn fit_once(
+    tab: &InfluenceTable,
+    sig: &RailSignals<'_>,
+    axles: &[AxleTrack],
+    tau_s: &[f64],
+) -> Result<Vec<Option<(f64, f64)>>, String> {
     let na = axles.len();
     let nc = sig.chs.len();
     if na == 0 || nc == 0 {
@@ -213,6 +254,26 @@ pub(crate) fn fit_rail_loads(
             }
         }
     }
+    // Timing columns: -dT/dt of each axle template (central differences), column
+    // na + n_clip + axle, on the same sensors as the template.
+    let n_clip = n_extra;
+    {
+        let axle_t: Vec<(usize, usize, usize, Vec<f64>)> =
+            templates.iter().filter(|t| t.1 < na).cloned().collect();
+        for (ci, j, k0, t) in axle_t {
+            let m = t.len();
+            let d: Vec<f64> = (0..m)
+                .map(|i| {
+                    let a = if i + 1 < m { t[i + 1] } else { t[i] };
+                    let b = if i > 0 { t[i - 1] } else { t[i] };
+                    let h = if i + 1 < m && i > 0 { 2.0 } else { 1.0 };
+                    -(a - b) / h * fsd
+                })
+                .collect();
+            templates.push((ci, na + n_clip + j, k0, d));
+        }
+        n_extra += na;
+    }
     // Normal equations: axles 0..na, the clip columns, then one constant per sensor.
     let na_s = na + n_extra;
     let n = na_s + nc;
@@ -289,7 +350,8 @@ pub(crate) fn fit_rail_loads(
     Ok((0..na)
         .map(|j| {
             let seen = e_full[j] > 0.0 && e_vis[j] >= MIN_VISIBLE * e_full[j];
-            (seen && f[j].is_finite() && f[j] > 0.0).then_some(f[j])
+            let delta = f[na + n_clip + j] / f[j];
+            (seen && f[j].is_finite() && f[j] > 0.0).then_some((f[j], delta))
         })
         .collect())
 }
@@ -409,7 +471,6 @@ mod tests {
         sensor_x: [f64; 6],
         tab: InfluenceTable,
         lp: Sos,
-        axles: [AxleTrack; 2],
         tau: [f64; 2],
         loads: [f64; 2],
         y: Vec<Vec<f64>>,
@@ -456,15 +517,28 @@ mod tests {
                 sensor_x,
                 tab,
                 lp,
-                axles: [axle(t_a, V), axle(t_b, V)],
                 tau,
                 loads,
                 y,
             }
         }
 
-        /// The fit of the first `n_axles` wheels with `mask` and `clips`.
+        /// The fit of the first `n_axles` wheels with `mask` and `clips`: their loads.
         fn fit(&self, n_axles: usize, mask: &[Vec<bool>], clips: &[Vec<f64>]) -> Vec<Option<f64>> {
+            self.fit_at(n_axles, mask, clips, &self.tau)
+                .into_iter()
+                .map(|x| x.map(|v| v.0))
+                .collect()
+        }
+
+        /// The fit with the axles' origin times taken as `tau`: (load, origin-time shift).
+        fn fit_at(
+            &self,
+            n_axles: usize,
+            mask: &[Vec<bool>],
+            clips: &[Vec<f64>],
+            tau: &[f64],
+        ) -> Vec<Option<(f64, f64)>> {
             let sig = RailSignals {
                 chs: &[0, 1, 2],
                 sensor_x_m: &self.sensor_x,
@@ -475,13 +549,51 @@ mod tests {
                 t0_s: T0,
                 clips,
             };
-            fit_rail_loads(
-                &self.tab,
-                &sig,
-                &self.axles[..n_axles],
-                &self.tau[..n_axles],
-            )
-            .unwrap()
+            let axles: Vec<AxleTrack> = tau[..n_axles].iter().map(|t| axle(*t, V)).collect();
+            fit_rail_loads(&self.tab, &sig, &axles, &tau[..n_axles]).unwrap()
+        }
+    }
+
+    /// Trajectories whose origin times are off (by 3 and -2 ms: 6 and 4 cm at 20 m/s) are
+    /// lined up by the fit's shift columns: each axle's shift comes back within 2 % and the
+    /// loads within 0.5 % (measured: 3.001 / -2.001 ms, +0.015 / +0.013 %; the linearised
+    /// first fit alone left the first load 1.1 % low); with the true origin times the shifts
+    /// are under 0.05 ms.
+    #[test]
+    fn an_axle_timed_off_is_lined_up_by_its_shift_column() {
+        let sc = Scene::new(|_, _| 0.0);
+        let no_clips = vec![Vec::new(); 6];
+        let clear = vec![vec![false; ND]; 6];
+        let exact = sc.fit_at(2, &clear, &no_clips, &sc.tau);
+        for (j, r) in exact.iter().enumerate() {
+            let (f, d) = r.unwrap();
+            assert!(
+                d.abs() < 5e-5,
+                "wheel {j}: shift {d} s at its true origin time"
+            );
+            assert!((f / sc.loads[j] - 1.0).abs() < 0.01, "wheel {j}: {f} N");
+        }
+        let off = [0.003, -0.002];
+        let tau_model = [sc.tau[0] - off[0], sc.tau[1] - off[1]];
+        let got = sc.fit_at(2, &clear, &no_clips, &tau_model);
+        for j in 0..2 {
+            let (f, d) = got[j].unwrap();
+            eprintln!(
+                "wheel {j}: shift {:.3} ms for {:.3} ms, {f:.0} N for {} N",
+                d * 1e3,
+                off[j] * 1e3,
+                sc.loads[j]
+            );
+            assert!(
+                (d / off[j] - 1.0).abs() < 0.02,
+                "wheel {j}: shift {d} s for {} s",
+                off[j]
+            );
+            assert!(
+                (f / sc.loads[j] - 1.0).abs() < 0.005,
+                "wheel {j}: {f} N for {} N",
+                sc.loads[j]
+            );
         }
     }
 

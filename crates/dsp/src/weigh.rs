@@ -27,8 +27,9 @@
 //! The axle stage's trajectories are off by 3.6 cm RMS at the impacts on the twin's held-out
 //! bogies (whole axles by up to 14 cm at 30 m/s, where heavy flats' ring-down moves the
 //! quasi-static peaks it times). The fit also gives each axle a shift of its origin time
-//! (one more, linearised, column per axle): with it, the impact positions are 2.1 cm RMS off
-//! (120 held-out rows, seed 2; `docs/model.md`, session 25).
+//! (one more column per axle, two Gauss-Newton steps): with it, the impact positions are
+//! 2.1 cm RMS off on 120 held-out rows and 2.2 cm on the 300-row held-out set (seed 2;
+//! `docs/model.md`, session 25).
 
 use crate::filter::Sos;
 use crate::passage::AxleTrack;

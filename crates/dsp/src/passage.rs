@@ -1697,80 +1697,117 @@ pub(crate) fn analyse(
     // the quasi-static band clean, its ring-down is far above the low-pass) through the
     // low-pass of the train's speed, the gaps (widened by half the low-pass' period) left
     // out, and each run of samples at a sensor's range limit given its own two columns.
-    let fitted_full: [Vec<Option<(f64, f64)>>; 2] = match &plan.influence {
-        Some(tab) => {
-            let (fc_w, lp_w) = &plan.lp_bank[bank_for(pa.mean_speed_mps)];
-            let mut yw = filt_working(lp_w, &unbridged, &working, &mut scratch);
-            for &c in &working {
-                yw[c].iter_mut().for_each(|x| *x *= pol);
-            }
-            let mw = mask_either(*fc_w, false);
-            // A run of saturated blocks is one clip (split every 8 blocks, 10 ms at 800 Hz),
-            // at its middle.
-            let clips: Vec<Vec<f64>> = (0..N_CHANNELS)
-                .map(|c| {
-                    let mut ev = Vec::new();
-                    let mut k = 0;
-                    while k < nd {
-                        if satd[c][k] {
-                            let s0 = k;
-                            while k < nd && satd[c][k] && k - s0 < 8 {
+    // Two stages: a first fit gives every axle on each rail a speed column (as well as its
+    // shift), and the mean of their speed factors rescales the train's trajectories (the axle
+    // stage's speed error is the train's, and one axle's speed column is noisy at low speed:
+    // weighing with it made the loads worse); the second weighs the wheels at that speed
+    // with the shift columns only.
+    let (fitted_full, weighed_axles): ([Vec<Option<crate::weigh::AxleFit>>; 2], Vec<AxleTrack>) =
+        match &plan.influence {
+            Some(tab) => {
+                let (fc_w, lp_w) = &plan.lp_bank[bank_for(pa.mean_speed_mps)];
+                let mut yw = filt_working(lp_w, &unbridged, &working, &mut scratch);
+                for &c in &working {
+                    yw[c].iter_mut().for_each(|x| *x *= pol);
+                }
+                let mw = mask_either(*fc_w, false);
+                // A run of saturated blocks is one clip (split every 8 blocks, 10 ms at 800 Hz),
+                // at its middle.
+                let clips: Vec<Vec<f64>> = (0..N_CHANNELS)
+                    .map(|c| {
+                        let mut ev = Vec::new();
+                        let mut k = 0;
+                        while k < nd {
+                            if satd[c][k] {
+                                let s0 = k;
+                                while k < nd && satd[c][k] && k - s0 < 8 {
+                                    k += 1;
+                                }
+                                ev.push(((s0 + k) as f64 * 0.5) * d as f64 / fs);
+                            } else {
                                 k += 1;
                             }
-                            ev.push(((s0 + k) as f64 * 0.5) * d as f64 / fs);
-                        } else {
-                            k += 1;
                         }
-                    }
-                    ev
-                })
-                .collect();
-            let tau: Vec<f64> = axles.iter().map(|a| t_rel(a.t_origin_ns)).collect();
-            let mut notes = Vec::new();
-            let fits = std::array::from_fn(|r| {
-                let sig = crate::weigh::RailSignals {
-                    chs: &rail_chs[r],
-                    sensor_x_m: &plan.sensor_x_m,
-                    y: &yw,
-                    mask: &mw,
-                    lowpass: lp_w,
-                    fs_dec_hz: fsd,
-                    t0_s: plan.dec_center / fs,
-                    clips: &clips,
+                        ev
+                    })
+                    .collect();
+                let sigs: [crate::weigh::RailSignals<'_>; 2] =
+                    std::array::from_fn(|r| crate::weigh::RailSignals {
+                        chs: &rail_chs[r],
+                        sensor_x_m: &plan.sensor_x_m,
+                        y: &yw,
+                        mask: &mw,
+                        lowpass: lp_w,
+                        fs_dec_hz: fsd,
+                        t0_s: plan.dec_center / fs,
+                        clips: &clips,
+                    });
+                let fit_all = |axl: &[AxleTrack], notes: &mut Vec<String>| {
+                    let tau: Vec<f64> = axl.iter().map(|a| t_rel(a.t_origin_ns)).collect();
+                    let out: [Vec<Option<crate::weigh::AxleFit>>; 2] = std::array::from_fn(|r| {
+                        crate::weigh::fit_rail_loads(tab, &sigs[r], axl, &tau).unwrap_or_else(|e| {
+                            notes.push(format!("rail {r}: static loads not fitted: {e}"));
+                            vec![None; axl.len()]
+                        })
+                    });
+                    out
                 };
-                crate::weigh::fit_rail_loads(tab, &sig, &axles, &tau).unwrap_or_else(|e| {
-                    notes.push(format!("rail {r}: static loads not fitted: {e}"));
-                    vec![None; axles.len()]
-                })
-            });
-            pa.notes.extend(notes);
-            fits
-        }
-        None => [Vec::new(), Vec::new()],
-    };
-    // Each axle's origin-time shift from the fit (the mean over the rails that weighed it),
-    // when it moves the axle by at most `weigh::SHIFT_MAX_M`: the impact positions are read
-    // off the trajectory shifted by it.
-    let axle_shift_s: Vec<f64> = axles
+                // The first stage's failures are the second's: not noted.
+                let tau: Vec<f64> = axles.iter().map(|a| t_rel(a.t_origin_ns)).collect();
+                let scales: Vec<f64> = (0..2)
+                    .flat_map(|r| {
+                        crate::weigh::fit_rail_speeds(tab, &sigs[r], &axles, &tau)
+                            .unwrap_or_default()
+                    })
+                    .flatten()
+                    .filter(|s| s.is_finite() && (s - 1.0).abs() <= crate::weigh::SPEED_MAX)
+                    .collect();
+                let x_c = match (rail_chs[0].is_empty(), rail_chs[1].is_empty()) {
+                    (false, true) => sigs[0].centre_m(),
+                    (true, false) => sigs[1].centre_m(),
+                    _ => 0.5 * (sigs[0].centre_m() + sigs[1].centre_m()),
+                };
+                let axles_w: Vec<AxleTrack> = if scales.is_empty() {
+                    axles.clone()
+                } else {
+                    let s = scales.iter().sum::<f64>() / scales.len() as f64;
+                    axles
+                        .iter()
+                        .map(|a| crate::weigh::rescale_track(a, s, x_c))
+                        .collect()
+                };
+                let mut notes = Vec::new();
+                let fits = fit_all(&axles_w, &mut notes);
+                pa.notes.extend(notes);
+                (fits, axles_w)
+            }
+            None => ([Vec::new(), Vec::new()], axles.clone()),
+        };
+    // Each axle's trajectory as the fit lined it up: the train's speed factor (above), then
+    // the origin-time shift, the mean over the rails that weighed the axle, when it moves the
+    // axle by at most `weigh::SHIFT_MAX_M`. The impact positions and the speeds are read off
+    // it.
+    let fitted_axles: Vec<AxleTrack> = weighed_axles
         .iter()
         .enumerate()
         .map(|(j, a)| {
             let v: Vec<f64> = (0..2)
-                .filter_map(|r| fitted_full[r].get(j).copied().flatten().map(|x| x.1))
+                .filter_map(|r| fitted_full[r].get(j).copied().flatten().map(|x| x.shift_s))
                 .filter(|d| d.is_finite() && (d * a.speed_mps).abs() <= crate::weigh::SHIFT_MAX_M)
                 .collect();
-            if v.is_empty() {
-                0.0
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
+            let mut b = a.clone();
+            if !v.is_empty() {
+                let d = v.iter().sum::<f64>() / v.len() as f64;
+                b.t_origin_ns += (d * 1e9).round() as i64;
             }
+            b
         })
         .collect();
     let fitted_loads: [Vec<Option<f64>>; 2] =
-        std::array::from_fn(|r| fitted_full[r].iter().map(|x| x.map(|v| v.0)).collect());
+        std::array::from_fn(|r| fitted_full[r].iter().map(|x| x.map(|v| v.load_n)).collect());
     let mut buf = Vec::new();
     let mut fb = Vec::new();
-    for (ai, a) in axles.iter().enumerate() {
+    for (ai, a) in fitted_axles.iter().enumerate() {
         for r in 0..2 {
             let side = side_of(r);
             let mut flags: Vec<QualityFlag> = Vec::new();
@@ -1845,16 +1882,8 @@ pub(crate) fn analyse(
                 ));
             }
             let imp = chosen[ai][r].map(|(t, x, q)| {
-                let d = axle_shift_s[ai];
-                (
-                    t,
-                    if d != 0.0 {
-                        a.position_m(to_ns(t - d))
-                    } else {
-                        x
-                    },
-                    q,
-                )
+                let moved = *a != axles[ai];
+                (t, if moved { a.position_m(to_ns(t)) } else { x }, q)
             });
             let (t_f, x_f) = match imp {
                 Some((t, x, _)) => (t, x),
@@ -2000,6 +2029,7 @@ pub(crate) fn analyse(
             // The strike's contact force, deconvolved from the rail's working sensors (the
             // clipped ones left out, unless every one clipped: then their clipped signals,
             // under the `saturated` flag above, as for the features).
+            let mut refined: Option<(f64, f64, f64)> = None;
             let strike_force_n = match (&plan.strike, imp) {
                 (Some(est), Some((_, x_imp, _))) => {
                     let n_w = est.window_samples() as i64;
@@ -2037,7 +2067,20 @@ pub(crate) fn analyse(
                                 accel_mps2: b,
                             })
                             .collect();
-                        est.estimate(x_imp, &wins)
+                        // The deconvolved force peaks at the strike: its time (within the
+                        // +-2 ms search) places the strike on the trajectory, and the force is
+                        // deconvolved again there. The burst's peak at the loudest sensor,
+                        // less the bending waves' travel, comes 0.2 ms before the contact
+                        // force's peak above 20 m/s and 0.9 +- 0.6 ms before it below 15 m/s
+                        // (twin, held-out seed 2); the deconvolved peak is within
+                        // -0.002 +- 0.078 ms of it (docs/model.md, session 26).
+                        est.estimate_timed(x_imp, &wins).and_then(|(_, off)| {
+                            // Offsets count from the window's impact sample.
+                            let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
+                            let x2 = a.position_m(to_ns(t2));
+                            refined = imp.map(|(_, _, q)| (t2, x2, q));
+                            est.estimate(x2, &wins)
+                        })
                     };
                     match outcome {
                         Ok(f) => Some(f),
@@ -2095,7 +2138,7 @@ pub(crate) fn analyse(
             let mut corrected = None;
             let mut severity = None;
             if let (Some(f), Some(t)) = (features, &plan.corrections) {
-                let (cf, cflags) = t.apply(&f, x_f, speed, load);
+                let (cf, cflags) = t.apply(&f, refined.map_or(x_f, |r| r.1), speed, load);
                 let withhold = !cflags.is_empty() || speed_bad || stopped || uncompensated;
                 flags.extend(cflags);
                 if !withhold {
@@ -2110,6 +2153,7 @@ pub(crate) fn analyse(
                     "no correction table loaded: corrected features and severity withheld".into(),
                 ));
             }
+            let imp = refined.or(imp);
             let impact_time_ns = imp.map(|(t, _, _)| to_ns(t));
             pa.records.push(WheelRecord {
                 train_index,

@@ -150,6 +150,7 @@ pub struct StrikeEstimator {
     transfer: Arc<dyn StrikeTransfer>,
     opts: StrikeOptions,
     n: usize,
+    fs_hz: f64,
     pre: usize,
     search: usize,
     bins: Vec<usize>,
@@ -223,6 +224,7 @@ impl StrikeEstimator {
             transfer,
             opts,
             n,
+            fs_hz,
             pre,
             search,
             bins: opts.bins(fs_hz).into_iter().map(|(j, _)| j).collect(),
@@ -257,6 +259,16 @@ impl StrikeEstimator {
     /// impact time at `pre_samples`). `Err` names what was wrong: no sensor, a window of the
     /// wrong length, or a load point the transfer does not cover.
     pub fn estimate(&self, x_load_m: f64, sensors: &[SensorWindow<'_>]) -> Result<f64, String> {
+        self.estimate_timed(x_load_m, sensors).map(|(f, _)| f)
+    }
+
+    /// [`Self::estimate`] with the time of the deconvolved force's peak, s after the impact
+    /// time the windows were cut at.
+    pub fn estimate_timed(
+        &self,
+        x_load_m: f64,
+        sensors: &[SensorWindow<'_>],
+    ) -> Result<(f64, f64), String> {
         if sensors.is_empty() {
             return Err("no working sensor".into());
         }
@@ -302,12 +314,19 @@ impl StrikeEstimator {
         self.inv.process(&mut buf);
         let lo = self.pre.saturating_sub(self.search);
         let hi = (self.pre + self.search + 1).min(self.n);
-        let peak = buf[lo..hi]
+        let (i_pk, peak) = buf[lo..hi]
             .iter()
             .map(|c| c.re / self.n as f64)
-            .fold(f64::NEG_INFINITY, f64::max);
+            .enumerate()
+            .fold(
+                (0, f64::NEG_INFINITY),
+                |m, (i, v)| if v > m.1 { (i, v) } else { m },
+            );
         if peak.is_finite() {
-            Ok(peak)
+            Ok((
+                peak,
+                (lo + i_pk) as f64 / self.fs_hz - self.pre as f64 / self.fs_hz,
+            ))
         } else {
             Err("deconvolved force not finite".into())
         }
@@ -469,6 +488,49 @@ mod tests {
             .estimate(2.0, &[])
             .unwrap_err()
             .contains("no working sensor"));
+    }
+
+    /// The deconvolved force's peak time: a pulse centred 13 samples (0.51 ms) after, or 30
+    /// before, the window's impact sample comes back at that offset within one sample, and
+    /// its force as with the pulse on the impact sample.
+    #[test]
+    fn the_deconvolved_peak_gives_the_strike_time() {
+        let fs = 25_600.0;
+        let opts = StrikeOptions::default();
+        let tr = Arc::new(Sdof {
+            f: opts.frequencies_hz(fs),
+        });
+        let est = StrikeEstimator::new(tr, opts, fs).unwrap();
+        let (n, pre) = (est.window_samples(), est.pre_samples());
+        let xs = [2.1, 2.7, 3.3];
+        for (x, width, lag) in [(2.5, 0.4e-3, 13i64), (3.0, 0.25e-3, -30)] {
+            let (acc, _) = synth(fs, n, (pre as i64 + lag) as usize, x, &xs, 100e3, width);
+            let wins: Vec<SensorWindow> = xs
+                .iter()
+                .zip(&acc)
+                .map(|(x_m, a)| SensorWindow {
+                    x_m: *x_m,
+                    accel_mps2: a,
+                })
+                .collect();
+            let (f, off) = est.estimate_timed(x, &wins).unwrap();
+            let want = lag as f64 / fs;
+            assert!(
+                (off - want).abs() <= 1.0 / fs + 1e-12,
+                "x {x}: peak {off:e} s after the impact sample, pulse at {want:e} s"
+            );
+            let (acc0, _) = synth(fs, n, pre, x, &xs, 100e3, width);
+            let wins0: Vec<SensorWindow> = xs
+                .iter()
+                .zip(&acc0)
+                .map(|(x_m, a)| SensorWindow {
+                    x_m: *x_m,
+                    accel_mps2: a,
+                })
+                .collect();
+            let f0 = est.estimate(x, &wins0).unwrap();
+            assert!((f / f0 - 1.0).abs() < 0.01, "x {x}: {f} against {f0}");
+        }
     }
 
     fn band_limited_peak(

@@ -30,6 +30,23 @@
 //! (one more column per axle, two Gauss-Newton steps): with it, the impact positions are
 //! 2.1 cm RMS off on 120 held-out rows and 2.2 cm on the 300-row held-out set (seed 2;
 //! `docs/model.md`, session 25).
+//!
+//! The axle stage's speed is the train's, 1.7 % RMS off on the held-out set, and a wheel
+//! weighed at a speed 1 % off is about 2 % off (the signature scales with v^2). So
+//! [`fit_rail_speeds`] gives each axle a speed column as well (its templates' derivative in
+//! its relative speed about its time at the rail's centre, coefficient load x relative
+//! change). One axle's speed column is noisy at low speed, and weighing with it made the
+//! held-out loads worse (5.9 to 7.0 % RMS), so the passage uses it in two stages
+//! (`passage.rs`): the mean speed factor over the train's axles and rails rescales the
+//! trajectories, and [`fit_rail_loads`] weighs the wheels at that speed without speed
+//! columns. Held-out (seed 2, `docs/model.md`, session 26): speed 1.72 to 1.26 % RMS (0.4-1.2 %
+//! above 15 m/s), loads 6.0 % RMS on all 300 wheels as before but 5.2 to 4.8 % on the 148
+//! flat wheels with an impact (better above 15 m/s, worse at 10-15 m/s, where the sensors'
+//! noise rules the signature).
+//!
+//! Each axle's templates on the rail's sensors (and their speed columns) share one window and
+//! go through the low-pass together (`Sos::filtfilt_many`); the products of the normal
+//! equations are plain dot products over the samples left in.
 
 use crate::filter::Sos;
 use crate::passage::AxleTrack;
@@ -128,41 +145,115 @@ pub(crate) struct RailSignals<'a> {
 
 /// The static loads of `axles` (origin times `tau_s`, relative seconds) on one rail, N, by the
 /// least-squares fit of the module's doc, each with the shift of its origin time, s, that
-/// lines its template up best with the signals: `(load, shift)`. The shift is linearised: one
-/// more column per axle, its templates' derivative in the origin time (minus their time
-/// derivative), whose coefficient is load x shift. `None` for an axle whose signature the
-/// mask hides (less than 30 % of its energy left) or whose fitted load is not positive.
-/// `Err` when the table lacks a sensor's position.
+/// lines its template up best with the signals. The shift is linearised: one more column per
+/// axle, its templates' derivative in the origin time (minus their time derivative), whose
+/// coefficient is load x shift. `None` for an axle whose signature the mask hides (less than
+/// 30 % of its energy left) or whose fitted load is not positive. `Err` when the table lacks
+/// a sensor's position.
 pub(crate) fn fit_rail_loads(
     tab: &InfluenceTable,
     sig: &RailSignals<'_>,
     axles: &[AxleTrack],
     tau_s: &[f64],
-) -> Result<Vec<Option<(f64, f64)>>, String> {
+) -> Result<Vec<Option<AxleFit>>, String> {
     // One Gauss-Newton step more: the templates rebuilt at the shifted origin times (a shift
     // the linearisation gets within about 1 % leaves a load 1 % low at 3 ms and 20 m/s; the
     // second fit has it within 0.1 %). A shift that would move an axle by more than
     // `SHIFT_MAX_M` is not applied.
-    let first = fit_once(tab, sig, axles, tau_s)?;
+    let x_c = sig.centre_m();
+    let first = fit_once(tab, sig, axles, tau_s, x_c, false)?;
     let tau2: Vec<f64> = tau_s
         .iter()
         .zip(axles)
         .zip(&first)
         .map(|((t, a), r)| match r {
-            Some((_, d)) if (d * a.speed_mps).abs() <= SHIFT_MAX_M => t + d,
+            Some((_, d, _)) if (d * a.speed_mps).abs() <= SHIFT_MAX_M => t + d,
             _ => *t,
         })
         .collect();
-    let second = fit_once(tab, sig, axles, &tau2)?;
+    let second = fit_once(tab, sig, axles, &tau2, x_c, false)?;
     Ok(second
         .into_iter()
         .zip(tau2.iter().zip(tau_s))
-        .map(|(r, (t2, t))| r.map(|(f, d)| (f, d + (t2 - t))))
+        .map(|(r, (t2, t))| {
+            r.map(|(f, d, _)| AxleFit {
+                load_n: f,
+                shift_s: d + (t2 - t),
+            })
+        })
         .collect())
 }
 
+/// Each axle's speed factor on one rail (`1 +` the fitted relative change): a fit of
+/// [`fit_rail_loads`]'s kind with a speed column per axle as well, its templates'
+/// derivative in the axle's relative speed about its time at the rail's centre (coefficient
+/// load x relative change). `None` where a load would not be reported. The passage rescales
+/// its trajectories by the mean over the train and then weighs without speed columns.
+pub(crate) fn fit_rail_speeds(
+    tab: &InfluenceTable,
+    sig: &RailSignals<'_>,
+    axles: &[AxleTrack],
+    tau_s: &[f64],
+) -> Result<Vec<Option<f64>>, String> {
+    // Two Gauss-Newton steps, as for the loads: the second with each axle's templates rebuilt
+    // at its first-step speed and shift (one linearised step leaves a speed 2 % off 0.35 %
+    // off on the tests' scene, two 0.07 %).
+    let x_c = sig.centre_m();
+    let first = fit_once(tab, sig, axles, tau_s, x_c, true)?;
+    let mut axles2 = axles.to_vec();
+    let mut tau2 = tau_s.to_vec();
+    let mut scale1 = vec![1.0; axles.len()];
+    for (j, r) in first.iter().enumerate() {
+        if let Some((_, d, s)) = *r {
+            if (d * axles[j].speed_mps).abs() <= SHIFT_MAX_M && s.abs() <= SPEED_MAX {
+                let b = rescale_track(&axles[j], 1.0 + s, x_c);
+                tau2[j] = tau_s[j] + axles[j].dt_at_s(x_c) - b.dt_at_s(x_c) + d;
+                axles2[j] = b;
+                scale1[j] = 1.0 + s;
+            }
+        }
+    }
+    let second = fit_once(tab, sig, &axles2, &tau2, x_c, true)?;
+    Ok(second
+        .into_iter()
+        .zip(first)
+        .enumerate()
+        .map(|(j, (r2, r1))| {
+            r1?;
+            let s2 = r2.map_or(0.0, |(_, _, s)| s);
+            Some(scale1[j] * if s2.abs() <= SPEED_MAX { 1.0 + s2 } else { 1.0 })
+        })
+        .collect())
+}
+
+/// One axle's result of [`fit_rail_loads`]: its static load and the shift of its origin time
+/// that lines its templates up best with the signals.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct AxleFit {
+    /// Static load, N.
+    pub load_n: f64,
+    /// Origin-time shift, s.
+    pub shift_s: f64,
+}
+
+/// `a` with its speed (and acceleration) multiplied by `s` about its time at `x_c`.
+pub(crate) fn rescale_track(a: &AxleTrack, s: f64, x_c: f64) -> AxleTrack {
+    let t_c = a.dt_at_s(x_c);
+    let mut b = a.clone();
+    b.speed_mps *= s;
+    b.accel_mps2 *= s * s;
+    b.t_origin_ns += ((t_c - b.dt_at_s(x_c)) * 1e9).round() as i64;
+    b
+}
+
+/// Largest relative speed change the fit applies.
+pub(crate) const SPEED_MAX: f64 = 0.05;
+
 /// Largest move of an axle by the first fit's shift, m, for the second fit's templates.
 pub(crate) const SHIFT_MAX_M: f64 = 0.3;
+
+/// One axle's result of a linearised fit: load, origin-time shift and relative speed change.
+type FitStep = (f64, f64, f64);
 
 /// One linearised fit of [`fit_rail_loads`].
 fn fit_once(
@@ -170,7 +261,9 @@ fn fit_once(
     sig: &RailSignals<'_>,
     axles: &[AxleTrack],
     tau_s: &[f64],
-) -> Result<Vec<Option<(f64, f64)>>, String> {
+    x_c: f64,
+    fit_speed: bool,
+) -> Result<Vec<Option<FitStep>>, String> {
     let na = axles.len();
     let nc = sig.chs.len();
     if na == 0 || nc == 0 {
@@ -181,17 +274,31 @@ fn fit_once(
     // The filter's settling either side of the reach, m of track: a few of its periods at
     // the axle's speed.
     let mut templates: Vec<(usize, usize, usize, Vec<f64>)> = Vec::new(); // (sensor i, axle, k0, T)
+                                                                          // Speed columns: each template's derivative in the axle's relative speed at a fixed time
+                                                                          // at the rail's centre `x_c` (the load point moves by `v (t - t_c)` per unit), column
+                                                                          // na + n_clip + na + axle.
+    let mut speed_t: Vec<(usize, usize, usize, Vec<f64>)> = Vec::new();
     let mut scratch = Vec::new();
     let fc = sig.lowpass_cutoff_hz_hint();
-    for (ci, &c) in sig.chs.iter().enumerate() {
+    let mut p_of = Vec::with_capacity(nc);
+    for &c in sig.chs {
         let xs = sig.sensor_x_m[c];
-        let p = tab
-            .index_of(xs)
-            .ok_or_else(|| format!("no influence line for the sensor at {xs:.3} m"))?;
-        for (j, a) in axles.iter().enumerate() {
-            let v = a.speed_mps.max(0.1);
-            let settle_m = 3.0 * v / fc;
-            let r = REACH_M + settle_m;
+        p_of.push(
+            tab.index_of(xs)
+                .ok_or_else(|| format!("no influence line for the sensor at {xs:.3} m"))?,
+        );
+    }
+    // Each axle's templates span the union over the rail's sensors of the influence line's
+    // reach either side of each sensor, plus the filter's settling (a few of its periods at
+    // the axle's speed), so that all of them, and their speed columns, share one window and
+    // go through the low-pass together.
+    for (j, a) in axles.iter().enumerate() {
+        let v = a.speed_mps.max(0.1);
+        let r = REACH_M + 3.0 * v / fc;
+        let mut seen: Vec<usize> = Vec::with_capacity(nc);
+        let mut win: Option<(f64, f64)> = None;
+        for (ci, &c) in sig.chs.iter().enumerate() {
+            let xs = sig.sensor_x_m[c];
             let (ta, tb) = (tau_s[j] + a.dt_at_s(xs - r), tau_s[j] + a.dt_at_s(xs + r));
             let (ta, tb) = (ta.min(tb), ta.max(tb));
             let k0 = ((ta - sig.t0_s) * fsd).floor().max(1.0);
@@ -199,20 +306,59 @@ fn fit_once(
             if !k0.is_finite() || !k1.is_finite() || k1 <= k0 + 4.0 {
                 continue;
             }
-            let (k0, k1) = (k0 as usize, k1 as usize);
+            seen.push(ci);
+            win = Some(win.map_or((k0, k1), |(w0, w1): (f64, f64)| (w0.min(k0), w1.max(k1))));
+        }
+        let Some((k0, k1)) = win else {
+            continue;
+        };
+        let (k0, k1) = (k0 as usize, k1 as usize);
+        let t_c = tau_s[j] + a.dt_at_s(x_c);
+        // The signature as a positive peak: minus the curvature of the deflection in time.
+        let minus_curvature = |u: &[f64]| -> Vec<f64> {
+            (1..u.len() - 1)
+                .map(|i| -(u[i + 1] - 2.0 * u[i] + u[i - 1]) * fsd * fsd)
+                .collect()
+        };
+        let mut accs: Vec<Vec<f64>> = Vec::with_capacity(2 * seen.len());
+        let mut speed_accs: Vec<Vec<f64>> = Vec::new();
+        for &ci in &seen {
+            let p = p_of[ci];
             let u: Vec<f64> = (k0 - 1..=k1 + 1)
                 .map(|k| {
                     let t = k as f64 / fsd + sig.t0_s;
                     tab.at(p, a.position_at_s(t - tau_s[j]))
                 })
                 .collect();
-            // The signature as a positive peak: minus the curvature of the deflection in time.
-            let acc: Vec<f64> = (1..u.len() - 1)
-                .map(|i| -(u[i + 1] - 2.0 * u[i] + u[i - 1]) * fsd * fsd)
-                .collect();
-            let mut t = vec![0.0; acc.len()];
-            sig.lowpass.filtfilt(&acc, &mut t, &mut scratch);
-            templates.push((ci, j, k0, t));
+            if fit_speed {
+                // The speed column's deflection: G'(x) d v (t - t_c), which is
+                // du/dt (t - t_c) (exactly so at constant speed).
+                let m = u.len();
+                let us: Vec<f64> = (0..m)
+                    .map(|i| {
+                        let (i1, i0) = ((i + 1).min(m - 1), i.saturating_sub(1));
+                        let t = (k0 - 1 + i) as f64 / fsd + sig.t0_s;
+                        (u[i1] - u[i0]) * fsd / (i1 - i0) as f64 * (t - t_c)
+                    })
+                    .collect();
+                speed_accs.push(minus_curvature(&us));
+            }
+            accs.push(minus_curvature(&u));
+        }
+        let n_load = accs.len();
+        accs.extend(speed_accs);
+        let mut outs: Vec<Vec<f64>> = vec![vec![0.0; k1 - k0 + 1]; accs.len()];
+        for (ins, os) in accs.chunks(12).zip(outs.chunks_mut(12)) {
+            let ins: Vec<&[f64]> = ins.iter().map(Vec::as_slice).collect();
+            let mut os: Vec<&mut [f64]> = os.iter_mut().map(Vec::as_mut_slice).collect();
+            sig.lowpass.filtfilt_many(&ins, &mut os, &mut scratch);
+        }
+        for (i, t) in outs.into_iter().enumerate() {
+            if i < n_load {
+                templates.push((seen[i], j, k0, t));
+            } else {
+                speed_t.push((seen[i - n_load], j, k0, t));
+            }
         }
     }
     // A sample at the sensor's range limit cuts the top off a strike: what the clip removed,
@@ -275,6 +421,12 @@ fn fit_once(
         }
         n_extra += na;
     }
+    if fit_speed {
+        for (ci, j, k0, t) in speed_t {
+            templates.push((ci, na + n_clip + na + j, k0, t));
+        }
+        n_extra += na;
+    }
     // Normal equations: axles 0..na, the clip columns, then one constant per sensor.
     let na_s = na + n_extra;
     let n = na_s + nc;
@@ -293,38 +445,40 @@ fn fit_once(
         let lo = mine.iter().map(|t| t.2).min().unwrap_or(0);
         let hi = mine.iter().map(|t| t.2 + t.3.len()).max().unwrap_or(0);
         let o = na_s + ci;
-        for k in lo..hi {
-            if !m[k] {
-                ata[o * n + o] += 1.0;
-                aty[o] += y[k];
-            }
-        }
-        for (ia, ta) in mine.iter().enumerate() {
-            let ja = ta.1;
-            for (i, &va) in ta.3.iter().enumerate() {
-                let k = ta.2 + i;
-                if ja < na {
-                    e_full[ja] += va * va;
-                }
-                if m[k] {
-                    continue;
-                }
-                if ja < na {
-                    e_vis[ja] += va * va;
-                }
-                aty[ja] += va * y[k];
-                ata[ja * n + o] += va;
-                ata[o * n + ja] += va;
-            }
-            for tb in mine.iter().skip(ia) {
-                let jb = tb.1;
-                let (s, e) = (ta.2.max(tb.2), (ta.2 + ta.3.len()).min(tb.2 + tb.3.len()));
-                let mut acc = 0.0;
-                for k in s..e {
-                    if !m[k] {
-                        acc += ta.3[k - ta.2] * tb.3[k - tb.2];
+        // The samples left out are zeroed in the signal and in every template, so that each
+        // product below is a plain dot product.
+        let ym: Vec<f64> = (lo..hi).map(|k| if m[k] { 0.0 } else { y[k] }).collect();
+        ata[o * n + o] += (lo..hi).filter(|&k| !m[k]).count() as f64;
+        aty[o] += ym.iter().sum::<f64>();
+        let tm: Vec<Vec<f64>> = mine
+            .iter()
+            .map(|t| {
+                let mut v = t.3.clone();
+                for (i, x) in v.iter_mut().enumerate() {
+                    if m[t.2 + i] {
+                        *x = 0.0;
                     }
                 }
+                v
+            })
+            .collect();
+        for (ia, ta) in mine.iter().enumerate() {
+            let (ja, va) = (ta.1, &tm[ia]);
+            if ja < na {
+                e_full[ja] += dot(&ta.3, &ta.3);
+                e_vis[ja] += dot(va, va);
+            }
+            aty[ja] += dot(va, &ym[ta.2 - lo..]);
+            let sum: f64 = va.iter().sum();
+            ata[ja * n + o] += sum;
+            ata[o * n + ja] += sum;
+            for (ib, tb) in mine.iter().enumerate().skip(ia) {
+                let jb = tb.1;
+                let (s, e) = (ta.2.max(tb.2), (ta.2 + ta.3.len()).min(tb.2 + tb.3.len()));
+                if e <= s {
+                    continue;
+                }
+                let acc = dot(&va[s - ta.2..e - ta.2], &tm[ib][s - tb.2..e - tb.2]);
                 ata[ja * n + jb] += acc;
                 if ja != jb {
                     ata[jb * n + ja] += acc;
@@ -352,12 +506,30 @@ fn fit_once(
         .map(|j| {
             let seen = e_full[j] > 0.0 && e_vis[j] >= MIN_VISIBLE * e_full[j];
             let delta = f[na + n_clip + j] / f[j];
-            (seen && f[j].is_finite() && f[j] > 0.0).then_some((f[j], delta))
+            let ds = if fit_speed {
+                f[na + n_clip + na + j] / f[j]
+            } else {
+                0.0
+            };
+            (seen && f[j].is_finite() && f[j] > 0.0).then_some((f[j], delta, ds))
         })
         .collect())
 }
 
 impl RailSignals<'_> {
+    /// The middle of the rail's working sensors, m.
+    pub(crate) fn centre_m(&self) -> f64 {
+        let xs = self.chs.iter().map(|&c| self.sensor_x_m[c]);
+        let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+            (l.min(x), h.max(x))
+        });
+        if lo.is_finite() {
+            0.5 * (lo + hi)
+        } else {
+            0.0
+        }
+    }
+
     /// The low-pass' cut-off, Hz, for the settling margin (from its gain: where it falls to
     /// 1/2 in the forward-backward pass).
     fn lowpass_cutoff_hz_hint(&self) -> f64 {
@@ -368,6 +540,26 @@ impl RailSignals<'_> {
         }
         f
     }
+}
+
+/// `sum a_i b_i` over the shorter of the two, in eight running sums (so that it vectorises).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 /// Solves `a x = b` for symmetric positive definite `a` (`n x n`, row-major, overwritten by
@@ -528,19 +720,33 @@ mod tests {
         fn fit(&self, n_axles: usize, mask: &[Vec<bool>], clips: &[Vec<f64>]) -> Vec<Option<f64>> {
             self.fit_at(n_axles, mask, clips, &self.tau)
                 .into_iter()
-                .map(|x| x.map(|v| v.0))
+                .map(|x| x.map(|v| v.load_n))
                 .collect()
         }
 
-        /// The fit with the axles' origin times taken as `tau`: (load, origin-time shift).
+        /// The fit with the axles' origin times taken as `tau`.
         fn fit_at(
             &self,
             n_axles: usize,
             mask: &[Vec<bool>],
             clips: &[Vec<f64>],
             tau: &[f64],
-        ) -> Vec<Option<(f64, f64)>> {
-            let sig = RailSignals {
+        ) -> Vec<Option<AxleFit>> {
+            let sig = self.signals(mask, clips);
+            let axles: Vec<AxleTrack> = tau[..n_axles].iter().map(|t| axle(*t, V)).collect();
+            fit_rail_loads(&self.tab, &sig, &axles, &tau[..n_axles]).unwrap()
+        }
+
+        /// The speed factors with the axles' origin times right and their speed taken as `v`.
+        fn speeds_at(&self, v: f64) -> Vec<Option<f64>> {
+            let (mask, clips) = (vec![vec![false; ND]; 6], vec![Vec::new(); 6]);
+            let sig = self.signals(&mask, &clips);
+            let axles: Vec<AxleTrack> = self.tau.iter().map(|t| axle(*t, v)).collect();
+            fit_rail_speeds(&self.tab, &sig, &axles, &self.tau).unwrap()
+        }
+
+        fn signals<'a>(&'a self, mask: &'a [Vec<bool>], clips: &'a [Vec<f64>]) -> RailSignals<'a> {
+            RailSignals {
                 chs: &[0, 1, 2],
                 sensor_x_m: &self.sensor_x,
                 y: &self.y,
@@ -549,9 +755,7 @@ mod tests {
                 fs_dec_hz: FSD,
                 t0_s: T0,
                 clips,
-            };
-            let axles: Vec<AxleTrack> = tau[..n_axles].iter().map(|t| axle(*t, V)).collect();
-            fit_rail_loads(&self.tab, &sig, &axles, &tau[..n_axles]).unwrap()
+            }
         }
     }
 
@@ -567,7 +771,11 @@ mod tests {
         let clear = vec![vec![false; ND]; 6];
         let exact = sc.fit_at(2, &clear, &no_clips, &sc.tau);
         for (j, r) in exact.iter().enumerate() {
-            let (f, d) = r.unwrap();
+            let AxleFit {
+                load_n: f,
+                shift_s: d,
+                ..
+            } = r.unwrap();
             assert!(
                 d.abs() < 5e-5,
                 "wheel {j}: shift {d} s at its true origin time"
@@ -578,7 +786,11 @@ mod tests {
         let tau_model = [sc.tau[0] - off[0], sc.tau[1] - off[1]];
         let got = sc.fit_at(2, &clear, &no_clips, &tau_model);
         for j in 0..2 {
-            let (f, d) = got[j].unwrap();
+            let AxleFit {
+                load_n: f,
+                shift_s: d,
+                ..
+            } = got[j].unwrap();
             eprintln!(
                 "wheel {j}: shift {:.3} ms for {:.3} ms, {f:.0} N for {} N",
                 d * 1e3,
@@ -595,6 +807,28 @@ mod tests {
                 "wheel {j}: {f} N for {} N",
                 sc.loads[j]
             );
+        }
+    }
+
+    /// A trajectory whose speed is off (2 % high and 3 % low, with the origin times right):
+    /// the speed columns give the speed factor that puts it back within 0.2 % (a fifth of the
+    /// 1 % the DSP's speed must meet; a signature read with the speed 2 % off weighs about
+    /// 4 % off, as it scales with v^2). Measured: 0.07 / 0.06 % and 0.13 / 0.13 % left after
+    /// the two Gauss-Newton steps (one step alone left 0.35 % of the 2 %). At the true speed
+    /// the factor is within 1e-4 of one.
+    #[test]
+    fn an_axle_whose_speed_is_off_is_rescaled_by_its_speed_column() {
+        let sc = Scene::new(|_, _| 0.0);
+        for s in sc.speeds_at(V) {
+            let s = s.unwrap();
+            assert!((s - 1.0).abs() < 1e-4, "speed factor {s} at the true speed");
+        }
+        for off in [0.02, -0.03] {
+            for (j, s) in sc.speeds_at(V * (1.0 + off)).into_iter().enumerate() {
+                let v = V * (1.0 + off) * s.unwrap();
+                eprintln!("speed {:+.0} %, wheel {j}: {v:.4} m/s", off * 100.0);
+                assert!((v / V - 1.0).abs() < 2e-3, "wheel {j}: {v} m/s for {V}");
+            }
         }
     }
 

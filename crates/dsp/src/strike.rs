@@ -422,27 +422,36 @@ mod tests {
         (acc, amp)
     }
 
-    #[test]
-    fn a_known_force_pulse_is_recovered_from_three_sensors() {
+    /// The default options' estimator at 25.6 kHz on the stand-in track.
+    fn sdof_estimator() -> (f64, StrikeOptions, StrikeEstimator) {
         let fs = 25_600.0;
         let opts = StrikeOptions::default();
         let tr = Arc::new(Sdof {
             f: opts.frequencies_hz(fs),
         });
-        let est = StrikeEstimator::new(tr, opts, fs).unwrap();
+        (fs, opts, StrikeEstimator::new(tr, opts, fs).unwrap())
+    }
+
+    /// The sensors' windows of `acc` at `xs`.
+    fn windows<'a>(xs: &[f64], acc: &'a [Vec<f64>]) -> Vec<SensorWindow<'a>> {
+        xs.iter()
+            .zip(acc)
+            .map(|(x_m, a)| SensorWindow {
+                x_m: *x_m,
+                accel_mps2: a,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_known_force_pulse_is_recovered_from_three_sensors() {
+        let (fs, opts, est) = sdof_estimator();
         let (n, pre) = (est.window_samples(), est.pre_samples());
         assert_eq!((n, pre), (2048, 768));
         let xs = [2.1, 2.7, 3.3];
         for (x, width) in [(2.5, 0.4e-3), (1.2, 0.8e-3), (3.0, 0.25e-3)] {
             let (acc, amp) = synth(fs, n, pre, x, &xs, 100e3, width);
-            let wins: Vec<SensorWindow> = xs
-                .iter()
-                .zip(&acc)
-                .map(|(x_m, a)| SensorWindow {
-                    x_m: *x_m,
-                    accel_mps2: a,
-                })
-                .collect();
+            let wins = windows(&xs, &acc);
             let f = est.estimate(x, &wins).unwrap();
             // The band (30-4000 Hz) keeps most of a pulse this wide; the rest is the
             // band's loss, measured on the pulse itself below.
@@ -495,24 +504,12 @@ mod tests {
     /// its force as with the pulse on the impact sample.
     #[test]
     fn the_deconvolved_peak_gives_the_strike_time() {
-        let fs = 25_600.0;
-        let opts = StrikeOptions::default();
-        let tr = Arc::new(Sdof {
-            f: opts.frequencies_hz(fs),
-        });
-        let est = StrikeEstimator::new(tr, opts, fs).unwrap();
+        let (fs, _, est) = sdof_estimator();
         let (n, pre) = (est.window_samples(), est.pre_samples());
         let xs = [2.1, 2.7, 3.3];
         for (x, width, lag) in [(2.5, 0.4e-3, 13i64), (3.0, 0.25e-3, -30)] {
             let (acc, _) = synth(fs, n, (pre as i64 + lag) as usize, x, &xs, 100e3, width);
-            let wins: Vec<SensorWindow> = xs
-                .iter()
-                .zip(&acc)
-                .map(|(x_m, a)| SensorWindow {
-                    x_m: *x_m,
-                    accel_mps2: a,
-                })
-                .collect();
+            let wins = windows(&xs, &acc);
             let (f, off) = est.estimate_timed(x, &wins).unwrap();
             let want = lag as f64 / fs;
             assert!(
@@ -520,14 +517,7 @@ mod tests {
                 "x {x}: peak {off:e} s after the impact sample, pulse at {want:e} s"
             );
             let (acc0, _) = synth(fs, n, pre, x, &xs, 100e3, width);
-            let wins0: Vec<SensorWindow> = xs
-                .iter()
-                .zip(&acc0)
-                .map(|(x_m, a)| SensorWindow {
-                    x_m: *x_m,
-                    accel_mps2: a,
-                })
-                .collect();
+            let wins0 = windows(&xs, &acc0);
             let f0 = est.estimate(x, &wins0).unwrap();
             assert!((f / f0 - 1.0).abs() < 0.01, "x {x}: {f} against {f0}");
         }

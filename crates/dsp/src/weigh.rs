@@ -187,8 +187,10 @@ pub(crate) fn fit_rail_loads(
 /// Each axle's speed factor on one rail (`1 +` the fitted relative change): a fit of
 /// [`fit_rail_loads`]'s kind with a speed column per axle as well, its templates'
 /// derivative in the axle's relative speed about its time at the rail's centre (coefficient
-/// load x relative change). `None` where a load would not be reported. The passage rescales
-/// its trajectories by the mean over the train and then weighs without speed columns.
+/// load x relative change). `None` where a load would not be reported; an axle whose fitted
+/// change exceeds `SPEED_MAX` reads 1, no change (one whose shift exceeds `SHIFT_MAX_M` keeps
+/// its first, linearised step). The passage rescales its trajectories by the mean over the train and then
+/// weighs without speed columns.
 pub(crate) fn fit_rail_speeds(
     tab: &InfluenceTable,
     sig: &RailSignals<'_>,

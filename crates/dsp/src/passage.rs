@@ -1742,16 +1742,6 @@ pub(crate) fn analyse(
                         t0_s: plan.dec_center / fs,
                         clips: &clips,
                     });
-                let fit_all = |axl: &[AxleTrack], notes: &mut Vec<String>| {
-                    let tau: Vec<f64> = axl.iter().map(|a| t_rel(a.t_origin_ns)).collect();
-                    let out: [Vec<Option<crate::weigh::AxleFit>>; 2] = std::array::from_fn(|r| {
-                        crate::weigh::fit_rail_loads(tab, &sigs[r], axl, &tau).unwrap_or_else(|e| {
-                            notes.push(format!("rail {r}: static loads not fitted: {e}"));
-                            vec![None; axl.len()]
-                        })
-                    });
-                    out
-                };
                 // The first stage's failures are the second's: not noted.
                 let tau: Vec<f64> = axles.iter().map(|a| t_rel(a.t_origin_ns)).collect();
                 let scales: Vec<f64> = (0..2)
@@ -1776,9 +1766,16 @@ pub(crate) fn analyse(
                         .map(|a| crate::weigh::rescale_track(a, s, x_c))
                         .collect()
                 };
-                let mut notes = Vec::new();
-                let fits = fit_all(&axles_w, &mut notes);
-                pa.notes.extend(notes);
+                let tau_w: Vec<f64> = axles_w.iter().map(|a| t_rel(a.t_origin_ns)).collect();
+                let fits: [Vec<Option<crate::weigh::AxleFit>>; 2] = std::array::from_fn(|r| {
+                    crate::weigh::fit_rail_loads(tab, &sigs[r], &axles_w, &tau_w).unwrap_or_else(
+                        |e| {
+                            pa.notes
+                                .push(format!("rail {r}: static loads not fitted: {e}"));
+                            vec![None; axles_w.len()]
+                        },
+                    )
+                });
                 (fits, axles_w)
             }
             None => ([Vec::new(), Vec::new()], axles.clone()),
@@ -1881,10 +1878,9 @@ pub(crate) fn analyse(
                     format!("samples missing from t = {:.6} s to {:.6} s while the wheel was on the site", g.0 as f64 * 1e-9, g.1 as f64 * 1e-9),
                 ));
             }
-            let imp = chosen[ai][r].map(|(t, x, q)| {
-                let moved = *a != axles[ai];
-                (t, if moved { a.position_m(to_ns(t)) } else { x }, q)
-            });
+            // On the axle's trajectory as the fit lined it up (the attribution's own position
+            // when there is no track model: the same trajectory, the same arithmetic).
+            let imp = chosen[ai][r].map(|(t, _, q)| (t, a.position_m(to_ns(t)), q));
             let (t_f, x_f) = match imp {
                 Some((t, x, _)) => (t, x),
                 None => (t_rel(t_mid_ns), x_mid),

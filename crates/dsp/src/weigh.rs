@@ -189,8 +189,8 @@ pub(crate) fn fit_rail_loads(
 /// derivative in the axle's relative speed about its time at the rail's centre (coefficient
 /// load x relative change). `None` where a load would not be reported; an axle whose fitted
 /// change exceeds `SPEED_MAX` reads 1, no change (one whose shift exceeds `SHIFT_MAX_M` keeps
-/// its first, linearised step). The passage rescales its trajectories by the mean over the train and then
-/// weighs without speed columns.
+/// its first, linearised step). The passage rescales its trajectories by the mean over the
+/// train and then weighs without speed columns.
 pub(crate) fn fit_rail_speeds(
     tab: &InfluenceTable,
     sig: &RailSignals<'_>,
@@ -275,10 +275,11 @@ fn fit_once(
     let nd = sig.y[sig.chs[0]].len();
     // The filter's settling either side of the reach, m of track: a few of its periods at
     // the axle's speed.
-    let mut templates: Vec<(usize, usize, usize, Vec<f64>)> = Vec::new(); // (sensor i, axle, k0, T)
-                                                                          // Speed columns: each template's derivative in the axle's relative speed at a fixed time
-                                                                          // at the rail's centre `x_c` (the load point moves by `v (t - t_c)` per unit), column
-                                                                          // na + n_clip + na + axle.
+    // (sensor i, axle, k0, T)
+    let mut templates: Vec<(usize, usize, usize, Vec<f64>)> = Vec::new();
+    // Speed columns: each template's derivative in the axle's relative speed at a fixed time
+    // at the rail's centre `x_c` (the load point moves by `v (t - t_c)` per unit), column
+    // na + n_clip + na + axle.
     let mut speed_t: Vec<(usize, usize, usize, Vec<f64>)> = Vec::new();
     let mut scratch = Vec::new();
     let fc = sig.lowpass_cutoff_hz_hint();
@@ -406,10 +407,10 @@ fn fit_once(
     // Timing columns: -dT/dt of each axle template (central differences), column
     // na + n_clip + axle, on the same sensors as the template.
     let n_clip = n_extra;
-    {
-        let axle_t: Vec<(usize, usize, usize, Vec<f64>)> =
-            templates.iter().filter(|t| t.1 < na).cloned().collect();
-        for (ci, j, k0, t) in axle_t {
+    let timing: Vec<(usize, usize, usize, Vec<f64>)> = templates
+        .iter()
+        .filter(|t| t.1 < na)
+        .map(|(ci, j, k0, t)| {
             let m = t.len();
             let d: Vec<f64> = (0..m)
                 .map(|i| {
@@ -419,10 +420,11 @@ fn fit_once(
                     -(a - b) / h * fsd
                 })
                 .collect();
-            templates.push((ci, na + n_clip + j, k0, d));
-        }
-        n_extra += na;
-    }
+            (*ci, na + n_clip + j, *k0, d)
+        })
+        .collect();
+    templates.extend(timing);
+    n_extra += na;
     if fit_speed {
         for (ci, j, k0, t) in speed_t {
             templates.push((ci, na + n_clip + na + j, k0, t));

@@ -45,8 +45,12 @@
 //! noise rules the signature).
 //!
 //! Each axle's templates on the rail's sensors (and their speed columns) share one window and
-//! go through the low-pass together (`Sos::filtfilt_many`); the products of the normal
-//! equations are plain dot products over the samples left in.
+//! go through the low-pass together (`Sos::filtfilt_many`); the axle's place in the influence
+//! table is found once per sample for all the sensors; the products of the normal equations
+//! are plain dot products (and sums) in eight running lanes over the samples left in, with a
+//! template the mask does not touch used as it is; and the fit is compiled for AVX2 where the
+//! CPU has it. The weighing's share of the bench recording (8 axles, two rails, four fits a
+//! rail) went from 4.1-4.7 to 2.5-2.9 ms (session 27, `docs/model.md`).
 
 use crate::filter::Sos;
 use crate::passage::AxleTrack;
@@ -109,16 +113,30 @@ impl InfluenceTable {
         self.pos_m.iter().position(|p| *p == x_m)
     }
 
-    /// `G(pos_m[p], x_m)` by linear interpolation, zero beyond the reach.
-    fn at(&self, p: usize, x_m: f64) -> f64 {
-        let g = &self.g[p];
-        let s = (x_m - self.x0_m) / STEP_M;
-        if s.is_nan() || s < 0.0 || s >= (g.len() - 1) as f64 {
-            return 0.0;
+    /// Where `x_m` falls in the table: the index of the sample below it and the weight of the
+    /// one above; `None` beyond the reach (the same for every sensor position).
+    #[inline(always)]
+    fn locate(&self, x_m: f64) -> Option<(usize, f64)> {
+        let s = (x_m - self.x0_m) * (1.0 / STEP_M);
+        let n = self.g.first().map_or(0, Vec::len);
+        if s.is_nan() || s < 0.0 || s >= n.saturating_sub(1) as f64 {
+            return None;
         }
         let i = s as usize;
-        let w = s - i as f64;
-        g[i] * (1.0 - w) + g[i + 1] * w
+        Some((i, s - i as f64))
+    }
+
+    /// `G(pos_m[p], x)` by linear interpolation at `at` from [`InfluenceTable::locate`], zero
+    /// beyond the reach.
+    #[inline(always)]
+    fn value(&self, p: usize, at: Option<(usize, f64)>) -> f64 {
+        match at {
+            Some((i, w)) => {
+                let g = &self.g[p];
+                g[i] * (1.0 - w) + g[i + 1] * w
+            }
+            None => 0.0,
+        }
     }
 }
 
@@ -257,8 +275,44 @@ pub(crate) const SHIFT_MAX_M: f64 = 0.3;
 /// One axle's result of a linearised fit: load, origin-time shift and relative speed change.
 type FitStep = (f64, f64, f64);
 
-/// One linearised fit of [`fit_rail_loads`].
+/// One linearised fit of [`fit_rail_loads`] ([`fit_once_impl`], compiled for AVX2 where the
+/// CPU has it: the same operations in the same order, so bit for bit the same result).
 fn fit_once(
+    tab: &InfluenceTable,
+    sig: &RailSignals<'_>,
+    axles: &[AxleTrack],
+    tau_s: &[f64],
+    x_c: f64,
+    fit_speed: bool,
+) -> Result<Vec<Option<FitStep>>, String> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        #[allow(unsafe_code)]
+        unsafe {
+            return fit_once_avx2(tab, sig, axles, tau_s, x_c, fit_speed);
+        }
+    }
+    fit_once_impl(tab, sig, axles, tau_s, x_c, fit_speed)
+}
+
+/// [`fit_once_impl`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn fit_once_avx2(
+    tab: &InfluenceTable,
+    sig: &RailSignals<'_>,
+    axles: &[AxleTrack],
+    tau_s: &[f64],
+    x_c: f64,
+    fit_speed: bool,
+) -> Result<Vec<Option<FitStep>>, String> {
+    fit_once_impl(tab, sig, axles, tau_s, x_c, fit_speed)
+}
+
+/// The body of [`fit_once`].
+#[inline(always)]
+fn fit_once_impl(
     tab: &InfluenceTable,
     sig: &RailSignals<'_>,
     axles: &[AxleTrack],
@@ -325,14 +379,16 @@ fn fit_once(
         };
         let mut accs: Vec<Vec<f64>> = Vec::with_capacity(2 * seen.len());
         let mut speed_accs: Vec<Vec<f64>> = Vec::new();
+        // The axle's place in the table at each sample, the same for every sensor.
+        let at: Vec<Option<(usize, f64)>> = (k0 - 1..=k1 + 1)
+            .map(|k| {
+                let t = k as f64 / fsd + sig.t0_s;
+                tab.locate(a.position_at_s(t - tau_s[j]))
+            })
+            .collect();
         for &ci in &seen {
             let p = p_of[ci];
-            let u: Vec<f64> = (k0 - 1..=k1 + 1)
-                .map(|k| {
-                    let t = k as f64 / fsd + sig.t0_s;
-                    tab.at(p, a.position_at_s(t - tau_s[j]))
-                })
-                .collect();
+            let u: Vec<f64> = at.iter().map(|&l| tab.value(p, l)).collect();
             if fit_speed {
                 // The speed column's deflection: G'(x) d v (t - t_c), which is
                 // du/dt (t - t_c) (exactly so at constant speed).
@@ -454,26 +510,36 @@ fn fit_once(
         let ym: Vec<f64> = (lo..hi).map(|k| if m[k] { 0.0 } else { y[k] }).collect();
         ata[o * n + o] += (lo..hi).filter(|&k| !m[k]).count() as f64;
         aty[o] += ym.iter().sum::<f64>();
-        let tm: Vec<Vec<f64>> = mine
+        // A template the mask does not touch is used as it is.
+        let tm: Vec<std::borrow::Cow<'_, [f64]>> = mine
             .iter()
             .map(|t| {
+                let mt = &m[t.2..t.2 + t.3.len()];
+                if !mt.iter().any(|&b| b) {
+                    return std::borrow::Cow::Borrowed(t.3.as_slice());
+                }
                 let mut v = t.3.clone();
-                for (i, x) in v.iter_mut().enumerate() {
-                    if m[t.2 + i] {
+                for (x, &b) in v.iter_mut().zip(mt) {
+                    if b {
                         *x = 0.0;
                     }
                 }
-                v
+                std::borrow::Cow::Owned(v)
             })
             .collect();
         for (ia, ta) in mine.iter().enumerate() {
-            let (ja, va) = (ta.1, &tm[ia]);
+            let (ja, va) = (ta.1, &tm[ia][..]);
             if ja < na {
-                e_full[ja] += dot(&ta.3, &ta.3);
-                e_vis[ja] += dot(va, va);
+                let full = dot(&ta.3, &ta.3);
+                e_full[ja] += full;
+                e_vis[ja] += if matches!(tm[ia], std::borrow::Cow::Borrowed(_)) {
+                    full
+                } else {
+                    dot(va, va)
+                };
             }
             aty[ja] += dot(va, &ym[ta.2 - lo..]);
-            let sum: f64 = va.iter().sum();
+            let sum = sum8(va);
             ata[ja * n + o] += sum;
             ata[o * n + ja] += sum;
             for (ib, tb) in mine.iter().enumerate().skip(ia) {
@@ -546,7 +612,22 @@ impl RailSignals<'_> {
     }
 }
 
+/// `sum a_i` in eight running sums (so that it vectorises).
+#[inline(always)]
+fn sum8(a: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let ca = a.chunks_exact(8);
+    let tail: f64 = ca.remainder().iter().sum();
+    for x in ca {
+        for i in 0..8 {
+            acc[i] += x[i];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// `sum a_i b_i` over the shorter of the two, in eight running sums (so that it vectorises).
+#[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);

@@ -2064,7 +2064,7 @@ pub(crate) fn analyse(
                             })
                             .collect();
                         // The deconvolved force peaks at the strike: its time (within the
-                        // +-2 ms search) places the strike on the trajectory, and the force is
+                        // +-4 ms search) places the strike on the trajectory, and the force is
                         // deconvolved again there. The burst's peak at the loudest sensor,
                         // less the bending waves' travel, comes 0.2 ms before the contact
                         // force's peak above 20 m/s and 0.9 +- 0.6 ms before it below 15 m/s

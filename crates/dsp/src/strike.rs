@@ -69,7 +69,7 @@ pub struct StrikeOptions {
 
 impl Default for StrikeOptions {
     /// 80 ms window (2048 samples at 25.6 kHz) from 30 ms before the impact, band 30-4000 Hz,
-    /// lambda 1e-7, peak within +-2 ms. A scratch study (24 Dec, session 25: a flat wheel of
+    /// lambda 1e-7, peak within +-4 ms. A scratch study (24 Dec, session 25: a flat wheel of
     /// the three shapes, 15-95 mm, 6-33 m/s, 45-85 kN, with roughness, a healthy neighbour
     /// 2.5 m behind on the same rail, 2 m/s^2 noise, no clipping; strikes at their true
     /// positions) gave ln(estimate / true dynamic force) -0.000 +- 0.024, +0.002 +- 0.020 and
@@ -82,13 +82,19 @@ impl Default for StrikeOptions {
     /// 0.072 (first draw: the neighbour's response enters). Lambda 1e-8 or 1e-6, or 20 / 40
     /// ms before the impact: within 0.004 of the chosen options. The position matters: the
     /// load point 2 / 5 cm off moves the estimate by about 3 / 6.5 % RMS (third draw).
+    ///
+    /// The search was +-2 ms until 24 Dec (session 28). On the 20-passage small-flat series
+    /// the 30 mm rounded flat at 25 km/h (train 8) was timed by its burst 3.5 ms after the
+    /// contact force's peak: the search stopped at its edge and gave 3.6 kN for a 9.4 kN
+    /// strike. At +-4 ms it gives 9.4 kN; the held-out set (seed 2) is bit-identical and the
+    /// training set (seed 1) differs by one strike that is now matched.
     fn default() -> Self {
         Self {
             window_s: 0.08,
             pre_s: 0.03,
             band_hz: [30.0, 4000.0],
             lambda_rel: 1e-7,
-            search_s: 0.002,
+            search_s: 0.004,
         }
     }
 }
@@ -507,7 +513,9 @@ mod tests {
         let (fs, _, est) = sdof_estimator();
         let (n, pre) = (est.window_samples(), est.pre_samples());
         let xs = [2.1, 2.7, 3.3];
-        for (x, width, lag) in [(2.5, 0.4e-3, 13i64), (3.0, 0.25e-3, -30)] {
+        // The third is a slow strike of low speed, its peak 3.3 ms after the impact sample
+        // (outside a +-2 ms search).
+        for (x, width, lag) in [(2.5, 0.4e-3, 13i64), (3.0, 0.25e-3, -30), (2.9, 1.5e-3, 85)] {
             let (acc, _) = synth(fs, n, (pre as i64 + lag) as usize, x, &xs, 100e3, width);
             let wins = windows(&xs, &acc);
             let (f, off) = est.estimate_timed(x, &wins).unwrap();

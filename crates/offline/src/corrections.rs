@@ -1254,7 +1254,7 @@ mod tests {
                 continue;
             };
             println!(
-                "train {ti}: v {:.2} (true {:.2}) impact {} at {:?} (truth {:?}) raw peak {:?} severity {:?} flags {:?}",
+                "train {ti}: v {:.2} (true {:.2}) impact {} at {:?} (truth {:?}) raw peak {:?} severity {:?} strike {:?} N flags {:?}",
                 r.speed_mps,
                 tr.speed_mps,
                 r.impact_detected,
@@ -1262,6 +1262,7 @@ mod tests {
                 flat.impacts.iter().map(|i| (i.position_m * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
                 r.features.map(|f| f.peak_mps2),
                 r.severity,
+                r.strike_force_n.map(|f| f.round()),
                 r.flags.iter().map(|f| f.code).collect::<Vec<_>>()
             );
             if let (true, Some(f), Some(s)) = (r.impact_detected, r.features, r.severity) {
@@ -1303,17 +1304,21 @@ mod tests {
                 let worst = errs.iter().fold(0.0f64, |m, e| m.max(e.abs()));
                 let bias = errs.iter().sum::<f64>() / n;
                 let within = errs.iter().filter(|e| e.abs() <= 0.03).count();
+                let spread = errs.iter().fold(f64::MIN, |m, e| m.max(*e))
+                    - errs.iter().fold(f64::MAX, |m, e| m.min(*e));
                 println!(
-                    "{path}: load-ratio estimates with {what} on {} passages: RMSE {rmse:.3}, bias {bias:+.3}, worst {worst:.3}, {within} within 0.03 (issue 6 bar: within 0.03)",
+                    "{path}: load-ratio estimates with {what} on {} passages: RMSE {rmse:.3}, bias {bias:+.3}, worst {worst:.3}, {within} within 0.03 (issue 6 bar: within 0.03), errors spread over {spread:.3}",
                     errs.len()
                 );
-                // Issue 6's series bar, read as the RMSE, on the shipped model with what
-                // operation has (the DSP's load): 0.029 on 24 Dec (13 of 20 estimates within
-                // 0.03, the worst 0.063 off).
+                // Issue 6's series bar on the shipped model with what operation has (the
+                // DSP's load): every estimate within 0.03 of the true ratio. Until session 28
+                // this read the bar as the RMSE (0.018 on 24 Dec, session 27, with 19 of 20
+                // within 0.03 and the worst 0.052 off: a strike search of +-2 ms cut one slow
+                // strike's peak); session 28: RMSE 0.014, all 20 within 0.03, the worst 0.028.
                 if asked.is_none() && what == "the DSP's static load" {
                     assert!(
-                        errs.len() >= 18 && rmse <= 0.03,
-                        "shipped model on the series: RMSE {rmse:.3} on {} passages (bar 0.03)",
+                        errs.len() >= 18 && within == errs.len(),
+                        "shipped model on the series: {within} of {} estimates within 0.03 of the true ratio (worst {worst:.3}, RMSE {rmse:.3}); issue 6 asks all",
                         errs.len()
                     );
                 }

@@ -170,6 +170,11 @@ pub struct TrainArgs {
     /// Offset of the log transform (every training label must exceed it).
     #[arg(long, default_value_t = OutputTransform::DEFAULT_OFFSET)]
     pub output_offset: f64,
+    /// The input the predictive variance's noise term follows (a log-linear function fitted
+    /// to the training rows' leave-one-out residuals; docs/model.md), or `constant`. Default:
+    /// `speed_mps` when it is an input, else `constant`.
+    #[arg(long)]
+    pub predictive_noise: Option<String>,
 }
 
 /// `flatd train --output-transform`.
@@ -294,6 +299,28 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
             })
             .collect::<anyhow::Result<_>>()?;
     }
+    opts.predictive_noise = match a.predictive_noise.as_deref().map(str::trim) {
+        Some("constant") => None,
+        Some(n) => {
+            let name = flatd_model::InputName::parse(n)
+                .with_context(|| format!("--predictive-noise: unknown input {n:?}"))?;
+            anyhow::ensure!(
+                opts.inputs.contains(&name),
+                "--predictive-noise {n}: not one of the model's inputs ({})",
+                opts.inputs
+                    .iter()
+                    .map(|i| i.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Some(name)
+        }
+        None => opts
+            .inputs
+            .iter()
+            .copied()
+            .find(|i| *i == flatd_model::InputName::SpeedMps),
+    };
     let lacking = drop_rows_lacking(&mut ds, &opts.inputs);
     if lacking > 0 {
         eprintln!(
@@ -309,6 +336,16 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
         t.elapsed().as_secs_f64(),
         serde_json::to_string(&report)?
     );
+    if let Some(pn) = &model.file().predictive_noise {
+        eprintln!(
+            "flatd: predictive noise follows {}: ln variance {:.3} {:+.3} per std; leave-one-out coverage of the 95 % interval {:.1} % (constant noise: {:.1} %)",
+            pn.input,
+            pn.log_intercept,
+            pn.log_slope,
+            100.0 * pn.loo_coverage_95,
+            100.0 * pn.loo_coverage_95_constant
+        );
+    }
     eprintln!("flatd: wrote {}", a.out.display());
     Ok(ExitCode::SUCCESS)
 }

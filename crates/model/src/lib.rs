@@ -16,7 +16,7 @@ pub use inputs::{InputName, InputSource, RecordInputs};
 pub use kernel::KernelKind;
 pub use model::{
     Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PredictScratch,
-    Prediction, Provenance, TrainingSummary, MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Prediction, PredictiveNoise, Provenance, TrainingSummary, MODEL_KIND, MODEL_SCHEMA_VERSION,
 };
 pub use train::{train, train_xy, Objective, TrainOptions, TrainReport};
 

@@ -32,6 +32,32 @@ pub struct Hyperparameters {
     pub noise_variance: f64,
 }
 
+/// The noise term of the predictive variance as a function of one input (since 24 Dec,
+/// session 28). A prediction's noise variance (standardised output units) is
+/// `exp(log_intercept + log_slope * u)`, with u the input standardised by the model's
+/// `input_mean` / `input_std` and clamped to the training domain (no extrapolation of the
+/// exponential). The posterior mean and the latent variance stay those of the constant
+/// `hyperparameters.noise_variance` (the factor and weights are unchanged); only the noise
+/// added to the latent variance follows the input. `flatd train` fits the two numbers by
+/// maximising the likelihood of the training rows' leave-one-out residuals (see `train.rs`):
+/// the DSP's inputs are far noisier at low speed (load 8-12 % against 3 % above 15 m/s), so
+/// one constant noise gave intervals too narrow at low speed and too wide at high speed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PredictiveNoise {
+    /// The input the noise depends on (one of the model's `inputs`).
+    pub input: String,
+    /// ln of the noise variance at the input's training mean.
+    pub log_intercept: f64,
+    /// Change of that ln per standard deviation of the input.
+    pub log_slope: f64,
+    /// Share of the training rows whose leave-one-out residual lies within +-1.96 of its
+    /// predictive standard deviation with this noise term (a fit diagnostic).
+    pub loo_coverage_95: f64,
+    /// The same with the constant noise variance.
+    pub loo_coverage_95_constant: f64,
+}
+
 /// How the predictor approximates the full Gaussian process.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "method")]
@@ -181,6 +207,11 @@ pub struct ModelFile {
     pub kernel: KernelKind,
     /// Hyperparameters.
     pub hyperparameters: Hyperparameters,
+    /// The predictive variance's noise term as a function of one input. Absent (files before
+    /// session 28, and `flatd train --predictive-noise constant`): the constant
+    /// `hyperparameters.noise_variance`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predictive_noise: Option<PredictiveNoise>,
     /// Approximation used.
     pub approximation: Approximation,
     /// Number of basis (training) points n.
@@ -253,6 +284,8 @@ pub struct GpModel {
     /// Basis divided by the length scales, row-major n x d.
     scaled_basis: Vec<f64>,
     inv_length_scales: Vec<f64>,
+    /// Index of the predictive noise's input, with its intercept and slope.
+    noise: Option<(usize, f64, f64)>,
 }
 
 fn invalid(path: &str, field: impl Into<String>, reason: impl Into<String>) -> ModelError {
@@ -447,6 +480,45 @@ impl GpModel {
             "domain.nn_distance_threshold",
             file.domain.nn_distance_threshold,
         )?;
+        let noise = match &file.predictive_noise {
+            None => None,
+            Some(pn) => {
+                let c = inputs
+                    .iter()
+                    .position(|i| i.as_str() == pn.input)
+                    .ok_or_else(|| {
+                        invalid(
+                            p,
+                            "predictive_noise.input",
+                            format!("{:?} is not one of the model's inputs", pn.input),
+                        )
+                    })?;
+                // Finite and positive over the whole training domain of its input.
+                let u = |v: f64| (v - file.input_mean[c]) / file.input_std[c];
+                for (field, v) in [
+                    ("predictive_noise.log_intercept", pn.log_intercept),
+                    ("predictive_noise.log_slope", pn.log_slope),
+                ] {
+                    if !v.is_finite() {
+                        return Err(invalid(p, field, format!("value {v} is not finite")));
+                    }
+                }
+                for edge in [file.domain.min[c], file.domain.max[c]] {
+                    let var = (pn.log_intercept + pn.log_slope * u(edge)).exp();
+                    if !(var.is_finite() && var > 0.0) {
+                        return Err(invalid(
+                            p,
+                            "predictive_noise",
+                            format!(
+                                "noise variance {var} at {} = {edge} (the training domain's edge) is not finite and positive",
+                                pn.input
+                            ),
+                        ));
+                    }
+                }
+                Some((c, pn.log_intercept, pn.log_slope))
+            }
+        };
         let n = file.n_basis;
         if n == 0 {
             return Err(invalid(p, "n_basis", "must be at least 1"));
@@ -501,6 +573,7 @@ impl GpModel {
             inputs,
             scaled_basis,
             inv_length_scales,
+            noise,
         };
         model.check_factor(p)?;
         Ok(model)
@@ -620,6 +693,21 @@ impl GpModel {
         (true, box_out)
     }
 
+    /// The noise variance added to the latent variance of a prediction at the raw input `x`
+    /// (standardised output units): the constant `hyperparameters.noise_variance`, or the
+    /// [`PredictiveNoise`] at the input clamped to its training domain.
+    #[inline]
+    pub fn noise_variance_at(&self, x: &[f64]) -> f64 {
+        let f = &self.file;
+        match self.noise {
+            None => f.hyperparameters.noise_variance,
+            Some((c, a, b)) => {
+                let v = x[c].clamp(f.domain.min[c], f.domain.max[c]);
+                (a + b * (v - f.input_mean[c]) / f.input_std[c]).exp()
+            }
+        }
+    }
+
     /// Predicts with caller-owned scratch; never allocates once `scratch` has been sized.
     /// A malformed input (wrong length, non-finite value) gives NaN with `out_of_domain` set.
     pub fn predict_with(&self, x: &[f64], scratch: &mut PredictScratch) -> Prediction {
@@ -660,7 +748,7 @@ impl GpModel {
             k[i] = vi;
             vv += vi * vi;
         }
-        let var = (sf2 - vv).max(0.0) + f.hyperparameters.noise_variance;
+        let var = (sf2 - vv).max(0.0) + self.noise_variance_at(x);
         let ood = box_out || min_r2.sqrt() > f.domain.nn_distance_threshold;
         f.output_transform.back(
             f.output_mean + f.output_std * mean,
@@ -696,6 +784,7 @@ impl GpModel {
         let mut out = vec![Prediction::INVALID; b];
         // The GP's mean of the (transformed) label per row; transformed back at the end.
         let mut label_mean = vec![f64::NAN; b];
+        let mut noise_var = vec![f64::NAN; b];
         let sf2 = f.hyperparameters.signal_variance;
         let mut kst = Mat::<f64>::zeros(n, b);
         let mut valid = vec![false; b];
@@ -706,6 +795,7 @@ impl GpModel {
                 continue;
             }
             valid[j] = true;
+            noise_var[j] = self.noise_variance_at(x);
             let mut min_r2 = f64::INFINITY;
             let mut mean = 0.0;
             for i in 0..n {
@@ -729,7 +819,7 @@ impl GpModel {
                 continue;
             }
             let vv: f64 = (0..n).map(|i| kst[(i, j)] * kst[(i, j)]).sum();
-            let var = (sf2 - vv).max(0.0) + f.hyperparameters.noise_variance;
+            let var = (sf2 - vv).max(0.0) + noise_var[j];
             out[j] = f.output_transform.back(
                 label_mean[j],
                 f.output_std * var.sqrt(),

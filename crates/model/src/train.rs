@@ -10,8 +10,8 @@ use crate::dataset::Dataset;
 use crate::inputs::{InputName, InputSource};
 use crate::kernel::KernelKind;
 use crate::model::{
-    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, Provenance,
-    TrainingSummary, MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PredictiveNoise,
+    Provenance, TrainingSummary, MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
 };
 use crate::ModelError;
 
@@ -36,6 +36,10 @@ pub struct TrainOptions {
     /// Transform of the labels before their standardisation (identity by default here;
     /// `flatd train` chooses its own default). Every label must exceed a log offset.
     pub output_transform: OutputTransform,
+    /// The input the predictive variance's noise term follows ([`PredictiveNoise`]), fitted
+    /// to the leave-one-out residuals after the hyperparameters; `None` (the default here,
+    /// `flatd train` chooses its own) keeps the constant noise variance.
+    pub predictive_noise: Option<InputName>,
 }
 
 impl Default for TrainOptions {
@@ -49,6 +53,7 @@ impl Default for TrainOptions {
             max_basis: 700,
             threads: 2,
             output_transform: OutputTransform::Identity,
+            predictive_noise: None,
         }
     }
 }
@@ -325,6 +330,64 @@ pub struct TrainReport {
     pub iterations: usize,
 }
 
+/// Fits the [`PredictiveNoise`] of input column `c` to the leave-one-out residuals of the GP
+/// whose factor of K + s_n^2 I is `l` and whose weights are `alpha` (standardised basis `xs`,
+/// n x d). With A = (K + s_n^2 I)^-1, row i's leave-one-out residual is alpha_i / A_ii and its
+/// predictive variance 1 / A_ii (Sundararajan and Keerthi 2001), of which 1 / A_ii - s_n^2 is
+/// latent. The noise exp(a + b u_i) replaces s_n^2 and (a, b) maximise the residuals'
+/// Gaussian likelihood. Returns (a, b, leave-one-out coverage of +-1.96 sd with it, the same
+/// with s_n^2).
+fn fit_predictive_noise(
+    l: faer::MatRef<'_, f64>,
+    alpha: &[f64],
+    xs: &[f64],
+    d: usize,
+    c: usize,
+    sn2: f64,
+) -> Result<(f64, f64, f64, f64), ModelError> {
+    let n = alpha.len();
+    let mut linv = Mat::<f64>::identity(n, n);
+    faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+        l,
+        linv.as_mut(),
+        faer::Par::Seq,
+    );
+    // A = L^-T L^-1, so A_ii is the squared norm of column i of L^-1 (zero above row i).
+    let a_ii: Vec<f64> = (0..n)
+        .map(|i| (i..n).map(|j| linv[(j, i)] * linv[(j, i)]).sum())
+        .collect();
+    let res: Vec<f64> = (0..n).map(|i| alpha[i] / a_ii[i]).collect();
+    let var: Vec<f64> = a_ii.iter().map(|a| 1.0 / a).collect();
+    let lat: Vec<f64> = var.iter().map(|v| (v - sn2).max(0.0)).collect();
+    let u: Vec<f64> = (0..n).map(|i| xs[i * d + c]).collect();
+    let nll = |t: &[f64]| -> Option<(f64, Vec<f64>)> {
+        let (mut f, mut ga, mut gb) = (0.0, 0.0, 0.0);
+        for i in 0..n {
+            let e = (t[0] + t[1] * u[i]).exp();
+            let s2 = lat[i] + e;
+            f += 0.5 * (res[i] * res[i] / s2 + s2.ln());
+            let w = 0.5 * (1.0 / s2 - res[i] * res[i] / (s2 * s2)) * e;
+            ga += w;
+            gb += w * u[i];
+        }
+        (f.is_finite() && ga.is_finite() && gb.is_finite()).then(|| (f, vec![ga, gb]))
+    };
+    let (t, _, _) = lbfgs(nll, &[sn2.ln(), 0.0], 200).ok_or_else(|| {
+        ModelError::Training(
+            "the predictive noise fit to the leave-one-out residuals failed".into(),
+        )
+    })?;
+    let cover = |noise: &dyn Fn(usize) -> f64| {
+        (0..n)
+            .filter(|&i| res[i].abs() <= 1.96 * (lat[i] + noise(i)).sqrt())
+            .count() as f64
+            / n as f64
+    };
+    let with = cover(&|i| (t[0] + t[1] * u[i]).exp());
+    let constant = cover(&|_| sn2);
+    Ok((t[0], t[1], with, constant))
+}
+
 /// Trains a model on raw row-major inputs `x` (n x d, in `opts.inputs` order) and labels `y`.
 pub fn train_xy(
     x: &[f64],
@@ -502,6 +565,27 @@ pub fn train_xy(
     let ycol = Mat::from_fn(n, 1, |i, _| ys[i]);
     let alpha_m = llt.solve(&ycol);
     let lfac = llt.L();
+    let alpha: Vec<f64> = (0..n).map(|i| alpha_m[(i, 0)]).collect();
+    let predictive_noise = match opts.predictive_noise {
+        None => None,
+        Some(name) => {
+            let c = opts.inputs.iter().position(|i| *i == name).ok_or_else(|| {
+                terr(format!(
+                    "the predictive noise's input {} is not one of the model's inputs",
+                    name.as_str()
+                ))
+            })?;
+            let (a, b, with, constant) =
+                fit_predictive_noise(lfac, &alpha, &xs, d, c, theta[d + 1].exp())?;
+            Some(PredictiveNoise {
+                input: name.as_str().to_string(),
+                log_intercept: a,
+                log_slope: b,
+                loo_coverage_95: with,
+                loo_coverage_95_constant: constant,
+            })
+        }
+    };
     let mut packed = Vec::with_capacity(n * (n + 1) / 2);
     for i in 0..n {
         for j in 0..=i {
@@ -552,10 +636,11 @@ pub fn train_xy(
             signal_variance: theta[d].exp(),
             noise_variance: theta[d + 1].exp(),
         },
+        predictive_noise,
         approximation,
         n_basis: n,
         basis_inputs: xs.clone(),
-        alpha: (0..n).map(|i| alpha_m[(i, 0)]).collect(),
+        alpha,
         cholesky_lower_packed: packed,
         domain: Domain {
             min: dmin,

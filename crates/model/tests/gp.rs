@@ -40,6 +40,7 @@ fn opts3(kernel: KernelKind) -> TrainOptions {
         max_basis: 700,
         threads: 2,
         output_transform: OutputTransform::Identity,
+        predictive_noise: None,
     }
 }
 
@@ -410,7 +411,16 @@ fn label_mean_std_by_hand(f: &ModelFile, xq: &[f64]) -> (f64, f64) {
             q += ks[a] * kinv[(a, b)] * ks[b];
         }
     }
-    let var = (hp.signal_variance - q).max(0.0) + hp.noise_variance;
+    // The noise term: constant, or the predictive noise at the input clamped to its domain.
+    let noise = match &f.predictive_noise {
+        None => hp.noise_variance,
+        Some(pn) => {
+            let c = f.inputs.iter().position(|i| *i == pn.input).unwrap();
+            let v = xq[c].clamp(f.domain.min[c], f.domain.max[c]);
+            (pn.log_intercept + pn.log_slope * (v - f.input_mean[c]) / f.input_std[c]).exp()
+        }
+    };
+    let var = (hp.signal_variance - q).max(0.0) + noise;
     (
         f.output_mean + f.output_std * mean,
         f.output_std * var.sqrt(),
@@ -582,5 +592,128 @@ fn load_rejects_a_bad_output_offset() {
         let e = GpModel::load(&p).unwrap_err().to_string();
         assert!(e.contains(name) && e.contains(needle), "{name}: {e}");
     }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Data whose noise grows along the third input (as the DSP's inputs are noisier at low
+/// speed): sd 0.01 exp(2 x3), 0.010 to 0.074, so ln variance is linear in x3.
+fn synth_het(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let nd = Normal::new(0.0, 1.0).unwrap();
+    let mut x = Vec::with_capacity(3 * n);
+    let mut y = Vec::with_capacity(n);
+    for _ in 0..n {
+        let p = [
+            rng.random::<f64>(),
+            rng.random::<f64>(),
+            rng.random::<f64>(),
+        ];
+        x.extend_from_slice(&p);
+        y.push(truth(&p) + 0.01 * (2.0 * p[2]).exp() * nd.sample(&mut rng));
+    }
+    (x, y)
+}
+
+/// Coverage of mean +- 1.96 std over the rows whose third input is below / above 0.5.
+fn coverage_halves(model: &GpModel, xt: &[f64], yt: &[f64]) -> [f64; 2] {
+    let preds = model.predict_batch(xt);
+    let mut hit = [0usize; 2];
+    let mut all = [0usize; 2];
+    for (i, p) in preds.iter().enumerate() {
+        let h = usize::from(xt[i * 3 + 2] >= 0.5);
+        all[h] += 1;
+        hit[h] += usize::from((p.mean - yt[i]).abs() <= 1.96 * p.std);
+    }
+    [0, 1].map(|h| hit[h] as f64 / all[h] as f64)
+}
+
+#[test]
+fn predictive_noise_follows_the_input_the_noise_grows_with() {
+    let (x, y) = synth_het(600, 61);
+    let (xt, yt) = synth_het(2000, 62);
+    let constant = opts3(KernelKind::SquaredExponential);
+    let het = TrainOptions {
+        predictive_noise: Some(InputName::SpeedMps),
+        ..constant.clone()
+    };
+    let (m0, _) = train_xy(&x, &y, &constant, Provenance::default()).unwrap();
+    let (m1, _) = train_xy(&x, &y, &het, Provenance::default()).unwrap();
+    assert!(m0.file().predictive_noise.is_none());
+    let pn = m1.file().predictive_noise.clone().unwrap();
+    assert_eq!(pn.input, "speed_mps");
+    // ln variance rises 4 over the input's range, whose population std is 1 / sqrt(12): 1.155
+    // per std. 600 rows' squared residuals fix a slope to about 0.1.
+    let want = 4.0 / 12f64.sqrt();
+    assert!(
+        (pn.log_slope - want).abs() < 0.25 * want,
+        "slope {} against {want}",
+        pn.log_slope
+    );
+    // The same mean: only the noise term of the variance differs.
+    let (q0, q1) = (m0.predict(&[0.3, 0.6, 0.2]), m1.predict(&[0.3, 0.6, 0.2]));
+    assert_eq!(q0.mean.to_bits(), q1.mean.to_bits());
+    // One constant noise over-covers the quiet half and under-covers the noisy one; the
+    // fitted noise covers both. Binomial std over about 1000 rows: 0.7 %.
+    let c0 = coverage_halves(&m0, &xt, &yt);
+    let c1 = coverage_halves(&m1, &xt, &yt);
+    eprintln!(
+        "coverage (quiet half, noisy half): constant {c0:?}, predictive noise {c1:?}; LOO {} / {}",
+        pn.loo_coverage_95, pn.loo_coverage_95_constant
+    );
+    assert!(c0[0] > 0.98 && c0[1] < 0.92, "constant noise: {c0:?}");
+    for c in c1 {
+        assert!((0.925..=0.975).contains(&c), "predictive noise: {c1:?}");
+    }
+    assert!((0.93..=0.97).contains(&pn.loo_coverage_95), "{pn:?}");
+    // Predictions follow the file by hand, the input clamped to the domain for the noise,
+    // single and batch alike; the file round-trips bit for bit.
+    let dir = std::env::temp_dir().join(format!("flatd-model-het-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.json");
+    m1.save(&path).unwrap();
+    let back = GpModel::load(&path).unwrap();
+    assert_eq!(back.file(), m1.file());
+    let qs = [0.3, 0.6, 0.2, 0.7, 0.1, 0.9, 0.5, 0.5, 1.4];
+    let batch = back.predict_batch(&qs);
+    for (j, q) in qs.chunks_exact(3).enumerate() {
+        let p = back.predict(q);
+        let (m, s) = label_mean_std_by_hand(back.file(), q);
+        assert!((p.mean - m).abs() < 1e-10 * m.abs(), "{} vs {m}", p.mean);
+        assert!((p.std - s).abs() < 1e-7 * s, "{} vs {s}", p.std);
+        // The batch's blocked triangular solve rounds differently from the single one.
+        assert!(
+            (batch[j].std - p.std).abs() < 1e-12 * p.std,
+            "{} vs {}",
+            batch[j].std,
+            p.std
+        );
+        assert_eq!(p.std.to_bits(), m1.predict(q).std.to_bits());
+    }
+    // Beyond the domain the noise is the edge's, not an extrapolated exponential.
+    let edge = back.file().domain.max[2];
+    assert_eq!(
+        back.noise_variance_at(&[0.5, 0.5, 1.4]).to_bits(),
+        back.noise_variance_at(&[0.5, 0.5, edge]).to_bits()
+    );
+    // A predictive noise on an input the model lacks, or with a slope that is not finite, or
+    // one that overflows at the domain's edge, is refused naming the field.
+    let mut f = m1.file().clone();
+    f.predictive_noise.as_mut().unwrap().input = "static_load_n".into();
+    expect_invalid(f, "predictive_noise.input");
+    let mut f = m1.file().clone();
+    f.predictive_noise.as_mut().unwrap().log_slope = f64::NAN;
+    expect_invalid(f, "predictive_noise.log_slope");
+    let mut f = m1.file().clone();
+    f.predictive_noise.as_mut().unwrap().log_slope = 1e6;
+    expect_invalid(f, "predictive_noise");
+    // Training with the noise on an input that is not the model's is an error.
+    let bad = TrainOptions {
+        predictive_noise: Some(InputName::StaticLoadN),
+        ..constant
+    };
+    let e = train_xy(&x, &y, &bad, Provenance::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("static_load_n"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

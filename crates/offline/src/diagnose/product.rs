@@ -266,6 +266,11 @@ pub fn product_gain(
                 let topts = flatd_model::TrainOptions {
                     inputs: model.inputs().to_vec(),
                     output_transform: model.file().output_transform,
+                    predictive_noise: model
+                        .file()
+                        .predictive_noise
+                        .as_ref()
+                        .and_then(|p| flatd_model::InputName::parse(&p.input)),
                     threads: opts.corrections.threads,
                     ..flatd_model::TrainOptions::default()
                 };

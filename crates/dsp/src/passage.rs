@@ -1698,7 +1698,7 @@ pub(crate) fn analyse(
     // low-pass of the train's speed, the gaps (widened by half the low-pass' period) left
     // out, and each run of samples at a sensor's range limit given its own two columns.
     // Two stages: a first fit gives every axle on each rail a speed column (as well as its
-    // shift), and the mean of their speed factors rescales the train's trajectories (the axle
+    // shift), and the mean of their speed factors (inverse-variance weighted) rescales the train's trajectories (the axle
     // stage's speed error is the train's, and one axle's speed column is noisy at low speed:
     // weighing with it made the loads worse); the second weighs the wheels at that speed
     // with the shift columns only.
@@ -1744,23 +1744,37 @@ pub(crate) fn analyse(
                     });
                 // The first stage's failures are the second's: not noted.
                 let tau: Vec<f64> = axles.iter().map(|a| t_rel(a.t_origin_ns)).collect();
-                let scales: Vec<f64> = (0..2)
+                let scales_v: Vec<(f64, f64)> = (0..2)
                     .flat_map(|r| {
                         crate::weigh::fit_rail_speeds(tab, &sigs[r], &axles, &tau)
                             .unwrap_or_default()
                     })
                     .flatten()
-                    .filter(|s| s.is_finite() && (s - 1.0).abs() <= crate::weigh::SPEED_MAX)
+                    .filter(|(s, _)| s.is_finite() && (s - 1.0).abs() <= crate::weigh::SPEED_MAX)
                     .collect();
+
                 let x_c = match (rail_chs[0].is_empty(), rail_chs[1].is_empty()) {
                     (false, true) => sigs[0].centre_m(),
                     (true, false) => sigs[1].centre_m(),
                     _ => 0.5 * (sigs[0].centre_m() + sigs[1].centre_m()),
                 };
-                let axles_w: Vec<AxleTrack> = if scales.is_empty() {
+                // The train's factor: the axle-rail factors weighted by the inverse of the
+                // variance their fit gives them (a heavier wheel, a signature the ring-down
+                // blanking left whole, counts for more); the plain mean when a variance is
+                // missing. Session 28, held-out seed 2: speed 1.27 -> 1.17 % RMS over 77
+                // bogies, loads 6.0 -> 6.0 %, impact positions 1.62 -> 1.52 cm; training
+                // seed 1: 2.18 -> 2.17 % (the bogies within 4 %: 1.22 -> 1.20 %).
+                let axles_w: Vec<AxleTrack> = if scales_v.is_empty() {
                     axles.clone()
                 } else {
-                    let s = scales.iter().sum::<f64>() / scales.len() as f64;
+                    let s = if scales_v.iter().all(|p| p.1.is_finite() && p.1 > 0.0) {
+                        let (sw, swx) = scales_v
+                            .iter()
+                            .fold((0.0, 0.0), |(a, b), p| (a + 1.0 / p.1, b + p.0 / p.1));
+                        swx / sw
+                    } else {
+                        scales_v.iter().map(|p| p.0).sum::<f64>() / scales_v.len() as f64
+                    };
                     axles
                         .iter()
                         .map(|a| crate::weigh::rescale_track(a, s, x_c))

@@ -185,7 +185,7 @@ pub(crate) fn fit_rail_loads(
         .zip(axles)
         .zip(&first)
         .map(|((t, a), r)| match r {
-            Some((_, d, _)) if (d * a.speed_mps).abs() <= SHIFT_MAX_M => t + d,
+            Some((_, d, _, _)) if (d * a.speed_mps).abs() <= SHIFT_MAX_M => t + d,
             _ => *t,
         })
         .collect();
@@ -194,7 +194,7 @@ pub(crate) fn fit_rail_loads(
         .into_iter()
         .zip(tau2.iter().zip(tau_s))
         .map(|(r, (t2, t))| {
-            r.map(|(f, d, _)| AxleFit {
+            r.map(|(f, d, _, _)| AxleFit {
                 load_n: f,
                 shift_s: d + (t2 - t),
             })
@@ -207,14 +207,17 @@ pub(crate) fn fit_rail_loads(
 /// derivative in the axle's relative speed about its time at the rail's centre (coefficient
 /// load x relative change). `None` where a load would not be reported; an axle whose fitted
 /// change exceeds `SPEED_MAX` reads 1, no change (one whose shift exceeds `SHIFT_MAX_M` keeps
-/// its first, linearised step). The passage rescales its trajectories by the mean over the
-/// train and then weighs without speed columns.
+/// its first, linearised step). Each factor comes with the variance the second step's fit
+/// gives it: the residual variance per sample (taken as white) times the speed coefficient's
+/// diagonal of the inverse normal matrix, over the load squared. The passage rescales its
+/// trajectories by the inverse-variance weighted mean over the train and then weighs
+/// without speed columns.
 pub(crate) fn fit_rail_speeds(
     tab: &InfluenceTable,
     sig: &RailSignals<'_>,
     axles: &[AxleTrack],
     tau_s: &[f64],
-) -> Result<Vec<Option<f64>>, String> {
+) -> Result<Vec<Option<(f64, f64)>>, String> {
     // Two Gauss-Newton steps, as for the loads: the second with each axle's templates rebuilt
     // at its first-step speed and shift (one linearised step leaves a speed 2 % off 0.35 %
     // off on the tests' scene, two 0.07 %).
@@ -224,7 +227,7 @@ pub(crate) fn fit_rail_speeds(
     let mut tau2 = tau_s.to_vec();
     let mut scale1 = vec![1.0; axles.len()];
     for (j, r) in first.iter().enumerate() {
-        if let Some((_, d, s)) = *r {
+        if let Some((_, d, s, _)) = *r {
             if (d * axles[j].speed_mps).abs() <= SHIFT_MAX_M && s.abs() <= SPEED_MAX {
                 let b = rescale_track(&axles[j], 1.0 + s, x_c);
                 tau2[j] = tau_s[j] + axles[j].dt_at_s(x_c) - b.dt_at_s(x_c) + d;
@@ -240,8 +243,11 @@ pub(crate) fn fit_rail_speeds(
         .enumerate()
         .map(|(j, (r2, r1))| {
             r1?;
-            let s2 = r2.map_or(0.0, |(_, _, s)| s);
-            Some(scale1[j] * if s2.abs() <= SPEED_MAX { 1.0 + s2 } else { 1.0 })
+            let (s2, var) = r2.map_or((0.0, f64::NAN), |(_, _, s, v)| (s, v));
+            Some((
+                scale1[j] * if s2.abs() <= SPEED_MAX { 1.0 + s2 } else { 1.0 },
+                var,
+            ))
         })
         .collect())
 }
@@ -273,7 +279,7 @@ pub(crate) const SPEED_MAX: f64 = 0.05;
 pub(crate) const SHIFT_MAX_M: f64 = 0.3;
 
 /// One axle's result of a linearised fit: load, origin-time shift and relative speed change.
-type FitStep = (f64, f64, f64);
+type FitStep = (f64, f64, f64, f64);
 
 /// One linearised fit of [`fit_rail_loads`] ([`fit_once_impl`], compiled for AVX2 where the
 /// CPU has it: the same operations in the same order, so bit for bit the same result).
@@ -491,6 +497,7 @@ fn fit_once_impl(
     let na_s = na + n_extra;
     let n = na_s + nc;
     let mut ata = vec![0.0f64; n * n];
+    let (mut yy, mut n_obs) = (0.0f64, 0usize);
     let mut aty = vec![0.0f64; n];
     let mut e_full = vec![0.0f64; na];
     let mut e_vis = vec![0.0f64; na];
@@ -508,7 +515,10 @@ fn fit_once_impl(
         // The samples left out are zeroed in the signal and in every template, so that each
         // product below is a plain dot product.
         let ym: Vec<f64> = (lo..hi).map(|k| if m[k] { 0.0 } else { y[k] }).collect();
-        ata[o * n + o] += (lo..hi).filter(|&k| !m[k]).count() as f64;
+        let n_vis = (lo..hi).filter(|&k| !m[k]).count();
+        ata[o * n + o] += n_vis as f64;
+        yy += dot(&ym, &ym);
+        n_obs += n_vis;
         aty[o] += ym.iter().sum::<f64>();
         // A template the mask does not touch is used as it is.
         let tm: Vec<std::borrow::Cow<'_, [f64]>> = mine
@@ -572,16 +582,34 @@ fn fit_once_impl(
     let Some(f) = cholesky_solve(&mut ata, &aty, n) else {
         return Ok(vec![None; na]);
     };
+    // Residual variance per sample (at the least-squares solution RSS = y'y - f'A'y) and the
+    // speed coefficients' variances from the factor now in `ata`.
+    let rss = (yy - f.iter().zip(&aty).map(|(a, b)| a * b).sum::<f64>()).max(0.0);
+    let s2_res = rss / (n_obs.saturating_sub(n)).max(1) as f64;
+    let inv_diag = |k: usize| -> f64 {
+        // |L^-1 e_k|^2 by forward substitution from row k.
+        let mut x = vec![0.0f64; n];
+        x[k] = 1.0 / ata[k * n + k];
+        for i in k + 1..n {
+            let mut sm = 0.0;
+            for q in k..i {
+                sm -= ata[i * n + q] * x[q];
+            }
+            x[i] = sm / ata[i * n + i];
+        }
+        x.iter().map(|v| v * v).sum()
+    };
     Ok((0..na)
         .map(|j| {
             let seen = e_full[j] > 0.0 && e_vis[j] >= MIN_VISIBLE * e_full[j];
             let delta = f[na + n_clip + j] / f[j];
-            let ds = if fit_speed {
-                f[na + n_clip + na + j] / f[j]
+            let (ds, var) = if fit_speed {
+                let k = na + n_clip + na + j;
+                (f[k] / f[j], s2_res * inv_diag(k) / (f[j] * f[j]))
             } else {
-                0.0
+                (0.0, f64::NAN)
             };
-            (seen && f[j].is_finite() && f[j] > 0.0).then_some((f[j], delta, ds))
+            (seen && f[j].is_finite() && f[j] > 0.0).then_some((f[j], delta, ds, var))
         })
         .collect())
 }
@@ -827,7 +855,11 @@ mod tests {
             let (mask, clips) = (vec![vec![false; ND]; 6], vec![Vec::new(); 6]);
             let sig = self.signals(&mask, &clips);
             let axles: Vec<AxleTrack> = self.tau.iter().map(|t| axle(*t, v)).collect();
-            fit_rail_speeds(&self.tab, &sig, &axles, &self.tau).unwrap()
+            fit_rail_speeds(&self.tab, &sig, &axles, &self.tau)
+                .unwrap()
+                .into_iter()
+                .map(|r| r.map(|(s, _)| s))
+                .collect()
         }
 
         fn signals<'a>(&'a self, mask: &'a [Vec<bool>], clips: &'a [Vec<f64>]) -> RailSignals<'a> {
@@ -913,6 +945,93 @@ mod tests {
                 let v = V * (1.0 + off) * s.unwrap();
                 eprintln!("speed {:+.0} %, wheel {j}: {v:.4} m/s", off * 100.0);
                 assert!((v / V - 1.0).abs() < 2e-3, "wheel {j}: {v} m/s for {V}");
+            }
+        }
+    }
+
+    /// The speed factors' variances follow their information: over noise draws, the
+    /// empirical variance of each wheel's factor against the variance the fit gives it, for
+    /// the two wheels in the clear (60 kN and 80 kN) and with the lighter wheel's passage
+    /// hidden on two of the three sensors. The ratio of the two wheels' variances, empirical
+    /// against fitted, must agree within a factor of 1.6 (40 draws give a variance ratio to
+    /// about 30 %), and hiding must raise the lighter wheel's fitted variance more than
+    /// twofold. (The absolute variances are not compared: the fit takes the residuals as
+    /// white, and the scene's noise, like the DSP's, went through the low-pass: measured,
+    /// the empirical sd is 4-5 times the fitted one, alike for both wheels.) Measured: ratio
+    /// 1.91 against 1.77 in the clear, 1.95 against 2.89 hidden; the hidden variance 2.7
+    /// times the clear one.
+    #[test]
+    fn speed_factor_variances_follow_the_information() {
+        let draws = 40;
+        // Noise small enough that no draw's factor reaches `SPEED_MAX` (where the fit stops
+        // applying it and the empirical spread would be cut off).
+        let amp = 0.1;
+        let mut clear_var = f64::NAN;
+        for hidden in [false, true] {
+            let mut s: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+            let mut var: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+            for d in 0..draws {
+                let seed = std::cell::Cell::new(1000 + d as u64);
+                let sc = Scene::new(|_, _| {
+                    // The sum of four uniforms: near-Gaussian, sd amp / sqrt(3).
+                    (0..4)
+                        .map(|_| {
+                            let x = seed.get().wrapping_mul(6364136223846793005).wrapping_add(1);
+                            seed.set(x);
+                            (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+                        })
+                        .sum::<f64>()
+                        * amp
+                });
+                let mut mask = vec![vec![false; ND]; 6];
+                if hidden {
+                    for m in mask.iter_mut().take(2) {
+                        for (k, b) in m.iter_mut().enumerate() {
+                            let x = V * (k as f64 / FSD + T0 - sc.tau[0]);
+                            *b = (0.0..4.0).contains(&x);
+                        }
+                    }
+                }
+                let clips = vec![Vec::new(); 6];
+                let sig = sc.signals(&mask, &clips);
+                let axles: Vec<AxleTrack> = sc.tau.iter().map(|t| axle(*t, V)).collect();
+                let f = fit_rail_speeds(&sc.tab, &sig, &axles, &sc.tau).unwrap();
+                for j in 0..2 {
+                    let (sj, vj) = f[j].unwrap();
+                    s[j].push(sj);
+                    var[j].push(vj);
+                }
+            }
+            let emp = |v: &[f64]| {
+                let m = v.iter().sum::<f64>() / v.len() as f64;
+                v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64
+            };
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            let (e0, e1) = (emp(&s[0]), emp(&s[1]));
+            let (f0, f1) = (mean(&var[0]), mean(&var[1]));
+            eprintln!(
+                "hidden {hidden}: empirical sd {:.2e} / {:.2e}, fitted {:.2e} / {:.2e}; ratio {:.2} against {:.2}",
+                e0.sqrt(),
+                e1.sqrt(),
+                f0.sqrt(),
+                f1.sqrt(),
+                e0 / e1,
+                f0 / f1
+            );
+            let r = (e0 / e1) / (f0 / f1);
+            assert!(
+                (1.0 / 1.6..=1.6).contains(&r),
+                "hidden {hidden}: empirical variance ratio {:.2}, fitted {:.2}",
+                e0 / e1,
+                f0 / f1
+            );
+            if hidden {
+                assert!(
+                    f0 > 2.0 * clear_var,
+                    "hiding did not raise the fitted variance: {f0:e} against {clear_var:e}"
+                );
+            } else {
+                clear_var = f0;
             }
         }
     }

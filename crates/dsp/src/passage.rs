@@ -2077,20 +2077,22 @@ pub(crate) fn analyse(
                                 accel_mps2: b,
                             })
                             .collect();
-                        // The deconvolved force peaks at the strike: its time (within the
-                        // +-4 ms search) places the strike on the trajectory, and the force is
+                        // The deconvolved force peaks at the strike: its time (within
+                        // +-2 ms, or the time the wheel takes to roll 3 cm when that is
+                        // longer) places the strike on the trajectory, and the force is
                         // deconvolved again there. The burst's peak at the loudest sensor,
                         // less the bending waves' travel, comes 0.2 ms before the contact
                         // force's peak above 20 m/s and 0.9 +- 0.6 ms before it below 15 m/s
                         // (twin, held-out seed 2); the deconvolved peak is within
                         // -0.002 +- 0.078 ms of it (docs/model.md, session 26).
-                        est.estimate_timed(x_imp, &wins).and_then(|(_, off)| {
-                            // Offsets count from the window's impact sample.
-                            let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
-                            let x2 = a.position_m(to_ns(t2));
-                            refined = imp.map(|(_, _, q)| (t2, x2, q));
-                            est.estimate(x2, &wins)
-                        })
+                        est.estimate_timed_at(x_imp, &wins, speed)
+                            .and_then(|(_, off)| {
+                                // Offsets count from the window's impact sample.
+                                let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
+                                let x2 = a.position_m(to_ns(t2));
+                                refined = imp.map(|(_, _, q)| (t2, x2, q));
+                                est.estimate_timed_at(x2, &wins, speed).map(|(f, _)| f)
+                            })
                     };
                     match outcome {
                         Ok(f) => Some(f),

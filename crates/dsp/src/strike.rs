@@ -63,13 +63,18 @@ pub struct StrikeOptions {
     pub band_hz: [f64; 2],
     /// Tikhonov term relative to the largest `|G|^2` over the band and sensors.
     pub lambda_rel: f64,
-    /// The force peak is searched this long either side of the impact time, s.
+    /// The force peak is searched at least this long either side of the impact time, s.
     pub search_s: f64,
+    /// ... and, for a strike whose wheel's speed is known
+    /// ([`StrikeEstimator::estimate_timed_at`]), as long as the wheel takes to roll this far,
+    /// m: the impact time's uncertainty is one of position (the trajectory's and the burst's),
+    /// so it grows as 1 / v.
+    pub search_m: f64,
 }
 
 impl Default for StrikeOptions {
     /// 80 ms window (2048 samples at 25.6 kHz) from 30 ms before the impact, band 30-4000 Hz,
-    /// lambda 1e-7, peak within +-4 ms. A scratch study (24 Dec, session 25: a flat wheel of
+    /// lambda 1e-7, peak within +-2 ms or 3 cm of rolling (see below). A scratch study (24 Dec, session 25: a flat wheel of
     /// the three shapes, 15-95 mm, 6-33 m/s, 45-85 kN, with roughness, a healthy neighbour
     /// 2.5 m behind on the same rail, 2 m/s^2 noise, no clipping; strikes at their true
     /// positions) gave ln(estimate / true dynamic force) -0.000 +- 0.024, +0.002 +- 0.020 and
@@ -83,18 +88,23 @@ impl Default for StrikeOptions {
     /// ms before the impact: within 0.004 of the chosen options. The position matters: the
     /// load point 2 / 5 cm off moves the estimate by about 3 / 6.5 % RMS (third draw).
     ///
-    /// The search was +-2 ms until 24 Dec (session 28). On the 20-passage small-flat series
-    /// the 30 mm rounded flat at 25 km/h (train 8) was timed by its burst 3.5 ms after the
-    /// contact force's peak: the search stopped at its edge and gave 3.6 kN for a 9.4 kN
-    /// strike. At +-4 ms it gives 9.4 kN; the held-out set (seed 2) is bit-identical and the
-    /// training set (seed 1) differs by one strike that is now matched.
+    /// The search was +-2 ms alone until 24 Dec (session 28); now it is +-2 ms or the time
+    /// the wheel takes to roll 3 cm, whichever is longer (3 cm: about twice the impact
+    /// positions' RMS error below 15 m/s, where they are worst). On the 20-passage
+    /// small-flat series the 30 mm rounded flat at 25 km/h (train 8, 6.98 m/s) was timed by
+    /// its burst 3.5 ms after the contact force's peak: the search stopped at its edge and
+    /// gave 3.6 kN for a 9.4 kN strike; its window is now +-4.3 ms and it gives 9.4 kN.
+    /// (A fixed +-4 ms did the same there, but at speed it searched 13 cm either way, where
+    /// the impact position is known to 1-2 cm; on issue 8's pad-damping case it then let the
+    /// nominal twin's deconvolution pick a later maximum of its mis-modelled force.)
     fn default() -> Self {
         Self {
             window_s: 0.08,
             pre_s: 0.03,
             band_hz: [30.0, 4000.0],
             lambda_rel: 1e-7,
-            search_s: 0.004,
+            search_s: 0.002,
+            search_m: 0.03,
         }
     }
 }
@@ -137,10 +147,14 @@ impl StrikeOptions {
                 0.45 * fs_hz
             ));
         }
-        if !ok(self.lambda_rel) || !ok(self.search_s) || self.search_s >= self.pre_s {
+        if !ok(self.lambda_rel)
+            || !ok(self.search_s)
+            || !ok(self.search_m)
+            || self.search_s >= self.pre_s
+        {
             return Err(format!(
-                "strike lambda_rel {} and search {} s: positive, the search shorter than the part before the impact",
-                self.lambda_rel, self.search_s
+                "strike lambda_rel {}, search {} s and {} m: positive, the search shorter than the part before the impact",
+                self.lambda_rel, self.search_s, self.search_m
             ));
         }
         if self.bins(fs_hz).is_empty() {
@@ -269,11 +283,42 @@ impl StrikeEstimator {
     }
 
     /// [`Self::estimate`] with the time of the deconvolved force's peak, s after the impact
-    /// time the windows were cut at.
+    /// time the windows were cut at (searched within `search_s`).
     pub fn estimate_timed(
         &self,
         x_load_m: f64,
         sensors: &[SensorWindow<'_>],
+    ) -> Result<(f64, f64), String> {
+        self.timed_within(x_load_m, sensors, self.search)
+    }
+
+    /// [`Self::estimate_timed`] for a wheel rolling at `speed_mps`: the peak searched within
+    /// `search_s` or the time the wheel takes to roll `search_m`, whichever is longer (at
+    /// most the part of the window before the impact).
+    pub fn estimate_timed_at(
+        &self,
+        x_load_m: f64,
+        sensors: &[SensorWindow<'_>],
+        speed_mps: f64,
+    ) -> Result<(f64, f64), String> {
+        let by_speed = if speed_mps.is_finite() && speed_mps > 0.0 {
+            (self.opts.search_m / speed_mps * self.fs_hz).round() as usize
+        } else {
+            0
+        };
+        let half = self
+            .search
+            .max(by_speed)
+            .min(self.pre)
+            .min(self.n - self.pre - 1);
+        self.timed_within(x_load_m, sensors, half)
+    }
+
+    fn timed_within(
+        &self,
+        x_load_m: f64,
+        sensors: &[SensorWindow<'_>],
+        search: usize,
     ) -> Result<(f64, f64), String> {
         if sensors.is_empty() {
             return Err("no working sensor".into());
@@ -318,8 +363,8 @@ impl StrikeEstimator {
             buf[self.n - j] = v.conj();
         }
         self.inv.process(&mut buf);
-        let lo = self.pre.saturating_sub(self.search);
-        let hi = (self.pre + self.search + 1).min(self.n);
+        let lo = self.pre.saturating_sub(search);
+        let hi = (self.pre + search + 1).min(self.n);
         let (i_pk, peak) = buf[lo..hi]
             .iter()
             .map(|c| c.re / self.n as f64)
@@ -513,12 +558,16 @@ mod tests {
         let (fs, _, est) = sdof_estimator();
         let (n, pre) = (est.window_samples(), est.pre_samples());
         let xs = [2.1, 2.7, 3.3];
-        // The third is a slow strike of low speed, its peak 3.3 ms after the impact sample
-        // (outside a +-2 ms search).
-        for (x, width, lag) in [(2.5, 0.4e-3, 13i64), (3.0, 0.25e-3, -30), (2.9, 1.5e-3, 85)] {
+        // The third is a slow strike of a wheel at 7 m/s, its peak 3.3 ms after the impact
+        // sample: outside the +-2 ms search, inside the 3 cm one (4.3 ms at 7 m/s).
+        for (x, width, lag, v) in [
+            (2.5, 0.4e-3, 13i64, 30.0),
+            (3.0, 0.25e-3, -30, 30.0),
+            (2.9, 1.5e-3, 85, 7.0),
+        ] {
             let (acc, _) = synth(fs, n, (pre as i64 + lag) as usize, x, &xs, 100e3, width);
             let wins = windows(&xs, &acc);
-            let (f, off) = est.estimate_timed(x, &wins).unwrap();
+            let (f, off) = est.estimate_timed_at(x, &wins, v).unwrap();
             let want = lag as f64 / fs;
             assert!(
                 (off - want).abs() <= 1.0 / fs + 1e-12,
@@ -529,6 +578,13 @@ mod tests {
             let f0 = est.estimate(x, &wins0).unwrap();
             assert!((f / f0 - 1.0).abs() < 0.01, "x {x}: {f} against {f0}");
         }
+        // The same slow pulse for a wheel at 30 m/s (3 cm take 1 ms: the 2 ms floor) is out of
+        // reach: the search stops at its edge.
+        let (acc, _) = synth(fs, n, pre + 85, 2.9, &xs, 100e3, 1.5e-3);
+        let (_, off) = est
+            .estimate_timed_at(2.9, &windows(&xs, &acc), 30.0)
+            .unwrap();
+        assert!(off <= 2e-3 + 1e-12, "found at {off:e} s with a 2 ms search");
     }
 
     fn band_limited_peak(

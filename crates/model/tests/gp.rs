@@ -14,8 +14,13 @@ fn truth(x: &[f64]) -> f64 {
 }
 
 fn synth(n: usize, noise: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
+    synth_with(n, seed, |_| noise)
+}
+
+/// `n` uniform points of [0, 1]^3 and `truth` plus Gaussian noise of sd `sd(point)`.
+fn synth_with(n: usize, seed: u64, sd: impl Fn(&[f64; 3]) -> f64) -> (Vec<f64>, Vec<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let nd = Normal::new(0.0, noise).unwrap();
+    let nd = Normal::new(0.0, 1.0).unwrap();
     let mut x = Vec::with_capacity(3 * n);
     let mut y = Vec::with_capacity(n);
     for _ in 0..n {
@@ -25,7 +30,7 @@ fn synth(n: usize, noise: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
             rng.random::<f64>(),
         ];
         x.extend_from_slice(&p);
-        y.push(truth(&p) + nd.sample(&mut rng));
+        y.push(truth(&p) + sd(&p) * nd.sample(&mut rng));
     }
     (x, y)
 }
@@ -598,20 +603,7 @@ fn load_rejects_a_bad_output_offset() {
 /// Data whose noise grows along the third input (as the DSP's inputs are noisier at low
 /// speed): sd 0.01 exp(2 x3), 0.010 to 0.074, so ln variance is linear in x3.
 fn synth_het(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let nd = Normal::new(0.0, 1.0).unwrap();
-    let mut x = Vec::with_capacity(3 * n);
-    let mut y = Vec::with_capacity(n);
-    for _ in 0..n {
-        let p = [
-            rng.random::<f64>(),
-            rng.random::<f64>(),
-            rng.random::<f64>(),
-        ];
-        x.extend_from_slice(&p);
-        y.push(truth(&p) + 0.01 * (2.0 * p[2]).exp() * nd.sample(&mut rng));
-    }
-    (x, y)
+    synth_with(n, seed, |p| 0.01 * (2.0 * p[2]).exp())
 }
 
 /// Coverage of mean +- 1.96 std over the rows whose third input is below / above 0.5.

@@ -189,6 +189,20 @@ fn bench(c: &mut Criterion) {
             est.estimate(2.45, &w).expect("estimate")
         })
     });
+    // The strike's position from the sensors' agreement (33 load points over +-8 cm).
+    g.bench_function("locate_one_impact_3_sensors", |b| {
+        b.iter(|| {
+            let w: Vec<flatd_dsp::SensorWindow> = xs
+                .iter()
+                .zip(&wins)
+                .map(|(x, a)| flatd_dsp::SensorWindow {
+                    x_m: *x,
+                    accel_mps2: a,
+                })
+                .collect();
+            est.locate(2.45, &w).expect("locate")
+        })
+    });
     g.finish();
 }
 

@@ -1698,10 +1698,10 @@ pub(crate) fn analyse(
     // low-pass of the train's speed, the gaps (widened by half the low-pass' period) left
     // out, and each run of samples at a sensor's range limit given its own two columns.
     // Two stages: a first fit gives every axle on each rail a speed column (as well as its
-    // shift), and the mean of their speed factors (inverse-variance weighted) rescales the train's trajectories (the axle
-    // stage's speed error is the train's, and one axle's speed column is noisy at low speed:
-    // weighing with it made the loads worse); the second weighs the wheels at that speed
-    // with the shift columns only.
+    // shift), and the mean of their speed factors (inverse-variance weighted) rescales the
+    // train's trajectories (the axle stage's speed error is the train's, and one axle's speed
+    // column is noisy at low speed: weighing with it made the loads worse); the second weighs
+    // the wheels at that speed with the shift columns only.
     let (fitted_full, weighed_axles): ([Vec<Option<crate::weigh::AxleFit>>; 2], Vec<AxleTrack>) =
         match &plan.influence {
             Some(tab) => {
@@ -2089,7 +2089,12 @@ pub(crate) fn analyse(
                             .and_then(|(_, off)| {
                                 // Offsets count from the window's impact sample.
                                 let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
-                                let x2 = a.position_m(to_ns(t2));
+                                // The trajectory at that time places the strike to
+                                // 1.5 cm RMS (worst at low speed); the sensors'
+                                // agreement refines it (`StrikeEstimator::locate`). A
+                                // scan that leaves the track model keeps the trajectory's.
+                                let x_traj = a.position_m(to_ns(t2));
+                                let x2 = est.locate(x_traj, &wins).ok().flatten().unwrap_or(x_traj);
                                 refined = imp.map(|(_, _, q)| (t2, x2, q));
                                 est.estimate_timed_at(x2, &wins, speed).map(|(f, _)| f)
                             })

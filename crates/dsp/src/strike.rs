@@ -12,6 +12,12 @@
 //! acceleration features it needs no position correction: the transfer carries the distance
 //! to each sensor and the bay's support, and the shape of the flat (how sharp the strike is)
 //! enters through the spectrum rather than through a band energy.
+//!
+//! The same least squares also place the strike ([`StrikeEstimator::locate`]): only at the true
+//! load point does one force spectrum explain every sensor, so the residual over a scan of load
+//! points about the trajectory's position, taken as a likelihood under a prior on that position,
+//! gives the strike's position to about 1 cm where the trajectory gives 1.5 cm (and 2.6 cm below
+//! 10 m/s; the deconvolved force is 3 % off for a load point 2 cm off).
 
 use std::fmt::Debug;
 use std::sync::Arc;
@@ -70,6 +76,18 @@ pub struct StrikeOptions {
     /// m: the impact time's uncertainty is one of position (the trajectory's and the burst's),
     /// so it grows as 1 / v.
     pub search_m: f64,
+    /// The strike's position is refined by the sensors' agreement ([`StrikeEstimator::locate`]):
+    /// load points are scanned this far either side of the trajectory's position, m ...
+    pub locate_half_m: f64,
+    /// ... at this step, m (then a parabola through the best three) ...
+    pub locate_step_m: f64,
+    /// ... under a Gaussian prior of this standard deviation about the trajectory's
+    /// position, m ...
+    pub locate_prior_m: f64,
+    /// ... and with the deconvolution residual's log-likelihood weighted by this share of
+    /// its frequency bins (the bins are not independent: the taper correlates neighbours and
+    /// the residual is mostly model error, not white noise).
+    pub locate_weight: f64,
 }
 
 impl Default for StrikeOptions {
@@ -105,6 +123,10 @@ impl Default for StrikeOptions {
             lambda_rel: 1e-7,
             search_s: 0.002,
             search_m: 0.03,
+            locate_half_m: 0.08,
+            locate_step_m: 0.005,
+            locate_prior_m: 0.015,
+            locate_weight: 0.1,
         }
     }
 }
@@ -155,6 +177,17 @@ impl StrikeOptions {
             return Err(format!(
                 "strike lambda_rel {}, search {} s and {} m: positive, the search shorter than the part before the impact",
                 self.lambda_rel, self.search_s, self.search_m
+            ));
+        }
+        if !ok(self.locate_step_m)
+            || !ok(self.locate_half_m)
+            || self.locate_half_m < self.locate_step_m
+            || !ok(self.locate_prior_m)
+            || !ok(self.locate_weight)
+        {
+            return Err(format!(
+                "strike location scan +-{} m at {} m steps, prior {} m, weight {}: positive, the scan at least one step",
+                self.locate_half_m, self.locate_step_m, self.locate_prior_m, self.locate_weight
             ));
         }
         if self.bins(fs_hz).is_empty() {
@@ -312,6 +345,101 @@ impl StrikeEstimator {
             .min(self.pre)
             .min(self.n - self.pre - 1);
         self.timed_within(x_load_m, sensors, half)
+    }
+
+    /// The strike's position from the sensors' agreement. A force at the true load point
+    /// explains every sensor's window with one spectrum; elsewhere the sensors disagree and
+    /// the deconvolution leaves a residual `R(x) = sum_f sum_s |A_s - G_s(x) F(x)|^2`. The
+    /// position returned maximises `-w R(x) / s2 - (x - x0)^2 / (2 sigma^2)`: the residual's
+    /// log-likelihood (`s2` its smallest value per degree of freedom over the scan, `w` =
+    /// [`StrikeOptions::locate_weight`]) under a Gaussian prior about the trajectory's
+    /// position `x0_m` (`sigma` = [`StrikeOptions::locate_prior_m`]); scanned over
+    /// `x0 +- locate_half_m` at `locate_step_m`, refined by a parabola through the best point
+    /// and its neighbours. `Ok(None)` with fewer than two sensors (one window fits any load
+    /// point) or a residual that is zero or not finite. `Err` as [`Self::estimate`] (a window
+    /// of the wrong length, a scanned point off the transfer's model).
+    pub fn locate(&self, x0_m: f64, sensors: &[SensorWindow<'_>]) -> Result<Option<f64>, String> {
+        if sensors.len() < 2 {
+            return Ok(None);
+        }
+        if let Some(s) = sensors.iter().find(|s| s.accel_mps2.len() != self.n) {
+            return Err(format!(
+                "sensor at {:.3} m: window of {} samples, expected {}",
+                s.x_m,
+                s.accel_mps2.len(),
+                self.n
+            ));
+        }
+        let (nb, ns) = (self.bins.len(), sensors.len());
+        let xs: Vec<f64> = sensors.iter().map(|s| s.x_m).collect();
+        let mut spec = vec![vec![Complex64::new(0.0, 0.0); nb]; ns];
+        let mut buf = vec![Complex64::new(0.0, 0.0); self.n];
+        let mut total = 0.0;
+        for (w, sp) in sensors.iter().zip(spec.iter_mut()) {
+            for (b, (a, t)) in buf.iter_mut().zip(w.accel_mps2.iter().zip(&self.taper)) {
+                *b = Complex64::new(a * t, 0.0);
+            }
+            self.fwd.process(&mut buf);
+            for (v, &j) in sp.iter_mut().zip(&self.bins) {
+                *v = buf[j];
+                total += buf[j].norm_sqr();
+            }
+        }
+        let step = self.opts.locate_step_m;
+        let m = (self.opts.locate_half_m / step).round() as i64;
+        let mut g = vec![vec![Complex64::new(0.0, 0.0); nb]; ns];
+        // Residual at each scanned point: the windows' energy less what the regularised
+        // least-squares force explains, sum_f |sum_s conj(G_s) A_s|^2 / (sum_s |G_s|^2 + lambda).
+        let mut resid = Vec::with_capacity((2 * m + 1) as usize);
+        for i in -m..=m {
+            let x = x0_m + i as f64 * step;
+            self.transfer.accelerance(x, &xs, &mut g)?;
+            let gmax = g
+                .iter()
+                .flat_map(|v| v.iter().map(|c| c.norm_sqr()))
+                .fold(0.0f64, f64::max);
+            if !(gmax.is_finite() && gmax > 0.0) {
+                return Err(format!("transfer at {x:.3} m is zero or not finite"));
+            }
+            let lambda = self.opts.lambda_rel * gmax;
+            let mut explained = 0.0;
+            for k in 0..nb {
+                let mut num = Complex64::new(0.0, 0.0);
+                let mut den = lambda;
+                for (gs, sp) in g.iter().zip(&spec) {
+                    num += gs[k].conj() * sp[k];
+                    den += gs[k].norm_sqr();
+                }
+                explained += num.norm_sqr() / den;
+            }
+            resid.push(total - explained);
+        }
+        let s2 = resid.iter().copied().fold(f64::INFINITY, f64::min) / (nb * (ns - 1)) as f64;
+        if !(s2.is_finite() && s2 > 0.0) {
+            return Ok(None);
+        }
+        let var0 = 2.0 * self.opts.locate_prior_m.powi(2);
+        let lp: Vec<f64> = resid
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let dx = (i as i64 - m) as f64 * step;
+                -self.opts.locate_weight * r / s2 - dx * dx / var0
+            })
+            .collect();
+        let (ib, _) =
+            lp.iter().enumerate().fold(
+                (0, f64::NEG_INFINITY),
+                |b, (i, &v)| if v > b.1 { (i, v) } else { b },
+            );
+        let mut frac = 0.0;
+        if ib > 0 && ib + 1 < lp.len() {
+            let curv = lp[ib - 1] - 2.0 * lp[ib] + lp[ib + 1];
+            if curv < 0.0 {
+                frac = (0.5 * (lp[ib - 1] - lp[ib + 1]) / curv).clamp(-0.5, 0.5);
+            }
+        }
+        Ok(Some(x0_m + ((ib as i64 - m) as f64 + frac) * step))
     }
 
     fn timed_within(
@@ -640,5 +768,96 @@ mod tests {
             ..opts
         };
         assert!(bad.validate(fs).unwrap_err().contains("strike window"));
+        for bad in [
+            StrikeOptions {
+                locate_half_m: 0.001,
+                ..opts
+            },
+            StrikeOptions {
+                locate_prior_m: 0.0,
+                ..opts
+            },
+            StrikeOptions {
+                locate_weight: f64::NAN,
+                ..opts
+            },
+        ] {
+            assert!(bad.validate(fs).unwrap_err().contains("location scan"));
+        }
+    }
+
+    /// White noise of `rms`, from a seeded linear congruential generator (uniform, scaled).
+    fn noise(seed: u64, n: usize, rms: f64) -> Vec<f64> {
+        let mut z = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                z = z
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let u = (z >> 11) as f64 / (1u64 << 53) as f64;
+                (u - 0.5) * rms * 12f64.sqrt()
+            })
+            .collect()
+    }
+
+    /// Strikes the trajectory placed 4-5 cm off between the sensors, seen in white noise (1 %
+    /// of the loudest sensor's peak): the sensors' agreement puts them back within 3 mm, and
+    /// the force deconvolved there is the pulse's. Beyond the last sensor the stand-in's
+    /// distances all move alike with the load point (a common gain and delay, which the
+    /// force absorbs), so the windows carry no position and the prior keeps the trajectory's.
+    /// One sensor gives no position; a residual weighted down to nothing leaves the prior's
+    /// mean.
+    #[test]
+    fn the_sensors_agreement_places_the_strike() {
+        let (fs, opts, est) = sdof_estimator();
+        let (n, pre) = (est.window_samples(), est.pre_samples());
+        let xs = [2.1, 2.7, 3.3];
+        for (k, (x, width, off)) in [
+            (2.55, 0.4e-3, 0.04),
+            (3.05, 0.8e-3, -0.05),
+            (3.6, 0.3e-3, 0.03),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (mut acc, amp) = synth(fs, n, pre, x, &xs, 100e3, width);
+            let peak = acc.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+            for (s, a) in acc.iter_mut().enumerate() {
+                for (v, e) in a.iter_mut().zip(noise((10 * k + s) as u64, n, 0.01 * peak)) {
+                    *v += e;
+                }
+            }
+            let wins = windows(&xs, &acc);
+            let xl = est.locate(x + off, &wins).unwrap().unwrap();
+            let beyond = x > xs[2];
+            let want = if beyond { x + off } else { x };
+            assert!(
+                (xl - want).abs() < if beyond { 1e-3 } else { 3e-3 },
+                "strike at {x} m, trajectory {:.3} m: located at {xl:.4} m",
+                x + off
+            );
+            if !beyond {
+                let fb = band_limited_peak(fs, n, pre, amp, width, &opts);
+                let f = est.estimate(xl, &wins).unwrap();
+                assert!((f / fb - 1.0).abs() < 0.02, "x {x}: {f} against {fb}");
+            }
+            assert_eq!(est.locate(x + off, &wins[..1]).unwrap(), None);
+            let weak = StrikeEstimator::new(
+                est.transfer().clone(),
+                StrikeOptions {
+                    locate_weight: 1e-9,
+                    ..opts
+                },
+                fs,
+            )
+            .unwrap();
+            let x0 = weak.locate(x + off, &wins).unwrap().unwrap();
+            assert!(
+                (x0 - (x + off)).abs() < 1e-3,
+                "weightless residual moved to {x0}"
+            );
+        }
     }
 }

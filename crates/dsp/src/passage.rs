@@ -2091,10 +2091,18 @@ pub(crate) fn analyse(
                                 let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
                                 // The trajectory at that time places the strike to
                                 // 1.5 cm RMS (worst at low speed); the sensors'
-                                // agreement refines it (`StrikeEstimator::locate`). A
-                                // scan that leaves the track model keeps the trajectory's.
+                                // agreement refines it (`StrikeEstimator::locate`: 1.0 cm
+                                // on the held-out set, docs/model.md session 29). A scan
+                                // that leaves the track model keeps the trajectory's, and
+                                // so does a rail whose every sensor clipped: clipped
+                                // windows break the linear model the residual measures
+                                // (held-out: 1.3 cm from the trajectory, 2.3 cm located).
                                 let x_traj = a.position_m(to_ns(t2));
-                                let x2 = est.locate(x_traj, &wins).ok().flatten().unwrap_or(x_traj);
+                                let x2 = if rail_clipped {
+                                    x_traj
+                                } else {
+                                    est.locate(x_traj, &wins).ok().flatten().unwrap_or(x_traj)
+                                };
                                 refined = imp.map(|(_, _, q)| (t2, x2, q));
                                 est.estimate_timed_at(x2, &wins, speed).map(|(f, _)| f)
                             })

@@ -175,33 +175,20 @@ fn bench(c: &mut Criterion) {
                 .collect()
         })
         .collect();
-    let xs = [2.1, 2.7, 3.3];
-    g.bench_function("strike_force_one_impact_3_sensors", |b| {
-        b.iter(|| {
-            let w: Vec<flatd_dsp::SensorWindow> = xs
-                .iter()
-                .zip(&wins)
-                .map(|(x, a)| flatd_dsp::SensorWindow {
-                    x_m: *x,
-                    accel_mps2: a,
-                })
-                .collect();
-            est.estimate(2.45, &w).expect("estimate")
+    let w: Vec<flatd_dsp::SensorWindow> = [2.1, 2.7, 3.3]
+        .iter()
+        .zip(&wins)
+        .map(|(x, a)| flatd_dsp::SensorWindow {
+            x_m: *x,
+            accel_mps2: a,
         })
+        .collect();
+    g.bench_function("strike_force_one_impact_3_sensors", |b| {
+        b.iter(|| est.estimate(2.45, &w).expect("estimate"))
     });
     // The strike's position from the sensors' agreement (33 load points over +-8 cm).
     g.bench_function("locate_one_impact_3_sensors", |b| {
-        b.iter(|| {
-            let w: Vec<flatd_dsp::SensorWindow> = xs
-                .iter()
-                .zip(&wins)
-                .map(|(x, a)| flatd_dsp::SensorWindow {
-                    x_m: *x,
-                    accel_mps2: a,
-                })
-                .collect();
-            est.locate(2.45, &w).expect("locate")
-        })
+        b.iter(|| est.locate(2.45, &w).expect("locate"))
     });
     g.finish();
 }

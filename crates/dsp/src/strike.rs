@@ -362,29 +362,15 @@ impl StrikeEstimator {
         if sensors.len() < 2 {
             return Ok(None);
         }
-        if let Some(s) = sensors.iter().find(|s| s.accel_mps2.len() != self.n) {
-            return Err(format!(
-                "sensor at {:.3} m: window of {} samples, expected {}",
-                s.x_m,
-                s.accel_mps2.len(),
-                self.n
-            ));
-        }
+        self.check_windows(sensors)?;
         let (nb, ns) = (self.bins.len(), sensors.len());
         let xs: Vec<f64> = sensors.iter().map(|s| s.x_m).collect();
         let mut spec = vec![vec![Complex64::new(0.0, 0.0); nb]; ns];
         let mut buf = vec![Complex64::new(0.0, 0.0); self.n];
-        let mut total = 0.0;
         for (w, sp) in sensors.iter().zip(spec.iter_mut()) {
-            for (b, (a, t)) in buf.iter_mut().zip(w.accel_mps2.iter().zip(&self.taper)) {
-                *b = Complex64::new(a * t, 0.0);
-            }
-            self.fwd.process(&mut buf);
-            for (v, &j) in sp.iter_mut().zip(&self.bins) {
-                *v = buf[j];
-                total += buf[j].norm_sqr();
-            }
+            self.band_spectrum(w, &mut buf, sp);
         }
+        let total: f64 = spec.iter().flatten().map(|c| c.norm_sqr()).sum();
         let step = self.opts.locate_step_m;
         let m = (self.opts.locate_half_m / step).round() as i64;
         let mut g = vec![vec![Complex64::new(0.0, 0.0); nb]; ns];
@@ -392,16 +378,7 @@ impl StrikeEstimator {
         // least-squares force explains, sum_f |sum_s conj(G_s) A_s|^2 / (sum_s |G_s|^2 + lambda).
         let mut resid = Vec::with_capacity((2 * m + 1) as usize);
         for i in -m..=m {
-            let x = x0_m + i as f64 * step;
-            self.transfer.accelerance(x, &xs, &mut g)?;
-            let gmax = g
-                .iter()
-                .flat_map(|v| v.iter().map(|c| c.norm_sqr()))
-                .fold(0.0f64, f64::max);
-            if !(gmax.is_finite() && gmax > 0.0) {
-                return Err(format!("transfer at {x:.3} m is zero or not finite"));
-            }
-            let lambda = self.opts.lambda_rel * gmax;
+            let lambda = self.transfer_at(x0_m + i as f64 * step, &xs, &mut g)?;
             let mut explained = 0.0;
             for k in 0..nb {
                 let mut num = Complex64::new(0.0, 0.0);
@@ -442,6 +419,49 @@ impl StrikeEstimator {
         Ok(Some(x0_m + ((ib as i64 - m) as f64 + frac) * step))
     }
 
+    /// `Err` naming the first window that is not `window_samples` long.
+    fn check_windows(&self, sensors: &[SensorWindow<'_>]) -> Result<(), String> {
+        match sensors.iter().find(|s| s.accel_mps2.len() != self.n) {
+            Some(s) => Err(format!(
+                "sensor at {:.3} m: window of {} samples, expected {}",
+                s.x_m,
+                s.accel_mps2.len(),
+                self.n
+            )),
+            None => Ok(()),
+        }
+    }
+
+    /// The window `w`, tapered and transformed (in `buf`), at the band's bins (into `out`).
+    fn band_spectrum(&self, w: &SensorWindow<'_>, buf: &mut [Complex64], out: &mut [Complex64]) {
+        for (b, (a, t)) in buf.iter_mut().zip(w.accel_mps2.iter().zip(&self.taper)) {
+            *b = Complex64::new(a * t, 0.0);
+        }
+        self.fwd.process(buf);
+        for (o, &j) in out.iter_mut().zip(&self.bins) {
+            *o = buf[j];
+        }
+    }
+
+    /// Fills `g` with the transfer from `x_load_m` to the sensors at `xs` and returns the
+    /// Tikhonov term (`lambda_rel` times the largest `|G|^2`).
+    fn transfer_at(
+        &self,
+        x_load_m: f64,
+        xs: &[f64],
+        g: &mut [Vec<Complex64>],
+    ) -> Result<f64, String> {
+        self.transfer.accelerance(x_load_m, xs, g)?;
+        let gmax = g
+            .iter()
+            .flat_map(|v| v.iter().map(|c| c.norm_sqr()))
+            .fold(0.0f64, f64::max);
+        if !(gmax.is_finite() && gmax > 0.0) {
+            return Err(format!("transfer at {x_load_m:.3} m is zero or not finite"));
+        }
+        Ok(self.opts.lambda_rel * gmax)
+    }
+
     fn timed_within(
         &self,
         x_load_m: f64,
@@ -451,36 +471,19 @@ impl StrikeEstimator {
         if sensors.is_empty() {
             return Err("no working sensor".into());
         }
-        if let Some(s) = sensors.iter().find(|s| s.accel_mps2.len() != self.n) {
-            return Err(format!(
-                "sensor at {:.3} m: window of {} samples, expected {}",
-                s.x_m,
-                s.accel_mps2.len(),
-                self.n
-            ));
-        }
+        self.check_windows(sensors)?;
         let nb = self.bins.len();
         let xs: Vec<f64> = sensors.iter().map(|s| s.x_m).collect();
         let mut g = vec![vec![Complex64::new(0.0, 0.0); nb]; sensors.len()];
-        self.transfer.accelerance(x_load_m, &xs, &mut g)?;
-        let gmax = g
-            .iter()
-            .flat_map(|v| v.iter().map(|c| c.norm_sqr()))
-            .fold(0.0f64, f64::max);
-        if !(gmax.is_finite() && gmax > 0.0) {
-            return Err(format!("transfer at {x_load_m:.3} m is zero or not finite"));
-        }
-        let lambda = self.opts.lambda_rel * gmax;
+        let lambda = self.transfer_at(x_load_m, &xs, &mut g)?;
         let mut num = vec![Complex64::new(0.0, 0.0); nb];
         let mut den = vec![lambda; nb];
         let mut buf = vec![Complex64::new(0.0, 0.0); self.n];
+        let mut a = vec![Complex64::new(0.0, 0.0); nb];
         for (s, w) in sensors.iter().enumerate() {
-            for (b, (a, t)) in buf.iter_mut().zip(w.accel_mps2.iter().zip(&self.taper)) {
-                *b = Complex64::new(a * t, 0.0);
-            }
-            self.fwd.process(&mut buf);
-            for (k, &j) in self.bins.iter().enumerate() {
-                num[k] += g[s][k].conj() * buf[j];
+            self.band_spectrum(w, &mut buf, &mut a);
+            for k in 0..nb {
+                num[k] += g[s][k].conj() * a[k];
                 den[k] += g[s][k].norm_sqr();
             }
         }

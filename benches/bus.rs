@@ -31,6 +31,7 @@ fn record(i: u64) -> WheelRecord {
         severity: Some(3.0),
         static_load_est_n: None,
         strike_force_n: None,
+        strike_unloading_n: None,
         estimate: Some(WheelEstimate {
             load_ratio: 2.9,
             load_ratio_std: 0.1,

@@ -497,6 +497,7 @@ mod tests {
             severity: Some(12.5),
             static_load_est_n: None,
             strike_force_n: None,
+            strike_unloading_n: None,
             estimate: Some(WheelEstimate {
                 load_ratio: ratio,
                 load_ratio_std: 0.1,

@@ -180,6 +180,7 @@ mod tests {
                     severity: None,
                     static_load_est_n: None,
                     strike_force_n: None,
+                    strike_unloading_n: None,
                     estimate: None,
                     flags: vec![],
                 });

@@ -540,6 +540,7 @@ impl WheelRecordPayload {
             severity: has(present::SEVERITY).then_some(self.severity),
             static_load_est_n: None,
             strike_force_n: None,
+            strike_unloading_n: None,
             estimate: has(present::ESTIMATE).then_some(WheelEstimate {
                 load_ratio: self.estimate_load_ratio,
                 load_ratio_std: self.estimate_load_ratio_std,
@@ -631,6 +632,7 @@ pub(crate) mod tests {
             severity: opt(rng).then(|| rng.random()),
             static_load_est_n: None,
             strike_force_n: None,
+            strike_unloading_n: None,
             estimate: opt(rng).then(|| WheelEstimate {
                 load_ratio: rng.random_range(1.0..5.0),
                 load_ratio_std: rng.random(),

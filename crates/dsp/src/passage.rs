@@ -2040,7 +2040,7 @@ pub(crate) fn analyse(
             // clipped ones left out, unless every one clipped: then their clipped signals,
             // under the `saturated` flag above, as for the features).
             let mut refined: Option<(f64, f64, f64)> = None;
-            let strike_force_n = match (&plan.strike, imp) {
+            let strike = match (&plan.strike, imp) {
                 (Some(est), Some((_, x_imp, _))) => {
                     let n_w = est.window_samples() as i64;
                     let s0 = i_f - est.pre_samples() as i64;
@@ -2104,11 +2104,11 @@ pub(crate) fn analyse(
                                     est.locate(x_traj, &wins).ok().flatten().unwrap_or(x_traj)
                                 };
                                 refined = imp.map(|(_, _, q)| (t2, x2, q));
-                                est.estimate_timed_at(x2, &wins, speed).map(|(f, _)| f)
+                                est.read_at(x2, &wins, speed)
                             })
                     };
                     match outcome {
-                        Ok(f) => Some(f),
+                        Ok(reading) => Some(reading),
                         Err(why) => {
                             flags.push(flag(
                                 FlagCode::Other,
@@ -2121,6 +2121,8 @@ pub(crate) fn analyse(
                 }
                 _ => None,
             };
+            let strike_force_n = strike.map(|r| r.force_n);
+            let strike_unloading_n = strike.map(|r| r.unloading_n);
             // Static load for the corrections: fitted with the influence lines when the site's
             // track model is loaded and the axle's signature was seen, else the quasi-static
             // peak over the correction table's gain.
@@ -2198,6 +2200,7 @@ pub(crate) fn analyse(
                 severity,
                 static_load_est_n: load_est,
                 strike_force_n,
+                strike_unloading_n,
                 estimate: None,
                 flags,
             });

@@ -88,6 +88,11 @@ pub struct StrikeOptions {
     /// its frequency bins (the bins are not independent: the taper correlates neighbours and
     /// the residual is mostly model error, not white noise).
     pub locate_weight: f64,
+    /// The strike's unloading ([`StrikeReading::unloading_n`]) is the deepest drop of the
+    /// deconvolved force, smoothed by a centred moving average this long, s ...
+    pub unloading_smooth_s: f64,
+    /// ... within this long before the force's peak, s.
+    pub unloading_before_s: f64,
 }
 
 impl Default for StrikeOptions {
@@ -127,6 +132,8 @@ impl Default for StrikeOptions {
             locate_step_m: 0.005,
             locate_prior_m: 0.015,
             locate_weight: 0.1,
+            unloading_smooth_s: 0.0005,
+            unloading_before_s: 0.02,
         }
     }
 }
@@ -190,6 +197,18 @@ impl StrikeOptions {
                 self.locate_half_m, self.locate_step_m, self.locate_prior_m, self.locate_weight
             ));
         }
+        if !ok(self.unloading_smooth_s)
+            || !ok(self.unloading_before_s)
+            || self.unloading_smooth_s >= self.unloading_before_s
+            || self.unloading_before_s >= self.window_s - self.pre_s
+        {
+            return Err(format!(
+                "strike unloading smoothed over {} s within {} s before the peak: positive, the smoothing shorter than the span, the span shorter than the window after the impact ({} s)",
+                self.unloading_smooth_s,
+                self.unloading_before_s,
+                self.window_s - self.pre_s
+            ));
+        }
         if self.bins(fs_hz).is_empty() {
             return Err(format!("strike band {lo}-{hi} Hz holds no FFT bin"));
         }
@@ -220,6 +239,21 @@ impl Debug for StrikeEstimator {
             .field("n", &self.n)
             .finish()
     }
+}
+
+/// What the deconvolution reads of one strike ([`StrikeEstimator::read_at`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StrikeReading {
+    /// The deconvolved force's peak above the static load, N.
+    pub force_n: f64,
+    /// Its time, s after the impact time the windows were cut at.
+    pub offset_s: f64,
+    /// How far the deconvolved force (smoothed over [`StrikeOptions::unloading_smooth_s`])
+    /// dropped below the static load within [`StrikeOptions::unloading_before_s`] before the
+    /// peak, N: the wheel unloads as it rolls into the flat, and a wheel that loses contact
+    /// drops to zero force, so then this is its static load (see `passage.rs`, where it
+    /// combines with the weighed load: `flatd_model::inputs::contact_load`).
+    pub unloading_n: f64,
 }
 
 /// One sensor's window for [`StrikeEstimator::estimate`].
@@ -322,7 +356,8 @@ impl StrikeEstimator {
         x_load_m: f64,
         sensors: &[SensorWindow<'_>],
     ) -> Result<(f64, f64), String> {
-        self.timed_within(x_load_m, sensors, self.search)
+        self.read_within(x_load_m, sensors, self.search)
+            .map(|r| (r.force_n, r.offset_s))
     }
 
     /// [`Self::estimate_timed`] for a wheel rolling at `speed_mps`: the peak searched within
@@ -334,6 +369,17 @@ impl StrikeEstimator {
         sensors: &[SensorWindow<'_>],
         speed_mps: f64,
     ) -> Result<(f64, f64), String> {
+        self.read_at(x_load_m, sensors, speed_mps)
+            .map(|r| (r.force_n, r.offset_s))
+    }
+
+    /// [`Self::estimate_timed_at`] with the strike's unloading ([`StrikeReading`]).
+    pub fn read_at(
+        &self,
+        x_load_m: f64,
+        sensors: &[SensorWindow<'_>],
+        speed_mps: f64,
+    ) -> Result<StrikeReading, String> {
         let by_speed = if speed_mps.is_finite() && speed_mps > 0.0 {
             (self.opts.search_m / speed_mps * self.fs_hz).round() as usize
         } else {
@@ -344,7 +390,7 @@ impl StrikeEstimator {
             .max(by_speed)
             .min(self.pre)
             .min(self.n - self.pre - 1);
-        self.timed_within(x_load_m, sensors, half)
+        self.read_within(x_load_m, sensors, half)
     }
 
     /// The strike's position from the sensors' agreement. A force at the true load point
@@ -462,12 +508,12 @@ impl StrikeEstimator {
         Ok(self.opts.lambda_rel * gmax)
     }
 
-    fn timed_within(
+    fn read_within(
         &self,
         x_load_m: f64,
         sensors: &[SensorWindow<'_>],
         search: usize,
-    ) -> Result<(f64, f64), String> {
+    ) -> Result<StrikeReading, String> {
         if sensors.is_empty() {
             return Err("no working sensor".into());
         }
@@ -494,21 +540,36 @@ impl StrikeEstimator {
             buf[self.n - j] = v.conj();
         }
         self.inv.process(&mut buf);
+        let n_f = self.n as f64;
         let lo = self.pre.saturating_sub(search);
         let hi = (self.pre + search + 1).min(self.n);
-        let (i_pk, peak) = buf[lo..hi]
-            .iter()
-            .map(|c| c.re / self.n as f64)
-            .enumerate()
-            .fold(
-                (0, f64::NEG_INFINITY),
-                |m, (i, v)| if v > m.1 { (i, v) } else { m },
-            );
-        if peak.is_finite() {
-            Ok((
-                peak,
-                (lo + i_pk) as f64 / self.fs_hz - self.pre as f64 / self.fs_hz,
-            ))
+        let (i_pk, peak) = buf[lo..hi].iter().map(|c| c.re / n_f).enumerate().fold(
+            (0, f64::NEG_INFINITY),
+            |m, (i, v)| if v > m.1 { (i, v) } else { m },
+        );
+        let i_pk = lo + i_pk;
+        // The unloading: the smoothed force's lowest point over the span before the peak
+        // (a centred moving average by prefix sums, its reach clipped at the window's ends).
+        let h = (0.5 * self.opts.unloading_smooth_s * self.fs_hz).round() as usize;
+        let a = i_pk.saturating_sub((self.opts.unloading_before_s * self.fs_hz).round() as usize);
+        let (j0, j1) = (a.saturating_sub(h), (i_pk + h).min(self.n - 1));
+        let mut prefix = Vec::with_capacity(j1 - j0 + 2);
+        prefix.push(0.0);
+        for c in &buf[j0..=j1] {
+            prefix.push(prefix[prefix.len() - 1] + c.re / n_f);
+        }
+        let lowest = (a..=i_pk)
+            .map(|j| {
+                let (l, r) = (j.saturating_sub(h).max(j0), (j + h).min(j1));
+                (prefix[r + 1 - j0] - prefix[l - j0]) / (r - l + 1) as f64
+            })
+            .fold(f64::INFINITY, f64::min);
+        if peak.is_finite() && lowest.is_finite() {
+            Ok(StrikeReading {
+                force_n: peak,
+                offset_s: i_pk as f64 / self.fs_hz - self.pre as f64 / self.fs_hz,
+                unloading_n: -lowest,
+            })
         } else {
             Err("deconvolved force not finite".into())
         }
@@ -569,15 +630,22 @@ mod tests {
         amp: f64,
         width_s: f64,
     ) -> (Vec<Vec<f64>>, f64) {
-        let all = Sdof {
-            f: (0..n).map(|j| j as f64 * fs / n as f64).collect(),
-        };
         let force: Vec<f64> = (0..n)
             .map(|i| {
                 let t = (i as f64 - pre as f64) / fs;
                 amp * (-(t / width_s).powi(2)).exp()
             })
             .collect();
+        (synth_force(fs, x, xs, &force), amp)
+    }
+
+    /// Accelerations of the stand-in under the force history `force` (dynamic part, N, one
+    /// value per sample of the window) at `x`, at the sensors at `xs`.
+    fn synth_force(fs: f64, x: f64, xs: &[f64], force: &[f64]) -> Vec<Vec<f64>> {
+        let n = force.len();
+        let all = Sdof {
+            f: (0..n).map(|j| j as f64 * fs / n as f64).collect(),
+        };
         let mut fspec: Vec<Complex64> = force.iter().map(|v| Complex64::new(*v, 0.0)).collect();
         let mut planner = FftPlanner::<f64>::new();
         planner.plan_fft_forward(n).process(&mut fspec);
@@ -601,7 +669,7 @@ mod tests {
                 a.iter().map(|c| c.re / n as f64).collect()
             })
             .collect();
-        (acc, amp)
+        acc
     }
 
     /// The default options' estimator at 25.6 kHz on the stand-in track.
@@ -679,6 +747,61 @@ mod tests {
             .estimate(2.0, &[])
             .unwrap_err()
             .contains("no working sensor"));
+    }
+
+    /// The unloading before a strike, on a wheel of 70 kN striking at 2.5 times its load
+    /// (a 0.4 ms pulse) after it lost contact (its force down to zero, raised-cosine edges of
+    /// 0.5 ms, up to 0.1 ms before the peak). The reading is the drop, plus the band-limited
+    /// peak's leakage into the trough (about +0.1 of the load here, which the twin's
+    /// strikes show as a reading that grows with the strike), less what the band's 30 Hz
+    /// edge takes off a long drop:
+    /// - contact lost for 2 or 3 ms (as on the twin, whose troughs come 0.3-3.6 ms before
+    ///   the peak): the load within 5 % (read 1.016 and 0.953);
+    /// - for 4.5 ms: 10-20 % low (read 0.863; a limitation, documented in docs/model.md);
+    /// - a wheel that only unloaded to 60 %: 0.4 of the load and the leakage (0.472);
+    /// - no unloading at all: the leakage alone, under 0.15 (0.109).
+    #[test]
+    fn the_unloading_before_a_strike_reads_a_lost_contact() {
+        let (fs, _, est) = sdof_estimator();
+        let (n, pre) = (est.window_samples(), est.pre_samples());
+        let xs = [2.1, 2.7, 3.3];
+        let load = 70e3;
+        // 1 on the drop, raised-cosine edges, 0 elsewhere: from `t0` to `t1` s about the
+        // impact sample.
+        let drop = |t: f64, t0: f64, t1: f64| {
+            let e = 0.5e-3;
+            let up = |u: f64| 0.5 - 0.5 * (std::f64::consts::PI * u.clamp(0.0, 1.0)).cos();
+            up((t - t0) / e) * up((t1 - t) / e)
+        };
+        // (depth, load point, start of the drop s, the reading's range as shares of the load)
+        for (depth, x, t0, lo, hi) in [
+            (1.0, 2.5, -2.1e-3, 0.95, 1.05),
+            (1.0, 2.4, -3.1e-3, 0.95, 1.05),
+            (1.0, 2.5, -4.6e-3, 0.8, 0.9),
+            (0.4, 2.9, -2.1e-3, 0.4, 0.5),
+            (0.0, 2.3, -2.1e-3, 0.0, 0.15),
+        ] {
+            let force: Vec<f64> = (0..n)
+                .map(|i| {
+                    let t = (i as f64 - pre as f64) / fs;
+                    -depth * load * drop(t, t0, -0.1e-3)
+                        + 2.5 * load * (-(t / 0.4e-3).powi(2)).exp()
+                })
+                .collect();
+            let acc = synth_force(fs, x, &xs, &force);
+            let r = est.read_at(x, &windows(&xs, &acc), 20.0).unwrap();
+            let q = r.unloading_n / load;
+            assert!(
+                (lo..=hi).contains(&q),
+                "unloading to {depth} of the load from {t0} s: read {q:.3} of it, expected {lo}-{hi}"
+            );
+            assert!(r.offset_s.abs() < 1.0 / fs, "peak at {} s", r.offset_s);
+            assert!(
+                (r.force_n / (2.5 * load) - 1.0).abs() < 0.1,
+                "strike {}",
+                r.force_n
+            );
+        }
     }
 
     /// The deconvolved force's peak time: a pulse centred 13 samples (0.51 ms) after, or 30
@@ -786,6 +909,22 @@ mod tests {
             },
         ] {
             assert!(bad.validate(fs).unwrap_err().contains("location scan"));
+        }
+        for bad in [
+            StrikeOptions {
+                unloading_smooth_s: 0.0,
+                ..opts
+            },
+            StrikeOptions {
+                unloading_smooth_s: 0.03,
+                ..opts
+            },
+            StrikeOptions {
+                unloading_before_s: 0.05,
+                ..opts
+            },
+        ] {
+            assert!(bad.validate(fs).unwrap_err().contains("strike unloading"));
         }
     }
 

@@ -72,6 +72,10 @@ pub struct DatasetRow {
     /// model's `ln_strike_force` input; absent in older files and on rows without an impact).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strike_force_n: Option<f64>,
+    /// The strike's unloading the DSP deconvolved (`WheelRecord::strike_unloading_n`), N;
+    /// absent in older files and on rows without an impact.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strike_unloading_n: Option<f64>,
     /// The DSP reported an impact for this wheel (on a healthy wheel: a false impact, which
     /// operation would also pass to the model).
     #[serde(default)]
@@ -126,6 +130,12 @@ impl InputSource for DatasetRow {
                 crate::inputs::strike_floor(self.strike_force_n?)
                     / self.static_load_est_n.unwrap_or(self.static_load_n)
             }
+            InputName::ContactLoadN => crate::inputs::contact_load(
+                self.static_load_est_n.unwrap_or(self.static_load_n),
+                self.strike_force_n,
+                self.strike_unloading_n,
+                self.features_clipped,
+            ),
             _ => return None,
         })
     }

@@ -56,11 +56,16 @@ pub enum InputName {
     StrikeRatio,
     /// Natural log of [`InputName::StrikeRatio`].
     LnStrikeRatio,
+    /// The static load the strike is measured against, N: the weighed load
+    /// ([`InputName::StaticLoadN`]), combined with the strike's unloading
+    /// (`WheelRecord::strike_unloading_n`) when that shows the wheel lost contact
+    /// ([`contact_load`]).
+    ContactLoadN,
 }
 
 impl InputName {
     /// Every input the crate knows, in a fixed order.
-    pub const ALL: [InputName; 23] = [
+    pub const ALL: [InputName; 24] = [
         InputName::PeakCorr,
         InputName::RmsCorr,
         InputName::Pp1Corr,
@@ -84,6 +89,7 @@ impl InputName {
         InputName::LnStrikeForce,
         InputName::StrikeRatio,
         InputName::LnStrikeRatio,
+        InputName::ContactLoadN,
     ];
 
     /// The default input set of `flatd train`: the logs of the four corrected features, the
@@ -102,13 +108,17 @@ impl InputName {
     /// it takes the RMSE from 0.371 to 0.236 (below ratio 2 from 0.247 to 0.056; see
     /// docs/model.md). The first five stay the features and the speed (the synthetic peer rows
     /// carry those).
+    ///
+    /// Since session 30 the load is [`InputName::ContactLoadN`]: the weighed load, combined
+    /// with the strike's unloading for a wheel that lost contact ([`contact_load`]; held-out
+    /// RMSE in docs/model.md, session 30).
     pub const DEFAULT: [InputName; 7] = [
         InputName::LnPeakCorr,
         InputName::LnRmsCorr,
         InputName::LnPp1Corr,
         InputName::LnPp2Corr,
         InputName::SpeedMps,
-        InputName::StaticLoadN,
+        InputName::ContactLoadN,
         InputName::LnStrikeForce,
     ];
 
@@ -155,6 +165,7 @@ impl InputName {
             InputName::LnStrikeForce => "ln_strike_force",
             InputName::StrikeRatio => "strike_ratio",
             InputName::LnStrikeRatio => "ln_strike_ratio",
+            InputName::ContactLoadN => "contact_load_n",
         }
     }
 
@@ -170,6 +181,56 @@ pub const STRIKE_FORCE_FLOOR_N: f64 = 100.0;
 /// A deconvolved strike force floored at [`STRIKE_FORCE_FLOOR_N`].
 pub fn strike_floor(f: f64) -> f64 {
     f.max(STRIKE_FORCE_FLOOR_N)
+}
+
+/// [`contact_load`]: a strike of at least this share of the weighed load ...
+pub const CONTACT_LOSS_MIN_STRIKE: f64 = 0.8;
+/// ... with an unloading within these shares of the weighed load lost contact ...
+pub const CONTACT_LOSS_AGREE: [f64; 2] = [0.8, 1.25];
+/// ... and its load is then `weighed^(1 - w) unloading^w` with this `w`.
+pub const CONTACT_LOSS_WEIGHT: f64 = 0.7;
+
+/// The static load a strike is measured against: `weighed_n` (the DSP's weighed load, or the
+/// site's nominal one), or, when the strike's unloading shows the wheel lost contact,
+/// `weighed^(1 - w) unloading^w` ([`CONTACT_LOSS_WEIGHT`]).
+///
+/// A wheel rolling into a flat unloads; one that loses contact drops to zero force, so the
+/// deconvolved force's drop before the strike (`WheelRecord::strike_unloading_n`) is then its
+/// static load, read by the same deconvolution, at the same load point, as the strike itself.
+/// Contact is taken as lost when the strike is at least [`CONTACT_LOSS_MIN_STRIKE`] of the
+/// weighed load and the unloading within [`CONTACT_LOSS_AGREE`] of it; a wheel that only
+/// partly unloaded drops less, and is left at its weighed load. `clipped` (every sensor of the
+/// rail clipped: the deconvolution is of clipped signals) keeps the weighed load too.
+///
+/// On the twin's seed-1 training wheels that pass that test (400 of 754) the unloading is 7 %
+/// RMS from the static load, no better than the weighing (5.5 %), but most of that is a trend
+/// with the strike's size, which the model learns from its strike input: low for strikes of
+/// about the load (incomplete contact loss), 2-6 % high for strikes of 2-5 times it (the
+/// band-limited peak leaks into the trough). About the trend `0.937 + 0.036 S/L` its scatter
+/// is 3.6 % for strikes over twice the load; the weighing's error is the sensors' noise (14 %
+/// RMS below 10 m/s, 3 % above 25 m/s on all 754). Its error is uncorrelated with the strike's (-0.02). Chosen on a
+/// third seed; held-out RMSE in docs/model.md, session 30.
+pub fn contact_load(
+    weighed_n: f64,
+    strike_n: Option<f64>,
+    unloading_n: Option<f64>,
+    clipped: bool,
+) -> f64 {
+    let (Some(s), Some(u)) = (strike_n, unloading_n) else {
+        return weighed_n;
+    };
+    let q = u / weighed_n;
+    let [lo, hi] = CONTACT_LOSS_AGREE;
+    if clipped || !(weighed_n > 0.0 && s >= CONTACT_LOSS_MIN_STRIKE * weighed_n && q > lo && q < hi)
+    {
+        return weighed_n;
+    }
+    let l = weighed_n.powf(1.0 - CONTACT_LOSS_WEIGHT) * u.powf(CONTACT_LOSS_WEIGHT);
+    if l.is_finite() {
+        l
+    } else {
+        weighed_n
+    }
 }
 
 /// Something the model inputs can be read from.
@@ -217,6 +278,12 @@ impl InputSource for RecordInputs<'_> {
             InputName::StrikeRatio => r
                 .strike_force_n
                 .map(|f| strike_floor(f) / self.static_load_n),
+            InputName::ContactLoadN => Some(contact_load(
+                self.static_load_n,
+                r.strike_force_n,
+                r.strike_unloading_n,
+                r.flags.iter().any(crate::model::rail_clipped),
+            )),
             _ => None,
         }
     }
@@ -225,6 +292,29 @@ impl InputSource for RecordInputs<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The contact load: a wheel that lost contact (a strike of 1.5 times its weighed load,
+    /// an unloading of 1.1 times it) is weighed at `w^0.3 u^0.7`; one that partly unloaded
+    /// (0.6), one whose strike is small (0.5), one whose rail clipped, and one without an
+    /// unloading keep the weighed load.
+    #[test]
+    fn the_contact_load_takes_the_unloading_only_when_contact_was_lost() {
+        let w = 60e3;
+        let got = contact_load(w, Some(1.5 * w), Some(1.1 * w), false);
+        let want = w * 1.1f64.powf(CONTACT_LOSS_WEIGHT);
+        assert!((got / want - 1.0).abs() < 1e-12, "{got} against {want}");
+        assert!(got > w && got < 1.1 * w);
+        for (s, u, clipped) in [
+            (Some(1.5 * w), Some(0.6 * w), false),
+            (Some(0.5 * w), Some(1.0 * w), false),
+            (Some(1.5 * w), Some(1.3 * w), false),
+            (Some(1.5 * w), Some(1.0 * w), true),
+            (Some(1.5 * w), None, false),
+            (None, Some(1.0 * w), false),
+        ] {
+            assert_eq!(contact_load(w, s, u, clipped), w, "{s:?} {u:?} {clipped}");
+        }
+    }
 
     #[test]
     fn names_round_trip() {

@@ -31,6 +31,7 @@ fn row(i: u64) -> DatasetRow {
         static_load_n: 60e3 + 500.0 * i as f64,
         static_load_est_n: None,
         strike_force_n: Some(40e3 * s),
+        strike_unloading_n: None,
         impact_detected: i % 3 != 0,
         impact_position_m: (i % 3 != 0).then_some(0.3),
         impact_position_true_m: None,
@@ -110,6 +111,7 @@ fn estimate_uses_corrected_features_speed_and_load() {
         severity: Some(r.severity),
         static_load_est_n: None,
         strike_force_n: r.strike_force_n,
+        strike_unloading_n: None,
         estimate: None,
         flags: vec![],
     };

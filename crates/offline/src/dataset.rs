@@ -566,6 +566,7 @@ fn label_bogie(
             static_load_n: d.static_load_n,
             static_load_est_n: rec.static_load_est_n,
             strike_force_n: rec.strike_force_n.filter(|_| rec.impact_detected),
+            strike_unloading_n: rec.strike_unloading_n.filter(|_| rec.impact_detected),
             impact_detected: rec.impact_detected,
             impact_position_m,
             impact_position_true_m,

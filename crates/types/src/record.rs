@@ -207,6 +207,11 @@ pub struct WheelRecord {
     /// (`flatd_dsp::strike`); only with a detected impact and a transfer set on the analyzer.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strike_force_n: Option<f64>,
+    /// How far the deconvolved force dropped below the static load just before the strike's
+    /// peak, N (the wheel unloading as it rolls into the flat; its static load when it lost
+    /// contact); with `strike_force_n`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strike_unloading_n: Option<f64>,
     /// The load-ratio estimate, when a model is loaded and the inputs allow one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimate: Option<WheelEstimate>,

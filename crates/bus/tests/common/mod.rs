@@ -57,6 +57,7 @@ pub fn record(i: u32) -> WheelRecord {
         severity: Some(0.1 * i as f64),
         static_load_est_n: None,
         strike_force_n: None,
+        strike_unloading_n: None,
         estimate: (i % 7 != 0).then_some(WheelEstimate {
             load_ratio: 1.0 + 0.01 * i as f64,
             load_ratio_std: 0.05,

@@ -356,7 +356,7 @@ impl StrikeEstimator {
         x_load_m: f64,
         sensors: &[SensorWindow<'_>],
     ) -> Result<(f64, f64), String> {
-        self.read_within(x_load_m, sensors, self.search)
+        self.read_within(x_load_m, sensors, self.search, false)
             .map(|r| (r.force_n, r.offset_s))
     }
 
@@ -369,7 +369,7 @@ impl StrikeEstimator {
         sensors: &[SensorWindow<'_>],
         speed_mps: f64,
     ) -> Result<(f64, f64), String> {
-        self.read_at(x_load_m, sensors, speed_mps)
+        self.read_within(x_load_m, sensors, self.search_at(speed_mps), false)
             .map(|r| (r.force_n, r.offset_s))
     }
 
@@ -380,17 +380,20 @@ impl StrikeEstimator {
         sensors: &[SensorWindow<'_>],
         speed_mps: f64,
     ) -> Result<StrikeReading, String> {
+        self.read_within(x_load_m, sensors, self.search_at(speed_mps), true)
+    }
+
+    /// The peak search's half-width, samples, for a wheel at `speed_mps`.
+    fn search_at(&self, speed_mps: f64) -> usize {
         let by_speed = if speed_mps.is_finite() && speed_mps > 0.0 {
             (self.opts.search_m / speed_mps * self.fs_hz).round() as usize
         } else {
             0
         };
-        let half = self
-            .search
+        self.search
             .max(by_speed)
             .min(self.pre)
-            .min(self.n - self.pre - 1);
-        self.read_within(x_load_m, sensors, half)
+            .min(self.n - self.pre - 1)
     }
 
     /// The strike's position from the sensors' agreement. A force at the true load point
@@ -513,6 +516,7 @@ impl StrikeEstimator {
         x_load_m: f64,
         sensors: &[SensorWindow<'_>],
         search: usize,
+        with_unloading: bool,
     ) -> Result<StrikeReading, String> {
         if sensors.is_empty() {
             return Err("no working sensor".into());
@@ -548,6 +552,17 @@ impl StrikeEstimator {
             |m, (i, v)| if v > m.1 { (i, v) } else { m },
         );
         let i_pk = lo + i_pk;
+        let offset_s = i_pk as f64 / self.fs_hz - self.pre as f64 / self.fs_hz;
+        if !peak.is_finite() {
+            return Err("deconvolved force not finite".into());
+        }
+        if !with_unloading {
+            return Ok(StrikeReading {
+                force_n: peak,
+                offset_s,
+                unloading_n: f64::NAN,
+            });
+        }
         // The unloading: the smoothed force's lowest point over the span before the peak
         // (a centred moving average by prefix sums, its reach clipped at the window's ends).
         let h = (0.5 * self.opts.unloading_smooth_s * self.fs_hz).round() as usize;
@@ -564,10 +579,10 @@ impl StrikeEstimator {
                 (prefix[r + 1 - j0] - prefix[l - j0]) / (r - l + 1) as f64
             })
             .fold(f64::INFINITY, f64::min);
-        if peak.is_finite() && lowest.is_finite() {
+        if lowest.is_finite() {
             Ok(StrikeReading {
                 force_n: peak,
-                offset_s: i_pk as f64 / self.fs_hz - self.pre as f64 / self.fs_hz,
+                offset_s,
                 unloading_n: -lowest,
             })
         } else {

@@ -267,7 +267,9 @@ mod tests {
     /// Through the operational DSP on twin bogies (the data set's draws: three flat shapes,
     /// 10-100 mm, 20-120 km/h, the site's loads, roughness, 0.2-2 m/s^2 noise, the DSP's own
     /// impact positions and times), the deconvolved force follows the twin's contact force.
-    /// Measured 24 Dec on this draw: see the printed figures and `docs/model.md`.
+    /// Measured 24 Dec on this draw: see the printed figures and `docs/model.md`. Since
+    /// session 30 also the strike's unloading, on the 8 strikes over twice the load: ln
+    /// (unloading / static load) median 0.029, 90th percentile |.| 0.074.
     #[test]
     fn strike_force_follows_the_twin_contact_force() {
         let site = site();
@@ -304,6 +306,39 @@ mod tests {
         assert!(
             med.abs() < 0.10 && mad < 0.10 && p90 < 0.35,
             "median {med:.3}, median |.| {mad:.3}, p90 {p90:.3}"
+        );
+        // The strike's unloading: a wheel whose strike is over twice its load has lost
+        // contact before it (on the seed-1 training set such wheels' unloading is 1.6-6 %
+        // high, 3.4-4.1 % scatter: docs/model.md, session 30), so its unloading reads its
+        // static load. A reading off by 8 % in the median wheel or 15 % in the 90th
+        // percentile one fails.
+        let mut unl: Vec<f64> = ds
+            .rows
+            .iter()
+            .filter(|r| {
+                r.impact_detected
+                    && r.flat.is_some()
+                    && !r.features_clipped
+                    && r.peak_contact_force_n > 3.0 * r.static_load_n
+            })
+            .map(|r| {
+                let u = r
+                    .strike_unloading_n
+                    .expect("an unloading with every strike force");
+                (u.max(100.0) / r.static_load_n).ln()
+            })
+            .collect();
+        unl.sort_by(f64::total_cmp);
+        let m = unl.len();
+        assert!(m >= 5, "only {m} strikes over twice the load");
+        let umed = unl[m / 2];
+        let mut uabs: Vec<f64> = unl.iter().map(|e| e.abs()).collect();
+        uabs.sort_by(f64::total_cmp);
+        let up90 = uabs[(9 * m) / 10];
+        eprintln!("{m} strikes over twice the load: ln(unloading / static load) median {umed:.3}, 90th percentile |.| {up90:.3}");
+        assert!(
+            umed.abs() < 0.08 && up90 < 0.15,
+            "unloading: median {umed:.3}, p90 {up90:.3}"
         );
     }
 

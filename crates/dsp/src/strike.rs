@@ -251,8 +251,9 @@ pub struct StrikeReading {
     /// How far the deconvolved force (smoothed over [`StrikeOptions::unloading_smooth_s`])
     /// dropped below the static load within [`StrikeOptions::unloading_before_s`] before the
     /// peak, N: the wheel unloads as it rolls into the flat, and a wheel that loses contact
-    /// drops to zero force, so then this is its static load (see `passage.rs`, where it
-    /// combines with the weighed load: `flatd_model::inputs::contact_load`).
+    /// drops to zero force, so then this is its static load. `passage.rs` reports it as
+    /// `WheelRecord::strike_unloading_n`; the model combines it with the weighed load
+    /// (`flatd_model::inputs::contact_load`).
     pub unloading_n: f64,
 }
 

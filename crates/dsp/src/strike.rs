@@ -88,11 +88,14 @@ pub struct StrikeOptions {
     /// its frequency bins (the bins are not independent: the taper correlates neighbours and
     /// the residual is mostly model error, not white noise).
     pub locate_weight: f64,
-    /// The strike's unloading ([`StrikeReading::unloading_n`]) is the deepest drop of the
-    /// deconvolved force, smoothed by a centred moving average this long, s ...
+    /// The strike's unloading ([`StrikeReading::unloading_n`]) is found as the deepest drop of
+    /// the deconvolved force, smoothed by a centred moving average this long, s ...
     pub unloading_smooth_s: f64,
-    /// ... within this long before the force's peak, s.
+    /// ... within this long before the force's peak, s ...
     pub unloading_before_s: f64,
+    /// ... and read as the mean of the (unsmoothed) force over the trough about it: the run of
+    /// samples whose smoothed force lies within this share of the deepest value.
+    pub unloading_trough: f64,
 }
 
 impl Default for StrikeOptions {
@@ -132,8 +135,9 @@ impl Default for StrikeOptions {
             locate_step_m: 0.005,
             locate_prior_m: 0.015,
             locate_weight: 0.1,
-            unloading_smooth_s: 0.0005,
+            unloading_smooth_s: 0.00025,
             unloading_before_s: 0.02,
+            unloading_trough: 0.12,
         }
     }
 }
@@ -209,6 +213,12 @@ impl StrikeOptions {
                 self.window_s - self.pre_s
             ));
         }
+        if !(self.unloading_trough.is_finite() && (0.0..1.0).contains(&self.unloading_trough)) {
+            return Err(format!(
+                "strike unloading trough {}: a share of the deepest drop, 0 to below 1",
+                self.unloading_trough
+            ));
+        }
         if self.bins(fs_hz).is_empty() {
             return Err(format!("strike band {lo}-{hi} Hz holds no FFT bin"));
         }
@@ -248,10 +258,12 @@ pub struct StrikeReading {
     pub force_n: f64,
     /// Its time, s after the impact time the windows were cut at.
     pub offset_s: f64,
-    /// How far the deconvolved force (smoothed over [`StrikeOptions::unloading_smooth_s`])
-    /// dropped below the static load within [`StrikeOptions::unloading_before_s`] before the
-    /// peak, N: the wheel unloads as it rolls into the flat, and a wheel that loses contact
-    /// drops to zero force, so then this is its static load. `passage.rs` reports it as
+    /// How far the deconvolved force dropped below the static load within
+    /// [`StrikeOptions::unloading_before_s`] before the peak, N: its mean over the trough
+    /// (the run about the lowest point of the force smoothed over
+    /// [`StrikeOptions::unloading_smooth_s`], within [`StrikeOptions::unloading_trough`] of
+    /// it). The wheel unloads as it rolls into the flat, and a wheel that loses contact drops
+    /// to zero force, so then this is its static load. `passage.rs` reports it as
     /// `WheelRecord::strike_unloading_n`; the model combines it with the weighed load
     /// (`flatd_model::inputs::contact_load`).
     pub unloading_n: f64,
@@ -384,6 +396,19 @@ impl StrikeEstimator {
         self.read_within(x_load_m, sensors, self.search_at(speed_mps), true)
     }
 
+    /// The deconvolved force over the whole window (the band's dynamic force above the static
+    /// load, N, one value per sample, the impact at [`Self::pre_samples`]): what
+    /// [`Self::read_at`] reads its peak and unloading from, for plots and diagnostics.
+    pub fn force_trace(
+        &self,
+        x_load_m: f64,
+        sensors: &[SensorWindow<'_>],
+    ) -> Result<Vec<f64>, String> {
+        let buf = self.deconvolve(x_load_m, sensors)?;
+        let n_f = self.n as f64;
+        Ok(buf.iter().map(|c| c.re / n_f).collect())
+    }
+
     /// The peak search's half-width, samples, for a wheel at `speed_mps`.
     fn search_at(&self, speed_mps: f64) -> usize {
         let by_speed = if speed_mps.is_finite() && speed_mps > 0.0 {
@@ -512,13 +537,13 @@ impl StrikeEstimator {
         Ok(self.opts.lambda_rel * gmax)
     }
 
-    fn read_within(
+    /// The regularised least-squares force over the band, inverse-transformed (unscaled: divide
+    /// by the window length). `Err` as [`Self::estimate`].
+    fn deconvolve(
         &self,
         x_load_m: f64,
         sensors: &[SensorWindow<'_>],
-        search: usize,
-        with_unloading: bool,
-    ) -> Result<StrikeReading, String> {
+    ) -> Result<Vec<Complex64>, String> {
         if sensors.is_empty() {
             return Err("no working sensor".into());
         }
@@ -545,6 +570,17 @@ impl StrikeEstimator {
             buf[self.n - j] = v.conj();
         }
         self.inv.process(&mut buf);
+        Ok(buf)
+    }
+
+    fn read_within(
+        &self,
+        x_load_m: f64,
+        sensors: &[SensorWindow<'_>],
+        search: usize,
+        with_unloading: bool,
+    ) -> Result<StrikeReading, String> {
+        let buf = self.deconvolve(x_load_m, sensors)?;
         let n_f = self.n as f64;
         let lo = self.pre.saturating_sub(search);
         let hi = (self.pre + search + 1).min(self.n);
@@ -565,7 +601,12 @@ impl StrikeEstimator {
             });
         }
         // The unloading: the smoothed force's lowest point over the span before the peak
-        // (a centred moving average by prefix sums, its reach clipped at the window's ends).
+        // (a centred moving average by prefix sums, its reach clipped at the window's ends)
+        // finds the trough; the unsmoothed force's mean over the run of samples about it whose
+        // smoothed force is within `unloading_trough` of the lowest reads it. A wheel that lost
+        // contact holds the deconvolved force at minus its static load over the whole run; the
+        // lowest point alone reads the band edge's ripple on a long loss (high) and the
+        // smoothing's reach into the drop and the strike on a short one (low).
         let h = (0.5 * self.opts.unloading_smooth_s * self.fs_hz).round() as usize;
         let a = i_pk.saturating_sub((self.opts.unloading_before_s * self.fs_hz).round() as usize);
         let (j0, j1) = (a.saturating_sub(h), (i_pk + h).min(self.n - 1));
@@ -574,12 +615,31 @@ impl StrikeEstimator {
         for c in &buf[j0..=j1] {
             prefix.push(prefix[prefix.len() - 1] + c.re / n_f);
         }
-        let lowest = (a..=i_pk)
+        let smoothed: Vec<f64> = (a..=i_pk)
             .map(|j| {
                 let (l, r) = (j.saturating_sub(h).max(j0), (j + h).min(j1));
                 (prefix[r + 1 - j0] - prefix[l - j0]) / (r - l + 1) as f64
             })
-            .fold(f64::INFINITY, f64::min);
+            .collect();
+        let (i_lo, lo) =
+            smoothed.iter().enumerate().fold(
+                (0, f64::INFINITY),
+                |m, (i, &v)| if v < m.1 { (i, v) } else { m },
+            );
+        let lowest = if lo < 0.0 {
+            let deep = lo * (1.0 - self.opts.unloading_trough);
+            let (mut i0, mut i1) = (i_lo, i_lo);
+            while i0 > 0 && smoothed[i0 - 1] < deep {
+                i0 -= 1;
+            }
+            while i1 + 1 < smoothed.len() && smoothed[i1 + 1] < deep {
+                i1 += 1;
+            }
+            // Back to window samples: smoothed[i] is the force at sample a + i.
+            (prefix[a + i1 + 1 - j0] - prefix[a + i0 - j0]) / (i1 - i0 + 1) as f64
+        } else {
+            lo
+        };
         if lowest.is_finite() {
             Ok(StrikeReading {
                 force_n: peak,
@@ -767,15 +827,16 @@ mod tests {
 
     /// The unloading before a strike, on a wheel of 70 kN striking at 2.5 times its load
     /// (a 0.4 ms pulse) after it lost contact (its force down to zero, raised-cosine edges of
-    /// 0.5 ms, up to 0.1 ms before the peak). The reading is the drop, plus the band-limited
-    /// peak's leakage into the trough (about +0.1 of the load here, which the twin's
-    /// strikes show as a reading that grows with the strike), less what the band's 30 Hz
-    /// edge takes off a long drop:
-    /// - contact lost for 2 or 3 ms (as on the twin, whose troughs come 0.3-3.6 ms before
-    ///   the peak): the load within 5 % (read 1.016 and 0.953);
-    /// - for 4.5 ms: 10-20 % low (read 0.863; a limitation, documented in docs/model.md);
-    /// - a wheel that only unloaded to 60 %: 0.4 of the load and the leakage (0.472);
-    /// - no unloading at all: the leakage alone, under 0.15 (0.109).
+    /// 0.5 ms, up to 0.1 ms before the peak). The reading (the trough's mean since session 31;
+    /// its lowest point before, in brackets) is the drop, plus the band-limited peak's
+    /// leakage into the trough (about +0.1 of the load here, which the twin's strikes show as
+    /// a reading that grows with the strike), less what the band's 30 Hz edge takes off a
+    /// long drop:
+    /// - contact lost for 2 ms: the load within 2 % (read 1.003; 1.016);
+    /// - for 3 ms: 2-8 % low (0.947; 0.953);
+    /// - for 4.5 ms: 10-20 % low (0.856; 0.863; a limitation, documented in docs/model.md);
+    /// - a wheel that only unloaded to 60 %: 0.4 of the load and the leakage (0.466; 0.472);
+    /// - no unloading at all: the leakage alone, under 0.15 (0.104; 0.109).
     #[test]
     fn the_unloading_before_a_strike_reads_a_lost_contact() {
         let (fs, _, est) = sdof_estimator();
@@ -791,8 +852,8 @@ mod tests {
         };
         // (depth, load point, start of the drop s, the reading's range as shares of the load)
         for (depth, x, t0, lo, hi) in [
-            (1.0, 2.5, -2.1e-3, 0.95, 1.05),
-            (1.0, 2.4, -3.1e-3, 0.95, 1.05),
+            (1.0, 2.5, -2.1e-3, 0.98, 1.02),
+            (1.0, 2.4, -3.1e-3, 0.92, 0.98),
             (1.0, 2.5, -4.6e-3, 0.8, 0.9),
             (0.4, 2.9, -2.1e-3, 0.4, 0.5),
             (0.0, 2.3, -2.1e-3, 0.0, 0.15),
@@ -806,6 +867,16 @@ mod tests {
                 .collect();
             let acc = synth_force(fs, x, &xs, &force);
             let r = est.read_at(x, &windows(&xs, &acc), 20.0).unwrap();
+            // The trace is what the reading is read from: its value at the peak's time is the
+            // strike.
+            let trace = est.force_trace(x, &windows(&xs, &acc)).unwrap();
+            let i_pk = (pre as f64 + r.offset_s * fs).round() as usize;
+            assert!(
+                (trace[i_pk] / r.force_n - 1.0).abs() < 1e-9,
+                "trace {} at the peak against {}",
+                trace[i_pk],
+                r.force_n
+            );
             let q = r.unloading_n / load;
             assert!(
                 (lo..=hi).contains(&q),
@@ -937,6 +1008,10 @@ mod tests {
             },
             StrikeOptions {
                 unloading_before_s: 0.05,
+                ..opts
+            },
+            StrikeOptions {
+                unloading_trough: 1.0,
                 ..opts
             },
         ] {

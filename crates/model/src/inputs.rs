@@ -184,7 +184,7 @@ pub fn strike_floor(f: f64) -> f64 {
 }
 
 /// [`contact_load`]: a strike of at least this share of the weighed load ...
-pub const CONTACT_LOSS_MIN_STRIKE: f64 = 0.8;
+pub const CONTACT_LOSS_MIN_STRIKE: f64 = 1.2;
 /// ... with an unloading within these shares of the weighed load lost contact ...
 pub const CONTACT_LOSS_AGREE: [f64; 2] = [0.8, 1.25];
 /// ... and its load is then `weighed^(1 - w) unloading^w` with this `w`.
@@ -210,6 +210,13 @@ pub const CONTACT_LOSS_WEIGHT: f64 = 0.7;
 /// is 3.6 % for strikes over twice the load; the weighing's error is the sensors' noise (14 %
 /// RMS below 10 m/s, 3 % above 25 m/s on all 754). Its error is uncorrelated with the strike's (-0.02). Chosen on a
 /// third seed; held-out RMSE in docs/model.md, session 30.
+///
+/// Since session 31 the unloading is the deconvolved force's mean over its trough, not its
+/// lowest point (`flatd_dsp::StrikeOptions::unloading_trough`), and a strike must be 1.2
+/// times the weighed load, not 0.8: on the third seed's wheels whose strike is 0.8-1.2 times
+/// the load, half only partly unloaded (the unloading 8 % low on average, 6.7 % scatter,
+/// against the weighing's 3.9 % RMS), while above 1.2 times the unloading is within 2.5 % on
+/// average (docs/model.md, session 31).
 pub fn contact_load(
     weighed_n: f64,
     strike_n: Option<f64>,
@@ -295,8 +302,9 @@ mod tests {
 
     /// The contact load: a wheel that lost contact (a strike of 1.5 times its weighed load,
     /// an unloading of 1.1 times it) is weighed at `w^0.3 u^0.7`; one that partly unloaded
-    /// (0.6), one whose strike is small (0.5), one whose rail clipped, and one without an
-    /// unloading keep the weighed load.
+    /// (0.6), one whose strike is small (0.5, and 1.0: strikes of about the load often come
+    /// from a partial unloading), one whose rail clipped, and one without an unloading keep
+    /// the weighed load.
     #[test]
     fn the_contact_load_takes_the_unloading_only_when_contact_was_lost() {
         let w = 60e3;
@@ -307,6 +315,7 @@ mod tests {
         for (s, u, clipped) in [
             (Some(1.5 * w), Some(0.6 * w), false),
             (Some(0.5 * w), Some(1.0 * w), false),
+            (Some(1.0 * w), Some(1.0 * w), false),
             (Some(1.5 * w), Some(1.3 * w), false),
             (Some(1.5 * w), Some(1.0 * w), true),
             (Some(1.5 * w), None, false),

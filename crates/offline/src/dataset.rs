@@ -485,6 +485,16 @@ fn debug_print(
     }
 }
 
+/// The twin's strike that the DSP's impact at `t_imp_ns` saw: the nearest within 5 ms. Strikes
+/// of one wheel are a circumference apart (>= 85 ms at 120 km/h): 5 ms separates the matched
+/// strike from its neighbours with a wide margin.
+fn matched_strike(r: &WheelResult, t_imp_ns: i64) -> Option<&flatd_types::ImpactTruth> {
+    r.impacts
+        .iter()
+        .filter(|i| (i.t_ns - t_imp_ns).abs() <= 5_000_000)
+        .min_by_key(|i| (i.t_ns - t_imp_ns).abs())
+}
+
 /// Rows of one simulated bogie from the DSP's records.
 fn label_bogie(
     ctx: &Ctx<'_>,
@@ -527,14 +537,7 @@ fn label_bogie(
                 skips.push(Skip::ImpactNotDetected);
                 continue;
             };
-            // Strikes of one wheel are a circumference apart (>= 85 ms at 120 km/h): 5 ms
-            // separates the matched strike from its neighbours with a wide margin.
-            let Some(truth) = r
-                .impacts
-                .iter()
-                .filter(|i| (i.t_ns - t_imp).abs() <= 5_000_000)
-                .min_by_key(|i| (i.t_ns - t_imp).abs())
-            else {
+            let Some(truth) = matched_strike(r, t_imp) else {
                 skips.push(Skip::ImpactUnmatched);
                 continue;
             };
@@ -999,6 +1002,15 @@ mod tests {
     }
 }
 
+/// A number from the environment variable `k`, else `d` (the diagnostic tests' knobs).
+#[cfg(test)]
+fn env_u64(k: &str, d: u64) -> u64 {
+    std::env::var(k)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(d)
+}
+
 #[cfg(test)]
 mod debug {
     use super::*;
@@ -1009,12 +1021,7 @@ mod debug {
         let p =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
         let site = Site::from_file(&p).unwrap();
-        let env = |k: &str, d: u64| {
-            std::env::var(k)
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(d)
-        };
+        let env = env_u64;
         let opts = DatasetOptions {
             n: env("FLATD_DS_N", 40) as usize,
             seed: env("FLATD_DS_SEED", 1),
@@ -1359,4 +1366,271 @@ mod debug {
 thread_local! {
     /// Set by the diagnostic test: print the DSP's view of each simulated bogie.
     static DEBUG: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// The load ratio's error budget on the twin: how much of the `1 + strike / load` error each of
+/// the DSP's readings costs (docs/model.md, session 31).
+#[cfg(test)]
+mod budget {
+    use super::*;
+    use flatd_dsp::{SensorWindow, StrikeEstimator, StrikeOptions};
+    use std::sync::Arc;
+
+    /// One flat wheel's readings against the truth.
+    struct BudgetRow {
+        /// True load ratio (the label).
+        ratio: f64,
+        /// ln(contact load / true static load): the model's load input against the truth.
+        ln_load: f64,
+        /// ln(strike / true dynamic force) as the DSP read it (its located position and
+        /// impact time).
+        ln_strike_dsp: f64,
+        /// The same deconvolution at the true position, from windows cut at the true strike
+        /// time, of the same recorded channels (the clipped sensors left out as the DSP does).
+        ln_strike_true_x: f64,
+        /// The same, of this wheel's own noise-free, unclipped signals (no other wheel).
+        ln_strike_own: f64,
+    }
+
+    /// The deconvolution at `x_m` of windows `(position, samples, range)`, those that reach
+    /// their sensor's range left out (as the DSP does), or `None` with no window left.
+    fn read(est: &StrikeEstimator, wins: &[(f64, Vec<f64>, f64)], x_m: f64, v: f64) -> Option<f64> {
+        let sw: Vec<SensorWindow<'_>> = wins
+            .iter()
+            .filter(|(_, w, range)| w.iter().all(|a| a.abs() < range * 0.9999))
+            .map(|(x, w, _)| SensorWindow {
+                x_m: *x,
+                accel_mps2: w,
+            })
+            .collect();
+        if sw.is_empty() {
+            return None;
+        }
+        est.read_at(x_m, &sw, v).ok().map(|r| r.force_n.max(100.0))
+    }
+
+    fn budget_rows(site: &Site, opts: &DatasetOptions, bogies: u64) -> Vec<BudgetRow> {
+        let twin = TwinModel::new(site, &opts.twin).expect("twin");
+        let mut analyzer = Analyzer::new(site, None).expect("analyzer");
+        crate::strike::attach(&mut analyzer, site).expect("strike transfer");
+        let so = StrikeOptions::default();
+        let est = StrikeEstimator::new(
+            Arc::new(crate::strike::TwinStrikeTransfer::new(site, &so).expect("transfer")),
+            so,
+            site.fs_hz,
+        )
+        .expect("estimator");
+        let ctx = Ctx {
+            site,
+            twin: &twin,
+            analyzer: &analyzer,
+            opts,
+            speed: speed_window(site, opts),
+            has_corrections: false,
+        };
+        let fs = site.fs_hz;
+        let one = |item: u64| -> Vec<BudgetRow> {
+            let bogie = simulate_bogie(&ctx, item).expect("bogie");
+            let (records, _) = run_analyzer(&analyzer, &bogie.channels, fs);
+            let mut out = Vec::new();
+            for (d, r) in &bogie.results {
+                if d.flat.is_none() {
+                    continue;
+                }
+                let Some(rec) = records.iter().find(|x| {
+                    x.axle_index as usize == d.axle && x.side == d.side && x.impact_detected
+                }) else {
+                    continue;
+                };
+                let (Some(t_imp), Some(s_dsp), Some(load)) = (
+                    rec.impact_time_ns,
+                    rec.strike_force_n,
+                    rec.static_load_est_n,
+                ) else {
+                    continue;
+                };
+                let Some(truth) = matched_strike(r, t_imp) else {
+                    continue;
+                };
+                let clipped = rec.flags.iter().any(flatd_model::model::rail_clipped);
+                let dyn_n = truth.peak_contact_force_n - d.static_load_n;
+                if clipped || dyn_n <= 0.0 {
+                    continue;
+                }
+                let rail: Vec<&flatd_types::Sensor> =
+                    site.sensors.iter().filter(|s| s.rail == d.side).collect();
+                // Windows cut at the true strike time (the impact at the window's pre samples).
+                let k0 = (truth.t_ns as f64 * fs / 1e9).round() as i64 - est.pre_samples() as i64;
+                let span = k0..k0 + est.window_samples() as i64;
+                let recorded: Vec<(f64, Vec<f64>, f64)> = rail
+                    .iter()
+                    .map(|s| {
+                        let ch = &bogie.channels[s.channel];
+                        let w = span
+                            .clone()
+                            .map(|i| {
+                                usize::try_from(i)
+                                    .ok()
+                                    .and_then(|i| ch.get(i))
+                                    .map_or(0.0, |&a| f64::from(a))
+                            })
+                            .collect();
+                        (s.position_m, w, s.range_mps2)
+                    })
+                    .collect();
+                let own: Vec<(f64, Vec<f64>, f64)> = rail
+                    .iter()
+                    .filter_map(|s| {
+                        let j = r.sensor_channels.iter().position(|&c| c == s.channel)?;
+                        let a = &r.accel_mps2[j];
+                        let w = span
+                            .clone()
+                            .map(|i| {
+                                usize::try_from(i - r.first_sample)
+                                    .ok()
+                                    .and_then(|i| a.get(i))
+                                    .map_or(0.0, |&x| f64::from(x))
+                            })
+                            .collect();
+                        Some((s.position_m, w, f64::INFINITY))
+                    })
+                    .collect();
+                let x_t = truth.position_m;
+                let (Some(s_true), Some(s_own)) = (
+                    read(&est, &recorded, x_t, bogie.v),
+                    read(&est, &own, x_t, bogie.v),
+                ) else {
+                    continue;
+                };
+                let contact = flatd_model::inputs::contact_load(
+                    load,
+                    Some(s_dsp),
+                    rec.strike_unloading_n,
+                    false,
+                );
+                out.push(BudgetRow {
+                    ratio: truth.peak_contact_force_n / d.static_load_n,
+                    ln_load: (contact / d.static_load_n).ln(),
+                    ln_strike_dsp: (s_dsp.max(100.0) / dyn_n).ln(),
+                    ln_strike_true_x: (s_true / dyn_n).ln(),
+                    ln_strike_own: (s_own / dyn_n).ln(),
+                });
+            }
+            out
+        };
+        let next = AtomicUsize::new(0);
+        let parts: Vec<Vec<BudgetRow>> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..2)
+                .map(|_| {
+                    sc.spawn(|| {
+                        let mut v = Vec::new();
+                        loop {
+                            let i = next.fetch_add(1, Ordering::SeqCst) as u64;
+                            if i >= bogies {
+                                break v;
+                            }
+                            v.push((i, one(i)));
+                        }
+                    })
+                })
+                .collect();
+            let mut all: Vec<(u64, Vec<BudgetRow>)> = hs
+                .into_iter()
+                .flat_map(|h| h.join().expect("worker"))
+                .collect();
+            all.sort_by_key(|(i, _)| *i);
+            all.into_iter().map(|(_, v)| v).collect()
+        });
+        parts.into_iter().flatten().collect()
+    }
+
+    fn rms(v: impl Iterator<Item = f64>) -> f64 {
+        let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+        (s / n.max(1) as f64).sqrt()
+    }
+
+    /// The error of `1 + strike / load` on flat wheels, with the load's error scaled by
+    /// `k_load` and the strike's error between its true-position reading and the DSP's scaled
+    /// by `k_x` (1, 1: the DSP as it is; 0, 0: the true load and position).
+    fn formula_rmse(rows: &[BudgetRow], k_load: f64, k_x: f64, own: bool) -> f64 {
+        rms(rows.iter().map(|r| {
+            let e = if own {
+                r.ln_strike_own
+            } else {
+                r.ln_strike_true_x + k_x * (r.ln_strike_dsp - r.ln_strike_true_x)
+            };
+            let est = 1.0 + (r.ratio - 1.0) * e.exp() / (k_load * r.ln_load).exp();
+            est - r.ratio
+        }))
+    }
+
+    /// Where the load ratio's error comes from. On twin bogies through the operational DSP
+    /// (the data set's draws, every wheel of the flat axle flat), the ratio read as `1 +
+    /// strike / contact load` is split into its two readings: the load (the weighing and the
+    /// unloading, against the twin's static load) and the strike (the deconvolution at the
+    /// DSP's located position, against the same deconvolution at the true position and time,
+    /// and of the wheel's own signals alone). Measured 25 Dec (session 31) on the seed-3
+    /// 77-bogie draw (`FLATD_BUDGET_SEED=3 FLATD_BUDGET_BOGIES=77`, 143 flat wheels whose rail
+    /// did not clip): load ln RMS 5.4 %, strike 2.82 % as read, 2.24 % at the true position,
+    /// 2.01 % alone; the formula's RMSE 0.115 as read, 0.059 with the true load, 0.041 with
+    /// the true load and position, 0.035 alone (issue 6's bar: 0.043). With session 31's
+    /// unloading (its trough's mean) the load is 4.6 % off and the formula 0.100 as read. The
+    /// test's own draw (seed 11, 24 bogies, 46 wheels, about 20 s) is smaller; its figures
+    /// print.
+    #[test]
+    fn load_ratio_error_budget() {
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/site-example.toml");
+        let site = Site::from_file(&p).expect("example site");
+        let env = env_u64;
+        let opts = DatasetOptions {
+            seed: env("FLATD_BUDGET_SEED", 11),
+            healthy_fraction: 0.0,
+            ..DatasetOptions::default()
+        };
+        let rows = budget_rows(&site, &opts, env("FLATD_BUDGET_BOGIES", 24));
+        let n = rows.len();
+        assert!(n >= 20, "only {n} flat wheels read");
+        let (l, sd, st, so) = (
+            rms(rows.iter().map(|r| r.ln_load)),
+            rms(rows.iter().map(|r| r.ln_strike_dsp)),
+            rms(rows.iter().map(|r| r.ln_strike_true_x)),
+            rms(rows.iter().map(|r| r.ln_strike_own)),
+        );
+        eprintln!(
+            "{n} flat wheels: ln RMS of the contact load {l:.4}; of the strike as read {sd:.4}, at the true position {st:.4}, alone {so:.4}"
+        );
+        eprintln!("RMSE of 1 + strike / load; rows: load error x k_L; columns: the strike's position error x k_x (own: the wheel's own signals at its true position)");
+        eprintln!("        k_x 1.00  0.75  0.50  0.25  0.00   own");
+        let mut table = Vec::new();
+        for k_l in [1.0, 0.75, 0.5, 0.25, 0.0] {
+            let row: Vec<f64> = [1.0, 0.75, 0.5, 0.25, 0.0]
+                .iter()
+                .map(|&k_x| formula_rmse(&rows, k_l, k_x, false))
+                .chain([formula_rmse(&rows, k_l, 0.0, true)])
+                .collect();
+            eprintln!(
+                "k_L {k_l:.2}    {}",
+                row.iter()
+                    .map(|v| format!("{v:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+            table.push(row);
+        }
+        // With the true load and position the formula is closer than as the DSP reads it, and
+        // the strike at the true position closer than at the located one. (The true load
+        // alone need not help a small draw: the two readings' errors partly cancel. On seed
+        // 11 it does not, 0.111 -> 0.114.) A DSP whose located strike were as good as the
+        // true position would fail here and move this budget.
+        let (dsp, exact, own) = (table[0][0], table[4][4], table[4][5]);
+        assert!(
+            dsp > exact && exact >= own - 0.005,
+            "budget out of order: as read {dsp:.3}, true load and position {exact:.3}, own signals {own:.3}"
+        );
+        assert!(
+            sd > st && st >= so - 0.003,
+            "strike ln RMS out of order: read {sd:.4}, true position {st:.4}, alone {so:.4}"
+        );
+    }
 }

@@ -208,8 +208,8 @@ pub struct WheelRecord {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strike_force_n: Option<f64>,
     /// How far the deconvolved force dropped below the static load just before the strike's
-    /// peak, N (the wheel unloading as it rolls into the flat; its static load when it lost
-    /// contact); with `strike_force_n`.
+    /// peak (its mean over the trough), N: the wheel unloading as it rolls into the flat; its
+    /// static load when it lost contact. With `strike_force_n`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strike_unloading_n: Option<f64>,
     /// The load-ratio estimate, when a model is loaded and the inputs allow one.

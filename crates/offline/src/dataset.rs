@@ -1393,7 +1393,9 @@ mod budget {
     }
 
     /// The deconvolution at `x_m` of windows `(position, samples, range)`, those that reach
-    /// their sensor's range left out (as the DSP does), or `None` with no window left.
+    /// their sensor's range left out, or `None` with no window left. (The DSP leaves out the
+    /// sensors that saturated in the feature window, against its plan's saturation level; this
+    /// looks at the strike window against the range, close enough for a budget.)
     fn read(est: &StrikeEstimator, wins: &[(f64, Vec<f64>, f64)], x_m: f64, v: f64) -> Option<f64> {
         let sw: Vec<SensorWindow<'_>> = wins
             .iter()
@@ -1622,7 +1624,12 @@ mod budget {
         // the strike at the true position closer than at the located one. (The true load
         // alone need not help a small draw: the two readings' errors partly cancel. On seed
         // 11 it does not, 0.111 -> 0.114.) A DSP whose located strike were as good as the
-        // true position would fail here and move this budget.
+        // true position would fail here and move this budget. The wheel's own signals carry
+        // no neighbour and no noise, so they should read at least as well as the recording at
+        // the true position; the small allowances (0.005 in the ratio, 0.003 in ln) are for
+        // the recording's clipped sensors, which the own-signal reading keeps and the other
+        // leaves out (on the seed-11 and seed-3 draws own is the better by 0.009 / 0.006 and
+        // 0.0009 / 0.0023).
         let (dsp, exact, own) = (table[0][0], table[4][4], table[4][5]);
         assert!(
             dsp > exact && exact >= own - 0.005,

@@ -30,6 +30,7 @@ fn record(i: u64) -> WheelRecord {
         corrected_features: Some(FeatureSet::from_array([1.0, 2.0, 3.0, 4.0])),
         severity: Some(3.0),
         static_load_est_n: None,
+        static_load_ext_n: None,
         strike_force_n: None,
         strike_unloading_n: None,
         estimate: Some(WheelEstimate {

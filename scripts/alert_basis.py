@@ -5,7 +5,8 @@ wheels raise each level against the level their true peak force / load ratio rea
 Input: the per-row predictions of `flatd model eval --predictions FILE` (the rows are the
 impacts of a twin data set, so the truth is known), and the site's levels (read from the site
 file's `[[alerts.levels]]`). In operation the peak force is the ratio times the static load the
-DSP estimated (`static_load_est_n`, else the site's nominal); the truth is the twin's peak
+DSP estimated (`static_load_est_n`, else the site's nominal), or for a model on an external load
+the external load (`static_load_ext_n`, present in its predictions); the truth is the twin's peak
 contact force and ratio. Standard library only.
 
     flatd dataset --site config/site-example.toml --n 300 --seed 2 --healthy-fraction 0 \\
@@ -48,7 +49,12 @@ def main() -> int:
     for basis, key in (("estimate", "mean"), ("lower_95", "lower_95"), ("upper_95", "upper_95")):
         got = []
         for r in rows:
-            load = r["static_load_est_n"] if r["static_load_est_n"] is not None else nominal
+            if r.get("static_load_ext_n") is not None:
+                load = r["static_load_ext_n"]
+            elif r["static_load_est_n"] is not None:
+                load = r["static_load_est_n"]
+            else:
+                load = nominal
             got.append(level(levels, r[key] * load, r[key]))
         n_alert = sum(1 for g in got if g > 0)
         # Alerts raised on a wheel whose true level is lower (false or too high), and wheels

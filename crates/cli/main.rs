@@ -75,6 +75,17 @@ fn init_logging() {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run(_)) {
+        // A command whose output goes to a closed pipe (`flatd model eval ... | head -1`,
+        // `flatd alerts | head`) ends quietly, as Unix tools do, instead of panicking on the
+        // failed print. The daemon keeps Rust's default (SIGPIPE ignored): a reader gone
+        // from one of its sockets is an error it handles, not its end.
+        // SAFETY: called before any thread is spawned; SIG_DFL is a valid disposition.
+        #[allow(unsafe_code)]
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     let result = match cli.command {
         Command::Config(c) => config_cmd::run(c),
         Command::Replay(a) => replay::run(a),

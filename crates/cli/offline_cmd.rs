@@ -156,7 +156,8 @@ pub struct TrainArgs {
     /// Seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Rows to use: `impacts` (wheels with a detected impact, the default) or `all`.
+    /// Rows to use: `impacts` (every wheel with a detected impact, a healthy wheel's false
+    /// impact too: the default), `flats` (flat wheels with a detected impact) or `all`.
     #[arg(long, value_enum, default_value_t = RowSet::Impacts)]
     pub rows: RowSet,
     /// Model inputs, comma-separated names as in model files (default: the crate's
@@ -175,6 +176,12 @@ pub struct TrainArgs {
     /// `speed_mps` when it is an input, else `constant`.
     #[arg(long)]
     pub predictive_noise: Option<String>,
+    /// Train a model on an external static load (a weigh-in-motion scale's or the consist's,
+    /// the `external_load_n` input, added to the default inputs) with
+    /// this relative 1-sigma error: each row's external load is drawn from its true load and
+    /// this error (`Dataset::draw_external_loads`; docs/model.md, External load).
+    #[arg(long)]
+    pub external_load_std: Option<f64>,
 }
 
 /// `flatd train --output-transform`.
@@ -193,6 +200,15 @@ pub enum RowSet {
     /// load-ratio estimate in operation (its features are rolling noise, and near a flat
     /// neighbour its impacts' ring-down, which says nothing about its own load ratio).
     Impacts,
+    /// Flat wheels with a detected impact: the rows whose features and label are those of
+    /// one strike. A healthy wheel's false impact (0.5 % of healthy wheels) pairs strike-like
+    /// features with a label of rolling on roughness, about 1.0; two such rows among the 756
+    /// of the seed-1 set take the fit's log marginal likelihood from 806 to 566 (with the
+    /// accelerometers' load) and from 1196 to 882 (with an external load 3 % off), where the
+    /// held-out RMSE goes 0.0729 -> 0.0880: the external-load model is trained on these rows
+    /// (docs/model.md, session 32). Such rows are still scored (`flatd model eval` defaults
+    /// to `impacts`): operation estimates them.
+    Flats,
     /// Every row, healthy wheels included.
     All,
 }
@@ -202,9 +218,14 @@ pub enum RowSet {
 /// bounds, so they are neither trained on nor counted in the accuracy figures.
 fn select_rows(ds: &mut Dataset, set: RowSet) -> (usize, Vec<flatd_model::DatasetRow>) {
     let before = ds.rows.len();
-    if set == RowSet::Impacts {
-        ds.rows
-            .retain(|r| r.impact_detected || r.impact_position_m.is_some());
+    match set {
+        RowSet::Impacts => ds
+            .rows
+            .retain(|r| r.impact_detected || r.impact_position_m.is_some()),
+        RowSet::Flats => ds
+            .rows
+            .retain(|r| r.flat.is_some() && (r.impact_detected || r.impact_position_m.is_some())),
+        RowSet::All => {}
     }
     let left_out = before - ds.rows.len();
     let (clipped, kept) = std::mem::take(&mut ds.rows)
@@ -257,8 +278,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let mut ds = Dataset::load(&a.dataset)?;
     let (left_out, clipped) = select_rows(&mut ds, a.rows);
     eprintln!(
-        "flatd: training on {} rows ({left_out} rows without an impact left out, {} whose rail clipped on every sensor left out: their features are lower bounds)",
+        "flatd: training on {} rows ({left_out} rows outside --rows {} left out, {} whose rail clipped on every sensor left out: their features are lower bounds)",
         ds.rows.len(),
+        format!("{:?}", a.rows).to_lowercase(),
         clipped.len()
     );
     let mut opts = TrainOptions::default();
@@ -298,6 +320,26 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 })
             })
             .collect::<anyhow::Result<_>>()?;
+    }
+    if let Some(sd) = a.external_load_std {
+        anyhow::ensure!(
+            sd.is_finite() && (0.0..1.0).contains(&sd),
+            "--external-load-std {sd}: not a relative error in [0, 1)"
+        );
+        use flatd_model::InputName as N;
+        // The default inputs keep the accelerometers' contact load beside the external one:
+        // two independent readings of the load, the GP weighs them (docs/model.md, session 32:
+        // held-out RMSE 0.0729 against 0.0754 on the external load alone at 3 %, 0.0767
+        // against 0.0974 at 5 %).
+        if a.inputs.is_empty() {
+            opts.inputs.push(N::ExternalLoadN);
+        }
+        anyhow::ensure!(
+            opts.inputs.contains(&N::ExternalLoadN),
+            "--external-load-std: external_load_n is not one of --inputs"
+        );
+        opts.external_load_rel_std = Some(sd);
+        ds.draw_external_loads(sd);
     }
     opts.predictive_noise = match a.predictive_noise.as_deref().map(str::trim) {
         Some("constant") => None,
@@ -373,6 +415,10 @@ pub enum ModelCmd {
         /// (`mean`, `std`, `lower_95`, `upper_95`, `out_of_domain`).
         #[arg(long)]
         predictions: Option<PathBuf>,
+        /// For a model on an external static load: the relative error of the held-out
+        /// rows' drawn loads (default: the error the model was trained for).
+        #[arg(long)]
+        external_load_std: Option<f64>,
     },
 }
 
@@ -385,9 +431,26 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             json,
             rows,
             predictions,
+            external_load_std,
         } => {
             let m = GpModel::load(&model).with_context(|| format!("{}", model.display()))?;
             let mut ds = Dataset::load(&dataset)?;
+            // The twin has no scale: a model on an external load is scored on loads drawn
+            // with the error it was trained for, from this data set's own seed.
+            if let Some(sd) = m.file().external_load_rel_std {
+                let sd = external_load_std.unwrap_or(sd);
+                anyhow::ensure!(
+                    sd.is_finite() && (0.0..1.0).contains(&sd),
+                    "--external-load-std {sd}: not a relative error in [0, 1)"
+                );
+                ds.draw_external_loads(sd);
+            } else {
+                anyhow::ensure!(
+                    external_load_std.is_none(),
+                    "--external-load-std: {} does not take an external load",
+                    model.display()
+                );
+            }
             let (left_out, clipped) = select_rows(&mut ds, rows);
             // A row lacking an input gets no estimate in operation either (the record says
             // why); it is counted, not scored.
@@ -403,6 +466,7 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
                         "static_load_n": row.static_load_n,
                         "speed_mps": row.speed_mps,
                         "static_load_est_n": row.static_load_est_n,
+                        "static_load_ext_n": row.static_load_ext_n,
                         "speed_est_mps": row.speed_est_mps,
                         "mean": p.mean,
                         "std": p.std,

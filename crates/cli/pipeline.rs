@@ -41,6 +41,8 @@ pub struct Provenance {
     pub corrections: Option<PathBuf>,
     /// Model file used, if any.
     pub model: Option<PathBuf>,
+    /// Model on an external static load used for the wheels whose tag gave one, if any.
+    pub external_load_model: Option<PathBuf>,
     /// Why a file was not used.
     pub warnings: Vec<String>,
 }
@@ -50,6 +52,9 @@ pub struct Pipeline {
     site: Site,
     analyzer: Analyzer,
     model: Option<GpModel>,
+    /// The model on an external static load (`external_load_n`), for the wheels whose
+    /// vehicle tag gave one (`WheelRecord::static_load_ext_n`); the others get `model`.
+    external_load_model: Option<GpModel>,
     policy: AlertPolicy,
     /// Vehicle tags not yet used; `None` until the first tag arrives (no tag input: records
     /// carry no vehicle id and no flag).
@@ -99,12 +104,20 @@ impl Pipeline {
             site: site.clone(),
             analyzer,
             model,
+            external_load_model: None,
             policy: AlertPolicy::for_site(site),
             tags: None,
             held: Vec::new(),
             open_identity: None,
             notes: Vec::new(),
         })
+    }
+
+    /// Sets the model on an external static load ([`load_external_load_model`]): a wheel
+    /// whose vehicle tag gave its static load is estimated with it, the others with the
+    /// accelerometers' model.
+    pub fn set_external_load_model(&mut self, model: Option<GpModel>) {
+        self.external_load_model = model;
     }
 
     /// Replaces the alert levels and what they are decided on (SIGHUP reload).
@@ -230,7 +243,11 @@ impl Pipeline {
         keyed
             .into_iter()
             .map(|(mut record, key)| {
-                if let Some(model) = &self.model {
+                let model = match &self.external_load_model {
+                    Some(m) if record.static_load_ext_n.is_some() => Some(m),
+                    _ => self.model.as_ref(),
+                };
+                if let Some(model) = model {
                     estimate(model, &self.site, &mut record);
                 }
                 let alert = self.policy.evaluate(&self.site.id, &record);
@@ -354,10 +371,9 @@ pub fn load_artifacts(
             gp = Some(m);
         } else {
             prov.warnings.push(format!(
-                "{}: not used: trained for site hash {}…, this site is {}…",
+                "{}: not used: {}",
                 p.display(),
-                &hash[..hash.len().min(12)],
-                &site.hash[..12]
+                other_site(hash, site)
             ));
         }
     }
@@ -368,25 +384,79 @@ pub fn load_artifacts(
     Ok((table, gp, prov))
 }
 
+/// Loads the model on an external static load: `explicit`, else the site file's
+/// `[output] external_load_model`, else the shipped `load-ratio-gp-ext.json` in
+/// [`models_dir`] when its provenance matches the site. A file that does not take the
+/// external load is refused (named), as is an explicit or site file that does not load; a
+/// shipped one for another site is left out with a warning in `prov`.
+pub fn load_external_load_model(
+    site: &Site,
+    explicit: Option<&Path>,
+    prov: &mut Provenance,
+) -> anyhow::Result<Option<GpModel>> {
+    let named = explicit
+        .map(Path::to_path_buf)
+        .or_else(|| site.output.external_load_model.clone());
+    let Some(p) = named
+        .clone()
+        .or_else(|| Some(models_dir().join("load-ratio-gp-ext.json")).filter(|p| p.exists()))
+    else {
+        return Ok(None);
+    };
+    let m = GpModel::load(&p).with_context(|| format!("{}: cannot load model", p.display()))?;
+    anyhow::ensure!(
+        m.takes_external_load(),
+        "{}: not a model on an external static load (its inputs {} lack external_load_n)",
+        p.display(),
+        m.inputs()
+            .iter()
+            .map(|i| i.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let hash = &m.file().provenance.site_hash;
+    if hash.is_empty() || *hash == site.hash || explicit.is_some() {
+        prov.external_load_model = Some(p);
+        Ok(Some(m))
+    } else if named.is_some() {
+        anyhow::bail!("{}: {}", p.display(), other_site(hash, site))
+    } else {
+        prov.warnings.push(format!(
+            "{}: not used: {}",
+            p.display(),
+            other_site(hash, site)
+        ));
+        Ok(None)
+    }
+}
+
+/// Why a model file is not this site's: the two site hashes, abbreviated.
+fn other_site(hash: &str, site: &Site) -> String {
+    format!(
+        "trained for site hash {}…, this site is {}…",
+        &hash[..hash.len().min(12)],
+        &site.hash[..12]
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use flatd_types::Side;
 
-    /// Bogie release with a tag reader (issue 7): three metro cars at 20 km/h
-    /// (`tests/scenarios/slow-train.toml`, tags as a reader at the site origin gives them).
-    /// Each wheel goes out with its vehicle's id once that vehicle's tag is in, while the rest
-    /// of the train still passes; the whole-train rule then agrees (one note, matched).
-    #[test]
-    fn tagged_slow_train_is_identified_vehicle_by_vehicle_while_it_passes() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenarios/slow-train.toml");
-        let sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
-        let site = sc.load_site().expect("site");
-        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
-        let tr = &rec.truth[0];
-        let mut p = Pipeline::new(&site, None, None).expect("pipeline");
+    /// Feeds a twin recording to the pipeline in blocks of 256 samples, each tag when it is
+    /// read (`ahead`: every tag before the first block, as from a reader or scale ahead of
+    /// the site); returns every wheel with the end time of the block that released it.
+    fn feed(
+        p: &mut Pipeline,
+        rec: &flatd_twin::SimRecording,
+        ahead: bool,
+    ) -> Vec<(WheelOutput, i64)> {
         let mut tags = rec.vehicle_tags.clone();
         tags.sort_by_key(|t| t.time_ns);
+        if ahead {
+            p.push_tags(std::mem::take(&mut tags));
+        }
         let mut got: Vec<(WheelOutput, i64)> = Vec::new();
         let n = rec.channels[0].len();
         let mut i = 0;
@@ -406,6 +476,123 @@ mod tests {
             i = j;
         }
         got.extend(p.finish().into_iter().map(|o| (o, i64::MAX)));
+        got
+    }
+
+    /// External static loads on the tags (a weigh-in-motion scale): the slow train with every
+    /// wheel at its own load, its middle car reversed, running against x, tags carrying the
+    /// true loads in each car's own frame (`tag_wheel_loads_rel_std = 0`), all in before the
+    /// train (a scale ahead of the site). Every wheel's
+    /// record gets back its own load (the frames undone right: a swapped axle or side would
+    /// read a neighbour's, 50-400 N away), and the flat wheel is estimated with the shipped
+    /// external-load model, its force based on that load. A tag whose loads are for 3 axles
+    /// sets none, and says so on the records.
+    #[test]
+    fn tag_wheel_loads_reach_their_wheels_and_the_external_load_model() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenarios/slow-train.toml");
+        let mut sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
+        let site = sc.load_site().expect("site");
+        let t = &mut sc.trains[0];
+        t.direction = -1;
+        // From +x the leading wheel's signal starts earlier: start the train later.
+        t.t_origin_s += 1.0;
+        t.reversed_cars = vec![1];
+        t.tag_wheel_loads_rel_std = Some(0.0);
+        t.loads = (0..12u32)
+            .flat_map(|a| {
+                [Side::Left, Side::Right].map(|side| flatd_twin::scenario::WheelLoad {
+                    axle: a,
+                    side,
+                    static_load_n: 60e3
+                        + 200.0 * a as f64
+                        + if side == Side::Right { 50.0 } else { 0.0 },
+                })
+            })
+            .collect();
+        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
+        let tr = &rec.truth[0];
+        let truth = |a: u32, side: Side| {
+            tr.wheels
+                .iter()
+                .find(|w| w.axle_index == a && w.side == side)
+                .expect("truth wheel")
+                .static_load_n
+        };
+        let (corr, model, mut prov) = load_artifacts(&site, None, None).expect("artifacts");
+        let ext = load_external_load_model(&site, None, &mut prov).expect("external load model");
+        assert!(
+            ext.is_some(),
+            "shipped load-ratio-gp-ext.json for the example site: {prov:?}"
+        );
+        let mut p = Pipeline::new(&site, corr, model).expect("pipeline");
+        p.set_external_load_model(ext);
+        let got = feed(&mut p, &rec, true);
+        assert_eq!(got.len(), 24, "every wheel");
+        let mut estimated = 0;
+        for (o, _) in &got {
+            let r = &o.record;
+            let want = truth(r.axle_index, r.side);
+            let ext = r.static_load_ext_n.unwrap_or_else(|| {
+                panic!(
+                    "axle {} {:?}: no external load; flags {:?}; id {:?}; tags {:?}",
+                    r.axle_index, r.side, r.flags, r.vehicle_id, rec.vehicle_tags
+                )
+            });
+            assert!(
+                (ext - want).abs() < 1e-6,
+                "axle {} {:?}: {ext} against {want}",
+                r.axle_index,
+                r.side
+            );
+            if let Some(e) = &r.estimate {
+                assert_eq!(e.static_load_n, ext, "axle {} {:?}", r.axle_index, r.side);
+                estimated += 1;
+            }
+        }
+        // The flat (axle 4 left) struck on the site: it gets the external-load model's estimate.
+        let flat = &got
+            .iter()
+            .find(|(o, _)| o.record.axle_index == 4 && o.record.side == Side::Left)
+            .expect("flat wheel")
+            .0
+            .record;
+        assert!(flat.impact_detected && flat.estimate.is_some(), "{flat:?}");
+        assert!(estimated >= 1);
+
+        // Loads for 3 axles on a 4-axle car: not used, said on each of its records.
+        let mut short = rec.clone();
+        for tag in &mut short.vehicle_tags {
+            if let Some(l) = &mut tag.wheel_loads_n {
+                l.truncate(3);
+            }
+        }
+        let mut p = Pipeline::new(&site, None, None).expect("pipeline");
+        for (o, _) in feed(&mut p, &short, true) {
+            let r = &o.record;
+            assert_eq!(r.static_load_ext_n, None);
+            assert!(
+                r.flags.iter().any(|f| f.code == FlagCode::Other
+                    && f.detail
+                        .contains("wheel loads for 3 axles, the DSP found 4")),
+                "{:?}",
+                r.flags
+            );
+        }
+    }
+
+    /// Bogie release with a tag reader (issue 7): three metro cars at 20 km/h
+    /// (`tests/scenarios/slow-train.toml`, tags as a reader at the site origin gives them).
+    /// Each wheel goes out with its vehicle's id once that vehicle's tag is in, while the rest
+    /// of the train still passes; the whole-train rule then agrees (one note, matched).
+    #[test]
+    fn tagged_slow_train_is_identified_vehicle_by_vehicle_while_it_passes() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenarios/slow-train.toml");
+        let sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
+        let site = sc.load_site().expect("site");
+        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
+        let tr = &rec.truth[0];
+        let mut p = Pipeline::new(&site, None, None).expect("pipeline");
+        let got = feed(&mut p, &rec, false);
         assert_eq!(got.len(), 2 * tr.axle_offsets_m.len(), "every wheel");
         let t_last = tr.t_axle0_at_origin_ns
             + (tr.axle_offsets_m.last().unwrap() / tr.speed_mps * 1e9) as i64;

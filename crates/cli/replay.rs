@@ -14,7 +14,7 @@ use flatd_acquire::{McapSource, RecordingWriter, SampleSource};
 use flatd_bus::{AlertPolicy, Identified, WheelHistory, DEFAULT_CLOSE_AFTER_CLEAN};
 use flatd_types::{PassageTruth, Site, WheelRecord};
 
-use crate::pipeline::{load_artifacts, Pipeline, WheelOutput};
+use crate::pipeline::{load_artifacts, load_external_load_model, Pipeline, WheelOutput};
 
 /// Arguments of `flatd replay`.
 #[derive(Args, Debug)]
@@ -30,6 +30,11 @@ pub struct ReplayArgs {
     /// Gaussian-process model (default: the site's, else the shipped one if it matches).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Model on an external static load, for the wheels whose vehicle tag gives their load
+    /// (default: the site's `[output] external_load_model`, else the shipped
+    /// `load-ratio-gp-ext.json` if it matches the site).
+    #[arg(long)]
+    pub external_load_model: Option<PathBuf>,
     /// Print one JSON line per wheel instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -126,12 +131,15 @@ pub fn replay_file(rec: &Path, args: &ReplayArgs) -> anyhow::Result<ReplayResult
         Some(p) => Site::from_file(p)?,
         None => src.reader().site().clone(),
     };
-    let (corr, model, prov) =
+    let (corr, model, mut prov) =
         load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
+    let external_load_model =
+        load_external_load_model(&site, args.external_load_model.as_deref(), &mut prov)?;
     for w in &prov.warnings {
         eprintln!("flatd: warning: {w}");
     }
     let mut pipe = Pipeline::new(&site, corr, model)?;
+    pipe.set_external_load_model(external_load_model);
     let total = std::fs::metadata(rec).map(|m| m.len()).unwrap_or(0);
     let bar = progress_bar(total);
     let mut outputs = Vec::new();

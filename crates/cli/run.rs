@@ -28,7 +28,7 @@ use flatd_bus::{
 use flatd_types::{AlertLevel, DetectorHealth, SampleBlock, Site, VehicleTag};
 
 use crate::health::HealthMonitor;
-use crate::pipeline::{load_artifacts, Pipeline, WheelOutput};
+use crate::pipeline::{load_artifacts, load_external_load_model, Pipeline, WheelOutput};
 
 /// Arguments of `flatd run`.
 #[derive(Args, Debug, Clone)]
@@ -57,6 +57,10 @@ pub struct RunArgs {
     /// Model (overrides the site's).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Model on an external static load (overrides the site's; default: the shipped one if
+    /// it matches the site), for the wheels whose vehicle tag gives their load.
+    #[arg(long)]
+    pub external_load_model: Option<PathBuf>,
     /// With an MCAP source: replay it this many times back-to-back (a soak test), each repeat
     /// shifted in time by the recording's span plus 10 s, so passages and alerts stay distinct
     /// and the DSP sees a clean break between repeats.
@@ -302,8 +306,10 @@ fn open_source(site: &Site, args: &RunArgs) -> anyhow::Result<Box<dyn SampleSour
 /// Runs the daemon until SIGTERM/SIGINT (or the end of an MCAP source with `--exit-at-end`).
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let site = Site::from_file(&args.config)?;
-    let (corr, model, prov) =
+    let (corr, model, mut prov) =
         load_artifacts(&site, args.corrections.as_deref(), args.model.as_deref())?;
+    let external_load_model =
+        load_external_load_model(&site, args.external_load_model.as_deref(), &mut prov)?;
     for w in &prov.warnings {
         tracing::warn!("{w}");
     }
@@ -311,9 +317,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         site = %site.id,
         corrections = ?prov.corrections,
         model = ?prov.model,
+        external_load_model = ?prov.external_load_model,
         "flatd starting"
     );
-    let pipeline = Pipeline::new(&site, corr, model)?;
+    let mut pipeline = Pipeline::new(&site, corr, model)?;
+    pipeline.set_external_load_model(external_load_model);
     let journal_dir = args
         .journal
         .clone()
@@ -526,14 +534,7 @@ fn take_tag(path: &Path, bytes: &[u8], tx: &SyncSender<VehicleTag>) {
             return;
         }
     };
-    let bad = if tag.vehicle_id.trim().is_empty() {
-        Some("empty vehicle_id".to_string())
-    } else if !matches!(tag.direction, None | Some(1) | Some(-1)) {
-        Some(format!("direction {:?} (allowed: 1 or -1)", tag.direction))
-    } else {
-        None
-    };
-    if let Some(why) = bad {
+    if let Err(why) = tag.check() {
         tracing::warn!(
             socket = %path.display(),
             vehicle_id = %tag.vehicle_id,

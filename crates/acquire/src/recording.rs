@@ -44,7 +44,7 @@ pub const CHUNK_SIZE: u64 = 1 << 20;
 const QUALITY_SCHEMA: &str = r#"{"title":"flatd.QualityEvent","type":"object","properties":{"t_ns":{"type":"integer","description":"start, ns"},"duration_ns":{"type":"integer"},"channel":{"type":["integer","null"],"description":"site channel, null = all"},"kind":{"type":"string","enum":["gap","channel_missing","saturation","non_finite","clock_jump","channel_dead","duplicate","out_of_order","counter_reset","malformed","sample_rate"]},"detail":{"type":"string"}},"required":["t_ns","duration_ns","channel","kind","detail"]}"#;
 const TRUTH_SCHEMA: &str = r#"{"title":"flatd.PassageTruth","type":"object","description":"Ground truth of one train passage of a synthetic recording (flatd_types::PassageTruth)","properties":{"train_index":{"type":"integer"},"direction":{"type":"integer"},"speed_mps":{"type":"number"},"t_axle0_at_origin_ns":{"type":"integer"},"axle_offsets_m":{"type":"array","items":{"type":"number"}},"wheels":{"type":"array","items":{"type":"object","properties":{"axle_index":{"type":"integer"},"side":{"type":"string"},"static_load_n":{"type":"number"},"flat":{"type":["object","null"]},"load_ratio":{"type":"number"},"peak_contact_force_n":{"type":"number"},"impacts":{"type":"array"}}}}},"required":["train_index","speed_mps","t_axle0_at_origin_ns","wheels"]}"#;
 
-const VEHICLE_TAG_SCHEMA: &str = r#"{"title":"flatd.VehicleTag","type":"object","description":"One vehicle tag as a wayside RFID/AEI reader reports it (flatd_types::VehicleTag)","properties":{"time_ns":{"type":"integer","description":"time the tag was read, ns"},"vehicle_id":{"type":"string"},"orientation":{"type":"string","enum":["forward","reversed"]},"direction":{"type":"integer","enum":[1,-1]}},"required":["time_ns","vehicle_id"],"additionalProperties":false}"#;
+const VEHICLE_TAG_SCHEMA: &str = r#"{"title":"flatd.VehicleTag","type":"object","description":"One vehicle tag as a wayside RFID/AEI reader reports it (flatd_types::VehicleTag)","properties":{"time_ns":{"type":"integer","description":"time the tag was read, ns"},"vehicle_id":{"type":"string"},"orientation":{"type":"string","enum":["forward","reversed"]},"direction":{"type":"integer","enum":[1,-1]},"wheel_loads_n":{"type":"array","description":"static wheel loads [left, right] per axle from end 1, N","items":{"type":"array","items":{"type":"number","exclusiveMinimum":0},"minItems":2,"maxItems":2},"minItems":1}},"required":["time_ns","vehicle_id"],"additionalProperties":false}"#;
 
 fn mcap_err(path: &Path, e: impl std::fmt::Display) -> SourceError {
     SourceError::Write {
@@ -956,18 +956,8 @@ impl McapSource {
 pub fn parse_vehicle_tag(t_ns: i64, value: serde_json::Value) -> Result<VehicleTag, String> {
     let tag: VehicleTag = serde_json::from_value(value)
         .map_err(|e| format!("{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: {e}"))?;
-    if tag.vehicle_id.is_empty() {
-        return Err(format!(
-            "{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: empty vehicle_id"
-        ));
-    }
-    if let Some(d) = tag.direction {
-        if d != 1 && d != -1 {
-            return Err(format!(
-                "{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: direction {d}, expected 1 or -1"
-            ));
-        }
-    }
+    tag.check()
+        .map_err(|e| format!("{TOPIC_VEHICLE_TAGS} message at t={t_ns} ns: {e}"))?;
     Ok(tag)
 }
 
@@ -1264,12 +1254,14 @@ mod tests {
                 vehicle_id: "V-A".into(),
                 orientation: Some(Orientation::Reversed),
                 direction: Some(-1),
+                wheel_loads_n: None,
             },
             VehicleTag {
                 time_ns: 3_000,
                 vehicle_id: "V-B".into(),
                 orientation: None,
                 direction: None,
+                wheel_loads_n: None,
             },
         ];
         w.write_vehicle_tag(&tags[0]).unwrap();

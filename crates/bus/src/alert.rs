@@ -496,6 +496,7 @@ mod tests {
             corrected_features: None,
             severity: Some(12.5),
             static_load_est_n: None,
+            static_load_ext_n: None,
             strike_force_n: None,
             strike_unloading_n: None,
             estimate: Some(WheelEstimate {

@@ -126,7 +126,8 @@ pub fn identify(
     )
 }
 
-/// Gives `r` the id of its vehicle's `tag` and returns its key; `first..=last` are the axle
+/// Gives `r` the id of its vehicle's `tag` (and its external static load, when the tag
+/// gives `wheel_loads_n` for as many axles as the vehicle has) and returns its key; `first..=last` are the axle
 /// indices of the vehicle in the train. The rules of [`identify`] for one wheel; a caller that
 /// matches a train vehicle by vehicle (bogie release) uses it with the vehicle's tag.
 pub fn identify_wheel(r: &mut WheelRecord, tag: &VehicleTag, first: u32, last: u32) -> WheelKey {
@@ -146,6 +147,19 @@ pub fn identify_wheel(r: &mut WheelRecord, tag: &VehicleTag, first: u32, last: u
         r.side
     };
     r.vehicle_id = Some(tag.vehicle_id.clone());
+    // The external static load, when the tag gives one per wheel of the vehicle the DSP
+    // found; another count is a mismatch, said on the record and never guessed.
+    match tag.wheel_load(axle, side, last.saturating_sub(first) + 1) {
+        Ok(load) => r.static_load_ext_n = load,
+        Err(why) => {
+            r.static_load_ext_n = None;
+            r.flags.push(QualityFlag {
+                code: FlagCode::Other,
+                channel: None,
+                detail: why,
+            });
+        }
+    }
     WheelKey {
         vehicle_id: tag.vehicle_id.clone(),
         axle_index: axle,
@@ -179,6 +193,7 @@ mod tests {
                     corrected_features: None,
                     severity: None,
                     static_load_est_n: None,
+                    static_load_ext_n: None,
                     strike_force_n: None,
                     strike_unloading_n: None,
                     estimate: None,
@@ -195,6 +210,7 @@ mod tests {
             vehicle_id: id.into(),
             orientation: o,
             direction: d,
+            wheel_loads_n: None,
         }
     }
 

@@ -539,6 +539,7 @@ impl WheelRecordPayload {
                 .then(|| FeatureSet::from_array(self.corrected_features)),
             severity: has(present::SEVERITY).then_some(self.severity),
             static_load_est_n: None,
+            static_load_ext_n: None,
             strike_force_n: None,
             strike_unloading_n: None,
             estimate: has(present::ESTIMATE).then_some(WheelEstimate {
@@ -631,6 +632,7 @@ pub(crate) mod tests {
             corrected_features: opt(rng).then(|| fs(rng)),
             severity: opt(rng).then(|| rng.random()),
             static_load_est_n: None,
+            static_load_ext_n: None,
             strike_force_n: None,
             strike_unloading_n: None,
             estimate: opt(rng).then(|| WheelEstimate {

@@ -2199,6 +2199,7 @@ pub(crate) fn analyse(
                 corrected_features: corrected,
                 severity,
                 static_load_est_n: load_est,
+                static_load_ext_n: None,
                 strike_force_n,
                 strike_unloading_n,
                 estimate: None,

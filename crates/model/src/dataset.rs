@@ -68,6 +68,12 @@ pub struct DatasetRow {
     /// model's `static_load_n` input; absent in older files and without a correction table).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_load_est_n: Option<f64>,
+    /// Static wheel load from outside the accelerometers (a weigh-in-motion scale, the
+    /// consist's records), N: the model's `external_load_n` input. The twin has no such
+    /// scale, so `flatd dataset` writes none; [`Dataset::draw_external_loads`] draws one per
+    /// row from the true load and the source's stated error, when a model takes the input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_load_ext_n: Option<f64>,
     /// The strike's dynamic contact force the DSP deconvolved from the rail's sensors, N (the
     /// model's `ln_strike_force` input; absent in older files and on rows without an impact).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -130,6 +136,7 @@ impl InputSource for DatasetRow {
                 crate::inputs::strike_floor(self.strike_force_n?)
                     / self.static_load_est_n.unwrap_or(self.static_load_n)
             }
+            InputName::ExternalLoadN => self.static_load_ext_n?,
             InputName::ContactLoadN => crate::inputs::contact_load(
                 self.static_load_est_n.unwrap_or(self.static_load_n),
                 self.strike_force_n,
@@ -150,7 +157,42 @@ pub struct Dataset {
     pub rows: Vec<DatasetRow>,
 }
 
+/// Salt of the external loads' draws ([`Dataset::draw_external_loads`]), so they are
+/// independent of every other draw made from the data set's seed.
+const EXTERNAL_LOAD_SALT: u64 = 0x5745_4947_4842_5249; // "WEIGHBRI"
+
+/// A standard normal variate from `(seed, index)`: splitmix64 to two uniforms, Box-Muller.
+fn normal_from(seed: u64, index: u64) -> f64 {
+    let mix = |mut z: u64| {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let a = mix(seed ^ mix(index));
+    let b = mix(a);
+    // Uniforms in (0, 1]: the top 53 bits, shifted off zero.
+    let u1 = ((a >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
+    let u2 = (b >> 11) as f64 / (1u64 << 53) as f64;
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
 impl Dataset {
+    /// Gives every row an external static load (`static_load_ext_n`): its true load times
+    /// `exp(rel_std z)`, z standard normal drawn from the data set's seed and the row's index
+    /// (reproducible; a held-out set of another seed gets other draws). A log-normal error
+    /// of `rel_std` about the truth, independent per wheel, is the model of a weigh-in-motion
+    /// scale or a consist's loading records that state their 1-sigma error; a scale's
+    /// calibration bias shared by every wheel is not in it (`docs/model.md`, External load).
+    /// `rel_std` 0 gives the true loads.
+    pub fn draw_external_loads(&mut self, rel_std: f64) {
+        let seed = self.header.seed ^ EXTERNAL_LOAD_SALT;
+        for r in &mut self.rows {
+            let z = normal_from(seed, r.index);
+            r.static_load_ext_n = Some(r.static_load_n * (rel_std * z).exp());
+        }
+    }
+
     /// Writes the data set as JSON lines.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let io = |e: std::io::Error| ModelError::Io {

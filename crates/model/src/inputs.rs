@@ -61,11 +61,15 @@ pub enum InputName {
     /// (`WheelRecord::strike_unloading_n`) when that shows the wheel lost contact
     /// ([`contact_load`]).
     ContactLoadN,
+    /// The static wheel load from outside the accelerometers, N: a weigh-in-motion scale's or
+    /// the consist's (`WheelRecord::static_load_ext_n`, from the vehicle's tag). A model
+    /// that takes it gives no estimate for a wheel without one.
+    ExternalLoadN,
 }
 
 impl InputName {
     /// Every input the crate knows, in a fixed order.
-    pub const ALL: [InputName; 24] = [
+    pub const ALL: [InputName; 25] = [
         InputName::PeakCorr,
         InputName::RmsCorr,
         InputName::Pp1Corr,
@@ -90,6 +94,7 @@ impl InputName {
         InputName::StrikeRatio,
         InputName::LnStrikeRatio,
         InputName::ContactLoadN,
+        InputName::ExternalLoadN,
     ];
 
     /// The default input set of `flatd train`: the logs of the four corrected features, the
@@ -166,6 +171,7 @@ impl InputName {
             InputName::StrikeRatio => "strike_ratio",
             InputName::LnStrikeRatio => "ln_strike_ratio",
             InputName::ContactLoadN => "contact_load_n",
+            InputName::ExternalLoadN => "external_load_n",
         }
     }
 
@@ -285,6 +291,7 @@ impl InputSource for RecordInputs<'_> {
             InputName::StrikeRatio => r
                 .strike_force_n
                 .map(|f| strike_floor(f) / self.static_load_n),
+            InputName::ExternalLoadN => r.static_load_ext_n,
             InputName::ContactLoadN => Some(contact_load(
                 self.static_load_n,
                 r.strike_force_n,

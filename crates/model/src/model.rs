@@ -212,6 +212,13 @@ pub struct ModelFile {
     /// `hyperparameters.noise_variance`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub predictive_noise: Option<PredictiveNoise>,
+    /// For a model with the `external_load_n` input: the relative 1-sigma error of the
+    /// external loads it was trained on (drawn about the twin's true loads,
+    /// `Dataset::draw_external_loads`), the error of the weigh-in-motion scale or consist
+    /// records it is meant for. `flatd model eval` draws the held-out set's loads with it.
+    /// Absent on every other model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub external_load_rel_std: Option<f64>,
     /// Approximation used.
     pub approximation: Approximation,
     /// Number of basis (training) points n.
@@ -410,6 +417,31 @@ impl GpModel {
                 ));
             }
             inputs.push(n);
+        }
+        let external = inputs.contains(&InputName::ExternalLoadN);
+        match file.external_load_rel_std {
+            Some(v) if !external => {
+                return Err(invalid(
+                    p,
+                    "external_load_rel_std",
+                    format!("{v} given, but external_load_n is not one of the model's inputs"),
+                ))
+            }
+            Some(v) if !(v.is_finite() && (0.0..1.0).contains(&v)) => {
+                return Err(invalid(
+                    p,
+                    "external_load_rel_std",
+                    format!("{v} is not a relative error in [0, 1)"),
+                ))
+            }
+            None if external => {
+                return Err(invalid(
+                    p,
+                    "external_load_rel_std",
+                    "missing: the model takes external_load_n and must say the error of the loads it was trained on",
+                ))
+            }
+            _ => {}
         }
         let lens: [(&str, usize); 5] = [
             ("input_mean", file.input_mean.len()),
@@ -839,6 +871,12 @@ impl GpModel {
         )
     }
 
+    /// Whether the model takes the external static load (`external_load_n`: a
+    /// weigh-in-motion scale's or the consist's, `WheelRecord::static_load_ext_n`).
+    pub fn takes_external_load(&self) -> bool {
+        self.inputs.contains(&InputName::ExternalLoadN)
+    }
+
     /// Predicts from anything the inputs can be read from; `None` if one is missing.
     pub fn predict_source(&self, src: &dyn InputSource) -> Option<Prediction> {
         let d = self.inputs.len();
@@ -882,6 +920,10 @@ impl GpModel {
     /// a wheel without one has features of rolling noise or of a neighbour's ring-down, which
     /// say nothing about its own ratio); else [`GpModel::estimate`] at the wheel's own load
     /// from its quasi-static signature, or `nominal_static_load_n` when the DSP had none.
+    ///
+    /// A model that takes the external load ([`GpModel::takes_external_load`]) is based on
+    /// the record's `static_load_ext_n` instead (its force is the ratio times that load), and
+    /// gives no estimate for a wheel without one.
     pub fn estimate_wheel(
         &self,
         record: &WheelRecord,
@@ -890,10 +932,12 @@ impl GpModel {
         if !record.impact_detected || record.flags.iter().any(withholds) {
             return None;
         }
-        let mut e = self.estimate(
-            record,
-            record.static_load_est_n.unwrap_or(nominal_static_load_n),
-        )?;
+        let load = if self.takes_external_load() {
+            record.static_load_ext_n?
+        } else {
+            record.static_load_est_n.unwrap_or(nominal_static_load_n)
+        };
+        let mut e = self.estimate(record, load)?;
         e.clipped = record.flags.iter().any(rail_clipped);
         Some(e)
     }

@@ -40,6 +40,10 @@ pub struct TrainOptions {
     /// to the leave-one-out residuals after the hyperparameters; `None` (the default here,
     /// `flatd train` chooses its own) keeps the constant noise variance.
     pub predictive_noise: Option<InputName>,
+    /// With the `external_load_n` input: the relative 1-sigma error of the rows' external
+    /// loads (`Dataset::draw_external_loads`), recorded in the model file. Required with that
+    /// input, refused without it.
+    pub external_load_rel_std: Option<f64>,
 }
 
 impl Default for TrainOptions {
@@ -54,6 +58,7 @@ impl Default for TrainOptions {
             threads: 2,
             output_transform: OutputTransform::Identity,
             predictive_noise: None,
+            external_load_rel_std: None,
         }
     }
 }
@@ -637,6 +642,7 @@ pub fn train_xy(
             noise_variance: theta[d + 1].exp(),
         },
         predictive_noise,
+        external_load_rel_std: opts.external_load_rel_std,
         approximation,
         n_basis: n,
         basis_inputs: xs.clone(),
@@ -682,6 +688,23 @@ pub fn train(
     command_line: &str,
 ) -> Result<(GpModel, TrainReport), ModelError> {
     let d = opts.inputs.len();
+    let external = opts.inputs.contains(&InputName::ExternalLoadN);
+    if external != opts.external_load_rel_std.is_some() {
+        return Err(ModelError::Training(if external {
+            "the external_load_n input needs the external loads' relative error \
+             (external_load_rel_std; flatd train --external-load-std)"
+                .into()
+        } else {
+            "an external loads' relative error is given, but external_load_n is not an input".into()
+        }));
+    }
+    if external && dataset.rows.iter().all(|r| r.static_load_ext_n.is_none()) {
+        return Err(ModelError::Training(
+            "the external_load_n input: no row carries an external load (draw them with \
+             Dataset::draw_external_loads)"
+                .into(),
+        ));
+    }
     // A row whose rail clipped on every sensor has features truncated by the sensors' range,
     // not set by the flat: a model fitted on it would learn the range. Never trained on.
     // A row lacking one of the inputs (a wheel without a detected strike has no strike force)

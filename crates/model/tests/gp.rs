@@ -46,6 +46,7 @@ fn opts3(kernel: KernelKind) -> TrainOptions {
         threads: 2,
         output_transform: OutputTransform::Identity,
         predictive_noise: None,
+        external_load_rel_std: None,
     }
 }
 

@@ -30,6 +30,7 @@ fn row(i: u64) -> DatasetRow {
         speed_est_mps: None,
         static_load_n: 60e3 + 500.0 * i as f64,
         static_load_est_n: None,
+        static_load_ext_n: None,
         strike_force_n: Some(40e3 * s),
         strike_unloading_n: None,
         impact_detected: i % 3 != 0,
@@ -59,6 +60,34 @@ fn dataset(n: u64) -> Dataset {
             n_skipped_by_reason: Default::default(),
         },
         rows: (0..n).map(row).collect(),
+    }
+}
+
+/// The wheel record operation would give the row's wheel: an impact at 0.3 m, the row's
+/// features, speed and strike, no load reading, no flags.
+fn record_of(r: &DatasetRow) -> WheelRecord {
+    WheelRecord {
+        train_index: 0,
+        axle_index: 0,
+        side: Side::Left,
+        bogie_index: None,
+        vehicle_index: None,
+        vehicle_id: None,
+        speed_mps: r.speed_mps,
+        passage_time_ns: 0,
+        impact_detected: true,
+        impact_time_ns: Some(0),
+        impact_position_m: Some(0.3),
+        features: Some(r.features),
+        sensor_features: Vec::new(),
+        corrected_features: Some(r.corrected_features),
+        severity: Some(r.severity),
+        static_load_est_n: None,
+        static_load_ext_n: None,
+        strike_force_n: r.strike_force_n,
+        strike_unloading_n: None,
+        estimate: None,
+        flags: vec![],
     }
 }
 
@@ -93,28 +122,7 @@ fn estimate_uses_corrected_features_speed_and_load() {
     assert_eq!(model.file().provenance.dataset_size, 60);
     assert_eq!(model.file().provenance.command_line, "flatd train --test");
     let r = &ds.rows[10];
-    let mut rec = WheelRecord {
-        train_index: 0,
-        axle_index: 0,
-        side: Side::Left,
-        bogie_index: None,
-        vehicle_index: None,
-        vehicle_id: None,
-        speed_mps: r.speed_mps,
-        passage_time_ns: 0,
-        impact_detected: true,
-        impact_time_ns: Some(0),
-        impact_position_m: Some(0.3),
-        features: Some(r.features),
-        sensor_features: Vec::new(),
-        corrected_features: Some(r.corrected_features),
-        severity: Some(r.severity),
-        static_load_est_n: None,
-        strike_force_n: r.strike_force_n,
-        strike_unloading_n: None,
-        estimate: None,
-        flags: vec![],
-    };
+    let mut rec = record_of(r);
     // A record without the strike force (not deconvolved) gets no estimate.
     let no_strike = WheelRecord {
         strike_force_n: None,
@@ -258,4 +266,112 @@ fn training_leaves_out_rows_whose_rail_clipped() {
         let (pa, pb) = (a.predict_source(r).unwrap(), b.predict_source(r).unwrap());
         assert_eq!((pa.mean, pa.std), (pb.mean, pb.std), "row {}", r.index);
     }
+}
+
+/// The external static load (a weigh-in-motion scale's): drawn per row about the true load
+/// with the stated error, reproducibly and independently of another seed's draws; a model
+/// on it records that error, refuses a mismatched option or file, and estimates a wheel from
+/// the record's external load (its force based on it), none without one.
+#[test]
+fn external_load_draws_training_and_estimate() {
+    let mut ds = dataset(2000);
+    ds.draw_external_loads(0.02);
+    let ln: Vec<f64> = ds
+        .rows
+        .iter()
+        .map(|r| (r.static_load_ext_n.unwrap() / r.static_load_n).ln())
+        .collect();
+    let n = ln.len() as f64;
+    let mean = ln.iter().sum::<f64>() / n;
+    let sd = (ln.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    // Sampling sd of the sd: 0.02 / sqrt(2 n) = 0.0003; of the mean 0.00045.
+    assert!((sd - 0.02).abs() < 0.0015, "sd {sd}");
+    assert!(mean.abs() < 0.002, "mean {mean}");
+    let mut again = dataset(2000);
+    again.draw_external_loads(0.02);
+    assert_eq!(again.rows, ds.rows, "reproducible from the seed");
+    let mut other = dataset(2000);
+    other.header.seed = 4;
+    other.draw_external_loads(0.02);
+    let same = other
+        .rows
+        .iter()
+        .zip(&ds.rows)
+        .filter(|(a, b)| a.static_load_ext_n == b.static_load_ext_n)
+        .count();
+    assert_eq!(same, 0, "another seed draws other loads");
+    let mut exact = dataset(5);
+    exact.draw_external_loads(0.0);
+    assert!(exact
+        .rows
+        .iter()
+        .all(|r| r.static_load_ext_n == Some(r.static_load_n)));
+
+    let mut ds = dataset(60);
+    let inputs = vec![
+        InputName::LnPeakCorr,
+        InputName::SpeedMps,
+        InputName::ExternalLoadN,
+    ];
+    let opts = TrainOptions {
+        restarts: 2,
+        inputs: inputs.clone(),
+        ..TrainOptions::default()
+    };
+    // No rows drawn, no error stated: refused, naming what is missing.
+    let e = train(&ds, &opts, "t").unwrap_err().to_string();
+    assert!(e.contains("external_load_rel_std"), "{e}");
+    let with_sd = TrainOptions {
+        external_load_rel_std: Some(0.01),
+        ..opts.clone()
+    };
+    let e = train(&ds, &with_sd, "t").unwrap_err().to_string();
+    assert!(e.contains("no row carries an external load"), "{e}");
+    let e = train(
+        &ds,
+        &TrainOptions {
+            external_load_rel_std: Some(0.01),
+            restarts: 2,
+            ..TrainOptions::default()
+        },
+        "t",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("not an input"), "{e}");
+    ds.draw_external_loads(0.01);
+    let (model, _) = train(&ds, &with_sd, "t").unwrap();
+    assert!(model.takes_external_load());
+    assert_eq!(model.file().external_load_rel_std, Some(0.01));
+    // The file must state the error with the input, and not without it.
+    let mut f = model.file().clone();
+    f.external_load_rel_std = None;
+    let e = GpModel::from_file(f, "m.json").unwrap_err().to_string();
+    assert!(
+        e.contains("m.json") && e.contains("external_load_rel_std"),
+        "{e}"
+    );
+    let mut f = model.file().clone();
+    f.external_load_rel_std = Some(1.5);
+    assert!(GpModel::from_file(f, "m.json").is_err());
+
+    let r = &ds.rows[10];
+    let rec = WheelRecord {
+        static_load_est_n: Some(0.8 * r.static_load_n),
+        ..record_of(r)
+    };
+    assert!(
+        model.estimate_wheel(&rec, 50e3).is_none(),
+        "no external load"
+    );
+    let ext = r.static_load_ext_n.unwrap();
+    let with = WheelRecord {
+        static_load_ext_n: Some(ext),
+        ..rec
+    };
+    let e = model.estimate_wheel(&with, 50e3).expect("estimate");
+    let p = model.predict_source(r).unwrap();
+    assert_eq!(e.load_ratio, p.mean);
+    assert_eq!(e.static_load_n, ext);
+    assert_eq!(e.peak_force_n, p.mean * ext);
 }

@@ -568,6 +568,7 @@ fn label_bogie(
             speed_est_mps: Some(rec.speed_mps),
             static_load_n: d.static_load_n,
             static_load_est_n: rec.static_load_est_n,
+            static_load_ext_n: None,
             strike_force_n: rec.strike_force_n.filter(|_| rec.impact_detected),
             strike_unloading_n: rec.strike_unloading_n.filter(|_| rec.impact_detected),
             impact_detected: rec.impact_detected,

@@ -184,6 +184,12 @@ pub struct TrainSpec {
     /// count that does not match the detected vehicles.
     #[serde(default)]
     pub untagged_cars: Vec<usize>,
+    /// The tags also carry each car's static wheel loads (`VehicleTag::wheel_loads_n`) with
+    /// this relative error, as a weigh-in-motion scale or the consist's records would:
+    /// each wheel's simulated load times `exp(e z)`, z standard normal drawn from the
+    /// scenario's seed (0: the true loads). Absent: the tags carry no loads.
+    #[serde(default)]
+    pub tag_wheel_loads_rel_std: Option<f64>,
 }
 
 fn plus() -> i8 {
@@ -541,11 +547,66 @@ fn vehicle_tags(
                     Orientation::Forward
                 }),
                 direction: Some(t.direction),
+                wheel_loads_n: match t.tag_wheel_loads_rel_std {
+                    None => None,
+                    Some(e) => Some(car_wheel_loads(scenario, ti, ci, tr, e)?),
+                },
             });
         }
     }
     tags.sort_by_key(|t| t.time_ns);
     Ok(tags)
+}
+
+/// Car `ci`'s static wheel loads as its tag gives them (`VehicleTag::wheel_loads_n`): per
+/// axle from the car's end 1, `[left, right]` in the car's frame (the rules of
+/// `flatd_bus::identity`: a reversed car counts its axles from the trailing one, and its
+/// sides swap when exactly one of "reversed" and "travelling against x" holds), each the
+/// simulated load times `exp(rel_std z)`, z drawn from the scenario's seed, the train, the
+/// car, the axle and the side.
+fn car_wheel_loads(
+    scenario: &Scenario,
+    ti: usize,
+    ci: usize,
+    tr: &PassageTruth,
+    rel_std: f64,
+) -> Result<Vec<[f64; 2]>, TwinError> {
+    if !(rel_std.is_finite() && (0.0..1.0).contains(&rel_std)) {
+        return Err(TwinError::invalid(
+            &format!("trains[{ti}].tag_wheel_loads_rel_std"),
+            rel_std,
+            "a relative error in [0, 1)",
+        ));
+    }
+    let t = &scenario.trains[ti];
+    let reversed = t.reversed_cars.contains(&ci);
+    let swap = reversed != (t.direction == -1);
+    let first = 4 * ci as u32;
+    let n = (tr.axle_offsets_m.len() as u32)
+        .saturating_sub(first)
+        .min(4);
+    let mut loads = vec![[0.0; 2]; n as usize];
+    let mut rng = ChaCha8Rng::seed_from_u64(
+        scenario
+            .seed
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(((ti as u64) << 32) | ci as u64),
+    );
+    for w in tr
+        .wheels
+        .iter()
+        .filter(|w| (first..first + n).contains(&w.axle_index))
+    {
+        let a = if reversed {
+            first + n - 1 - w.axle_index
+        } else {
+            w.axle_index - first
+        };
+        let side = usize::from((w.side == Side::Right) != swap);
+        let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+        loads[a as usize][side] = w.static_load_n * (rel_std * z).exp();
+    }
+    Ok(loads)
 }
 
 /// Checks a scenario against its site without simulating: returns the number of wheel runs.

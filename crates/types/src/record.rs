@@ -202,6 +202,13 @@ pub struct WheelRecord {
     /// `load_out_of_range` (the detail keeps the reading).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_load_est_n: Option<f64>,
+    /// Static wheel load from outside the accelerometers, N: the vehicle tag's
+    /// `wheel_loads_n` (a weigh-in-motion scale beside the site, or the consist's loading
+    /// records), set when the wheel's vehicle is identified by its tag and the tag carries
+    /// one load per wheel of the vehicle (`docs/recording-format.md`). When present the
+    /// estimate is based on it (`docs/wheel-report.md`, External load).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_load_ext_n: Option<f64>,
     /// The strike's dynamic contact force (peak above the static load), N, deconvolved from
     /// the rail's working sensors with the site's transfer accelerance at the impact position
     /// (`flatd_dsp::strike`); only with a detected impact and a transfer set on the analyzer.

@@ -486,6 +486,11 @@ pub struct OutputFile {
     /// Gaussian-process model file, relative to the site file.
     #[serde(default)]
     pub model: Option<PathBuf>,
+    /// Gaussian-process model on an external static load (weigh-in-motion or consist loads
+    /// on the vehicle tags), relative to the site file; used for the wheels whose tag gives
+    /// their load.
+    #[serde(default)]
+    pub external_load_model: Option<PathBuf>,
 }
 
 fn default_journal() -> PathBuf {
@@ -501,6 +506,7 @@ impl Default for OutputFile {
             journal_dir: default_journal(),
             service_prefix: default_prefix(),
             model: None,
+            external_load_model: None,
         }
     }
 }
@@ -862,6 +868,10 @@ impl Site {
         let mut output = file.output.clone();
         output.journal_dir = resolve(path, &output.journal_dir);
         output.model = output.model.as_ref().map(|p| resolve(path, p));
+        output.external_load_model = output
+            .external_load_model
+            .as_ref()
+            .map(|p| resolve(path, p));
 
         let mut h = Sha256::new();
         h.update(text.as_bytes());

@@ -56,6 +56,7 @@ pub fn record(i: u32) -> WheelRecord {
             .then(|| FeatureSet::from_array([0.5, 0.25, 0.125, i as f64])),
         severity: Some(0.1 * i as f64),
         static_load_est_n: None,
+        static_load_ext_n: None,
         strike_force_n: None,
         strike_unloading_n: None,
         estimate: (i % 7 != 0).then_some(WheelEstimate {

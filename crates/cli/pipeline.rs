@@ -444,6 +444,20 @@ mod tests {
     use super::*;
     use flatd_types::Side;
 
+    /// The twin's recording of the scenario at `rel` (from the source tree), after `edit`,
+    /// with its site.
+    fn simulated(
+        rel: &str,
+        edit: impl FnOnce(&mut flatd_twin::Scenario),
+    ) -> (Site, flatd_twin::SimRecording) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(rel);
+        let mut sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
+        let site = sc.load_site().expect("site");
+        edit(&mut sc);
+        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
+        (site, rec)
+    }
+
     /// Feeds a twin recording to the pipeline in blocks of 256 samples, each tag when it is
     /// read (`ahead`: every tag before the first block, as from a reader or scale ahead of
     /// the site); returns every wheel with the end time of the block that released it.
@@ -489,27 +503,25 @@ mod tests {
     /// sets none, and says so on the records.
     #[test]
     fn tag_wheel_loads_reach_their_wheels_and_the_external_load_model() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenarios/slow-train.toml");
-        let mut sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
-        let site = sc.load_site().expect("site");
-        let t = &mut sc.trains[0];
-        t.direction = -1;
-        // From +x the leading wheel's signal starts earlier: start the train later.
-        t.t_origin_s += 1.0;
-        t.reversed_cars = vec![1];
-        t.tag_wheel_loads_rel_std = Some(0.0);
-        t.loads = (0..12u32)
-            .flat_map(|a| {
-                [Side::Left, Side::Right].map(|side| flatd_twin::scenario::WheelLoad {
-                    axle: a,
-                    side,
-                    static_load_n: 60e3
-                        + 200.0 * a as f64
-                        + if side == Side::Right { 50.0 } else { 0.0 },
+        let (site, rec) = simulated("tests/scenarios/slow-train.toml", |sc| {
+            let t = &mut sc.trains[0];
+            t.direction = -1;
+            // From +x the leading wheel's signal starts earlier: start the train later.
+            t.t_origin_s += 1.0;
+            t.reversed_cars = vec![1];
+            t.tag_wheel_loads_rel_std = Some(0.0);
+            t.loads = (0..12u32)
+                .flat_map(|a| {
+                    [Side::Left, Side::Right].map(|side| flatd_twin::scenario::WheelLoad {
+                        axle: a,
+                        side,
+                        static_load_n: 60e3
+                            + 200.0 * a as f64
+                            + if side == Side::Right { 50.0 } else { 0.0 },
+                    })
                 })
-            })
-            .collect();
-        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
+                .collect();
+        });
         let tr = &rec.truth[0];
         let truth = |a: u32, side: Side| {
             tr.wheels
@@ -580,16 +592,64 @@ mod tests {
         }
     }
 
+    /// The weigh-in-motion scenario (`config/scenarios/wim-loads.toml`: four flats at 50
+    /// km/h, tags with loads 3 % off): every flat wheel strikes on the site and is estimated
+    /// by the external-load model on its tag's load, none of them marked `impact_not_own`;
+    /// the healthy wheel 2.2 m behind the 80 mm flat on its rail (axle 10 left) shows that
+    /// flat's ring-down as an impact, and is marked: its deconvolved force does not unload
+    /// before the strike.
+    #[test]
+    fn wim_scenario_estimates_flats_on_their_tag_loads_and_marks_a_neighbours_strike() {
+        let (site, rec) = simulated("config/scenarios/wim-loads.toml", |_| {});
+        let tr = &rec.truth[0];
+        let (corr, model, mut prov) = load_artifacts(&site, None, None).expect("artifacts");
+        let ext = load_external_load_model(&site, None, &mut prov).expect("external load model");
+        let mut p = Pipeline::new(&site, corr, model).expect("pipeline");
+        p.set_external_load_model(ext);
+        let got = feed(&mut p, &rec, true);
+        assert_eq!(got.len(), 32, "every wheel");
+        let not_own = |r: &WheelRecord| r.flags.iter().any(|f| f.code == FlagCode::ImpactNotOwn);
+        for w in tr.wheels.iter().filter(|w| w.flat.is_some()) {
+            let r = &got
+                .iter()
+                .find(|(o, _)| o.record.axle_index == w.axle_index && o.record.side == w.side)
+                .expect("flat wheel")
+                .0
+                .record;
+            let e = r.estimate.as_ref().unwrap_or_else(|| panic!("{r:?}"));
+            assert_eq!(
+                Some(e.static_load_n),
+                r.static_load_ext_n,
+                "axle {}",
+                w.axle_index
+            );
+            assert!(
+                !not_own(r),
+                "axle {} {:?}: {:?}",
+                w.axle_index,
+                w.side,
+                r.flags
+            );
+        }
+        let neighbour = &got
+            .iter()
+            .find(|(o, _)| o.record.axle_index == 10 && o.record.side == Side::Left)
+            .expect("axle 10 left")
+            .0
+            .record;
+        assert!(
+            neighbour.impact_detected && not_own(neighbour),
+            "{neighbour:?}"
+        );
+    }
+
     /// Bogie release with a tag reader (issue 7): three metro cars at 20 km/h
     /// (`tests/scenarios/slow-train.toml`, tags as a reader at the site origin gives them).
     /// Each wheel goes out with its vehicle's id once that vehicle's tag is in, while the rest
     /// of the train still passes; the whole-train rule then agrees (one note, matched).
     #[test]
     fn tagged_slow_train_is_identified_vehicle_by_vehicle_while_it_passes() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenarios/slow-train.toml");
-        let sc = flatd_twin::Scenario::from_file(&path).expect("scenario");
-        let site = sc.load_site().expect("site");
-        let rec = flatd_twin::simulate(&site, &sc, &|_| {}).expect("simulate");
+        let (site, rec) = simulated("tests/scenarios/slow-train.toml", |_| {});
         let tr = &rec.truth[0];
         let mut p = Pipeline::new(&site, None, None).expect("pipeline");
         let got = feed(&mut p, &rec, false);

@@ -15,6 +15,10 @@
 //! - Side in the vehicle's frame: the left side looking towards end 1. It is the site rail's
 //!   side for a forward vehicle travelling along site x, swapped when exactly one of
 //!   "reversed" and "travelling against x" holds.
+//! - A tag's `wheel_loads_n` (a weigh-in-motion scale's or the consist's static loads, per
+//!   axle from end 1 and side in the vehicle's frame) gives each wheel its
+//!   `static_load_ext_n` by the same axle and side; a count other than the vehicle's axles
+//!   sets none and flags the records (`external load: ...`).
 
 use std::collections::BTreeMap;
 
@@ -127,9 +131,10 @@ pub fn identify(
 }
 
 /// Gives `r` the id of its vehicle's `tag` (and its external static load, when the tag
-/// gives `wheel_loads_n` for as many axles as the vehicle has) and returns its key; `first..=last` are the axle
-/// indices of the vehicle in the train. The rules of [`identify`] for one wheel; a caller that
-/// matches a train vehicle by vehicle (bogie release) uses it with the vehicle's tag.
+/// gives `wheel_loads_n` for as many axles as the vehicle has) and returns its key;
+/// `first..=last` are the axle indices of the vehicle in the train. The rules of
+/// [`identify`] for one wheel; a caller that matches a train vehicle by vehicle (bogie
+/// release) uses it with the vehicle's tag.
 pub fn identify_wheel(r: &mut WheelRecord, tag: &VehicleTag, first: u32, last: u32) -> WheelKey {
     let reversed = tag.orientation == Some(Orientation::Reversed);
     let against_x = tag.direction == Some(-1);

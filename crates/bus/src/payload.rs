@@ -273,7 +273,8 @@ fn check_version(v: u32) -> Result<(), BusError> {
     }
 }
 
-const FLAG_CODES: [FlagCode; 11] = [
+/// Wire codes by position; a new code goes at the end, so old codes keep theirs.
+const FLAG_CODES: [FlagCode; 12] = [
     FlagCode::ChannelDead,
     FlagCode::Saturated,
     FlagCode::Gap,
@@ -285,6 +286,7 @@ const FLAG_CODES: [FlagCode; 11] = [
     FlagCode::DetectorUnfit,
     FlagCode::AxleTrackingPoor,
     FlagCode::Other,
+    FlagCode::ImpactNotOwn,
 ];
 
 /// Wire code of a quality flag: its position in the declaration of [`FlagCode`].

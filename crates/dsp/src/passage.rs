@@ -2162,6 +2162,27 @@ pub(crate) fn analyse(
                 (l, _) => l,
             };
             let load = load_est.unwrap_or(plan.static_load_n);
+            // A strike without its wheel's unloading is probably another wheel's: marked, not
+            // withheld (a rail whose every sensor clipped reads its unloading low, and is
+            // not judged).
+            if let (Some(rd), false) = (strike, rail_clipped) {
+                if let Some(q) = crate::strike::own_strike_share(rd.force_n, rd.unloading_n, load) {
+                    if q < crate::strike::OWN_STRIKE_MIN_UNLOADING {
+                        flags.push(flag(
+                            FlagCode::ImpactNotOwn,
+                            None,
+                            format!(
+                                "the strike of {:.1} kN at {:.3} m shows an unloading of {:.1} kN before it, {q:.2} of the {:.1} kN a strike of this wheel would show (below {}): a flat's strike follows its wheel's drop into the flat, so this burst is probably another wheel's; the estimate is given, marked",
+                                rd.force_n * 1e-3,
+                                refined.map_or(x_f, |r| r.1),
+                                rd.unloading_n * 1e-3,
+                                rd.force_n.min(load) * 1e-3,
+                                crate::strike::OWN_STRIKE_MIN_UNLOADING
+                            ),
+                        ));
+                    }
+                }
+            }
             let mut corrected = None;
             let mut severity = None;
             if let (Some(f), Some(t)) = (features, &plan.corrections) {

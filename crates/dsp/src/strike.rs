@@ -269,6 +269,24 @@ pub struct StrikeReading {
     pub unloading_n: f64,
 }
 
+/// [`own_strike_share`] below which a strike is taken for another wheel's.
+pub const OWN_STRIKE_MIN_UNLOADING: f64 = 0.25;
+
+/// How much the wheel unloaded before its strike, as a share of what a flat's strike of that
+/// size unloads it: `unloading / min(strike, static load)`. A flat's strike follows the
+/// wheel's drop into the flat (up to its whole static load when contact is lost), so the
+/// deconvolved force at the wheel's own position unloads by about the strike for a small
+/// flat and by the static load for a large one. A burst from elsewhere (a neighbour's
+/// strike on the same rail, read at this wheel's position) need not: on the twin's data sets'
+/// 1040 flat wheels whose rail did not clip the share is never below 0.348 (median 0.98),
+/// while two false impacts on healthy wheels read 0.07 and 0.11 (docs/model.md, session 32).
+/// `None` when the strike or the load is not positive. Only the low side separates: false
+/// impacts also read far above 1, where flat wheels reach 1.5.
+pub fn own_strike_share(strike_n: f64, unloading_n: f64, static_load_n: f64) -> Option<f64> {
+    let m = strike_n.min(static_load_n);
+    (m > 0.0 && unloading_n.is_finite()).then(|| unloading_n / m)
+}
+
 /// One sensor's window for [`StrikeEstimator::estimate`].
 #[derive(Debug, Clone, Copy)]
 pub struct SensorWindow<'a> {
@@ -654,6 +672,20 @@ impl StrikeEstimator {
 
 #[cfg(test)]
 mod tests {
+
+    /// The own-strike share: unloading over the smaller of the strike and the load; a small
+    /// flat's strike unloads by about itself, a large one's by the load; nothing without a
+    /// positive strike or load.
+    #[test]
+    fn the_own_strike_share_scales_by_the_smaller_of_strike_and_load() {
+        assert_eq!(own_strike_share(20e3, 18e3, 60e3), Some(0.9));
+        assert_eq!(own_strike_share(150e3, 57e3, 60e3), Some(0.95));
+        let q = own_strike_share(40e3, 2e3, 60e3).unwrap();
+        assert!(q < OWN_STRIKE_MIN_UNLOADING, "{q}");
+        assert_eq!(own_strike_share(0.0, 1e3, 60e3), None);
+        assert_eq!(own_strike_share(-5e3, 1e3, 60e3), None);
+        assert_eq!(own_strike_share(5e3, f64::NAN, 60e3), None);
+    }
     use super::*;
 
     /// A track stand-in: a single-degree-of-freedom rail point (mass, stiffness, damping) seen

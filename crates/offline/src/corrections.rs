@@ -1114,8 +1114,10 @@ mod tests {
     /// level-dependent speed correction (23 Dec, session 22) it is 3.61x (raw peak 0.672,
     /// severity 0.186); with one speed factor for every flat it was 1.55x. About 45 s in
     /// release on 2 cores. The shipped model's load-ratio figure (issue 6's series bar, within
-    /// 0.03) is printed with the true and with the DSP's static load, and the latter's RMSE
-    /// asserted at most 0.03 (since 24 Dec, with the strike force; docs/model.md);
+    /// 0.03) is printed with the true and with the DSP's static load, and the latter's every
+    /// estimate asserted within 0.03 (since session 28; docs/model.md); since session 32 the
+    /// same for the shipped external-load model, its external load the true one and, asserted,
+    /// the true one off by the model's stated error (a seeded draw per passage);
     /// FLATD_SERIES_MODELS=a.json,b.json scores other models on the same passages,
     /// FLATD_SERIES_TABLE=t.json measures another correction table and
     /// FLATD_SERIES_SCENARIO=s.toml another series.
@@ -1167,9 +1169,15 @@ mod tests {
         // The shipped load-ratio model, when it belongs to this site: issue 6's series figure
         // (estimates within 0.03 of the true ratio) is printed beside the stability bar.
         // FLATD_SERIES_MODELS (comma-separated model files) prints it for other models too.
+        // Since session 32 also the shipped external-load model (`load-ratio-gp-ext.json`):
+        // each passage's wheel is given an external load, the true one, and for "what
+        // operation has" the true one off by the model's stated error (a seeded draw per
+        // passage), as a weigh-in-motion scale would give it.
         let shipped_gp = concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/../../models/load-ratio-gp.json"
+            "/../../models/load-ratio-gp.json,",
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../models/load-ratio-gp-ext.json"
         );
         // A file asked for by name that cannot be used stops the test with the reason; the
         // shipped model is skipped with a note when it is missing or belongs to another site.
@@ -1276,9 +1284,30 @@ mod tests {
                 // With the true static load, and with what operation has: the DSP's reading
                 // from the quasi-static signature (else the site's nominal load).
                 let op_load = r.static_load_est_n.unwrap_or(site.vehicle.static_load_n);
+                // The scale's error for this passage, a standard normal (Box-Muller).
+                let z = {
+                    use rand::{Rng, SeedableRng};
+                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5CA1E + ti as u64);
+                    let (u1, u2): (f64, f64) = (1.0 - rng.random::<f64>(), rng.random::<f64>());
+                    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+                };
                 for (k, (_, m)) in gps.iter().enumerate() {
-                    if let (Some(est), Some(tr)) = (m.estimate(r, flat.static_load_n), truth) {
-                        let op = m.estimate(r, op_load).map(|e| e.load_ratio);
+                    let (r_true, r_op) = match m.file().external_load_rel_std {
+                        None => (r.clone(), r.clone()),
+                        Some(e) => (
+                            WheelRecord {
+                                static_load_ext_n: Some(flat.static_load_n),
+                                ..r.clone()
+                            },
+                            WheelRecord {
+                                static_load_ext_n: Some(flat.static_load_n * (e * z).exp()),
+                                ..r.clone()
+                            },
+                        ),
+                    };
+                    let (r_true, r_op) = (&r_true, &r_op);
+                    if let (Some(est), Some(tr)) = (m.estimate(r_true, flat.static_load_n), truth) {
+                        let op = m.estimate(r_op, op_load).map(|e| e.load_ratio);
                         println!(
                             "  model {k}: load ratio {:.3} +- {:.3} (true {tr:.3}); with the DSP's load {:.1} kN (true {:.1}): {:?}",
                             est.load_ratio, est.load_ratio_std, op_load * 1e-3, flat.static_load_n * 1e-3, op
@@ -1291,11 +1320,21 @@ mod tests {
                 }
             }
         }
-        for (((path, _), errs), errs_op) in gps.iter().zip(&ratio_err).zip(&ratio_err_op) {
-            for (what, errs) in [
-                ("the true static load", errs),
-                ("the DSP's static load", errs_op),
-            ] {
+        for (((path, m), errs), errs_op) in gps.iter().zip(&ratio_err).zip(&ratio_err_op) {
+            let (what_true, what_op) = match m.file().external_load_rel_std {
+                None => (
+                    "the true static load".to_string(),
+                    "the DSP's static load".to_string(),
+                ),
+                Some(e) => (
+                    "the true static load as the external load".to_string(),
+                    format!(
+                        "the DSP's load and an external load {:.0} % off (the model's stated error)",
+                        100.0 * e
+                    ),
+                ),
+            };
+            for (operation, what, errs) in [(false, what_true, errs), (true, what_op, errs_op)] {
                 if errs.is_empty() {
                     continue;
                 }
@@ -1315,10 +1354,13 @@ mod tests {
                 // this read the bar as the RMSE (0.018 on 24 Dec, session 27, with 19 of 20
                 // within 0.03 and the worst 0.052 off: a strike search of +-2 ms cut one slow
                 // strike's peak); session 28: RMSE 0.014, all 20 within 0.03, the worst 0.028.
-                if asked.is_none() && what == "the DSP's static load" {
+                // Since session 32 the same bar on the shipped external-load model too, with
+                // its external load drawn at its stated error (session 32: RMSE 0.012, worst
+                // 0.028; with the exact load 0.010, worst 0.025).
+                if asked.is_none() && operation {
                     assert!(
                         errs.len() >= 18 && within == errs.len(),
-                        "shipped model on the series: {within} of {} estimates within 0.03 of the true ratio (worst {worst:.3}, RMSE {rmse:.3}); issue 6 asks all",
+                        "shipped model {path} on the series with {what}: {within} of {} estimates within 0.03 of the true ratio (worst {worst:.3}, RMSE {rmse:.3}); issue 6 asks all",
                         errs.len()
                     );
                 }

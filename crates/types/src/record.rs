@@ -81,6 +81,10 @@ pub enum FlagCode {
     AxleTrackingPoor,
     /// Something else; the detail says what.
     Other,
+    /// The strike's deconvolved force shows no unloading of this wheel before it: a flat's
+    /// strike follows its wheel's drop into the flat, so the burst is probably another
+    /// wheel's (a neighbour's strike on the same rail). The estimate is given, marked.
+    ImpactNotOwn,
 }
 
 /// A quality flag on a wheel record.

@@ -74,15 +74,21 @@ fn bench_predict(c: &mut Criterion) {
             |b, &batch| b.iter(|| black_box(model.predict_batch(black_box(&xt[..batch * 5])))),
         );
     }
-    // The shipped model itself (models/load-ratio-gp.json: since session 16 a 756-row basis,
-    // 6 inputs), on inputs spread around its training mean.
-    let shipped =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/load-ratio-gp.json");
-    let loaded = flatd_model::GpModel::load(&shipped);
-    if let Err(e) = &loaded {
-        eprintln!("one_wheel_shipped skipped: {}: {e}", shipped.display());
-    }
-    if let Ok(m) = loaded {
+    // The shipped models themselves (models/load-ratio-gp.json: since session 16 a 756-row
+    // basis; models/load-ratio-gp-ext.json, the external-load model of session 32: 754 rows,
+    // 8 inputs), on inputs spread around their training means.
+    for (file, tag) in [
+        ("models/load-ratio-gp.json", "shipped"),
+        ("models/load-ratio-gp-ext.json", "shipped_ext"),
+    ] {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(file);
+        let m = match flatd_model::GpModel::load(&path) {
+            Ok(m) => m,
+            Err(e) => {
+                eprintln!("one_wheel_{tag} skipped: {}: {e}", path.display());
+                continue;
+            }
+        };
         let f = m.file();
         let d = f.input_mean.len();
         let xs: Vec<f64> = (0..256 * d)
@@ -93,7 +99,7 @@ fn bench_predict(c: &mut Criterion) {
             })
             .collect();
         let mut scratch = PredictScratch::new(&m);
-        g.bench_function(format!("one_wheel_shipped_n{}", f.n_basis), |b| {
+        g.bench_function(format!("one_wheel_{tag}_n{}", f.n_basis), |b| {
             let mut i = 0;
             b.iter(|| {
                 i = (i + 1) % 256;

@@ -9,7 +9,9 @@
    relative, then lets scikit-learn fit its own hyperparameters and reports both RMSEs and times.
    Both fits use flatd's output transform from flatd.json: with `log_offset` the GP models
    z = ln(y - offset) and the prediction is transformed back as flatd does (mean = the median
-   offset + exp(m), std = the log-normal's exp(m + s^2/2) sqrt(exp(s^2) - 1)).
+   offset + exp(m), std = the log-normal's exp(m + s^2/2) sqrt(exp(s^2) - 1)); with
+   `log_offset_physics` z = ln(y - offset) - ln(1 + S / L - offset), S and L the columns
+   flatd.json names (`physics`), added back before the same back-transform.
 
 Needs: pip install numpy scipy scikit-learn
 Exit status 1 if the fixed-hyperparameter predictions disagree beyond 1e-6 relative.
@@ -37,19 +39,31 @@ def base_kernel(name, length_scales, bounds="fixed"):
 
 
 def transform(fl):
-    """(forward, back) of flatd's output transform; back maps (m, s) of z to (mean, std)."""
+    """(forward, back) of flatd's output transform: forward(y, x) gives the GP's label,
+    back(m, s, x) maps its mean and std at inputs x to (mean, std) of the load ratio."""
     t = fl.get("output_transform", {"kind": "identity"})
     if t["kind"] == "identity":
-        return (lambda y: y), (lambda m, s: (m, s))
-    if t["kind"] == "log_offset":
+        return (lambda y, x: y), (lambda m, s, x: (m, s))
+    if t["kind"] in ("log_offset", "log_offset_physics"):
         off = t["offset"]
+        if t["kind"] == "log_offset_physics":
+            p = fl["physics"]
 
-        def fwd(y):
+            def shift(x):
+                s = np.exp(x[:, p["strike"]]) if p["strike_is_log"] else np.maximum(x[:, p["strike"]], 0.0)
+                return np.log(1.0 + s / x[:, p["load"]] - off)
+        else:
+
+            def shift(x):
+                return np.zeros(len(x))
+
+        def fwd(y, x):
             if np.any(y <= off):
                 raise SystemExit(f"a label is not above the log offset {off}")
-            return np.log(y - off)
+            return np.log(y - off) - shift(x)
 
-        def back(m, s):
+        def back(m, s, x):
+            m = m + shift(x)
             return off + np.exp(m), np.exp(m + 0.5 * s * s) * np.sqrt(np.expm1(s * s))
 
         return fwd, back
@@ -64,7 +78,7 @@ def main():
     xt, yt = load_csv(f"{d}/test.csv")
     fl = json.load(open(f"{d}/flatd.json"))
     fwd, back = transform(fl)
-    z = fwd(y)
+    z = fwd(y, x)
 
     # 1. Same hyperparameters. scikit-learn's normalize_y standardises y with the population
     # std, as flatd does; flatd standardises x, so its length scales are given in raw units.
@@ -75,7 +89,7 @@ def main():
     )
     gp = GaussianProcessRegressor(kernel=kernel, optimizer=None, normalize_y=True, alpha=0.0)
     gp.fit(x, z)
-    mean, std = back(*gp.predict(xt, return_std=True))
+    mean, std = back(*gp.predict(xt, return_std=True), xt)
     fm, fs = np.array(fl["mean"]), np.array(fl["std"])
     rel_mean = float(np.max(np.abs(mean - fm) / np.abs(mean)))
     rel_std = float(np.max(np.abs(std - fs) / np.abs(std)))
@@ -92,7 +106,7 @@ def main():
     gp2.fit(x, z)
     train_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    m2 = np.array([back(*gp2.predict(xt[i : i + 1], return_std=True))[0][0] for i in range(len(xt))])
+    m2 = np.array([back(*gp2.predict(xt[i : i + 1], return_std=True), xt[i : i + 1])[0][0] for i in range(len(xt))])
     pred_s = (time.perf_counter() - t1) / len(xt)
     rmse2 = float(np.sqrt(np.mean((m2 - yt) ** 2)))
 

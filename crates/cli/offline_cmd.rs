@@ -164,8 +164,12 @@ pub struct TrainArgs {
     /// `InputName::DEFAULT`, see docs/model.md).
     #[arg(long, value_delimiter = ',')]
     pub inputs: Vec<String>,
-    /// Transform of the load ratio r the GP models: `log` (z = ln(r - offset); point estimate
-    /// the median, interval from the log-normal's quantiles) or `identity` (r itself).
+    /// Transform of the load ratio r the GP models: `log-physics` (z = ln(r - offset) -
+    /// ln(1 + S / L - offset), the log ratio to the physics' reading from the strike S and
+    /// load L inputs), `log` (z = ln(r - offset)), both with the point estimate the median and
+    /// the interval from the log-normal's quantiles, or `identity` (r itself). The shipped
+    /// accelerometers' model is `log-physics`, the external-load model `log` (docs/model.md,
+    /// session 33).
     #[arg(long, value_enum, default_value_t = TransformArg::Log)]
     pub output_transform: TransformArg,
     /// Offset of the log transform (every training label must exceed it).
@@ -191,6 +195,8 @@ pub enum TransformArg {
     Identity,
     /// The GP models ln(load ratio - offset).
     Log,
+    /// The GP models ln(load ratio - offset) - ln(1 + strike / load - offset).
+    LogPhysics,
 }
 
 /// Which dataset rows a model is trained or evaluated on.
@@ -205,9 +211,9 @@ pub enum RowSet {
     /// features with a label of rolling on roughness, about 1.0; two such rows among the 756
     /// of the seed-1 set take the fit's log marginal likelihood from 806 to 566 (with the
     /// accelerometers' load) and from 1196 to 882 (with an external load 3 % off), where the
-    /// held-out RMSE goes 0.0729 -> 0.0880: the external-load model is trained on these rows
-    /// (docs/model.md, session 32). Such rows are still scored (`flatd model eval` defaults
-    /// to `impacts`): operation estimates them.
+    /// held-out RMSE goes 0.0729 -> 0.0880: both shipped models are trained on these rows
+    /// (docs/model.md, sessions 32 and 33). Such rows are still scored (`flatd model eval`
+    /// defaults to `impacts`): operation estimates them.
     Flats,
     /// Every row, healthy wheels included.
     All,
@@ -293,19 +299,6 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     if let Some(s) = a.seed {
         opts.seed = s;
     }
-    opts.output_transform = match a.output_transform {
-        TransformArg::Identity => OutputTransform::Identity,
-        TransformArg::Log => {
-            anyhow::ensure!(
-                a.output_offset.is_finite(),
-                "--output-offset {} is not finite",
-                a.output_offset
-            );
-            OutputTransform::LogOffset {
-                offset: a.output_offset,
-            }
-        }
-    };
     if !a.inputs.is_empty() {
         opts.inputs = a
             .inputs
@@ -341,6 +334,30 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
         opts.external_load_rel_std = Some(sd);
         ds.draw_external_loads(sd);
     }
+    // After the inputs: the physics transform needs a strike and a load among them.
+    if a.output_transform != TransformArg::Identity {
+        anyhow::ensure!(
+            a.output_offset.is_finite(),
+            "--output-offset {} is not finite",
+            a.output_offset
+        );
+    }
+    opts.output_transform = match a.output_transform {
+        TransformArg::Identity => OutputTransform::Identity,
+        TransformArg::Log => OutputTransform::LogOffset {
+            offset: a.output_offset,
+        },
+        TransformArg::LogPhysics => {
+            if let Err(e) = flatd_model::PhysicsPrior::resolve(&opts.inputs, a.output_offset) {
+                anyhow::bail!(
+                    "--output-transform log-physics: {e} (or train with --output-transform log)"
+                );
+            }
+            OutputTransform::LogOffsetPhysics {
+                offset: a.output_offset,
+            }
+        }
+    };
     opts.predictive_noise = match a.predictive_noise.as_deref().map(str::trim) {
         Some("constant") => None,
         Some(n) => {

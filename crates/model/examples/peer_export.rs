@@ -3,10 +3,12 @@
 //!
 //! Usage: `cargo run --release -p flatd-model --example peer_export -- OUT_DIR
 //!         [--train DATASET.jsonl --test DATASET.jsonl] [--kernel matern52|squared_exponential]
-//!         [--output-transform log|identity] [--output-offset 0.95]`
+//!         [--output-transform log|log-physics|identity] [--output-offset 0.95] [--rows flats]`
 //! Without data sets it uses a seeded synthetic problem shaped like the load-ratio task. The
 //! output transform defaults to `flatd train`'s (log, offset 0.95) and is written to
-//! `flatd.json`, so the peer fits the same transformed label.
+//! `flatd.json` (for `log-physics` with the strike and load columns of its formula), so the
+//! peer fits the same transformed label. `--rows flats` keeps only the flat wheels' rows, as
+//! the shipped models are trained (`flatd train --rows flats`).
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -36,15 +38,17 @@ fn synthetic(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
     (x, y)
 }
 
-fn xy_of(ds: &Dataset, inputs: &[InputName]) -> (Vec<f64>, Vec<f64>) {
+fn xy_of(ds: &Dataset, inputs: &[InputName], flats_only: bool) -> (Vec<f64>, Vec<f64>) {
     let mut x = Vec::new();
     let mut y = Vec::new();
-    // The rows `flatd train` fits by default: wheels with a detected impact, their rail not
-    // clipped on every sensor, every input present.
+    // The rows `flatd train` fits by default: wheels with a detected impact (with
+    // `flats_only` flat wheels only, as `--rows flats`), their rail not clipped on every
+    // sensor, every input present.
     for r in ds
         .rows
         .iter()
         .filter(|r| r.impact_detected || r.impact_position_m.is_some())
+        .filter(|r| !flats_only || r.flat.is_some())
         .filter(|r| !r.features_clipped && inputs.iter().all(|n| r.input(*n).is_some()))
     {
         for n in inputs {
@@ -71,10 +75,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let out = PathBuf::from(
         args.next()
-            .ok_or("usage: peer_export OUT_DIR [--train F --test F] [--kernel K] [--output-transform T] [--output-offset O]")?,
+            .ok_or("usage: peer_export OUT_DIR [--train F --test F] [--kernel K] [--output-transform T] [--output-offset O] [--rows flats]")?,
     );
     let (mut train_p, mut test_p, mut kernel) = (None, None, KernelKind::Matern52);
-    let (mut log, mut offset) = (true, OutputTransform::DEFAULT_OFFSET);
+    let (mut transform, mut offset) = ("log", OutputTransform::DEFAULT_OFFSET);
+    let mut flats_only = false;
     while let Some(a) = args.next() {
         match a.as_str() {
             "--train" => train_p = args.next().map(PathBuf::from),
@@ -87,12 +92,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
             "--output-transform" => {
-                log = match args.next().as_deref() {
-                    Some("log") => true,
-                    Some("identity") => false,
+                transform = match args.next().as_deref() {
+                    Some("log") => "log",
+                    Some("log-physics") => "log-physics",
+                    Some("identity") => "identity",
                     other => return Err(format!("unknown output transform {other:?}").into()),
                 }
             }
+            "--rows" => match args.next().as_deref() {
+                Some("flats") => flats_only = true,
+                Some("impacts") => flats_only = false,
+                other => return Err(format!("unknown --rows {other:?}").into()),
+            },
             "--output-offset" => {
                 offset = args
                     .next()
@@ -111,8 +122,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let ((x, y), (xt, yt)) = match (train_p, test_p) {
         (Some(a), Some(b)) => (
-            xy_of(&Dataset::load(&a)?, &inputs),
-            xy_of(&Dataset::load(&b)?, &inputs),
+            xy_of(&Dataset::load(&a)?, &inputs, flats_only),
+            xy_of(&Dataset::load(&b)?, &inputs, flats_only),
         ),
         _ => (synthetic(700, 1), synthetic(1000, 2)),
     };
@@ -123,10 +134,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let opts = TrainOptions {
         kernel,
-        output_transform: if log {
-            OutputTransform::LogOffset { offset }
-        } else {
-            OutputTransform::Identity
+        output_transform: match transform {
+            "log" => OutputTransform::LogOffset { offset },
+            "log-physics" => OutputTransform::LogOffsetPhysics { offset },
+            _ => OutputTransform::Identity,
         },
         // Every row in the basis (the shipped model's `--max-basis 800` keeps all 756).
         max_basis: y.len().max(TrainOptions::default().max_basis),
@@ -173,6 +184,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "output_mean": f.output_mean,
         "output_std": f.output_std,
         "output_transform": f.output_transform,
+        // The formula's columns (0-based) of `log_offset_physics`.
+        "physics": PhysicsPrior::resolve(&inputs, offset).ok().filter(|_| transform == "log-physics").map(|p| {
+            serde_json::json!({"strike": p.strike, "strike_is_log": p.strike_is_log, "load": p.load})
+        }),
         "n_train": y.len(),
         "n_test": yt.len(),
         "train_time_s": train_s,

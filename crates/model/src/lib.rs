@@ -15,8 +15,9 @@ pub use eval::{eval, eval_each, EvalReport};
 pub use inputs::{InputName, InputSource, RecordInputs};
 pub use kernel::KernelKind;
 pub use model::{
-    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PredictScratch,
-    Prediction, PredictiveNoise, Provenance, TrainingSummary, MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PhysicsPrior,
+    PredictScratch, Prediction, PredictiveNoise, Provenance, TrainingSummary, MODEL_KIND,
+    MODEL_SCHEMA_VERSION,
 };
 pub use train::{train, train_xy, Objective, TrainOptions, TrainReport};
 

@@ -134,6 +134,88 @@ pub enum OutputTransform {
         /// Offset below every training label (0.95 for r >= 1).
         offset: f64,
     },
+    /// The GP models z = ln(r - offset) - ln(1 + S / L - offset): the log ratio of the label
+    /// to the physics' own reading of it, r = 1 + S / L (S the deconvolved strike force, L
+    /// the static load), so the GP learns what that reading gets wrong rather than the whole
+    /// surface. S and L are model inputs ([`PhysicsPrior::resolve`]: `ln_strike_force` or
+    /// `strike_force_n`; `external_load_n`, else `contact_load_n`, else `static_load_n`).
+    /// Prediction adds the reading back to the GP's mean of z and transforms as
+    /// [`OutputTransform::LogOffset`]. Needs offset < 1.
+    LogOffsetPhysics {
+        /// Offset below every training label (0.95 for r >= 1).
+        offset: f64,
+    },
+}
+
+/// The physics' reading r = 1 + S / L of [`OutputTransform::LogOffsetPhysics`], from the
+/// model's raw input vector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhysicsPrior {
+    /// Index of the strike input.
+    pub strike: usize,
+    /// Whether the strike input is its natural log (`ln_strike_force`).
+    pub strike_is_log: bool,
+    /// Index of the load input.
+    pub load: usize,
+    /// The transform's offset.
+    pub offset: f64,
+}
+
+impl PhysicsPrior {
+    /// The strike and load inputs of a [`OutputTransform::LogOffsetPhysics`] over `inputs`:
+    /// the strike `ln_strike_force` or `strike_force_n`; the load the best reading among
+    /// them, `external_load_n` (a scale's), else `contact_load_n`, else `static_load_n`.
+    pub fn resolve(inputs: &[InputName], offset: f64) -> Result<Self, String> {
+        if !(offset.is_finite() && offset < 1.0) {
+            return Err(format!(
+                "offset {offset}: the physics transform needs a finite offset below 1 \
+                 (1 + S / L - offset must be positive for every strike S >= 0)"
+            ));
+        }
+        let at = |n: InputName| inputs.iter().position(|&i| i == n);
+        let (strike, strike_is_log) =
+            match (at(InputName::LnStrikeForce), at(InputName::StrikeForceN)) {
+                (Some(i), _) => (i, true),
+                (None, Some(i)) => (i, false),
+                (None, None) => {
+                    return Err(
+                        "the physics transform needs a strike input (ln_strike_force or \
+                     strike_force_n) among the model's inputs"
+                            .into(),
+                    )
+                }
+            };
+        let load = at(InputName::ExternalLoadN)
+            .or_else(|| at(InputName::ContactLoadN))
+            .or_else(|| at(InputName::StaticLoadN))
+            .ok_or_else(|| {
+                "the physics transform needs a load input (external_load_n, contact_load_n \
+                 or static_load_n) among the model's inputs"
+                    .to_string()
+            })?;
+        Ok(Self {
+            strike,
+            strike_is_log,
+            load,
+            offset,
+        })
+    }
+
+    /// ln(1 + S / L - offset) at the raw input `x`; NaN when the load is not positive or an
+    /// input is not finite.
+    #[inline]
+    pub fn shift(&self, x: &[f64]) -> f64 {
+        let s = if self.strike_is_log {
+            x[self.strike].exp()
+        } else {
+            x[self.strike].max(0.0)
+        };
+        let l = x[self.load];
+        if !(l > 0.0 && s.is_finite() && l.is_finite()) {
+            return f64::NAN;
+        }
+        (1.0 + s / l - self.offset).ln()
+    }
 }
 
 impl OutputTransform {
@@ -145,15 +227,27 @@ impl OutputTransform {
         matches!(self, OutputTransform::Identity)
     }
 
-    /// The GP's label for load ratio `r`; `None` when `r` is not above the offset.
-    pub fn forward(&self, r: f64) -> Option<f64> {
+    /// The log offset of either log transform.
+    pub fn offset(&self) -> Option<f64> {
         match *self {
-            OutputTransform::Identity => Some(r),
-            OutputTransform::LogOffset { offset } => (r > offset).then(|| (r - offset).ln()),
+            OutputTransform::Identity => None,
+            OutputTransform::LogOffset { offset }
+            | OutputTransform::LogOffsetPhysics { offset } => Some(offset),
         }
     }
 
-    /// The prediction of r from the GP's mean `m` and standard deviation `s` of its label.
+    /// The GP's label for load ratio `r` (for [`OutputTransform::LogOffsetPhysics`] before
+    /// the physics' reading is taken off: ln(r - offset)); `None` when `r` is not above the
+    /// offset.
+    pub fn forward(&self, r: f64) -> Option<f64> {
+        match self.offset() {
+            None => Some(r),
+            Some(offset) => (r > offset).then(|| (r - offset).ln()),
+        }
+    }
+
+    /// The prediction of r from the GP's mean `m` and standard deviation `s` of its label
+    /// (for [`OutputTransform::LogOffsetPhysics`] with the physics' reading added to `m`).
     #[inline]
     pub fn back(&self, m: f64, s: f64, out_of_domain: bool) -> Prediction {
         match *self {
@@ -164,7 +258,8 @@ impl OutputTransform {
                 upper_95: m + 1.96 * s,
                 out_of_domain,
             },
-            OutputTransform::LogOffset { offset } => {
+            OutputTransform::LogOffset { offset }
+            | OutputTransform::LogOffsetPhysics { offset } => {
                 let s2 = s * s;
                 Prediction {
                     mean: offset + m.exp(),
@@ -293,6 +388,8 @@ pub struct GpModel {
     inv_length_scales: Vec<f64>,
     /// Index of the predictive noise's input, with its intercept and slope.
     noise: Option<(usize, f64, f64)>,
+    /// The physics' reading of [`OutputTransform::LogOffsetPhysics`].
+    physics: Option<PhysicsPrior>,
 }
 
 fn invalid(path: &str, field: impl Into<String>, reason: impl Into<String>) -> ModelError {
@@ -488,7 +585,7 @@ impl GpModel {
             ));
         }
         check_positive(p, "output_std", file.output_std)?;
-        if let OutputTransform::LogOffset { offset } = file.output_transform {
+        if let Some(offset) = file.output_transform.offset() {
             if !offset.is_finite() {
                 return Err(invalid(
                     p,
@@ -497,6 +594,13 @@ impl GpModel {
                 ));
             }
         }
+        let physics = match file.output_transform {
+            OutputTransform::LogOffsetPhysics { offset } => Some(
+                PhysicsPrior::resolve(&inputs, offset)
+                    .map_err(|e| invalid(p, "output_transform", e))?,
+            ),
+            _ => None,
+        };
         check_positive(
             p,
             "hyperparameters.signal_variance",
@@ -606,6 +710,7 @@ impl GpModel {
             scaled_basis,
             inv_length_scales,
             noise,
+            physics,
         };
         model.check_factor(p)?;
         Ok(model)
@@ -755,6 +860,10 @@ impl GpModel {
             return Prediction::INVALID;
         }
         let z = &z[..d];
+        let shift = self.physics_shift(x);
+        if !shift.is_finite() {
+            return Prediction::INVALID;
+        }
         if scratch.k.len() != n {
             scratch.k.resize(n, 0.0);
         }
@@ -783,10 +892,17 @@ impl GpModel {
         let var = (sf2 - vv).max(0.0) + self.noise_variance_at(x);
         let ood = box_out || min_r2.sqrt() > f.domain.nn_distance_threshold;
         f.output_transform.back(
-            f.output_mean + f.output_std * mean,
+            f.output_mean + f.output_std * mean + shift,
             f.output_std * var.sqrt(),
             ood,
         )
+    }
+
+    /// The physics' reading ln(1 + S / L - offset) added to the GP's mean at the raw input
+    /// `x` ([`OutputTransform::LogOffsetPhysics`]), else 0.
+    #[inline]
+    pub fn physics_shift(&self, x: &[f64]) -> f64 {
+        self.physics.map_or(0.0, |p| p.shift(x))
     }
 
     /// Predicts one input vector (in [`GpModel::inputs`] order). Uses a per-thread scratch
@@ -823,7 +939,8 @@ impl GpModel {
         for (j, x) in xs.chunks_exact(d).enumerate() {
             let mut z = [0.0; MAX_INPUTS];
             let (ok, box_out) = self.scale_input(x, &mut z);
-            if !ok {
+            let shift = self.physics_shift(x);
+            if !ok || !shift.is_finite() {
                 continue;
             }
             valid[j] = true;
@@ -837,7 +954,7 @@ impl GpModel {
                 mean += ki * f.alpha[i];
                 kst[(i, j)] = ki;
             }
-            label_mean[j] = f.output_mean + f.output_std * mean;
+            label_mean[j] = f.output_mean + f.output_std * mean + shift;
             out[j].out_of_domain = box_out || min_r2.sqrt() > f.domain.nn_distance_threshold;
         }
         let lmat = self.dense_l();

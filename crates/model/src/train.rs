@@ -10,8 +10,8 @@ use crate::dataset::Dataset;
 use crate::inputs::{InputName, InputSource};
 use crate::kernel::KernelKind;
 use crate::model::{
-    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PredictiveNoise,
-    Provenance, TrainingSummary, MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
+    Approximation, Domain, GpModel, Hyperparameters, ModelFile, OutputTransform, PhysicsPrior,
+    PredictiveNoise, Provenance, TrainingSummary, MAX_INPUTS, MODEL_KIND, MODEL_SCHEMA_VERSION,
 };
 use crate::ModelError;
 
@@ -427,7 +427,7 @@ pub fn train_xy(
         return Err(terr(format!("row {i} label is not finite")));
     }
     let tf = opts.output_transform;
-    if let OutputTransform::LogOffset { offset } = tf {
+    if let Some(offset) = tf.offset() {
         if !offset.is_finite() {
             return Err(terr(format!("output offset {offset} is not finite")));
         }
@@ -438,8 +438,28 @@ pub fn train_xy(
             )));
         }
     }
-    // The transform applies before the output standardisation.
-    let y: Vec<f64> = y.iter().filter_map(|&v| tf.forward(v)).collect();
+    // The transform applies before the output standardisation; the physics transform then
+    // takes each row's reading 1 + S / L off.
+    let physics = match tf {
+        OutputTransform::LogOffsetPhysics { offset } => {
+            Some(PhysicsPrior::resolve(&opts.inputs, offset).map_err(terr)?)
+        }
+        _ => None,
+    };
+    let mut y: Vec<f64> = y.iter().filter_map(|&v| tf.forward(v)).collect();
+    if let Some(pp) = physics {
+        for (i, (v, row)) in y.iter_mut().zip(x.chunks_exact(d)).enumerate() {
+            let shift = pp.shift(row);
+            if !shift.is_finite() {
+                return Err(terr(format!(
+                    "row {i}: the physics transform's reading is not finite (load input {} = {})",
+                    opts.inputs[pp.load].as_str(),
+                    row[pp.load]
+                )));
+            }
+            *v -= shift;
+        }
+    }
     let y = &y[..];
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     // Seeded subset of data when above the basis budget (partial Fisher-Yates).
@@ -718,7 +738,7 @@ pub fn train(
     let mut x = Vec::with_capacity(rows.len() * d);
     let mut y = Vec::with_capacity(rows.len());
     for (i, row) in rows.iter().enumerate() {
-        if let OutputTransform::LogOffset { offset } = opts.output_transform {
+        if let Some(offset) = opts.output_transform.offset() {
             // Named by the row's own `index` (the CLI trains on a filtered set).
             if row.load_ratio <= offset {
                 return Err(ModelError::Training(format!(

@@ -710,3 +710,177 @@ fn predictive_noise_follows_the_input_the_noise_grows_with() {
     assert!(e.contains("static_load_n"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Rows of (ln strike, load, speed) with the load ratio the physics reads, 1 + S / L, times a
+/// smooth factor of the speed and the load that the GP has to learn (as the twin's ratio
+/// departs from the formula), plus noise of sd 0.005: strikes log-uniform over `s_range` N.
+fn synth_physics(n: usize, seed: u64, s_range: (f64, f64)) -> (Vec<f64>, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let nd = Normal::new(0.0, 1.0).unwrap();
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let ln_s = rng.random_range(s_range.0.ln()..s_range.1.ln());
+        let l = rng.random_range(40e3..90e3);
+        let v = rng.random_range(5.0..33.0);
+        x.extend_from_slice(&[ln_s, l, v]);
+        let dyn_part = ln_s.exp() / l * (1.0 + 0.04 * (v / 6.0).sin() - 0.03 * (l - 65e3) / 25e3);
+        y.push(1.0 + dyn_part + 0.005 * nd.sample(&mut rng));
+    }
+    (x, y)
+}
+
+fn physics_opts(tf: OutputTransform) -> TrainOptions {
+    TrainOptions {
+        inputs: vec![
+            InputName::LnStrikeForce,
+            InputName::ContactLoadN,
+            InputName::SpeedMps,
+        ],
+        output_transform: tf,
+        ..opts3(KernelKind::Matern52)
+    }
+}
+
+#[test]
+fn physics_transform_adds_the_formula_back_and_carries_it_beyond_the_training_strikes() {
+    let (x, y) = synth_physics(120, 61, (5e3, 150e3));
+    let phys = OutputTransform::LogOffsetPhysics { offset: 0.95 };
+    let model = train_xy(&x, &y, &physics_opts(phys), Provenance::default())
+        .unwrap()
+        .0;
+    let plain = train_xy(
+        &x,
+        &y,
+        &physics_opts(OutputTransform::LogOffset { offset: 0.95 }),
+        Provenance::default(),
+    )
+    .unwrap()
+    .0;
+    // The prediction is the GP's label mean plus the formula's ln(1 + S / L - 0.95), back
+    // through the log-normal, against a dense reference from the file alone.
+    let (xt, yt) = synth_physics(30, 62, (5e3, 150e3));
+    let batch = model.predict_batch(&xt);
+    let mut se = 0.0;
+    for (j, q) in xt.chunks_exact(3).enumerate() {
+        let p = model.predict(q);
+        let (m, s) = label_mean_std_by_hand(model.file(), q);
+        let m = m + (1.0 + q[0].exp() / q[1] - 0.95).ln();
+        assert!(
+            (p.mean - (0.95 + m.exp())).abs() < 1e-9 * p.mean,
+            "{} vs {m}",
+            p.mean
+        );
+        assert!((p.lower_95 - (0.95 + (m - 1.96 * s).exp())).abs() < 1e-7 * p.mean);
+        assert!((p.upper_95 - (0.95 + (m + 1.96 * s).exp())).abs() < 1e-7 * p.mean);
+        assert_eq!(batch[j].mean.to_bits(), p.mean.to_bits());
+        assert!((batch[j].std - p.std).abs() <= 1e-12 * p.std);
+        se += (p.mean - yt[j]).powi(2);
+    }
+    let rmse = (se / yt.len() as f64).sqrt();
+    assert!(rmse < 0.02, "in-domain RMSE {rmse}");
+    // Strikes up to 2.7 times the largest trained on (ratios to about 11): the formula
+    // carries the physics model; the plain log model has only the trend it learnt (5x the
+    // error here).
+    let (xo, yo) = synth_physics(30, 63, (150e3, 400e3));
+    let rel = |m: &GpModel| {
+        let e: f64 = xo
+            .chunks_exact(3)
+            .zip(&yo)
+            .map(|(q, t)| ((m.predict(q).mean - t) / t).powi(2))
+            .sum();
+        (e / yo.len() as f64).sqrt()
+    };
+    let (rp, rl) = (rel(&model), rel(&plain));
+    println!(
+        "beyond the strikes trained on: relative RMS error physics {rp:.4}, plain log {rl:.4}"
+    );
+    assert!(
+        rp < 0.03,
+        "physics transform off by {rp} beyond the training strikes"
+    );
+    assert!(
+        rp < 0.5 * rl,
+        "physics {rp} not clearly better than plain {rl}"
+    );
+    // Written, read back and predicting bit for bit.
+    let dir = std::env::temp_dir().join(format!("flatd-model-phys-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.json");
+    model.save(&path).unwrap();
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains("\"output_transform\":{\"kind\":\"log_offset_physics\",\"offset\":0.95}"));
+    let back = GpModel::load(&path).unwrap();
+    for q in xt.chunks_exact(3) {
+        assert_eq!(
+            model.predict(q).mean.to_bits(),
+            back.predict(q).mean.to_bits()
+        );
+    }
+    // A load that is not positive gives no prediction, never a guess.
+    let p = model.predict(&[xt[0], 0.0, xt[2]]);
+    assert!(p.mean.is_nan() && p.out_of_domain);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn physics_transform_needs_a_strike_and_a_load_and_an_offset_below_one() {
+    let (x, y) = synth_physics(40, 64, (5e3, 150e3));
+    let phys = OutputTransform::LogOffsetPhysics { offset: 0.95 };
+    // Training without a strike or without a load input is refused by name.
+    for (inputs, needle) in [
+        (
+            vec![
+                InputName::ContactLoadN,
+                InputName::SpeedMps,
+                InputName::RmsCorr,
+            ],
+            "strike input",
+        ),
+        (
+            vec![
+                InputName::LnStrikeForce,
+                InputName::SpeedMps,
+                InputName::RmsCorr,
+            ],
+            "load input",
+        ),
+    ] {
+        let o = TrainOptions {
+            inputs,
+            ..physics_opts(phys)
+        };
+        let e = train_xy(&x, &y, &o, Provenance::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(needle), "{e}");
+    }
+    let o = physics_opts(OutputTransform::LogOffsetPhysics { offset: 1.0 });
+    let e = train_xy(&x, &y, &o, Provenance::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("below 1"), "{e}");
+    // A file whose inputs do not carry the formula's, or whose offset is 1 or more, is invalid.
+    let good = train_xy(&x, &y, &physics_opts(phys), Provenance::default())
+        .unwrap()
+        .0
+        .file()
+        .clone();
+    let mut f = good.clone();
+    f.inputs[0] = InputName::RmsCorr.as_str().to_string();
+    expect_invalid(f, "output_transform");
+    let mut f = good.clone();
+    f.output_transform = OutputTransform::LogOffsetPhysics { offset: 1.2 };
+    expect_invalid(f, "output_transform");
+    // The strike's linear input serves as well as its log, and an external load is preferred.
+    let pp = PhysicsPrior::resolve(
+        &[
+            InputName::StrikeForceN,
+            InputName::ContactLoadN,
+            InputName::ExternalLoadN,
+        ],
+        0.95,
+    )
+    .unwrap();
+    assert_eq!((pp.strike, pp.strike_is_log, pp.load), (0, false, 2));
+    assert!((pp.shift(&[20e3, 50e3, 40e3]) - (1.5f64 - 0.95).ln()).abs() < 1e-15);
+}

@@ -1356,7 +1356,10 @@ mod tests {
                 // strike's peak); session 28: RMSE 0.014, all 20 within 0.03, the worst 0.028.
                 // Since session 32 the same bar on the shipped external-load model too, with
                 // its external load drawn at its stated error (session 32: RMSE 0.012, worst
-                // 0.028; with the exact load 0.010, worst 0.025).
+                // 0.028; with the exact load 0.010, worst 0.025). Session 33: the
+                // accelerometers' model trained on the flat rows with the physics transform,
+                // RMSE 0.011, worst 0.022 (the same rows with the plain log transform: worst
+                // 0.036, 19 of 20).
                 if asked.is_none() && operation {
                     assert!(
                         errs.len() >= 18 && within == errs.len(),

@@ -184,8 +184,18 @@ pub struct TrainArgs {
     /// the `external_load_n` input, added to the default inputs) with
     /// this relative 1-sigma error: each row's external load is drawn from its true load and
     /// this error (`Dataset::draw_external_loads`; docs/model.md, External load).
-    #[arg(long)]
+    #[arg(long, value_parser = relative_error)]
     pub external_load_std: Option<f64>,
+}
+
+/// `--external-load-std`: a relative 1-sigma error in [0, 1).
+fn relative_error(s: &str) -> Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if v.is_finite() && (0.0..1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v}: not a relative error in [0, 1)"))
+    }
 }
 
 /// `flatd train --output-transform`.
@@ -315,10 +325,6 @@ pub fn train(a: TrainArgs) -> anyhow::Result<ExitCode> {
             .collect::<anyhow::Result<_>>()?;
     }
     if let Some(sd) = a.external_load_std {
-        anyhow::ensure!(
-            sd.is_finite() && (0.0..1.0).contains(&sd),
-            "--external-load-std {sd}: not a relative error in [0, 1)"
-        );
         use flatd_model::InputName as N;
         // The default inputs keep the accelerometers' contact load beside the external one:
         // two independent readings of the load, the GP weighs them (docs/model.md, session 32:
@@ -434,7 +440,7 @@ pub enum ModelCmd {
         predictions: Option<PathBuf>,
         /// For a model on an external static load: the relative error of the held-out
         /// rows' drawn loads (default: the error the model was trained for).
-        #[arg(long)]
+        #[arg(long, value_parser = relative_error)]
         external_load_std: Option<f64>,
     },
 }
@@ -455,12 +461,8 @@ pub fn model(c: ModelCmd) -> anyhow::Result<ExitCode> {
             // The twin has no scale: a model on an external load is scored on loads drawn
             // with the error it was trained for, from this data set's own seed.
             if let Some(sd) = m.file().external_load_rel_std {
-                let sd = external_load_std.unwrap_or(sd);
-                anyhow::ensure!(
-                    sd.is_finite() && (0.0..1.0).contains(&sd),
-                    "--external-load-std {sd}: not a relative error in [0, 1)"
-                );
-                ds.draw_external_loads(sd);
+                // A file's own error is validated on load (`GpModel::from_file`).
+                ds.draw_external_loads(external_load_std.unwrap_or(sd));
             } else {
                 anyhow::ensure!(
                     external_load_std.is_none(),

@@ -594,12 +594,14 @@ mod tests {
 
     /// The weigh-in-motion scenario (`config/scenarios/wim-loads.toml`: four flats at 50
     /// km/h, tags with loads 3 % off): every flat wheel strikes on the site and is estimated
-    /// by the external-load model on its tag's load, none of them marked `impact_not_own`;
-    /// the healthy wheel 2.2 m behind the 80 mm flat on its rail (axle 10 left) shows that
-    /// flat's ring-down as an impact, and is marked: its deconvolved force does not unload
-    /// before the strike.
+    /// by the external-load model on its tag's load, none of them flagged `impact_not_own`;
+    /// the healthy wheel 2.2 m behind the 80 mm flat on its rail (axle 10 left) picks up that
+    /// flat's ring-down as a strike whose deconvolved force does not unload before it
+    /// (session 32: reported as its impact, estimated 1.68-1.70 for a truth of 1.07, and
+    /// marked). Since session 33 that strike is withheld: no impact, no estimate, the flag
+    /// saying what was seen, and the wheel's features those of a wheel without an impact.
     #[test]
-    fn wim_scenario_estimates_flats_on_their_tag_loads_and_marks_a_neighbours_strike() {
+    fn wim_scenario_estimates_flats_on_their_tag_loads_and_withholds_a_neighbours_strike() {
         let (site, rec) = simulated("config/scenarios/wim-loads.toml", |_| {});
         let tr = &rec.truth[0];
         let (corr, model, mut prov) = load_artifacts(&site, None, None).expect("artifacts");
@@ -638,9 +640,103 @@ mod tests {
             .0
             .record;
         assert!(
-            neighbour.impact_detected && not_own(neighbour),
+            !neighbour.impact_detected
+                && neighbour.impact_time_ns.is_none()
+                && neighbour.strike_force_n.is_none()
+                && neighbour.estimate.is_none()
+                && not_own(neighbour),
             "{neighbour:?}"
         );
+        let why = &neighbour
+            .flags
+            .iter()
+            .find(|f| f.code == FlagCode::ImpactNotOwn)
+            .unwrap()
+            .detail;
+        assert!(
+            why.contains("below 0.25") && why.contains("no impact is reported"),
+            "{why}"
+        );
+        // Its features are a healthy wheel's: below every flat wheel's on the train.
+        let peak = |r: &WheelRecord| r.features.as_ref().map_or(f64::NAN, |f| f.peak_mps2);
+        let flat_min = got
+            .iter()
+            .filter(|(o, _)| o.record.impact_detected)
+            .map(|(o, _)| peak(&o.record))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            peak(neighbour) < flat_min,
+            "{} against {flat_min}",
+            peak(neighbour)
+        );
+        impacts_only_on_the_flats(&got, tr);
+    }
+
+    /// Every flat wheel of the train reports an impact, and no healthy one does (issue 5: at
+    /// least 99 % of the flats, impacts on at most 0.5 % of the healthy wheels).
+    fn impacts_only_on_the_flats(got: &[(WheelOutput, i64)], tr: &flatd_types::PassageTruth) {
+        let flats: Vec<(u32, Side)> = tr
+            .wheels
+            .iter()
+            .filter(|w| w.flat.is_some())
+            .map(|w| (w.axle_index, w.side))
+            .collect();
+        for (o, _) in got {
+            let r = &o.record;
+            assert_eq!(
+                r.impact_detected,
+                flats.contains(&(r.axle_index, r.side)),
+                "axle {} {:?}: {:?}",
+                r.axle_index,
+                r.side,
+                r.flags
+            );
+        }
+    }
+
+    /// A neighbour's strike read far from where it struck (`tests/scenarios/neighbour-strike.toml`:
+    /// four cars at 60 km/h against x, four flats of 60-100 mm): the 80 mm flat of axle 7 left
+    /// strikes again two turns on, and the burst lands on the healthy wheel of axle 6 on the
+    /// same rail, 4.4 m from the sensors, where the deconvolved force unloads by 6 times the
+    /// wheel's weighed load before the strike. Withheld since session 33 (session 32 reported
+    /// it as that wheel's impact, out of the corrected range).
+    #[test]
+    fn a_strike_that_unloads_a_wheel_by_more_than_its_load_is_withheld() {
+        let (site, rec) = simulated("tests/scenarios/neighbour-strike.toml", |_| {});
+        let tr = &rec.truth[0];
+        let (corr, model, _) = load_artifacts(&site, None, None).expect("artifacts");
+        let mut p = Pipeline::new(&site, corr, model).expect("pipeline");
+        let got = feed(&mut p, &rec, true);
+        assert_eq!(got.len(), 2 * tr.axle_offsets_m.len(), "every wheel");
+        impacts_only_on_the_flats(&got, tr);
+        let r = &got
+            .iter()
+            .find(|(o, _)| o.record.axle_index == 6 && o.record.side == Side::Left)
+            .expect("axle 6 left")
+            .0
+            .record;
+        let why = &r
+            .flags
+            .iter()
+            .find(|f| f.code == FlagCode::ImpactNotOwn)
+            .unwrap_or_else(|| panic!("{r:?}"))
+            .detail;
+        assert!(
+            why.contains("times the wheel's weighed") && why.contains("above 2"),
+            "{why}"
+        );
+        // The flats keep their estimates, unflagged.
+        for (o, _) in got.iter().filter(|(o, _)| o.record.impact_detected) {
+            assert!(o.record.estimate.is_some(), "{:?}", o.record);
+            assert!(
+                o.record
+                    .flags
+                    .iter()
+                    .all(|f| f.code != FlagCode::ImpactNotOwn),
+                "{:?}",
+                o.record.flags
+            );
+        }
     }
 
     /// Bogie release with a tag reader (issue 7): three metro cars at 20 km/h

@@ -1894,111 +1894,129 @@ pub(crate) fn analyse(
             }
             // On the axle's trajectory as the fit lined it up (the attribution's own position
             // when there is no track model: the same trajectory, the same arithmetic).
-            let imp = chosen[ai][r].map(|(t, _, q)| (t, a.position_m(to_ns(t)), q));
-            let (t_f, x_f) = match imp {
-                Some((t, x, _)) => (t, x),
-                None => (t_rel(t_mid_ns), x_mid),
-            };
-            // Features per working sensor of the rail.
-            let pre = (plan.opts.impact_pre_s * fs).round() as i64;
-            let post = (plan.opts.impact_post_s * fs).round() as i64;
-            // Padding for the band-pass start-up transient (2nd-order bands 30 % wide settle in
-            // a few ms).
-            let pad = (0.012 * fs).round() as i64;
-            let i_f = i_w0 as i64 + (t_f * fs).round() as i64;
-            let (j0, j1) = (i_f - pre - pad, i_f + post + pad);
-            let oldest = rings.n as i64 - rings.cap as i64;
-            // Features per sensor of the rail, in order along the track (`None`: left out).
-            let mut per_sensor: [Option<[f64; 4]>; 3] = [None; 3];
-            // The saturated sensors' features of their clipped signals: lower bounds of the
-            // peak and the RMS (clipping only lowers |a|), used when every sensor of the rail
-            // clipped, so that the heaviest strikes are not left without a reading.
-            let mut clipped: [Option<[f64; 4]>; 3] = [None; 3];
-            let mut computed = false;
-            let mut sat_ch = Vec::new();
-            let mut gap_ch = Vec::new();
-            if j0 < (i_w0 as i64).max(oldest) || j1 > i_w1 as i64 {
-                flags.push(flag(
-                    FlagCode::Other,
-                    None,
-                    "feature window outside the buffered passage: features withheld".into(),
-                ));
-            } else {
-                for &c in &chs {
-                    buf.clear();
-                    let mut has_nan = false;
-                    let mut has_sat = false;
-                    for i in j0..j1 {
-                        let v = rings.raw_at(c, i as u64);
-                        has_nan |= !v.is_finite();
-                        has_sat |= v.abs() >= plan.sat_level_mps2[c];
-                        buf.push(if v.is_finite() { f64::from(v) } else { 0.0 });
-                    }
-                    // Event-marked saturation inside the window.
-                    let k0 = ((j0 - i_w0 as i64).max(0) as usize / d).min(nd);
-                    let k1 = ((j1 - i_w0 as i64).max(0) as usize).div_ceil(d).min(nd);
-                    has_sat |= satd[c][k0..k1].iter().any(|s| *s);
-                    has_nan |= bad[c][k0..k1].iter().any(|s| *s);
-                    if has_nan {
-                        gap_ch.push(c);
-                        continue;
-                    }
-                    if has_sat {
-                        sat_ch.push(c);
-                    }
-                    let w0 = pad as usize;
-                    let w1 = buf.len() - pad as usize;
-                    let win = &buf[w0..w1];
-                    let peak = win.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                    let rms = (win.iter().map(|v| v * v).sum::<f64>() / win.len() as f64).sqrt();
-                    fb.resize(buf.len(), 0.0);
-                    let mut bands = [0.0; 2];
-                    for (bi, sos) in [&plan.bp1[c], &plan.bp2[c]].iter().enumerate() {
-                        sos.filtfilt(&buf, &mut fb, &mut scratch);
-                        let wv = &fb[w0..w1];
-                        bands[bi] =
-                            (wv.iter().map(|v| v * v).sum::<f64>() / wv.len() as f64).sqrt();
-                    }
-                    if let Some(slot) = rail.iter().position(|rc| *rc == c) {
-                        let f = Some([peak, rms, bands[0], bands[1]]);
+            // A strike that is not this wheel's (below) is withheld: the block runs again for
+            // the wheel without it, so its features are a wheel's without an impact.
+            let mut imp_sel = chosen[ai][r].map(|(t, _, q)| (t, a.position_m(to_ns(t)), q));
+            let n_flags = flags.len();
+            let mut not_own: Option<QualityFlag> = None;
+            let (
+                imp,
+                x_f,
+                refined,
+                features,
+                sensor_features,
+                uncompensated,
+                strike_force_n,
+                strike_unloading_n,
+                load_est,
+                load,
+            ) = loop {
+                let imp = imp_sel;
+                let (t_f, x_f) = match imp {
+                    Some((t, x, _)) => (t, x),
+                    None => (t_rel(t_mid_ns), x_mid),
+                };
+                // Features per working sensor of the rail.
+                let pre = (plan.opts.impact_pre_s * fs).round() as i64;
+                let post = (plan.opts.impact_post_s * fs).round() as i64;
+                // Padding for the band-pass start-up transient (2nd-order bands 30 % wide settle in
+                // a few ms).
+                let pad = (0.012 * fs).round() as i64;
+                let i_f = i_w0 as i64 + (t_f * fs).round() as i64;
+                let (j0, j1) = (i_f - pre - pad, i_f + post + pad);
+                let oldest = rings.n as i64 - rings.cap as i64;
+                // Features per sensor of the rail, in order along the track (`None`: left out).
+                let mut per_sensor: [Option<[f64; 4]>; 3] = [None; 3];
+                // The saturated sensors' features of their clipped signals: lower bounds of the
+                // peak and the RMS (clipping only lowers |a|), used when every sensor of the rail
+                // clipped, so that the heaviest strikes are not left without a reading.
+                let mut clipped: [Option<[f64; 4]>; 3] = [None; 3];
+                let mut computed = false;
+                let mut sat_ch = Vec::new();
+                let mut gap_ch = Vec::new();
+                if j0 < (i_w0 as i64).max(oldest) || j1 > i_w1 as i64 {
+                    flags.push(flag(
+                        FlagCode::Other,
+                        None,
+                        "feature window outside the buffered passage: features withheld".into(),
+                    ));
+                } else {
+                    for &c in &chs {
+                        buf.clear();
+                        let mut has_nan = false;
+                        let mut has_sat = false;
+                        for i in j0..j1 {
+                            let v = rings.raw_at(c, i as u64);
+                            has_nan |= !v.is_finite();
+                            has_sat |= v.abs() >= plan.sat_level_mps2[c];
+                            buf.push(if v.is_finite() { f64::from(v) } else { 0.0 });
+                        }
+                        // Event-marked saturation inside the window.
+                        let k0 = ((j0 - i_w0 as i64).max(0) as usize / d).min(nd);
+                        let k1 = ((j1 - i_w0 as i64).max(0) as usize).div_ceil(d).min(nd);
+                        has_sat |= satd[c][k0..k1].iter().any(|s| *s);
+                        has_nan |= bad[c][k0..k1].iter().any(|s| *s);
+                        if has_nan {
+                            gap_ch.push(c);
+                            continue;
+                        }
                         if has_sat {
-                            clipped[slot] = f;
-                        } else {
-                            per_sensor[slot] = f;
+                            sat_ch.push(c);
+                        }
+                        let w0 = pad as usize;
+                        let w1 = buf.len() - pad as usize;
+                        let win = &buf[w0..w1];
+                        let peak = win.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                        let rms =
+                            (win.iter().map(|v| v * v).sum::<f64>() / win.len() as f64).sqrt();
+                        fb.resize(buf.len(), 0.0);
+                        let mut bands = [0.0; 2];
+                        for (bi, sos) in [&plan.bp1[c], &plan.bp2[c]].iter().enumerate() {
+                            sos.filtfilt(&buf, &mut fb, &mut scratch);
+                            let wv = &fb[w0..w1];
+                            bands[bi] =
+                                (wv.iter().map(|v| v * v).sum::<f64>() / wv.len() as f64).sqrt();
+                        }
+                        if let Some(slot) = rail.iter().position(|rc| *rc == c) {
+                            let f = Some([peak, rms, bands[0], bands[1]]);
+                            if has_sat {
+                                clipped[slot] = f;
+                            } else {
+                                per_sensor[slot] = f;
+                            }
                         }
                     }
+                    computed = true;
                 }
-                computed = true;
-            }
-            // Every sensor of the rail that has samples clipped, on a detected strike: the
-            // combined features come from the clipped signals and are lower bounds.
-            let rail_clipped = imp.is_some()
-                && per_sensor.iter().all(Option::is_none)
-                && clipped.iter().any(Option::is_some);
-            let combined = combine_sensors(
-                plan.corrections.as_ref(),
-                rail.map(|c| plan.sensor_x_m[c]),
-                if rail_clipped { &clipped } else { &per_sensor },
-                x_f,
-                speed,
-            );
-            let how = match combined {
+                // Every sensor of the rail that has samples clipped, on a detected strike: the
+                // combined features come from the clipped signals and are lower bounds.
+                let rail_clipped = imp.is_some()
+                    && per_sensor.iter().all(Option::is_none)
+                    && clipped.iter().any(Option::is_some);
+                let combined = combine_sensors(
+                    plan.corrections.as_ref(),
+                    rail.map(|c| plan.sensor_x_m[c]),
+                    if rail_clipped { &clipped } else { &per_sensor },
+                    x_f,
+                    speed,
+                );
+                let how = match combined {
                 Some((_, true)) => "; the rail's combined features are estimated from the other sensors with the correction table's attenuation over distance",
                 Some((_, false)) if plan.corrections.is_some() => "; the correction table has no sensor attenuation, so the combined features are the other sensors' mean (low when the left-out sensor was the nearest) and the corrected features are withheld",
                 _ => "",
             };
-            // A sensor left out that the attenuation could not stand in for: the combined
-            // features are biased, so nothing is corrected or estimated from them.
-            let used = if rail_clipped { &clipped } else { &per_sensor };
-            let uncompensated =
-                matches!(combined, Some((_, false))) && used.iter().any(|f| f.is_none());
-            if rail_clipped {
-                let chans: Vec<String> = sat_ch.iter().map(|c| c.to_string()).collect();
-                let range: Vec<String> = sat_ch
-                    .iter()
-                    .map(|c| format!("{:.0}", plan.sat_level_mps2[*c]))
-                    .collect();
-                flags.push(flag(
+                // A sensor left out that the attenuation could not stand in for: the combined
+                // features are biased, so nothing is corrected or estimated from them.
+                let used = if rail_clipped { &clipped } else { &per_sensor };
+                let uncompensated =
+                    matches!(combined, Some((_, false))) && used.iter().any(|f| f.is_none());
+                if rail_clipped {
+                    let chans: Vec<String> = sat_ch.iter().map(|c| c.to_string()).collect();
+                    let range: Vec<String> = sat_ch
+                        .iter()
+                        .map(|c| format!("{:.0}", plan.sat_level_mps2[*c]))
+                        .collect();
+                    flags.push(flag(
                     FlagCode::Saturated,
                     None,
                     format!(
@@ -2008,145 +2026,147 @@ pub(crate) fn analyse(
                         if used.iter().any(Option::is_none) { ", estimated over the rail from the clipped sensors with the sensor attenuation" } else { "" }
                     ),
                 ));
-            } else {
-                for c in &sat_ch {
-                    flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features{how}")));
+                } else {
+                    for c in &sat_ch {
+                        flags.push(flag(FlagCode::Saturated, Some(*c), format!("channel {c} at its range limit in the feature window: left out of the features{how}")));
+                    }
                 }
-            }
-            for c in &gap_ch {
-                flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features{how}")));
-            }
-            let features = combined.map(|(f, _)| FeatureSet::from_array(f));
-            let sensor_features = if computed {
-                rail.iter()
-                    .zip(per_sensor)
-                    .map(|(c, f)| SensorFeatures {
-                        channel: *c as u8,
-                        distance_m: x_f - plan.sensor_x_m[*c],
-                        features: f.map(FeatureSet::from_array),
-                    })
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            if features.is_none() && flags.iter().all(|f| f.code != FlagCode::Other) {
-                flags.push(flag(
-                    FlagCode::Other,
-                    None,
-                    "no usable sensor on this rail: features withheld".into(),
-                ));
-            }
-            // The strike's contact force, deconvolved from the rail's working sensors (the
-            // clipped ones left out, unless every one clipped: then their clipped signals,
-            // under the `saturated` flag above, as for the features).
-            let mut refined: Option<(f64, f64, f64)> = None;
-            let strike = match (&plan.strike, imp) {
-                (Some(est), Some((_, x_imp, _))) => {
-                    let n_w = est.window_samples() as i64;
-                    let s0 = i_f - est.pre_samples() as i64;
-                    let s1 = s0 + n_w;
-                    let use_ch: Vec<usize> = chs
-                        .iter()
-                        .copied()
-                        .filter(|c| !gap_ch.contains(c) && (rail_clipped || !sat_ch.contains(c)))
-                        .collect();
-                    let outcome = if s0 < (i_w0 as i64).max(oldest) || s1 > i_w1 as i64 {
-                        Err(format!(
-                            "its {:.0} ms window lies outside the buffered passage",
-                            n_w as f64 / fs * 1e3
-                        ))
-                    } else {
-                        // A gap can begin after the feature window: a sensor with a missing
-                        // sample in the strike window is left out.
-                        let bufs: Vec<(usize, Vec<f64>)> = use_ch
+                for c in &gap_ch {
+                    flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features{how}")));
+                }
+                let features = combined.map(|(f, _)| FeatureSet::from_array(f));
+                let sensor_features = if computed {
+                    rail.iter()
+                        .zip(per_sensor)
+                        .map(|(c, f)| SensorFeatures {
+                            channel: *c as u8,
+                            distance_m: x_f - plan.sensor_x_m[*c],
+                            features: f.map(FeatureSet::from_array),
+                        })
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                if features.is_none() && flags.iter().all(|f| f.code != FlagCode::Other) {
+                    flags.push(flag(
+                        FlagCode::Other,
+                        None,
+                        "no usable sensor on this rail: features withheld".into(),
+                    ));
+                }
+                // The strike's contact force, deconvolved from the rail's working sensors (the
+                // clipped ones left out, unless every one clipped: then their clipped signals,
+                // under the `saturated` flag above, as for the features).
+                let mut refined: Option<(f64, f64, f64)> = None;
+                let strike = match (&plan.strike, imp) {
+                    (Some(est), Some((_, x_imp, _))) => {
+                        let n_w = est.window_samples() as i64;
+                        let s0 = i_f - est.pre_samples() as i64;
+                        let s1 = s0 + n_w;
+                        let use_ch: Vec<usize> = chs
                             .iter()
-                            .filter_map(|&c| {
-                                let w: Option<Vec<f64>> = (s0..s1)
-                                    .map(|i| {
-                                        let v = rings.raw_at(c, i as u64);
-                                        v.is_finite().then(|| f64::from(v))
-                                    })
-                                    .collect();
-                                w.map(|w| (c, w))
+                            .copied()
+                            .filter(|c| {
+                                !gap_ch.contains(c) && (rail_clipped || !sat_ch.contains(c))
                             })
                             .collect();
-                        let wins: Vec<crate::strike::SensorWindow<'_>> = bufs
-                            .iter()
-                            .map(|(c, b)| crate::strike::SensorWindow {
-                                x_m: plan.sensor_x_m[*c],
-                                accel_mps2: b,
-                            })
-                            .collect();
-                        // The deconvolved force peaks at the strike: its time (within
-                        // +-2 ms, or the time the wheel takes to roll 3 cm when that is
-                        // longer) places the strike on the trajectory, and the force is
-                        // deconvolved again there. The burst's peak at the loudest sensor,
-                        // less the bending waves' travel, comes 0.2 ms before the contact
-                        // force's peak above 20 m/s and 0.9 +- 0.6 ms before it below 15 m/s
-                        // (twin, held-out seed 2); the deconvolved peak is within
-                        // -0.002 +- 0.078 ms of it (docs/model.md, session 26).
-                        est.estimate_timed_at(x_imp, &wins, speed)
-                            .and_then(|(_, off)| {
-                                // Offsets count from the window's impact sample.
-                                let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
-                                // The trajectory at that time places the strike to
-                                // 1.5 cm RMS (worst at low speed); the sensors'
-                                // agreement refines it (`StrikeEstimator::locate`: 1.0 cm
-                                // on the held-out set, docs/model.md session 29). A scan
-                                // that leaves the track model keeps the trajectory's, and
-                                // so does a rail whose every sensor clipped: clipped
-                                // windows break the linear model the residual measures
-                                // (held-out: 1.3 cm from the trajectory, 2.3 cm located).
-                                let x_traj = a.position_m(to_ns(t2));
-                                let x2 = if rail_clipped {
-                                    x_traj
-                                } else {
-                                    est.locate(x_traj, &wins).ok().flatten().unwrap_or(x_traj)
-                                };
-                                refined = imp.map(|(_, _, q)| (t2, x2, q));
-                                est.read_at(x2, &wins, speed)
-                            })
-                    };
-                    match outcome {
-                        Ok(reading) => Some(reading),
-                        Err(why) => {
-                            flags.push(flag(
+                        let outcome = if s0 < (i_w0 as i64).max(oldest) || s1 > i_w1 as i64 {
+                            Err(format!(
+                                "its {:.0} ms window lies outside the buffered passage",
+                                n_w as f64 / fs * 1e3
+                            ))
+                        } else {
+                            // A gap can begin after the feature window: a sensor with a missing
+                            // sample in the strike window is left out.
+                            let bufs: Vec<(usize, Vec<f64>)> = use_ch
+                                .iter()
+                                .filter_map(|&c| {
+                                    let w: Option<Vec<f64>> = (s0..s1)
+                                        .map(|i| {
+                                            let v = rings.raw_at(c, i as u64);
+                                            v.is_finite().then(|| f64::from(v))
+                                        })
+                                        .collect();
+                                    w.map(|w| (c, w))
+                                })
+                                .collect();
+                            let wins: Vec<crate::strike::SensorWindow<'_>> = bufs
+                                .iter()
+                                .map(|(c, b)| crate::strike::SensorWindow {
+                                    x_m: plan.sensor_x_m[*c],
+                                    accel_mps2: b,
+                                })
+                                .collect();
+                            // The deconvolved force peaks at the strike: its time (within
+                            // +-2 ms, or the time the wheel takes to roll 3 cm when that is
+                            // longer) places the strike on the trajectory, and the force is
+                            // deconvolved again there. The burst's peak at the loudest sensor,
+                            // less the bending waves' travel, comes 0.2 ms before the contact
+                            // force's peak above 20 m/s and 0.9 +- 0.6 ms before it below 15 m/s
+                            // (twin, held-out seed 2); the deconvolved peak is within
+                            // -0.002 +- 0.078 ms of it (docs/model.md, session 26).
+                            est.estimate_timed_at(x_imp, &wins, speed)
+                                .and_then(|(_, off)| {
+                                    // Offsets count from the window's impact sample.
+                                    let t2 = (i_f - i_w0 as i64) as f64 / fs + off;
+                                    // The trajectory at that time places the strike to
+                                    // 1.5 cm RMS (worst at low speed); the sensors'
+                                    // agreement refines it (`StrikeEstimator::locate`: 1.0 cm
+                                    // on the held-out set, docs/model.md session 29). A scan
+                                    // that leaves the track model keeps the trajectory's, and
+                                    // so does a rail whose every sensor clipped: clipped
+                                    // windows break the linear model the residual measures
+                                    // (held-out: 1.3 cm from the trajectory, 2.3 cm located).
+                                    let x_traj = a.position_m(to_ns(t2));
+                                    let x2 = if rail_clipped {
+                                        x_traj
+                                    } else {
+                                        est.locate(x_traj, &wins).ok().flatten().unwrap_or(x_traj)
+                                    };
+                                    refined = imp.map(|(_, _, q)| (t2, x2, q));
+                                    est.read_at(x2, &wins, speed)
+                                })
+                        };
+                        match outcome {
+                            Ok(reading) => Some(reading),
+                            Err(why) => {
+                                flags.push(flag(
                                 FlagCode::Other,
                                 None,
                                 format!("strike force at {x_imp:.3} m not deconvolved: {why}; the load-ratio estimate needs it and is withheld"),
                             ));
-                            None
+                                None
+                            }
                         }
                     }
-                }
-                _ => None,
-            };
-            let strike_force_n = strike.map(|r| r.force_n);
-            let strike_unloading_n = strike.map(|r| r.unloading_n);
-            // Static load for the corrections: fitted with the influence lines when the site's
-            // track model is loaded and the axle's signature was seen, else the quasi-static
-            // peak over the correction table's gain.
-            let load_est = fitted_loads[r].get(ai).copied().flatten().or_else(|| {
-                plan.corrections.as_ref().and_then(|t| {
-                    let g = t.quasi_static_gain_at(speed)?;
-                    (a.quasi_static_mps2[r] > 0.0 && g > 0.0)
-                        .then(|| a.quasi_static_mps2[r] / (speed * speed * g))
-                        .filter(|l| l.is_finite())
-                })
-            });
-            // A reading off the load grid (the site's vehicle range widened by 15 %, the
-            // reading's error) is a misreading of the quasi-static signature, which strikes
-            // spoil, far more often than a wheel that heavy or light: on the twin's seed-1 set,
-            // 15 readings of 98-111 kN or under 38 kN for 45-82 kN wheels. It is discarded like
-            // a missing reading, and the site's nominal load used (RMS error 25 % on those 15,
-            // against 47 % at the grid's edge), and flagged.
-            let load_grid = plan
-                .corrections
-                .as_ref()
-                .and_then(|t| Some((*t.loads_n.first()?, *t.loads_n.last()?)));
-            let load_est = match (load_est, load_grid) {
-                (Some(l), Some((lo, hi))) if !(lo..=hi).contains(&l) => {
-                    flags.push(flag(
+                    _ => None,
+                };
+                let strike_force_n = strike.map(|r| r.force_n);
+                let strike_unloading_n = strike.map(|r| r.unloading_n);
+                // Static load for the corrections: fitted with the influence lines when the site's
+                // track model is loaded and the axle's signature was seen, else the quasi-static
+                // peak over the correction table's gain.
+                let load_est = fitted_loads[r].get(ai).copied().flatten().or_else(|| {
+                    plan.corrections.as_ref().and_then(|t| {
+                        let g = t.quasi_static_gain_at(speed)?;
+                        (a.quasi_static_mps2[r] > 0.0 && g > 0.0)
+                            .then(|| a.quasi_static_mps2[r] / (speed * speed * g))
+                            .filter(|l| l.is_finite())
+                    })
+                });
+                // A reading off the load grid (the site's vehicle range widened by 15 %, the
+                // reading's error) is a misreading of the quasi-static signature, which strikes
+                // spoil, far more often than a wheel that heavy or light: on the twin's seed-1 set,
+                // 15 readings of 98-111 kN or under 38 kN for 45-82 kN wheels. It is discarded like
+                // a missing reading, and the site's nominal load used (RMS error 25 % on those 15,
+                // against 47 % at the grid's edge), and flagged.
+                let load_grid = plan
+                    .corrections
+                    .as_ref()
+                    .and_then(|t| Some((*t.loads_n.first()?, *t.loads_n.last()?)));
+                let load_est = match (load_est, load_grid) {
+                    (Some(l), Some((lo, hi))) if !(lo..=hi).contains(&l) => {
+                        flags.push(flag(
                         FlagCode::LoadOutOfRange,
                         None,
                         format!(
@@ -2157,32 +2177,49 @@ pub(crate) fn analyse(
                             plan.static_load_n * 1e-3
                         ),
                     ));
-                    None
-                }
-                (l, _) => l,
-            };
-            let load = load_est.unwrap_or(plan.static_load_n);
-            // A strike without its wheel's unloading is probably another wheel's: marked, not
-            // withheld (a rail whose every sensor clipped reads its unloading low, and is
-            // not judged).
-            if let (Some(rd), false) = (strike, rail_clipped) {
-                if let Some(q) = crate::strike::own_strike_share(rd.force_n, rd.unloading_n, load) {
-                    if q < crate::strike::OWN_STRIKE_MIN_UNLOADING {
-                        flags.push(flag(
-                            FlagCode::ImpactNotOwn,
-                            None,
-                            format!(
-                                "the strike of {:.1} kN at {:.3} m shows an unloading of {:.1} kN before it, {q:.2} of the {:.1} kN a strike of this wheel would show (below {}): a flat's strike follows its wheel's drop into the flat, so this burst is probably another wheel's; the estimate is given, marked",
-                                rd.force_n * 1e-3,
-                                refined.map_or(x_f, |r| r.1),
-                                rd.unloading_n * 1e-3,
-                                rd.force_n.min(load) * 1e-3,
-                                crate::strike::OWN_STRIKE_MIN_UNLOADING
-                            ),
-                        ));
+                        None
+                    }
+                    (l, _) => l,
+                };
+                let load = load_est.unwrap_or(plan.static_load_n);
+                // A strike without its wheel's unloading, or with more than a wheel can unload, is
+                // another wheel's (a neighbour's strike on the same rail, deconvolved here): it is
+                // withheld from this wheel, which is then taken as a wheel without an impact, and
+                // the flag says what was seen (session 32 marked it; session 33 withholds it). A
+                // rail whose every sensor clipped reads its unloading low, and is not judged.
+                if let (Some(rd), false) = (strike, rail_clipped) {
+                    if let Some(why) =
+                        crate::strike::strike_not_own(rd.force_n, rd.unloading_n, load)
+                    {
+                        let (t_s, x_s) = refined.map_or((t_f, x_f), |r| (r.0, r.1));
+                        not_own = Some(flag(
+                        FlagCode::ImpactNotOwn,
+                        None,
+                        format!(
+                            "a strike of {:.1} kN at t = {:.6} s, read at {x_s:.3} m, shows {why}: it is another wheel's burst (a neighbour's strike on this rail), so no impact is reported for this wheel and its features are those of a wheel without one",
+                            rd.force_n * 1e-3,
+                            to_ns(t_s) as f64 * 1e-9,
+                        ),
+                    ));
+                        flags.truncate(n_flags);
+                        imp_sel = None;
+                        continue;
                     }
                 }
-            }
+                break (
+                    imp,
+                    x_f,
+                    refined,
+                    features,
+                    sensor_features,
+                    uncompensated,
+                    strike_force_n,
+                    strike_unloading_n,
+                    load_est,
+                    load,
+                );
+            };
+            flags.extend(not_own);
             let mut corrected = None;
             let mut severity = None;
             if let (Some(f), Some(t)) = (features, &plan.corrections) {

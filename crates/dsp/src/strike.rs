@@ -287,6 +287,37 @@ pub fn own_strike_share(strike_n: f64, unloading_n: f64, static_load_n: f64) -> 
     (m > 0.0 && unloading_n.is_finite()).then(|| unloading_n / m)
 }
 
+/// The multiple of the weighed load above which a strike's unloading is not its wheel's. A
+/// wheel unloads by at most its static load (contact lost), and the weighing reads a flat
+/// wheel's load low by up to about a third: on the data sets' 1040 flat wheels whose rail did
+/// not clip, unloading / weighed load is never above 1.50. A burst deconvolved at a wheel far
+/// from where it struck reads nonsense: 7.2 on the one false impact among 168 healthy
+/// wheels of a scratch scenario of 24 flats of 60-100 mm (docs/model.md, session 33).
+pub const OWN_STRIKE_MAX_UNLOADING_OF_LOAD: f64 = 2.0;
+
+/// Why a strike read at a wheel (`strike_n` above the load, `unloading_n` before it) is not
+/// that wheel's, or `None` when it may be: its [`own_strike_share`] below
+/// [`OWN_STRIKE_MIN_UNLOADING`], or its unloading above [`OWN_STRIKE_MAX_UNLOADING_OF_LOAD`]
+/// times the weighed load `static_load_n`.
+pub fn strike_not_own(strike_n: f64, unloading_n: f64, static_load_n: f64) -> Option<String> {
+    let q = own_strike_share(strike_n, unloading_n, static_load_n)?;
+    if q < OWN_STRIKE_MIN_UNLOADING {
+        return Some(format!(
+            "an unloading of {:.1} kN before it, {q:.2} of the {:.1} kN a strike of this wheel would show (below {OWN_STRIKE_MIN_UNLOADING}): a flat's strike follows its wheel's drop into the flat",
+            unloading_n * 1e-3,
+            strike_n.min(static_load_n) * 1e-3,
+        ));
+    }
+    let u = unloading_n / static_load_n;
+    (u > OWN_STRIKE_MAX_UNLOADING_OF_LOAD).then(|| {
+        format!(
+            "an unloading of {:.1} kN before it, {u:.2} times the wheel's weighed {:.1} kN (above {OWN_STRIKE_MAX_UNLOADING_OF_LOAD}): no wheel unloads by more than its load",
+            unloading_n * 1e-3,
+            static_load_n * 1e-3,
+        )
+    })
+}
+
 /// One sensor's window for [`StrikeEstimator::estimate`].
 #[derive(Debug, Clone, Copy)]
 pub struct SensorWindow<'a> {
@@ -685,6 +716,15 @@ mod tests {
         assert_eq!(own_strike_share(0.0, 1e3, 60e3), None);
         assert_eq!(own_strike_share(-5e3, 1e3, 60e3), None);
         assert_eq!(own_strike_share(5e3, f64::NAN, 60e3), None);
+        // Not own: too little unloading, or more than twice the load; a flat's either way.
+        assert!(strike_not_own(40e3, 2e3, 60e3)
+            .unwrap()
+            .contains("below 0.25"));
+        let w = strike_not_own(190e3, 440e3, 61e3).unwrap();
+        assert!(w.contains("7.21 times") && w.contains("above 2"), "{w}");
+        assert_eq!(strike_not_own(20e3, 18e3, 60e3), None);
+        assert_eq!(strike_not_own(150e3, 80e3, 55e3), None); // 1.45 x a low weighing
+        assert_eq!(strike_not_own(0.0, 1e3, 60e3), None);
     }
     use super::*;
 

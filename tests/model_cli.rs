@@ -123,3 +123,89 @@ fn dataset_output_that_cannot_be_written_fails_before_simulating() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `flatd train --output-transform log-physics` (the shipped model's recipe, on a tiny data
+/// set): the file carries the transform and `model eval` scores it; inputs without a strike
+/// are refused before training, with what is missing and the way out.
+#[test]
+fn train_log_physics_writes_its_transform_and_needs_a_strike_input() {
+    let dir = std::env::temp_dir().join(format!("flatd-train-phys-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let ds = dir.join("ds.jsonl");
+    let st = Command::new(FLATD)
+        .args(["dataset", "--site"])
+        .arg(root().join("config/site-example.toml"))
+        .args([
+            "--n",
+            "16",
+            "--seed",
+            "6",
+            "--healthy-fraction",
+            "0",
+            "--out",
+        ])
+        .arg(&ds)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let model = dir.join("m.json");
+    let train = |extra: &[&str], out: &std::path::Path| {
+        Command::new(FLATD)
+            .args(["train", "--dataset"])
+            .arg(&ds)
+            .arg("--out")
+            .arg(out)
+            .args([
+                "--rows",
+                "flats",
+                "--restarts",
+                "2",
+                "--output-transform",
+                "log-physics",
+            ])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = train(&[], &model);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    assert_eq!(
+        file["output_transform"],
+        serde_json::json!({"kind": "log_offset_physics", "offset": 0.95})
+    );
+    assert!(file["provenance"]["command_line"]
+        .as_str()
+        .unwrap()
+        .contains("--output-transform log-physics"));
+    let out = Command::new(FLATD)
+        .args(["model", "eval", "--json", "--model"])
+        .arg(&model)
+        .arg("--dataset")
+        .arg(&ds)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(report["n"].as_u64().unwrap() > 0 && report["rmse"].as_f64().unwrap().is_finite());
+    let bad = dir.join("bad.json");
+    let out = train(&["--inputs", "speed_mps,contact_load_n,ln_rms_corr"], &bad);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("strike input") && err.contains("--output-transform log"),
+        "{err}"
+    );
+    assert!(!bad.exists(), "no model written");
+    let _ = std::fs::remove_dir_all(&dir);
+}

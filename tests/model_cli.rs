@@ -10,6 +10,41 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// A tiny twin data set of `n` labelled wheels (`--healthy-fraction 0`) at `out`.
+fn tiny_dataset(out: &std::path::Path, n: u32, seed: u64) {
+    let st = Command::new(FLATD)
+        .args(["dataset", "--site"])
+        .arg(root().join("config/site-example.toml"))
+        .args(["--n", &n.to_string(), "--seed", &seed.to_string()])
+        .args(["--healthy-fraction", "0", "--out"])
+        .arg(out)
+        .status()
+        .unwrap();
+    assert!(st.success());
+}
+
+/// `flatd model eval --json` of `model` on `ds` (and `extra` arguments): the printed report.
+fn eval_json(
+    model: &std::path::Path,
+    ds: &std::path::Path,
+    extra: &[&std::ffi::OsStr],
+) -> serde_json::Value {
+    let out = Command::new(FLATD)
+        .args(["model", "eval", "--json", "--model"])
+        .arg(model)
+        .arg("--dataset")
+        .arg(ds)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 #[test]
 fn eval_predictions_file_matches_the_printed_accuracy() {
     let model = root().join("models/load-ratio-gp.json");
@@ -22,38 +57,9 @@ fn eval_predictions_file_matches_the_printed_accuracy() {
     std::fs::create_dir_all(&dir).unwrap();
     // In a directory that does not exist yet: `flatd dataset` makes it.
     let ds = dir.join("new").join("ds.jsonl");
-    let st = Command::new(FLATD)
-        .args(["dataset", "--site"])
-        .arg(root().join("config/site-example.toml"))
-        .args([
-            "--n",
-            "6",
-            "--seed",
-            "5",
-            "--healthy-fraction",
-            "0",
-            "--out",
-        ])
-        .arg(&ds)
-        .status()
-        .unwrap();
-    assert!(st.success());
+    tiny_dataset(&ds, 6, 5);
     let pred = dir.join("pred.jsonl");
-    let out = Command::new(FLATD)
-        .args(["model", "eval", "--json", "--model"])
-        .arg(&model)
-        .arg("--dataset")
-        .arg(&ds)
-        .arg("--predictions")
-        .arg(&pred)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = eval_json(&model, &ds, &["--predictions".as_ref(), pred.as_os_str()]);
     let rows: Vec<serde_json::Value> = std::fs::read_to_string(&pred)
         .unwrap()
         .lines()
@@ -133,22 +139,7 @@ fn train_log_physics_writes_its_transform_and_needs_a_strike_input() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let ds = dir.join("ds.jsonl");
-    let st = Command::new(FLATD)
-        .args(["dataset", "--site"])
-        .arg(root().join("config/site-example.toml"))
-        .args([
-            "--n",
-            "16",
-            "--seed",
-            "6",
-            "--healthy-fraction",
-            "0",
-            "--out",
-        ])
-        .arg(&ds)
-        .status()
-        .unwrap();
-    assert!(st.success());
+    tiny_dataset(&ds, 16, 6);
     let model = dir.join("m.json");
     let train = |extra: &[&str], out: &std::path::Path| {
         Command::new(FLATD)
@@ -184,19 +175,7 @@ fn train_log_physics_writes_its_transform_and_needs_a_strike_input() {
         .as_str()
         .unwrap()
         .contains("--output-transform log-physics"));
-    let out = Command::new(FLATD)
-        .args(["model", "eval", "--json", "--model"])
-        .arg(&model)
-        .arg("--dataset")
-        .arg(&ds)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = eval_json(&model, &ds, &[]);
     assert!(report["n"].as_u64().unwrap() > 0 && report["rmse"].as_f64().unwrap().is_finite());
     let bad = dir.join("bad.json");
     let out = train(&["--inputs", "speed_mps,contact_load_n,ln_rms_corr"], &bad);

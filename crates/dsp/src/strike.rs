@@ -280,8 +280,9 @@ pub const OWN_STRIKE_MIN_UNLOADING: f64 = 0.25;
 /// strike on the same rail, read at this wheel's position) need not: on the twin's data sets'
 /// 1040 flat wheels whose rail did not clip the share is never below 0.348 (median 0.98),
 /// while two false impacts on healthy wheels read 0.07 and 0.11 (docs/model.md, session 32).
-/// `None` when the strike or the load is not positive. Only the low side separates: false
-/// impacts also read far above 1, where flat wheels reach 1.5.
+/// `None` when the strike or the load is not positive. Only its low side separates (false
+/// impacts also read far above 1, where flat wheels reach 2.6); the high side is judged on the
+/// unloading over the load instead ([`OWN_STRIKE_MAX_UNLOADING_OF_LOAD`], [`strike_not_own`]).
 pub fn own_strike_share(strike_n: f64, unloading_n: f64, static_load_n: f64) -> Option<f64> {
     let m = strike_n.min(static_load_n);
     (m > 0.0 && unloading_n.is_finite()).then(|| unloading_n / m)
@@ -703,6 +704,7 @@ impl StrikeEstimator {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     /// The own-strike share: unloading over the smaller of the strike and the load; a small
     /// flat's strike unloads by about itself, a large one's by the load; nothing without a
@@ -726,7 +728,6 @@ mod tests {
         assert_eq!(strike_not_own(150e3, 80e3, 55e3), None); // 1.45 x a low weighing
         assert_eq!(strike_not_own(0.0, 1e3, 60e3), None);
     }
-    use super::*;
 
     /// A track stand-in: a single-degree-of-freedom rail point (mass, stiffness, damping) seen
     /// by each sensor with a delay and a gain that fall with the distance.

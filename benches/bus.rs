@@ -22,6 +22,7 @@ fn record(i: u64) -> WheelRecord {
         vehicle_id: Some("31 80 665 1234-5".into()),
         speed_mps: 22.0,
         passage_time_ns: i as i64,
+        direction: None,
         impact_detected: true,
         impact_time_ns: Some(i as i64 + 10),
         impact_position_m: Some(1.0),

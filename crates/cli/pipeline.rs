@@ -571,6 +571,37 @@ mod tests {
         assert!(flat.impact_detected && flat.estimate.is_some(), "{flat:?}");
         assert!(estimated >= 1);
 
+        // Every record says the train ran against x, as the sensors measured it. With tags
+        // that give no direction, or one that contradicts the sensors (a reader set up the
+        // wrong way round), the loads still reach their own wheels: the sides are the
+        // sensors'. The contradiction is said on every record.
+        assert!(got.iter().all(|(o, _)| o.record.direction == Some(-1)));
+        for said in [None, Some(1)] {
+            let mut retagged = rec.clone();
+            for tag in &mut retagged.vehicle_tags {
+                tag.direction = said;
+            }
+            let mut p = Pipeline::new(&site, None, None).expect("pipeline");
+            let got = feed(&mut p, &retagged, true);
+            assert_eq!(got.len(), 24, "every wheel");
+            for (o, _) in &got {
+                let r = &o.record;
+                let want = truth(r.axle_index, r.side);
+                assert!(
+                    r.static_load_ext_n.is_some_and(|l| (l - want).abs() < 1e-6),
+                    "tags with direction {said:?}: axle {} {:?}: {:?} against {want}",
+                    r.axle_index,
+                    r.side,
+                    r.static_load_ext_n
+                );
+                let flagged = r.flags.iter().any(|f| {
+                    f.detail
+                        .contains("says direction 1, the sensors measured -1")
+                });
+                assert_eq!(flagged, said.is_some(), "{said:?}: {:?}", r.flags);
+            }
+        }
+
         // Loads for 3 axles on a 4-axle car: not used, said on each of its records.
         let mut short = rec.clone();
         for tag in &mut short.vehicle_tags {

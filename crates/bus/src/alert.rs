@@ -488,6 +488,7 @@ mod tests {
             vehicle_id: vehicle.map(str::to_string),
             speed_mps: 22.0,
             passage_time_ns: t_ns,
+            direction: None,
             impact_detected: true,
             impact_time_ns: Some(t_ns + 5),
             impact_position_m: Some(1.2),

@@ -15,6 +15,11 @@
 //! - Side in the vehicle's frame: the left side looking towards end 1. It is the site rail's
 //!   side for a forward vehicle travelling along site x, swapped when exactly one of
 //!   "reversed" and "travelling against x" holds.
+//! - "Travelling against x" is the direction the sensors measured (`WheelRecord::direction`).
+//!   A tag's `direction` that disagrees with it is flagged on the record and not used (the
+//!   order in which the axles cross the three sensors of a rail cannot be read backwards; a
+//!   reader's direction is an installation setting). Only a record without a measured
+//!   direction (one written before the field) takes the tag's, and along x without either.
 //! - A tag's `wheel_loads_n` (a weigh-in-motion scale's or the consist's static loads, per
 //!   axle from end 1 and side in the vehicle's frame) gives each wheel its
 //!   `static_load_ext_n` by the same axle and side; a count other than the vehicle's axles
@@ -137,7 +142,23 @@ pub fn identify(
 /// release) uses it with the vehicle's tag.
 pub fn identify_wheel(r: &mut WheelRecord, tag: &VehicleTag, first: u32, last: u32) -> WheelKey {
     let reversed = tag.orientation == Some(Orientation::Reversed);
-    let against_x = tag.direction == Some(-1);
+    // The direction of travel: the sensors' (the record's), which the tag's must agree with.
+    let against_x = match (r.direction, tag.direction) {
+        (Some(measured), Some(said)) if measured != said => {
+            r.flags.push(QualityFlag {
+                code: FlagCode::Other,
+                channel: None,
+                detail: format!(
+                    "{MISMATCH_DETAIL}: tag `{}` says direction {said}, the sensors measured \
+                     {measured}: the vehicle's sides are taken from the sensors' direction",
+                    tag.vehicle_id
+                ),
+            });
+            measured == -1
+        }
+        (Some(measured), _) => measured == -1,
+        (None, said) => said == Some(-1),
+    };
     let axle = if reversed {
         last.saturating_sub(r.axle_index)
     } else {
@@ -190,6 +211,7 @@ mod tests {
                     vehicle_id: None,
                     speed_mps: 20.0,
                     passage_time_ns: 1_000_000_000 + a as i64 * 100_000_000,
+                    direction: None,
                     impact_detected: false,
                     impact_time_ns: None,
                     impact_position_m: None,
@@ -289,6 +311,50 @@ mod tests {
         // Every key of a vehicle is distinct (a bijection onto its 8 wheels).
         let set: std::collections::BTreeSet<_> = k2.iter().flatten().collect();
         assert_eq!(set.len(), 16);
+    }
+
+    /// The sensors' direction sets the sides: a train measured against x whose tags give no
+    /// direction keys its wheels as the same train with tags that say -1, and differently
+    /// from one measured along x; a tag that contradicts the sensors is flagged and not used.
+    #[test]
+    fn the_measured_direction_sets_the_sides_and_a_contradicting_tag_is_flagged() {
+        let keys = |measured: Option<i8>, said: Option<i8>| {
+            let mut t = train(1);
+            for r in &mut t {
+                r.direction = measured;
+            }
+            let (out, k) = identify(&mut t, &[tag(0, "V", None, said)]);
+            assert_eq!(out, Identified::Matched { vehicles: 1 });
+            (t, k)
+        };
+        let (_, by_tag) = keys(None, Some(-1));
+        let (t, by_sensors) = keys(Some(-1), None);
+        assert_eq!(by_sensors, by_tag, "measured -1 as the tag's -1");
+        assert!(t.iter().all(|r| r.flags.is_empty()), "{:?}", t[0].flags);
+        let (_, along) = keys(Some(1), None);
+        // Against x the left rail is the vehicle's right: every key differs from along x.
+        for (a, b) in along.iter().zip(&by_sensors) {
+            let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
+            assert_eq!(a.axle_index, b.axle_index);
+            assert_ne!(a.side, b.side);
+        }
+        // A tag saying -1 for a train the sensors measured along x: the sensors' sides, flagged.
+        let (t, contradicted) = keys(Some(1), Some(-1));
+        assert_eq!(contradicted, along);
+        for r in &t {
+            assert_eq!(r.vehicle_id.as_deref(), Some("V"));
+            assert!(
+                r.flags.iter().any(|f| f.detail.starts_with(MISMATCH_DETAIL)
+                    && f.detail
+                        .contains("says direction -1, the sensors measured 1")),
+                "{:?}",
+                r.flags
+            );
+        }
+        // Agreeing, no flag.
+        let (t, agreed) = keys(Some(-1), Some(-1));
+        assert_eq!(agreed, by_tag);
+        assert!(t.iter().all(|r| r.flags.is_empty()));
     }
 
     #[test]

@@ -67,6 +67,11 @@ pub mod present {
     /// the layout and [`super::FORMAT_VERSION`] are unchanged; a reader that ignores it takes
     /// the figures as an ordinary estimate.
     pub const CLIPPED: u32 = 1 << 13;
+    /// The record's `direction` is known (wheel records only) ...
+    pub const DIRECTION: u32 = 1 << 14;
+    /// ... and is against site x (`-1`); clear: along it (`1`). Bits in the existing mask,
+    /// like [`CLIPPED`]: the layout and [`super::FORMAT_VERSION`] are unchanged.
+    pub const AGAINST_X: u32 = 1 << 15;
 }
 
 /// An alert as it travels over shared memory (service `<prefix>/<site>/alerts`).
@@ -447,6 +452,8 @@ impl WheelRecordPayload {
                 .is_some_and(|e| e.peak_force_interval_95_n.is_some()),
         );
         set(present::CLIPPED, r.estimate.is_some_and(|e| e.clipped));
+        set(present::DIRECTION, r.direction.is_some());
+        set(present::AGAINST_X, r.direction == Some(-1));
         let mut flag_codes = [0u8; MAX_FLAGS];
         let mut flag_channels = [255u8; MAX_FLAGS];
         let n = r.flags.len().min(MAX_FLAGS);
@@ -532,6 +539,11 @@ impl WheelRecordPayload {
             },
             speed_mps: self.speed_mps,
             passage_time_ns: self.passage_time_ns,
+            direction: has(present::DIRECTION).then_some(if has(present::AGAINST_X) {
+                -1
+            } else {
+                1
+            }),
             impact_detected: has(present::IMPACT_DETECTED),
             impact_time_ns: has(present::IMPACT_TIME).then_some(self.impact_time_ns),
             impact_position_m: has(present::IMPACT_POSITION).then_some(self.impact_position_m),
@@ -626,6 +638,7 @@ pub(crate) mod tests {
             vehicle_id: opt(rng).then(|| format!("Wagen-{}-é", rng.random::<u16>())),
             speed_mps: rng.random_range(1.0..60.0),
             passage_time_ns: rng.random(),
+            direction: opt(rng).then(|| if rng.random_bool(0.5) { 1 } else { -1 }),
             impact_detected: rng.random_bool(0.5),
             impact_time_ns: opt(rng).then(|| rng.random()),
             impact_position_m: opt(rng).then(|| rng.random()),

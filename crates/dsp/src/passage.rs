@@ -2249,6 +2249,7 @@ pub(crate) fn analyse(
                 vehicle_id: None,
                 speed_mps: speed,
                 passage_time_ns: a.t_origin_ns,
+                direction: Some(a.direction),
                 impact_detected: imp.is_some(),
                 impact_time_ns,
                 impact_position_m: imp.map(|(_, x, _)| x),

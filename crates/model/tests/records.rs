@@ -75,6 +75,7 @@ fn record_of(r: &DatasetRow) -> WheelRecord {
         vehicle_id: None,
         speed_mps: r.speed_mps,
         passage_time_ns: 0,
+        direction: None,
         impact_detected: true,
         impact_time_ns: Some(0),
         impact_position_m: Some(0.3),

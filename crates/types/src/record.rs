@@ -177,6 +177,12 @@ pub struct WheelRecord {
     pub speed_mps: f64,
     /// Time the axle passed the site origin, ns.
     pub passage_time_ns: i64,
+    /// Direction of travel as the sensors measured it: `1` along site x, `-1` against it (the
+    /// order in which the axles' quasi-static signatures cross the rail's sensors). It sets
+    /// which rail is the vehicle's left when a tag names the vehicle
+    /// (`flatd_bus::identity`). Absent in records written before it was added.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direction: Option<i8>,
     /// A flat impact was detected for this wheel.
     pub impact_detected: bool,
     /// Time of the impact, ns.

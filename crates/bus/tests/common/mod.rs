@@ -47,6 +47,7 @@ pub fn record(i: u32) -> WheelRecord {
         },
         speed_mps: 10.0 + i as f64 * 0.25,
         passage_time_ns: t,
+        direction: None,
         impact_detected: i % 5 == 0,
         impact_time_ns: (i % 5 == 0).then_some(t + 1234),
         impact_position_m: (i % 5 == 0).then_some(0.125 * i as f64),

@@ -110,6 +110,44 @@ fn bench(c: &mut Criterion) {
             BatchSize::LargeInput,
         )
     });
+    // The same with one sensor stuck beyond its range for 3 s over the passage (a failed
+    // sensor, `flatd_dsp::faults`): until session 34 the weighing gave every 10 ms of it two
+    // columns of its own, and this ran 14 times the clean analysis' time.
+    let stuck = flatd_dsp::faults::faulty_blocks(
+        rec.t0_ns,
+        rec.fs_hz,
+        &rec.channels,
+        1024,
+        &[flatd_dsp::faults::Fault::Stuck {
+            channel: 4,
+            at: 0.2,
+            len: 3.0 / 9.0,
+            value: 5000.0,
+        }],
+    );
+    g.bench_function(
+        "whole_recording_push_finish_with_strike_stuck_sensor",
+        |b| {
+            b.iter_batched(
+                || {
+                    let mut an = Analyzer::new(&site, None).expect("plan");
+                    an.set_strike_transfer(transfer.clone(), so)
+                        .expect("strike");
+                    an
+                },
+                |mut an| {
+                    let mut k = 0;
+                    for bl in &stuck {
+                        k += an.push(bl).len();
+                    }
+                    k += an.finish().len();
+                    assert_eq!(k, 16);
+                    an
+                },
+                BatchSize::LargeInput,
+            )
+        },
+    );
     // Ingest alone: the same samples with the analysis of the passage taken out (quiet copy).
     let quiet = generate(&site, &[], SynthNoise::default(), 9.0, 2);
     let qblocks = quiet.blocks(1024);

@@ -493,6 +493,128 @@ mod tests {
         got
     }
 
+    /// Faulty input through the product's whole pipeline (bogie release, the FE strike
+    /// transfer and the weighing, the shipped corrections and model, alerts): seeded fault
+    /// lists of `flatd_dsp::faults` on a synthetic two-car train with a flat. No run may
+    /// panic; every record keeps `faults::check_records`' rules, and every estimate and alert
+    /// states finite figures. (The DSP's own test, `crates/dsp/tests/faults.rs`, runs without
+    /// the track model, so the weighing and the strike deconvolution are only exercised here.)
+    #[test]
+    fn faulty_input_through_the_whole_pipeline_keeps_every_record_sound() {
+        use flatd_dsp::faults::{check_records, decode, faulty_blocks};
+        use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};
+        let site =
+            Site::from_file(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/site-example.toml"))
+                .expect("example site");
+        let train = SynthTrain {
+            axle_offsets_m: two_car_offsets_m(),
+            speed_mps: 15.0,
+            accel_mps2: 0.0,
+            stop_below_mps: 0.0,
+            direction: -1,
+            t_axle0_s: 3.5,
+            static_load_n: 65e3,
+            flats: vec![SynthFlat {
+                axle: 5,
+                side: Side::Right,
+                circumference_m: 2.8,
+                phase_m: 1.3,
+                peak_mps2: 1500.0,
+            }],
+        };
+        let rec = generate(&site, &[train], SynthNoise::default(), 7.5, 11);
+        let (corr, model, _) = load_artifacts(&site, None, None).expect("artifacts");
+        assert!(corr.is_some() && model.is_some(), "shipped artifacts");
+        let base = Pipeline::new(&site, corr, model).expect("pipeline");
+        let fresh = || Pipeline {
+            site: base.site.clone(),
+            analyzer: base.analyzer.clone(),
+            model: base.model.clone(),
+            external_load_model: None,
+            policy: base.policy.clone(),
+            tags: None,
+            held: Vec::new(),
+            open_identity: None,
+            notes: Vec::new(),
+        };
+        let run = |blocks: &[SampleBlock]| {
+            let mut p = fresh();
+            let mut out = Vec::new();
+            for b in blocks {
+                out.extend(p.push(b));
+            }
+            out.extend(p.finish());
+            out
+        };
+        let sound = |out: &[WheelOutput]| -> Result<(), String> {
+            let recs: Vec<WheelRecord> = out.iter().map(|o| o.record.clone()).collect();
+            check_records(&recs)?;
+            for o in out {
+                let r = &o.record;
+                if let Some(e) = &r.estimate {
+                    let figures = [
+                        e.load_ratio,
+                        e.load_ratio_std,
+                        e.peak_force_n,
+                        e.peak_force_std_n,
+                    ];
+                    if figures.iter().any(|x| !x.is_finite()) || e.load_ratio <= 0.0 {
+                        return Err(format!(
+                            "axle {} {:?}: estimate {e:?}",
+                            r.axle_index, r.side
+                        ));
+                    }
+                }
+                if let Some(a) = &o.alert {
+                    if !(a.peak_force_n.is_finite() && a.load_ratio.is_finite()) {
+                        return Err(format!("axle {} {:?}: alert {a:?}", r.axle_index, r.side));
+                    }
+                }
+            }
+            Ok(())
+        };
+        // The unfaulted recording: every wheel, the flat struck and estimated.
+        let clean = run(&rec.blocks(256));
+        assert_eq!(
+            clean.len(),
+            16,
+            "{:?}",
+            clean.iter().map(|o| &o.record).collect::<Vec<_>>()
+        );
+        sound(&clean).expect("unfaulted");
+        assert!(clean
+            .iter()
+            .any(|o| o.record.impact_detected && o.record.estimate.is_some()));
+        // Seeded bytes (xorshift), decoded as the fuzzer's are.
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let (mut n_records, mut n_estimates) = (0, 0);
+        for k in 0..100 {
+            let bytes: Vec<u8> = (0..2 + next() % 30).map(|_| next() as u8).collect();
+            let (block_len, faults) = decode(&bytes);
+            let block_len = if k % 4 == 0 {
+                block_len
+            } else {
+                64 + block_len % 512
+            };
+            let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, block_len, &faults);
+            let out = run(&blocks);
+            if let Err(e) = sound(&out) {
+                panic!(
+                    "run {k}, bytes {bytes:?}, block length {block_len}, faults {faults:?}: {e}"
+                );
+            }
+            n_records += out.len();
+            n_estimates += out.iter().filter(|o| o.record.estimate.is_some()).count();
+        }
+        eprintln!("100 faulty runs: {n_records} records, {n_estimates} estimates");
+    }
+
     /// External static loads on the tags (a weigh-in-motion scale): the slow train with every
     /// wheel at its own load, its middle car reversed, running against x, tags carrying the
     /// true loads in each car's own frame (`tag_wheel_loads_rel_std = 0`), all in before the

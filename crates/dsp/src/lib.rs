@@ -11,6 +11,7 @@
 
 pub mod analyzer;
 pub mod corrections;
+pub mod faults;
 pub mod filter;
 pub mod passage;
 pub mod strike;

@@ -1710,27 +1710,41 @@ pub(crate) fn analyse(
                 for &c in &working {
                     yw[c].iter_mut().for_each(|x| *x *= pol);
                 }
-                let mw = mask_either(*fc_w, false);
+                let mut mw = mask_either(*fc_w, false);
                 // A run of saturated blocks is one clip (split every 8 blocks, 10 ms at 800 Hz),
-                // at its middle.
-                let clips: Vec<Vec<f64>> = (0..N_CHANNELS)
-                    .map(|c| {
-                        let mut ev = Vec::new();
-                        let mut k = 0;
-                        while k < nd {
-                            if satd[c][k] {
-                                let s0 = k;
-                                while k < nd && satd[c][k] && k - s0 < 8 {
-                                    k += 1;
-                                }
-                                ev.push(((s0 + k) as f64 * 0.5) * d as f64 / fs);
-                            } else {
-                                k += 1;
-                            }
+                // at its middle. A run longer than `LONG_SATURATION_S` is no strike's clipped
+                // top but a sensor stuck at or beyond its range: its samples are left out of
+                // the fit, with the low-pass' reach either side, instead (two columns every
+                // 10 ms of a stuck second made the fit's normal equations hundreds of columns
+                // wide: 14 times the clean analysis' time, found by the fuzzer, `fuzz/`).
+                let reach = ((6.0 / fc_w) * fsd).ceil() as usize + 2;
+                let long = (LONG_SATURATION_S * fsd).ceil() as usize;
+                let mut clips: Vec<Vec<f64>> = vec![Vec::new(); N_CHANNELS];
+                for c in 0..N_CHANNELS {
+                    let mut k = 0;
+                    while k < nd {
+                        if !satd[c][k] {
+                            k += 1;
+                            continue;
                         }
-                        ev
-                    })
-                    .collect();
+                        let s0 = k;
+                        while k < nd && satd[c][k] {
+                            k += 1;
+                        }
+                        if k - s0 > long {
+                            if let Some(m) = mw.get_mut(c).filter(|m| m.len() == nd) {
+                                m[s0.saturating_sub(reach)..(k + reach).min(nd)].fill(true);
+                            }
+                            continue;
+                        }
+                        let mut a = s0;
+                        while a < k {
+                            let b = (a + 8).min(k);
+                            clips[c].push(((a + b) as f64 * 0.5) * d as f64 / fs);
+                            a = b;
+                        }
+                    }
+                }
                 let sigs: [crate::weigh::RailSignals<'_>; 2] =
                     std::array::from_fn(|r| crate::weigh::RailSignals {
                         chs: &rail_chs[r],
@@ -2336,6 +2350,12 @@ pub(crate) fn combine_sensors(
 /// usable too and come later still (a 44 mm rounded flat: 51 for the right wheel), so the
 /// limit applied is the larger of this and four times the best in-range wheel's misfit.
 const ONSET_RES_MAX: f64 = 25.0;
+
+/// A sensor saturated for longer than this, s, is stuck at (or beyond) its range, not cutting
+/// the top off a strike: the weighing leaves the run out instead of giving it clip columns.
+/// A strike's clipped ring-down lasts a few tens of milliseconds (the twin's heaviest flats);
+/// 0.2 s is well clear of it, and the data sets' rows are unchanged by it (session 34).
+const LONG_SATURATION_S: f64 = 0.2;
 
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local
 /// background (the impact statistic before the burst band).

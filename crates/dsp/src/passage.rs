@@ -222,6 +222,39 @@ pub(crate) fn analyse(
             dead_why[c] = "flat line: no high-frequency content at all".into();
         }
     }
+    // A sensor stuck at one value (its samples do not change: a failed sensor or amplifier,
+    // at its range or anywhere) for `STUCK_MIN_S` or longer: those blocks carry no signal and
+    // are left out like missing samples. Left in, a stuck channel took the axle stack's one
+    // outlier (the second-lowest channel value is the stack with five or more channels) and an
+    // axle next to a flat's bridged strikes was lost with its wheels (`flatd_dsp::faults`,
+    // session 34).
+    let mut stuck = vec![vec![false; nd]; N_CHANNELS];
+    {
+        let min_blocks = ((STUCK_MIN_S * fsd).ceil() as usize).max(2);
+        for c in 0..N_CHANNELS {
+            let mut k = 0;
+            while k < nd {
+                if !(env[c][k] == 0.0 && !bad[c][k]) {
+                    k += 1;
+                    continue;
+                }
+                let s0 = k;
+                while k < nd && env[c][k] == 0.0 && !bad[c][k] {
+                    k += 1;
+                }
+                if k - s0 >= min_blocks {
+                    stuck[c][s0..k].fill(true);
+                    bad[c][s0..k].fill(true);
+                    pa.notes.push(format!(
+                        "channel {c} stuck at {:.4} m/s^2 for {:.3} s from t = {:.3} s: left out",
+                        mean[c][s0],
+                        (k - s0) as f64 / fsd,
+                        s0 as f64 / fsd
+                    ));
+                }
+            }
+        }
+    }
     for e in events {
         if e.i_end <= i_w0 || e.i_start >= i_w1 {
             continue;
@@ -1948,6 +1981,7 @@ pub(crate) fn analyse(
                 let mut computed = false;
                 let mut sat_ch = Vec::new();
                 let mut gap_ch = Vec::new();
+                let mut stuck_ch = Vec::new();
                 if j0 < (i_w0 as i64).max(oldest) || j1 > i_w1 as i64 {
                     flags.push(flag(
                         FlagCode::Other,
@@ -1971,6 +2005,9 @@ pub(crate) fn analyse(
                         has_sat |= satd[c][k0..k1].iter().any(|s| *s);
                         has_nan |= bad[c][k0..k1].iter().any(|s| *s);
                         if has_nan {
+                            if stuck[c][k0..k1].iter().any(|s| *s) {
+                                stuck_ch.push(c);
+                            }
                             gap_ch.push(c);
                             continue;
                         }
@@ -2046,7 +2083,11 @@ pub(crate) fn analyse(
                     }
                 }
                 for c in &gap_ch {
-                    flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features{how}")));
+                    if stuck_ch.contains(c) {
+                        flags.push(flag(FlagCode::ChannelDead, Some(*c), format!("channel {c} stuck (its samples did not change) in the feature window: left out of the features{how}")));
+                    } else {
+                        flags.push(flag(FlagCode::Gap, Some(*c), format!("channel {c} has missing samples in the feature window: left out of the features{how}")));
+                    }
                 }
                 let features = combined.map(|(f, _)| FeatureSet::from_array(f));
                 let sensor_features = if computed {
@@ -2356,6 +2397,11 @@ const ONSET_RES_MAX: f64 = 25.0;
 /// A strike's clipped ring-down lasts a few tens of milliseconds (the twin's heaviest flats);
 /// 0.2 s is well clear of it, and the data sets' rows are unchanged by it (session 34).
 const LONG_SATURATION_S: f64 = 0.2;
+
+/// A channel whose samples do not change for this long, s, is stuck (`passage`: left out
+/// like missing samples). 10 ms is 256 samples at 25.6 kHz: a live sensor's noise changes
+/// every sample, even a quiet one's on a 24-bit converter.
+const STUCK_MIN_S: f64 = 0.01;
 
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local
 /// background (the impact statistic before the burst band).

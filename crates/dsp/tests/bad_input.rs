@@ -118,6 +118,85 @@ fn dead_channel_is_flagged_and_the_rest_still_works() {
         .any(|f| f.code == FlagCode::ChannelDead && f.channel == Some(4))));
 }
 
+/// A sensor stuck at one value while the train passes (beyond its range, at zero, or at a
+/// level within range), alive before and after, so not dead over the window: its stuck
+/// samples are left out like missing ones. No wheel is lost, on whichever channel, with two
+/// flats on the train; each wheel on its rail names the channel. Until session 34 the stuck
+/// channel took the axle stack's one outlier, and with channel 0 or 4 stuck the flat axle 2
+/// was lost (14 records; found by `flatd_dsp::faults` in the bench recording).
+#[test]
+fn a_sensor_stuck_while_the_train_passes_loses_no_wheel() {
+    let site = site();
+    let tr = SynthTrain {
+        t_axle0_s: 2.0,
+        ..train(
+            20.0,
+            vec![
+                SynthFlat {
+                    axle: 2,
+                    side: Side::Left,
+                    circumference_m: 2.89,
+                    phase_m: 2.5,
+                    peak_mps2: 80.0,
+                },
+                SynthFlat {
+                    axle: 5,
+                    side: Side::Right,
+                    circumference_m: 2.89,
+                    phase_m: 1.9,
+                    peak_mps2: 60.0,
+                },
+            ],
+        )
+    };
+    let r = generate(
+        &site,
+        std::slice::from_ref(&tr),
+        SynthNoise::default(),
+        9.0,
+        1,
+    );
+    for c in 0..6 {
+        let side = site
+            .sensors
+            .iter()
+            .find(|s| s.channel == c)
+            .expect("sensor")
+            .rail;
+        for value in [5000.0f32, 0.0, 1000.0] {
+            let blocks = flatd_dsp::faults::faulty_blocks(
+                r.t0_ns,
+                r.fs_hz,
+                &r.channels,
+                1024,
+                &[flatd_dsp::faults::Fault::Stuck {
+                    channel: c,
+                    at: 0.2,
+                    len: 3.0 / 9.0,
+                    value,
+                }],
+            );
+            let out = run_blocks(&site, &blocks, None);
+            let axles: Vec<u32> = out.iter().map(|w| w.axle_index).collect();
+            assert_eq!(
+                out.len(),
+                16,
+                "channel {c} stuck at {value}: axles {axles:?}"
+            );
+            for w in out.iter().filter(|w| w.side == side) {
+                assert!(
+                    w.flags.iter().any(|f| f.code == FlagCode::ChannelDead
+                        && f.channel == Some(c as u8)
+                        && f.detail.contains("stuck")),
+                    "channel {c} stuck at {value}, axle {}: {:?}",
+                    w.axle_index,
+                    w.flags
+                );
+            }
+        }
+    }
+}
+
 #[test]
 fn saturated_channel_is_flagged_and_left_out() {
     let site = site();

@@ -234,7 +234,7 @@ pub(crate) fn analyse(
         for c in 0..N_CHANNELS {
             let mut k = 0;
             while k < nd {
-                if !(env[c][k] == 0.0 && !bad[c][k]) {
+                if env[c][k] != 0.0 || bad[c][k] {
                     k += 1;
                     continue;
                 }

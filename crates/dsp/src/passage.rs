@@ -790,11 +790,23 @@ pub(crate) fn analyse(
                 .max((1.0 * fsd) as usize)
                 .min(nd.max(1));
         let hop = (seg / 2).max(1);
+        // The stack's noise: the noisiest channel's, but with five or more channels (when the
+        // stack is the second-lowest value and so tolerates one wild channel) not one over
+        // `QS_NOISE_OUTLIER` times the channels' median: a sensor a million times too
+        // sensitive (or full of interference) set the threshold for every axle peak, and the
+        // whole train was lost (`flatd_dsp::faults`, session 34).
         let noise_of = |ys: &Vec<Vec<f64>>| -> f64 {
-            working
+            let mut each: Vec<f64> = working
                 .iter()
                 .map(|c| qs_noise(&ys[*c], n_pre, n_chunk))
-                .fold(0.0, f64::max)
+                .collect();
+            let cap = if kth >= 1 {
+                QS_NOISE_OUTLIER * median(&mut each.clone())
+            } else {
+                f64::INFINITY
+            };
+            each.retain(|n| *n <= cap);
+            each.into_iter().fold(0.0, f64::max)
         };
         let noise0 = noise_of(&y);
         // Per grid speed, on its scan series at the train's direction and polarity: prefix
@@ -2402,6 +2414,11 @@ const LONG_SATURATION_S: f64 = 0.2;
 /// like missing samples). 10 ms is 256 samples at 25.6 kHz: a live sensor's noise changes
 /// every sample, even a quiet one's on a 24-bit converter.
 const STUCK_MIN_S: f64 = 0.01;
+
+/// With five or more working channels, one whose quasi-static noise is over this many times
+/// the channels' median does not set the axle stack's threshold (`passage`). The twin's and
+/// the synthetic recordings' channels lie within a factor of two of each other.
+const QS_NOISE_OUTLIER: f64 = 10.0;
 
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local
 /// background (the impact statistic before the burst band).

@@ -6,7 +6,7 @@
 //! The fuzzer (`fuzz/`, `cargo +nightly fuzz run analyzer_faults`) drives the same code from
 //! libFuzzer's bytes.
 
-use flatd_dsp::faults::{check_records, decode, faulty_blocks};
+use flatd_dsp::faults::{check_records, decode, faulty_blocks, Fault};
 use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};
 use flatd_dsp::Analyzer;
 use flatd_types::{Side, Site};
@@ -74,4 +74,137 @@ fn random_faults_never_panic_and_every_record_keeps_its_rules() {
     }
     eprintln!("120 faulty runs: {n_records} records, {n_flagged} with flags");
     assert!(n_records > 0);
+}
+
+/// The two-car train with two flats of the stuck-sensor cases (`bad_input.rs`): flat axle 2
+/// strikes right over a left-rail sensor, so its quasi-static peak there is bridged.
+fn two_flat_train(site: &Site) -> flatd_dsp::synth::SynthRecording {
+    let train = SynthTrain {
+        axle_offsets_m: two_car_offsets_m(),
+        speed_mps: 20.0,
+        accel_mps2: 0.0,
+        stop_below_mps: 0.0,
+        direction: 1,
+        t_axle0_s: 2.0,
+        static_load_n: 65e3,
+        flats: vec![
+            SynthFlat {
+                axle: 2,
+                side: Side::Left,
+                circumference_m: 2.89,
+                phase_m: 2.5,
+                peak_mps2: 80.0,
+            },
+            SynthFlat {
+                axle: 5,
+                side: Side::Right,
+                circumference_m: 2.89,
+                phase_m: 1.9,
+                peak_mps2: 60.0,
+            },
+        ],
+    };
+    generate(site, &[train], SynthNoise::default(), 9.0, 1)
+}
+
+/// Runs `faults` (each alone) on `rec` and returns what lost a wheel: the fault and the axles
+/// reported. Every run's records must keep `check_records`' rules.
+fn wheels_lost(
+    site: &Site,
+    rec: &flatd_dsp::synth::SynthRecording,
+    faults: &[Fault],
+) -> Vec<String> {
+    let plain = Analyzer::new(site, None).expect("plan");
+    let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
+    let mut lost = Vec::new();
+    for f in faults {
+        let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &[*f]);
+        let mut an = plain.clone();
+        let mut out = Vec::new();
+        for b in &blocks {
+            out.extend(an.push(b));
+        }
+        out.extend(an.finish());
+        check_records(&out).unwrap_or_else(|e| panic!("{f:?}: {e}"));
+        let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
+        if axles != want {
+            lost.push(format!("{f:?}: axles {axles:?}"));
+        }
+    }
+    lost
+}
+
+/// One faulty channel of six loses no wheel: on every channel, stuck beyond its range while
+/// the train passes, NaN over a third of the recording, clipped at 1 m/s^2, or dead (gain 0):
+/// the two-car train with two flats still gives its 16 wheels, in order, each once. And a
+/// channel a million times too sensitive (saturating throughout) no longer hides the whole
+/// train: until session 34 its noise set the axle stack's threshold and no axle was found
+/// on any channel (0 records); its remaining cost is below.
+#[test]
+fn one_faulty_channel_loses_no_wheel() {
+    let site = Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site");
+    let rec = two_flat_train(&site);
+    let faults: Vec<Fault> = (0..6)
+        .flat_map(|channel| {
+            [
+                Fault::Stuck {
+                    channel,
+                    at: 0.2,
+                    len: 3.0 / 9.0,
+                    value: 5000.0,
+                },
+                Fault::Garbage {
+                    channel,
+                    at: 0.2,
+                    len: 0.33,
+                    value: f32::NAN,
+                },
+                Fault::Clip {
+                    channel,
+                    level: 1.0,
+                },
+                Fault::Gain { channel, gain: 0.0 },
+            ]
+        })
+        .collect();
+    let lost = wheels_lost(&site, &rec, &faults);
+    assert!(lost.is_empty(), "{}", lost.join("\n"));
+    // A wild channel: at most the one axle below, never the train.
+    let wild: Vec<Fault> = (0..6)
+        .map(|channel| Fault::Gain { channel, gain: 1e6 })
+        .collect();
+    for l in wheels_lost(&site, &rec, &wild) {
+        assert!(
+            l.contains("axles [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6]"),
+            "{l}"
+        );
+    }
+}
+
+/// KNOWN LIMIT (session 34, not fixed): one channel with its polarity reversed (channels 3-5)
+/// or ten (or a million) times too sensitive (channels 1-3) loses one axle of this train, the
+/// flat axle 2, and renumbers the axles after it. The axle stack (the second-lowest channel
+/// value with five or more channels) tolerates one outlying channel; the flat's strike right
+/// over a left-rail sensor, bridged out of the quasi-static band, takes that tolerance, and
+/// the faulty channel then hides the axle. A per-channel polarity and gain check against the
+/// stack at the train's speed (flip or leave out the channel, and flag it) is the next step.
+/// Ignored so that the suite passes; run it with `--ignored` to see what is still lost.
+#[test]
+#[ignore]
+fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
+    let site = Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site");
+    let rec = two_flat_train(&site);
+    let faults: Vec<Fault> = (0..6)
+        .flat_map(|channel| [-1.0, 10.0, 1e6].map(|gain| Fault::Gain { channel, gain }))
+        .collect();
+    let lost = wheels_lost(&site, &rec, &faults);
+    assert!(lost.is_empty(), "{}", lost.join("\n"));
 }

@@ -9,9 +9,9 @@
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use flatd_dsp::filter::{Band, Sos};
-use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};
+use flatd_dsp::synth::{generate, SynthNoise, SynthTrain};
 use flatd_dsp::Analyzer;
-use flatd_types::{Side, Site};
+use flatd_types::Site;
 
 fn site() -> Site {
     Site::from_file(concat!(
@@ -23,31 +23,7 @@ fn site() -> Site {
 
 fn bench(c: &mut Criterion) {
     let site = site();
-    let tr = SynthTrain {
-        axle_offsets_m: two_car_offsets_m(),
-        speed_mps: 20.0,
-        accel_mps2: 0.0,
-        stop_below_mps: 0.0,
-        direction: 1,
-        t_axle0_s: 2.0,
-        static_load_n: 65e3,
-        flats: vec![
-            SynthFlat {
-                axle: 2,
-                side: Side::Left,
-                circumference_m: 2.89,
-                phase_m: 2.5,
-                peak_mps2: 80.0,
-            },
-            SynthFlat {
-                axle: 5,
-                side: Side::Right,
-                circumference_m: 2.89,
-                phase_m: 1.9,
-                peak_mps2: 60.0,
-            },
-        ],
-    };
+    let tr = SynthTrain::two_car(20.0, 2.0, flatd_dsp::synth::two_flats());
     // 2 s lead-in, 2.4 s of train, then quiet: the analysis window ends 0.6 s after the last
     // activity and the passage closes 0.9 s after it (1.5x its 12 m bogie gap at 20 m/s).
     let rec = generate(

@@ -502,25 +502,23 @@ mod tests {
     #[test]
     fn faulty_input_through_the_whole_pipeline_keeps_every_record_sound() {
         use flatd_dsp::faults::{check_records, decode, faulty_blocks};
-        use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};
+        use flatd_dsp::synth::{generate, SynthFlat, SynthNoise, SynthTrain};
         let site =
             Site::from_file(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/site-example.toml"))
                 .expect("example site");
         let train = SynthTrain {
-            axle_offsets_m: two_car_offsets_m(),
-            speed_mps: 15.0,
-            accel_mps2: 0.0,
-            stop_below_mps: 0.0,
             direction: -1,
-            t_axle0_s: 3.5,
-            static_load_n: 65e3,
-            flats: vec![SynthFlat {
-                axle: 5,
-                side: Side::Right,
-                circumference_m: 2.8,
-                phase_m: 1.3,
-                peak_mps2: 1500.0,
-            }],
+            ..SynthTrain::two_car(
+                15.0,
+                3.5,
+                vec![SynthFlat {
+                    axle: 5,
+                    side: Side::Right,
+                    circumference_m: 2.8,
+                    phase_m: 1.3,
+                    peak_mps2: 1500.0,
+                }],
+            )
         };
         let rec = generate(&site, &[train], SynthNoise::default(), 7.5, 11);
         let (corr, model, _) = load_artifacts(&site, None, None).expect("artifacts");

@@ -7,10 +7,8 @@
 
 use std::sync::OnceLock;
 
-use flatd_dsp::faults::{check_records, decode, faulty_blocks};
-use flatd_dsp::synth::{
-    generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthRecording, SynthTrain,
-};
+use flatd_dsp::faults::{check_records, decode, faulty_blocks, run};
+use flatd_dsp::synth::{generate, SynthFlat, SynthNoise, SynthRecording, SynthTrain};
 use flatd_dsp::Analyzer;
 use flatd_types::{Side, Site};
 use libfuzzer_sys::fuzz_target;
@@ -23,22 +21,17 @@ fn base() -> &'static (Analyzer, SynthRecording) {
             "/../config/site-example.toml"
         ))
         .expect("example site");
-        let train = SynthTrain {
-            axle_offsets_m: two_car_offsets_m(),
-            speed_mps: 20.0,
-            accel_mps2: 0.0,
-            stop_below_mps: 0.0,
-            direction: 1,
-            t_axle0_s: 1.0,
-            static_load_n: 65e3,
-            flats: vec![SynthFlat {
+        let train = SynthTrain::two_car(
+            20.0,
+            1.0,
+            vec![SynthFlat {
                 axle: 2,
                 side: Side::Left,
                 circumference_m: 2.8,
                 phase_m: 1.1,
                 peak_mps2: 800.0,
             }],
-        };
+        );
         let rec = generate(&site, &[train], SynthNoise::default(), 5.5, 7);
         (Analyzer::new(&site, None).expect("plan"), rec)
     })
@@ -48,12 +41,7 @@ fuzz_target!(|data: &[u8]| {
     let (plain, rec) = base();
     let (block_len, faults) = decode(data);
     let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, block_len, &faults);
-    let mut an = plain.clone();
-    let mut out = Vec::new();
-    for b in &blocks {
-        out.extend(an.push(b));
-    }
-    out.extend(an.finish());
+    let out = run(plain, &blocks);
     if let Err(e) = check_records(&out) {
         panic!("block length {block_len}, faults {faults:?}: {e}");
     }

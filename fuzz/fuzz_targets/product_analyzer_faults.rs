@@ -9,10 +9,8 @@
 
 use std::sync::OnceLock;
 
-use flatd_dsp::faults::{check_records, decode, faulty_blocks};
-use flatd_dsp::synth::{
-    generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthRecording, SynthTrain,
-};
+use flatd_dsp::faults::{check_records, decode, faulty_blocks, run};
+use flatd_dsp::synth::{generate, SynthFlat, SynthNoise, SynthRecording, SynthTrain};
 use flatd_dsp::{Analyzer, AnalyzerOptions, CorrectionTable};
 use flatd_types::{Side, Site};
 use libfuzzer_sys::fuzz_target;
@@ -32,20 +30,18 @@ fn base() -> &'static (Analyzer, SynthRecording) {
         let mut an = Analyzer::with_options(&site, Some(corr), opts).expect("plan");
         flatd_offline::strike::attach(&mut an, &site).expect("strike transfer");
         let train = SynthTrain {
-            axle_offsets_m: two_car_offsets_m(),
-            speed_mps: 15.0,
-            accel_mps2: 0.0,
-            stop_below_mps: 0.0,
             direction: -1,
-            t_axle0_s: 3.5,
-            static_load_n: 65e3,
-            flats: vec![SynthFlat {
-                axle: 5,
-                side: Side::Right,
-                circumference_m: 2.8,
-                phase_m: 1.3,
-                peak_mps2: 1500.0,
-            }],
+            ..SynthTrain::two_car(
+                15.0,
+                3.5,
+                vec![SynthFlat {
+                    axle: 5,
+                    side: Side::Right,
+                    circumference_m: 2.8,
+                    phase_m: 1.3,
+                    peak_mps2: 1500.0,
+                }],
+            )
         };
         let rec = generate(&site, &[train], SynthNoise::default(), 7.5, 11);
         (an, rec)
@@ -56,12 +52,7 @@ fuzz_target!(|data: &[u8]| {
     let (plain, rec) = base();
     let (block_len, faults) = decode(data);
     let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, block_len, &faults);
-    let mut an = plain.clone();
-    let mut out = Vec::new();
-    for b in &blocks {
-        out.extend(an.push(b));
-    }
-    out.extend(an.finish());
+    let out = run(plain, &blocks);
     if let Err(e) = check_records(&out) {
         panic!("block length {block_len}, faults {faults:?}: {e}");
     }

@@ -10,6 +10,8 @@
 
 use flatd_types::{SampleBlock, WheelRecord, N_CHANNELS};
 
+use crate::Analyzer;
+
 /// One corruption of a recording. Sample positions are fractions of the recording (`0..=1`)
 /// so that a fault list means the same on any recording.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -252,6 +254,17 @@ pub fn faulty_blocks(
         out.push(b);
         i = j;
     }
+    out
+}
+
+/// Feeds `blocks` through a copy of `analyzer` and closes it: every record it emitted.
+pub fn run(analyzer: &Analyzer, blocks: &[SampleBlock]) -> Vec<WheelRecord> {
+    let mut an = analyzer.clone();
+    let mut out = Vec::new();
+    for b in blocks {
+        out.extend(an.push(b));
+    }
+    out.extend(an.finish());
     out
 }
 

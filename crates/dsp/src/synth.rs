@@ -31,6 +31,45 @@ pub struct SynthTrain {
     pub flats: Vec<SynthFlat>,
 }
 
+impl SynthTrain {
+    /// Two metro cars ([`two_car_offsets_m`], 16 wheels) at a constant `speed_mps` along site
+    /// x, the leading axle at x = 0 at `t_axle0_s`, every wheel at 65 kN, with `flats`.
+    pub fn two_car(speed_mps: f64, t_axle0_s: f64, flats: Vec<SynthFlat>) -> Self {
+        Self {
+            axle_offsets_m: two_car_offsets_m(),
+            speed_mps,
+            accel_mps2: 0.0,
+            stop_below_mps: 0.0,
+            direction: 1,
+            t_axle0_s,
+            static_load_n: 65e3,
+            flats,
+        }
+    }
+}
+
+/// Two flats for [`SynthTrain::two_car`] at 20 m/s from 2 s (the DSP bench's train): axle 2
+/// left, whose strike lands right over a left-rail sensor of the example site (its
+/// quasi-static peak there is bridged), and axle 5 right.
+pub fn two_flats() -> Vec<SynthFlat> {
+    vec![
+        SynthFlat {
+            axle: 2,
+            side: Side::Left,
+            circumference_m: 2.89,
+            phase_m: 2.5,
+            peak_mps2: 80.0,
+        },
+        SynthFlat {
+            axle: 5,
+            side: Side::Right,
+            circumference_m: 2.89,
+            phase_m: 1.9,
+            peak_mps2: 60.0,
+        },
+    ]
+}
+
 /// A flat on one wheel of a synthetic train.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SynthFlat {

@@ -127,28 +127,7 @@ fn dead_channel_is_flagged_and_the_rest_still_works() {
 #[test]
 fn a_sensor_stuck_while_the_train_passes_loses_no_wheel() {
     let site = site();
-    let tr = SynthTrain {
-        t_axle0_s: 2.0,
-        ..train(
-            20.0,
-            vec![
-                SynthFlat {
-                    axle: 2,
-                    side: Side::Left,
-                    circumference_m: 2.89,
-                    phase_m: 2.5,
-                    peak_mps2: 80.0,
-                },
-                SynthFlat {
-                    axle: 5,
-                    side: Side::Right,
-                    circumference_m: 2.89,
-                    phase_m: 1.9,
-                    peak_mps2: 60.0,
-                },
-            ],
-        )
-    };
+    let tr = SynthTrain::two_car(20.0, 2.0, flatd_dsp::synth::two_flats());
     let r = generate(
         &site,
         std::slice::from_ref(&tr),

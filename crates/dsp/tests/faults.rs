@@ -6,8 +6,8 @@
 //! The fuzzer (`fuzz/`, `cargo +nightly fuzz run analyzer_faults`) drives the same code from
 //! libFuzzer's bytes.
 
-use flatd_dsp::faults::{check_records, decode, faulty_blocks, Fault};
-use flatd_dsp::synth::{generate, two_car_offsets_m, SynthFlat, SynthNoise, SynthTrain};
+use flatd_dsp::faults::{check_records, decode, faulty_blocks, run, Fault};
+use flatd_dsp::synth::{generate, two_flats, SynthFlat, SynthNoise, SynthTrain};
 use flatd_dsp::Analyzer;
 use flatd_types::{Side, Site};
 use rand::{Rng, SeedableRng};
@@ -19,55 +19,40 @@ fn random_faults_never_panic_and_every_record_keeps_its_rules() {
         "/../../config/site-example.toml"
     ))
     .expect("example site");
-    let train = SynthTrain {
-        axle_offsets_m: two_car_offsets_m(),
-        speed_mps: 20.0,
-        accel_mps2: 0.0,
-        stop_below_mps: 0.0,
-        direction: 1,
-        t_axle0_s: 1.0,
-        static_load_n: 65e3,
-        flats: vec![SynthFlat {
+    let train = SynthTrain::two_car(
+        20.0,
+        1.0,
+        vec![SynthFlat {
             axle: 2,
             side: Side::Left,
             circumference_m: 2.8,
             phase_m: 1.1,
             peak_mps2: 800.0,
         }],
-    };
+    );
     let rec = generate(&site, &[train], SynthNoise::default(), 5.5, 7);
     let plain = Analyzer::new(&site, None).expect("plan");
     // The unfaulted recording: every wheel found, so the faults below start from a passage.
-    let mut an = plain.clone();
-    let mut base = Vec::new();
-    for b in rec.blocks(256) {
-        base.extend(an.push(&b));
-    }
-    base.extend(an.finish());
+    let base = run(&plain, &rec.blocks(256));
     assert_eq!(base.len(), 16, "{base:?}");
     check_records(&base).expect("unfaulted");
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(34);
     let (mut n_records, mut n_flagged) = (0, 0);
-    for run in 0..120 {
+    for k in 0..120 {
         let len = rng.random_range(2..40);
         let bytes: Vec<u8> = (0..len).map(|_| rng.random()).collect();
         let (block_len, faults) = decode(&bytes);
         // Blocks of a few hundred samples, as acquisition delivers them, most of the time.
-        let block_len = if run % 4 == 0 {
+        let block_len = if k % 4 == 0 {
             block_len
         } else {
             64 + block_len % 512
         };
         let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, block_len, &faults);
-        let mut an = plain.clone();
-        let mut out = Vec::new();
-        for b in &blocks {
-            out.extend(an.push(b));
-        }
-        out.extend(an.finish());
+        let out = run(&plain, &blocks);
         if let Err(e) = check_records(&out) {
-            panic!("run {run}, bytes {bytes:?}, block length {block_len}, faults {faults:?}: {e}");
+            panic!("run {k}, bytes {bytes:?}, block length {block_len}, faults {faults:?}: {e}");
         }
         n_records += out.len();
         n_flagged += out.iter().filter(|r| !r.flags.is_empty()).count();
@@ -79,31 +64,7 @@ fn random_faults_never_panic_and_every_record_keeps_its_rules() {
 /// The two-car train with two flats of the stuck-sensor cases (`bad_input.rs`): flat axle 2
 /// strikes right over a left-rail sensor, so its quasi-static peak there is bridged.
 fn two_flat_train(site: &Site) -> flatd_dsp::synth::SynthRecording {
-    let train = SynthTrain {
-        axle_offsets_m: two_car_offsets_m(),
-        speed_mps: 20.0,
-        accel_mps2: 0.0,
-        stop_below_mps: 0.0,
-        direction: 1,
-        t_axle0_s: 2.0,
-        static_load_n: 65e3,
-        flats: vec![
-            SynthFlat {
-                axle: 2,
-                side: Side::Left,
-                circumference_m: 2.89,
-                phase_m: 2.5,
-                peak_mps2: 80.0,
-            },
-            SynthFlat {
-                axle: 5,
-                side: Side::Right,
-                circumference_m: 2.89,
-                phase_m: 1.9,
-                peak_mps2: 60.0,
-            },
-        ],
-    };
+    let train = SynthTrain::two_car(20.0, 2.0, two_flats());
     generate(site, &[train], SynthNoise::default(), 9.0, 1)
 }
 
@@ -119,12 +80,7 @@ fn wheels_lost(
     let mut lost = Vec::new();
     for f in faults {
         let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &[*f]);
-        let mut an = plain.clone();
-        let mut out = Vec::new();
-        for b in &blocks {
-            out.extend(an.push(b));
-        }
-        out.extend(an.finish());
+        let out = run(&plain, &blocks);
         check_records(&out).unwrap_or_else(|e| panic!("{f:?}: {e}"));
         let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
         if axles != want {

@@ -1758,10 +1758,12 @@ pub(crate) fn analyse(
                 let mut mw = mask_either(*fc_w, false);
                 // A run of saturated blocks is one clip (split every 8 blocks, 10 ms at 800 Hz),
                 // at its middle. A run longer than `LONG_SATURATION_S` is no strike's clipped
-                // top but a sensor stuck at or beyond its range: its samples are left out of
-                // the fit, with the low-pass' reach either side, instead (two columns every
-                // 10 ms of a stuck second made the fit's normal equations hundreds of columns
-                // wide: 14 times the clean analysis' time, found by the fuzzer, `fuzz/`).
+                // top but a sensor saturating throughout (a gain or interference fault; one
+                // stuck at a level is already out as `stuck`): its samples are left out of the
+                // fit, with the low-pass' reach either side, instead (two columns every 10 ms
+                // of a saturated second made the fit's normal equations hundreds of columns
+                // wide: 14 times the clean analysis' time, found by the fuzzer, `fuzz/`, and
+                // loads 10 % off on that rail, `crates/offline/tests/stuck_sensor.rs`).
                 let reach = ((6.0 / fc_w) * fsd).ceil() as usize + 2;
                 let long = (LONG_SATURATION_S * fsd).ceil() as usize;
                 let mut clips: Vec<Vec<f64>> = vec![Vec::new(); N_CHANNELS];
@@ -2404,8 +2406,9 @@ pub(crate) fn combine_sensors(
 /// limit applied is the larger of this and four times the best in-range wheel's misfit.
 const ONSET_RES_MAX: f64 = 25.0;
 
-/// A sensor saturated for longer than this, s, is stuck at (or beyond) its range, not cutting
-/// the top off a strike: the weighing leaves the run out instead of giving it clip columns.
+/// A sensor saturated for longer than this, s, is failing (saturating throughout), not
+/// cutting the top off a strike: the weighing leaves the run out instead of giving it clip
+/// columns.
 /// A strike's clipped ring-down lasts a few tens of milliseconds (the twin's heaviest flats);
 /// 0.2 s is well clear of it, and the data sets' rows are unchanged by it (session 34).
 const LONG_SATURATION_S: f64 = 0.2;
@@ -2416,8 +2419,10 @@ const LONG_SATURATION_S: f64 = 0.2;
 const STUCK_MIN_S: f64 = 0.01;
 
 /// With five or more working channels, one whose quasi-static noise is over this many times
-/// the channels' median does not set the axle stack's threshold (`passage`). The twin's and
-/// the synthetic recordings' channels lie within a factor of two of each other.
+/// the channels' median does not set the axle stack's threshold (`passage`). Chosen well
+/// above a healthy spread, not fitted: the synthetic channels read within 10 % of each other
+/// (0.0009-0.001 m/s^2), and the twin's data sets (seeds 1 and 2) are row for row unchanged
+/// by the rule, so no healthy twin channel reaches it.
 const QS_NOISE_OUTLIER: f64 = 10.0;
 
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local

@@ -86,24 +86,34 @@ fn bench(c: &mut Criterion) {
             BatchSize::LargeInput,
         )
     });
-    // The same with one sensor stuck beyond its range for 3 s over the passage (a failed
-    // sensor, `flatd_dsp::faults`): until session 34 the weighing gave every 10 ms of it two
-    // columns of its own, and this ran 14 times the clean analysis' time.
-    let stuck = flatd_dsp::faults::faulty_blocks(
-        rec.t0_ns,
-        rec.fs_hz,
-        &rec.channels,
-        1024,
-        &[flatd_dsp::faults::Fault::Stuck {
-            channel: 4,
-            at: 0.2,
-            len: 3.0 / 9.0,
-            value: 5000.0,
-        }],
-    );
-    g.bench_function(
-        "whole_recording_push_finish_with_strike_stuck_sensor",
-        |b| {
+    // The same with one faulty sensor (`flatd_dsp::faults`):
+    // - stuck beyond its range for 3 s over the passage (a failed sensor): until session 34 the
+    //   weighing gave every 10 ms of it two columns of its own, and this ran 14 times the clean
+    //   analysis' time;
+    // - its polarity reversed (mounted upside down or wired backwards): since session 35 the
+    //   channel check finds it and the window is analysed again without it (until then this
+    //   lost the flat axle 2, and `k == 16` failed).
+    for (name, fault) in [
+        (
+            "whole_recording_push_finish_with_strike_stuck_sensor",
+            flatd_dsp::faults::Fault::Stuck {
+                channel: 4,
+                at: 0.2,
+                len: 3.0 / 9.0,
+                value: 5000.0,
+            },
+        ),
+        (
+            "whole_recording_push_finish_with_strike_reversed_sensor",
+            flatd_dsp::faults::Fault::Gain {
+                channel: 4,
+                gain: -1.0,
+            },
+        ),
+    ] {
+        let faulty =
+            flatd_dsp::faults::faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &[fault]);
+        g.bench_function(name, |b| {
             b.iter_batched(
                 || {
                     let mut an = Analyzer::new(&site, None).expect("plan");
@@ -113,7 +123,7 @@ fn bench(c: &mut Criterion) {
                 },
                 |mut an| {
                     let mut k = 0;
-                    for bl in &stuck {
+                    for bl in &faulty {
                         k += an.push(bl).len();
                     }
                     k += an.finish().len();
@@ -122,8 +132,8 @@ fn bench(c: &mut Criterion) {
                 },
                 BatchSize::LargeInput,
             )
-        },
-    );
+        });
+    }
     // Ingest alone: the same samples with the analysis of the passage taken out (quiet copy).
     let quiet = generate(&site, &[], SynthNoise::default(), 9.0, 2);
     let qblocks = quiet.blocks(1024);

@@ -156,6 +156,24 @@ pub(crate) fn analyse(
     train_index: u32,
     forced: bool,
 ) -> PassageAnalysis {
+    analyse_leaving_out(plan, rings, events, tb, d0, d1, train_index, forced, &[])
+}
+
+/// [`analyse`] with channels `left_out` (channel, why) treated as dead: the channels whose
+/// quasi-static signatures disagree with the others' (`channel_agreement`) are left out and
+/// the window analysed again.
+#[allow(clippy::too_many_arguments)]
+fn analyse_leaving_out(
+    plan: &Plan,
+    rings: &Rings,
+    events: &[StoredEvent],
+    tb: TimeBase,
+    d0: u64,
+    d1: u64,
+    train_index: u32,
+    forced: bool,
+    left_out: &[(usize, String)],
+) -> PassageAnalysis {
     let d = plan.d;
     let fs = plan.fs_hz;
     let fsd = plan.fs_dec_hz;
@@ -191,7 +209,6 @@ pub(crate) fn analyse(
         let mut n_nan = 0usize;
         let mut last = 0.0f64;
         let mut env_sum = 0.0;
-        let mut n_sat = 0usize;
         for k in 0..nd {
             let slot = rings.dec_index(d0 + k as u64);
             let m = rings.dmean[c][slot];
@@ -211,9 +228,7 @@ pub(crate) fn analyse(
             }
             bad[c][k] = fl & 1 != 0 || !m.is_finite();
             satd[c][k] = fl & 2 != 0;
-            n_sat += usize::from(fl & 2 != 0);
         }
-        let _ = n_sat;
         if n_nan * 2 > nd {
             dead[c] = true;
             dead_why[c] = format!("{} of {} blocks without data", n_nan, nd);
@@ -255,6 +270,16 @@ pub(crate) fn analyse(
             }
         }
     }
+    // Saturated (and not stuck: a sensor stuck beyond its range is left out as stuck above) in
+    // more than half of the window, which starts and ends on quiet track: a sensor far too
+    // sensitive or a failed amplifier, not strikes (session 35).
+    for c in 0..N_CHANNELS {
+        let n_sat = (0..nd).filter(|k| satd[c][*k] && !stuck[c][*k]).count();
+        if !dead[c] && n_sat * 2 > nd {
+            dead[c] = true;
+            dead_why[c] = format!("saturated in {n_sat} of {nd} blocks of the window");
+        }
+    }
     for e in events {
         if e.i_end <= i_w0 || e.i_start >= i_w1 {
             continue;
@@ -283,6 +308,13 @@ pub(crate) fn analyse(
                 }
             }
             _ => {}
+        }
+    }
+    for (c, why) in left_out {
+        if *c < N_CHANNELS && !dead[*c] {
+            dead[*c] = true;
+            dead_why[*c] = why.clone();
+            pa.notes.push(format!("channel {c}: {why}"));
         }
     }
     // A channel far quieter than its rail neighbours is dead (disconnected sensor with noise).
@@ -721,6 +753,60 @@ pub(crate) fn analyse(
             .map(|c| f64::from(dir) * (plan.sensor_x_m[*c] - x_ref) / v * fsd)
             .collect()
     };
+    // ---- every channel against the others, at the train's speed ---------------------------
+    // The stack tolerates one outlying channel (the second-lowest value with five or more), and
+    // a flat striking right over a sensor, bridged out of this band, already takes that
+    // tolerance near its axle: a channel with its polarity reversed, or ten times too
+    // sensitive, then hid that axle (session 34's known limit, `flatd_dsp::faults`). Such a
+    // channel is found here, by its signatures against the median of the other channels'
+    // in the train's frame, axle by axle (`channel_agreement`), left out like a dead one, and
+    // the window analysed again without it. On the twin's trains in the test suite (334
+    // passages checked, session 35) no sound channel was left out: their gains lay within
+    // 0.67-1.30 of the median channel's and they shared its sign at 80 % or more of the axles;
+    // both twin data sets came out row for row as before.
+    if working.len() >= 4 {
+        // Signatures closer than 0.5 m are one axle's (axles are 1.1 m apart or more).
+        let merge = ((0.5 / v0) * fsd).round() as usize;
+        let agree = channel_agreement(&zs, &ms0, &shifts_at(v0), merge);
+        let mut agrees: Vec<f64> = agree.iter().flatten().map(|a| a.0).collect();
+        let mut gains: Vec<f64> = agree.iter().flatten().map(|a| a.1).collect();
+        let (med_agree, med_gain) = (median(&mut agrees), median(&mut gains));
+        let mut more: Vec<(usize, String)> = Vec::new();
+        // Only against signatures that line up.
+        if med_agree > AGREE_MIN_SHARE && med_gain > 0.0 {
+            for (&c, a) in working.iter().zip(&agree) {
+                let Some((share, gain)) = *a else { continue };
+                let rel = gain / med_gain;
+                if share < 1.0 - AGREE_MIN_SHARE {
+                    more.push((
+                        c,
+                        format!(
+                            "polarity reversed: its quasi-static signatures have the other \
+                             sensors' sign at {:.0} % of the axles (the median channel at \
+                             {:.0} %); left out",
+                            100.0 * share,
+                            100.0 * med_agree
+                        ),
+                    ));
+                } else if share > AGREE_MIN_SHARE
+                    && !(1.0 / AGREE_MAX_GAIN..=AGREE_MAX_GAIN).contains(&rel)
+                {
+                    more.push((
+                        c,
+                        format!(
+                            "gain {rel:.2} times the other sensors' (the median ratio of its \
+                             quasi-static signatures to theirs); left out"
+                        ),
+                    ));
+                }
+            }
+        }
+        if !more.is_empty() && working.len() - more.len() >= 3 {
+            let mut all = left_out.to_vec();
+            all.extend(more);
+            return analyse_leaving_out(plan, rings, events, tb, d0, d1, train_index, forced, &all);
+        }
+    }
     let j_at =
         |v: f64, st: &mut Vec<f64>| -> f64 { stack_energy(&zs, &ms0, &shifts_at(v), 1.0, kth, st) };
     // Within the strikes' window when there is one (and the coarse speed is in it).
@@ -2425,6 +2511,24 @@ const STUCK_MIN_S: f64 = 0.01;
 /// by the rule, so no healthy twin channel reaches it.
 const QS_NOISE_OUTLIER: f64 = 10.0;
 
+/// The channel check (`channel_agreement`) needs this many axle signatures: a flat's ring-down
+/// can sit on one axle's signature of a sensor (a twin bogie, two axles with one flat, gave a
+/// gain of 5 on a sound channel), and the median over four or more axles outvotes it.
+const AGREE_MIN_AXLES: usize = 4;
+
+/// A channel whose quasi-static signatures have the other channels' sign (in the train's
+/// frame, at its speed: `channel_agreement`) at fewer than 1 - this of the axles has its
+/// polarity reversed (a reversed channel measures 0 %); the check runs only when the median
+/// channel shares the sign at more than this (below about 9 m/s the signatures are weak and
+/// it often does not).
+const AGREE_MIN_SHARE: f64 = 0.8;
+
+/// A channel whose signatures follow the others' (sign shared at more than
+/// `AGREE_MIN_SHARE`) at a gain outside 1 / this to this times the channels' median gain is
+/// wrongly scaled (a wrong sensitivity or range setting, or clipped far inside its range).
+/// Sound channels: 0.67-1.30; ten times too sensitive: 9.8-10.6 (session 35).
+const AGREE_MAX_GAIN: f64 = 3.0;
+
 /// Blanking of bursts for the quasi-static band: first-difference energy over its local
 /// background (the impact statistic before the burst band).
 const BLANK_RATIO: f64 = 6.0;
@@ -2705,6 +2809,95 @@ fn filt_working_pair(
         }
         ys
     })
+}
+
+/// How each channel's series agrees with the others' in the train's frame at `shifts` (as in
+/// [`stack_kth`]). The reference is the median of the other channels' values (at least three
+/// unmasked); its signatures are its runs above a quarter of its 99th percentile, runs less
+/// than `merge` instants apart joined (one per axle), and each signature's ratio is the median
+/// of the channel's value over the reference's along it. Per channel of `zs`: the share of
+/// the signatures whose ratio is positive, and the median ratio (its gain). Axle by axle and
+/// by medians, not least squares over the window: a flat striking as its wheel passes a
+/// sensor leaves its ring-down in that channel at that axle's signature, 2-5 times the
+/// signature on the twin's bogies. `None` with fewer than `AGREE_MIN_AXLES` signatures.
+fn channel_agreement(
+    zs: &[&[f64]],
+    masks: &[&[bool]],
+    shifts: &[f64],
+    merge: usize,
+) -> Vec<Option<(f64, f64)>> {
+    let m = zs.len().min(N_CHANNELS);
+    let n = zs.first().map_or(0, |z| z.len());
+    let Some((lo, hi, base)) = stack_span(shifts, n) else {
+        return vec![None; m];
+    };
+    // (instant, value, reference) per channel.
+    let mut pairs: Vec<Vec<(usize, f64, f64)>> = vec![Vec::new(); m];
+    let mut vals = [f64::NAN; N_CHANNELS];
+    let mut others = [0.0f64; N_CHANNELS];
+    for k in lo..=hi {
+        for (i, z) in zs.iter().take(m).enumerate() {
+            let (b, w) = base[i];
+            let j = (k as isize + b) as usize;
+            vals[i] = if masks[i][j] || masks[i][j + 1] {
+                f64::NAN
+            } else {
+                z[j] * (1.0 - w) + z[j + 1] * w
+            };
+        }
+        for (i, p) in pairs.iter_mut().enumerate() {
+            if vals[i].is_nan() {
+                continue;
+            }
+            let mut no = 0;
+            for (j, v) in vals.iter().take(m).enumerate() {
+                if j != i && !v.is_nan() {
+                    others[no] = *v;
+                    no += 1;
+                }
+            }
+            if no < 3 {
+                continue;
+            }
+            others[..no].sort_unstable_by(f64::total_cmp);
+            p.push((k, vals[i], 0.5 * (others[(no - 1) / 2] + others[no / 2])));
+        }
+    }
+    let mut buf = Vec::new();
+    pairs
+        .iter()
+        .map(|p| {
+            buf.clear();
+            buf.extend(p.iter().map(|q| q.2));
+            let thr = 0.25 * quantile(&mut buf, 0.99);
+            if thr.is_nan() || thr <= 0.0 {
+                return None;
+            }
+            // Per signature: its median ratio.
+            let mut per_axle: Vec<f64> = Vec::new();
+            let mut run: Vec<f64> = Vec::new();
+            let mut last = None;
+            for &(k, z, r) in p.iter().filter(|q| q.2 > thr) {
+                if last.is_some_and(|l| k > l + merge) {
+                    if run.len() >= 3 {
+                        per_axle.push(median(&mut run));
+                    }
+                    run.clear();
+                }
+                run.push(z / r);
+                last = Some(k);
+            }
+            if run.len() >= 3 {
+                per_axle.push(median(&mut run));
+            }
+            if per_axle.len() < AGREE_MIN_AXLES {
+                return None;
+            }
+            let positive =
+                per_axle.iter().filter(|g| **g > 0.0).count() as f64 / per_axle.len() as f64;
+            Some((positive, median(&mut per_axle)))
+        })
+        .collect()
 }
 
 /// Energy of the stack's positive part: how strongly the channels line up at these shifts.

@@ -9,7 +9,7 @@
 use flatd_dsp::faults::{check_records, decode, faulty_blocks, run, Fault};
 use flatd_dsp::synth::{generate, two_flats, SynthFlat, SynthNoise, SynthTrain};
 use flatd_dsp::Analyzer;
-use flatd_types::{Side, Site};
+use flatd_types::{FlagCode, Side, Site};
 use rand::{Rng, SeedableRng};
 
 #[test]
@@ -92,10 +92,11 @@ fn wheels_lost(
 
 /// One faulty channel of six loses no wheel: on every channel, stuck beyond its range while
 /// the train passes, NaN over a third of the recording, clipped at 1 m/s^2, or dead (gain 0):
-/// the two-car train with two flats still gives its 16 wheels, in order, each once. And a
-/// channel a million times too sensitive (saturating throughout) no longer hides the whole
-/// train: until session 34 its noise set the axle stack's threshold and no axle was found
-/// on any channel (0 records); its remaining cost is below.
+/// the two-car train with two flats still gives its 16 wheels, in order, each once. So does a
+/// channel a million times too sensitive (saturating throughout): until session 34 its noise
+/// set the axle stack's threshold and no axle was found on any channel (0 records); until
+/// session 35 it still lost the flat axle 2 of this train when on channels 1-3 (a channel
+/// saturated in most of the window is now dead).
 #[test]
 fn one_faulty_channel_loses_no_wheel() {
     let site = Site::from_file(concat!(
@@ -124,33 +125,24 @@ fn one_faulty_channel_loses_no_wheel() {
                     level: 1.0,
                 },
                 Fault::Gain { channel, gain: 0.0 },
+                Fault::Gain { channel, gain: 1e6 },
             ]
         })
         .collect();
     let lost = wheels_lost(&site, &rec, &faults);
     assert!(lost.is_empty(), "{}", lost.join("\n"));
-    // A wild channel: at most the one axle below, never the train.
-    let wild: Vec<Fault> = (0..6)
-        .map(|channel| Fault::Gain { channel, gain: 1e6 })
-        .collect();
-    for l in wheels_lost(&site, &rec, &wild) {
-        assert!(
-            l.contains("axles [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6]"),
-            "{l}"
-        );
-    }
 }
 
-/// KNOWN LIMIT (session 34, not fixed): one channel with its polarity reversed (channels 3-5)
-/// or ten (or a million) times too sensitive (channels 1-3) loses one axle of this train, the
-/// flat axle 2, and renumbers the axles after it. The axle stack (the second-lowest channel
-/// value with five or more channels) tolerates one outlying channel; the flat's strike right
-/// over a left-rail sensor, bridged out of the quasi-static band, takes that tolerance, and
-/// the faulty channel then hides the axle. A per-channel polarity and gain check against the
-/// stack at the train's speed (flip or leave out the channel, and flag it) is the next step.
-/// Ignored so that the suite passes; run it with `--ignored` to see what is still lost.
+/// One channel with its polarity reversed or ten times too sensitive loses no wheel, and the
+/// wheels of its rail say why. Until session 35 either lost the flat axle 2 of this train
+/// (channels 3-5 reversed, channels 1-3 ten times too sensitive) and renumbered the axles
+/// after it: the axle stack (the second-lowest channel value with five or more channels)
+/// tolerates one outlying channel, and the flat's strike right over a left-rail sensor,
+/// bridged out of the quasi-static band, already takes that tolerance there. Now each
+/// channel's quasi-static signatures are checked against the others' at the train's speed,
+/// and a channel that disagrees is left out like a dead one. Every wheel of its rail carries
+/// `channel_dead` for it, naming the fault; the other rail's wheels do not.
 #[test]
-#[ignore]
 fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
     let site = Site::from_file(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -158,9 +150,48 @@ fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
     ))
     .expect("example site");
     let rec = two_flat_train(&site);
-    let faults: Vec<Fault> = (0..6)
-        .flat_map(|channel| [-1.0, 10.0, 1e6].map(|gain| Fault::Gain { channel, gain }))
-        .collect();
-    let lost = wheels_lost(&site, &rec, &faults);
-    assert!(lost.is_empty(), "{}", lost.join("\n"));
+    let plain = Analyzer::new(&site, None).expect("plan");
+    // The sound recording: no channel is left out.
+    let base = run(&plain, &rec.blocks(1024));
+    assert_eq!(base.len(), 16);
+    assert!(
+        base.iter()
+            .all(|r| r.flags.iter().all(|f| f.code != FlagCode::ChannelDead)),
+        "{base:?}"
+    );
+    let mut wrong = Vec::new();
+    for channel in 0..6usize {
+        let rail = site
+            .sensors
+            .iter()
+            .find(|s| s.channel == channel)
+            .expect("six channels")
+            .rail;
+        for (gain, says) in [(-1.0, "polarity reversed"), (10.0, "gain"), (0.1, "gain")] {
+            let f = Fault::Gain { channel, gain };
+            let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &[f]);
+            let out = run(&plain, &blocks);
+            check_records(&out).unwrap_or_else(|e| panic!("{f:?}: {e}"));
+            let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
+            let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
+            if axles != want {
+                wrong.push(format!("{f:?}: axles {axles:?}"));
+                continue;
+            }
+            for r in &out {
+                let flagged = r.flags.iter().any(|q| {
+                    q.code == FlagCode::ChannelDead
+                        && q.channel.map(usize::from) == Some(channel)
+                        && q.detail.contains(says)
+                });
+                if flagged != (r.side == rail) {
+                    wrong.push(format!(
+                        "{f:?}: axle {} {:?} flagged {flagged}: {:?}",
+                        r.axle_index, r.side, r.flags
+                    ));
+                }
+            }
+        }
+    }
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }

@@ -1,12 +1,14 @@
 //! A failed sensor over a whole passage with the product's analyzer (bogie release, the
 //! shipped corrections, the FE strike transfer and the weighing): stuck beyond its range, or
 //! saturating throughout (a million times too sensitive). Every wheel is still reported, the
-//! channel is named on its rail's records (`channel_dead` "stuck", or `saturated`), and
-//! those wheels are weighed from the rail's two other sensors, close to what the clean
-//! recording gives. Until session 34 the weighing gave every 10 ms of a saturated run two
-//! columns of its own (a strike's clipped top), and a stuck-high second made the fit hundreds
-//! of columns wide (14x the analysis time, `fuzz/README.md`); now a stuck run is left out as
-//! stuck, and a saturated run over `LONG_SATURATION_S` is left out of the fit.
+//! channel is named on its rail's records (`channel_dead` "stuck", or "saturated in": since
+//! session 35 a channel saturated in most of the window is left out of the passage; until
+//! then it was flagged `saturated`), and those wheels are weighed from the rail's two other
+//! sensors, close to what the clean recording gives. Until session 34 the weighing gave every
+//! 10 ms of a saturated run two columns of its own (a strike's clipped top), and a stuck-high
+//! second made the fit hundreds of columns wide (14x the analysis time, `fuzz/README.md`); now
+//! a stuck run is left out as stuck, a channel saturated in most of the window is left out,
+//! and a shorter saturated run over `LONG_SATURATION_S` is left out of the fit.
 
 use flatd_dsp::faults::{check_records, faulty_blocks, run, Fault};
 use flatd_dsp::synth::{generate, SynthNoise, SynthTrain};
@@ -56,8 +58,8 @@ fn a_failed_sensor_is_left_out_and_its_rail_still_weighed() {
                 channel: usize::from(stuck_ch),
                 gain: 1e6,
             },
-            FlagCode::Saturated,
-            "range limit",
+            FlagCode::ChannelDead,
+            "saturated in",
         ),
     ];
     assert_eq!(clean.len(), 16);

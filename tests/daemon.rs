@@ -115,6 +115,25 @@ fn run_daemon(site: &Path, journal: &Path, speed: f64) -> Child {
         .unwrap()
 }
 
+/// The daemon recording with channel `ch` negated (a sensor wired backwards), written to `out`.
+fn with_channel_reversed(out: &Path, ch: usize) {
+    use flatd_acquire::recording::{RecordingItem, RecordingReader, RecordingWriter};
+    let mut rd = RecordingReader::open(recording()).unwrap();
+    let site = rd.site().clone();
+    let mut w = RecordingWriter::create(out, &site).unwrap();
+    while let Some(item) = rd.next_item().unwrap() {
+        match item {
+            RecordingItem::Block(mut b) => {
+                b.channels[ch].iter_mut().for_each(|x| *x = -*x);
+                w.write_block(&b).unwrap();
+            }
+            RecordingItem::Truth(t) => w.write_truth(&t).unwrap(),
+            _ => {}
+        }
+    }
+    w.finish().unwrap();
+}
+
 fn journal_ids(journal: &Path) -> Vec<String> {
     if !journal.exists() {
         return Vec::new();
@@ -219,6 +238,65 @@ fn live_run_delivers_every_record_and_alert_and_a_frozen_subscriber_stalls_nothi
         took < Duration::from_secs(30),
         "daemon took {took:?} with a frozen subscriber"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A sensor wired backwards (channel 4, right rail): the daemon leaves it out of the passages,
+/// every wheel still arrives, each right wheel's record flags it, and the health it publishes
+/// names the sensor `inconsistent` while staying fit to judge. Until session 35 the sensor's
+/// health stayed `ok` (its samples look like any sensor's), and the DSP could lose the axle
+/// next to a flat.
+#[test]
+fn a_sensor_wired_backwards_is_left_out_and_its_health_is_inconsistent() {
+    let (dir, site, _id) = test_site("reversed");
+    let rec = dir.join("reversed.mcap");
+    with_channel_reversed(&rec, 4);
+    let sub = spawn_subscriber(&site);
+    std::thread::sleep(Duration::from_millis(500));
+    let mut daemon = Command::new(FLATD)
+        .args(["run", "--config"])
+        .arg(&site)
+        .arg("--mcap")
+        .arg(&rec)
+        .args(["--speed", "4", "--exit-at-end", "--journal"])
+        .arg(dir.join("journal"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let st = wait_exit(&mut daemon, Duration::from_secs(60));
+    assert!(st.success(), "daemon exit {st:?}");
+    std::thread::sleep(Duration::from_millis(500));
+    let got = stop_and_collect(sub);
+    let expected = replay_records();
+    let records: Vec<&serde_json::Value> = got.iter().filter(|v| v["kind"] == "record").collect();
+    assert_eq!(records.len(), expected.len(), "every wheel record arrives");
+    for (r, e) in records.iter().zip(&expected) {
+        for k in ["train_index", "axle_index", "side", "impact_detected"] {
+            assert_eq!(r[k], e[k], "field {k}: reversed {r} vs clean replay {e}");
+        }
+        // (The bus carries a flag's code and channel; its detail is in the journal and in
+        // `flatd replay --json`, and the health below says why.)
+        let says = r["flags"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .any(|f| f["code"] == "channel_dead" && f["channel"] == 4);
+        assert_eq!(says, r["side"] == "right", "{r}");
+    }
+    let health: Vec<&serde_json::Value> = got.iter().filter(|v| v["kind"] == "health").collect();
+    let last = health.last().expect("a health report");
+    assert_eq!(last["sensors"][4], "inconsistent", "{last}");
+    assert!(
+        last["detail"]
+            .as_str()
+            .is_some_and(|d| d.contains("polarity reversed")),
+        "{last}"
+    );
+    assert_eq!(last["fit_to_judge"], true, "{last}");
+    for c in [0, 1, 2, 3, 5] {
+        assert_eq!(last["sensors"][c], "ok", "{last}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

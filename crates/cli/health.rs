@@ -1,8 +1,13 @@
 //! Detector health for the daemon: the state of each sensor (ok, dead, saturated, noisy,
 //! drifting) over one-second windows, and whether the detector is fit to judge (at least two
-//! working sensors on each rail). Pure: a function of the blocks it is fed.
+//! working sensors on each rail); and (since session 35) `inconsistent` for a sensor whose
+//! signals disagreed with the other sensors' over a train, from the wheel records the DSP
+//! gave (`observe`). Pure: a function of the blocks and records it is fed.
 
-use flatd_types::{DetectorHealth, QualityKind, SampleBlock, SensorState, Side, Site, N_CHANNELS};
+use flatd_types::{
+    DetectorHealth, FlagCode, QualityKind, SampleBlock, SensorState, Side, Site, WheelRecord,
+    N_CHANNELS,
+};
 
 /// Per-channel statistics of the current window.
 #[derive(Debug, Clone, Copy, Default)]
@@ -29,9 +34,21 @@ pub struct HealthMonitor {
     /// RMS of the last windows per channel (ring), m/s^2.
     recent_rms: [[f64; RECENT]; N_CHANNELS],
     recent_at: usize,
+    /// The sample windows' verdict: states and reasons.
+    sample_states: [SensorState; N_CHANNELS],
+    sample_why: Vec<String>,
+    /// Per channel, the detail of the last `channel_dead` flag saying it disagreed with the
+    /// other sensors (`flatd_dsp::passage::DISAGREES`), and the axles (train, axle) of its rail
+    /// seen since without that flag.
+    inconsistent: [Option<String>; N_CHANNELS],
+    agreed_since: [Vec<(u32, u32)>; N_CHANNELS],
     current: DetectorHealth,
     t_ns: i64,
 }
+
+/// A channel's `inconsistent` state clears after this many axles of its rail without the flag
+/// (the DSP's gain check needs four axle signatures).
+const CLEAR_MIN_AXLES: usize = 4;
 
 impl HealthMonitor {
     /// A monitor for the site's sensors; every sensor starts `ok`.
@@ -50,6 +67,10 @@ impl HealthMonitor {
             floor_rms: [f64::INFINITY; N_CHANNELS],
             recent_rms: [[f64::INFINITY; RECENT]; N_CHANNELS],
             recent_at: 0,
+            sample_states: [SensorState::Ok; N_CHANNELS],
+            sample_why: Vec::new(),
+            inconsistent: Default::default(),
+            agreed_since: Default::default(),
             current: DetectorHealth {
                 t_ns: 0,
                 sensors: [SensorState::Ok; N_CHANNELS],
@@ -155,6 +176,61 @@ impl HealthMonitor {
         }
         self.win = [Window::default(); N_CHANNELS];
         self.recent_at = (self.recent_at + 1) % RECENT;
+        self.sample_states = states;
+        self.sample_why = why;
+        self.compose()
+    }
+
+    /// Takes wheel records from the DSP, in their order. A channel that its rail's records flag
+    /// as left out because it disagreed with the other sensors (polarity reversed or a wrong
+    /// gain: `channel_dead` with `flatd_dsp::passage::DISAGREES`) becomes `inconsistent`, and
+    /// stays so until four axles of its rail come without that flag (a sensor put right).
+    /// Returns the new health when a sensor's state changed.
+    pub fn observe(&mut self, records: &[&WheelRecord]) -> Option<DetectorHealth> {
+        if records.is_empty() {
+            return None;
+        }
+        for r in records {
+            for c in 0..N_CHANNELS {
+                if self.side[c] != r.side {
+                    continue;
+                }
+                let flag = r.flags.iter().find(|f| {
+                    f.code == FlagCode::ChannelDead
+                        && f.channel.map(usize::from) == Some(c)
+                        && f.detail.contains(flatd_dsp::passage::DISAGREES)
+                });
+                if let Some(f) = flag {
+                    self.inconsistent[c] = Some(f.detail.clone());
+                    self.agreed_since[c].clear();
+                } else if self.inconsistent[c].is_some() {
+                    let a = (r.train_index, r.axle_index);
+                    if !self.agreed_since[c].contains(&a) {
+                        self.agreed_since[c].push(a);
+                    }
+                    if self.agreed_since[c].len() >= CLEAR_MIN_AXLES {
+                        self.inconsistent[c] = None;
+                        self.agreed_since[c].clear();
+                    }
+                }
+            }
+        }
+        self.compose()
+    }
+
+    /// The current health from the sample windows' verdict and the records' (a sample-based
+    /// fault wins: a dead sensor is dead first); the new health when it changed.
+    fn compose(&mut self) -> Option<DetectorHealth> {
+        let mut states = self.sample_states;
+        let mut why = self.sample_why.clone();
+        for (c, (state, d)) in states.iter_mut().zip(&self.inconsistent).enumerate() {
+            if let (SensorState::Ok, Some(d)) = (*state, d) {
+                *state = SensorState::Inconsistent;
+                why.push(format!(
+                    "channel {c} inconsistent over the last train ({d})"
+                ));
+            }
+        }
         let ok_on = |side: Side| {
             (0..N_CHANNELS)
                 .filter(|&c| self.side[c] == side && states[c] == SensorState::Ok)
@@ -264,5 +340,87 @@ mod tests {
             .unwrap();
         assert_eq!(d.sensors[4], SensorState::Drifting);
         assert_eq!(d.sensors[3], SensorState::Ok);
+    }
+
+    /// Four axles' records, both wheels each; the right rail's carry `flags`.
+    fn train(flags: Vec<flatd_types::QualityFlag>) -> Vec<WheelRecord> {
+        let mut out = Vec::new();
+        for axle_index in 0..4 {
+            for side in [Side::Left, Side::Right] {
+                out.push(WheelRecord {
+                    train_index: 0,
+                    axle_index,
+                    side,
+                    bogie_index: Some(axle_index / 2),
+                    vehicle_index: Some(axle_index / 4),
+                    vehicle_id: None,
+                    speed_mps: 20.0,
+                    passage_time_ns: 1_000_000_000 + i64::from(axle_index) * 100_000_000,
+                    direction: Some(1),
+                    impact_detected: false,
+                    impact_time_ns: None,
+                    impact_position_m: None,
+                    features: None,
+                    sensor_features: Vec::new(),
+                    corrected_features: None,
+                    severity: None,
+                    static_load_est_n: None,
+                    static_load_ext_n: None,
+                    strike_force_n: None,
+                    strike_unloading_n: None,
+                    estimate: None,
+                    flags: if side == Side::Right {
+                        flags.clone()
+                    } else {
+                        Vec::new()
+                    },
+                });
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_sensor_the_dsp_left_out_for_disagreeing_is_inconsistent_until_four_axles_agree() {
+        let mut h = HealthMonitor::new(&site());
+        h.push(&block(0, noise));
+        let left_out = flatd_types::QualityFlag {
+            code: FlagCode::ChannelDead,
+            channel: Some(4),
+            detail: format!(
+                "channel 4 left out of this passage: {}: polarity reversed (...)",
+                flatd_dsp::passage::DISAGREES
+            ),
+        };
+        let bad = train(vec![left_out.clone()]);
+        let got = h
+            .observe(&bad.iter().collect::<Vec<_>>())
+            .expect("a change");
+        assert_eq!(got.sensors[4], SensorState::Inconsistent);
+        assert!(got.detail.contains("polarity reversed"), "{}", got.detail);
+        assert!(got.fit_to_judge, "two right sensors remain");
+        // The sample windows keep it: the state comes from the records.
+        let again = h.push(&block(1_000_000_000, noise));
+        assert!(again.is_none(), "{again:?}");
+        assert_eq!(h.current().sensors[4], SensorState::Inconsistent);
+        // A dead channel (another cause) does not make it inconsistent.
+        let dead = flatd_types::QualityFlag {
+            detail: "channel 3 left out of this passage: 3512 of 3512 blocks without data".into(),
+            channel: Some(3),
+            ..left_out.clone()
+        };
+        h.observe(&train(vec![left_out, dead]).iter().collect::<Vec<_>>());
+        assert_eq!(h.current().sensors[3], SensorState::Ok);
+        // The sensor put right: a bogie's records (two axles) without the flag are not yet
+        // enough, the next bogie's are.
+        let clean = train(vec![]);
+        let (first, second) = clean.split_at(4);
+        assert!(h.observe(&first.iter().collect::<Vec<_>>()).is_none());
+        assert_eq!(h.current().sensors[4], SensorState::Inconsistent);
+        let fixed = h
+            .observe(&second.iter().collect::<Vec<_>>())
+            .expect("a change");
+        assert_eq!(fixed.sensors[4], SensorState::Ok);
+        assert_eq!(fixed.detail, "all sensors ok");
     }
 }

@@ -677,6 +677,12 @@ fn analysis_thread(
                 if !outs.is_empty() {
                     tracing::info!(wheels = outs.len(), "passage analysed");
                     log_identity(&mut pipeline);
+                    // A sensor the passage left out for disagreeing with the others.
+                    let recs: Vec<&flatd_types::WheelRecord> =
+                        outs.iter().map(|o| &o.record).collect();
+                    if let Some(h) = health.observe(&recs) {
+                        let _ = tx.send(Deliver::Health(h));
+                    }
                 }
                 let any = !outs.is_empty();
                 for mut out in outs {

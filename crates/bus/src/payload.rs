@@ -313,12 +313,16 @@ pub fn flag_code_from_u8(v: u8) -> Result<FlagCode, BusError> {
         })
 }
 
-const SENSOR_STATES: [SensorState; 5] = [
+/// Wire codes of the sensor states: their index. `Inconsistent` (5) came in session 35 without
+/// a format change (the layout is the same); a reader older than that rejects it as an unknown
+/// state, by name.
+const SENSOR_STATES: [SensorState; 6] = [
     SensorState::Ok,
     SensorState::Dead,
     SensorState::Saturated,
     SensorState::Noisy,
     SensorState::Drifting,
+    SensorState::Inconsistent,
 ];
 
 fn sensor_to_u8(s: SensorState) -> u8 {
@@ -738,7 +742,7 @@ pub(crate) mod tests {
                 SensorState::Saturated,
                 SensorState::Noisy,
                 SensorState::Drifting,
-                SensorState::Ok,
+                SensorState::Inconsistent,
             ],
             fit_to_judge: false,
             detail: "left rail: 2 of 3 sensors dead".into(),

@@ -769,33 +769,42 @@ fn analyse_leaving_out(
         let merge = ((0.5 / v0) * fsd).round() as usize;
         let agree = channel_agreement(&zs, &ms0, &shifts_at(v0), merge);
         let mut agrees: Vec<f64> = agree.iter().flatten().map(|a| a.0).collect();
-        let mut gains: Vec<f64> = agree.iter().flatten().map(|a| a.1).collect();
+        let mut gains: Vec<f64> = agree
+            .iter()
+            .flatten()
+            .filter(|a| a.2 >= AGREE_MIN_AXLES_GAIN)
+            .map(|a| a.1)
+            .collect();
         let (med_agree, med_gain) = (median(&mut agrees), median(&mut gains));
         let mut more: Vec<(usize, String)> = Vec::new();
         // Only against signatures that line up.
-        if med_agree > AGREE_MIN_SHARE && med_gain > 0.0 {
+        if med_agree > AGREE_MIN_SHARE {
             for (&c, a) in working.iter().zip(&agree) {
-                let Some((share, gain)) = *a else { continue };
+                let Some((share, gain, n_axles)) = *a else {
+                    continue;
+                };
                 let rel = gain / med_gain;
                 if share < 1.0 - AGREE_MIN_SHARE {
                     more.push((
                         c,
                         format!(
-                            "polarity reversed: its quasi-static signatures have the other \
-                             sensors' sign at {:.0} % of the axles (the median channel at \
-                             {:.0} %); left out",
+                            "{DISAGREES}: polarity reversed (its quasi-static signatures \
+                             have the others' sign at {:.0} % of the axles, the median channel \
+                             at {:.0} %); left out",
                             100.0 * share,
                             100.0 * med_agree
                         ),
                     ));
                 } else if share > AGREE_MIN_SHARE
+                    && n_axles >= AGREE_MIN_AXLES_GAIN
+                    && med_gain > 0.0
                     && !(1.0 / AGREE_MAX_GAIN..=AGREE_MAX_GAIN).contains(&rel)
                 {
                     more.push((
                         c,
                         format!(
-                            "gain {rel:.2} times the other sensors' (the median ratio of its \
-                             quasi-static signatures to theirs); left out"
+                            "{DISAGREES}: gain {rel:.2} times theirs (the median ratio of \
+                             its quasi-static signatures to theirs); left out"
                         ),
                     ));
                 }
@@ -1975,7 +1984,7 @@ fn analyse_leaving_out(
                     flags.push(flag(
                         FlagCode::ChannelDead,
                         Some(c),
-                        format!("channel {c} dead in this passage: {}", dead_why[c]),
+                        format!("channel {c} left out of this passage: {}", dead_why[c]),
                     ));
                 }
             }
@@ -2511,10 +2520,21 @@ const STUCK_MIN_S: f64 = 0.01;
 /// by the rule, so no healthy twin channel reaches it.
 const QS_NOISE_OUTLIER: f64 = 10.0;
 
-/// The channel check (`channel_agreement`) needs this many axle signatures: a flat's ring-down
-/// can sit on one axle's signature of a sensor (a twin bogie, two axles with one flat, gave a
-/// gain of 5 on a sound channel), and the median over four or more axles outvotes it.
-const AGREE_MIN_AXLES: usize = 4;
+/// Starts the detail of a channel left out by the channel check (`channel_agreement`), on
+/// the `channel_dead` flags of its rail's wheels: what the daemon's health reads.
+pub const DISAGREES: &str = "disagrees with the other sensors";
+
+/// The channel check's gain rule (`channel_agreement`) needs this many axle signatures: a
+/// flat's ring-down can sit on one axle's signature of a sensor (a twin bogie, two axles with
+/// one flat, gave a gain of 5 on a sound channel), and the median over four or more axles
+/// outvotes it.
+const AGREE_MIN_AXLES_GAIN: usize = 4;
+
+/// The polarity rule needs this many: a bogie's two axles. The bogies the product releases
+/// before the train has passed are analysed alone, and a reversed channel left in them
+/// spoiled their weighing (session 35's daemon test); no sound channel of the twin's bogies
+/// in either data set had both signatures of the wrong sign (the sets came out unchanged).
+const AGREE_MIN_AXLES_SIGN: usize = 2;
 
 /// A channel whose quasi-static signatures have the other channels' sign (in the train's
 /// frame, at its speed: `channel_agreement`) at fewer than 1 - this of the axles has its
@@ -2816,16 +2836,17 @@ fn filt_working_pair(
 /// unmasked); its signatures are its runs above a quarter of its 99th percentile, runs less
 /// than `merge` instants apart joined (one per axle), and each signature's ratio is the median
 /// of the channel's value over the reference's along it. Per channel of `zs`: the share of
-/// the signatures whose ratio is positive, and the median ratio (its gain). Axle by axle and
-/// by medians, not least squares over the window: a flat striking as its wheel passes a
-/// sensor leaves its ring-down in that channel at that axle's signature, 2-5 times the
-/// signature on the twin's bogies. `None` with fewer than `AGREE_MIN_AXLES` signatures.
+/// the signatures whose ratio is positive, the median ratio (its gain) and the number of
+/// signatures. Axle by axle and by medians, not least squares over the window: a flat
+/// striking as its wheel passes a sensor leaves its ring-down in that channel at that axle's
+/// signature, 2-5 times the signature on the twin's bogies. `None` with fewer than
+/// `AGREE_MIN_AXLES_SIGN` signatures.
 fn channel_agreement(
     zs: &[&[f64]],
     masks: &[&[bool]],
     shifts: &[f64],
     merge: usize,
-) -> Vec<Option<(f64, f64)>> {
+) -> Vec<Option<(f64, f64, usize)>> {
     let m = zs.len().min(N_CHANNELS);
     let n = zs.first().map_or(0, |z| z.len());
     let Some((lo, hi, base)) = stack_span(shifts, n) else {
@@ -2890,12 +2911,12 @@ fn channel_agreement(
             if run.len() >= 3 {
                 per_axle.push(median(&mut run));
             }
-            if per_axle.len() < AGREE_MIN_AXLES {
+            if per_axle.len() < AGREE_MIN_AXLES_SIGN {
                 return None;
             }
-            let positive =
-                per_axle.iter().filter(|g| **g > 0.0).count() as f64 / per_axle.len() as f64;
-            Some((positive, median(&mut per_axle)))
+            let n_axles = per_axle.len();
+            let positive = per_axle.iter().filter(|g| **g > 0.0).count() as f64 / n_axles as f64;
+            Some((positive, median(&mut per_axle), n_axles))
         })
         .collect()
 }

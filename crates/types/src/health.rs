@@ -19,6 +19,10 @@ pub enum SensorState {
     Noisy,
     /// Offset or low-frequency content drifting.
     Drifting,
+    /// Its signals disagree with the other sensors' over a train (polarity reversed, or a gain
+    /// far from theirs: a sensor mounted upside down, wired backwards or set to a wrong
+    /// sensitivity); the passages are analysed without it.
+    Inconsistent,
 }
 
 /// Health of the detector at a point in time.

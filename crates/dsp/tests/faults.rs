@@ -195,3 +195,51 @@ fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
     }
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }
+
+/// The channel check at other speeds: on the same two-car train at 5, 8, 12 and 33 m/s, a
+/// reversed channel (4) or a ten times too sensitive one (1) is left out and every wheel is
+/// still reported, its rail's eight wheels flagged; the sound recordings flag none. (On the
+/// twin's bogies below about 9 m/s the signatures are weaker and the check often does not run;
+/// these synthetic signatures are clean.)
+#[test]
+fn the_channel_check_works_from_5_to_33_mps() {
+    let site = Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site");
+    let plain = Analyzer::new(&site, None).expect("plan");
+    let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
+    for v in [5.0, 8.0, 12.0, 33.0] {
+        let train = SynthTrain::two_car(v, 2.0, two_flats());
+        let rec = generate(&site, &[train], SynthNoise::default(), 4.0 + 40.0 / v, 1);
+        for (fault, n_flagged) in [
+            (None, 0),
+            (
+                Some(Fault::Gain {
+                    channel: 4,
+                    gain: -1.0,
+                }),
+                8,
+            ),
+            (
+                Some(Fault::Gain {
+                    channel: 1,
+                    gain: 10.0,
+                }),
+                8,
+            ),
+        ] {
+            let faults: Vec<Fault> = fault.into_iter().collect();
+            let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &faults);
+            let out = run(&plain, &blocks);
+            let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
+            assert_eq!(axles, want, "{v} m/s, {fault:?}");
+            let flagged = out
+                .iter()
+                .filter(|r| r.flags.iter().any(|q| q.code == FlagCode::ChannelDead))
+                .count();
+            assert_eq!(flagged, n_flagged, "{v} m/s, {fault:?}");
+        }
+    }
+}

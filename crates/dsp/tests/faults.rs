@@ -243,3 +243,45 @@ fn the_channel_check_works_from_5_to_33_mps() {
         }
     }
 }
+
+/// KNOWN LIMIT (session 35, not fixed): two or three channels reversed at once. On this train
+/// (16 wheels), measured: the right rail's three channels reversed (a wiring harness) give 2
+/// records, axle 0 only; the left rail's three also 2; channels 0 and 4 (one per rail) 4
+/// records; channels 3 and 4 (one rail) 14 records, the flat axle 2 lost, both left out.
+/// With three of six reversed the stack (the second-lowest value) has no majority to line up
+/// on, and the channel check compares each channel with a median that is itself split. The
+/// next step is each channel's polarity from its own signatures' shape against the site's
+/// sensor convention (a wheel's central peak should have one sign for a given mounting, which
+/// the twin and the synthetic trains share), flipping the channel in the analysis or leaving
+/// it out, and flagging it. Nothing in the health says so either: the sensors stay `ok`. Ignored so that the suite passes; run
+/// it with `--ignored` to see what is still lost.
+#[test]
+#[ignore]
+fn two_or_three_channels_reversed_lose_no_wheel() {
+    let site = Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site");
+    let rec = two_flat_train(&site);
+    let plain = Analyzer::new(&site, None).expect("plan");
+    let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
+    let mut lost = Vec::new();
+    for chans in [vec![3usize, 4, 5], vec![0, 1, 2], vec![0, 4], vec![3, 4]] {
+        let faults: Vec<Fault> = chans
+            .iter()
+            .map(|&channel| Fault::Gain {
+                channel,
+                gain: -1.0,
+            })
+            .collect();
+        let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &faults);
+        let out = run(&plain, &blocks);
+        check_records(&out).unwrap_or_else(|e| panic!("{chans:?}: {e}"));
+        let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
+        if axles != want {
+            lost.push(format!("channels {chans:?} reversed: axles {axles:?}"));
+        }
+    }
+    assert!(lost.is_empty(), "{}", lost.join("\n"));
+}

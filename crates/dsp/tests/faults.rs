@@ -9,16 +9,12 @@
 use flatd_dsp::faults::{check_records, decode, faulty_blocks, run, Fault};
 use flatd_dsp::synth::{generate, two_flats, SynthFlat, SynthNoise, SynthTrain};
 use flatd_dsp::Analyzer;
-use flatd_types::{FlagCode, Side, Site};
+use flatd_types::{FlagCode, Side, Site, WheelRecord};
 use rand::{Rng, SeedableRng};
 
 #[test]
 fn random_faults_never_panic_and_every_record_keeps_its_rules() {
-    let site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site");
+    let site = example_site();
     let train = SynthTrain::two_car(
         20.0,
         1.0,
@@ -68,6 +64,32 @@ fn two_flat_train(site: &Site) -> flatd_dsp::synth::SynthRecording {
     generate(site, &[train], SynthNoise::default(), 9.0, 1)
 }
 
+fn example_site() -> Site {
+    Site::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/site-example.toml"
+    ))
+    .expect("example site")
+}
+
+/// The axle indices of the two-car train's 16 wheels, in order.
+fn every_wheel() -> Vec<u32> {
+    (0..8).flat_map(|a| [a, a]).collect()
+}
+
+/// `rec` with `faults` applied, through `an` in blocks of 1024 samples; the records must keep
+/// `check_records`' rules.
+fn run_faulted(
+    an: &Analyzer,
+    rec: &flatd_dsp::synth::SynthRecording,
+    faults: &[Fault],
+) -> Vec<WheelRecord> {
+    let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, faults);
+    let out = run(an, &blocks);
+    check_records(&out).unwrap_or_else(|e| panic!("{faults:?}: {e}"));
+    out
+}
+
 /// Runs `faults` (each alone) on `rec` and returns what lost a wheel: the fault and the axles
 /// reported. Every run's records must keep `check_records`' rules.
 fn wheels_lost(
@@ -76,14 +98,11 @@ fn wheels_lost(
     faults: &[Fault],
 ) -> Vec<String> {
     let plain = Analyzer::new(site, None).expect("plan");
-    let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
     let mut lost = Vec::new();
     for f in faults {
-        let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &[*f]);
-        let out = run(&plain, &blocks);
-        check_records(&out).unwrap_or_else(|e| panic!("{f:?}: {e}"));
+        let out = run_faulted(&plain, rec, &[*f]);
         let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
-        if axles != want {
+        if axles != every_wheel() {
             lost.push(format!("{f:?}: axles {axles:?}"));
         }
     }
@@ -99,11 +118,7 @@ fn wheels_lost(
 /// saturated in most of the window is now dead).
 #[test]
 fn one_faulty_channel_loses_no_wheel() {
-    let site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site");
+    let site = example_site();
     let rec = two_flat_train(&site);
     let faults: Vec<Fault> = (0..6)
         .flat_map(|channel| {
@@ -144,11 +159,7 @@ fn one_faulty_channel_loses_no_wheel() {
 /// `channel_dead` for it, naming the fault; the other rail's wheels do not.
 #[test]
 fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
-    let site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site");
+    let site = example_site();
     let rec = two_flat_train(&site);
     let plain = Analyzer::new(&site, None).expect("plan");
     // The sound recording: no channel is left out.
@@ -169,12 +180,9 @@ fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
             .rail;
         for (gain, says) in [(-1.0, "polarity reversed"), (10.0, "gain"), (0.1, "gain")] {
             let f = Fault::Gain { channel, gain };
-            let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &[f]);
-            let out = run(&plain, &blocks);
-            check_records(&out).unwrap_or_else(|e| panic!("{f:?}: {e}"));
+            let out = run_faulted(&plain, &rec, &[f]);
             let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
-            let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
-            if axles != want {
+            if axles != every_wheel() {
                 wrong.push(format!("{f:?}: axles {axles:?}"));
                 continue;
             }
@@ -203,13 +211,9 @@ fn one_channel_with_a_wrong_polarity_or_gain_loses_no_wheel() {
 /// these synthetic signatures are clean.)
 #[test]
 fn the_channel_check_works_from_5_to_33_mps() {
-    let site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site");
+    let site = example_site();
     let plain = Analyzer::new(&site, None).expect("plan");
-    let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
+    let want = every_wheel();
     for v in [5.0, 8.0, 12.0, 33.0] {
         let train = SynthTrain::two_car(v, 2.0, two_flats());
         let rec = generate(&site, &[train], SynthNoise::default(), 4.0 + 40.0 / v, 1);
@@ -258,14 +262,10 @@ fn the_channel_check_works_from_5_to_33_mps() {
 #[test]
 #[ignore]
 fn two_or_three_channels_reversed_lose_no_wheel() {
-    let site = Site::from_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/site-example.toml"
-    ))
-    .expect("example site");
+    let site = example_site();
     let rec = two_flat_train(&site);
     let plain = Analyzer::new(&site, None).expect("plan");
-    let want: Vec<u32> = (0..8).flat_map(|a| [a, a]).collect();
+    let want = every_wheel();
     let mut lost = Vec::new();
     for chans in [vec![3usize, 4, 5], vec![0, 1, 2], vec![0, 4], vec![3, 4]] {
         let faults: Vec<Fault> = chans
@@ -275,9 +275,7 @@ fn two_or_three_channels_reversed_lose_no_wheel() {
                 gain: -1.0,
             })
             .collect();
-        let blocks = faulty_blocks(rec.t0_ns, rec.fs_hz, &rec.channels, 1024, &faults);
-        let out = run(&plain, &blocks);
-        check_records(&out).unwrap_or_else(|e| panic!("{chans:?}: {e}"));
+        let out = run_faulted(&plain, &rec, &faults);
         let axles: Vec<u32> = out.iter().map(|r| r.axle_index).collect();
         if axles != want {
             lost.push(format!("channels {chans:?} reversed: axles {axles:?}"));
